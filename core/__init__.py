@@ -1,0 +1,1 @@
+"""Editable Humans engine: numpy/torch in, numpy/torch out. Never imports bpy."""

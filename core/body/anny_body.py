@@ -1,0 +1,100 @@
+"""Anny (naver/anny, Apache-2.0 code, CC0 MakeHuman assets): the embedded default body.
+
+13,718 vertices, 27,420 triangles, 104 bones, metres, Z up, rest pose an A-pose with the
+pelvis at the origin. Phenotype parameters (gender, age, muscle, weight, height, proportions)
+are in [0, 1], default 0.5.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Mapping
+
+import numpy as np
+
+from core.body.base import BodyModel, RestPose, regions_from_weights
+from core.paths import anny_cache_dir
+
+
+@functools.lru_cache(maxsize=1)
+def _anny_model():
+    """The anny torch module, built once per process (its first build ever takes ~1 min and is
+    cached under `core.paths.anny_cache_dir()`)."""
+    try:
+        import warp
+
+        warp.config.quiet = True
+    except ImportError:  # warp only speeds up anny's own skinning, which we do not use
+        pass
+    try:
+        import anny
+        import anny.paths
+    except ImportError as error:
+        raise ImportError(
+            "The Anny body model needs the 'anny' package: pip install anny==0.6.2"
+        ) from error
+    anny.paths.set_anny_cache_path(anny_cache_dir())
+    return anny.Anny().eval()
+
+
+def _fine_part(bone: str) -> str:
+    """The fine part (see base.FINE_PARTS) a bone's dominant vertices belong to."""
+    prefixes = (
+        (("foot", "toe"), "feet"),
+        (("upperleg", "lowerleg"), "legs"),
+        (("root", "pelvis"), "hips"),
+        (("spine", "clavicle"), "torso"),
+        (("shoulder", "upperarm", "lowerarm"), "arms"),
+        (("wrist", "finger", "metacarpal"), "hands"),
+        (("neck", "head", "eye", "jaw", "tongue"), "head"),
+    )
+    for names, part in prefixes:
+        if bone.startswith(names):
+            return part
+    raise ValueError(f"Anny bone '{bone}' has no body part; extend _fine_part")
+
+
+class AnnyBody(BodyModel):
+    kind = "anny"
+    shape_range = (0.0, 1.0)
+
+    def __init__(self) -> None:
+        model = _anny_model()
+        self.shape_names = tuple(model.phenotype_labels)
+        self.faces = model.faces.cpu().numpy().astype(np.int64)
+        self.bone_names = list(model.bone_labels)
+        self.bone_parents = np.asarray(model.bone_parents, dtype=np.int64)
+        self.skin_indices = model.vertex_bone_indices.cpu().numpy().astype(np.int64)
+        weights = model.vertex_bone_weights.cpu().numpy().astype(np.float64)
+        self.skin_weights = weights / weights.sum(axis=1, keepdims=True)
+        self.regions = regions_from_weights(
+            self.skin_indices, self.skin_weights, [_fine_part(b) for b in self.bone_names]
+        )
+        eye_bones = [i for i, b in enumerate(self.bone_names) if b.startswith("eye")]
+        dominant = self.skin_indices[np.arange(self.vertex_count), self.skin_weights.argmax(1)]
+        self.regions["eyes"] = np.flatnonzero(np.isin(dominant, eye_bones))
+
+    def rest(self, shape: Mapping[str, float] | None = None) -> RestPose:
+        import torch
+
+        shape = self.check_shape(shape)
+        model = _anny_model()
+        with torch.no_grad():
+            output = model(phenotype_kwargs={k: float(v) for k, v in shape.items()} or None)
+        matrices = output["rest_bone_poses"][0].cpu().numpy().astype(np.float64)
+        vertices = output["rest_vertices"][0].cpu().numpy().astype(np.float64)
+        return RestPose(vertices, matrices, _bone_lengths(matrices, self.bone_parents))
+
+
+def _bone_lengths(matrices: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """Display length of each bone: distance to its farthest child's head; leaves take half
+    their parent's length. Never below 1 cm so that Blender keeps the bone."""
+    heads = matrices[:, :3, 3]
+    lengths = np.zeros(len(parents))
+    for bone in range(len(parents)):
+        children = np.flatnonzero(parents == bone)
+        if len(children):
+            lengths[bone] = np.linalg.norm(heads[children] - heads[bone], axis=1).max()
+    for bone in range(len(parents)):
+        if lengths[bone] < 1e-6 and parents[bone] >= 0:
+            lengths[bone] = 0.5 * lengths[parents[bone]]
+    return np.maximum(lengths, 0.01)

@@ -1,0 +1,174 @@
+"""The body-model interface every body (Anny, SMPL-X, any rigged mesh) implements.
+
+A body is a fixed-topology triangle mesh with a skeleton. Shape parameters give a rest pose
+(vertices + bone rest matrices); bone rotations give a posed mesh through forward kinematics
+and linear blend skinning (LBS). The kinematic convention is Blender's, so that an armature
+posed in Blender and `BodyModel.pose` agree:
+
+    W_c = W_p @ inv(P_p) @ P_c @ D_c      (W_0 = P_0 @ D_0 for a root)
+
+with P the rest matrices (world-from-bone, the bone's Y axis along head->tail), D_c = [R_c | t_c]
+the bone's local pose (Blender's `PoseBone.matrix_basis`) and W the posed matrices. Skinning then
+applies T_c = W_c @ inv(P_c) blended by the skin weights.
+"""
+from __future__ import annotations
+
+import hashlib
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+import torch
+
+# Fine parts partition the vertices; coarse regions are unions of them.
+FINE_PARTS = ("head", "torso", "hips", "arms", "hands", "legs", "feet")
+COARSE_REGIONS = {
+    "upper_body": ("head", "torso", "arms", "hands"),
+    "lower_body": ("hips", "legs", "feet"),
+}
+
+
+@dataclass(frozen=True)
+class RestPose:
+    """One body shape in its rest pose, in metres, in the body's own frame (Z up)."""
+
+    vertices: np.ndarray  # (M, 3) float64
+    bone_matrices: np.ndarray  # (J, 4, 4) float64, world-from-bone
+    bone_lengths: np.ndarray  # (J,) float64, for drawing bones (tail = head + Y * length)
+
+    @property
+    def bone_heads(self) -> np.ndarray:
+        return self.bone_matrices[:, :3, 3]
+
+    @property
+    def bone_tails(self) -> np.ndarray:
+        return self.bone_heads + self.bone_matrices[:, :3, 1] * self.bone_lengths[:, None]
+
+
+class BodyModel(ABC):
+    """A rigged, fixed-topology body. Subclasses fill the attributes and implement `rest`."""
+
+    kind: str  # "anny", "smplx", "mesh", ...
+    faces: np.ndarray  # (F, 3) int64 triangles
+    bone_names: list[str]
+    bone_parents: np.ndarray  # (J,) int64, -1 for roots; parents come before children
+    skin_indices: np.ndarray  # (M, K) int64 bone ids
+    skin_weights: np.ndarray  # (M, K) float64, rows sum to 1
+    shape_names: tuple[str, ...] = ()
+    shape_range: tuple[float, float] = (0.0, 1.0)
+    regions: dict[str, np.ndarray]  # name -> sorted int64 vertex ids
+
+    @abstractmethod
+    def rest(self, shape: Mapping[str, float] | None = None) -> RestPose:
+        """The rest pose for these shape parameters (missing names take their default)."""
+
+    @property
+    def vertex_count(self) -> int:
+        return int(self.skin_weights.shape[0])
+
+    @property
+    def face_count(self) -> int:
+        return int(self.faces.shape[0])
+
+    def topology_hash(self) -> str:
+        """Identifies the mesh connectivity: codebooks are only valid on the same topology."""
+        digest = hashlib.sha256()
+        digest.update(np.int64(self.vertex_count).tobytes())
+        digest.update(np.ascontiguousarray(self.faces, dtype=np.int64).tobytes())
+        return digest.hexdigest()[:16]
+
+    def check_shape(self, shape: Mapping[str, float] | None) -> dict[str, float]:
+        """Validated shape parameters; unknown names or values outside the range are refused."""
+        shape = dict(shape or {})
+        unknown = sorted(set(shape) - set(self.shape_names))
+        if unknown:
+            raise ValueError(
+                f"Unknown {self.kind} shape parameter(s) {unknown}; known: {list(self.shape_names)}"
+            )
+        low, high = self.shape_range
+        for name, value in shape.items():
+            if not np.isfinite(value) or not low <= value <= high:
+                raise ValueError(
+                    f"{self.kind} shape parameter '{name}'={value} is outside [{low}, {high}]; "
+                    f"use a value in that range"
+                )
+        return shape
+
+    def dense_skin_weights(self) -> np.ndarray:
+        """(M, J) weights, for Blender vertex groups and dense LBS."""
+        dense = np.zeros((self.vertex_count, len(self.bone_names)))
+        rows = np.repeat(np.arange(self.vertex_count), self.skin_indices.shape[1])
+        np.add.at(dense, (rows, self.skin_indices.ravel()), self.skin_weights.ravel())
+        return dense
+
+    def posed_bone_matrices(
+        self, rest: RestPose, local_poses: torch.Tensor
+    ) -> torch.Tensor:
+        """Forward kinematics. local_poses: (B, J, 4, 4) Blender `matrix_basis`; returns W (B, J, 4, 4)."""
+        rest_m = torch.as_tensor(rest.bone_matrices, dtype=local_poses.dtype, device=local_poses.device)
+        # K_c = inv(P_p) @ P_c: the bone's rest offset from its parent (P_c for roots).
+        offsets = rest_m.clone()
+        parents = self.bone_parents
+        has_parent = parents >= 0
+        offsets[has_parent] = torch.linalg.inv(rest_m[parents[has_parent]]) @ rest_m[has_parent]
+        posed: list[torch.Tensor] = []
+        for bone, parent in enumerate(parents):
+            local = offsets[bone] @ local_poses[:, bone]
+            posed.append(local if parent < 0 else posed[parent] @ local)
+        return torch.stack(posed, dim=1)
+
+    def pose(
+        self,
+        rest: RestPose,
+        rotations: torch.Tensor | np.ndarray | None = None,
+        translations: torch.Tensor | np.ndarray | None = None,
+    ) -> torch.Tensor:
+        """Posed vertices (B, M, 3) for bone rotations (B, J, 3, 3) and translations (B, J, 3),
+        both in each bone's rest frame like Blender's pose bones; None means rest."""
+        joints = len(self.bone_names)
+        if rotations is None:
+            rotations = torch.eye(3, dtype=torch.float64).expand(1, joints, 3, 3)
+        rotations = torch.as_tensor(rotations, dtype=torch.float64)
+        if rotations.dim() == 3:
+            rotations = rotations[None]
+        if rotations.shape[1:] != (joints, 3, 3):
+            raise ValueError(
+                f"rotations must have shape (B, {joints}, 3, 3) for {self.kind}, got {tuple(rotations.shape)}"
+            )
+        batch = rotations.shape[0]
+        local = torch.eye(4, dtype=rotations.dtype).repeat(batch, joints, 1, 1)
+        local[..., :3, :3] = rotations
+        if translations is not None:
+            local[..., :3, 3] = torch.as_tensor(translations, dtype=rotations.dtype).reshape(-1, joints, 3)
+        posed = self.posed_bone_matrices(rest, local)
+        rest_m = torch.as_tensor(rest.bone_matrices, dtype=rotations.dtype)
+        transforms = posed @ torch.linalg.inv(rest_m)
+        return linear_blend_skinning(
+            torch.as_tensor(rest.vertices, dtype=rotations.dtype),
+            torch.as_tensor(self.skin_indices),
+            torch.as_tensor(self.skin_weights, dtype=rotations.dtype),
+            transforms,
+        )
+
+
+def linear_blend_skinning(
+    vertices: torch.Tensor, indices: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor
+) -> torch.Tensor:
+    """vertices (M, 3), indices/weights (M, K), transforms (B, J, 4, 4) -> (B, M, 3)."""
+    per_vertex = transforms[:, indices]  # (B, M, K, 4, 4)
+    blended = (per_vertex * weights[None, :, :, None, None]).sum(dim=2)  # (B, M, 4, 4)
+    return (blended[..., :3, :3] @ vertices[None, :, :, None]).squeeze(-1) + blended[..., :3, 3]
+
+
+def regions_from_weights(
+    skin_indices: np.ndarray, skin_weights: np.ndarray, bone_parts: list[str]
+) -> dict[str, np.ndarray]:
+    """Named vertex regions: each vertex goes to the fine part of its most-weighted bone;
+    coarse regions are unions of fine parts. bone_parts[j] is the fine part of bone j."""
+    dominant = skin_indices[np.arange(len(skin_indices)), skin_weights.argmax(axis=1)]
+    part_of_vertex = np.asarray(bone_parts)[dominant]
+    regions = {part: np.flatnonzero(part_of_vertex == part) for part in FINE_PARTS}
+    for name, parts in COARSE_REGIONS.items():
+        regions[name] = np.sort(np.concatenate([regions[p] for p in parts]))
+    return regions

@@ -1,0 +1,69 @@
+"""The Anny body behind the BodyModel interface, on the real Anny model."""
+import numpy as np
+import pytest
+import torch
+
+from core.body import COARSE_REGIONS, FINE_PARTS, load_body
+
+
+@pytest.fixture(scope="module")
+def body():
+    return load_body("anny")
+
+
+def test_anny_topology(body):
+    assert body.vertex_count == 13718
+    assert body.face_count == 27420
+    assert len(body.bone_names) == 104
+    assert body.faces.max() == body.vertex_count - 1
+    np.testing.assert_allclose(body.skin_weights.sum(1), 1.0, atol=1e-9)
+
+
+def test_regions_partition_and_cover(body):
+    fine = [body.regions[p] for p in FINE_PARTS]
+    assert all(len(r) > 0 for r in fine)
+    everything = np.concatenate(fine)
+    assert len(everything) == body.vertex_count == len(np.unique(everything))
+    upper, lower = body.regions["upper_body"], body.regions["lower_body"]
+    assert len(np.intersect1d(upper, lower)) == 0
+    assert len(upper) + len(lower) == body.vertex_count
+    for name, parts in COARSE_REGIONS.items():
+        assert len(body.regions[name]) == sum(len(body.regions[p]) for p in parts)
+    rest = body.rest()
+    # Heads are above feet, hands are lateral: the segmentation follows the anatomy.
+    z = rest.vertices[:, 2]
+    assert z[body.regions["head"]].mean() > z[body.regions["torso"]].mean() > z[body.regions["feet"]].mean()
+    assert np.abs(rest.vertices[body.regions["hands"], 0]).mean() > np.abs(rest.vertices[body.regions["torso"], 0]).mean()
+
+
+def test_core_lbs_matches_anny_own_skinning(body):
+    from core.body.anny_body import _anny_model
+
+    rest = body.rest({"weight": 0.8, "height": 0.3})
+    joints = len(body.bone_names)
+    generator = torch.Generator().manual_seed(0)
+    axis_angle = 0.3 * torch.randn(1, joints, 3, generator=generator, dtype=torch.float64)
+    rotations = torch.linalg.matrix_exp(torch.cross(  # rotation matrices from axis-angle
+        axis_angle[..., None, :].expand(1, joints, 3, 3), torch.eye(3, dtype=torch.float64).expand(1, joints, 3, 3), dim=-1))
+    translations = torch.zeros(1, joints, 3, dtype=torch.float64)
+    translations[0, 0] = torch.tensor([0.1, -0.2, 0.3])
+    ours = body.pose(rest, rotations, translations)
+    local = torch.eye(4, dtype=torch.float64).repeat(1, joints, 1, 1)
+    local[..., :3, :3] = rotations
+    local[..., :3, 3] = translations
+    world = body.posed_bone_matrices(rest, local)
+    with torch.no_grad():
+        theirs = _anny_model()(pose_parameters=world, phenotype_kwargs={"weight": 0.8, "height": 0.3},
+                               pose_parameterization="world")["vertices"]
+    assert (ours - theirs).abs().max().item() < 1e-9
+    assert (ours[0] - torch.as_tensor(rest.vertices)).norm(dim=1).max() > 0.1  # it did move
+
+
+def test_identity_pose_is_rest_and_bad_shape_is_refused(body):
+    rest = body.rest()
+    np.testing.assert_allclose(body.pose(rest)[0].numpy(), rest.vertices, atol=1e-12)
+    with pytest.raises(ValueError, match="outside"):
+        body.rest({"height": 1.5})
+    with pytest.raises(ValueError, match="Unknown"):
+        body.rest({"hieght": 0.5})
+    assert body.rest({"height": 1.0}).vertices[:, 2].ptp() > rest.vertices[:, 2].ptp() + 0.1

@@ -6,7 +6,8 @@ import argparse
 import importlib
 import sys
 
-# command -> (module, one-line help). Modules are imported only when their command runs.
+# command -> (module relative to core, e.g. ".cli_info", one-line help). Modules are imported
+# only when their command runs.
 COMMANDS: dict[str, tuple[str, str]] = {
 }
 
@@ -15,10 +16,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m core", description="Editable Humans engine")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (module_name, help_text) in COMMANDS.items():
-        module = importlib.import_module(module_name)
+        module = importlib.import_module(module_name, __package__)
         module.add_arguments(sub.add_parser(name, help=help_text, description=help_text))
     args = parser.parse_args(argv)
-    module = importlib.import_module(COMMANDS[args.command][0])
+    module = importlib.import_module(COMMANDS[args.command][0], __package__)
     return int(module.run(args) or 0)
 
 

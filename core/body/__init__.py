@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import functools
 
-from core.body.base import BodyModel, RestPose, FINE_PARTS, COARSE_REGIONS
+from .base import BodyModel, RestPose, FINE_PARTS, COARSE_REGIONS
 
 BODY_KINDS = ("anny",)
 
@@ -12,7 +12,7 @@ BODY_KINDS = ("anny",)
 def load_body(kind: str = "anny") -> BodyModel:
     """The body model of this kind, built once per process."""
     if kind == "anny":
-        from core.body.anny_body import AnnyBody
+        from .anny_body import AnnyBody
 
         return AnnyBody()
     raise ValueError(f"Unknown body model '{kind}'; available: {list(BODY_KINDS)}")

@@ -11,8 +11,9 @@ from typing import Mapping
 
 import numpy as np
 
-from core.body.base import BodyModel, RestPose, regions_from_weights
-from core.paths import anny_cache_dir
+from .anny_phenotypes import ANNY_PHENOTYPES
+from .base import BodyModel, RestPose, regions_from_weights
+from ..paths import anny_cache_dir
 
 
 @functools.lru_cache(maxsize=1)
@@ -60,6 +61,11 @@ class AnnyBody(BodyModel):
     def __init__(self) -> None:
         model = _anny_model()
         self.shape_names = tuple(model.phenotype_labels)
+        if set(self.shape_names) != set(ANNY_PHENOTYPES):
+            raise RuntimeError(
+                f"anny exposes phenotypes {self.shape_names}, Editable Humans expects "
+                f"{tuple(ANNY_PHENOTYPES)}: install the pinned anny==0.6.2"
+            )
         self.faces = model.faces.cpu().numpy().astype(np.int64)
         self.bone_names = list(model.bone_labels)
         self.bone_parents = np.asarray(model.bone_parents, dtype=np.int64)

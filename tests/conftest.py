@@ -2,9 +2,13 @@
 user cache unless EDITABLE_HUMANS_CACHE says otherwise, so a second test run is fast."""
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 os.environ.setdefault("EDITABLE_HUMANS_RAISE_ERRORS", "1")  # operators re-raise under tests
+# Blender's user folders (extensions, config) go to a throw-away place, set before bpy imports,
+# so that installing the extension in tests never touches a real Blender set-up.
+os.environ["BLENDER_USER_RESOURCES"] = tempfile.mkdtemp(prefix="editable_humans_blender_")

@@ -1,16 +1,16 @@
-"""Body models behind one interface (see base.BodyModel)."""
+"""Body models behind one interface (see base.BodyModel). Importing this package stays cheap
+(no torch) so that Blender can register the extension before checking its dependencies."""
 from __future__ import annotations
 
 import functools
 
-from .base import BodyModel, RestPose, FINE_PARTS, COARSE_REGIONS
-
 BODY_KINDS = ("anny",)
+_BASE_NAMES = ("BodyModel", "RestPose", "FINE_PARTS", "COARSE_REGIONS")
 
 
 @functools.lru_cache(maxsize=None)
-def load_body(kind: str = "anny") -> BodyModel:
-    """The body model of this kind, built once per process."""
+def load_body(kind: str = "anny"):
+    """The body model (a base.BodyModel) of this kind, built once per process."""
     if kind == "anny":
         from .anny_body import AnnyBody
 
@@ -18,4 +18,12 @@ def load_body(kind: str = "anny") -> BodyModel:
     raise ValueError(f"Unknown body model '{kind}'; available: {list(BODY_KINDS)}")
 
 
-__all__ = ["BodyModel", "RestPose", "FINE_PARTS", "COARSE_REGIONS", "BODY_KINDS", "load_body"]
+def __getattr__(name: str):
+    if name in _BASE_NAMES:  # lazy re-exports of base, which imports torch
+        from . import base
+
+        return getattr(base, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = ["BODY_KINDS", "load_body", *_BASE_NAMES]

@@ -1,0 +1,43 @@
+"""The one base every Editable Humans operator derives from (the MPFB pattern): errors become a
+report in Blender's status bar and CANCELLED, never a traceback for users. Tests set
+EDITABLE_HUMANS_RAISE_ERRORS=1 to get the exception itself."""
+from __future__ import annotations
+
+import os
+import traceback
+
+import bpy
+
+from .. import dependencies
+
+
+def raise_errors() -> bool:
+    return os.environ.get("EDITABLE_HUMANS_RAISE_ERRORS", "") not in ("", "0")
+
+
+class UserError(Exception):
+    """Bad input the user can fix; its message says what to do."""
+
+
+class HardenedOperator(bpy.types.Operator):
+    """Subclasses implement `run(context) -> set`; `needs_engine` operators first check that
+    torch and friends import."""
+
+    bl_options = {"REGISTER", "UNDO"}
+    needs_engine = True
+
+    def run(self, context):
+        raise NotImplementedError
+
+    def execute(self, context):
+        try:
+            if self.needs_engine:
+                dependencies.require()
+            return self.run(context)
+        except Exception as error:
+            if raise_errors():
+                raise
+            if not isinstance(error, (UserError, dependencies.MissingDependency, ValueError)):
+                traceback.print_exc()  # a bug: keep the trace in the console for reports
+            self.report({"ERROR"}, str(error))
+            return {"CANCELLED"}

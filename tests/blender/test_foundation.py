@@ -1,0 +1,148 @@
+"""The extension as a user gets it: built with Blender's tool, installed from the zip, enabled."""
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+PACKAGE = "bl_ext.user_default.editable_humans"
+
+
+def blender_ext(*args):
+    import bpy
+
+    tool = f"{bpy.utils.system_resource('SCRIPTS')}/addons_core/bl_pkg/cli/blender_ext.py"
+    return subprocess.run([sys.executable, tool, *args], capture_output=True, text=True)
+
+
+def test_manifest_and_zip_pass_blenders_validator(extension_zip):
+    for source in (ROOT, extension_zip):
+        result = blender_ext("validate", str(source))
+        assert result.returncode == 0, result.stdout + result.stderr
+    import zipfile
+
+    names = zipfile.ZipFile(extension_zip).namelist()
+    assert "blender_manifest.toml" in names and "core/body/base.py" in names
+    assert not [n for n in names if n.startswith(("tests/", "bench/", ".venv/", "docs/")) or n == "Makefile"]
+
+
+def add_body(**phenotypes):
+    import bpy
+
+    assert bpy.ops.editable_humans.add_body(**phenotypes) == {"FINISHED"}
+    armature = bpy.context.view_layer.objects.active
+    (body,) = armature.children
+    return armature, body
+
+
+def test_add_body_runs_from_installed_package(scene, installed):
+    import bpy
+
+    assert installed.__name__ == PACKAGE
+    assert type(bpy.ops.editable_humans.add_body.get_rna_type()).__module__.startswith("bpy")
+    operator_class = bpy.types.EDITABLE_HUMANS_OT_add_body
+    assert operator_class.__module__ == f"{PACKAGE}.operators.add_body"
+    assert {"REGISTER", "UNDO"} <= set(operator_class.bl_options)
+    armature, body = add_body(gender=0.2, height=0.8)
+    assert armature.type == "ARMATURE" and body.type == "MESH" and body.parent == armature
+    assert len(armature.data.bones) == 104 and len(body.data.vertices) == 13718
+    assert armature.editable_humans.role == "ARMATURE" and body.editable_humans.role == "BODY"
+    assert body.editable_humans.shape.height == pytest.approx(0.8)
+    (modifier,) = body.modifiers
+    assert modifier.type == "ARMATURE" and modifier.object == armature
+    bone_groups = [g for g in body.vertex_groups if g.name in armature.data.bones]
+    assert len(bone_groups) == 104
+    # Feet stand on the floor at the cursor.
+    lowest = min((body.matrix_world @ v.co).z for v in body.data.vertices)
+    assert abs(lowest) < 1e-4
+
+
+def test_region_groups_cover_the_body_and_are_disjoint(scene, installed):
+    armature, body = add_body()
+    members = {
+        name: installed.blender_data.vertex_group_members(body, installed.blender_data.REGION_PREFIX + name)
+        for name in ("head", "torso", "hips", "arms", "hands", "legs", "feet", "upper_body", "lower_body")
+    }
+    assert all(len(m) > 0 for m in members.values())
+    fine = np.concatenate([members[p] for p in ("head", "torso", "hips", "arms", "hands", "legs", "feet")])
+    assert len(fine) == len(np.unique(fine)) == len(body.data.vertices)
+    assert len(np.intersect1d(members["upper_body"], members["lower_body"])) == 0
+    assert len(members["upper_body"]) + len(members["lower_body"]) == len(body.data.vertices)
+    np.testing.assert_array_equal(np.sort(np.concatenate([members[p] for p in ("arms", "hands")])),
+                                  np.sort(np.intersect1d(members["upper_body"], np.concatenate([members["arms"], members["hands"]]))))
+
+
+def test_posing_in_blender_matches_core_lbs(scene, installed):
+    import bpy
+
+    armature, body = add_body(weight=0.7, muscle=0.3)
+    bones = armature.pose.bones
+    bones["upperarm01.L"].rotation_mode = "XYZ"
+    bones["upperarm01.L"].rotation_euler = (0.3, 0.5, 1.1)
+    bones["lowerarm01.L"].rotation_quaternion = (0.9, 0.3, 0.1, 0.2)
+    bones["lowerarm01.L"].rotation_quaternion.normalize()
+    bones["upperleg01.R"].rotation_quaternion = (0.95, -0.3, 0.0, 0.1)
+    bones["upperleg01.R"].rotation_quaternion.normalize()
+    bones["root"].location = (0.05, 0.1, 0.02)
+    blender = installed.blender_data.evaluated_vertices(body, bpy.context.evaluated_depsgraph_get())
+
+    body_model = installed.core.body.load_body("anny")
+    rest = body_model.rest({"weight": 0.7, "muscle": 0.3})
+    rotations, translations = installed.blender_data.local_bone_poses(armature, body_model.bone_names)
+    core = body_model.pose(rest, rotations, translations)[0].numpy()
+    assert np.abs(core - rest.vertices).max() > 0.2  # the arm really moved
+    assert np.linalg.norm(core - blender, axis=1).max() < 1e-3
+
+
+def test_out_of_range_phenotype_is_clamped(scene):
+    armature, body = add_body(height=1.5, age=-2.0)
+    assert armature.editable_humans.shape.height == 1.0
+    assert armature.editable_humans.shape.age == 0.0
+
+
+def test_add_body_from_edit_mode(scene):
+    import bpy
+
+    bpy.ops.mesh.primitive_cube_add()
+    bpy.ops.object.mode_set(mode="EDIT")
+    armature, body = add_body()
+    assert bpy.context.mode == "OBJECT" and armature.type == "ARMATURE"
+
+
+def test_missing_dependency_is_reported_with_install_hint(scene, monkeypatch):
+    import bpy
+
+    monkeypatch.setenv("EDITABLE_HUMANS_RAISE_ERRORS", "0")  # the user-facing path
+    monkeypatch.setitem(sys.modules, "anny", None)  # makes `import anny` fail like a missing package
+    before = len(bpy.data.objects)
+    with pytest.raises(RuntimeError, match=r"anny==0\.6\.2.*pip install anny==0\.6\.2"):
+        bpy.ops.editable_humans.add_body()
+    assert len(bpy.data.objects) == before
+
+
+def test_unregister_leaves_nothing_and_register_twice_works(scene, installed):
+    import bpy
+
+    installed.register()  # already registered by enabling: must not fail
+    installed.unregister()
+    assert not hasattr(bpy.types, "EDITABLE_HUMANS_OT_add_body")
+    assert not hasattr(bpy.types, "EDITABLE_HUMANS_PT_main")
+    assert not hasattr(bpy.types.Object, "editable_humans")
+    assert not hasattr(bpy.types.Scene, "editable_humans_new_body")
+    assert not hasattr(bpy.ops.editable_humans, "add_body") or not _operator_exists("add_body")
+    installed.register()
+    installed.register()
+    assert hasattr(bpy.types, "EDITABLE_HUMANS_OT_add_body")
+    add_body()
+
+
+def _operator_exists(name):
+    import bpy
+
+    try:
+        getattr(bpy.ops.editable_humans, name).get_rna_type()
+        return True
+    except KeyError:
+        return False

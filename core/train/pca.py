@@ -1,0 +1,72 @@
+"""PCA codebook sampling (paper Sec. 3.2, Supp. B.1).
+
+The dictionary D (N subjects x M*F features) is centred and decomposed, D - mu = U S V^T. A random
+codebook is mu + k V with PCA coefficients k ~ N(0, diag(S^2 / (N - 1))), the Gaussian fitted to
+the subjects' own coefficients. During training the basis is expressed through the dictionary
+itself, V_d = S_d^-1 U_d^T (D - mu), with U and S treated as constants: the sample is then a linear
+combination of dictionary rows, so a loss on it sends gradients to every entry (the adversarial
+loss reaches the whole dictionary), without differentiating through the SVD.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass
+class PCAStats:
+    """What sampling needs after training: stored in checkpoints."""
+
+    mean: torch.Tensor  # (M, F)
+    basis: torch.Tensor  # (D, M, F), orthonormal rows when flattened
+    std: torch.Tensor  # (D,), standard deviation of each coefficient over the dictionary
+
+    def sample(self, count: int, generator: torch.Generator | None = None, scale: float = 1.0) -> torch.Tensor:
+        """`count` random codebooks (count, M, F), seeded by `generator`."""
+        coefficients = torch.randn(count, len(self.std), generator=generator, dtype=self.std.dtype)
+        return self.from_coefficients(coefficients.to(self.std.device) * self.std * scale)
+
+    def from_coefficients(self, coefficients: torch.Tensor) -> torch.Tensor:
+        return self.mean + torch.einsum("cd,dmf->cmf", coefficients, self.basis)
+
+    def to(self, device=None, dtype=None) -> "PCAStats":
+        return PCAStats(*(t.to(device=device, dtype=dtype) for t in (self.mean, self.basis, self.std)))
+
+
+def fit_pca(dictionary: torch.Tensor, dims: int) -> PCAStats:
+    """PCA statistics of a dictionary (N, M, F), keeping `dims` components (at most N - 1)."""
+    count, rows, features = dictionary.shape
+    if count < 2:
+        raise ValueError(f"PCA needs at least 2 dictionary entries, got {count}")
+    flat = dictionary.detach().reshape(count, -1)
+    mean = flat.mean(0)
+    _, singular, right = torch.linalg.svd(flat - mean, full_matrices=False)
+    dims = min(dims, count - 1)
+    return PCAStats(
+        mean=mean.reshape(rows, features),
+        basis=right[:dims].reshape(dims, rows, features),
+        std=singular[:dims] / (count - 1) ** 0.5,
+    )
+
+
+def sample_differentiable(
+    dictionary: torch.Tensor, dims: int, count: int, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """`count` random codebooks (count, M, F) that are linear combinations of the dictionary rows,
+    differentiable with respect to every entry of `dictionary` (N, M, F)."""
+    entries, rows, features = dictionary.shape
+    if entries < 2:
+        raise ValueError(f"PCA sampling needs at least 2 dictionary entries, got {entries}")
+    flat = dictionary.reshape(entries, -1)
+    mean = flat.mean(0)
+    centred = flat - mean
+    with torch.no_grad():
+        left, singular, _ = torch.linalg.svd(centred, full_matrices=False)
+        dims = min(dims, entries - 1)
+        left, singular = left[:, :dims], singular[:dims].clamp_min(1e-12)
+        std = singular / (entries - 1) ** 0.5
+        coefficients = torch.randn(count, dims, generator=generator, dtype=flat.dtype).to(flat.device) * std
+        # k V = k S^-1 U^T (D - mu): weights of the centred dictionary rows
+        weights = coefficients / singular @ left.T  # (count, N)
+    return (mean + weights @ centred).reshape(count, rows, features)

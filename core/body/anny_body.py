@@ -12,7 +12,7 @@ from typing import Mapping
 import numpy as np
 
 from .anny_phenotypes import ANNY_PHENOTYPES
-from .base import BodyModel, RestPose, regions_from_weights
+from .base import BodyModel, RestPose, bone_display_lengths, largest_component_faces, regions_from_weights
 from ..paths import anny_cache_dir
 
 
@@ -79,6 +79,12 @@ class AnnyBody(BodyModel):
         dominant = self.skin_indices[np.arange(self.vertex_count), self.skin_weights.argmax(1)]
         self.regions["eyes"] = np.flatnonzero(np.isin(dominant, eye_bones))
 
+    def query_faces(self) -> np.ndarray:
+        """The skin only: Anny's eyeballs and mouth interior are separate closed shells, inside or
+        behind the skin, that a scan never shows and that would flip the sign of d between them
+        and the skin."""
+        return largest_component_faces(self.faces, self.vertex_count)
+
     def rest(self, shape: Mapping[str, float] | None = None) -> RestPose:
         import torch
 
@@ -88,19 +94,4 @@ class AnnyBody(BodyModel):
             output = model(phenotype_kwargs={k: float(v) for k, v in shape.items()} or None)
         matrices = output["rest_bone_poses"][0].cpu().numpy().astype(np.float64)
         vertices = output["rest_vertices"][0].cpu().numpy().astype(np.float64)
-        return RestPose(vertices, matrices, _bone_lengths(matrices, self.bone_parents))
-
-
-def _bone_lengths(matrices: np.ndarray, parents: np.ndarray) -> np.ndarray:
-    """Display length of each bone: distance to its farthest child's head; leaves take half
-    their parent's length. Never below 1 cm so that Blender keeps the bone."""
-    heads = matrices[:, :3, 3]
-    lengths = np.zeros(len(parents))
-    for bone in range(len(parents)):
-        children = np.flatnonzero(parents == bone)
-        if len(children):
-            lengths[bone] = np.linalg.norm(heads[children] - heads[bone], axis=1).max()
-    for bone in range(len(parents)):
-        if lengths[bone] < 1e-6 and parents[bone] >= 0:
-            lengths[bone] = 0.5 * lengths[parents[bone]]
-    return np.maximum(lengths, 0.01)
+        return RestPose(vertices, matrices, bone_display_lengths(matrices, self.bone_parents))

@@ -95,6 +95,11 @@ class BodyModel(ABC):
                 )
         return shape
 
+    def query_faces(self) -> np.ndarray:
+        """The faces that take part in closest-point queries: all of them unless a body leaves
+        out separate inner shells (see docs/ARCHITECTURE.md, "Internal parts")."""
+        return self.faces
+
     def dense_skin_weights(self) -> np.ndarray:
         """(M, J) weights, for Blender vertex groups and dense LBS."""
         dense = np.zeros((self.vertex_count, len(self.bone_names)))
@@ -145,20 +150,38 @@ class BodyModel(ABC):
         rest_m = torch.as_tensor(rest.bone_matrices, dtype=rotations.dtype)
         transforms = posed @ torch.linalg.inv(rest_m)
         return linear_blend_skinning(
-            torch.as_tensor(rest.vertices, dtype=rotations.dtype),
+            self.corrected_rest_vertices(rest, rotations),
             torch.as_tensor(self.skin_indices),
             torch.as_tensor(self.skin_weights, dtype=rotations.dtype),
             transforms,
         )
 
 
+    def corrected_rest_vertices(self, rest: RestPose, rotations: torch.Tensor) -> torch.Tensor:
+        """The rest vertices that LBS moves: (M, 3), or (B, M, 3) for bodies with pose
+        correctives (SMPL-X's posedirs)."""
+        return torch.as_tensor(rest.vertices, dtype=rotations.dtype)
+
+
 def linear_blend_skinning(
     vertices: torch.Tensor, indices: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor
 ) -> torch.Tensor:
-    """vertices (M, 3), indices/weights (M, K), transforms (B, J, 4, 4) -> (B, M, 3)."""
+    """vertices (M, 3) or (B, M, 3), indices/weights (M, K), transforms (B, J, 4, 4) -> (B, M, 3)."""
     per_vertex = transforms[:, indices]  # (B, M, K, 4, 4)
     blended = (per_vertex * weights[None, :, :, None, None]).sum(dim=2)  # (B, M, 4, 4)
-    return (blended[..., :3, :3] @ vertices[None, :, :, None]).squeeze(-1) + blended[..., :3, 3]
+    return (blended[..., :3, :3] @ vertices[..., None]).squeeze(-1) + blended[..., :3, 3]
+
+
+def largest_component_faces(faces: np.ndarray, vertex_count: int) -> np.ndarray:
+    """The faces of the largest vertex-connected component of a mesh."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    graph = coo_matrix((np.ones(faces.size), (faces.ravel(), np.roll(faces, 1, axis=1).ravel())),
+                       shape=(vertex_count, vertex_count))
+    _, labels = connected_components(graph, directed=False)
+    largest = np.bincount(labels).argmax()
+    return faces[labels[faces[:, 0]] == largest]
 
 
 def regions_from_weights(
@@ -172,3 +195,33 @@ def regions_from_weights(
     for name, parts in COARSE_REGIONS.items():
         regions[name] = np.sort(np.concatenate([regions[p] for p in parts]))
     return regions
+
+
+def bone_display_lengths(matrices: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """Display length of each bone: distance to its farthest child's head; leaves take half
+    their parent's length. Never below 1 cm so that Blender keeps the bone."""
+    heads = matrices[:, :3, 3]
+    lengths = np.zeros(len(parents))
+    for bone in range(len(parents)):
+        children = np.flatnonzero(parents == bone)
+        if len(children):
+            lengths[bone] = np.linalg.norm(heads[children] - heads[bone], axis=1).max()
+    for bone in range(len(parents)):
+        if lengths[bone] < 1e-6 and parents[bone] >= 0:
+            lengths[bone] = 0.5 * lengths[parents[bone]]
+    return np.maximum(lengths, 0.01)
+
+
+def sparse_skin(dense: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, J) skin weights -> (M, K) bone ids and weights (rows sum to 1), K the most bones
+    any vertex has, so nothing is dropped."""
+    dense = np.asarray(dense, dtype=np.float64)
+    if dense.ndim != 2 or (dense < 0).any() or not np.isfinite(dense).all():
+        raise ValueError(f"skin weights must be a finite, non-negative (M, J) array, got shape {dense.shape}")
+    totals = dense.sum(axis=1)
+    if (totals <= 0).any():
+        raise ValueError(f"{int((totals <= 0).sum())} vertices have no skin weight; every vertex needs a bone")
+    k = max(1, int((dense > 0).sum(axis=1).max()))
+    indices = np.argsort(-dense, axis=1, kind="stable")[:, :k]
+    weights = np.take_along_axis(dense, indices, axis=1) / totals[:, None]
+    return indices.astype(np.int64), weights

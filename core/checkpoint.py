@@ -1,0 +1,158 @@
+"""Checkpoints: one safetensors file per trained model (format in docs/ARCHITECTURE.md).
+
+Tensors: `sdf.<key>` / `rgb.<key>` (decoder state dicts), `dictionary.geometry` and
+`dictionary.texture` (N, M, F), optional `pca.<name>` and `subject_vertices` (N, M, 3).
+Metadata (strings): format, version, config (JSON DecoderConfig), body (JSON BodyIdentity).
+Codebooks only mean something on the topology they were trained on, so the body identity is
+checked on load.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from .model import DecoderConfig, Dictionary, FieldDecoder, NeuralAvatar, rgb_decoder, sdf_decoder
+
+FORMAT = "editable-humans-checkpoint"
+VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read or does not fit the body it is used with."""
+
+
+@dataclass(frozen=True)
+class BodyIdentity:
+    """What a codebook is bound to: the body kind and its mesh connectivity."""
+
+    kind: str
+    vertex_count: int
+    face_count: int
+    topology_hash: str
+
+    @classmethod
+    def of(cls, body) -> "BodyIdentity":
+        return cls(body.kind, body.vertex_count, body.face_count, body.topology_hash())
+
+    def describe(self) -> str:
+        return f"{self.kind} ({self.vertex_count} vertices, {self.face_count} faces, topology {self.topology_hash})"
+
+    def check(self, body, source: str) -> None:
+        theirs = BodyIdentity.of(body)
+        if (theirs.vertex_count, theirs.face_count, theirs.topology_hash) != (
+            self.vertex_count, self.face_count, self.topology_hash
+        ):
+            raise CheckpointError(
+                f"{source} was made for body {self.describe()} but the body given is {theirs.describe()}; "
+                f"load it with the body it was trained on"
+            )
+
+
+@dataclass
+class Checkpoint:
+    config: DecoderConfig
+    body: BodyIdentity
+    sdf_state: dict[str, torch.Tensor]
+    rgb_state: dict[str, torch.Tensor]
+    dictionary: Dictionary
+    pca: dict[str, torch.Tensor] = field(default_factory=dict)
+    subject_vertices: torch.Tensor | None = None  # (N, M, 3) each subject's posed body, when known
+
+    @classmethod
+    def from_decoders(cls, body, sdf: FieldDecoder, rgb: FieldDecoder, dictionary: Dictionary, **extra) -> "Checkpoint":
+        return cls(sdf.config, BodyIdentity.of(body), sdf.state_dict(), rgb.state_dict(), dictionary, **extra)
+
+    def decoders(self) -> tuple[FieldDecoder, FieldDecoder]:
+        """Fresh SDF and RGB decoders with the stored weights."""
+        decoders = []
+        for name, make, state in (("sdf", sdf_decoder, self.sdf_state), ("rgb", rgb_decoder, self.rgb_state)):
+            decoder = make(self.config)
+            try:
+                decoder.load_state_dict(state)
+            except RuntimeError as error:
+                raise CheckpointError(f"The {name} decoder weights do not fit the stored config {self.config}: {error}") from error
+            decoders.append(decoder)
+        return decoders[0], decoders[1]
+
+    def avatar(self, subject: int, body_vertices: torch.Tensor, faces, **options) -> NeuralAvatar:
+        """Subject `subject` of the dictionary on a posed body (vertices (M, 3), query faces)."""
+        if not 0 <= subject < self.dictionary.subjects:
+            raise IndexError(f"subject {subject} is not in the dictionary of {self.dictionary.subjects} subjects")
+        sdf, rgb = self.decoders()
+        return NeuralAvatar(
+            body_vertices, faces, self.dictionary.geometry[subject], self.dictionary.texture[subject], sdf, rgb, **options
+        )
+
+
+def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint) -> Path:
+    """Write atomically (a partial file never replaces a good one)."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    tensors = {f"sdf.{k}": v for k, v in checkpoint.sdf_state.items()}
+    tensors.update({f"rgb.{k}": v for k, v in checkpoint.rgb_state.items()})
+    tensors["dictionary.geometry"] = checkpoint.dictionary.geometry
+    tensors["dictionary.texture"] = checkpoint.dictionary.texture
+    tensors.update({f"pca.{k}": v for k, v in checkpoint.pca.items()})
+    if checkpoint.subject_vertices is not None:
+        tensors["subject_vertices"] = checkpoint.subject_vertices
+    tensors = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
+    metadata = {
+        "format": FORMAT,
+        "version": str(VERSION),
+        "config": json.dumps(checkpoint.config.to_dict()),
+        "body": json.dumps(asdict(checkpoint.body)),
+    }
+    partial = path.with_name(path.name + ".partial")
+    save_file(tensors, str(partial), metadata=metadata)
+    os.replace(partial, path)
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike, body=None) -> Checkpoint:
+    """Read a checkpoint; with `body`, refuse it unless it was made for that body's topology."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"No checkpoint at {path}")
+    try:
+        with safe_open(str(path), framework="pt") as handle:
+            metadata = handle.metadata() or {}
+            tensors = {key: handle.get_tensor(key) for key in handle.keys()}
+    except Exception as error:  # safetensors raises its own error types for bad headers/data
+        raise CheckpointError(
+            f"{path} is not a readable checkpoint ({error}); it may be truncated or corrupt: save or copy it again"
+        ) from error
+    if metadata.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is a safetensors file but not an Editable Humans checkpoint (no '{FORMAT}' tag)")
+    version = metadata.get("version", "?")
+    if version != str(VERSION):
+        raise CheckpointError(f"{path} has checkpoint version {version}; this engine reads version {VERSION}")
+    try:
+        config = DecoderConfig.from_dict(json.loads(metadata["config"]))
+        identity = BodyIdentity(**json.loads(metadata["body"]))
+        dictionary = Dictionary(tensors.pop("dictionary.geometry"), tensors.pop("dictionary.texture"))
+    except (KeyError, TypeError, ValueError) as error:
+        raise CheckpointError(f"{path} has incomplete or invalid metadata or tensors: {error!r}") from error
+
+    def take(prefix: str) -> dict[str, torch.Tensor]:
+        return {k[len(prefix):]: tensors.pop(k) for k in list(tensors) if k.startswith(prefix)}
+
+    checkpoint = Checkpoint(
+        config, identity, take("sdf."), take("rgb."), dictionary, take("pca."), tensors.pop("subject_vertices", None)
+    )
+    if tensors:
+        raise CheckpointError(f"{path} has unexpected tensors {sorted(tensors)}")
+    if dictionary.vertex_count != identity.vertex_count:
+        raise CheckpointError(
+            f"{path}: codebooks have {dictionary.vertex_count} rows but the body identity says {identity.vertex_count} vertices"
+        )
+    checkpoint.decoders()  # the weights fit the config
+    if body is not None:
+        identity.check(body, str(path))
+    return checkpoint

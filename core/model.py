@@ -1,0 +1,228 @@
+"""The hybrid representation: per-vertex codebooks on an LBS body + two shared decoders.
+
+SDF Phi(f_s, x_l, n) -> s and RGB Psi(f_c, x_l, n) -> c (paper Sec. 3.1). The decoder layout
+follows the official release so its weights load unchanged (docs/ARCHITECTURE.md, "Decoders"):
+input [PE(x_l), f] -> 4 ReLU layers of 128 with n (3) appended to the hidden state before layer 2
+-> linear output (SDF) or sigmoid (RGB). PE(x) = [x, sin(x * bands), cos(x * bands)] with the
+bands 2^0..2^(K-1), laid out band by band.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+import torch
+from torch import nn
+
+from .query import BodyQuery, LocalCoords, blend
+
+DEFAULT_MEMORY_BUDGET = 512 * 2**20  # bytes of activations per chunk during inference
+# Bytes per point of one chunk: local coordinates, the decoder inputs and hidden states of both
+# decoders and, for sdf_and_grad, autograd's copies of them (measured peak was ~2.5 KB/point).
+_BYTES_PER_POINT = 4096
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    """Decoder and codebook hyper-parameters; the defaults are the official release's."""
+
+    feature_dim: int = 32  # F, per codebook (geometry and texture each)
+    hidden_dim: int = 128
+    num_layers: int = 4
+    direction_layer: int = 2  # n joins the hidden state at the input of this layer
+    sdf_frequencies: int = 5
+    rgb_frequencies: int = 10
+    codebook_std: float = 0.1  # codebooks start as N(0, std^2)
+
+    def __post_init__(self) -> None:
+        for name in ("feature_dim", "hidden_dim", "num_layers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DecoderConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.direction_layer < self.num_layers:
+            raise ValueError(
+                f"DecoderConfig.direction_layer must be in 1..{self.num_layers - 1}, got {self.direction_layer}"
+            )
+        if self.sdf_frequencies < 0 or self.rgb_frequencies < 0 or self.codebook_std < 0:
+            raise ValueError(f"DecoderConfig frequencies and codebook_std must be >= 0: {self}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "DecoderConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"Unknown decoder config field(s) {unknown}; known: {sorted(known)}")
+        return cls(**data)
+
+
+class PositionalEncoding(nn.Module):
+    """[x, sin(x * b_k) for each band k, cos(x * b_k) for each band k], b_k = 2^k, k < K."""
+
+    def __init__(self, frequencies: int, input_dim: int = 3):
+        super().__init__()
+        self.input_dim = input_dim
+        # A buffer so that checkpoints carry it (the official key is `embedder.bands`).
+        self.register_buffer("bands", 2.0 ** torch.linspace(0.0, frequencies - 1, frequencies))
+
+    @property
+    def out_dim(self) -> int:
+        return self.input_dim * (1 + 2 * len(self.bands))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        wound = (x[:, None, :] * self.bands.to(x.dtype)[None, :, None]).reshape(len(x), -1)
+        return torch.cat([x, torch.sin(wound), torch.cos(wound)], dim=-1)
+
+
+class FieldDecoder(nn.Module):
+    """One decoder: (features (N, F), x_l (N, 3), n (N, 3)) -> (N, out_dim)."""
+
+    def __init__(self, out_dim: int, frequencies: int, config: DecoderConfig = DecoderConfig(), sigmoid: bool = False):
+        super().__init__()
+        self.config = config
+        self.sigmoid = sigmoid
+        self.embedder = PositionalEncoding(frequencies)
+        self.input_dim = self.embedder.out_dim + config.feature_dim
+        hidden = config.hidden_dim
+        widths = [self.input_dim] + [hidden + (3 if i == config.direction_layer else 0) for i in range(1, config.num_layers)]
+        self.layers = nn.ModuleList(nn.Linear(width, hidden) for width in widths)
+        self.lout = nn.Linear(hidden, out_dim)
+
+    def forward(self, features: torch.Tensor, x_l: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+        h = torch.cat([self.embedder(x_l), features], dim=-1)
+        for i, layer in enumerate(self.layers):
+            if i == self.config.direction_layer:
+                h = torch.cat([h, n], dim=-1)
+            h = torch.relu(layer(h))
+        out = self.lout(h)
+        return torch.sigmoid(out) if self.sigmoid else out
+
+
+def sdf_decoder(config: DecoderConfig = DecoderConfig()) -> FieldDecoder:
+    return FieldDecoder(1, config.sdf_frequencies, config)
+
+
+def rgb_decoder(config: DecoderConfig = DecoderConfig()) -> FieldDecoder:
+    return FieldDecoder(3, config.rgb_frequencies, config, sigmoid=True)
+
+
+@dataclass
+class Dictionary:
+    """The codebooks of N subjects on one body topology: geometry and texture (N, M, F)."""
+
+    geometry: torch.Tensor
+    texture: torch.Tensor
+
+    def __post_init__(self) -> None:
+        if self.geometry.dim() != 3 or self.geometry.shape != self.texture.shape:
+            raise ValueError(
+                f"geometry and texture codebooks must both be (N, M, F); got {tuple(self.geometry.shape)} "
+                f"and {tuple(self.texture.shape)}"
+            )
+
+    @property
+    def subjects(self) -> int:
+        return int(self.geometry.shape[0])
+
+    @property
+    def vertex_count(self) -> int:
+        return int(self.geometry.shape[1])
+
+    @classmethod
+    def random(cls, subjects: int, vertex_count: int, config: DecoderConfig = DecoderConfig(),
+               generator: torch.Generator | None = None) -> "Dictionary":
+        def draw() -> torch.Tensor:
+            return config.codebook_std * torch.randn(subjects, vertex_count, config.feature_dim, generator=generator)
+
+        return cls(draw(), draw())
+
+
+class NeuralAvatar(nn.Module):
+    """One subject: a posed body mesh + its two codebooks (M, F) + the shared decoders.
+
+    `sdf`, `rgb` and `sdf_and_grad` are inference: chunked to `memory_budget` bytes, no autograd
+    graph kept. Training and fitting call `local` and `decode`, which are differentiable.
+    `.to(device, dtype)` moves everything; the BVH is rebuilt on first use after a move.
+    """
+
+    def __init__(
+        self,
+        body_vertices: torch.Tensor,
+        faces: np.ndarray | torch.Tensor,
+        geometry_codebook: torch.Tensor,
+        texture_codebook: torch.Tensor,
+        sdf_decoder: FieldDecoder,
+        rgb_decoder: FieldDecoder,
+        memory_budget: int = DEFAULT_MEMORY_BUDGET,
+        backend: str = "auto",
+    ):
+        super().__init__()
+        body_vertices = torch.as_tensor(body_vertices)
+        count = len(body_vertices)
+        for name, codebook, decoder in (("geometry", geometry_codebook, sdf_decoder), ("texture", texture_codebook, rgb_decoder)):
+            width = decoder.config.feature_dim
+            if tuple(codebook.shape) != (count, width):
+                raise ValueError(
+                    f"{name} codebook must be ({count}, {width}) for a {count}-vertex body and "
+                    f"{width}-feature decoder, got {tuple(codebook.shape)}"
+                )
+        # One dtype for everything: the BVH, local coordinates and decoders (`.to(dtype)` keeps it).
+        self.register_buffer("body_vertices", body_vertices.to(geometry_codebook.dtype).clone())
+        self.register_buffer("faces", torch.as_tensor(faces, dtype=torch.int64).clone())
+        self.geometry_codebook = nn.Parameter(torch.as_tensor(geometry_codebook).clone())
+        self.texture_codebook = nn.Parameter(torch.as_tensor(texture_codebook).clone())
+        self.sdf_decoder = sdf_decoder
+        self.rgb_decoder = rgb_decoder
+        self.memory_budget = memory_budget
+        self.backend = backend
+        self._query: BodyQuery | None = None
+
+    @property
+    def query(self) -> BodyQuery:
+        vertices = self.body_vertices
+        if self._query is None or self._query.vertices is not vertices:
+            self._query = BodyQuery(vertices, self.faces, backend=self.backend)
+        return self._query
+
+    def local(self, x: torch.Tensor, face_ids: torch.Tensor | None = None) -> LocalCoords:
+        return self.query.local_coords(x.to(self.body_vertices.dtype), face_ids)
+
+    def decode(self, local: LocalCoords, fields: tuple[str, ...] = ("sdf", "rgb")) -> dict[str, torch.Tensor]:
+        """Differentiable decoding: {"sdf": (N,), "rgb": (N, 3)} for the requested fields."""
+        x_l, n = local.uvd, local.n
+        out = {}
+        if "sdf" in fields:
+            out["sdf"] = self.sdf_decoder(blend(self.geometry_codebook, local), x_l, n)[:, 0]
+        if "rgb" in fields:
+            out["rgb"] = self.rgb_decoder(blend(self.texture_codebook, local), x_l, n)
+        return out
+
+    def sdf(self, x: torch.Tensor) -> torch.Tensor:
+        """Signed distance (N,) of the avatar's surface at points x (N, 3)."""
+        return self._chunked(x, lambda part: self.decode(self.local(part), ("sdf",))["sdf"])
+
+    def rgb(self, x: torch.Tensor) -> torch.Tensor:
+        """Colour (N, 3) in [0, 1] at points x (N, 3)."""
+        return self._chunked(x, lambda part: self.decode(self.local(part), ("rgb",))["rgb"])
+
+    def sdf_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Signed distance (N,) and its gradient in x (N, 3), e.g. for normals."""
+        def one(part: torch.Tensor) -> torch.Tensor:
+            with torch.enable_grad():
+                part = part.detach().requires_grad_(True)
+                value = self.decode(self.local(part), ("sdf",))["sdf"]
+                (grad,) = torch.autograd.grad(value.sum(), part)
+            return torch.cat([value.detach()[:, None], grad], dim=1)
+
+        both = self._chunked(x, one)
+        return both[:, 0], both[:, 1:]
+
+    def _chunked(self, x: torch.Tensor, evaluate) -> torch.Tensor:
+        x = torch.as_tensor(x)
+        if x.dim() != 2 or x.shape[1] != 3:
+            raise ValueError(f"query points must have shape (N, 3), got {tuple(x.shape)}")
+        x = x.to(device=self.body_vertices.device, dtype=self.body_vertices.dtype)
+        chunk = max(1024, self.memory_budget // _BYTES_PER_POINT)
+        with torch.no_grad():
+            return torch.cat([evaluate(part) for part in x.split(chunk)]) if len(x) else evaluate(x)

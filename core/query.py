@@ -1,0 +1,293 @@
+"""Local triangle coordinates of query points on a posed body mesh (paper Sec. 3.1).
+
+For each point x: the closest face of the body, the barycentric weights of the closest point
+x_c on it, the signed distance d (positive outside) and the direction n = normalize(x_c - x).
+Finding the face is a compiled BVH query (no gradient); everything else is recomputed in torch
+for that face, so it is differentiable in x (and in the vertices) for a fixed face. Fitting can
+find the faces once and reuse them (`local_coords(x, face_ids)`).
+
+Ties (points closest to an edge or a vertex, shared by several faces) give the same closest
+point, distance, direction and blended features whichever face the BVH returns: the weights are
+those of the exact closest point, so a vertex not on the shared feature gets weight 0. The sign
+uses the angle-weighted pseudo-normal of the closest feature (face, edge or vertex), which is
+correct on closed meshes and continuous across edges.
+"""
+from __future__ import annotations
+
+import functools
+import os
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+BVH_BACKENDS = ("warp", "fcpw")
+
+# Codes of the closest feature: 0 interior, 1-3 edge (v0v1, v1v2, v2v0), 4-6 vertex v0, v1, v2.
+_INTERIOR, _EDGE, _VERTEX = 0, 1, 4
+
+
+@dataclass(frozen=True)
+class LocalCoords:
+    """Local coordinates of N points. `bary` are the weights of the face's three vertices
+    (in face order) at the closest point; the paper's x_l is (bary[:, 1], bary[:, 2], d)."""
+
+    face: torch.Tensor  # (N,) int64, row of BodyQuery.faces
+    vertex_ids: torch.Tensor  # (N, 3) int64 body vertex ids of that face
+    bary: torch.Tensor  # (N, 3) >= 0, rows sum to 1
+    d: torch.Tensor  # (N,) signed distance, > 0 outside
+    n: torch.Tensor  # (N, 3) unit direction from the point to its closest point
+    closest: torch.Tensor  # (N, 3)
+
+    @property
+    def uvd(self) -> torch.Tensor:
+        """x_l = (u, v, d), the decoders' positional input."""
+        return torch.cat([self.bary[:, 1:], self.d[:, None]], dim=1)
+
+
+def blend(codebook: torch.Tensor, local: LocalCoords) -> torch.Tensor:
+    """Barycentric blend of the codebook rows (M, C) of each point's face vertices -> (N, C)."""
+    rows = codebook[local.vertex_ids]  # (N, 3, C)
+    return (rows * local.bary.to(codebook.dtype)[..., None]).sum(dim=1)
+
+
+class BodyQuery:
+    """Closest-point queries on one posed body mesh. vertices (M, 3) torch on the device where
+    queries run; faces (F, 3) the triangles that take part (see BodyModel.query_faces)."""
+
+    def __init__(self, vertices: torch.Tensor, faces: np.ndarray | torch.Tensor, backend: str = "auto"):
+        vertices = torch.as_tensor(vertices)
+        if vertices.dim() != 2 or vertices.shape[1] != 3 or not vertices.is_floating_point():
+            raise ValueError(f"vertices must be a float (M, 3) tensor, got {tuple(vertices.shape)} {vertices.dtype}")
+        faces = torch.as_tensor(faces, dtype=torch.int64, device=vertices.device)
+        if faces.dim() != 2 or faces.shape[1] != 3 or len(faces) == 0:
+            raise ValueError(f"faces must be a non-empty (F, 3) integer array, got {tuple(faces.shape)}")
+        if faces.min() < 0 or faces.max() >= len(vertices):
+            raise ValueError(f"faces index vertices outside 0..{len(vertices) - 1}")
+        if backend == "auto":
+            backend = "warp"  # fastest per core here and the only one with a CUDA path (ARCHITECTURE.md)
+        if backend not in BVH_BACKENDS:
+            raise ValueError(f"Unknown BVH backend '{backend}'; available: {list(BVH_BACKENDS)}")
+        if backend == "fcpw" and vertices.device.type != "cpu":
+            raise ValueError("The fcpw backend runs on the CPU only; use backend='warp' on CUDA")
+        self.vertices = vertices
+        self.faces = faces
+        self.backend = backend
+        with torch.no_grad():
+            self._face_normals, self._edge_normals, self._vertex_normals = _pseudo_normals(vertices.detach(), faces)
+        finder = _WarpFinder if backend == "warp" else _FcpwFinder
+        self._finder = finder(vertices.detach(), faces)
+
+    @property
+    def device(self) -> torch.device:
+        return self.vertices.device
+
+    def closest_faces(self, x: torch.Tensor) -> torch.Tensor:
+        """(N,) int64 id of the face closest to each point (N, 3); no gradient."""
+        x = self._check_points(x)
+        if len(x) == 0:
+            return torch.zeros(0, dtype=torch.int64, device=self.device)
+        return self._finder.find(x.detach())
+
+    def local_coords(self, x: torch.Tensor, face_ids: torch.Tensor | None = None) -> LocalCoords:
+        """Local coordinates of points x (N, 3); differentiable in x for the given (or found) faces."""
+        x = self._check_points(x)
+        if face_ids is None:
+            face_ids = self.closest_faces(x)
+        face_ids = torch.as_tensor(face_ids, dtype=torch.int64, device=self.device)
+        if face_ids.shape != (len(x),):
+            raise ValueError(f"face_ids must have shape ({len(x)},), got {tuple(face_ids.shape)}")
+        vertex_ids = self.faces[face_ids]
+        tri = self.vertices.to(x.dtype)[vertex_ids]  # (N, 3, 3)
+        bary, feature = _closest_on_triangles(x, tri[:, 0], tri[:, 1], tri[:, 2])
+        closest = (bary[..., None] * tri).sum(dim=1)
+        offset = x - closest
+        normal = self._face_normals[face_ids]
+        on_edge = (feature >= _EDGE) & (feature < _VERTEX)
+        normal = torch.where(on_edge[:, None], self._edge_normals[face_ids, (feature - _EDGE).clamp(0, 2)], normal)
+        on_vertex = feature >= _VERTEX
+        corner = vertex_ids.gather(1, (feature - _VERTEX).clamp(0, 2)[:, None])[:, 0]
+        normal = torch.where(on_vertex[:, None], self._vertex_normals[corner], normal)
+        sign = torch.where((offset * normal.to(x.dtype)).sum(dim=1) < 0, -1.0, 1.0).to(x.dtype)
+        distance = offset.norm(dim=1)
+        return LocalCoords(
+            face=face_ids,
+            vertex_ids=vertex_ids,
+            bary=bary,
+            d=sign * distance,
+            n=F.normalize(-offset, dim=1, eps=1e-6),  # official eps: n -> 0 on the surface
+            closest=closest,
+        )
+
+    def _check_points(self, x: torch.Tensor) -> torch.Tensor:
+        if not isinstance(x, torch.Tensor) or x.dim() != 2 or x.shape[1] != 3 or not x.is_floating_point():
+            shape = tuple(x.shape) if hasattr(x, "shape") else type(x).__name__
+            raise ValueError(f"query points must be a float (N, 3) torch tensor, got {shape}")
+        if x.device != self.device:
+            raise ValueError(f"query points are on {x.device} but the body is on {self.device}; move one of them")
+        return x
+
+
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a * b).sum(dim=-1)
+
+
+def _closest_on_triangles(
+    x: torch.Tensor, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Barycentric weights (N, 3) of the closest point to x on triangles (a, b, c), and the code
+    of the closest feature. Inside the triangle's prism it is the plane projection; elsewhere the
+    closest point of the nearest edge segment (which covers the vertices)."""
+    ab, ac, ap = b - a, c - a, x - a
+    d00, d01, d11, d20, d21 = _dot(ab, ab), _dot(ab, ac), _dot(ac, ac), _dot(ap, ab), _dot(ap, ac)
+    den = d00 * d11 - d01 * d01
+    den = torch.where(den > 0, den, torch.ones_like(den))  # degenerate face: edges decide
+    w1 = (d11 * d20 - d01 * d21) / den
+    w2 = (d00 * d21 - d01 * d20) / den
+    w0 = 1 - w1 - w2
+    inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0) & (den > 0)
+
+    best_bary = best_dist = best_feature = None
+    zero = torch.zeros_like(w0)
+    bc = c - b
+    # edge k runs from corner k to corner k+1: (p, direction, |direction|^2, projection numerator)
+    edges = (
+        (a, ab, d00, d20),
+        (b, bc, _dot(bc, bc), _dot(x - b, bc)),
+        (c, a - c, _dot(ac, ac), -_dot(x - c, ac)),
+    )
+    for k, (start, direction, length2, numerator) in enumerate(edges):
+        t = (numerator / torch.where(length2 > 0, length2, torch.ones_like(length2))).clamp(0, 1)
+        dist = _dot(x - start - t[:, None] * direction, x - start - t[:, None] * direction)
+        weights = [zero, zero, zero]
+        weights[k], weights[(k + 1) % 3] = 1 - t, t
+        bary = torch.stack(weights, dim=1)
+        feature = torch.full_like(t, _EDGE + k, dtype=torch.int64)
+        feature = torch.where(t <= 0, _VERTEX + k, torch.where(t >= 1, _VERTEX + (k + 1) % 3, feature))
+        if best_dist is None:
+            best_bary, best_dist, best_feature = bary, dist, feature
+        else:
+            closer = dist < best_dist
+            best_bary = torch.where(closer[:, None], bary, best_bary)
+            best_dist = torch.where(closer, dist, best_dist)
+            best_feature = torch.where(closer, feature, best_feature)
+    plane = torch.stack([w0, w1, w2], dim=1)
+    bary = torch.where(inside[:, None], plane, best_bary)
+    feature = torch.where(inside, torch.full_like(best_feature, _INTERIOR), best_feature)
+    return bary, feature
+
+
+def _pseudo_normals(vertices: torch.Tensor, faces: torch.Tensor):
+    """Unit face normals (F, 3), edge normals (F, 3 edges, 3) summing the faces that share the
+    edge, and angle-weighted vertex normals (M, 3) (Baerentzen & Aanaes' pseudo-normals)."""
+    tri = vertices[faces]  # (F, 3, 3)
+    face_normals = F.normalize(torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=1), dim=1)
+    ends = faces[:, [[0, 1], [1, 2], [2, 0]]]  # (F, 3, 2)
+    keys = ends.min(dim=2).values * len(vertices) + ends.max(dim=2).values
+    unique, inverse = torch.unique(keys.reshape(-1), return_inverse=True)
+    edge_sum = torch.zeros(len(unique), 3, dtype=vertices.dtype, device=vertices.device)
+    edge_sum.index_add_(0, inverse, face_normals.repeat_interleave(3, dim=0))
+    edge_normals = F.normalize(edge_sum[inverse], dim=1).reshape(-1, 3, 3)
+    angles = []
+    for k in range(3):
+        u = tri[:, (k + 1) % 3] - tri[:, k]
+        v = tri[:, (k + 2) % 3] - tri[:, k]
+        angles.append(torch.atan2(torch.cross(u, v, dim=1).norm(dim=1), _dot(u, v)))
+    weighted = torch.stack(angles, dim=1)[..., None] * face_normals[:, None]  # (F, 3, 3)
+    vertex_normals = torch.zeros_like(vertices)
+    vertex_normals.index_add_(0, faces.reshape(-1), weighted.reshape(-1, 3))
+    return face_normals, edge_normals, F.normalize(vertex_normals, dim=1)
+
+
+def _cpu_threads() -> int:
+    return max(1, min(torch.get_num_threads(), os.cpu_count() or 1))
+
+
+@functools.lru_cache(maxsize=1)
+def _warp_kernel():
+    """warp and its kernel, compiled once per process (cached on disk by warp)."""
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+
+    @wp.kernel
+    def closest_face(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.int32)):
+        i = wp.tid()
+        hit = wp.mesh_query_point_no_sign(mesh, points[i], 1.0e30)
+        if hit.result:
+            faces[i] = hit.face
+        else:
+            faces[i] = -1
+
+    return wp, closest_face
+
+
+class _WarpFinder:
+    """warp-lang BVH. On CPU warp runs one launch on one thread, so the points are split over
+    threads (warp releases the GIL); on CUDA one launch on the device."""
+
+    def __init__(self, vertices: torch.Tensor, faces: torch.Tensor):
+        wp, self._kernel = _warp_kernel()
+        self._wp = wp
+        self._device = "cpu" if vertices.device.type == "cpu" else f"cuda:{vertices.device.index or 0}"
+        points = wp.from_torch(vertices.float().contiguous(), dtype=wp.vec3)
+        indices = wp.from_torch(faces.to(torch.int32).reshape(-1).contiguous())
+        self._mesh = wp.Mesh(points=points, indices=indices)
+        self._keep = (points, indices)  # the mesh references these buffers
+
+    def find(self, x: torch.Tensor) -> torch.Tensor:
+        wp = self._wp
+        points = x.float().contiguous()
+        out = torch.empty(len(points), dtype=torch.int32, device=x.device)
+        threads = 1 if self._device != "cpu" else min(_cpu_threads(), max(1, len(points) // 4096))
+        bounds = np.linspace(0, len(points), threads + 1).astype(int)
+
+        def launch(lo: int, hi: int) -> None:
+            wp.launch(
+                self._kernel,
+                dim=hi - lo,
+                inputs=[self._mesh.id, wp.from_torch(points[lo:hi], dtype=wp.vec3), wp.from_torch(out[lo:hi])],
+                device=self._device,
+            )
+
+        if threads == 1:
+            launch(0, len(points))
+        else:
+            workers = [threading.Thread(target=launch, args=(lo, hi)) for lo, hi in zip(bounds[:-1], bounds[1:])]
+            for worker in workers:
+                worker.start()
+            for worker in workers:
+                worker.join()
+        wp.synchronize_device(self._device)
+        return _checked_faces(out.long(), points)
+
+
+class _FcpwFinder:
+    """fcpw's CPU BVH (multithreaded inside one call); the measured alternative."""
+
+    def __init__(self, vertices: torch.Tensor, faces: torch.Tensor):
+        import fcpw
+
+        self._fcpw = fcpw
+        self._scene = fcpw.scene_3D()
+        self._scene.set_object_count(1)
+        self._scene.set_object_vertices(np.asfortranarray(vertices.cpu().numpy(), dtype=np.float32), 0)
+        self._scene.set_object_triangles(np.asfortranarray(faces.cpu().numpy(), dtype=np.int32), 0)
+        self._scene.build(fcpw.aggregate_type.bvh_overlap_surface_area, True)
+
+    def find(self, x: torch.Tensor) -> torch.Tensor:
+        points = np.asfortranarray(x.cpu().numpy(), dtype=np.float32)
+        hits = self._fcpw.interaction_3D_list()
+        self._scene.find_closest_points(points, np.full(len(points), np.inf, dtype=np.float32), hits)
+        faces = np.fromiter((hit.primitive_index for hit in hits), dtype=np.int64, count=len(points))
+        return _checked_faces(torch.from_numpy(faces), x)
+
+
+def _checked_faces(faces: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    if (faces < 0).any():
+        bad = points[faces < 0][0].tolist()
+        raise ValueError(f"No closest face for query point {bad} (non-finite coordinates?)")
+    return faces

@@ -109,3 +109,54 @@ def local_bone_poses(armature, bone_names) -> tuple[np.ndarray, np.ndarray]:
         rotations[j] = basis[:3, :3]
         translations[j] = basis[:3, 3]
     return rotations, translations
+
+
+# The codebook lives on the body mesh as point attributes, 16 floats per FLOAT4X4 attribute, so it
+# is saved in the .blend, copied with the object and covered by undo.
+CODEBOOK_PREFIX = "editable_humans_"
+FLOATS_PER_ATTRIBUTE = 16
+
+
+def codebook_attribute_names(kind: str, features: int) -> list[str]:
+    if features % FLOATS_PER_ATTRIBUTE:
+        raise ValueError(f"codebook feature count {features} is not a multiple of {FLOATS_PER_ATTRIBUTE}")
+    return [f"{CODEBOOK_PREFIX}{kind}_{i}" for i in range(features // FLOATS_PER_ATTRIBUTE)]
+
+
+def check_vertex_count(body, expected: int) -> None:
+    count = len(body.data.vertices)
+    if count != expected:
+        raise ValueError(
+            f"'{body.name}' has {count} vertices but its body model has {expected}: the avatar only "
+            f"works on the unedited body mesh. Undo the mesh edit, or add a new avatar"
+        )
+
+
+def write_codebook(body, kind: str, codebook: np.ndarray) -> None:
+    """Store a (M, F) codebook ('geometry' or 'texture') on the body mesh."""
+    check_vertex_count(body, len(codebook))
+    attributes = body.data.attributes
+    names = codebook_attribute_names(kind, codebook.shape[1])
+    for name in [a.name for a in attributes if a.name.startswith(f"{CODEBOOK_PREFIX}{kind}_") and a.name not in names]:
+        attributes.remove(attributes[name])  # a codebook of another width
+    for i, name in enumerate(names):
+        attribute = attributes.get(name) or attributes.new(name, "FLOAT4X4", "POINT")
+        block = codebook[:, i * FLOATS_PER_ATTRIBUTE:(i + 1) * FLOATS_PER_ATTRIBUTE]
+        attribute.data.foreach_set("value", np.ascontiguousarray(block, dtype=np.float32).ravel())
+    body.data.update()
+
+
+def read_codebook(body, kind: str) -> np.ndarray | None:
+    """The (M, F) codebook of this kind stored on the body mesh, or None when it has none."""
+    prefix = f"{CODEBOOK_PREFIX}{kind}_"
+    names = sorted((a.name for a in body.data.attributes if a.name.startswith(prefix)),
+                   key=lambda n: int(n[len(prefix):]))
+    if not names:
+        return None
+    count = len(body.data.vertices)
+    blocks = []
+    for name in names:
+        values = np.empty(count * FLOATS_PER_ATTRIBUTE, dtype=np.float32)
+        body.data.attributes[name].data.foreach_get("value", values)
+        blocks.append(values.reshape(count, FLOATS_PER_ATTRIBUTE))
+    return np.concatenate(blocks, axis=1)

@@ -31,13 +31,20 @@ class HardenedOperator(bpy.types.Operator):
 
     def execute(self, context):
         try:
-            if self.needs_engine:
-                dependencies.require()
+            self.check_engine()
             return self.run(context)
         except Exception as error:
-            if raise_errors():
-                raise
-            if not isinstance(error, (UserError, dependencies.MissingDependency, ValueError)):
-                traceback.print_exc()  # a bug: keep the trace in the console for reports
-            self.report({"ERROR"}, str(error))
-            return {"CANCELLED"}
+            return self.fail(error)
+
+    def check_engine(self) -> None:
+        if self.needs_engine:
+            dependencies.require()
+
+    def fail(self, error: BaseException) -> set:
+        """Report an error to the user (or re-raise it under tests) and cancel."""
+        if raise_errors():
+            raise error
+        if not isinstance(error, (UserError, dependencies.MissingDependency, ValueError)):
+            traceback.print_exception(error)  # a bug: keep the trace in the console for reports
+        self.report({"ERROR"}, str(error))
+        return {"CANCELLED"}

@@ -1,0 +1,153 @@
+"""Long engine work off Blender's main thread (the dream-textures pattern).
+
+An operator gathers its inputs as arrays on the main thread, hands the engine a step generator
+(core.progress) to run in a worker thread, polls it from a modal timer (progress bar, Esc
+cancels, the UI stays live) and applies the result on the main thread, which makes it one undo
+step. With `bpy.app.background` (no event loop, no timers) the same steps run synchronously and
+print their progress. The worker never touches bpy.
+"""
+from __future__ import annotations
+
+import threading
+from typing import Any, Callable
+
+import bpy
+
+from ..core.progress import Progress, Steps
+from .base import HardenedOperator, UserError
+
+ACTIVE_JOB: "Job | None" = None  # one long job at a time, drawn by the panels
+
+
+class Job:
+    """Runs a step generator in a thread; `progress`, `done`, `result`, `error` are read by the
+    main thread."""
+
+    def __init__(self, label: str, steps: Steps) -> None:
+        self.label = label
+        self.progress: Progress | None = None
+        self.result: Any = None
+        self.error: BaseException | None = None
+        self.cancelled = False
+        self._steps = steps
+        self._cancel = threading.Event()
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._work, name=f"editable_humans:{label}", daemon=True)
+
+    def start(self) -> "Job":
+        self._thread.start()
+        return self
+
+    def cancel(self) -> None:
+        self._cancel.set()
+
+    @property
+    def done(self) -> bool:
+        return self._done.is_set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self._done.wait(timeout)
+
+    def _work(self) -> None:
+        try:
+            while True:
+                if self._cancel.is_set():
+                    self._steps.close()  # GeneratorExit inside the step: it keeps nothing
+                    self.cancelled = True
+                    return
+                try:
+                    self.progress = next(self._steps)
+                except StopIteration as stop:
+                    self.result = stop.value
+                    return
+        except BaseException as error:  # reported on the main thread
+            self.error = error
+        finally:
+            self._done.set()
+
+
+def claim(label: str) -> None:
+    """Refuse to start a second long job while one runs."""
+    if ACTIVE_JOB is not None and not ACTIVE_JOB.done:
+        raise UserError(f"'{ACTIVE_JOB.label}' is still running: wait for it or cancel it (Esc) first")
+
+
+class LongJobOperator(HardenedOperator):
+    """Subclasses implement `prepare(context) -> (steps, apply)`: `steps` a core step generator
+    that reads only arrays, `apply(context, result)` the main-thread change to Blender data."""
+
+    _job: Job | None = None
+    _timer = None
+    _apply: Callable | None = None
+
+    def prepare(self, context) -> tuple[Steps, Callable]:
+        raise NotImplementedError
+
+    def run(self, context):
+        """Synchronous: scripts, `blender --background`, and the redo panel."""
+        claim(self.bl_label)
+        steps, apply = self.prepare(context)
+        while True:
+            try:
+                progress = next(steps)
+            except StopIteration as stop:
+                result = stop.value
+                break
+            print(f"{self.bl_label}: {progress}", flush=True)
+        apply(context, result)
+        return {"FINISHED"}
+
+    def invoke(self, context, event):
+        if bpy.app.background:
+            return self.execute(context)
+        try:
+            claim(self.bl_label)
+            self.check_engine()
+            steps, self._apply = self.prepare(context)
+        except Exception as error:
+            return self.fail(error)
+        global ACTIVE_JOB
+        self._job = ACTIVE_JOB = Job(self.bl_label, steps).start()
+        window_manager = context.window_manager
+        self._timer = window_manager.event_timer_add(0.1, window=context.window)
+        window_manager.modal_handler_add(self)
+        window_manager.progress_begin(0.0, 1.0)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        job = self._job
+        if event.type == "ESC" and event.value == "PRESS":
+            job.cancel()
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        if job.progress is not None:
+            context.window_manager.progress_update(job.progress.fraction)
+            context.workspace.status_text_set(f"{self.bl_label}: {job.progress}  (Esc to cancel)")
+        redraw_panels(context)
+        if not job.done:
+            return {"RUNNING_MODAL"}
+        self._finish_modal(context)
+        if job.cancelled:
+            self.report({"WARNING"}, f"{self.bl_label} cancelled: nothing was changed")
+            return {"CANCELLED"}
+        if job.error is not None:
+            return self.fail(job.error)
+        try:
+            self._apply(context, job.result)
+        except Exception as error:
+            return self.fail(error)
+        return {"FINISHED"}
+
+    def _finish_modal(self, context) -> None:
+        window_manager = context.window_manager
+        window_manager.event_timer_remove(self._timer)
+        window_manager.progress_end()
+        context.workspace.status_text_set(None)
+        redraw_panels(context)
+
+
+def redraw_panels(context) -> None:
+    screen = getattr(context, "screen", None)
+    for area in screen.areas if screen else ():
+        if area.type in {"VIEW_3D", "IMAGE_EDITOR"}:
+            area.tag_redraw()

@@ -9,6 +9,7 @@ import sys
 # command -> (module relative to core, e.g. ".cli_info", one-line help). Modules are imported
 # only when their command runs.
 COMMANDS: dict[str, tuple[str, str]] = {
+    "info": (".cli_info", "Body model, vertex/face counts, dictionary size and decoder config"),
 }
 
 

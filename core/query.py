@@ -77,6 +77,7 @@ class BodyQuery:
         self.backend = backend
         with torch.no_grad():
             self._face_normals, self._edge_normals, self._vertex_normals = _pseudo_normals(vertices.detach(), faces)
+            self._across = _faces_across_edges(faces, len(vertices))
         finder = _WarpFinder if backend == "warp" else _FcpwFinder
         self._finder = finder(vertices.detach(), faces)
 
@@ -89,7 +90,30 @@ class BodyQuery:
         x = self._check_points(x)
         if len(x) == 0:
             return torch.zeros(0, dtype=torch.int64, device=self.device)
-        return self._finder.find(x.detach())
+        with torch.no_grad():
+            return self._refine(x.detach(), self._finder.find(x.detach()))
+
+    def _refine(self, x: torch.Tensor, faces: torch.Tensor, passes: int = 1) -> torch.Tensor:
+        """The BVH compares distances in float32, so where two faces are within ~1e-7 m of each
+        other it may return the one whose closest point is on its border while the true closest
+        point is just inside the neighbour: a tiny jump in the blended features. Walking across
+        the border edges in x's precision removes it (ties stay with the BVH's face)."""
+        vertices = self.vertices.to(x.dtype)
+        for _ in range(passes):
+            tri = vertices[self.faces[faces]]
+            bary, feature = _closest_on_triangles(x, tri[:, 0], tri[:, 1], tri[:, 2])
+            border = torch.nonzero(feature != _INTERIOR)[:, 0]
+            if len(border) == 0:
+                break
+            candidates = torch.cat([faces[border, None], self._across[faces[border]]], dim=1)  # (S, 4)
+            points = x[border, None].expand(-1, 4, 3).reshape(-1, 3)
+            tri = vertices[self.faces[candidates.reshape(-1)]]
+            cand_bary, _ = _closest_on_triangles(points, tri[:, 0], tri[:, 1], tri[:, 2])
+            gap = points - (cand_bary[..., None] * tri).sum(dim=1)
+            best = _dot(gap, gap).reshape(-1, 4).argmin(dim=1)  # first minimum: the current face on ties
+            faces = faces.clone()
+            faces[border] = candidates.gather(1, best[:, None])[:, 0]
+        return faces
 
     def local_coords(self, x: torch.Tensor, face_ids: torch.Tensor | None = None) -> LocalCoords:
         """Local coordinates of points x (N, 3); differentiable in x for the given (or found) faces."""
@@ -179,14 +203,31 @@ def _closest_on_triangles(
     return bary, feature
 
 
+def _edge_keys(faces: torch.Tensor, vertex_count: int) -> torch.Tensor:
+    """(F, 3) an id per undirected edge k = (corner k, corner k+1)."""
+    ends = faces[:, [[0, 1], [1, 2], [2, 0]]]
+    return ends.min(dim=2).values * vertex_count + ends.max(dim=2).values
+
+
+def _faces_across_edges(faces: torch.Tensor, vertex_count: int) -> torch.Tensor:
+    """(F, 3) the face on the other side of each edge (the face itself on a border edge; one of
+    them on a non-manifold edge)."""
+    keys = _edge_keys(faces, vertex_count).reshape(-1)
+    order = torch.argsort(keys, stable=True)
+    sorted_keys, owner = keys[order], order // 3
+    across = torch.arange(len(faces), device=faces.device).repeat_interleave(3)
+    pair = sorted_keys[1:] == sorted_keys[:-1]
+    across[order[1:][pair]] = owner[:-1][pair]
+    across[order[:-1][pair]] = owner[1:][pair]
+    return across.reshape(-1, 3)
+
+
 def _pseudo_normals(vertices: torch.Tensor, faces: torch.Tensor):
     """Unit face normals (F, 3), edge normals (F, 3 edges, 3) summing the faces that share the
     edge, and angle-weighted vertex normals (M, 3) (Baerentzen & Aanaes' pseudo-normals)."""
     tri = vertices[faces]  # (F, 3, 3)
     face_normals = F.normalize(torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=1), dim=1)
-    ends = faces[:, [[0, 1], [1, 2], [2, 0]]]  # (F, 3, 2)
-    keys = ends.min(dim=2).values * len(vertices) + ends.max(dim=2).values
-    unique, inverse = torch.unique(keys.reshape(-1), return_inverse=True)
+    unique, inverse = torch.unique(_edge_keys(faces, len(vertices)).reshape(-1), return_inverse=True)
     edge_sum = torch.zeros(len(unique), 3, dtype=vertices.dtype, device=vertices.device)
     edge_sum.index_add_(0, inverse, face_normals.repeat_interleave(3, dim=0))
     edge_normals = F.normalize(edge_sum[inverse], dim=1).reshape(-1, 3, 3)

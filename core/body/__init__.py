@@ -4,17 +4,29 @@ from __future__ import annotations
 
 import functools
 
-BODY_KINDS = ("anny",)
+BODY_KINDS = ("anny", "smplx", "mesh")
 _BASE_NAMES = ("BodyModel", "RestPose", "FINE_PARTS", "COARSE_REGIONS")
 
 
 @functools.lru_cache(maxsize=None)
-def load_body(kind: str = "anny"):
-    """The body model (a base.BodyModel) of this kind, built once per process."""
+def load_body(kind: str = "anny", **options):
+    """The body model (a base.BodyModel) of this kind, built once per process and options.
+    smplx: folder=None (else $EDITABLE_HUMANS_SMPLX_DIR), gender="neutral", num_betas,
+    num_expressions. mesh: path= an .npz with mesh_body.NPZ_KEYS."""
     if kind == "anny":
         from .anny_body import AnnyBody
 
-        return AnnyBody()
+        return AnnyBody(**options)
+    if kind == "smplx":
+        from .smplx_body import SMPLXBody
+
+        return SMPLXBody(**options)
+    if kind == "mesh":
+        if "path" not in options:
+            raise ValueError("load_body('mesh') needs path= an .npz body file (see core.body.mesh_body)")
+        from .mesh_body import MeshBody
+
+        return MeshBody.from_npz(options["path"])
     raise ValueError(f"Unknown body model '{kind}'; available: {list(BODY_KINDS)}")
 
 

@@ -1,0 +1,153 @@
+"""SMPL-X from the user's own `SMPLX_{NEUTRAL,MALE,FEMALE}.npz` (licence-gated: never fetched).
+
+10,475 vertices, 20,908 faces, 55 joints. Bones sit at the regressed joints with identity
+orientation, so a bone's local rotation is SMPL-X's joint rotation and the shared Blender-style
+FK/LBS of BodyModel reproduces SMPL-X; pose correctives (posedirs) enter through
+`corrected_rest_vertices`. The frame stays SMPL-X's own (Y up, metres): the decoders see the
+direction n in the body frame, so official checkpoints only reproduce in it.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+import torch
+
+from .base import BodyModel, RestPose, bone_display_lengths, regions_from_weights, sparse_skin
+
+SMPLX_DIR_ENV = "EDITABLE_HUMANS_SMPLX_DIR"
+GENDERS = ("neutral", "male", "female")
+REQUIRED_KEYS = ("v_template", "f", "shapedirs", "posedirs", "J_regressor", "kintree_table", "weights")
+
+_HAND = [f"{finger}{i}" for finger in ("index", "middle", "pinky", "ring", "thumb") for i in (1, 2, 3)]
+JOINT_NAMES = (
+    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle",
+    "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar", "right_collar", "head",
+    "left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "jaw",
+    "left_eye_smplhf", "right_eye_smplhf", *[f"left_{h}" for h in _HAND], *[f"right_{h}" for h in _HAND],
+)
+# Joint ranges of the usual SMPL-X pose vectors (axis-angle, 3 per joint).
+POSE_GROUPS = {
+    "global_orient": (0, 1), "body_pose": (1, 22), "jaw_pose": (22, 23), "leye_pose": (23, 24),
+    "reye_pose": (24, 25), "left_hand_pose": (25, 40), "right_hand_pose": (40, 55),
+}
+
+
+def smplx_dir(folder: str | os.PathLike | None = None) -> Path:
+    """Where the SMPL-X files are looked for: `folder`, else $EDITABLE_HUMANS_SMPLX_DIR, else
+    <cache>/smplx."""
+    if folder is not None:
+        return Path(folder)
+    env = os.environ.get(SMPLX_DIR_ENV)
+    if env:
+        return Path(env)
+    from ..paths import cache_root
+
+    return cache_root() / "smplx"
+
+
+def _fine_part(joint: str) -> str:
+    for names, part in (
+        (("pelvis",), "hips"), (("hip", "knee"), "legs"), (("ankle", "foot"), "feet"),
+        (("spine", "collar"), "torso"), (("neck", "head", "jaw", "eye"), "head"),
+        (("shoulder", "elbow"), "arms"), (("wrist", *_HAND), "hands"),
+    ):
+        if any(name in joint for name in names):
+            return part
+    raise ValueError(f"SMPL-X joint '{joint}' has no body part")
+
+
+class SMPLXBody(BodyModel):
+    kind = "smplx"
+    shape_range = (-5.0, 5.0)  # betas and expression coefficients, in standard deviations
+
+    def __init__(self, folder: str | os.PathLike | None = None, gender: str = "neutral",
+                 num_betas: int = 10, num_expressions: int = 10):
+        if gender not in GENDERS:
+            raise ValueError(f"Unknown SMPL-X gender '{gender}'; use one of {list(GENDERS)}")
+        self.gender = gender
+        directory = smplx_dir(folder)
+        path = directory / f"SMPLX_{gender.upper()}.npz"
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"SMPL-X model file not found: looked for {path.name} in {directory}. SMPL-X is licence-gated and "
+                f"never downloaded: register at smpl-x.is.tue.mpg.de, then put "
+                f"{', '.join(f'SMPLX_{g.upper()}.npz' for g in GENDERS)} in that folder (or set {SMPLX_DIR_ENV})"
+            )
+        self.path = path
+        try:
+            data = np.load(path, allow_pickle=False)
+            missing = [key for key in REQUIRED_KEYS if key not in data.files]
+            arrays = {key: data[key] for key in REQUIRED_KEYS if key in data.files}
+        except (OSError, ValueError) as error:
+            raise ValueError(f"{path} is not a readable SMPL-X .npz ({error}); copy the file again") from error
+        if missing:
+            raise ValueError(f"{path} lacks the SMPL-X key(s) {missing}; expected {list(REQUIRED_KEYS)}")
+        self._template = arrays["v_template"].astype(np.float64)
+        count = len(self._template)
+        self.faces = arrays["f"].astype(np.int64)
+        parents = arrays["kintree_table"][0].astype(np.int64)
+        parents[0] = -1  # stored as uint32 max
+        joints = len(parents)
+        if joints != len(JOINT_NAMES):
+            raise ValueError(f"{path} has {joints} joints; SMPL-X has {len(JOINT_NAMES)}")
+        self.bone_parents = parents
+        self.bone_names = list(JOINT_NAMES)
+        self._regressor = np.asarray(arrays["J_regressor"], dtype=np.float64)
+        # shapedirs: 300 shape + 100 expression components (v1.1), or 10 + 10 (v1.0).
+        shapedirs = arrays["shapedirs"].astype(np.float64)
+        split = {400: 300, 20: 10}.get(shapedirs.shape[-1])
+        if split is None:
+            raise ValueError(f"{path}: shapedirs has {shapedirs.shape[-1]} components; SMPL-X files have 400 or 20")
+        num_betas, num_expressions = min(num_betas, split), min(num_expressions, shapedirs.shape[-1] - split)
+        self._shapedirs = np.concatenate(
+            [shapedirs[..., :num_betas], shapedirs[..., split:split + num_expressions]], axis=-1
+        )
+        self.shape_names = tuple(f"beta{i}" for i in range(num_betas)) + tuple(
+            f"expression{i}" for i in range(num_expressions)
+        )
+        self._posedirs = torch.as_tensor(arrays["posedirs"].reshape(count * 3, -1).T.copy())  # (9(J-1), 3M)
+        if self._posedirs.shape[0] != 9 * (joints - 1):
+            raise ValueError(f"{path}: posedirs has {self._posedirs.shape[0]} pose features, expected {9 * (joints - 1)}")
+        self.skin_indices, self.skin_weights = sparse_skin(arrays["weights"])
+        self.regions = regions_from_weights(self.skin_indices, self.skin_weights, [_fine_part(j) for j in JOINT_NAMES])
+        dominant = self.skin_indices[:, 0]
+        self.regions["eyes"] = np.flatnonzero(np.isin(dominant, [JOINT_NAMES.index(j) for j in JOINT_NAMES if "eye" in j]))
+
+    def rest(self, shape: Mapping[str, float] | None = None) -> RestPose:
+        shape = self.check_shape(shape)
+        coefficients = np.array([shape.get(name, 0.0) for name in self.shape_names])
+        vertices = self._template + self._shapedirs @ coefficients
+        matrices = np.tile(np.eye(4), (len(self.bone_names), 1, 1))
+        matrices[:, :3, 3] = self._regressor @ vertices
+        return RestPose(vertices, matrices, bone_display_lengths(matrices, self.bone_parents))
+
+    def corrected_rest_vertices(self, rest: RestPose, rotations: torch.Tensor) -> torch.Tensor:
+        eye = torch.eye(3, dtype=rotations.dtype)
+        features = (rotations[:, 1:] - eye).reshape(len(rotations), -1)  # (B, 9(J-1))
+        offsets = (features @ self._posedirs.to(rotations.dtype)).reshape(len(rotations), -1, 3)
+        return torch.as_tensor(rest.vertices, dtype=rotations.dtype)[None] + offsets
+
+    def rotations(self, batch: int = 1, **poses: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """(B, 55, 3, 3) joint rotations from SMPL-X axis-angle pose vectors named as in
+        POSE_GROUPS (e.g. body_pose (B, 63), left_hand_pose (B, 45)); missing groups are rest."""
+        axis_angle = torch.zeros(batch, len(self.bone_names), 3, dtype=torch.float64)
+        for name, value in poses.items():
+            if name not in POSE_GROUPS:
+                raise ValueError(f"Unknown SMPL-X pose '{name}'; known: {list(POSE_GROUPS)}")
+            lo, hi = POSE_GROUPS[name]
+            value = torch.as_tensor(value, dtype=torch.float64)
+            if value.numel() != batch * (hi - lo) * 3:
+                raise ValueError(f"{name} needs {batch} x {(hi - lo) * 3} values, got shape {tuple(value.shape)}")
+            axis_angle[:, lo:hi] = value.reshape(batch, hi - lo, 3)
+        return axis_angle_to_matrix(axis_angle)
+
+
+def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: (..., 3) axis-angle -> (..., 3, 3) rotation matrices."""
+    zero = torch.zeros_like(axis_angle[..., 0])
+    x, y, z = axis_angle.unbind(-1)
+    skew = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(*axis_angle.shape[:-1], 3, 3)
+    return torch.linalg.matrix_exp(skew)

@@ -1,0 +1,84 @@
+"""Import the official editable-humans release's `.pth` checkpoints (MIT; SMPL-X topology).
+
+The file holds `['sdf']` and `['rgb']` state dicts, each with `dictionary.feature_codebooks`
+(N, 10475, F), `embedder.bands` (K,), `decoder.layers.{i}.weight/bias` and
+`decoder.lout.weight/bias`. The layer shapes determine the config; our FieldDecoder uses the
+same layout under `embedder.*`, `layers.*`, `lout.*`. The subjects' posed SMPL-X meshes are not
+in the file (the release keeps them apart); pass them as `subject_vertices` to keep them.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+from .checkpoint import BodyIdentity, Checkpoint, CheckpointError
+from .model import DecoderConfig, Dictionary
+
+
+def _decoder_shape(state: dict, name: str, source: Path) -> dict:
+    """Config facts read from one official state dict."""
+    required = ("dictionary.feature_codebooks", "embedder.bands", "decoder.lout.weight", "decoder.layers.0.weight")
+    missing = [key for key in required if key not in state]
+    if missing:
+        raise CheckpointError(f"{source}['{name}'] lacks {missing}; is this an official editable-humans checkpoint?")
+    bands = state["embedder.bands"].double()
+    expected = 2.0 ** torch.linspace(0.0, len(bands) - 1, len(bands), dtype=torch.float64)
+    if not torch.allclose(bands, expected):
+        raise CheckpointError(f"{source}['{name}'] has bands {bands.tolist()}, not the log-spaced 2^0..2^(K-1)")
+    layers = []
+    while f"decoder.layers.{len(layers)}.weight" in state:
+        layers.append(state[f"decoder.layers.{len(layers)}.weight"])
+    hidden = layers[0].shape[0]
+    widened = [i for i, w in enumerate(layers) if i > 0 and w.shape[1] == hidden + 3]
+    if len(widened) != 1:
+        raise CheckpointError(f"{source}['{name}']: expected one layer taking hidden + 3 (the direction n), found {widened}")
+    features = state["dictionary.feature_codebooks"].shape[-1]
+    if layers[0].shape[1] != 3 * (1 + 2 * len(bands)) + features:
+        raise CheckpointError(f"{source}['{name}']: first layer takes {layers[0].shape[1]} inputs, not PE + features")
+    return {"feature_dim": features, "hidden_dim": hidden, "num_layers": len(layers),
+            "direction_layer": widened[0], "frequencies": len(bands)}
+
+
+def import_official(path: str | os.PathLike, body, subject_vertices: torch.Tensor | None = None) -> Checkpoint:
+    """A Checkpoint from an official `.pth`, bound to `body` (an SMPL-X body: same vertex count)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"No official checkpoint at {path}")
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises many types for bad pickles / zip archives
+        raise CheckpointError(f"{path} could not be read as a torch checkpoint ({error}); it may be truncated or corrupt") from error
+    if not isinstance(raw, dict) or "sdf" not in raw or "rgb" not in raw:
+        raise CheckpointError(f"{path} has no ['sdf'] and ['rgb'] state dicts; not an official editable-humans checkpoint")
+    shapes = {name: _decoder_shape(raw[name], name, path) for name in ("sdf", "rgb")}
+    common = ("feature_dim", "hidden_dim", "num_layers", "direction_layer")
+    if any(shapes["sdf"][key] != shapes["rgb"][key] for key in common):
+        raise CheckpointError(f"{path}: the SDF and RGB decoders differ in shape: {shapes}")
+    config = DecoderConfig(
+        **{key: shapes["sdf"][key] for key in common},
+        sdf_frequencies=shapes["sdf"]["frequencies"],
+        rgb_frequencies=shapes["rgb"]["frequencies"],
+    )
+    states = {}
+    for name in ("sdf", "rgb"):
+        states[name] = {
+            key.removeprefix("decoder."): value.float()
+            for key, value in raw[name].items()
+            if key.startswith(("decoder.", "embedder."))
+        }
+    dictionary = Dictionary(raw["sdf"]["dictionary.feature_codebooks"].float(), raw["rgb"]["dictionary.feature_codebooks"].float())
+    if dictionary.vertex_count != body.vertex_count:
+        raise CheckpointError(
+            f"{path} has codebooks for {dictionary.vertex_count} vertices (SMPL-X topology) but the body is "
+            f"{BodyIdentity.of(body).describe()}; import it with the SMPL-X body (load_body('smplx'))"
+        )
+    if subject_vertices is not None and tuple(subject_vertices.shape) != (dictionary.subjects, body.vertex_count, 3):
+        raise CheckpointError(
+            f"subject_vertices must be ({dictionary.subjects}, {body.vertex_count}, 3), got {tuple(subject_vertices.shape)}"
+        )
+    checkpoint = Checkpoint(config, BodyIdentity.of(body), states["sdf"], states["rgb"], dictionary,
+                            subject_vertices=subject_vertices)
+    checkpoint.decoders()  # the weights fit the derived config
+    return checkpoint

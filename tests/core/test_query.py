@@ -1,0 +1,147 @@
+"""Local coordinates on the real Anny body: against libigl's exact closest points, gradients,
+continuity at ties (edges and vertices), both BVH backends."""
+import numpy as np
+import pytest
+import torch
+
+from core.body import load_body
+from core.query import BodyQuery, blend
+
+
+@pytest.fixture(scope="module")
+def posed():
+    body = load_body("anny")
+    rest = body.rest({"weight": 0.7})
+    rotations = torch.eye(3, dtype=torch.float64).repeat(1, len(body.bone_names), 1, 1)
+    elbow = body.bone_names.index(next(b for b in body.bone_names if b.startswith("lowerarm")))
+    angle = torch.tensor(0.4, dtype=torch.float64)  # no self-contact: the winding sign is exact
+    rotations[0, elbow] = torch.tensor([[1, 0, 0], [0, angle.cos(), -angle.sin()], [0, angle.sin(), angle.cos()]])
+    vertices = body.pose(rest, rotations)[0]
+    return body, vertices, body.query_faces()
+
+
+def near_surface(vertices, count, sigma=0.03, seed=0):
+    rng = np.random.default_rng(seed)
+    v = vertices.numpy()
+    return torch.tensor(v[rng.integers(0, len(v), count)] + rng.normal(0, sigma, (count, 3)))
+
+
+@pytest.mark.parametrize("backend", ["warp", "fcpw"])
+def test_matches_exact_closest_points(posed, backend):
+    import igl
+
+    body, vertices, faces = posed
+    query = BodyQuery(vertices, faces, backend=backend)
+    x = torch.cat([near_surface(vertices, 3000), torch.tensor([[0.0, 0.0, 3.0], [2.0, -1.0, 0.5]])])
+    local = query.local_coords(x)
+    squared, face, closest = igl.point_mesh_squared_distance(x.numpy(), vertices.numpy(), faces)
+    np.testing.assert_allclose(local.d.abs().numpy(), np.sqrt(squared), atol=1e-5)
+    # Where the closest point is well inside one face, that face is the only answer.
+    clear = (local.bary > 1e-3).all(dim=1).numpy()
+    assert clear.mean() > 0.3
+    assert (local.face.numpy()[clear] == face[clear]).mean() > 0.999
+    # Sign: negative exactly inside the skin (winding number), away from the surface.
+    inside = igl.winding_number(vertices.numpy(), faces, x.numpy()) > 0.5
+    far = np.sqrt(squared) > 1e-4
+    assert ((local.d.numpy() < 0) == inside)[far].all()
+    # The closest point lies on the reported face, n points from x to it, weights are convex.
+    tri = vertices[query.faces[local.face]]
+    np.testing.assert_allclose(local.closest.numpy(), (local.bary[..., None] * tri).sum(1).numpy(), atol=1e-12)
+    assert (local.bary >= 0).all() and torch.allclose(local.bary.sum(1), torch.ones(len(x), dtype=x.dtype))
+    np.testing.assert_allclose((x + local.d.abs()[:, None] * local.n).numpy(), local.closest.numpy(), atol=1e-6)
+
+
+def test_internal_shells_are_left_out(posed):
+    body, vertices, faces = posed
+    assert len(faces) < body.face_count
+    used = np.unique(faces)
+    assert np.intersect1d(used, body.regions["eyes"]).size == 0
+    # Points at the eyeballs' centres land on the skin, not on the eyes.
+    eye_centre = vertices[body.regions["eyes"]].mean(0, keepdim=True)
+    local = BodyQuery(vertices, faces).local_coords(eye_centre)
+    assert not np.isin(local.vertex_ids.numpy(), body.regions["eyes"]).any()
+
+
+def test_gradients_in_x_for_fixed_faces(posed):
+    _, vertices, faces = posed
+    query = BodyQuery(vertices, faces)
+    x = near_surface(vertices, 40, sigma=0.02, seed=1)
+    face_ids = query.closest_faces(x)
+
+    def outputs(points):
+        local = query.local_coords(points, face_ids)
+        return local.bary, local.d, local.n, local.closest
+
+    assert torch.autograd.gradcheck(outputs, (x.clone().requires_grad_(True),), eps=1e-7, atol=1e-5)
+
+
+def test_ties_give_the_same_answer_from_every_face(posed):
+    """Points closest to an edge or a vertex: each face sharing it gives the same closest point,
+    distance, direction and blended features, so the fields do not jump across edges."""
+    _, vertices, faces = posed
+    query = BodyQuery(vertices, faces)
+    codebook = torch.randn(len(vertices), 8, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    # Vertex ties: a point off a skin vertex along its normal, against every face around it;
+    # the faces whose closest point is that vertex (several at once) must agree. (Points with two
+    # distinct closest points, on the medial axis, are discontinuous for any closest-point map.)
+    checked = 0
+    for vertex in np.unique(faces[::500, 0]):
+        ring = torch.as_tensor(np.flatnonzero((faces == vertex).any(1)))
+        for offset in (0.004, -0.004):
+            x = (vertices[vertex] + offset * query._vertex_normals[vertex]).expand(len(ring), 3)
+            local = query.local_coords(x, ring)
+            at_vertex = (local.bary * (local.vertex_ids == vertex)).sum(1) == 1
+            tied = at_vertex & (local.d.abs() < local.d.abs().min() + 1e-12)
+            if tied.sum() < 3:
+                continue
+            for values in (local.closest, local.d, local.n, blend(codebook, local)):
+                assert (values[tied] - values[tied][0]).abs().max() < 1e-9
+            assert torch.sign(local.d[0]) == np.sign(offset)
+            checked += 1
+    assert checked > 20
+    # Crossing a convex edge outside the skin (inside for a concave one): closest point, d and
+    # features move continuously from one face through the edge to the other. (Across the
+    # bisector of the other side the closest point jumps: that is the medial axis.)
+    a_face = 5000
+    normals = query._face_normals
+    shares = [(b, set(faces[a_face]) & set(faces[b])) for b in np.flatnonzero(np.isin(faces, faces[a_face]).sum(1) == 2)]
+    b_face, edge = max(shares, key=lambda item: (normals[a_face] - normals[item[0]]).norm())
+    tip = vertices[list(set(faces[b_face]) - edge)[0]]
+    convex = float(normals[a_face] @ (tip - vertices[faces[a_face, 0]])) < 0
+    centroid = vertices[faces[[a_face, b_face]]].mean(1)
+    lift = (normals[a_face] + normals[b_face]) / 2 * (5e-4 if convex else -5e-4)  # below the edge cone
+    s = torch.linspace(0, 1, 2001, dtype=torch.float64)[:, None]
+    path = centroid[0] + s * (centroid[1] - centroid[0]) + lift
+    local = query.local_coords(path)
+    assert set(local.face.tolist()) >= {a_face, b_face}
+    step = (path[1] - path[0]).norm()
+    # Lipschitz bounds: closest point and d move at most as fast as x, n turns at <= 1/|d| rad/m,
+    # the features at |codebook| / (smallest edge) per metre; a jump would exceed them.
+    edge = min((vertices[faces[f, i]] - vertices[faces[f, (i + 1) % 3]]).norm() for f in (a_face, b_face) for i in range(3))
+    bounds = {"closest": 1.0, "d": 1.0, "n": 1.0 / local.d.abs().min(), "features": 3 * codebook.abs().max() / edge}
+    fields = {"closest": local.closest, "d": local.d[:, None], "n": local.n, "features": blend(codebook, local)}
+    for name, values in fields.items():
+        jumps = (values[1:] - values[:-1]).norm(dim=1)
+        assert jumps.max() <= 1.5 * bounds[name] * step, name
+
+
+def test_bad_input_is_refused(posed):
+    _, vertices, faces = posed
+    query = BodyQuery(vertices, faces)
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        query.local_coords(torch.zeros(4, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="non-finite"):
+        query.closest_faces(torch.tensor([[float("nan"), 0.0, 0.0]]))
+    with pytest.raises(ValueError, match="backend"):
+        BodyQuery(vertices, faces, backend="open3d")
+    with pytest.raises(ValueError, match="outside"):
+        BodyQuery(vertices, faces + len(vertices))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_cuda_matches_cpu(posed):
+    _, vertices, faces = posed
+    x = near_surface(vertices, 5000)
+    cpu = BodyQuery(vertices, faces).local_coords(x)
+    gpu = BodyQuery(vertices.cuda(), faces).local_coords(x.cuda())
+    assert (gpu.d.cpu() - cpu.d).abs().max() < 1e-5

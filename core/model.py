@@ -71,7 +71,7 @@ class PositionalEncoding(nn.Module):
         return self.input_dim * (1 + 2 * len(self.bands))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        wound = (x[:, None, :] * self.bands.to(x.dtype)[None, :, None]).reshape(len(x), -1)
+        wound = (x[:, None, :] * self.bands.to(x.dtype)[None, :, None]).flatten(1)
         return torch.cat([x, torch.sin(wound), torch.cos(wound)], dim=-1)
 
 
@@ -177,6 +177,11 @@ class NeuralAvatar(nn.Module):
         self.memory_budget = memory_budget
         self.backend = backend
         self._query: BodyQuery | None = None
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_query"] = None  # the BVH holds native handles; copies rebuild it
+        return state
 
     @property
     def query(self) -> BodyQuery:

@@ -97,7 +97,7 @@ class BodyQuery:
         """The BVH compares distances in float32, so where two faces are within ~1e-7 m of each
         other it may return the one whose closest point is on its border while the true closest
         point is just inside the neighbour: a tiny jump in the blended features. Walking across
-        the border edges in x's precision removes it (ties stay with the BVH's face)."""
+        the border edges in x's precision removes it."""
         vertices = self.vertices.to(x.dtype)
         for _ in range(passes):
             tri = vertices[self.faces[faces]]
@@ -110,7 +110,11 @@ class BodyQuery:
             tri = vertices[self.faces[candidates.reshape(-1)]]
             cand_bary, _ = _closest_on_triangles(points, tri[:, 0], tri[:, 1], tri[:, 2])
             gap = points - (cand_bary[..., None] * tri).sum(dim=1)
-            best = _dot(gap, gap).reshape(-1, 4).argmin(dim=1)  # first minimum: the current face on ties
+            squared = _dot(gap, gap).reshape(-1, 4)
+            # Exact ties (the shared edge or vertex) go to the lowest face id, as a brute-force
+            # argmin would: the face, hence (u, v), stays the same over the whole tie region.
+            tied = squared <= squared.min(dim=1, keepdim=True).values * (1 + 1e-9) + 1e-20
+            best = torch.where(tied, candidates, torch.iinfo(torch.int64).max).argmin(dim=1)
             faces = faces.clone()
             faces[border] = candidates.gather(1, best[:, None])[:, 0]
         return faces

@@ -1,0 +1,116 @@
+"""Decoders, positional encoding and NeuralAvatar on the real Anny body: locality of the codebook,
+gradients, chunking, dtype moves."""
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from core.body import load_body
+from core.model import DecoderConfig, Dictionary, NeuralAvatar, PositionalEncoding, rgb_decoder, sdf_decoder
+
+
+@pytest.fixture(scope="module")
+def avatar():
+    torch.manual_seed(0)
+    body = load_body("anny")
+    vertices = torch.as_tensor(body.rest().vertices, dtype=torch.float32)
+    books = Dictionary.random(2, body.vertex_count, generator=torch.Generator().manual_seed(1))
+    model = NeuralAvatar(vertices, body.query_faces(), books.geometry[0], books.texture[0], sdf_decoder(), rgb_decoder())
+    return body, model
+
+
+def points_near(vertices, count, seed=0):
+    rng = np.random.default_rng(seed)
+    v = vertices.detach().cpu().numpy()
+    return torch.tensor(v[rng.integers(0, len(v), count)] + rng.normal(0, 0.02, (count, 3)), dtype=torch.float32)
+
+
+def test_positional_encoding_layout():
+    x = torch.tensor([[0.1, -0.2, 0.3]])
+    encoded = PositionalEncoding(2)(x)
+    expected = [0.1, -0.2, 0.3]
+    expected += [np.sin(v * f) for f in (1, 2) for v in (0.1, -0.2, 0.3)]
+    expected += [np.cos(v * f) for f in (1, 2) for v in (0.1, -0.2, 0.3)]
+    np.testing.assert_allclose(encoded[0].numpy(), expected, rtol=1e-6)
+
+
+def test_official_layer_shapes():
+    sdf, rgb = sdf_decoder(), rgb_decoder()
+    shapes = {k: tuple(v.shape) for k, v in sdf.state_dict().items()}
+    assert shapes["embedder.bands"] == (5,) and shapes["layers.0.weight"] == (128, 3 + 30 + 32)
+    assert shapes["layers.2.weight"] == (128, 131) and shapes["lout.weight"] == (1, 128)
+    assert tuple(rgb.state_dict()["layers.0.weight"].shape) == (128, 3 + 60 + 32)
+    assert tuple(rgb.state_dict()["lout.weight"].shape) == (3, 128)
+    with pytest.raises(ValueError, match="Unknown decoder config"):
+        DecoderConfig.from_dict({"hidden": 64})
+    with pytest.raises(ValueError, match="direction_layer"):
+        DecoderConfig(direction_layer=4)
+
+
+def test_codebook_std_matches_config():
+    books = Dictionary.random(3, 5000, DecoderConfig(codebook_std=0.1), generator=torch.Generator().manual_seed(0))
+    assert books.geometry.shape == (3, 5000, 32)
+    assert abs(books.geometry.std().item() - 0.1) < 0.002 and abs(books.texture.mean().item()) < 0.002
+
+
+def test_locality(avatar):
+    """Changing the rows of vertex set A (the left hand) changes sdf/rgb exactly at the points
+    whose closest face touches A, and leaves every other point bit-identical."""
+    body, model = avatar
+    hand = body.regions["hands"]
+    hand = hand[model.body_vertices[hand, 0] > 0]
+    x = torch.cat([points_near(model.body_vertices[hand], 3000), points_near(model.body_vertices, 3000, seed=1)])
+    local = model.local(x)
+    weight_on_a = (local.bary * torch.as_tensor(np.isin(local.vertex_ids.numpy(), hand))).sum(1)
+    touches = torch.as_tensor(np.isin(local.vertex_ids.numpy(), hand).any(1))
+    before_sdf, before_rgb = model.sdf(x), model.rgb(x)
+    with torch.no_grad():
+        model.geometry_codebook[hand] += 0.5
+        model.texture_codebook[hand] -= 0.5
+    try:
+        after_sdf, after_rgb = model.sdf(x), model.rgb(x)
+    finally:
+        with torch.no_grad():
+            model.geometry_codebook[hand] -= 0.5
+            model.texture_codebook[hand] += 0.5
+    assert touches.sum() > 500 and (~touches).sum() > 500
+    assert torch.equal(after_sdf[~touches], before_sdf[~touches])
+    assert torch.equal(after_rgb[~touches], before_rgb[~touches])
+    moved = weight_on_a > 1e-3
+    assert (after_sdf[moved] != before_sdf[moved]).all()
+    assert (after_rgb[moved] != before_rgb[moved]).any(dim=1).all()
+
+
+def test_sdf_and_grad_and_chunking(avatar):
+    _, model = avatar
+    x = points_near(model.body_vertices, 500, seed=2).double()
+    model64 = copy.deepcopy(model).double()
+    assert model64.query.vertices.dtype == torch.float64  # the BVH follows the move
+    value, grad = model64.sdf_and_grad(x)
+    assert torch.allclose(value, model64.sdf(x))
+    eps, dx = 1e-8, torch.tensor([1e-8, 0, 0], dtype=torch.float64)  # small: many ReLU kinks nearby
+    central = (model64.sdf(x + dx) - model64.sdf(x - dx)) / (2 * eps)
+    # finite differences agree wherever the closest face does not change within eps
+    faces = model64.local(x).face
+    same = (model64.local(x + dx).face == faces) & (model64.local(x - dx).face == faces)
+    assert same.float().mean() > 0.9
+    close = torch.isclose(central, grad[:, 0], rtol=1e-3, atol=1e-3)
+    assert close[same].float().mean() > 0.99  # the odd point sits on a ReLU kink or region border
+    # a tiny memory budget splits into many chunks and gives the same values
+    model64.memory_budget = 1
+    assert torch.allclose(model64.sdf(x), value) and model64.rgb(torch.zeros(0, 3)).shape == (0, 3)
+    # float32 and float64 agree to float32 precision where they pick the same face (at exact
+    # ties the face, so the per-face (u, v), may differ)
+    agree = model.local(x.float()).face == faces
+    assert agree.float().mean() > 0.9
+    assert (model.sdf(x.float()).double() - value)[agree].abs().max() < 1e-4
+    rgb = model.rgb(x.float())
+    assert rgb.shape == (500, 3) and ((rgb > 0) & (rgb < 1)).all()
+
+
+def test_bad_codebook_shape_is_refused(avatar):
+    body, model = avatar
+    with pytest.raises(ValueError, match="geometry codebook"):
+        NeuralAvatar(model.body_vertices, model.faces, torch.zeros(10, 32), model.texture_codebook,
+                     model.sdf_decoder, model.rgb_decoder)

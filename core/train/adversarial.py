@@ -97,7 +97,7 @@ class PathLengthRegularizer:
     def __call__(self, images: torch.Tensor, coefficients: torch.Tensor) -> torch.Tensor:
         noise = torch.randn_like(images) / math.sqrt(images.shape[-2] * images.shape[-1])
         (gradient,) = torch.autograd.grad((images * noise).sum(), coefficients, create_graph=True)
-        lengths = gradient.pow(2).sum(dim=-1).sqrt()
+        lengths = (gradient.pow(2).sum(dim=-1) + 1e-12).sqrt()  # eps: finite gradient at length 0
         target = self.mean_length + self.decay * (lengths.mean().item() - self.mean_length)
         self.mean_length = target
         return (lengths - target).pow(2).mean()

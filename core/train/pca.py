@@ -51,10 +51,12 @@ def fit_pca(dictionary: torch.Tensor, dims: int) -> PCAStats:
 
 
 def sample_differentiable(
-    dictionary: torch.Tensor, dims: int, count: int, generator: torch.Generator | None = None
+    dictionary: torch.Tensor, dims: int, count: int = 1, generator: torch.Generator | None = None,
+    latent: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """`count` random codebooks (count, M, F) that are linear combinations of the dictionary rows,
-    differentiable with respect to every entry of `dictionary` (N, M, F)."""
+    differentiable with respect to every entry of `dictionary` (N, M, F) and to `latent`
+    (count, dims) standard-normal PCA coordinates (drawn from `generator` when not given)."""
     entries, rows, features = dictionary.shape
     if entries < 2:
         raise ValueError(f"PCA sampling needs at least 2 dictionary entries, got {entries}")
@@ -66,7 +68,10 @@ def sample_differentiable(
         dims = min(dims, entries - 1)
         left, singular = left[:, :dims], singular[:dims].clamp_min(1e-12)
         std = singular / (entries - 1) ** 0.5
-        coefficients = torch.randn(count, dims, generator=generator, dtype=flat.dtype).to(flat.device) * std
-        # k V = k S^-1 U^T (D - mu): weights of the centred dictionary rows
-        weights = coefficients / singular @ left.T  # (count, N)
-    return (mean + weights @ centred).reshape(count, rows, features)
+    if latent is None:
+        latent = torch.randn(count, dims, generator=generator, dtype=flat.dtype).to(flat.device)
+    elif latent.shape[-1] != dims:
+        raise ValueError(f"latent must have {dims} PCA coordinates, got shape {tuple(latent.shape)}")
+    # k V = k S^-1 U^T (D - mu) with k = latent * std: weights of the centred dictionary rows
+    weights = (latent * std / singular) @ left.T  # (count, N)
+    return (mean + weights @ centred).reshape(len(latent), rows, features)

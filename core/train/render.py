@@ -1,0 +1,171 @@
+"""Rendering for the 2D adversarial stage (paper Supp. B.2).
+
+Real patches: the scan ray-cast from 4 cameras at 0/90/180/270 degrees on a 2 m circle around the
+body's hips (colour and camera-space normal per pixel), cut into square patches around the
+body's joints. Fake patches: the same pixels' rays marched through the implicit surface of a
+sampled codebook; the first SDF sign change (refined by a secant step) is the surface point,
+whose colour comes from the RGB decoder and normal from central finite differences of the SDF.
+Background pixels are 0 in both.
+"""
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole camera; pixel (row, col) looks along forward + (col - c) / f right - (row - c) / f up."""
+
+    origin: torch.Tensor  # (3,)
+    rotation: torch.Tensor  # (3, 3) rows: right, up, forward (world axes)
+    focal: float  # pixels
+    resolution: int
+
+    def rays(self, rows: torch.Tensor, cols: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Origins and unit directions (N, 3) through pixel centres."""
+        centre = (self.resolution - 1) / 2
+        right, up, forward = self.rotation
+        directions = forward + (cols.float() - centre)[:, None] / self.focal * right \
+            - (rows.float() - centre)[:, None] / self.focal * up
+        directions = directions / directions.norm(dim=1, keepdim=True)
+        return self.origin.expand_as(directions), directions
+
+    def project(self, points: torch.Tensor) -> torch.Tensor:
+        """(N, 2) pixel (row, col) of world points."""
+        local = (points - self.origin) @ self.rotation.T
+        centre = (self.resolution - 1) / 2
+        return torch.stack([centre - self.focal * local[:, 1] / local[:, 2],
+                            centre + self.focal * local[:, 0] / local[:, 2]], dim=1)
+
+    def to_camera(self, vectors: torch.Tensor) -> torch.Tensor:
+        return vectors @ self.rotation.T
+
+
+def ring_cameras(centre: torch.Tensor, distance: float = 2.0, resolution: int = 256, fov_degrees: float = 60.0) -> list[Camera]:
+    """4 cameras on a horizontal circle (Z up) around `centre`, looking at it."""
+    focal = resolution / 2 / math.tan(math.radians(fov_degrees) / 2)
+    cameras = []
+    for angle in (0.0, 90.0, 180.0, 270.0):
+        a = math.radians(angle)
+        origin = centre + distance * torch.tensor([math.sin(a), -math.cos(a), 0.0])  # 0 deg: in front (-Y)
+        forward = (centre - origin) / (centre - origin).norm()
+        up = torch.tensor([0.0, 0.0, 1.0])
+        right = torch.linalg.cross(forward, up)
+        right = right / right.norm()
+        cameras.append(Camera(origin.float(), torch.stack([right, torch.linalg.cross(right, forward), forward]).float(),
+                              focal, resolution))
+    return cameras
+
+
+@functools.lru_cache(maxsize=1)
+def _ray_kernel():
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+
+    @wp.kernel
+    def cast(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
+             t: wp.array(dtype=float), face: wp.array(dtype=int), uv: wp.array(dtype=wp.vec2)):
+        i = wp.tid()
+        hit = wp.mesh_query_ray(mesh, origins[i], directions[i], 1.0e6)
+        if hit.result:
+            t[i] = hit.t
+            face[i] = hit.face
+            uv[i] = wp.vec2(hit.u, hit.v)
+        else:
+            face[i] = -1
+
+    return wp, cast
+
+
+def raycast(vertices: np.ndarray, faces: np.ndarray, origins: torch.Tensor, directions: torch.Tensor):
+    """First hits of rays on a triangle mesh: (face (N,) int64, -1 for a miss; barycentric (N, 3))."""
+    wp, kernel = _ray_kernel()
+    mesh = wp.Mesh(points=wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3),
+                   indices=wp.array(np.asarray(faces, np.int32).ravel(), dtype=int))
+    count = len(origins)
+    t = wp.zeros(count, dtype=float)
+    face = wp.zeros(count, dtype=int)
+    uv = wp.zeros(count, dtype=wp.vec2)
+    wp.launch(kernel, dim=count, inputs=[mesh.id, wp.array(origins.numpy().astype(np.float32), dtype=wp.vec3),
+                                         wp.array(directions.numpy().astype(np.float32), dtype=wp.vec3), t, face, uv])
+    face_ids = torch.from_numpy(face.numpy().astype(np.int64))
+    u, v = torch.from_numpy(uv.numpy()).T
+    return face_ids, torch.stack([u, v, 1.0 - u - v], dim=1)  # warp: p = u*v0 + v*v1 + (1-u-v)*v2
+
+
+def march(sdf: Callable[[torch.Tensor], torch.Tensor], origins: torch.Tensor, directions: torch.Tensor,
+          near: torch.Tensor, far: torch.Tensor, samples: int = 32) -> tuple[torch.Tensor, torch.Tensor]:
+    """First outside-to-inside sign change of `sdf` along each ray between near and far (N,):
+    (surface points (N, 3), hit mask (N,)). No gradient."""
+    with torch.no_grad():
+        steps = torch.linspace(0.0, 1.0, samples)
+        depths = near[:, None] + (far - near)[:, None] * steps[None]  # (N, S)
+        points = origins[:, None] + depths[..., None] * directions[:, None]
+        values = sdf(points.reshape(-1, 3)).reshape(len(origins), samples)
+        crossing = (values[:, :-1] > 0) & (values[:, 1:] <= 0)
+        hit = crossing.any(dim=1)
+        first = crossing.float().argmax(dim=1)
+        rows = torch.arange(len(origins))
+        v0, v1 = values[rows, first], values[rows, first + 1]
+        d0, d1 = depths[rows, first], depths[rows, first + 1]
+        depth = d0 + (d1 - d0) * v0 / (v0 - v1).clamp_min(1e-9)  # secant step to the zero
+        depth = torch.where(hit, depth, near)  # misses: a finite point, masked out by the caller
+        return origins + depth[:, None] * directions, hit
+
+
+def finite_difference_normals(sdf: Callable[[torch.Tensor], torch.Tensor], points: torch.Tensor, eps: float = 2e-3) -> torch.Tensor:
+    """Unit normals from central differences of the SDF (differentiable in the SDF's parameters)."""
+    offsets = eps * torch.eye(3, dtype=points.dtype)
+    shifted = torch.cat([points[:, None] + offsets, points[:, None] - offsets], dim=1)  # (N, 6, 3)
+    values = sdf(shifted.reshape(-1, 3)).reshape(len(points), 2, 3)
+    gradient = values[:, 0] - values[:, 1]
+    return gradient / gradient.norm(dim=1, keepdim=True).clamp_min(1e-9)
+
+
+def approximate_joints(vertices: torch.Tensor, skin_indices: np.ndarray, skin_weights: np.ndarray,
+                       bones: list[int]) -> torch.Tensor:
+    """Joint positions (len(bones), 3) as skin-weighted centroids of the posed vertices."""
+    weights = np.zeros((len(vertices), len(bones)))
+    for column, bone in enumerate(bones):
+        weights[:, column] = (skin_weights * (skin_indices == bone)).sum(axis=1)
+    weights = torch.as_tensor(weights, dtype=vertices.dtype)
+    return (weights.T @ vertices) / weights.sum(0)[:, None].clamp_min(1e-9)
+
+
+def patch_pixels(centre: torch.Tensor, size: int, resolution: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Row and column indices (size*size,) of a square patch around a pixel, kept in the image."""
+    half = size // 2
+    top = int(min(max(round(float(centre[0])) - half, 0), resolution - size))
+    left = int(min(max(round(float(centre[1])) - half, 0), resolution - size))
+    rows, cols = torch.meshgrid(torch.arange(top, top + size), torch.arange(left, left + size), indexing="ij")
+    return rows.reshape(-1), cols.reshape(-1)
+
+
+def render_mesh_views(vertices: np.ndarray, faces: np.ndarray, colour_at: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                      cameras: list[Camera]) -> torch.Tensor:
+    """Colour and camera-space normal images of a mesh: (views, 6, R, R), 0 where rays miss.
+    colour_at(face ids (N,), barycentrics (N, 3)) -> (N, 3) colours in [0, 1]."""
+    vertices = np.asarray(vertices, np.float64)
+    face_normals = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    face_normals /= np.linalg.norm(face_normals, axis=1, keepdims=True).clip(1e-12)
+    images = []
+    for camera in cameras:
+        size = camera.resolution
+        rows, cols = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+        origins, directions = camera.rays(rows.reshape(-1), cols.reshape(-1))
+        face, bary = raycast(vertices, faces, origins, directions)
+        hit = face >= 0
+        image = torch.zeros(size * size, 6)
+        hit_faces = face[hit].numpy()
+        image[hit, :3] = torch.as_tensor(colour_at(hit_faces, bary[hit].numpy()), dtype=torch.float32)
+        image[hit, 3:] = camera.to_camera(torch.as_tensor(face_normals[hit_faces], dtype=torch.float32))
+        images.append(image.T.reshape(6, size, size))
+    return torch.stack(images)

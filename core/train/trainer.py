@@ -1,0 +1,378 @@
+"""The multi-subject auto-decoder (paper Sec. 3.2-3.3): per-subject codebooks in two dictionaries,
+trained jointly with the shared decoders by the 3D losses, plus the optional 2D adversarial stage.
+
+Determinism: every random choice (which scans form step k's batch, which points of each scan, the
+PCA samples and patches) is drawn from a generator seeded by (seed, step, ...), so a resumed run
+repeats an uninterrupted one bit for bit and every rank of a distributed run agrees on the global
+batch. Distributed runs split each global batch over the ranks and sum the gradients with one
+all-reduce (the DistributedDataParallel scheme, done by hand because the normal loss needs a
+double backward, which the DDP wrapper does not support); the loss is normalised by the global
+batch, so K ranks compute exactly what one process computes on the whole batch.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..checkpoint import BodyIdentity, Checkpoint, save_checkpoint
+from ..model import DecoderConfig, Dictionary, rgb_decoder, sdf_decoder
+from ..progress import Progress, Steps
+from ..query import BodyQuery, blend
+from .adversarial import PatchDiscriminator, PathLengthRegularizer, discriminator_loss, generator_loss, r1_penalty
+from .config import TrainConfig
+from .pca import fit_pca, sample_differentiable
+from .render import approximate_joints, finite_difference_normals, march, patch_pixels, ring_cameras
+
+STATE_FILE = "train_state.pt"
+MODEL_FILE = "model.safetensors"
+
+
+@dataclass
+class TrainingScan:
+    """One registered scan with its ground-truth samples (engine frame: Z up, metres)."""
+
+    name: str
+    subject: int  # dictionary entry; several poses of one person share it
+    body_vertices: torch.Tensor  # (M, 3) the registered, posed body
+    points: torch.Tensor  # (P, 3)
+    sdf: torch.Tensor  # (P,)
+    rgb: torch.Tensor  # (P, 3) in [0, 1]
+    normal: torch.Tensor  # (P, 3) unit scan normal at the closest scan point
+    real_views: torch.Tensor | None = None  # (4, 6, R, R) colour + normal renders, for the 2D stage
+
+
+@dataclass(frozen=True)
+class Distributed:
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: torch.device) -> Distributed:
+    """Join the process group torchrun describes (RANK, WORLD_SIZE, MASTER_ADDR...), if any."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Distributed()
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return Distributed(dist.get_rank(), dist.get_world_size())
+
+
+def _generator(*keys: int) -> torch.Generator:
+    """A generator seeded by a tuple of integers (stable across runs and ranks)."""
+    seed = 0
+    for key in keys:
+        seed = (seed * 1_000_003 + int(key)) % (2**63 - 1)
+    return torch.Generator().manual_seed(seed)
+
+
+class Trainer:
+    def __init__(
+        self,
+        scans: list[TrainingScan],
+        body,
+        config: TrainConfig,
+        out_dir: str | Path,
+        device: str | torch.device = "cpu",
+        distributed: Distributed = Distributed(),
+        decoder_config: DecoderConfig = DecoderConfig(),
+    ) -> None:
+        if not scans:
+            raise ValueError("No training scans: point --data at a folder of registered scans")
+        self.scans, self.body, self.config = scans, body, config
+        self.out_dir = Path(out_dir)
+        self.device = torch.device(device)
+        self.dist = distributed
+        subjects = max(s.subject for s in scans) + 1
+        torch.manual_seed(config.seed)  # same initial weights on every rank
+        self.sdf_decoder = sdf_decoder(decoder_config).to(self.device)
+        self.rgb_decoder = rgb_decoder(decoder_config).to(self.device)
+        initial = Dictionary.random(subjects, body.vertex_count, decoder_config, generator=_generator(config.seed, 1))
+        self.geometry = nn.Parameter(initial.geometry.to(self.device))
+        self.texture = nn.Parameter(initial.texture.to(self.device))
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": [*self.sdf_decoder.parameters(), *self.rgb_decoder.parameters()], "lr": config.lr_decoder},
+                {"params": [self.geometry, self.texture], "lr": config.lr_codebook},
+            ],
+            betas=config.betas,
+        )
+        self.step = 0
+        self.history: list[dict] = []
+        self.colour_discriminator = PatchDiscriminator(config.patch_size).to(self.device)
+        self.normal_discriminator = PatchDiscriminator(config.patch_size).to(self.device)
+        self.discriminator_optimizer = torch.optim.Adam(
+            [*self.colour_discriminator.parameters(), *self.normal_discriminator.parameters()],
+            lr=config.lr_discriminator, betas=config.betas,
+        )
+        self.path_length = PathLengthRegularizer()
+        # Patch centres: joints approximated from the skin weights of bones that move many vertices.
+        counts = np.bincount(body.skin_indices[np.arange(body.vertex_count), body.skin_weights.argmax(1)],
+                             minlength=len(body.bone_names))
+        self._patch_bones = [int(b) for b in np.flatnonzero(counts >= 100)]
+        faces = body.query_faces()
+        self._queries = [BodyQuery(s.body_vertices.to(self.device, torch.float32), faces) for s in scans]
+        self._face_ids: list[torch.Tensor | None] = [None] * len(scans)
+
+    # -- data -------------------------------------------------------------------------------------
+    @property
+    def steps_per_epoch(self) -> int:
+        return math.ceil(len(self.scans) / self.config.batch_size)
+
+    def global_batch(self, step: int) -> list[int]:
+        """The scans of step `step`: consecutive slices of a per-epoch permutation."""
+        epoch, offset = divmod(step, self.steps_per_epoch)
+        order = torch.randperm(len(self.scans), generator=_generator(self.config.seed, 2, epoch)).tolist()
+        start = offset * self.config.batch_size
+        return order[start:start + self.config.batch_size]
+
+    def face_ids(self, index: int) -> torch.Tensor:
+        """Closest body faces of a scan's samples: body and samples are fixed, so found once."""
+        if self._face_ids[index] is None:
+            points = self.scans[index].points.to(self.device, torch.float32)
+            self._face_ids[index] = self._queries[index].closest_faces(points)
+        return self._face_ids[index]
+
+    # -- losses -----------------------------------------------------------------------------------
+    def scan_losses(self, index: int, step: int) -> dict[str, torch.Tensor]:
+        """The 3D losses of one scan on this step's random subset of its samples."""
+        scan, cfg = self.scans[index], self.config
+        chosen = torch.randint(len(scan.points), (cfg.points_per_scan,), generator=_generator(cfg.seed, 3, step, index))
+        x = scan.points[chosen].to(self.device, torch.float32).requires_grad_(True)
+        local = self._queries[index].local_coords(x, self.face_ids(index)[chosen.to(self.device)])
+        geometry, texture = self.geometry[scan.subject], self.texture[scan.subject]
+        s = self.sdf_decoder(blend(geometry, local), local.uvd, local.n)[:, 0]
+        c = self.rgb_decoder(blend(texture, local), local.uvd, local.n)
+        (grad,) = torch.autograd.grad(s.sum(), x, create_graph=True)
+        normal = scan.normal[chosen].to(self.device, torch.float32)
+        return {
+            "sdf": (s - scan.sdf[chosen].to(self.device, torch.float32)).abs().mean(),
+            "normal": (1.0 - (grad * normal).sum(dim=1)).abs().mean(),
+            "rgb": (c - scan.rgb[chosen].to(self.device, torch.float32)).abs().mean(),
+            "reg": geometry.square().mean() + texture.square().mean(),
+        }
+
+    def weighted(self, losses: dict[str, torch.Tensor]) -> torch.Tensor:
+        cfg = self.config
+        return cfg.w_sdf * losses["sdf"] + cfg.w_normal * losses["normal"] + cfg.w_rgb * losses["rgb"] + cfg.w_reg * losses["reg"]
+
+    def train_step(self) -> dict[str, float]:
+        """One optimisation step on this rank's share of the global batch."""
+        batch = self.global_batch(self.step)
+        mine = batch[self.dist.rank::self.dist.world]
+        self.optimizer.zero_grad(set_to_none=False)
+        totals = {k: 0.0 for k in ("sdf", "normal", "rgb", "reg")}
+        for index in mine:
+            losses = self.scan_losses(index, self.step)
+            (self.weighted(losses) / len(batch)).backward()
+            for key, value in losses.items():
+                totals[key] += float(value.detach()) / len(batch)
+        if mine and self.adversarial_active and self.step % self.config.adversarial_every == 0 \
+                and self.scans[mine[0]].real_views is not None:
+            totals.update(self.adversarial_step(mine[0], self.dist.world))
+        self._all_reduce_gradients(totals)
+        self.optimizer.step()
+        self.step += 1
+        totals["loss"] = totals["sdf"] * self.config.w_sdf + totals["normal"] * self.config.w_normal \
+            + totals["rgb"] * self.config.w_rgb + totals["reg"] * self.config.w_reg
+        return totals
+
+    # -- the 2D adversarial stage -------------------------------------------------------------
+    @property
+    def adversarial_active(self) -> bool:
+        start = self.config.adversarial_from_epoch
+        return start is not None and self.step >= start * self.steps_per_epoch and len(self.geometry) >= 2
+
+    def patches(self, index: int, step: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Real and fake (patches, 6, S, S) colour+normal patches of one scan, and the PCA latent
+        (1, dims_g + dims_t) the fake ones were rendered from (for path-length regularisation)."""
+        cfg, scan, query = self.config, self.scans[index], self._queries[index]
+        generator = _generator(cfg.seed, 5, step, index)
+        dims_g = min(cfg.pca_geometry, len(self.geometry) - 1)
+        dims_t = min(cfg.pca_texture, len(self.texture) - 1)
+        latent = torch.randn(1, dims_g + dims_t, generator=generator).to(self.device).requires_grad_(True)
+        geometry = sample_differentiable(self.geometry, dims_g, latent=latent[:, :dims_g])[0]
+        texture = sample_differentiable(self.texture, dims_t, latent=latent[:, dims_g:])[0]
+
+        def sdf(x: torch.Tensor) -> torch.Tensor:
+            local = query.local_coords(x)
+            return self.sdf_decoder(blend(geometry, local), local.uvd, local.n)[:, 0]
+
+        vertices = scan.body_vertices.float()
+        joints = approximate_joints(vertices, self.body.skin_indices, self.body.skin_weights, self._patch_bones)
+        cameras = ring_cameras(vertices.mean(0), resolution=scan.real_views.shape[-1])
+        low, high = vertices.min(0).values - 0.15, vertices.max(0).values + 0.15
+        real, fake = [], []
+        for _ in range(cfg.patches_per_step):
+            view = int(torch.randint(len(cameras), (1,), generator=generator))
+            joint = int(torch.randint(len(joints), (1,), generator=generator))
+            camera = cameras[view]
+            rows, cols = patch_pixels(camera.project(joints[joint:joint + 1])[0], cfg.patch_size, camera.resolution)
+            real.append(scan.real_views[view][:, rows, cols])
+            origins, directions = camera.rays(rows, cols)
+            near, far = _box_interval(origins, directions, low, high)
+            points, hit = march(sdf, origins, directions, near, far)
+            local = query.local_coords(points)
+            colour = self.rgb_decoder(blend(texture, local), local.uvd, local.n)
+            normal = camera.to_camera(finite_difference_normals(sdf, points))
+            fake.append((torch.cat([colour, normal], dim=1) * hit[:, None]).T)
+        size = cfg.patch_size
+        as_patches = lambda items: torch.stack(items).reshape(len(items), 6, size, size).to(self.device)
+        return as_patches(real), as_patches(fake), latent
+
+    def adversarial_step(self, index: int, share: int) -> dict[str, float]:
+        """Update both discriminators, then add the generator's adversarial and path-length
+        gradients (scaled by 1/share) to the decoders and the whole dictionary."""
+        cfg = self.config
+        real, fake, latent = self.patches(index, self.step)
+        # Lazy regularisation: every k-th adversarial update, weighted k times (StyleGAN2).
+        lazy = self.config.regularize_every
+        regularize = (self.step // cfg.adversarial_every) % lazy == 0
+        self.discriminator_optimizer.zero_grad(set_to_none=False)
+        d_total = torch.zeros(())
+        for disc, channels in ((self.colour_discriminator, slice(0, 3)), (self.normal_discriminator, slice(3, 6))):
+            d_loss = discriminator_loss(disc(real[:, channels]), disc(fake[:, channels].detach()))
+            if regularize:
+                d_loss = d_loss + lazy * cfg.r1_gamma / 2 * r1_penalty(disc, real[:, channels])
+            (d_loss / share).backward()
+            d_total = d_total + d_loss.detach()
+        self._all_reduce(list(self.discriminator_optimizer.param_groups[0]["params"]), [])
+        self.discriminator_optimizer.step()
+        g_loss = generator_loss(self.colour_discriminator(fake[:, :3])) + generator_loss(self.normal_discriminator(fake[:, 3:]))
+        path = self.path_length(fake, latent) if regularize else torch.zeros(())
+        (cfg.w_adversarial * g_loss + lazy * cfg.w_path * path).div(share).backward()
+        for disc in (self.colour_discriminator, self.normal_discriminator):
+            disc.zero_grad(set_to_none=False)  # the generator step must not train D
+        return {"d_loss": float(d_total) / share, "g_loss": float(g_loss.detach()) / share, "path": float(path.detach()) / share}
+
+    def _all_reduce_gradients(self, totals: dict[str, float]) -> None:
+        self._all_reduce([p for group in self.optimizer.param_groups for p in group["params"]], totals)
+
+    def _all_reduce(self, params: list[torch.Tensor], totals: dict[str, float]) -> None:
+        """Sum gradients (and the logged loss values) over the ranks."""
+        if self.dist.world == 1:
+            return
+        import torch.distributed as dist
+
+        flat = torch.cat([p.grad.reshape(-1) for p in params]
+                         + [torch.tensor(list(totals.values()), dtype=torch.float32, device=self.device)])
+        dist.all_reduce(flat)
+        offset = 0
+        for p in params:
+            p.grad.copy_(flat[offset:offset + p.numel()].view_as(p))
+            offset += p.numel()
+        for key, value in zip(list(totals), flat[offset:].tolist()):
+            totals[key] = value
+
+    # -- the loop ---------------------------------------------------------------------------------
+    def run(self, total_steps: int | None = None) -> Steps[None]:
+        """Train up to `total_steps` (default: the config's epochs); yields Progress per step."""
+        total = total_steps if total_steps is not None else self.config.epochs * self.steps_per_epoch
+        started = time.perf_counter()
+        while self.step < total:
+            losses = self.train_step()
+            record = {"step": self.step, "epoch": self.step / self.steps_per_epoch,
+                      "seconds": time.perf_counter() - started, **losses}
+            self.history.append(record)
+            if self.dist.is_main and self.step % self.config.checkpoint_every == 0:
+                self.save()
+            yield Progress(self.step, total, f"epoch {self.step // self.steps_per_epoch}",
+                           {k: losses[k] for k in ("loss", "sdf", "normal", "rgb")})
+        if self.dist.is_main:
+            self.save()
+
+    # -- state ------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "config": self.config.to_dict(),
+            "step": self.step,
+            "sdf": self.sdf_decoder.state_dict(),
+            "rgb": self.rgb_decoder.state_dict(),
+            "geometry": self.geometry.detach().clone(),
+            "texture": self.texture.detach().clone(),
+            "optimizer": self.optimizer.state_dict(),
+            "discriminators": [self.colour_discriminator.state_dict(), self.normal_discriminator.state_dict()],
+            "discriminator_optimizer": self.discriminator_optimizer.state_dict(),
+            "path_length": self.path_length.state_dict(),
+            "history": self.history,
+            "scans": [s.name for s in self.scans],
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        names = [s.name for s in self.scans]
+        if state["scans"] != names:
+            raise ValueError(
+                f"The run was trained on scans {state['scans'][:3]}... but --data gives {names[:3]}...: "
+                f"resume with the same data folder"
+            )
+        self.step = int(state["step"])
+        self.sdf_decoder.load_state_dict(state["sdf"])
+        self.rgb_decoder.load_state_dict(state["rgb"])
+        with torch.no_grad():
+            self.geometry.copy_(state["geometry"])
+            self.texture.copy_(state["texture"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.colour_discriminator.load_state_dict(state["discriminators"][0])
+        self.normal_discriminator.load_state_dict(state["discriminators"][1])
+        self.discriminator_optimizer.load_state_dict(state["discriminator_optimizer"])
+        self.path_length.load_state_dict(state["path_length"])
+        self.history = list(state["history"])
+
+    def save(self) -> Path:
+        """The training state (for --resume) and the model checkpoint, both written atomically."""
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        path = self.out_dir / STATE_FILE
+        partial = path.with_suffix(".partial")
+        torch.save(self.state_dict(), partial)
+        os.replace(partial, path)
+        save_checkpoint(self.out_dir / MODEL_FILE, self.checkpoint())
+        return path
+
+    def checkpoint(self) -> Checkpoint:
+        dictionary = Dictionary(self.geometry.detach().cpu(), self.texture.detach().cpu())
+        pca = {}
+        if dictionary.subjects >= 2:
+            for kind, dims, codebooks in (("geometry", self.config.pca_geometry, dictionary.geometry),
+                                          ("texture", self.config.pca_texture, dictionary.texture)):
+                stats = fit_pca(codebooks, dims)
+                pca.update({f"{kind}_mean": stats.mean, f"{kind}_basis": stats.basis, f"{kind}_std": stats.std})
+        subject_vertices = torch.stack([self._subject_body(i) for i in range(dictionary.subjects)])
+        return Checkpoint(
+            self.sdf_decoder.config, BodyIdentity.of(self.body),
+            {k: v.detach().cpu() for k, v in self.sdf_decoder.state_dict().items()},
+            {k: v.detach().cpu() for k, v in self.rgb_decoder.state_dict().items()},
+            dictionary, pca=pca, subject_vertices=subject_vertices,
+        )
+
+    def _subject_body(self, subject: int) -> torch.Tensor:
+        first = next(s for s in self.scans if s.subject == subject)
+        return first.body_vertices.detach().cpu().float()
+
+
+def _box_interval(origins, directions, low, high) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where rays enter and leave an axis-aligned box (rays that miss get an empty interval)."""
+    inverse = 1.0 / torch.where(directions.abs() < 1e-9, torch.full_like(directions, 1e-9), directions)
+    t0, t1 = (low - origins) * inverse, (high - origins) * inverse
+    near = torch.minimum(t0, t1).max(dim=1).values.clamp_min(0.0)
+    far = torch.maximum(t0, t1).min(dim=1).values
+    return near, torch.maximum(far, near)
+
+
+def resume_path(out_dir: str | Path) -> Path:
+    path = Path(out_dir) / STATE_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"--resume: no {STATE_FILE} in {out_dir}; start without --resume")
+    return path
+

@@ -10,6 +10,7 @@ import sys
 # only when their command runs.
 COMMANDS: dict[str, tuple[str, str]] = {
     "info": (".cli_info", "Body model, vertex/face counts, dictionary size and decoder config"),
+    "synth": (".synth.cli", "Generate synthetic clothed, textured scans (CustomHumans layout)"),
 }
 
 

@@ -1,75 +1,112 @@
-"""Signed distance, closest point and barycentrics of query points against a triangle mesh.
+"""Closest point, barycentrics and signed distance of query points against a triangle mesh.
 
 One routine serves the synthetic generator (distance to the posed body) and ground-truth sampling
-(distance to a scan). libigl's AABB tree gives the exact unsigned distance and closest face; the
-sign comes from the fast generalised winding number (Barill et al. 2018, w > 0.5 means inside),
-which stays right for scans with holes or small self-intersections, where a pseudo-normal sign
-flips whole regions. Measured on this machine: ~210k queries/s on the 27k-face Anny body.
+(distance to a scan). Measured on this 2-core machine with 300k queries on the 27k-face Anny body:
+warp-lang's BVH closest point 0.52 s (single-threaded, but 2x libigl's AABB tree), libigl's fast
+winding number 1.0 s (both cores), warp's own winding-number sign 2.6 s.
+
+Signs:
+- "winding": inside where the generalised winding number (Barill et al. 2018, libigl's fast
+  approximation) exceeds 0.5. It stays right on scans with holes, gaps or small
+  self-intersections, where a normal-based sign flips whole regions. Used for scans.
+- "normal": the side of the closest face, from warp's angle-weighted pseudo-normals. Exact and
+  3x cheaper on closed meshes; used for the (closed) posed body in the generator.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
-CHUNK = 200_000  # queries per libigl call: bounds memory and gives progress on big jobs
+CHUNK = 250_000  # queries per call: bounds memory and gives progress on big jobs
 
 
 @dataclass
 class Closest:
-    signed_distance: np.ndarray  # (N,) negative inside
+    distance: np.ndarray  # (N,) signed (negative inside) or unsigned
     face: np.ndarray  # (N,) int64 closest triangle
     barycentric: np.ndarray  # (N, 3) weights of the triangle's three corners
     point: np.ndarray  # (N, 3) closest point on the surface
 
 
-def closest(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    queries: np.ndarray,
-    signed: bool = True,
-    progress: Callable[[int, int], None] | None = None,
-) -> Closest:
-    """Closest surface point of every query; `progress(done, total)` is called per chunk."""
-    import igl
+@functools.lru_cache(maxsize=1)
+def _kernels():
+    import warp as wp
 
-    vertices = np.ascontiguousarray(vertices, dtype=np.float64)
-    faces = np.ascontiguousarray(faces, dtype=np.int64)
-    queries = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
-    sign_type = (
-        igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER if signed else igl.SIGNED_DISTANCE_TYPE_UNSIGNED
-    )
-    total = len(queries)
-    distance = np.empty(total)
-    face = np.empty(total, dtype=np.int64)
-    point = np.empty((total, 3))
-    for start in range(0, total, CHUNK):
-        stop = min(start + CHUNK, total)
-        s, i, c, _ = igl.signed_distance(queries[start:stop], vertices, faces, sign_type)
-        distance[start:stop], face[start:stop], point[start:stop] = s, i, c
-        if progress is not None:
-            progress(stop, total)
-    return Closest(distance, face, barycentric(vertices, faces, face, point), point)
+    wp.config.quiet = True
+    wp.init()
+
+    @wp.kernel
+    def query(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), use_sign: int,
+              distance: wp.array(dtype=float), face: wp.array(dtype=int), uv: wp.array(dtype=wp.vec2)):
+        i = wp.tid()
+        sign = float(1.0)
+        if use_sign == 1:
+            hit = wp.mesh_query_point_sign_normal(mesh, points[i], 1.0e8)
+            sign = hit.sign
+        else:
+            hit = wp.mesh_query_point_no_sign(mesh, points[i], 1.0e8)
+        if hit.result:
+            p = wp.mesh_eval_position(mesh, hit.face, hit.u, hit.v)
+            distance[i] = sign * wp.length(p - points[i])
+            face[i] = hit.face
+            uv[i] = wp.vec2(hit.u, hit.v)
+
+    return wp, query
 
 
-def barycentric(vertices: np.ndarray, faces: np.ndarray, face: np.ndarray, point: np.ndarray) -> np.ndarray:
-    """Barycentric weights of points lying on the given faces (clipped to the triangle)."""
-    corners = vertices[faces[face]]  # (N, 3, 3)
-    e1 = corners[:, 1] - corners[:, 0]
-    e2 = corners[:, 2] - corners[:, 0]
-    p = point - corners[:, 0]
-    d11 = np.einsum("ij,ij->i", e1, e1)
-    d12 = np.einsum("ij,ij->i", e1, e2)
-    d22 = np.einsum("ij,ij->i", e2, e2)
-    p1 = np.einsum("ij,ij->i", p, e1)
-    p2 = np.einsum("ij,ij->i", p, e2)
-    denominator = d11 * d22 - d12 * d12
-    denominator = np.where(np.abs(denominator) > 1e-30, denominator, 1e-30)
-    w1 = (d22 * p1 - d12 * p2) / denominator
-    w2 = (d11 * p2 - d12 * p1) / denominator
-    weights = np.clip(np.stack([1.0 - w1 - w2, w1, w2], axis=1), 0.0, 1.0)
-    return weights / np.maximum(weights.sum(axis=1, keepdims=True), 1e-12)
+class MeshQuery:
+    """A BVH over one mesh, reusable for many query batches."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        wp, self._kernel = _kernels()
+        self._wp = wp
+        self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
+        self.faces = np.ascontiguousarray(faces, dtype=np.int64)
+        if len(self.faces) == 0:
+            raise ValueError("Cannot query a mesh without faces")
+        # Coordinates relative to the centre keep float32 precise to ~0.1 um on human-sized meshes.
+        self.centre = 0.5 * (self.vertices.min(0) + self.vertices.max(0))
+        self._mesh = wp.Mesh(
+            points=wp.array((self.vertices - self.centre).astype(np.float32), dtype=wp.vec3),
+            indices=wp.array(self.faces.astype(np.int32).ravel(), dtype=int),
+        )
+
+    def closest(self, queries: np.ndarray, sign: str | None = None,
+                progress: Callable[[int, int], None] | None = None) -> Closest:
+        """sign: None (unsigned), "normal" or "winding" (see the module doc)."""
+        if sign not in (None, "normal", "winding"):
+            raise ValueError(f"sign must be None, 'normal' or 'winding', not {sign!r}")
+        wp = self._wp
+        queries = np.asarray(queries, dtype=np.float64).reshape(-1, 3)
+        total = len(queries)
+        distance = np.empty(total)
+        face = np.empty(total, dtype=np.int64)
+        uv = np.empty((total, 2))
+        for start in range(0, total, CHUNK):
+            stop = min(start + CHUNK, total)
+            n = stop - start
+            out_d, out_f, out_uv = wp.zeros(n, dtype=float), wp.zeros(n, dtype=int), wp.zeros(n, dtype=wp.vec2)
+            points = wp.array((queries[start:stop] - self.centre).astype(np.float32), dtype=wp.vec3)
+            wp.launch(self._kernel, dim=n, inputs=[self._mesh.id, points, int(sign == "normal"), out_d, out_f, out_uv])
+            distance[start:stop], face[start:stop], uv[start:stop] = out_d.numpy(), out_f.numpy(), out_uv.numpy()
+            if sign == "winding":
+                distance[start:stop] = np.abs(distance[start:stop]) * self.winding_sign(queries[start:stop])
+            if progress is not None:
+                progress(stop, total)
+        bary = np.stack([uv[:, 0], uv[:, 1], 1.0 - uv.sum(axis=1)], axis=1)
+        corners = self.vertices[self.faces[face]]
+        point = np.einsum("nk,nkc->nc", bary, corners)
+        return Closest(distance, face, bary, point)
+
+    def winding_sign(self, queries: np.ndarray) -> np.ndarray:
+        """-1 inside (winding number > 0.5), +1 outside."""
+        import igl
+
+        winding = igl.fast_winding_number(self.vertices, self.faces, np.ascontiguousarray(queries, dtype=np.float64))
+        return np.where(winding > 0.5, -1.0, 1.0)
 
 
 def interpolate(values: np.ndarray, faces: np.ndarray, hit: Closest) -> np.ndarray:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.body.base import BodyModel, RestPose
+from ..body.base import BodyModel, RestPose
 
 FRONT, BACK, UP, DOWN = (0, -1, 0), (0, 1, 0), (0, 0, 1), (0, 0, -1)
 

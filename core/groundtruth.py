@@ -1,0 +1,173 @@
+"""Ground truth for the 3D losses (DESIGN §6, paper Sec. 3.2): points on and around a scan with
+their signed distance to it, its colour and its normal at the closest point, cached per scan.
+
+Samples (fractions of the total, fixed by `SamplingConfig`):
+- "surface": uniform by area on the scan (d = 0, colour and normal exact at the point);
+- "near":    surface points + N(0, sigma^2) per axis (sigma 1 cm);
+- "body":    body-surface points + N(0, body_sigma^2) (5 cm), when a registered body is given;
+             without one this share goes to "near";
+- "space":   uniform in the scan's bounding box grown by 10 cm.
+Signed distance: exact unsigned distance to the closest triangle (warp BVH); the sign from the
+generalised winding number (> 0.5 inside, libigl fast winding number), which stays right for
+non-watertight scans away from their holes. Colours: bilinear texture lookup at the closest point
+(or interpolated vertex colours, or grey). Normals: interpolated area-weighted vertex normals.
+
+Cache: <cache_root>/groundtruth/<key>/ with one .npy per array (memory-mapped on read) and
+meta.json. The folder key hashes the scan's identity (its file path, else its content); meta.json
+holds the content hash of the scan (geometry + colours), of the body and of the sampling settings,
+so a changed scan, body or setting is recomputed in place. The point count comes from the byte
+budget: 32 bytes per point (float32 xyz, sdf, normal; uint8 rgb; uint8 kind).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .paths import cache_root
+from .scan.distance import MeshQuery
+from .scan.io import Scan
+
+log = logging.getLogger(__name__)
+
+KINDS = ("surface", "near", "body", "space")
+BYTES_PER_POINT = 12 + 4 + 12 + 3 + 1
+DEFAULT_BUDGET = 64 * 2**20  # 64 MiB per scan: ~2.1M points, ~10 s to build on 2 cores
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    surface: float = 0.2
+    near: float = 0.45
+    body: float = 0.2
+    space: float = 0.15
+    sigma: float = 0.01
+    body_sigma: float = 0.05
+    seed: int = 0
+
+
+@dataclass
+class GroundTruth:
+    points: np.ndarray  # (N, 3) float32, engine frame
+    sdf: np.ndarray  # (N,) float32, negative inside the scan
+    rgb: np.ndarray  # (N, 3) uint8
+    normals: np.ndarray  # (N, 3) float32 unit
+    kind: np.ndarray  # (N,) uint8 index into KINDS
+    from_cache: bool = False
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def batch(self, count: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """A random training batch, as float32 arrays (rgb in [0, 1])."""
+        index = np.sort(rng.choice(len(self), size=min(count, len(self)), replace=False))
+        return {"points": np.asarray(self.points[index]), "sdf": np.asarray(self.sdf[index]),
+                "rgb": np.asarray(self.rgb[index], dtype=np.float32) / 255.0,
+                "normals": np.asarray(self.normals[index])}
+
+
+def points_for_budget(budget_bytes: int) -> int:
+    count = int(budget_bytes) // BYTES_PER_POINT - 64  # leave room for the .npy headers
+    if count < 1000:
+        raise ValueError(f"A ground-truth budget of {budget_bytes} bytes holds under 1000 points; "
+                         f"give at least {1064 * BYTES_PER_POINT} bytes")
+    return count
+
+
+def sample_ground_truth(scan: Scan, count: int, body_vertices: np.ndarray | None = None,
+                        body_faces: np.ndarray | None = None, config: SamplingConfig = SamplingConfig(),
+                        progress: Callable[[int, int], None] | None = None) -> GroundTruth:
+    """`count` samples around the scan (see the module doc)."""
+    rng = np.random.default_rng(config.seed)
+    shares = np.array([config.surface, config.near, config.body if body_vertices is not None else 0.0, config.space])
+    if body_vertices is None:
+        shares[1] += config.body
+    counts = np.floor(shares / shares.sum() * count).astype(int)
+    counts[1] += count - counts.sum()
+    areas = scan.face_areas()
+    cdf = np.cumsum(areas) / areas.sum()
+
+    def on_surface(n: int, vertices, faces, face_cdf):
+        face = np.minimum(np.searchsorted(face_cdf, rng.random(n)), len(faces) - 1)
+        r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+        bary = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
+        return face, bary, np.einsum("nk,nkc->nc", bary, vertices[faces[face]])
+
+    face, bary, surface = on_surface(counts[0], scan.vertices, scan.faces, cdf)
+    _, _, near = on_surface(counts[1], scan.vertices, scan.faces, cdf)
+    near += rng.normal(0.0, config.sigma, near.shape)
+    body = np.empty((0, 3))
+    if counts[2]:
+        body_areas = Scan(body_vertices, body_faces).face_areas()
+        _, _, body = on_surface(counts[2], body_vertices, body_faces, np.cumsum(body_areas) / body_areas.sum())
+        body += rng.normal(0.0, config.body_sigma, body.shape)
+    low, high = scan.vertices.min(0) - 0.1, scan.vertices.max(0) + 0.1
+    space = low + rng.random((counts[3], 3)) * (high - low)
+    queries = np.concatenate([near, body, space])
+    hit = MeshQuery(scan.vertices, scan.faces).closest(queries, sign="winding", progress=progress)
+    all_face = np.concatenate([face, hit.face])
+    all_bary = np.concatenate([bary, hit.barycentric])
+    normals = np.einsum("nk,nkc->nc", all_bary, scan.vertex_normals()[scan.faces[all_face]])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    rgb = np.round(np.clip(scan.colors_at(all_face, all_bary), 0, 1) * 255).astype(np.uint8)
+    return GroundTruth(
+        points=np.concatenate([surface, queries]).astype(np.float32),
+        sdf=np.concatenate([np.zeros(counts[0]), hit.distance]).astype(np.float32),
+        rgb=rgb, normals=normals.astype(np.float32),
+        kind=np.repeat(np.arange(len(KINDS), dtype=np.uint8), counts),
+    )
+
+
+def _hash(*parts) -> str:
+    digest = hashlib.sha256()
+    for part in parts:
+        digest.update(part if isinstance(part, bytes) else str(part).encode())
+    return digest.hexdigest()[:20]
+
+
+def cached_ground_truth(scan: Scan, body_vertices: np.ndarray | None = None, body_faces: np.ndarray | None = None,
+                        budget_bytes: int = DEFAULT_BUDGET, config: SamplingConfig = SamplingConfig(),
+                        cache_dir: str | Path | None = None,
+                        progress: Callable[[int, int], None] | None = None) -> GroundTruth:
+    """Ground truth for a scan, from the cache when scan, body, budget and settings are unchanged;
+    else sampled and written (atomically) within `budget_bytes`."""
+    count = points_for_budget(budget_bytes)
+    root = Path(cache_dir) if cache_dir else cache_root() / "groundtruth"
+    identity = str(Path(scan.source).resolve()) if scan.source else scan.content_hash()
+    folder = root / _hash("scan", identity)
+    body_hash = "none" if body_vertices is None else _hash(np.ascontiguousarray(body_vertices, np.float64).tobytes(),
+                                                         np.ascontiguousarray(body_faces, np.int64).tobytes())
+    meta = {"version": FORMAT_VERSION, "scan": scan.content_hash(), "body": body_hash, "points": count,
+            "config": asdict(config), "source": str(scan.source) if scan.source else None}
+    meta_path = folder / "meta.json"
+    if meta_path.is_file():
+        stored = json.loads(meta_path.read_text())
+        if {k: stored.get(k) for k in meta} == meta:
+            arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in ("points", "sdf", "rgb", "normals", "kind")}
+            return GroundTruth(**arrays, from_cache=True)
+        log.info("ground truth for %s is stale (scan, body or settings changed); recomputing", identity)
+    start = time.perf_counter()
+    truth = sample_ground_truth(scan, count, body_vertices, body_faces, config, progress)
+    meta["seconds"] = round(time.perf_counter() - start, 3)
+    root.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(dir=root, prefix=".tmp-"))
+    for name in ("points", "sdf", "rgb", "normals", "kind"):
+        np.save(staging / f"{name}.npy", getattr(truth, name))
+    (staging / "meta.json").write_text(json.dumps(meta, indent=1))
+    size = sum(f.stat().st_size for f in staging.iterdir())
+    if size > budget_bytes:  # cannot happen with BYTES_PER_POINT right; refuse rather than overrun
+        shutil.rmtree(staging)
+        raise RuntimeError(f"ground-truth cache would take {size} bytes, over the {budget_bytes} budget")
+    if folder.exists():
+        shutil.rmtree(folder)
+    staging.rename(folder)
+    return truth

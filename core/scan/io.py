@@ -1,0 +1,344 @@
+"""Textured scans in and out: OBJ+MTL+image, PLY with vertex colours, GLB/glTF.
+
+Inside the engine a scan is Z-up, in metres (Blender's and Anny's convention). Research data
+(CustomHumans, THuman2.0, glTF by its spec) is Y-up; `load_scan` converts at this boundary only,
+and detects millimetres/centimetres from the scan's size. Every conversion, repair or fallback is
+logged as a warning and kept in `Scan.notes`, so nothing changes silently.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+SCAN_SUFFIXES = (".obj", ".ply", ".glb", ".gltf")
+GREY = 0.5
+UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+@dataclass
+class Scan:
+    vertices: np.ndarray  # (V, 3) float64, Z up, metres
+    faces: np.ndarray  # (F, 3) int64, counter-clockwise seen from outside
+    face_uvs: np.ndarray | None = None  # (F, 3, 2) per-corner UVs, OBJ convention (v = 0 at the image bottom)
+    texture: np.ndarray | None = None  # (H, W, 3) uint8, row 0 at the top
+    vertex_colors: np.ndarray | None = None  # (V, 3) float32 in [0, 1]
+    source: Path | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def has_texture(self) -> bool:
+        return self.texture is not None and self.face_uvs is not None
+
+    def face_normals(self) -> np.ndarray:
+        corners = self.vertices[self.faces]
+        normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        return normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-20)
+
+    def face_areas(self) -> np.ndarray:
+        corners = self.vertices[self.faces]
+        return 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+
+    def vertex_normals(self) -> np.ndarray:
+        """Area-weighted vertex normals."""
+        corners = self.vertices[self.faces]
+        weighted = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        normals = np.zeros_like(self.vertices)
+        for k in range(3):
+            np.add.at(normals, self.faces[:, k], weighted)
+        return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-20)
+
+    def colors_at(self, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
+        """(N, 3) colours in [0, 1] at surface points given by face and barycentrics: bilinear
+        texture lookup, else interpolated vertex colours, else grey."""
+        if self.has_texture:
+            uv = np.einsum("nk,nkc->nc", bary, self.face_uvs[face])
+            return bilinear(self.texture, uv)
+        if self.vertex_colors is not None:
+            return np.einsum("nk,nkc->nc", bary, self.vertex_colors[self.faces[face]]).astype(np.float32)
+        return np.full((len(face), 3), GREY, dtype=np.float32)
+
+    def content_hash(self) -> str:
+        """Identifies geometry and colours, whatever file format they came from."""
+        digest = hashlib.sha256()
+        for array in (self.vertices, self.faces, self.face_uvs, self.texture, self.vertex_colors):
+            if array is not None:
+                digest.update(str(array.shape).encode())
+                digest.update(np.ascontiguousarray(array).tobytes())
+        return digest.hexdigest()[:20]
+
+
+def bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear lookup (N, 3) float32 in [0, 1]; UVs wrap (glTF/OBJ REPEAT)."""
+    height, width = image.shape[:2]
+    x = np.mod(uv[:, 0], 1.0) * width - 0.5
+    y = (1.0 - np.mod(uv[:, 1], 1.0)) * height - 0.5
+    x0, y0 = np.floor(x), np.floor(y)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    x0 = x0.astype(np.int64)
+    y0 = y0.astype(np.int64)
+    xs = np.clip([x0, x0 + 1], 0, width - 1)
+    ys = np.clip([y0, y0 + 1], 0, height - 1)
+    img = image.astype(np.float32) / 255.0
+    top = img[ys[0], xs[0]] * (1 - fx) + img[ys[0], xs[1]] * fx
+    bottom = img[ys[1], xs[0]] * (1 - fx) + img[ys[1], xs[1]] * fx
+    return (top * (1 - fy) + bottom * fy).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- conventions
+
+def y_up_to_z_up(points: np.ndarray) -> np.ndarray:
+    """Blender's OBJ/glTF import: file (x, y, z) -> engine (x, -z, y)."""
+    return np.stack([points[..., 0], -points[..., 2], points[..., 1]], axis=-1)
+
+
+def z_up_to_y_up(points: np.ndarray) -> np.ndarray:
+    return np.stack([points[..., 0], points[..., 2], -points[..., 1]], axis=-1)
+
+
+def detect_units(vertices: np.ndarray, name: str) -> str:
+    """Metres, centimetres or millimetres from the largest extent of a human-sized scan."""
+    extent = float(np.ptp(vertices, axis=0).max())
+    if 0.2 <= extent <= 3.0:
+        return "m"
+    if 30.0 <= extent < 300.0:
+        return "cm"
+    if 300.0 <= extent <= 3000.0:
+        return "mm"
+    raise ValueError(
+        f"{name}: cannot tell the units of a scan whose largest extent is {extent:g}; "
+        f"a person is 0.2-3 m (or 30-300 cm, 300-3000 mm). Pass units='m', 'cm' or 'mm'."
+    )
+
+
+def to_engine_frame(points: np.ndarray, up: str, scale: float) -> np.ndarray:
+    if up not in ("y", "z"):
+        raise ValueError(f"up must be 'y' (research data, glTF) or 'z' (Blender, Anny), not {up!r}")
+    points = np.asarray(points, dtype=np.float64) * scale
+    return y_up_to_z_up(points) if up == "y" else points
+
+
+def _warn(notes: list[str], message: str) -> None:
+    log.warning(message)
+    notes.append(message)
+
+
+# ----------------------------------------------------------------------------- loading
+
+def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
+    """A textured scan from OBJ(+MTL+image), PLY (vertex colours) or GLB/glTF.
+
+    units: "auto" (detected from size, converted with a warning), "m", "cm" or "mm".
+    up: the file's up axis, "y" (CustomHumans, THuman2.0, glTF) or "z" (Blender-native data)."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"Scan file not found: {path}")
+    if path.suffix.lower() not in SCAN_SUFFIXES:
+        raise ValueError(f"{path.name}: unsupported scan format; use one of {list(SCAN_SUFFIXES)}")
+    notes: list[str] = []
+    try:
+        loaded = trimesh.load(str(path), process=False, maintain_order=True)
+    except Exception as error:  # trimesh raises many types on broken files
+        raise ValueError(f"{path.name}: could not be read as a mesh ({error})") from error
+    meshes = list(loaded.dump()) if isinstance(loaded, trimesh.Scene) else [loaded]
+    meshes = [m for m in meshes if isinstance(m, trimesh.Trimesh) and len(m.faces)]
+    if not meshes:
+        raise ValueError(f"{path.name}: the file holds no triangles (empty or point-cloud only)")
+    vertices, faces, uvs, texture, colors = _merge(meshes, path, notes)
+    if not np.isfinite(vertices).all():
+        bad = int((~np.isfinite(vertices).all(axis=1)).sum())
+        raise ValueError(f"{path.name}: {bad} vertices are NaN or infinite; repair the file before use")
+    if units == "auto":
+        units = detect_units(vertices, path.name)
+        if units != "m":
+            _warn(notes, f"{path.name}: scan looks like it is in {units} (largest extent "
+                         f"{np.ptp(vertices, axis=0).max():g}); converted to metres")
+    if units not in UNIT_SCALE:
+        raise ValueError(f"units must be 'auto', 'm', 'cm' or 'mm', not {units!r}")
+    vertices = to_engine_frame(vertices, up, UNIT_SCALE[units])
+    scan = Scan(vertices, faces, uvs, texture, colors, path, notes)
+    return clean_scan(scan)
+
+
+def _merge(meshes, path: Path, notes: list[str]):
+    """One welded mesh from trimesh's pieces; several textures are packed into one atlas."""
+    parts = []
+    for mesh in meshes:
+        visual = mesh.visual
+        uv = getattr(visual, "uv", None) if visual.kind == "texture" else None
+        image = None
+        if uv is not None:
+            material = visual.material
+            image = getattr(material, "image", None) or getattr(material, "baseColorTexture", None)
+        colors = None
+        if visual.kind == "vertex":
+            colors = np.asarray(visual.vertex_colors)[:, :3].astype(np.float32) / 255.0
+        parts.append((np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64),
+                      None if uv is None else np.asarray(uv, dtype=np.float64), image, colors))
+    textured = [p for p in parts if p[3] is not None]
+    if not textured and any(p[2] is not None for p in parts):
+        missing = _referenced_textures(path)
+        _warn(notes, f"{path.name}: texture {missing or '(none named)'} not found or unreadable; "
+                     f"colours fall back to {'vertex colours' if any(p[4] is not None for p in parts) else 'grey'}")
+    if textured and len(textured) < len(parts):
+        _warn(notes, f"{path.name}: {len(parts) - len(textured)} untextured part(s) are painted grey")
+    images = [np.asarray(p[3].convert("RGB")) for p in textured]
+    # Stack textures vertically into one atlas, remapping each part's v range.
+    width = max((im.shape[1] for im in images), default=0)
+    height = sum(im.shape[0] for im in images) + (8 if len(textured) < len(parts) else 0)
+    atlas = np.full((height, width, 3), int(GREY * 255), dtype=np.uint8) if images else None
+    offset = 0
+    all_v, all_f, all_uv, all_c = [], [], [], []
+    count = 0
+    image_index = 0
+    for vertices, faces, uv, image, colors in parts:
+        corner_uv = np.zeros((len(faces), 3, 2))
+        if image is not None:
+            im = images[image_index]
+            image_index += 1
+            atlas[offset: offset + im.shape[0], : im.shape[1]] = im
+            u = np.mod(uv[:, 0], 1.0) * im.shape[1] / width
+            v = 1.0 - (offset + (1.0 - np.mod(uv[:, 1], 1.0)) * im.shape[0]) / height
+            corner_uv = np.stack([u, v], axis=1)[faces]
+            offset += im.shape[0]
+        elif atlas is not None:
+            corner_uv[:] = [0.5 * 8 / width, 4.0 / height]  # the grey strip at the bottom
+        all_v.append(vertices)
+        all_f.append(faces + count)
+        all_uv.append(corner_uv)
+        all_c.append(colors if colors is not None else np.full((len(vertices), 3), GREY, np.float32))
+        count += len(vertices)
+    vertices = np.concatenate(all_v)
+    faces = np.concatenate(all_f)
+    has_colors = any(p[4] is not None for p in parts)
+    welded, faces = _weld(vertices, faces)
+    colors = None
+    if atlas is None and has_colors:
+        colors = np.zeros((len(welded), 3), np.float32)
+        colors[faces.ravel()] = np.concatenate(all_c)[np.concatenate(all_f).ravel()]
+    if atlas is None and not has_colors and not any("fall back" in n for n in notes):
+        _warn(notes, f"{path.name}: no texture and no vertex colours; colours are grey")
+    return welded, faces, (np.concatenate(all_uv).astype(np.float32) if atlas is not None else None), atlas, colors
+
+
+def _referenced_textures(path: Path) -> list[str]:
+    """Image names an OBJ's material library asks for (to name a missing texture)."""
+    if path.suffix.lower() != ".obj":
+        return []
+    names = []
+    try:
+        for line in path.read_text(errors="replace").splitlines():
+            if line.startswith("mtllib"):
+                mtl = path.parent / line.split(maxsplit=1)[1].strip()
+                if mtl.is_file():
+                    names += re.findall(r"map_Kd\s+(.+)", mtl.read_text(errors="replace"))
+    except OSError:
+        return []
+    return [n.strip() for n in names]
+
+
+def _weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge exact duplicate positions (loaders split vertices at UV seams), keeping the order
+    of first appearance."""
+    _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return vertices[first[order]], rank[inverse.ravel()][faces]
+
+
+def clean_scan(scan: Scan) -> Scan:
+    """Refuse empty meshes and bad indices; drop degenerate triangles with a warning."""
+    name = scan.source.name if scan.source else "scan"
+    if len(scan.faces) == 0 or len(scan.vertices) < 3:
+        raise ValueError(f"{name}: the mesh is empty ({len(scan.vertices)} vertices, {len(scan.faces)} faces)")
+    if scan.faces.min() < 0 or scan.faces.max() >= len(scan.vertices):
+        raise ValueError(f"{name}: face indices point outside the {len(scan.vertices)} vertices")
+    areas = scan.face_areas()
+    bad = (areas <= 1e-14) | (scan.faces[:, 0] == scan.faces[:, 1]) | (scan.faces[:, 1] == scan.faces[:, 2]) \
+        | (scan.faces[:, 0] == scan.faces[:, 2])
+    if bad.all():
+        raise ValueError(f"{name}: all {len(bad)} triangles are degenerate (zero area)")
+    if bad.any():
+        _warn(scan.notes, f"{name}: dropped {int(bad.sum())} degenerate (zero-area) triangles")
+        scan.faces = scan.faces[~bad]
+        if scan.face_uvs is not None:
+            scan.face_uvs = scan.face_uvs[~bad]
+    return scan
+
+
+# ----------------------------------------------------------------------------- writing
+
+def save_scan(scan: Scan, path: str | Path, up: str = "y") -> list[Path]:
+    """Write .obj (+ .mtl + .png beside it), .ply (vertex colours) or .glb; returns the files."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    suffix = path.suffix.lower()
+    vertices = z_up_to_y_up(scan.vertices) if up == "y" else scan.vertices
+    if suffix == ".obj":
+        return _write_obj(scan, vertices, path)
+    import trimesh
+
+    if suffix == ".ply":
+        mesh = trimesh.Trimesh(vertices, scan.faces, process=False,
+                               vertex_colors=np.round(vertex_colours(scan) * 255).astype(np.uint8))
+        mesh.export(str(path))
+        return [path]
+    if suffix == ".glb":
+        if not scan.has_texture:
+            raise ValueError("GLB export needs a textured scan")
+        from PIL import Image
+
+        # glTF has per-vertex UVs: one vertex per face corner.
+        corner_vertices = vertices[scan.faces].reshape(-1, 3)
+        visual = trimesh.visual.TextureVisuals(uv=scan.face_uvs.reshape(-1, 2),
+                                               image=Image.fromarray(scan.texture))
+        mesh = trimesh.Trimesh(corner_vertices, np.arange(len(corner_vertices)).reshape(-1, 3),
+                               visual=visual, process=False)
+        mesh.export(str(path))
+        return [path]
+    raise ValueError(f"Cannot write '{suffix}'; use .obj, .ply or .glb")
+
+
+def vertex_colours(scan: Scan) -> np.ndarray:
+    """(V, 3) colours per vertex (texture sampled at each vertex's first corner)."""
+    if scan.vertex_colors is not None:
+        return scan.vertex_colors
+    if not scan.has_texture:
+        return np.full((len(scan.vertices), 3), GREY, np.float32)
+    uv = np.zeros((len(scan.vertices), 2))
+    uv[scan.faces.ravel()] = scan.face_uvs.reshape(-1, 2)
+    return bilinear(scan.texture, uv)
+
+
+def _write_obj(scan: Scan, vertices: np.ndarray, path: Path) -> list[Path]:
+    from PIL import Image
+
+    written = [path]
+    lines = []
+    stem = path.stem
+    if scan.has_texture:
+        lines += [f"mtllib {stem}.mtl", "usemtl material0"]
+    lines.append("\n".join(f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices))
+    f = scan.faces + 1
+    if scan.has_texture:
+        lines.append("\n".join(f"vt {u:.6f} {v:.6f}" for u, v in scan.face_uvs.reshape(-1, 2)))
+        t = np.arange(1, 3 * len(f) + 1).reshape(-1, 3)
+        lines.append("\n".join(f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip(f, t)))
+        mtl = path.with_suffix(".mtl")
+        mtl.write_text(f"newmtl material0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {stem}.png\n")
+        png = path.with_suffix(".png")
+        Image.fromarray(scan.texture).save(png, compress_level=1)  # 6x faster than the default, ~1.4x bigger
+        written += [mtl, png]
+    else:
+        lines.append("\n".join(f"f {a} {b} {c}" for a, b, c in f))
+    path.write_text("\n".join(lines) + "\n")
+    return written

@@ -1,0 +1,119 @@
+"""The body registered to a scan: a posed body mesh (`*_smpl.obj`) or body-model parameters
+(Anny json written by the generator, SMPL-X json/npz/pkl), plus a check that it overlaps the scan."""
+from __future__ import annotations
+
+import json
+import pickle
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..body.base import BodyModel
+from ..scan.io import Scan, to_engine_frame
+
+SMPLX_KEYS = ("betas", "global_orient", "body_pose", "transl")
+
+
+@dataclass
+class RegisteredBody:
+    kind: str  # body model kind: "anny", "smplx", ...
+    vertices: np.ndarray | None = None  # (M, 3) posed, engine frame
+    params: dict = field(default_factory=dict)
+    source: Path | None = None
+
+    def posed_vertices(self, body: BodyModel) -> np.ndarray:
+        """Vertices from the mesh, or by posing the body model with the parameters."""
+        if self.vertices is not None:
+            check_vertex_count(self.vertices, body, self.source)
+            return self.vertices
+        if self.kind != body.kind:
+            raise ValueError(f"{self.source}: parameters are for a '{self.kind}' body, not '{body.kind}'")
+        if self.kind == "anny":
+            import torch
+
+            from ..synth.poses import axis_angle_to_rotations
+
+            rest = body.rest(self.params.get("shape", {}))
+            rotations = axis_angle_to_rotations(body, self.params.get("pose", {}).get("bones", {}))
+            return body.pose(rest, torch.as_tensor(rotations)[None])[0].numpy()
+        raise ValueError(
+            f"{self.source}: posing '{self.kind}' parameters needs that body model; "
+            f"use the registered mesh (*_smpl.obj / mesh_smplx.obj) instead"
+        )
+
+
+def check_vertex_count(vertices: np.ndarray, body: BodyModel, source) -> None:
+    if len(vertices) != body.vertex_count:
+        raise ValueError(
+            f"{source}: registered body has {len(vertices)} vertices but the {body.kind} body model has "
+            f"{body.vertex_count}; register the scan with the same body model (or load that model)"
+        )
+
+
+def load_body_mesh(path: str | Path, scale: float = 1.0, up: str = "y") -> RegisteredBody:
+    """A posed body mesh in the file's convention (same scale and up axis as its scan). Vertex
+    order is kept exactly: it is the body model's topology."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"Registered body not found: {path}")
+    rows = [line[2:] for line in path.read_text(errors="replace").splitlines() if line.startswith("v ")]
+    if not rows:
+        raise ValueError(f"{path.name}: no vertices in the registered body mesh")
+    vertices = np.array([r.split()[:3] for r in rows], dtype=np.float64)
+    if not np.isfinite(vertices).all():
+        raise ValueError(f"{path.name}: registered body has NaN or infinite vertices")
+    kind = "smplx" if len(vertices) == 10475 else "anny" if len(vertices) == 13718 else "mesh"
+    return RegisteredBody(kind, to_engine_frame(vertices, up, scale), source=path)
+
+
+def load_body_params(path: str | Path) -> RegisteredBody:
+    """Body-model parameters: the generator's json ({"body": {"model": "anny", "shape", "pose"}}),
+    or SMPL-X parameters as json/npz/pkl (betas, global_orient, body_pose, transl, ...).
+    pkl files are unpickled: only load ones you trust (THuman2.0 ships its fits that way)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"Body parameters not found: {path}")
+    suffix = path.suffix.lower()
+    if suffix == ".json":
+        data = json.loads(path.read_text())
+    elif suffix == ".npz":
+        data = dict(np.load(path, allow_pickle=False))
+    elif suffix == ".pkl":
+        with open(path, "rb") as handle:
+            data = pickle.load(handle)
+    else:
+        raise ValueError(f"{path.name}: body parameters must be .json, .npz or .pkl")
+    if isinstance(data, dict) and isinstance(data.get("body"), dict) and "model" in data["body"]:
+        params = data["body"]
+        return RegisteredBody(params["model"], params=params, source=path)
+    if isinstance(data, dict) and any(k in data for k in SMPLX_KEYS):
+        params = {k: np.asarray(v, dtype=np.float64) for k, v in data.items() if not isinstance(v, str)}
+        for key, value in params.items():
+            if not np.isfinite(value).all():
+                raise ValueError(f"{path.name}: SMPL-X parameter '{key}' holds NaN or infinite values")
+        return RegisteredBody("smplx", params=params, source=path)
+    raise ValueError(f"{path.name}: neither Anny parameters nor SMPL-X parameters ({', '.join(SMPLX_KEYS)})")
+
+
+def check_registration(scan: Scan, body_vertices: np.ndarray, name: str = "scan") -> float:
+    """Refuse a body that does not sit in the scan (wrong units, wrong up axis, misregistration).
+    Returns the mean body-to-scan distance in metres."""
+    from ..scan.distance import MeshQuery
+
+    scan_size = np.ptp(scan.vertices, axis=0).max()
+    body_size = np.ptp(body_vertices, axis=0).max()
+    ratio = body_size / max(scan_size, 1e-12)
+    if not 0.6 < ratio < 1.6:
+        raise ValueError(
+            f"{name}: the registered body is {ratio:.3g}x the scan's size ({body_size:.3g} vs {scan_size:.3g}); "
+            f"their units differ - give both in the same units"
+        )
+    sample = body_vertices[:: max(1, len(body_vertices) // 2000)]
+    mean = float(np.abs(MeshQuery(scan.vertices, scan.faces).closest(sample).distance).mean())
+    if mean > 0.08:
+        raise ValueError(
+            f"{name}: the registered body is on average {mean * 100:.1f} cm from the scan; it is not registered "
+            f"to it (wrong up axis, offset or a different scan). Check the files belong together."
+        )
+    return mean

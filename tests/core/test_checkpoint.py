@@ -1,0 +1,143 @@
+"""Checkpoint round trip, refusals, corrupt files, and the official `.pth` import against the
+official forward pass written out from the paper/config facts."""
+import igl
+import numpy as np
+import pytest
+import torch
+
+from core.body import load_body
+from core.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
+from core.model import DecoderConfig, Dictionary, rgb_decoder, sdf_decoder
+from core.official import import_official
+from tests.core.synthetic_smplx import write_synthetic_smplx
+
+
+@pytest.fixture(scope="module")
+def anny_checkpoint():
+    torch.manual_seed(0)
+    body = load_body("anny")
+    books = Dictionary.random(3, body.vertex_count)
+    pca = {"geometry_mean": torch.randn(16), "geometry_basis": torch.randn(16, 8)}
+    return body, Checkpoint.from_decoders(body, sdf_decoder(), rgb_decoder(), books, pca=pca)
+
+
+def test_round_trip(tmp_path, anny_checkpoint):
+    body, checkpoint = anny_checkpoint
+    path = save_checkpoint(tmp_path / "model.safetensors", checkpoint)
+    loaded = load_checkpoint(path, body=body)
+    assert loaded.config == checkpoint.config and loaded.body == checkpoint.body
+    assert torch.equal(loaded.dictionary.geometry, checkpoint.dictionary.geometry)
+    assert torch.equal(loaded.pca["geometry_basis"], checkpoint.pca["geometry_basis"])
+    vertices = torch.as_tensor(body.rest().vertices, dtype=torch.float32)
+    x = vertices[::50] + 0.01
+    before = checkpoint.avatar(2, vertices, body.query_faces())
+    after = loaded.avatar(2, vertices, body.query_faces())
+    assert torch.equal(before.sdf(x), after.sdf(x)) and torch.equal(before.rgb(x), after.rgb(x))
+    with pytest.raises(IndexError, match="3 subjects"):
+        loaded.avatar(3, vertices, body.query_faces())
+
+
+def test_other_topology_is_refused(tmp_path, anny_checkpoint):
+    _, checkpoint = anny_checkpoint
+    path = save_checkpoint(tmp_path / "model.safetensors", checkpoint)
+    smplx = load_body("smplx", folder=str(write_synthetic_smplx(tmp_path / "SMPLX_NEUTRAL.npz").parent))
+    with pytest.raises(CheckpointError) as error:
+        load_checkpoint(path, body=smplx)
+    assert "anny (13718 vertices, 27420 faces" in str(error.value) and "smplx (360 vertices, 720 faces" in str(error.value)
+
+
+def test_corrupt_files_are_refused_clearly(tmp_path, anny_checkpoint):
+    _, checkpoint = anny_checkpoint
+    path = save_checkpoint(tmp_path / "model.safetensors", checkpoint)
+    data = path.read_bytes()
+    (tmp_path / "cut.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        load_checkpoint(tmp_path / "cut.safetensors")
+    (tmp_path / "noise.safetensors").write_bytes(b"\x13\x00\x00\x00\x00\x00\x00\x00{not json at all}")
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        load_checkpoint(tmp_path / "noise.safetensors")
+    with pytest.raises(CheckpointError, match="No checkpoint"):
+        load_checkpoint(tmp_path / "missing.safetensors")
+    from safetensors.torch import save_file
+
+    save_file({"x": torch.zeros(1)}, str(tmp_path / "other.safetensors"), metadata={"format": "something"})
+    with pytest.raises(CheckpointError, match="not an Editable Humans checkpoint"):
+        load_checkpoint(tmp_path / "other.safetensors")
+    save_file({"x": torch.zeros(1)}, str(tmp_path / "v9.safetensors"),
+              metadata={"format": "editable-humans-checkpoint", "version": "9"})
+    with pytest.raises(CheckpointError, match="version 9"):
+        load_checkpoint(tmp_path / "v9.safetensors")
+
+
+def official_state(generator, subjects, vertices, frequencies, out):
+    """One of the release's state dicts, with its key names and shapes."""
+    pe = 3 * (1 + 2 * frequencies)
+    shapes = {"decoder.layers.0": (128, pe + 32), "decoder.layers.1": (128, 128), "decoder.layers.2": (128, 131),
+              "decoder.layers.3": (128, 128), "decoder.lout": (out, 128)}
+    state = {"dictionary.feature_codebooks": 0.1 * torch.randn(subjects, vertices, 32, generator=generator),
+             "embedder.bands": 2.0 ** torch.linspace(0, frequencies - 1, frequencies)}
+    for name, shape in shapes.items():
+        state[f"{name}.weight"] = torch.randn(*shape, generator=generator) / shape[1] ** 0.5
+        state[f"{name}.bias"] = 0.1 * torch.randn(shape[0], generator=generator)
+    return state
+
+
+def official_forward(state, x, vertices, faces, sigmoid):
+    """Sec. 3.1 + the release's config, in float64: closest point (libigl), x_l = (w1, w2, d) with
+    d < 0 inside (winding number), n = normalize(x_c - x), PE [x, sin(x b), cos(x b)] band-major,
+    input [PE(x_l), f], n appended before layer 2, ReLU, linear or sigmoid output."""
+    sq, face, closest = igl.point_mesh_squared_distance(x, vertices, faces)
+    tri = vertices[faces[face]]
+    bary = igl.barycentric_coordinates(closest, tri[:, 0].copy(), tri[:, 1].copy(), tri[:, 2].copy())
+    inside = igl.winding_number(vertices, faces, x) > 0.5
+    d = np.where(inside, -1, 1) * np.sqrt(sq)
+    n = (closest - x) / np.maximum(np.linalg.norm(closest - x, axis=1, keepdims=True), 1e-6)
+    book = state["dictionary.feature_codebooks"][1].double().numpy()
+    features = np.einsum("nk,nkf->nf", bary, book[faces[face]])
+    x_l = np.concatenate([bary[:, 1:], d[:, None]], axis=1)
+    bands = state["embedder.bands"].double().numpy()
+    wound = (x_l[:, None, :] * bands[None, :, None]).reshape(len(x), -1)
+    h = np.concatenate([x_l, np.sin(wound), np.cos(wound), features], axis=1)
+    for i in range(4):
+        if i == 2:
+            h = np.concatenate([h, n], axis=1)
+        w, b = (state[f"decoder.layers.{i}.{k}"].double().numpy() for k in ("weight", "bias"))
+        h = np.maximum(h @ w.T + b, 0)
+    out = h @ state["decoder.lout.weight"].double().numpy().T + state["decoder.lout.bias"].double().numpy()
+    return (1 / (1 + np.exp(-out)) if sigmoid else out), bary, face
+
+
+def test_official_import_reproduces_the_official_forward_pass(tmp_path):
+    # The official topology: 10,475 SMPL-X vertices (a 25 x 419 torus with the SMPL-X key layout).
+    folder = write_synthetic_smplx(tmp_path / "SMPLX_NEUTRAL.npz", rings=25, segments=419, components=20).parent
+    body = load_body("smplx", folder=str(folder))
+    assert body.vertex_count == 10475
+    generator = torch.Generator().manual_seed(3)
+    raw = {"sdf": official_state(generator, 2, 10475, 5, 1), "rgb": official_state(generator, 2, 10475, 10, 3)}
+    torch.save(raw, tmp_path / "official.pth")
+    checkpoint = import_official(tmp_path / "official.pth", body)
+    assert checkpoint.config == DecoderConfig() and checkpoint.dictionary.subjects == 2
+    # ... survives our own format, then predicts like the release for subject 1.
+    checkpoint = load_checkpoint(save_checkpoint(tmp_path / "imported.safetensors", checkpoint), body=body)
+    vertices = body.rest().vertices
+    avatar = checkpoint.avatar(1, torch.as_tensor(vertices), body.query_faces()).double()
+    rng = np.random.default_rng(0)
+    x = vertices[rng.integers(0, len(vertices), 2000)] + rng.normal(0, 0.02, (2000, 3))
+    sdf_ref, bary, face = official_forward(raw["sdf"], x, vertices, body.faces, sigmoid=False)
+    rgb_ref, _, _ = official_forward(raw["rgb"], x, vertices, body.faces, sigmoid=True)
+    # Same face, or a tie broken differently: compare where the closest point is inside a face.
+    clear = (bary > 1e-4).all(1) & (avatar.local(torch.as_tensor(x)).face.numpy() == face)
+    assert clear.mean() > 0.5
+    np.testing.assert_allclose(avatar.sdf(torch.as_tensor(x)).numpy()[clear], sdf_ref[clear, 0], atol=1e-5)
+    np.testing.assert_allclose(avatar.rgb(torch.as_tensor(x)).numpy()[clear], rgb_ref[clear], atol=1e-5)
+    assert np.abs(sdf_ref).std() > 0.05  # not a trivially flat field
+
+    # Wrong files are refused with the reason.
+    torch.save({"sdf": raw["sdf"]}, tmp_path / "half.pth")
+    with pytest.raises(CheckpointError, match=r"no \['sdf'\] and \['rgb'\]"):
+        import_official(tmp_path / "half.pth", body)
+    with pytest.raises(CheckpointError, match="10475 vertices"):
+        import_official(tmp_path / "official.pth", load_body("anny"))
+    (tmp_path / "cut.pth").write_bytes((tmp_path / "official.pth").read_bytes()[:5000])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        import_official(tmp_path / "cut.pth", body)

@@ -1,0 +1,101 @@
+"""SMPL-X behind the BodyModel interface, on a synthetic file with the official key layout,
+against the SMPL-X formula written out here; the generic mesh body."""
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from core.body import FINE_PARTS, load_body
+from core.body.mesh_body import MeshBody
+from core.body.smplx_body import SMPLXBody
+from tests.core.synthetic_smplx import PARENTS, write_synthetic_smplx
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("smplx")
+    write_synthetic_smplx(folder / "SMPLX_NEUTRAL.npz")
+    return folder
+
+
+def reference_smplx(data, betas, expression, axis_angle, transl):
+    """The SMPL-X forward pass: blend shapes, joint regression, pose correctives, LBS."""
+    shapedirs = data["shapedirs"].astype(np.float64)
+    v = data["v_template"] + shapedirs[..., :len(betas)] @ betas + shapedirs[..., 300:300 + len(expression)] @ expression
+    joints = data["J_regressor"].astype(np.float64) @ v
+    rot = Rotation.from_rotvec(axis_angle).as_matrix()
+    v = v + (data["posedirs"].reshape(len(v) * 3, -1) @ (rot[1:] - np.eye(3)).ravel()).reshape(-1, 3)
+    world = np.zeros((len(PARENTS), 4, 4))
+    for j, p in enumerate(PARENTS):
+        local = np.eye(4)
+        local[:3, :3], local[:3, 3] = rot[j], joints[j] - (joints[p] if p >= 0 else 0)
+        world[j] = local if p < 0 else world[p] @ local
+    world[:, :3, 3] -= np.einsum("jab,jb->ja", world[:, :3, :3], joints)
+    blended = np.einsum("vj,jab->vab", data["weights"].astype(np.float64), world)
+    return np.einsum("vab,vb->va", blended[:, :3, :3], v) + blended[:, :3, 3] + transl
+
+
+def test_pose_matches_the_smplx_formula(model_dir):
+    body = SMPLXBody(model_dir)
+    data = np.load(model_dir / "SMPLX_NEUTRAL.npz")
+    rng = np.random.default_rng(1)
+    betas, expression = rng.normal(size=10), rng.normal(size=10)
+    shape = {**{f"beta{i}": b for i, b in enumerate(betas)}, **{f"expression{i}": e for i, e in enumerate(expression)}}
+    axis_angle = 0.4 * rng.normal(size=(55, 3))
+    rest = body.rest(shape)
+    rotations = body.rotations(
+        global_orient=axis_angle[:1], body_pose=axis_angle[1:22], jaw_pose=axis_angle[22], leye_pose=axis_angle[23],
+        reye_pose=axis_angle[24], left_hand_pose=axis_angle[25:40], right_hand_pose=axis_angle[40:],
+    )
+    translations = torch.zeros(1, 55, 3, dtype=torch.float64)
+    translations[0, 0] = torch.tensor([0.1, 0.2, -0.3])
+    ours = body.pose(rest, rotations, translations)[0].numpy()
+    theirs = reference_smplx(data, betas, expression, axis_angle, np.array([0.1, 0.2, -0.3]))
+    np.testing.assert_allclose(ours, theirs, atol=1e-6)  # the file is float32; we renormalise its weights
+    assert np.abs(ours - rest.vertices).max() > 0.05  # it did move
+    np.testing.assert_allclose(body.pose(rest)[0].numpy(), rest.vertices, atol=1e-12)  # correctives vanish at rest
+
+
+def test_interface_facts(model_dir):
+    body = load_body("smplx", folder=str(model_dir))
+    assert body is load_body("smplx", folder=str(model_dir))  # built once
+    assert body.vertex_count == 360 and body.face_count == 720 and len(body.bone_names) == 55
+    assert list(body.bone_parents) == PARENTS and body.bone_names[22] == "jaw"
+    everything = np.concatenate([body.regions[p] for p in FINE_PARTS])
+    assert len(everything) == len(np.unique(everything)) == body.vertex_count
+    np.testing.assert_allclose(body.skin_weights.sum(1), 1.0)
+    np.testing.assert_allclose(body.rest().bone_matrices[:, :3, :3], np.tile(np.eye(3), (55, 1, 1)))
+    assert len(body.query_faces()) == body.face_count  # the official release queries all faces
+    with pytest.raises(ValueError, match="outside"):
+        body.rest({"beta0": 9.0})
+    with pytest.raises(ValueError, match="body_pose needs"):
+        body.rotations(body_pose=np.zeros(10))
+
+
+def test_missing_files_name_the_folder_and_files(tmp_path, monkeypatch):
+    monkeypatch.setenv("EDITABLE_HUMANS_SMPLX_DIR", str(tmp_path))
+    with pytest.raises(FileNotFoundError) as error:
+        SMPLXBody(gender="female")
+    message = str(error.value)
+    assert str(tmp_path) in message and "SMPLX_FEMALE.npz" in message and "SMPLX_NEUTRAL.npz" in message
+    np.savez(tmp_path / "SMPLX_MALE.npz", v_template=np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="lacks the SMPL-X key"):
+        SMPLXBody(gender="male")
+
+
+def test_mesh_body_from_arrays(tmp_path):
+    anny = load_body("anny")
+    rest = anny.rest()
+    arrays = dict(vertices=rest.vertices, faces=anny.faces, weights=anny.dense_skin_weights(),
+                  bone_names=np.array(anny.bone_names), bone_parents=anny.bone_parents, bone_matrices=rest.bone_matrices)
+    np.savez(tmp_path / "body.npz", **arrays)
+    body = load_body("mesh", path=str(tmp_path / "body.npz"))
+    assert body.topology_hash() == anny.topology_hash()
+    rotations = torch.eye(3, dtype=torch.float64).repeat(1, len(anny.bone_names), 1, 1)
+    rotations[0, 5] = torch.as_tensor(Rotation.from_rotvec([0.3, 0.2, 0.1]).as_matrix())
+    np.testing.assert_allclose(body.pose(body.rest(), rotations).numpy(), anny.pose(rest, rotations).numpy(), atol=1e-9)
+    assert set(body.regions) == set(anny.bone_names)
+    with pytest.raises(ValueError, match="weights must be"):
+        MeshBody(**{**arrays, "weights": arrays["weights"][:, :3]})
+    with pytest.raises(ValueError, match="Unknown"):
+        body.rest({"height": 0.5})

@@ -20,7 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-CHUNK = 250_000  # queries per call: bounds memory and gives progress on big jobs
+CHUNK = 100_000  # queries per call: bounds memory and gives progress on big jobs
 
 
 @dataclass
@@ -92,10 +92,15 @@ class MeshQuery:
             points = wp.array((queries[start:stop] - self.centre).astype(np.float32), dtype=wp.vec3)
             wp.launch(self._kernel, dim=n, inputs=[self._mesh.id, points, int(sign == "normal"), out_d, out_f, out_uv])
             distance[start:stop], face[start:stop], uv[start:stop] = out_d.numpy(), out_f.numpy(), out_uv.numpy()
-            if sign == "winding":
-                distance[start:stop] = np.abs(distance[start:stop]) * self.winding_sign(queries[start:stop])
             if progress is not None:
-                progress(stop, total)
+                progress(stop // 2 if sign == "winding" else stop, total)
+        if sign == "winding":
+            # One call for all points: libigl rebuilds its tree per call (~1 s per 1M faces).
+            for start in range(0, total, 4 * CHUNK):
+                stop = min(start + 4 * CHUNK, total)
+                distance[start:stop] = np.abs(distance[start:stop]) * self.winding_sign(queries[start:stop])
+                if progress is not None:
+                    progress((total + stop) // 2, total)
         bary = np.stack([uv[:, 0], uv[:, 1], 1.0 - uv.sum(axis=1)], axis=1)
         corners = self.vertices[self.faces[face]]
         point = np.einsum("nk,nkc->nc", bary, corners)

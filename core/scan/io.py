@@ -145,7 +145,8 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
         raise ValueError(f"{path.name}: unsupported scan format; use one of {list(SCAN_SUFFIXES)}")
     notes: list[str] = []
     try:
-        loaded = trimesh.load(str(path), process=False, maintain_order=True)
+        # maintain_order would keep one UV per position and break UV seams; _weld restores sharing.
+        loaded = trimesh.load(str(path), process=False)
     except Exception as error:  # trimesh raises many types on broken files
         raise ValueError(f"{path.name}: could not be read as a mesh ({error})") from error
     meshes = list(loaded.dump()) if isinstance(loaded, trimesh.Scene) else [loaded]

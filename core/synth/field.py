@@ -18,7 +18,7 @@ import numpy as np
 
 from ..body.base import BodyModel, RestPose
 from ..scan.distance import MeshQuery, interpolate
-from ..synth.outfit import PART, RAMP, Garment, Landmarks, Subject
+from ..synth.outfit import PART, RAMP, SKIN_EXTRA, Garment, Landmarks, Subject
 
 
 def _ramp(x: np.ndarray) -> np.ndarray:
@@ -41,8 +41,9 @@ def offset_mask(garment: Garment, attrs: np.ndarray, marks: Landmarks) -> np.nda
     front = _ramp(marks.head_centre[1] - 0.02 - y)
     params = garment.params
     name = garment.name
-    if name == "skin":
-        return np.ones(len(p))
+    if name == "skin":  # scaled by the thickness: 1 + the part's extra offset in units of it
+        extra = sum(w[:, PART[part]] * amount for part, amount in SKIN_EXTRA.items())
+        return 1.0 + extra / garment.thickness
     if name == "top":
         body = trunk * _ramp(z - (marks.waist_z + params["hem"]))
         if params["vneck"]:
@@ -134,7 +135,7 @@ class PosedSubject:
                 mask = offset_mask(garment, attrs, self.marks)
                 bump = thickness + garment.wrinkle * _folds(garment, attrs[:, :3])
                 offsets[:, index] = np.where(mask > 0, mask * bump, -np.inf)
-        offsets[:, 0] = garments[0].thickness  # skin everywhere
+        # Skin everywhere (its mask is never 0), also where masks of other garments end.
         layer = offsets.argmax(axis=1)
         value = hit.distance - offsets[np.arange(len(points)), layer]
         coords = attrs[:, :3].copy()

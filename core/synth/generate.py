@@ -113,7 +113,7 @@ def _drop_duplicate_faces(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.n
 def write_dataset(out: str | Path, subjects: int, poses: int, seed: int, **options) -> list[Path]:
     """`subjects` subjects x `poses` poses in the CustomHumans layout under `out`:
 
-        out/synth.json                          generator settings and per-scan timings
+        out/synth.json                          generator settings and the list of scans
         out/<subject>/mesh-f<frame>.obj/.mtl/.png   the scan, Y up, metres
         out/<subject>/mesh-f<frame>.json        phenotype, pose and outfit (ground truth)
         out/<subject>/mesh-f<frame>_smpl.obj    the registered posed Anny body, Y up, metres
@@ -121,7 +121,7 @@ def write_dataset(out: str | Path, subjects: int, poses: int, seed: int, **optio
     out = Path(out)
     body = options.pop("body", None) or load_body("anny")
     written: list[Path] = []
-    timings = []
+    scans = []
     for s in range(subjects):
         subject_seed = seed * 1000 + s
         folder = out / f"{s:04d}"
@@ -143,12 +143,11 @@ def write_dataset(out: str | Path, subjects: int, poses: int, seed: int, **optio
             }
             stem.with_suffix(".json").write_text(json.dumps(meta, indent=1, sort_keys=True))
             written += [body_path, stem.with_suffix(".json")]
-            timings.append({"scan": str(stem.relative_to(out)), "seconds": round(item.seconds, 2),
-                            "faces": int(len(item.scan.faces))})
+            scans.append(str(stem.relative_to(out)))
             log.info("%s: %d faces in %.1f s", stem, len(item.scan.faces), item.seconds)
     manifest = out / "synth.json"
     settings = {"subjects": subjects, "poses": poses, "seed": seed, "version": GENERATOR_VERSION,
                 **{k: v for k, v in options.items()}}
-    manifest.write_text(json.dumps({"settings": settings, "scans": [t["scan"] for t in timings]}, indent=1))
-    (out / "synth_timings.json").write_text(json.dumps(timings, indent=1))
+    # No timings in the files: the same seed must give byte-identical output.
+    manifest.write_text(json.dumps({"settings": settings, "scans": scans}, indent=1, sort_keys=True))
     return written + [manifest]

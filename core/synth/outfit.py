@@ -17,6 +17,9 @@ from ..body.base import FINE_PARTS, BodyModel, RestPose
 
 PART = {name: index for index, name in enumerate(FINE_PARTS)}
 SKIN_OFFSET = 0.0015  # exposed skin sits 1.5 mm out, so the body is strictly inside the scan
+# Fingers and ears are thinner than the marching-cubes grid; more offset there keeps them inside
+# the scan (scanners fuse fingers the same way).
+SKIN_EXTRA = {"hands": 0.003, "head": 0.001}
 RAMP = 0.006  # width (m, or limb fraction x 0.5 m) over which a garment edge goes from 0 to 1
 
 # Fitzpatrick-like range of skin albedos, light to deep (sRGB 0..1).

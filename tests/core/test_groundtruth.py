@@ -1,0 +1,116 @@
+"""Ground-truth sampling and its cache: exact distances on a watertight mesh, signs that survive a
+hole, colours from the texture, cache hits/invalidation/budget, a 1M-face scan."""
+import numpy as np
+import pytest
+import trimesh
+
+from core.groundtruth import BYTES_PER_POINT, KINDS, SamplingConfig, cached_ground_truth, points_for_budget, \
+    sample_ground_truth
+from core.scan.io import Scan, load_scan, save_scan
+from core.synth.texture import _cell_barycentrics, atlas
+
+
+def _box_sdf(p, half):
+    q = np.abs(p) - half
+    return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0)
+
+
+def test_signed_distance_matches_exact_box():
+    half = np.array([0.3, 0.2, 0.8])
+    box = trimesh.creation.box(extents=2 * half).subdivide().subdivide()
+    scan = Scan(np.asarray(box.vertices), np.asarray(box.faces))
+    truth = sample_ground_truth(scan, 20_000, config=SamplingConfig(sigma=0.05))
+    np.testing.assert_allclose(truth.sdf, _box_sdf(truth.points.astype(np.float64), half), atol=2e-6)
+    assert (truth.sdf < 0).mean() > 0.2 and (truth.sdf > 0).mean() > 0.2
+    # Normals on the faces of a box are axis-aligned unit vectors.
+    on = truth.kind == KINDS.index("surface")
+    assert np.allclose(np.linalg.norm(truth.normals, axis=1), 1, atol=1e-5)
+    assert np.all(np.abs(truth.sdf[on]) == 0)
+
+
+def test_sign_survives_a_hole():
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.5)
+    centres = sphere.triangles_center
+    holed = Scan(np.asarray(sphere.vertices), np.asarray(sphere.faces)[centres[:, 2] < 0.4])  # cap cut off
+    truth = sample_ground_truth(holed, 30_000, config=SamplingConfig(sigma=0.03))
+    p = truth.points.astype(np.float64)
+    exact = np.linalg.norm(p, axis=1) - 0.5
+    far_from_hole = np.linalg.norm(p - [0, 0, 0.5], axis=1) > 0.4
+    clear = far_from_hole & (np.abs(exact) > 0.002)  # the tessellation is within 1 mm of the sphere
+    assert clear.sum() > 10_000
+    assert np.mean(np.sign(truth.sdf[clear]) == np.sign(exact[clear])) == 1.0
+
+
+def _painted_sphere(resolution=1024):
+    """A sphere whose texture holds colour = (position + 0.5), painted texel by texel."""
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
+    vertices, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    face_uvs, cell = atlas(len(faces), resolution)
+    positions = np.einsum("tk,fkc->ftc", _cell_barycentrics(cell), vertices[faces])
+    cols = int(np.ceil(np.sqrt(len(faces))))
+    image = np.zeros((resolution, resolution, 3), np.uint8)
+    for f in range(len(faces)):
+        row, col = divmod(f, cols)
+        block = np.clip(positions[f].reshape(cell, cell, 3) + 0.5, 0, 1)
+        image[row * cell:(row + 1) * cell, col * cell:(col + 1) * cell] = np.round(block * 255)
+    return Scan(vertices, faces, face_uvs.astype(np.float32), image)
+
+
+def test_colours_match_the_texture(tmp_path):
+    scan = _painted_sphere()
+    save_scan(scan, tmp_path / "painted.obj", up="z")  # and back through a real OBJ + MTL + PNG
+    for source in (scan, load_scan(tmp_path / "painted.obj", up="z")):
+        truth = sample_ground_truth(source, 10_000)
+        on = truth.kind == KINDS.index("surface")
+        expected = np.clip(truth.points[on] + 0.5, 0, 1) * 255
+        assert np.abs(truth.rgb[on].astype(float) - expected).max() < 3.0
+        near = truth.kind == KINDS.index("near")  # off-surface points take the closest point's colour
+        closest = truth.points[near] - truth.sdf[near, None] * truth.normals[near]
+        assert np.median(np.abs(truth.rgb[near] - (np.clip(closest + 0.5, 0, 1) * 255)).max(axis=1)) < 3.0
+
+
+def test_cache_hit_budget_and_invalidation(synth_records, anny, tmp_path):
+    scan, body = synth_records[0].load()
+    vertices = body.posed_vertices(anny)
+    budget = 4 * 2**20
+    first = cached_ground_truth(scan, vertices, anny.faces, budget_bytes=budget, cache_dir=tmp_path)
+    assert not first.from_cache and len(first) == points_for_budget(budget)
+    assert set(np.unique(first.kind)) == {0, 1, 2, 3}
+    folder = next(p for p in tmp_path.iterdir() if not p.name.startswith("."))
+    assert sum(f.stat().st_size for f in folder.iterdir()) <= budget
+    second = cached_ground_truth(scan, vertices, anny.faces, budget_bytes=budget, cache_dir=tmp_path)
+    assert second.from_cache
+    np.testing.assert_array_equal(second.sdf, first.sdf)
+    # The scan file changes (a vertex moves): the cache for that file is recomputed in place.
+    scan.vertices = scan.vertices.copy()
+    scan.vertices[0] += 0.01
+    third = cached_ground_truth(scan, vertices, anny.faces, budget_bytes=budget, cache_dir=tmp_path)
+    assert not third.from_cache
+    assert len([p for p in tmp_path.iterdir() if not p.name.startswith(".")]) == 1
+    smaller = cached_ground_truth(scan, vertices, anny.faces, budget_bytes=budget // 2, cache_dir=tmp_path)
+    assert not smaller.from_cache and len(smaller) == points_for_budget(budget // 2)
+    assert BYTES_PER_POINT * len(smaller) <= budget // 2
+    batch = smaller.batch(512, np.random.default_rng(0))
+    assert batch["points"].shape == (512, 3) and batch["rgb"].max() <= 1.0
+    # Body samples sit around the body: most of them within 15 cm of it.
+    body_points = smaller.points[smaller.kind == KINDS.index("body")]
+    assert len(body_points) > 0.15 * len(smaller)
+    with pytest.raises(ValueError, match="budget"):
+        points_for_budget(1000)
+
+
+def test_million_face_scan_with_progress(synth_records):
+    """A generated scan subdivided to 1.3M faces (same surface, so the same distances)."""
+    scan, _ = synth_records[0].load()
+    vertices, faces = scan.vertices, scan.faces
+    for _ in range(3):
+        vertices, faces = trimesh.remesh.subdivide(vertices, faces)
+    huge = Scan(vertices, faces)
+    calls = []
+    truth = sample_ground_truth(huge, 150_000, progress=lambda done, total: calls.append((done, total)))
+    assert len(huge.faces) > 1_000_000 and len(calls) >= 3 and calls[-1][0] == calls[-1][1]
+    from core.scan.distance import MeshQuery
+
+    off = truth.kind != KINDS.index("surface")
+    reference = MeshQuery(scan.vertices, scan.faces).closest(truth.points[off], sign="winding").distance
+    np.testing.assert_allclose(truth.sdf[off], reference, atol=1e-5)

@@ -1,0 +1,148 @@
+"""Scan and registered-body loading on generated scans: formats, units, up axis, layouts, bad input."""
+import json
+import logging
+import shutil
+
+import numpy as np
+import pytest
+
+from core.scan.io import Scan, load_scan, save_scan, vertex_colours
+from core.scan.layouts import THuman2, open_dataset
+from core.scan.registration import check_registration, load_body_mesh, load_body_params
+
+
+@pytest.fixture(scope="module")
+def loaded(synth_records):
+    return synth_records[0].load()
+
+
+def _match(reference: Scan, other: Scan):
+    """Vertex map other -> reference (nearest position, must be one-to-one and within 1e-5 m) and
+    face map other -> reference (same corners in the same cyclic order)."""
+    from scipy.spatial import cKDTree
+
+    distance, vertex_map = cKDTree(reference.vertices).query(other.vertices)
+    assert distance.max() < 1e-5 and len(np.unique(vertex_map)) == len(reference.vertices)
+
+    def keyed(faces):
+        rolled = np.stack([np.roll(f, -int(np.argmin(f))) for f in faces])  # keeps orientation
+        return {tuple(f): i for i, f in enumerate(rolled)}, rolled
+
+    ref_keys, _ = keyed(reference.faces)
+    _, other_faces = keyed(vertex_map[other.faces])
+    face_map = np.array([ref_keys.get(tuple(f), -1) for f in other_faces])
+    assert (face_map >= 0).all() and len(np.unique(face_map)) == len(reference.faces)
+    # Corners of other's face i start at its smallest id; line the reference corners up the same way.
+    return vertex_map, face_map
+
+
+def test_three_formats_same_geometry_and_colours(loaded, tmp_path):
+    scan, _ = loaded
+    save_scan(scan, tmp_path / "s.ply")
+    save_scan(scan, tmp_path / "s.glb")
+    ply, glb = load_scan(tmp_path / "s.ply"), load_scan(tmp_path / "s.glb")
+    assert ply.vertex_colors is not None and ply.texture is None
+    assert glb.has_texture
+    np.testing.assert_array_equal(glb.texture, scan.texture)
+    reference = vertex_colours(scan)
+    for other in (ply, glb):
+        vertex_map, face_map = _match(scan, other)  # same vertices, same triangles
+        # Colours at every vertex: PLY's stored ones and GLB's texture lookups match the OBJ's.
+        np.testing.assert_allclose(vertex_colours(other), reference[vertex_map], atol=1.5 / 255)
+    # GLB keeps per-corner UVs: colours anywhere on the surface match, not only at vertices.
+    rng = np.random.default_rng(0)
+    points_faces = rng.integers(0, len(glb.faces), 2000)
+    bary = rng.dirichlet(np.ones(3), len(points_faces))
+    positions = np.einsum("nk,nkc->nc", bary, glb.vertices[glb.faces[points_faces]])
+    from core.scan.distance import MeshQuery
+
+    hit = MeshQuery(scan.vertices, scan.faces).closest(positions)
+    np.testing.assert_array_equal(hit.face, face_map[points_faces])
+    np.testing.assert_allclose(scan.colors_at(hit.face, hit.barycentric), glb.colors_at(points_faces, bary), atol=0.01)
+
+
+def test_units_detected_and_converted(loaded, tmp_path, caplog):
+    scan, _ = loaded
+    millimetres = Scan(scan.vertices * 1000.0, scan.faces, scan.face_uvs, scan.texture)
+    save_scan(millimetres, tmp_path / "mm.obj")
+    with caplog.at_level(logging.WARNING):
+        back = load_scan(tmp_path / "mm.obj")
+    assert any("in mm" in note and "converted to metres" in note for note in back.notes)
+    assert any("converted to metres" in r.message for r in caplog.records)
+    np.testing.assert_allclose(back.vertices, scan.vertices, atol=2e-6)
+    with pytest.raises(ValueError, match="cannot tell the units"):
+        huge = Scan(scan.vertices * 1e5, scan.faces)
+        save_scan(huge, tmp_path / "huge.obj")
+        load_scan(tmp_path / "huge.obj")
+
+
+def test_y_up_files_become_z_up_and_bodies_follow(synth_records, loaded, anny):
+    scan, body = loaded
+    extent = np.ptp(scan.vertices, axis=0)
+    assert extent[2] > 1.4 and extent[2] > extent[1]  # standing along Z, metres
+    assert check_registration(scan, body.vertices) < 0.03
+    # The parameters in the json pose Anny onto the same mesh as the _smpl.obj.
+    params = load_body_params(synth_records[0].body_params)
+    np.testing.assert_allclose(params.posed_vertices(anny), body.vertices, atol=2e-6)
+    # Read as Z-up by mistake, the body lies down: the check says so.
+    lying = load_body_mesh(synth_records[0].body_mesh, up="z")
+    with pytest.raises(ValueError, match="not registered"):
+        check_registration(scan, lying.vertices)
+
+
+def test_thuman_layout(synth_records, tmp_path):
+    record = synth_records[0]
+    subject = tmp_path / "thuman" / "0525"
+    scan, body = record.load()
+    save_scan(scan, subject / "0525.obj")
+    shutil.copy(record.body_mesh, subject / "mesh_smplx.obj")
+    dataset = open_dataset(tmp_path / "thuman")
+    assert isinstance(dataset, THuman2) and len(dataset) == 1
+    loaded_scan, loaded_body = next(dataset.records()).load()
+    np.testing.assert_allclose(loaded_scan.vertices, scan.vertices, atol=2e-6)
+    np.testing.assert_allclose(loaded_body.vertices, body.vertices, atol=2e-6)
+    with pytest.raises(ValueError, match="no CustomHumans"):
+        open_dataset(tmp_path / "thuman" / "0525")
+
+
+def test_bad_input(loaded, tmp_path, anny, synth_records):
+    scan, body = loaded
+    (tmp_path / "empty.obj").write_text("# nothing\n")
+    with pytest.raises(ValueError, match="no triangles"):
+        load_scan(tmp_path / "empty.obj")
+    with pytest.raises(FileNotFoundError):
+        load_scan(tmp_path / "missing.obj")
+    # NaNs in a file
+    nan_file = tmp_path / "nan.obj"
+    save_scan(Scan(scan.vertices, scan.faces), nan_file)
+    text = nan_file.read_text()
+    end = text.index("\n")  # the first line is the first vertex
+    nan_file.write_text("v nan 0 0" + text[end:])
+    with pytest.raises(ValueError, match="NaN"):
+        load_scan(nan_file)
+    # Missing texture: grey, and the warning names the file.
+    save_scan(scan, tmp_path / "notex.obj")
+    (tmp_path / "notex.png").unlink()
+    grey = load_scan(tmp_path / "notex.obj")
+    assert any("notex.png" in note and "grey" in note for note in grey.notes)
+    assert np.allclose(grey.colors_at(np.arange(3), np.full((3, 3), 1 / 3)), 0.5)
+    # Degenerate triangles are dropped with a note; all-degenerate is refused.
+    faces = np.concatenate([scan.faces, [[0, 0, 1], [2, 2, 2]]])
+    save_scan(Scan(scan.vertices, faces), tmp_path / "degenerate.ply")
+    repaired = load_scan(tmp_path / "degenerate.ply")
+    assert len(repaired.faces) == len(scan.faces) and any("degenerate" in n for n in repaired.notes)
+    with pytest.raises(ValueError, match="degenerate"):
+        from core.scan.io import clean_scan
+        clean_scan(Scan(np.zeros((3, 3)), np.array([[0, 1, 2]])))
+    # A body of another model, and a body in other units.
+    with pytest.raises(ValueError, match="13718"):
+        from core.scan.registration import RegisteredBody
+        RegisteredBody("mesh", body.vertices[:5000]).posed_vertices(anny)
+    with pytest.raises(ValueError, match="units differ"):
+        check_registration(scan, body.vertices * 1000)
+    with pytest.raises(ValueError, match="not registered"):
+        check_registration(scan, body.vertices + [0.0, 1.0, 0.0])
+    bad = tmp_path / "params.json"
+    bad.write_text(json.dumps({"betas": [float("nan")] * 10}))
+    with pytest.raises(ValueError, match="NaN"):
+        load_body_params(bad)

@@ -1,0 +1,75 @@
+"""The synthetic generator on the real Anny body: determinism, garment offsets, closed scans
+with the body inside, and the CustomHumans layout it writes."""
+import json
+
+import numpy as np
+import trimesh
+
+from core.scan.distance import MeshQuery
+from core.synth.outfit import SKIN_EXTRA, SKIN_OFFSET
+
+
+def test_layout_and_metadata(synth_dir, synth_records):
+    assert [r.frame for r in synth_records] == ["mesh-f00000", "mesh-f00001"]
+    for record in synth_records:
+        stem = record.scan_path.with_suffix("")
+        for suffix in (".obj", ".mtl", ".png", ".json"):
+            assert stem.with_suffix(suffix).is_file()
+        assert record.body_mesh == stem.parent / f"{stem.name}_smpl.obj"
+        meta = json.loads(record.body_params.read_text())
+        assert meta["body"]["model"] == "anny" and set(meta["body"]["shape"]) >= {"gender", "height"}
+    poses = [json.loads(r.body_params.read_text())["pose_name"] for r in synth_records]
+    assert poses[0] == "a_pose" and poses[1] != "a_pose"
+    assert json.loads((synth_dir / "synth.json").read_text())["scans"] == ["0000/mesh-f00000", "0000/mesh-f00001"]
+
+
+def test_same_seed_gives_identical_files(synth_dir, synth_args, tmp_path):
+    from core.__main__ import main
+
+    assert main(["synth", "--out", str(tmp_path), *synth_args[:2], "--poses", "1", *synth_args[4:]]) == 0
+    for path in sorted((tmp_path / "0000").iterdir()):
+        assert path.read_bytes() == (synth_dir / "0000" / path.name).read_bytes(), path.name
+
+
+def test_scans_are_closed_and_hold_the_body(synth_records, anny):
+    for record in synth_records:
+        scan, body = record.load()
+        mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+        assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
+        assert 15_000 <= len(scan.faces) <= 25_000
+        assert scan.texture.shape == (1024, 1024, 3)
+        # The skin (eyeballs and mouth parts are inner shells the generator does not dress).
+        vertices = body.posed_vertices(anny)[np.unique(anny.query_faces())]
+        query = MeshQuery(scan.vertices, scan.faces)
+        inside = query.winding_sign(vertices) < 0
+        distance = np.abs(query.closest(vertices).distance)
+        assert inside.mean() > 0.99, f"{record.frame}: {np.sum(~inside)} skin vertices outside the scan"
+        # Only fingertips, ears, nose: thinner than the 8 mm test grid, off by marching cubes' error.
+        assert distance[~inside].max(initial=0) < 0.004, distance[~inside].max()
+        assert 0.002 < distance.mean() < 0.05, distance.mean()
+
+
+def test_garments_sit_at_their_offsets(synth_records, anny):
+    """Subject 3000 wears a 4 mm top and shorts; hands are bare (skin 1.5 + 3 mm out)."""
+    scan, body = synth_records[0].load()
+    meta = json.loads(synth_records[0].body_params.read_text())
+    garments = {g["name"]: g for g in meta["outfit"]["garments"]}
+    assert {"top", "shorts"} <= set(garments) and "jacket" not in garments
+    vertices = body.posed_vertices(anny)
+    distance = np.abs(MeshQuery(scan.vertices, scan.faces).closest(vertices).distance)
+    rest = anny.rest(meta["body"]["shape"]).vertices
+    torso = anny.regions["torso"]
+    chest = torso[(rest[torso, 2] > 0.25) & (rest[torso, 2] < 0.4)]
+    hands = anny.regions["hands"]
+    top = garments["top"]["thickness_m"]
+    assert abs(np.median(distance[chest]) - top) < 0.0015, (np.median(distance[chest]), top)
+    assert abs(np.median(distance[hands]) - SKIN_OFFSET - SKIN_EXTRA["hands"]) < 0.0015, np.median(distance[hands])
+    head_top = anny.regions["head"][rest[anny.regions["head"], 2] > rest[:, 2].max() - 0.02]
+    assert np.median(distance[head_top]) > 0.008  # the hair volume
+
+
+def test_same_subject_across_poses(synth_records):
+    metas = [json.loads(r.body_params.read_text()) for r in synth_records]
+    assert metas[0]["outfit"] == metas[1]["outfit"]
+    assert metas[0]["body"]["shape"] == metas[1]["body"]["shape"]
+    assert metas[1]["body"]["pose"]["bones"]  # a real pose, not the rest pose

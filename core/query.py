@@ -49,7 +49,9 @@ class LocalCoords:
 
 def blend(codebook: torch.Tensor, local: LocalCoords) -> torch.Tensor:
     """Barycentric blend of the codebook rows (M, C) of each point's face vertices -> (N, C)."""
-    rows = codebook[local.vertex_ids]  # (N, 3, C)
+    # embedding rather than indexing: its backward is deterministic on CPU (indexing's scatter-add
+    # is not), which bit-exact training resumes rely on.
+    rows = F.embedding(local.vertex_ids, codebook)  # (N, 3, C)
     return (rows * local.bary.to(codebook.dtype)[..., None]).sum(dim=1)
 
 

@@ -211,6 +211,12 @@ class NeuralAvatar(nn.Module):
         """Colour (N, 3) in [0, 1] at points x (N, 3)."""
         return self._chunked(x, lambda part: self.decode(self.local(part), ("rgb",))["rgb"])
 
+    def sdf_and_rgb(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both fields from one closest-point query: signed distance (N,), colour (N, 3)."""
+        both = self._chunked(x, lambda part: torch.cat(
+            [v.reshape(len(part), -1) for v in self.decode(self.local(part)).values()], dim=1))
+        return both[:, 0], both[:, 1:]
+
     def sdf_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Signed distance (N,) and its gradient in x (N, 3), e.g. for normals."""
         def one(part: torch.Tensor) -> torch.Tensor:

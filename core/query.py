@@ -93,32 +93,33 @@ class BodyQuery:
         if len(x) == 0:
             return torch.zeros(0, dtype=torch.int64, device=self.device)
         with torch.no_grad():
-            return self._refine(x.detach(), self._finder.find(x.detach()))
+            return self._refine(x.detach(), *self._finder.find(x.detach()))
 
-    def _refine(self, x: torch.Tensor, faces: torch.Tensor, passes: int = 1) -> torch.Tensor:
+    def _refine(self, x: torch.Tensor, faces: torch.Tensor, border: torch.Tensor | None) -> torch.Tensor:
         """The BVH compares distances in float32, so where two faces are within ~1e-7 m of each
         other it may return the one whose closest point is on its border while the true closest
-        point is just inside the neighbour: a tiny jump in the blended features. Walking across
-        the border edges in x's precision removes it."""
+        point is just inside the neighbour: a tiny jump in the blended features. Checking the
+        faces across the border edges in x's precision removes it. `border` flags the points
+        whose BVH closest point is (nearly) on the face's border; None: find them here."""
         vertices = self.vertices.to(x.dtype)
-        for _ in range(passes):
+        if border is None:
             tri = vertices[self.faces[faces]]
-            bary, feature = _closest_on_triangles(x, tri[:, 0], tri[:, 1], tri[:, 2])
-            border = torch.nonzero(feature != _INTERIOR)[:, 0]
-            if len(border) == 0:
-                break
-            candidates = torch.cat([faces[border, None], self._across[faces[border]]], dim=1)  # (S, 4)
-            points = x[border, None].expand(-1, 4, 3).reshape(-1, 3)
-            tri = vertices[self.faces[candidates.reshape(-1)]]
-            cand_bary, _ = _closest_on_triangles(points, tri[:, 0], tri[:, 1], tri[:, 2])
-            gap = points - (cand_bary[..., None] * tri).sum(dim=1)
-            squared = _dot(gap, gap).reshape(-1, 4)
-            # Exact ties (the shared edge or vertex) go to the lowest face id, as a brute-force
-            # argmin would: the face, hence (u, v), stays the same over the whole tie region.
-            tied = squared <= squared.min(dim=1, keepdim=True).values * (1 + 1e-9) + 1e-20
-            best = torch.where(tied, candidates, torch.iinfo(torch.int64).max).argmin(dim=1)
-            faces = faces.clone()
-            faces[border] = candidates.gather(1, best[:, None])[:, 0]
+            border = _closest_on_triangles(x, tri[:, 0], tri[:, 1], tri[:, 2])[1] != _INTERIOR
+        border = torch.nonzero(border)[:, 0]
+        if len(border) == 0:
+            return faces
+        candidates = torch.cat([faces[border, None], self._across[faces[border]]], dim=1)  # (S, 4)
+        points = x[border, None].expand(-1, 4, 3).reshape(-1, 3)
+        tri = vertices[self.faces[candidates.reshape(-1)]]
+        cand_bary, _ = _closest_on_triangles(points, tri[:, 0], tri[:, 1], tri[:, 2])
+        gap = points - (cand_bary[..., None] * tri).sum(dim=1)
+        squared = _dot(gap, gap).reshape(-1, 4)
+        # Exact ties (the shared edge or vertex) go to the lowest face id, as a brute-force
+        # argmin would: the face, hence (u, v), stays the same over the whole tie region.
+        tied = squared <= squared.min(dim=1, keepdim=True).values * (1 + 1e-9) + 1e-20
+        best = torch.where(tied, candidates, torch.iinfo(torch.int64).max).argmin(dim=1)
+        faces = faces.clone()
+        faces[border] = candidates.gather(1, best[:, None])[:, 0]
         return faces
 
     def local_coords(self, x: torch.Tensor, face_ids: torch.Tensor | None = None) -> LocalCoords:
@@ -261,13 +262,17 @@ def _warp_kernel():
     wp.init()
 
     @wp.kernel
-    def closest_face(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.int32)):
+    def closest_face(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.int32),
+                     border: wp.array(dtype=wp.uint8)):
         i = wp.tid()
         hit = wp.mesh_query_point_no_sign(mesh, points[i], 1.0e30)
+        faces[i] = -1
         if hit.result:
             faces[i] = hit.face
-        else:
-            faces[i] = -1
+        # Closest point on (or within float32 noise of) the face's border: refine this one.
+        border[i] = wp.uint8(0)
+        if wp.min(wp.min(hit.u, hit.v), 1.0 - hit.u - hit.v) < 1.0e-5:
+            border[i] = wp.uint8(1)
 
     return wp, closest_face
 
@@ -285,10 +290,12 @@ class _WarpFinder:
         self._mesh = wp.Mesh(points=points, indices=indices)
         self._keep = (points, indices)  # the mesh references these buffers
 
-    def find(self, x: torch.Tensor) -> torch.Tensor:
+    def find(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Face ids and border flags (see BodyQuery._refine)."""
         wp = self._wp
         points = x.float().contiguous()
         out = torch.empty(len(points), dtype=torch.int32, device=x.device)
+        border = torch.empty(len(points), dtype=torch.uint8, device=x.device)
         threads = 1 if self._device != "cpu" else min(_cpu_threads(), max(1, len(points) // 4096))
         bounds = np.linspace(0, len(points), threads + 1).astype(int)
 
@@ -296,7 +303,8 @@ class _WarpFinder:
             wp.launch(
                 self._kernel,
                 dim=hi - lo,
-                inputs=[self._mesh.id, wp.from_torch(points[lo:hi], dtype=wp.vec3), wp.from_torch(out[lo:hi])],
+                inputs=[self._mesh.id, wp.from_torch(points[lo:hi], dtype=wp.vec3), wp.from_torch(out[lo:hi]),
+                        wp.from_torch(border[lo:hi])],
                 device=self._device,
             )
 
@@ -309,7 +317,7 @@ class _WarpFinder:
             for worker in workers:
                 worker.join()
         wp.synchronize_device(self._device)
-        return _checked_faces(out.long(), points)
+        return _checked_faces(out.long(), points), border.bool()
 
 
 class _FcpwFinder:
@@ -325,12 +333,13 @@ class _FcpwFinder:
         self._scene.set_object_triangles(np.asfortranarray(faces.cpu().numpy(), dtype=np.int32), 0)
         self._scene.build(fcpw.aggregate_type.bvh_overlap_surface_area, True)
 
-    def find(self, x: torch.Tensor) -> torch.Tensor:
+    def find(self, x: torch.Tensor) -> tuple[torch.Tensor, None]:
+        """Face ids; the border flags are left to BodyQuery._refine."""
         points = np.asfortranarray(x.cpu().numpy(), dtype=np.float32)
         hits = self._fcpw.interaction_3D_list()
         self._scene.find_closest_points(points, np.full(len(points), np.inf, dtype=np.float32), hits)
         faces = np.fromiter((hit.primitive_index for hit in hits), dtype=np.int64, count=len(points))
-        return _checked_faces(torch.from_numpy(faces), x)
+        return _checked_faces(torch.from_numpy(faces), x), None
 
 
 def _checked_faces(faces: torch.Tensor, points: torch.Tensor) -> torch.Tensor:

@@ -107,6 +107,8 @@ def test_sdf_and_grad_and_chunking(avatar):
     assert (model.sdf(x.float()).double() - value)[agree].abs().max() < 1e-4
     rgb = model.rgb(x.float())
     assert rgb.shape == (500, 3) and ((rgb > 0) & (rgb < 1)).all()
+    both = model.sdf_and_rgb(x.float())
+    assert torch.equal(both[0], model.sdf(x.float())) and torch.equal(both[1], rgb)
 
 
 def test_bad_codebook_shape_is_refused(avatar):

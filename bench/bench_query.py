@@ -1,0 +1,96 @@
+"""Throughput of local-coordinate queries and sdf+rgb evaluation on the Anny body; prints JSON.
+
+    EDITABLE_HUMANS_CACHE=/tmp/ac .venv/bin/python bench/bench_query.py [--sizes 100000 1000000]
+
+Points: random skin vertices + N(0, 3 cm) noise, float32, CPU. "faces" is the BVH query plus the
+float32 near-tie refinement (BodyQuery.closest_faces); "local" adds the differentiable torch
+recomputation (BodyQuery.local_coords); "sdf_rgb" is NeuralAvatar.sdf_and_rgb (one query, both decoders).
+"""
+import argparse
+import json
+import os
+import platform
+import time
+
+import numpy as np
+import torch
+
+
+def timed(fn, repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def library_rates(vertices: torch.Tensor, faces: np.ndarray, rng) -> dict:
+    """Closest face only, straight from each library (no refinement), near-surface points."""
+    import igl
+    import trimesh
+
+    from core.query import _FcpwFinder, _WarpFinder
+
+    size = 200_000
+    x = torch.as_tensor(vertices.numpy()[rng.integers(0, len(vertices), size)] + rng.normal(0, 0.03, (size, 3)),
+                        dtype=torch.float32)
+    faces_t = torch.as_tensor(faces)
+    warp = _WarpFinder(vertices, faces_t)
+    rates = {"warp_all_threads": size / timed(lambda: warp.find(x), 2)}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    rates["warp_1_thread"] = size / timed(lambda: warp.find(x), 2)
+    torch.set_num_threads(threads)
+    fcpw = _FcpwFinder(vertices, faces_t)
+    rates["fcpw"] = size / timed(lambda: fcpw.find(x), 2)
+    v64, p64 = vertices.double().numpy(), x.double().numpy()
+    tree = igl.AABB()
+    tree.init(v64, faces)
+    rates["libigl_aabb"] = size / timed(lambda: tree.squared_distance(v64, faces, p64), 2)
+    mesh = trimesh.Trimesh(v64, faces, process=False)
+    rates["trimesh"] = 2000 / timed(lambda: trimesh.proximity.closest_point(mesh, p64[:2000]), 1)
+    return {k: round(v) for k, v in rates.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[100_000, 1_000_000])
+    parser.add_argument("--backends", nargs="+", default=["warp", "fcpw"])
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--libraries", action="store_true",
+                        help="also time the bare closest-face query of each candidate library (200k points)")
+    args = parser.parse_args()
+
+    from core.body import load_body
+    from core.model import Dictionary, NeuralAvatar, rgb_decoder, sdf_decoder
+    from core.query import BodyQuery
+
+    body = load_body("anny")
+    vertices = torch.as_tensor(body.rest().vertices, dtype=torch.float32)
+    faces = body.query_faces()
+    books = Dictionary.random(1, body.vertex_count, generator=torch.Generator().manual_seed(0))
+    rng = np.random.default_rng(0)
+    results = []
+    for size in args.sizes:
+        x = torch.as_tensor(vertices.numpy()[rng.integers(0, len(vertices), size)] + rng.normal(0, 0.03, (size, 3)),
+                            dtype=torch.float32)
+        for backend in args.backends:
+            query = BodyQuery(vertices, faces, backend=backend)
+            avatar = NeuralAvatar(vertices, faces, books.geometry[0], books.texture[0], sdf_decoder(), rgb_decoder(),
+                                  backend=backend)
+            with torch.no_grad():
+                row = {"points": size, "backend": backend}
+                row["faces_per_s"] = size / timed(lambda: query.closest_faces(x), args.repeats)
+                row["local_per_s"] = size / timed(lambda: query.local_coords(x), args.repeats)
+                row["sdf_rgb_per_s"] = size / timed(lambda: avatar.sdf_and_rgb(x), 1)
+            results.append({k: round(v) if isinstance(v, float) else v for k, v in row.items()})
+    report = {}
+    if args.libraries:
+        report["library_faces_per_s"] = library_rates(vertices, faces, rng)
+    print(json.dumps({**report, "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+                      "torch_threads": torch.get_num_threads(), "results": results}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -141,3 +141,16 @@ def test_official_import_reproduces_the_official_forward_pass(tmp_path):
     (tmp_path / "cut.pth").write_bytes((tmp_path / "official.pth").read_bytes()[:5000])
     with pytest.raises(CheckpointError, match="truncated or corrupt"):
         import_official(tmp_path / "cut.pth", body)
+
+
+def test_info_command(tmp_path, anny_checkpoint, capsys):
+    from core.__main__ import main
+
+    _, checkpoint = anny_checkpoint
+    path = save_checkpoint(tmp_path / "model.safetensors", checkpoint)
+    assert main(["info", "--checkpoint", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "anny (13718 vertices, 27420 faces" in out and "3 subjects x 13718 vertices x 32 features" in out
+    assert '"sdf_frequencies": 5' in out and "geometry_basis" in out
+    assert main(["info"]) == 0
+    assert "26692 faces in closest-point queries" in capsys.readouterr().out

@@ -11,6 +11,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "info": (".cli_info", "Body model, vertex/face counts, dictionary size and decoder config"),
     "synth": (".synth.cli", "Generate synthetic clothed, textured scans (CustomHumans layout)"),
+    "train": (".train.cli", "Train the shared decoders and codebook dictionaries on a folder of scans"),
 }
 
 

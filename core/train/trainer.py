@@ -27,6 +27,7 @@ from ..progress import Progress, Steps
 from ..query import BodyQuery, blend
 from .adversarial import PatchDiscriminator, PathLengthRegularizer, discriminator_loss, generator_loss, r1_penalty
 from .config import TrainConfig
+from .losses import reconstruction_losses, weighted_loss
 from .pca import fit_pca, sample_differentiable
 from .render import approximate_joints, finite_difference_normals, march, patch_pixels, ring_cameras
 
@@ -156,17 +157,12 @@ class Trainer:
         s = self.sdf_decoder(blend(geometry, local), local.uvd, local.n)[:, 0]
         c = self.rgb_decoder(blend(texture, local), local.uvd, local.n)
         (grad,) = torch.autograd.grad(s.sum(), x, create_graph=True)
-        normal = scan.normal[chosen].to(self.device, torch.float32)
-        return {
-            "sdf": (s - scan.sdf[chosen].to(self.device, torch.float32)).abs().mean(),
-            "normal": (1.0 - (grad * normal).sum(dim=1)).abs().mean(),
-            "rgb": (c - scan.rgb[chosen].to(self.device, torch.float32)).abs().mean(),
-            "reg": geometry.square().mean() + texture.square().mean(),
-        }
+        on = lambda t: t[chosen].to(self.device, torch.float32)
+        return reconstruction_losses(s, on(scan.sdf), grad, on(scan.normal), c, on(scan.rgb), (geometry, texture))
 
     def weighted(self, losses: dict[str, torch.Tensor]) -> torch.Tensor:
         cfg = self.config
-        return cfg.w_sdf * losses["sdf"] + cfg.w_normal * losses["normal"] + cfg.w_rgb * losses["rgb"] + cfg.w_reg * losses["reg"]
+        return weighted_loss(losses, {"sdf": cfg.w_sdf, "normal": cfg.w_normal, "rgb": cfg.w_rgb, "reg": cfg.w_reg})
 
     def train_step(self) -> dict[str, float]:
         """One optimisation step on this rank's share of the global batch."""
@@ -290,8 +286,25 @@ class Trainer:
                 self.save()
             yield Progress(self.step, total, f"epoch {self.step // self.steps_per_epoch}",
                            {k: losses[k] for k in ("loss", "sdf", "normal", "rgb")})
+        if self.dist.world > 1:
+            self.check_replicas()
         if self.dist.is_main:
             self.save()
+
+    def check_replicas(self) -> None:
+        """Every rank must end with rank 0's weights; raise if any parameter differs."""
+        import torch.distributed as dist
+
+        params = [p.detach() for group in self.optimizer.param_groups for p in group["params"]]
+        mine = torch.cat([p.reshape(-1) for p in params])
+        reference = mine.clone()
+        dist.broadcast(reference, src=0)
+        difference = torch.tensor([float((mine - reference).abs().max())], device=self.device)
+        dist.all_reduce(difference, op=dist.ReduceOp.MAX)
+        if difference.item() != 0.0:
+            raise RuntimeError(f"distributed replicas diverged (max parameter difference {difference.item():.3g})")
+        if self.dist.is_main:
+            print(f"all {self.dist.world} replicas hold identical weights", flush=True)
 
     # -- state ------------------------------------------------------------------------------------
     def state_dict(self) -> dict:

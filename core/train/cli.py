@@ -1,0 +1,106 @@
+"""`python -m core train --data DIR --out RUN [--config FILE] [--preset P] [--resume]`.
+
+Single process: `python -m core train ...`. Distributed: `torchrun --nproc_per_node K -m core train
+...` (gloo on CPU, nccl on GPU); rank 0 writes logs and checkpoints.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+
+import torch
+
+from .config import DEFAULT_PRESET, PRESETS, load_config
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", type=Path, required=True, help="dataset folder (CustomHumans or THuman2.0 layout)")
+    parser.add_argument("--out", type=Path, required=True, help="run folder: train_state.pt, model.safetensors, log.csv")
+    parser.add_argument("--config", type=Path, help="JSON file of training options (see core/train/config.py)")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default=DEFAULT_PRESET,
+                        help=f"hyper-parameter preset (default {DEFAULT_PRESET})")
+    parser.add_argument("--epochs", type=int, help="override the number of epochs")
+    parser.add_argument("--steps", type=int, help="stop after this many steps in all (default: epochs)")
+    parser.add_argument("--adversarial-from-epoch", type=int, help="start of the 2D stage (-1: off)")
+    parser.add_argument("--points-per-scan", type=int, help="override sampled points per scan and step")
+    parser.add_argument("--batch-size", type=int, help="override scans per step (global)")
+    parser.add_argument("--seed", type=int, help="override the seed")
+    parser.add_argument("--resume", action="store_true", help="continue from RUN/train_state.pt")
+    parser.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
+    parser.add_argument("--cache", type=Path, help="ground-truth cache folder (default: the engine cache)")
+    parser.add_argument("--budget-mb", type=float, help="ground-truth cache size per scan in MiB (default 16)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..body import load_body
+    from ..progress import run_steps
+    from .data import load_training_scans
+    from .trainer import Trainer, init_distributed, resume_path
+
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          "cpu" if args.device == "auto" else args.device)
+    distributed = init_distributed(device)
+    if device.type == "cuda" and distributed.world > 1:
+        device = torch.device("cuda", distributed.rank % torch.cuda.device_count())
+    adversarial = args.adversarial_from_epoch
+    config = load_config(args.config, args.preset, epochs=args.epochs, seed=args.seed,
+                         points_per_scan=args.points_per_scan, batch_size=args.batch_size,
+                         **({"adversarial_from_epoch": None if adversarial < 0 else adversarial}
+                            if adversarial is not None else {}))
+    say = print if distributed.is_main else (lambda *a, **k: None)
+    body = load_body("anny")
+    say(f"Loading scans from {args.data} ...", flush=True)
+    budget = {"budget_mb": args.budget_mb} if args.budget_mb else {}
+    scans = run_steps(load_training_scans(args.data, body, cache_dir=args.cache, **budget,
+                                          render_views=config.adversarial_from_epoch is not None,
+                                          resolution=config.render_resolution),
+                      lambda p: say(f"  {p}", flush=True))
+    trainer = Trainer(scans, body, config, args.out, device=device, distributed=distributed)
+    if args.resume:
+        trainer.load_state_dict(torch.load(resume_path(args.out), weights_only=False))
+        say(f"Resumed at step {trainer.step}")
+    total = args.steps if args.steps is not None else config.epochs * trainer.steps_per_epoch
+    say(f"Training {len(scans)} scans of {len(trainer.geometry)} subjects, {total} steps "
+        f"({trainer.steps_per_epoch}/epoch), preset '{config.preset}', on {device} x {distributed.world}")
+    bar = _progress_bar(total, trainer.step) if distributed.is_main else None
+    try:
+        for progress in trainer.run(total):
+            if bar is not None:
+                bar.set_postfix({k: f"{v:.3g}" for k, v in progress.values.items()}, refresh=False)
+                bar.update(1)
+            elif distributed.is_main and progress.step % config.log_every == 0:
+                say(str(progress), flush=True)
+    except KeyboardInterrupt:
+        if distributed.is_main:
+            say(f"\nInterrupted at step {trainer.step}: saved {trainer.save()}; continue with --resume")
+        return 130
+    finally:
+        if bar is not None:
+            bar.close()
+        if distributed.is_main:
+            write_log(args.out / "log.csv", trainer.history)
+    say(f"Done: {args.out / 'model.safetensors'}")
+    return 0
+
+
+def _progress_bar(total: int, start: int):
+    """tqdm in a terminal; None (plain log lines) otherwise."""
+    if not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=start, unit="step", dynamic_ncols=True)
+
+
+def write_log(path: Path, history: list[dict]) -> None:
+    if not history:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    first = ["step", "epoch", "seconds", "loss"]
+    columns = first + sorted({key for record in history for key in record} - set(first))
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(history)

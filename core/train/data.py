@@ -1,0 +1,52 @@
+"""Training data: every registered scan of a dataset folder with its cached ground truth (and, for
+the 2D stage, its four real colour+normal views)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..groundtruth import cached_ground_truth
+from ..progress import Progress, Steps
+from ..scan.layouts import open_dataset
+from .render import render_mesh_views, ring_cameras
+from .trainer import TrainingScan
+
+DEFAULT_BUDGET_MB = 16  # ground-truth bytes per scan: ~0.5 M points, plenty for 20k-point steps
+
+
+def load_training_scans(data_dir: str | Path, body, cache_dir: str | Path | None = None,
+                        budget_mb: float = DEFAULT_BUDGET_MB, render_views: bool = False,
+                        resolution: int = 256) -> Steps[list[TrainingScan]]:
+    """All scans of `data_dir` (CustomHumans or THuman2.0 layout) as TrainingScans. Scans of the
+    same subject folder share one dictionary entry."""
+    records = list(open_dataset(data_dir).records())
+    if not records:
+        raise ValueError(f"No scans found in {data_dir}: expected <subject>/mesh-fXXXXX.obj "
+                         f"(CustomHumans) or <subject>/<subject>.obj (THuman2.0)")
+    subjects = {name: i for i, name in enumerate(sorted({r.subject for r in records}))}
+    scans = []
+    for number, record in enumerate(records):
+        scan, registered = record.load()
+        if registered is None:
+            raise ValueError(f"{record.scan_path} has no registered body: register it first "
+                             f"(python -m core register --scan {record.scan_path} ...)")
+        vertices = registered.posed_vertices(body)
+        truth = cached_ground_truth(scan, vertices, body.faces, budget_bytes=int(budget_mb * 2**20), cache_dir=cache_dir)
+        views = None
+        if render_views:
+            cameras = ring_cameras(torch.as_tensor(vertices, dtype=torch.float32).mean(0), resolution=resolution)
+            views = render_mesh_views(scan.vertices, scan.faces, scan.colors_at, cameras)
+        scans.append(TrainingScan(
+            name=f"{record.subject}/{record.frame}", subject=subjects[record.subject],
+            body_vertices=torch.as_tensor(vertices, dtype=torch.float32),
+            points=torch.from_numpy(np.array(truth.points, np.float32)),
+            sdf=torch.from_numpy(np.array(truth.sdf, np.float32)),
+            rgb=torch.from_numpy(np.array(truth.rgb, np.float32) / 255.0),
+            normal=torch.from_numpy(np.array(truth.normals, np.float32)),
+            real_views=views,
+        ))
+        yield Progress(number + 1, len(records), f"{record.subject}/{record.frame}"
+                       + (" (cached)" if truth.from_cache else ""))
+    return scans

@@ -1,0 +1,75 @@
+"""Training on generated scans: the loss goes down, resume is bit-exact, torchrun DDP matches a
+single process."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from core.progress import run_steps
+from core.train.config import load_config
+from core.train.data import load_training_scans
+from core.train.trainer import Trainer
+
+ROOT = Path(__file__).resolve().parents[2]
+SMALL = dict(points_per_scan=2048, batch_size=2, checkpoint_every=10_000, adversarial_from_epoch=None)
+
+
+@pytest.fixture(scope="module")
+def scans(synth_dir, anny):
+    return run_steps(load_training_scans(synth_dir, anny, budget_mb=1))
+
+
+def weights(trainer):
+    return [p.detach().clone() for group in trainer.optimizer.param_groups for p in group["params"]]
+
+
+def evaluation_loss(trainer):
+    return sum(float(trainer.weighted(trainer.scan_losses(i, step=10_000)).detach()) for i in range(len(trainer.scans)))
+
+
+def test_few_steps_lower_the_3d_loss(scans, anny, tmp_path):
+    trainer = Trainer(scans, anny, load_config(**SMALL), tmp_path)
+    before = evaluation_loss(trainer)
+    run_steps(trainer.run(12))
+    after = evaluation_loss(trainer)
+    assert after < 0.8 * before, (before, after)
+    assert (tmp_path / "model.safetensors").exists() and (tmp_path / "train_state.pt").exists()
+
+
+def test_resume_repeats_an_uninterrupted_run_bit_for_bit(scans, anny, tmp_path):
+    straight = Trainer(scans, anny, load_config(**SMALL), tmp_path / "straight")
+    run_steps(straight.run(6))
+    first = Trainer(scans, anny, load_config(**SMALL), tmp_path / "resumed")
+    run_steps(first.run(3))
+    resumed = Trainer(scans, anny, load_config(**SMALL), tmp_path / "resumed")
+    resumed.load_state_dict(torch.load(tmp_path / "resumed" / "train_state.pt", weights_only=False))
+    assert resumed.step == 3
+    run_steps(resumed.run(6))
+    for a, b in zip(weights(straight), weights(resumed)):
+        assert torch.equal(a, b)
+
+
+def test_torchrun_two_gloo_ranks_match_one_process(synth_dir, tmp_path):
+    common = ["--data", str(synth_dir), "--steps", "3", "--batch-size", "2", "--points-per-scan", "1024",
+              "--adversarial-from-epoch", "-1", "--budget-mb", "1"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    single = subprocess.run([sys.executable, "-m", "core", "train", "--out", str(tmp_path / "one"), *common],
+                            cwd=ROOT, env=env, capture_output=True, text=True)
+    assert single.returncode == 0, single.stdout + single.stderr
+    ddp = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                          "--master_port", "29517", "-m", "core", "train", "--out", str(tmp_path / "two"), *common],
+                         cwd=ROOT, env=env, capture_output=True, text=True)
+    assert ddp.returncode == 0, ddp.stdout + ddp.stderr
+    assert "all 2 replicas hold identical weights" in ddp.stdout
+    assert "x 2" in ddp.stdout and "x 1" in single.stdout
+    from safetensors.torch import load_file
+
+    one, two = load_file(tmp_path / "one" / "model.safetensors"), load_file(tmp_path / "two" / "model.safetensors")
+    assert one.keys() == two.keys()
+    for key in one:
+        torch.testing.assert_close(one[key], two[key], rtol=1e-4, atol=1e-6)
+    changed = [k for k in one if k.startswith("sdf.")]
+    assert changed

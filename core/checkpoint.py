@@ -88,8 +88,20 @@ class Checkpoint:
         )
 
 
-def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint) -> Path:
-    """Write atomically (a partial file never replaces a good one)."""
+# compact=True stores the large float tensors as int8 with one float16 scale per row (last axis):
+# 4x smaller than float32, ~0.4% of each row's largest value as error. The shipped model uses it.
+_COMPACT_PREFIXES = ("dictionary.", "pca.", "subject_vertices")
+_SCALE = "int8_scale."
+
+
+def _quantize(tensor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    scale = tensor.abs().amax(dim=-1, keepdim=True).clamp_min(1e-12).to(torch.float16)
+    return torch.round(tensor / scale.float() * 127).to(torch.int8), scale
+
+
+def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint, compact: bool = False) -> Path:
+    """Write atomically (a partial file never replaces a good one); `compact` quantises the
+    dictionaries, PCA statistics and subject bodies to int8."""
     from safetensors.torch import save_file
 
     path = Path(path)
@@ -100,12 +112,19 @@ def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint) -> Path:
     tensors.update({f"pca.{k}": v for k, v in checkpoint.pca.items()})
     if checkpoint.subject_vertices is not None:
         tensors["subject_vertices"] = checkpoint.subject_vertices
-    tensors = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
+    tensors = {k: v.detach().cpu().float().contiguous() if v.is_floating_point() else v.detach().cpu().contiguous()
+               for k, v in tensors.items()}
+    quantized = []
+    if compact:
+        for key in [k for k in tensors if k.startswith(_COMPACT_PREFIXES) and tensors[k].dim() >= 2]:
+            tensors[key], tensors[_SCALE + key] = _quantize(tensors[key])
+            quantized.append(key)
     metadata = {
         "format": FORMAT,
         "version": str(VERSION),
         "config": json.dumps(checkpoint.config.to_dict()),
         "body": json.dumps(asdict(checkpoint.body)),
+        "int8": json.dumps(quantized),
     }
     partial = path.with_name(path.name + ".partial")
     save_file(tensors, str(partial), metadata=metadata)
@@ -134,6 +153,8 @@ def load_checkpoint(path: str | os.PathLike, body=None) -> Checkpoint:
     if version != str(VERSION):
         raise CheckpointError(f"{path} has checkpoint version {version}; this engine reads version {VERSION}")
     try:
+        for key in json.loads(metadata.get("int8", "[]")):
+            tensors[key] = tensors[key].float() * tensors.pop(_SCALE + key).float() / 127
         config = DecoderConfig.from_dict(json.loads(metadata["config"]))
         identity = BodyIdentity(**json.loads(metadata["body"]))
         dictionary = Dictionary(tensors.pop("dictionary.geometry"), tensors.pop("dictionary.texture"))

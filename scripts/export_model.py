@@ -1,0 +1,40 @@
+"""Shrink a trained checkpoint for shipping: keep the first K dictionary entries (avatars to start
+from) with the PCA statistics of the whole dictionary (for sampling), quantised to int8.
+
+    python scripts/export_model.py RUN/model.safetensors models/default.safetensors --entries 4
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from core.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
+from core.model import Dictionary  # noqa: E402
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("source", type=Path)
+    parser.add_argument("target", type=Path)
+    parser.add_argument("--entries", type=int, default=4, help="dictionary entries to keep (default 4)")
+    args = parser.parse_args()
+    checkpoint = load_checkpoint(args.source)
+    if not checkpoint.pca:
+        raise SystemExit(f"{args.source} has no PCA statistics (trained on < 2 subjects): sampling would not work")
+    keep = min(args.entries, checkpoint.dictionary.subjects)
+    dictionary = Dictionary(checkpoint.dictionary.geometry[:keep], checkpoint.dictionary.texture[:keep])
+    bodies = checkpoint.subject_vertices[:keep] if checkpoint.subject_vertices is not None else None
+    args.target.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(args.target, replace(checkpoint, dictionary=dictionary, subject_vertices=bodies), compact=True)
+    print(f"{args.target}: {keep} of {checkpoint.dictionary.subjects} entries, "
+          f"{args.target.stat().st_size / 2**20:.1f} MiB")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,72 @@
+"""Training curves from one or more runs' log.csv (written by `python -m core train`) as a PNG.
+
+    python scripts/plot_training.py --out docs/model_card/training_curves.png RUN_DIR [RUN_DIR ...]
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+TERMS = ("loss", "sdf", "normal", "rgb", "g_loss", "d_loss")
+
+
+def read_log(path: Path) -> dict[str, list[float]]:
+    columns: dict[str, list[float]] = {}
+    with path.open() as handle:
+        for row in csv.DictReader(handle):
+            for key, value in row.items():
+                if value not in ("", None):
+                    columns.setdefault(key, []).append(float(value))
+                else:
+                    columns.setdefault(key, []).append(float("nan"))
+    return columns
+
+
+def smooth(values: list[float], window: int) -> list[float]:
+    out, total, count = [], 0.0, 0
+    queue: list[float] = []
+    for value in values:
+        queue.append(value)
+        if value == value:  # not NaN
+            total, count = total + value, count + 1
+        if len(queue) > window:
+            old = queue.pop(0)
+            if old == old:
+                total, count = total - old, count - 1
+        out.append(total / count if count else float("nan"))
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders holding log.csv")
+    parser.add_argument("--out", type=Path, required=True, help="PNG to write")
+    parser.add_argument("--window", type=int, default=25, help="moving-average window in steps")
+    args = parser.parse_args()
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    logs = {run.name: read_log(run / "log.csv") for run in args.runs}
+    terms = [t for t in TERMS if any(t in log for log in logs.values())]
+    figure, axes = plt.subplots(1, len(terms), figsize=(4 * len(terms), 3.2), squeeze=False)
+    for axis, term in zip(axes[0], terms):
+        for name, log in logs.items():
+            if term in log:
+                axis.plot(log["step"], smooth(log[term], args.window), label=name, linewidth=1)
+        axis.set_title(term)
+        axis.set_xlabel("step")
+        axis.set_yscale("log")
+        axis.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    figure.tight_layout()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(args.out, dpi=110)
+    print(args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

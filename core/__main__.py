@@ -10,6 +10,7 @@ import sys
 # only when their command runs.
 COMMANDS: dict[str, tuple[str, str]] = {
     "info": (".cli_info", "Body model, vertex/face counts, dictionary size and decoder config"),
+    "register": (".register_cli", "Register the body model (pose and shape) to a raw scan: writes the posed body OBJ + parameter json"),
     "synth": (".synth.cli", "Generate synthetic clothed, textured scans (CustomHumans layout)"),
     "train": (".train.cli", "Train the shared decoders and codebook dictionaries on a folder of scans"),
 }

@@ -1,0 +1,79 @@
+"""`python -m core register --scan S --out BODY.obj`: register the body model to a raw scan.
+
+The scan is read like every scan (core/scan/io.py: file up axis, units detected), registered in
+the engine frame (Z up, metres), and the posed body is written back in the scan file's own
+convention and units, so that it overlays the scan like CustomHumans' `*_smpl.obj`; the
+parameters go beside it (`BODY.json`, schema in docs/ARCHITECTURE.md, "Registration")."""
+from __future__ import annotations
+
+import json
+import sys
+import warnings
+from pathlib import Path
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--scan", required=True, help="scan mesh (OBJ, PLY, GLB/glTF)")
+    parser.add_argument("--out", required=True, help="registered body OBJ to write (its .json goes beside it)")
+    parser.add_argument("--init-pose", default="auto", choices=("auto", "apose", "tpose", "params"),
+                        help="start pose: try A and T (auto), one of them, or the --params file")
+    parser.add_argument("--params", help="Anny parameter json to start from (with --init-pose params)")
+    parser.add_argument("--landmarks", help='json {"body vertex id": [x, y, z]} in the scan file\'s frame and units')
+    parser.add_argument("--units", default="auto", choices=("auto", "m", "cm", "mm"))
+    parser.add_argument("--up", default="y", choices=("y", "z"), help="the scan file's up axis (y: research data, glTF)")
+    parser.add_argument("--no-shape", action="store_true", help="fit pose only, keep the mean shape")
+    parser.add_argument("--body", default="anny", help="body model kind")
+
+
+def run(args) -> int:
+    import numpy as np
+    import trimesh
+
+    from .body import load_body
+    from .register import RegisterOptions, Registration, RegistrationError, register
+    from .scan.io import UNIT_SCALE, detect_units, load_scan, to_engine_frame, z_up_to_y_up
+
+    if args.init_pose == "params" and not args.params:
+        print("error: --init-pose params needs --params FILE", file=sys.stderr)
+        return 2
+    body = load_body(args.body)
+    try:
+        units = args.units
+        if units == "auto":  # known here too: the body is written back in the scan's units
+            units = detect_units(trimesh.load(args.scan, force="mesh", process=False).vertices, args.scan)
+        scan = load_scan(args.scan, units=units, up=args.up)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    scale = UNIT_SCALE[units]
+    init = None
+    if args.params:
+        init = Registration.from_json(json.loads(Path(args.params).read_text()), body)
+    landmarks = None
+    if args.landmarks:
+        raw = json.loads(Path(args.landmarks).read_text())
+        points = to_engine_frame(np.array(list(raw.values()), dtype=float).reshape(-1, 3), args.up, scale)
+        landmarks = dict(zip((int(k) for k in raw), points))
+    options = RegisterOptions(init_pose=args.init_pose, init_params=init, landmarks=landmarks,
+                              units="m", fit_shape=not args.no_shape)
+    try:
+        with warnings.catch_warnings():  # printed once below, from result.warnings
+            warnings.simplefilter("ignore", UserWarning)
+            result = register(scan.vertices, scan.faces, body, options,
+                              report=lambda p: print(p, file=sys.stderr, flush=True))
+    except RegistrationError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    out = Path(args.out).with_suffix(".obj")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    vertices = result.vertices / scale
+    vertices = z_up_to_y_up(vertices) if args.up == "y" else vertices
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices] + [f"f {a} {b} {c}" for a, b, c in body.faces + 1]
+    out.write_text("\n".join(lines) + "\n")
+    out.with_suffix(".json").write_text(json.dumps(result.to_json(body.bone_names), indent=1))
+    for note in scan.notes + result.warnings:
+        print(f"warning: {note}", file=sys.stderr)
+    d = result.diagnostics
+    print(f"registered {args.scan} -> {out} in {d['seconds']:.1f} s: mean scan-to-body "
+          f"{100 * d['mean_scan_to_body_m']:.2f} cm, {100 * d['inside_fraction']:.1f}% of the body inside")
+    return 0

@@ -1,0 +1,80 @@
+"""Registration of the real Anny body to clothed synthetic scans with known parameters."""
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from bench.synthetic_scans import clothed_scan
+from core.body import load_body
+from core.register import RegisterOptions, Registration, RegistrationError, register, register_iter
+
+# glTF-style Y-up: (x, y, z) Z-up -> (x, z, -y)
+Z_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+
+@pytest.fixture(scope="module")
+def body():
+    return load_body("anny")
+
+
+@pytest.fixture(scope="module")
+def walking(body):
+    return clothed_scan(body, seed=3, pose="walk")
+
+
+def test_recovers_a_clothed_walking_scan_given_in_millimetres_y_up(body, walking):
+    vertices, faces, truth = walking
+    scan = 1000.0 * vertices @ Z_TO_Y_UP.T
+    original = scan.copy()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = register(scan, faces, body)
+    messages = " ".join(str(w.message) for w in caught)
+    assert "mm" in messages and "+Y" in messages  # detected, handled, and said so
+    assert result.scan_scale == pytest.approx(0.001)
+    np.testing.assert_array_equal(scan, original)
+    # The body is registered in the scan's own (Y-up) frame, in metres.
+    expected = truth["vertices"] @ Z_TO_Y_UP.T
+    error = np.linalg.norm(result.vertices - expected, axis=1).mean()
+    joint_error = np.linalg.norm(result.joints - truth["joints"] @ Z_TO_Y_UP.T, axis=1).mean()
+    assert error < 0.02, f"mean vertex error {100 * error:.2f} cm"
+    assert joint_error < 0.03, f"mean joint error {100 * joint_error:.2f} cm"
+    assert result.diagnostics["inside_fraction"] > 0.9
+    # The parameter file round-trips to the same posed body through the body's own FK + LBS.
+    again = Registration.from_json(result.to_json(body.bone_names), body)
+    np.testing.assert_allclose(again.vertices, result.vertices, atol=1e-6)
+
+
+def test_refuses_a_sphere(body):
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.85)
+    with pytest.raises(RegistrationError, match="does not look like a person"):
+        register(sphere.vertices, sphere.faces, body)
+
+
+def test_refuses_two_people_side_by_side(body, walking):
+    vertices, faces, _ = walking
+    pair = np.concatenate([vertices, vertices + [0.9, 0.0, 0.0]])
+    with pytest.raises(RegistrationError, match="several people"):
+        register(pair, np.concatenate([faces, faces + len(vertices)]), body)
+
+
+def test_refuses_a_scan_of_unknown_units(body, walking):
+    vertices, faces, _ = walking
+    with pytest.raises(RegistrationError, match="units"):
+        register(vertices * 40.0, faces, body)
+
+
+def test_cancel_midway_leaves_inputs_and_torch_untouched(body, walking):
+    vertices, faces, _ = walking
+    vertices, faces = vertices.copy(), faces.copy()
+    before_v, before_f, threads = vertices.copy(), faces.copy(), torch.get_num_threads()
+    steps = register_iter(vertices, faces, body, RegisterOptions(init_pose="apose"))
+    progress = [next(steps) for _ in range(3)]
+    steps.close()  # what a caller does when the user cancels
+    assert [p.step for p in progress] == [1, 2, 3] and progress[0].total > 3
+    np.testing.assert_array_equal(vertices, before_v)
+    np.testing.assert_array_equal(faces, before_f)
+    assert torch.get_num_threads() == threads

@@ -1,0 +1,65 @@
+"""Training iterations per second at the default batch (official preset: 4 scans x 20,480 points),
+3D-only and with the 2D adversarial stage, printed as JSON.
+
+    python bench/bench_train.py [--data DIR] [--steps 10] [--device cpu|cuda]
+
+Without --data it generates 4 small scans (2 subjects x 2 poses) into a temporary folder first.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path)
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+    import torch
+
+    from core.__main__ import main as core_main
+    from core.body import load_body
+    from core.progress import run_steps
+    from core.train.config import load_config
+    from core.train.data import load_training_scans
+    from core.train.trainer import Trainer
+
+    body = load_body("anny")
+    with tempfile.TemporaryDirectory() as scratch:
+        data = args.data
+        if data is None:
+            data = Path(scratch) / "data"
+            core_main(["synth", "--out", str(data), "--subjects", "2", "--poses", "2", "--seed", "5",
+                       "--faces", "20000", "--texture", "512", "--spacing", "0.008"])
+        scans = run_steps(load_training_scans(data, body, budget_mb=4, render_views=True))
+        results = {"device": args.device, "torch_threads": torch.get_num_threads(), "cpu": platform.processor(),
+                   "scans": len(scans), "steps": args.steps}
+        for name, options in (("3d_only", {"adversarial_from_epoch": None}),
+                              ("with_adversarial_default", {"adversarial_from_epoch": 0}),
+                              ("adversarial_every_step", {"adversarial_from_epoch": 0, "adversarial_every": 1})):
+            config = load_config(checkpoint_every=10**9, **options)
+            trainer = Trainer(scans, body, config, Path(scratch) / name, device=args.device)
+            run_steps(trainer.run(1))  # warm-up: face ids, kernels
+            start = end = time.perf_counter()
+            for _ in trainer.run(1 + args.steps):
+                end = time.perf_counter()  # at each step's end, so the final save is not counted
+            seconds = end - start
+            results[name] = {"iterations_per_second": round(args.steps / seconds, 4),
+                             "seconds_per_iteration": round(seconds / args.steps, 3),
+                             "batch": config.batch_size, "points_per_scan": config.points_per_scan}
+    print(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,7 +1,7 @@
 """Editable Humans: locally editable neural human avatars (Blender extension entry point)."""
-from . import operators, panels, properties
+from . import operators, panels, preferences, properties
 
-_MODULES = (properties, operators, panels)
+_MODULES = (preferences, properties, operators, panels)
 
 
 def register():

@@ -38,35 +38,63 @@ def new_armature(
     return armature
 
 
-def new_body_mesh(context, name: str, vertices: np.ndarray, faces: np.ndarray, armature) -> bpy.types.Object:
-    """A mesh child of `armature`, deformed by it through an Armature modifier."""
+def new_mesh(name: str, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None = None,
+             colors: np.ndarray | None = None) -> bpy.types.Mesh:
+    """A triangle mesh; uv per vertex (V, 2) or per corner (F, 3, 2) (v = 0 at the image's
+    bottom, Blender's convention), colors (V, 3) in [0, 1] as the point colour attribute "Col"."""
+    faces = np.asarray(faces, dtype=np.int32)
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(len(vertices))
     mesh.vertices.foreach_set("co", np.asarray(vertices, dtype=np.float32).ravel())
     mesh.loops.add(faces.size)
-    mesh.loops.foreach_set("vertex_index", np.asarray(faces, dtype=np.int32).ravel())
+    mesh.loops.foreach_set("vertex_index", faces.ravel())
     mesh.polygons.add(len(faces))
     mesh.polygons.foreach_set("loop_start", np.arange(0, faces.size, 3, dtype=np.int32))
     mesh.update(calc_edges=True)
     mesh.validate()
+    if uv is not None:
+        uv = np.asarray(uv, np.float32)
+        corners = uv[faces] if uv.ndim == 2 else uv  # loops follow the faces' corners
+        mesh.uv_layers.new(name="UVMap").uv.foreach_set("vector", corners.reshape(-1))
+    if colors is not None:
+        rgba = np.concatenate([np.asarray(colors, np.float32), np.ones((len(colors), 1), np.float32)], axis=1)
+        attribute = mesh.color_attributes.new("Col", "BYTE_COLOR", "POINT")
+        attribute.data.foreach_set("color_srgb", rgba.ravel())  # the decoder's colours are sRGB values
+        mesh.color_attributes.active_color = attribute
     mesh.shade_smooth()
-    body = bpy.data.objects.new(name, mesh)
-    context.collection.objects.link(body)
-    body.parent = armature
-    modifier = body.modifiers.new("Armature", "ARMATURE")
+    return mesh
+
+
+def add_armature_modifier(obj, armature) -> None:
+    """Parent `obj` to `armature` (identity, so armature space is the object's space) and deform
+    it by its vertex groups."""
+    obj.parent = armature
+    modifier = obj.modifiers.new("Armature", "ARMATURE")
     modifier.object = armature
     modifier.use_vertex_groups = True
     modifier.use_bone_envelopes = False
+
+
+def new_body_mesh(context, name: str, vertices: np.ndarray, faces: np.ndarray, armature) -> bpy.types.Object:
+    """A mesh child of `armature`, deformed by it through an Armature modifier."""
+    body = bpy.data.objects.new(name, new_mesh(name, vertices, faces))
+    context.collection.objects.link(body)
+    add_armature_modifier(body, armature)
     return body
 
 
 def set_skin_weights(body, bone_names, skin_indices: np.ndarray, skin_weights: np.ndarray) -> None:
-    """One vertex group per bone holding its skinning weights."""
+    """One vertex group per bone holding its skinning weights (V, K) sparse slots; vertices with
+    equal weights go in one call (quantised weights make this fast for big meshes)."""
     for bone, bone_name in enumerate(bone_names):
-        group = body.vertex_groups.new(name=bone_name)
+        group = body.vertex_groups.get(bone_name) or body.vertex_groups.new(name=bone_name)
         rows, slots = np.nonzero((skin_indices == bone) & (skin_weights > 0))
-        for vertex, weight in zip(rows.tolist(), skin_weights[rows, slots].tolist()):
-            group.add([vertex], weight, "REPLACE")
+        if not len(rows):
+            continue
+        values, which = np.unique(skin_weights[rows, slots], return_inverse=True)
+        order = np.argsort(which, kind="stable")
+        for value, members in zip(values.tolist(), np.split(rows[order], np.cumsum(np.bincount(which))[:-1])):
+            group.add(members.tolist(), value, "REPLACE")
 
 
 def set_region_groups(body, regions: dict[str, np.ndarray]) -> None:
@@ -85,6 +113,33 @@ def vertex_group_members(body, group_name: str) -> np.ndarray:
         [v.index for v in body.data.vertices if any(g.group == index and g.weight > 0 for g in v.groups)],
         dtype=np.int64,
     )
+
+
+def selected_vertices(body) -> np.ndarray:
+    """Indices of the body's selected vertices (Edit Mode selection included)."""
+    if body.mode == "EDIT":
+        body.update_from_editmode()  # the edit-mesh selection reaches mesh data only on sync
+    selected = np.zeros(len(body.data.vertices), dtype=bool)
+    body.data.vertices.foreach_get("select", selected)
+    return np.flatnonzero(selected)
+
+
+def set_bone_poses(armature, bone_names, rotations: np.ndarray) -> None:
+    """Pose bones' rotations (J, 3, 3) in their rest frames (`matrix_basis`), the inverse of
+    `local_bone_poses` for rotations; translations are cleared."""
+    for name, rotation in zip(bone_names, np.asarray(rotations, np.float64)):
+        basis = np.eye(4)
+        basis[:3, :3] = rotation
+        armature.pose.bones[name].matrix_basis = Matrix(basis.tolist())
+
+
+def skinning_transforms(armature, bone_names) -> np.ndarray:
+    """(J, 4, 4) each bone's current posed @ inverse(rest) matrix in armature space: what the
+    Armature modifier applies to the vertices of its group."""
+    out = np.empty((len(bone_names), 4, 4))
+    for j, name in enumerate(bone_names):
+        out[j] = np.array(armature.pose.bones[name].matrix @ armature.data.bones[name].matrix_local.inverted())
+    return out
 
 
 def evaluated_vertices(body, depsgraph) -> np.ndarray:
@@ -160,3 +215,65 @@ def read_codebook(body, kind: str) -> np.ndarray | None:
         body.data.attributes[name].data.foreach_get("value", values)
         blocks.append(values.reshape(count, FLOATS_PER_ATTRIBUTE))
     return np.concatenate(blocks, axis=1)
+
+
+# Images: arrays are (H, W, C) with row 0 at the top (the engine's convention); Blender stores
+# pixels bottom row first, RGBA.
+def image_from_array(name: str, pixels: np.ndarray, float_buffer: bool = False) -> bpy.types.Image:
+    """A new packed image (saved inside the .blend) from (H, W, 3|4) values in [0, 1] (colour
+    images: sRGB values in a byte image) or any floats (float_buffer, linear, not colour)."""
+    pixels = np.asarray(pixels, np.float32)
+    height, width, channels = pixels.shape
+    if channels == 3:
+        pixels = np.concatenate([pixels, np.ones((height, width, 1), np.float32)], axis=2)
+    image = bpy.data.images.new(name, width, height, alpha=True, float_buffer=float_buffer)
+    if float_buffer:
+        image.colorspace_settings.is_data = True  # positions, not colours: no view transform
+    image.pixels.foreach_set(np.ascontiguousarray(pixels[::-1]).ravel())
+    image.use_fake_user = True  # kept in the .blend while no material uses it
+    image.pack()
+    return image
+
+
+def image_to_array(image) -> np.ndarray:
+    """(H, W, 4) float32 pixels, row 0 at the top."""
+    width, height = image.size
+    if width == 0 or height == 0:
+        raise ValueError(f"image '{image.name}' has no pixels (missing file?)")
+    values = np.empty(width * height * 4, dtype=np.float32)
+    image.pixels.foreach_get(values)
+    return values.reshape(height, width, 4)[::-1].copy()
+
+
+def camera_in_space(camera, space, resolution: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """A Blender camera as the engine's pinhole camera in the local space of `space` (the
+    armature): origin (3,), rotation (3, 3) rows right/up/forward, focal length in pixels of a
+    square `resolution` image (the wider sensor side spans the image)."""
+    matrix = np.array(space.matrix_world.inverted() @ camera.matrix_world)
+    axes = matrix[:3, :3] / np.linalg.norm(matrix[:3, :3], axis=0)
+    rotation = np.stack([axes[:, 0], axes[:, 1], -axes[:, 2]])  # Blender cameras look down -Z
+    data = camera.data
+    if data.type != "PERSP":
+        raise ValueError(f"camera '{camera.name}' is {data.type.lower()}: paint views need a perspective camera")
+    focal = data.lens / data.sensor_width * resolution
+    return matrix[:3, 3], rotation, float(focal)
+
+
+def surface_material(name: str, image=None) -> bpy.types.Material:
+    """A Principled material coloured by `image` through the UV map, or by the "Col" colour
+    attribute (vertex colours) without one; both export through glTF."""
+    material = bpy.data.materials.new(name)
+    if material.node_tree is None:  # Blender < 5 makes materials without nodes
+        material.use_nodes = True
+    nodes, links = material.node_tree.nodes, material.node_tree.links
+    shader = nodes.get("Principled BSDF")
+    shader.inputs["Roughness"].default_value = 0.8
+    if image is not None:
+        source = nodes.new("ShaderNodeTexImage")
+        source.image = image
+    else:
+        source = nodes.new("ShaderNodeVertexColor")
+        source.layer_name = "Col"
+    source.location = (-400, 200)
+    links.new(source.outputs["Color"], shader.inputs["Base Color"])
+    return material

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import bpy
 
+from .registration import register_classes, unregister_classes
+
 from .core.body.anny_phenotypes import ANNY_PHENOTYPES
 
 
@@ -29,21 +31,45 @@ class EDITABLE_HUMANS_PG_object(bpy.types.PropertyGroup):
         items=[
             ("NONE", "None", "Not part of an avatar"),
             ("ARMATURE", "Armature", "The avatar's armature (root of the avatar)"),
-            ("BODY", "Body", "The body mesh deformed by the armature"),
+            ("BODY", "Body", "The body mesh deformed by the armature; carries the feature codebooks"),
+            ("SURFACE", "Surface", "The extracted textured surface"),
+            ("SCAN", "Scan", "An imported scan the avatar was fitted to (for reference)"),
         ],
         default="NONE",
     )
     body_kind: bpy.props.StringProperty(name="Body model", default="")
     shape: bpy.props.PointerProperty(type=EDITABLE_HUMANS_PG_phenotypes)
+    # Panel settings of the avatar (on its armature): saved with it, one set per avatar.
+    scan_path: bpy.props.StringProperty(name="Scan", subtype="FILE_PATH",
+                                        description="The scan this avatar was fitted to")
+    subject: bpy.props.IntProperty(name="Entry", min=0, description="Dictionary entry (trained subject) to start from")
+    seed_geometry: bpy.props.IntProperty(name="Geometry seed", min=0, description="Seed of the geometry sample")
+    seed_texture: bpy.props.IntProperty(name="Texture seed", min=0, description="Seed of the texture sample")
+    swap_source: bpy.props.PointerProperty(
+        name="Source", type=bpy.types.Object, poll=lambda self, obj: obj.editable_humans.role == "ARMATURE",
+        description="The avatar (armature) whose features are copied into this one")
+    swap_group: bpy.props.StringProperty(
+        name="Vertex group", description="Body vertex group to swap (e.g. region_upper_body); empty: "
+                                         "the vertices selected in Edit Mode")
+    swap_geometry: bpy.props.BoolProperty(name="Geometry", default=True)
+    swap_texture: bpy.props.BoolProperty(name="Texture", default=True)
+    feather: bpy.props.IntProperty(name="Feather", min=0, max=20, description="Rings of vertices blended at the seam")
+    views: bpy.props.EnumProperty(name="Views", items=[
+        ("RING", "Front/Back/Sides", "Four cameras around the body"),
+        ("CAMERA", "Active Camera", "The scene's active camera"),
+    ])
+    view_resolution: bpy.props.IntProperty(name="Resolution", default=512, min=64, max=4096)
+    quality: bpy.props.EnumProperty(name="Quality", items=[
+        ("PREVIEW", "Preview", "1 cm voxels, vertex colours: quick"),
+        ("FINAL", "Final", "The engine's default grid (300^3-equivalent), UV atlas and baked texture"),
+    ])
 
 
 CLASSES = (EDITABLE_HUMANS_PG_phenotypes, EDITABLE_HUMANS_PG_object)
 
 
 def register() -> None:
-    for cls in CLASSES:
-        if not cls.is_registered:
-            bpy.utils.register_class(cls)
+    register_classes(CLASSES)
     bpy.types.Object.editable_humans = bpy.props.PointerProperty(type=EDITABLE_HUMANS_PG_object)
     bpy.types.Scene.editable_humans_new_body = bpy.props.PointerProperty(type=EDITABLE_HUMANS_PG_phenotypes)
 
@@ -52,6 +78,4 @@ def unregister() -> None:
     for owner, name in ((bpy.types.Scene, "editable_humans_new_body"), (bpy.types.Object, "editable_humans")):
         if hasattr(owner, name):
             delattr(owner, name)
-    for cls in reversed(CLASSES):
-        if cls.is_registered:
-            bpy.utils.unregister_class(cls)
+    unregister_classes(CLASSES)

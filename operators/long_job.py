@@ -58,7 +58,10 @@ class Job:
                 try:
                     self.progress = next(self._steps)
                 except StopIteration as stop:
-                    self.result = stop.value
+                    if self._cancel.is_set():  # asked for during the last step: keep nothing
+                        self.cancelled = True
+                    else:
+                        self.result = stop.value
                     return
         except BaseException as error:  # reported on the main thread
             self.error = error
@@ -100,6 +103,10 @@ class LongJobOperator(HardenedOperator):
     def invoke(self, context, event):
         if bpy.app.background:
             return self.execute(context)
+        return self.start_modal(context)
+
+    def start_modal(self, context):
+        """Run the job in a worker thread, polled by a modal timer (the interactive path)."""
         try:
             claim(self.bl_label)
             self.check_engine()
@@ -151,3 +158,18 @@ def redraw_panels(context) -> None:
     for area in screen.areas if screen else ():
         if area.type in {"VIEW_3D", "IMAGE_EDITOR"}:
             area.tag_redraw()
+
+
+class EDITABLE_HUMANS_OT_cancel_job(bpy.types.Operator):
+    """Stop the running Editable Humans job (nothing it would have changed is changed)"""
+
+    bl_idname = "editable_humans.cancel_job"
+    bl_label = "Cancel"
+
+    @classmethod
+    def poll(cls, context):
+        return ACTIVE_JOB is not None and not ACTIVE_JOB.done
+
+    def execute(self, context):
+        ACTIVE_JOB.cancel()
+        return {"FINISHED"}

@@ -1,18 +1,14 @@
-"""Panels: the 3D View sidebar tab "Humans"."""
-import bpy
-
+"""Panels: the 3D View sidebar tab "Humans" and the Image Editor's paint-and-refit panel."""
+from ..registration import register_classes, unregister_classes
 from .humans import EDITABLE_HUMANS_PT_main
+from .image_paint import EDITABLE_HUMANS_PT_image_paint
 
-CLASSES = (EDITABLE_HUMANS_PT_main,)
+CLASSES = (EDITABLE_HUMANS_PT_main, EDITABLE_HUMANS_PT_image_paint)
 
 
 def register() -> None:
-    for cls in CLASSES:
-        if not cls.is_registered:
-            bpy.utils.register_class(cls)
+    register_classes(CLASSES)
 
 
 def unregister() -> None:
-    for cls in reversed(CLASSES):
-        if cls.is_registered:
-            bpy.utils.unregister_class(cls)
+    unregister_classes(CLASSES)

@@ -1,7 +1,29 @@
-"""3D View sidebar, tab "Humans"."""
+"""3D View sidebar, tab "Humans": the running job, then avatar, fit, edit, pose, paint and output
+sections for the active avatar (state lives on its objects; the panel only shows it)."""
 import bpy
 
 from ..core.body.anny_phenotypes import ANNY_PHENOTYPES
+
+
+def draw_job(layout) -> bool:
+    """Progress bar and Cancel for the running long job; True while one runs."""
+    from ..operators import long_job
+
+    job = long_job.ACTIVE_JOB
+    if job is None or job.done:
+        return False
+    row = layout.row(align=True)
+    fraction = job.progress.fraction if job.progress is not None else 0.0
+    text = f"{job.label}: {job.progress}" if job.progress is not None else f"{job.label}: starting"
+    row.progress(factor=fraction, type="BAR", text=text)
+    row.operator("editable_humans.cancel_job", text="", icon="CANCEL")
+    return True
+
+
+def active_avatar(context):
+    from ..avatars import avatar_of
+
+    return avatar_of(context.active_object)
 
 
 class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
@@ -13,16 +35,101 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
 
     def draw(self, context):
         layout = self.layout
-        settings = context.scene.editable_humans_new_body
-        column = layout.column(align=True)
-        column.label(text="New body (Anny)")
-        for name in ANNY_PHENOTYPES:
-            column.prop(settings, name, slider=True)
-        operator = layout.operator("editable_humans.add_body", icon="OUTLINER_OB_ARMATURE")
-        for name in ANNY_PHENOTYPES:
-            setattr(operator, name, getattr(settings, name))
-        avatar = context.active_object
-        if avatar is not None and avatar.editable_humans.role != "NONE":
-            box = layout.box()
-            box.label(text=f"{avatar.name}: {avatar.editable_humans.body_kind} "
-                           f"{avatar.editable_humans.role.lower()}")
+        busy = draw_job(layout)
+        avatar = active_avatar(context)
+        column = layout.column()
+        column.enabled = not busy
+
+        header, body = column.panel("editable_humans_new", default_closed=avatar is not None)
+        header.label(text="New Avatar", icon="ADD")
+        if body:
+            settings = context.scene.editable_humans_new_body
+            shape = body.column(align=True)
+            for name in ANNY_PHENOTYPES:
+                shape.prop(settings, name, slider=True)
+            row = body.row(align=True)
+            operator = row.operator("editable_humans.new_avatar", text="From Entry", icon="OUTLINER_OB_ARMATURE")
+            operator.source = "DICTIONARY"
+            operator = row.operator("editable_humans.new_avatar", text="Random", icon="MOD_NOISE")
+            operator.source = "SAMPLE"
+            body.operator("editable_humans.import_scan", text="Import Scan and Fit...", icon="IMPORT")
+            operator = body.operator("editable_humans.add_body", text="Body Only", icon="ARMATURE_DATA")
+            for name in ANNY_PHENOTYPES:
+                setattr(operator, name, getattr(settings, name))
+
+        if avatar is None:
+            column.label(text="Select an avatar to edit it", icon="INFO")
+            return
+        settings = avatar.armature.editable_humans
+        from .. import blender_data
+
+        has_features = blender_data.read_codebook(avatar.body, "geometry") is not None
+        header, body = column.panel("editable_humans_avatar")
+        header.label(text=f"Avatar: {avatar.armature.name}", icon="OUTLINER_OB_ARMATURE")
+        if body:
+            body.label(text=f"{avatar.kind} body, {len(avatar.body.data.vertices)} vertices, "
+                            f"{'features stored' if has_features else 'no features yet'}")
+            row = body.row(align=True)
+            row.prop(settings, "seed_geometry", text="Geometry")
+            operator = row.operator("editable_humans.sample", text="", icon="FILE_REFRESH")
+            operator.geometry, operator.texture, operator.seed_geometry = True, False, settings.seed_geometry
+            row = body.row(align=True)
+            row.prop(settings, "seed_texture", text="Texture")
+            operator = row.operator("editable_humans.sample", text="", icon="FILE_REFRESH")
+            operator.geometry, operator.texture, operator.seed_texture = False, True, settings.seed_texture
+
+        header, body = column.panel("editable_humans_fit", default_closed=True)
+        header.label(text="Fit", icon="MOD_SHRINKWRAP")
+        if body:
+            body.prop(settings, "scan_path")
+            operator = body.operator("editable_humans.fit", icon="PLAY")
+            operator.filepath = settings.scan_path
+
+        header, body = column.panel("editable_humans_edit")
+        header.label(text="Edit", icon="MOD_DATA_TRANSFER")
+        if body:
+            body.prop(settings, "swap_source")
+            body.prop_search(settings, "swap_group", avatar.body, "vertex_groups", text="Group")
+            if not settings.swap_group:
+                body.label(text="Swaps the body vertices selected in Edit Mode", icon="EDITMODE_HLT")
+            row = body.row(align=True)
+            row.prop(settings, "swap_geometry", toggle=True)
+            row.prop(settings, "swap_texture", toggle=True)
+            body.prop(settings, "feather")
+            operator = body.operator("editable_humans.swap", icon="UV_SYNC_SELECT")
+            operator.source = settings.swap_source.name if settings.swap_source else ""
+            operator.vertex_group = settings.swap_group
+            operator.geometry, operator.texture = settings.swap_geometry, settings.swap_texture
+            operator.feather = settings.feather
+
+        header, body = column.panel("editable_humans_paint", default_closed=True)
+        header.label(text="Paint", icon="BRUSH_DATA")
+        if body:
+            body.prop(settings, "views")
+            body.prop(settings, "view_resolution")
+            operator = body.operator("editable_humans.render_views", icon="RENDER_STILL")
+            operator.views, operator.resolution = settings.views, settings.view_resolution
+            body.operator("editable_humans.refit_texture", icon="TPAINT_HLT")
+            body.label(text="Paint the views in the Image Editor", icon="INFO")
+
+        header, body = column.panel("editable_humans_pose")
+        header.label(text="Pose", icon="POSE_HLT")
+        if body:
+            if context.mode == "POSE":
+                body.label(text="Posing: the surface follows the armature", icon="INFO")
+            elif context.active_object == avatar.armature:
+                body.operator("object.posemode_toggle", text="Pose the Armature", icon="POSE_HLT")
+            else:
+                body.label(text="Select the armature to pose it", icon="INFO")
+
+        header, body = column.panel("editable_humans_output")
+        header.label(text="Output", icon="OUTPUT")
+        if body:
+            body.prop(settings, "quality", expand=True)
+            operator = body.operator("editable_humans.extract", icon="MESH_MONKEY",
+                                     text="Update Surface" if avatar.surface else "Extract Surface")
+            operator.quality = settings.quality
+            row = body.row(align=True)
+            row.enabled = avatar.surface is not None
+            row.operator("export_scene.gltf", text="glTF")
+            row.operator("wm.obj_export", text="OBJ")

@@ -38,3 +38,42 @@ def scene(installed):
 
     bpy.ops.wm.read_homefile(use_empty=True)
     return bpy.context.scene
+
+
+# Two generated subjects (one pose each): scans to fit, and the stand-in model's training data.
+SYNTH_ARGS = ["--subjects", "2", "--poses", "1", "--seed", "3", "--faces", "20000", "--texture", "1024",
+              "--spacing", "0.008"]
+SHIPPED_MODEL = ROOT / "models" / "default.safetensors"
+STANDIN_STEPS = 40
+
+
+@pytest.fixture(scope="session")
+def synth_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("synth")
+    subprocess.run([sys.executable, "-m", "core", "synth", "--out", str(out), *SYNTH_ARGS], cwd=ROOT, check=True,
+                   capture_output=True)
+    return out
+
+
+@pytest.fixture(scope="session")
+def checkpoint(synth_dir, tmp_path_factory) -> Path:
+    """The shipped model; until it is committed, a stand-in trained for a few steps on the
+    generated scans (kept in the engine cache, so only the first run pays for it)."""
+    import os
+
+    if SHIPPED_MODEL.is_file():
+        path = SHIPPED_MODEL
+    else:
+        from core.paths import cache_root
+
+        path = cache_root() / "blender_tests" / f"standin-{STANDIN_STEPS}-{'_'.join(SYNTH_ARGS[1::2])}.safetensors"
+        if not path.is_file():
+            run = tmp_path_factory.mktemp("standin")
+            subprocess.run([sys.executable, "-m", "core", "train", "--data", str(synth_dir), "--out", str(run),
+                            "--steps", str(STANDIN_STEPS), "--batch-size", "2", "--points-per-scan", "2048",
+                            "--adversarial-from-epoch", "-1", "--budget-mb", "1"], cwd=ROOT, check=True,
+                           capture_output=True)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            (run / "model.safetensors").replace(path)
+    os.environ["EDITABLE_HUMANS_CHECKPOINT"] = str(path)
+    return path

@@ -1,0 +1,116 @@
+"""Avatars as Blender objects (DESIGN §5): an armature (the root, holding the avatar's panel
+settings) with a child body mesh that carries the codebooks as point attributes, and an optional
+child surface mesh (the extracted, textured result). All state lives on these objects."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import bpy
+import numpy as np
+
+from . import blender_data
+from .operators.base import UserError
+
+
+@dataclass
+class Avatar:
+    armature: bpy.types.Object
+    body: bpy.types.Object
+    surface: bpy.types.Object | None
+    was_editing: bool = False  # `active` left the body's Edit Mode (swap goes back to it)
+
+    @property
+    def kind(self) -> str:
+        return self.body.editable_humans.body_kind
+
+    def check_topology(self, body_model) -> None:
+        """Refuse a body mesh that no longer has the body model's vertices (edited in Edit Mode)."""
+        if self.kind != body_model.kind:
+            raise UserError(f"'{self.armature.name}' is a {self.kind} avatar but the engine body is "
+                            f"{body_model.kind}: switch 'Body model' in the preferences")
+        try:
+            blender_data.check_vertex_count(self.body, body_model.vertex_count)
+        except ValueError as error:
+            raise UserError(str(error)) from error
+
+    def codebooks(self, body_model) -> tuple[np.ndarray, np.ndarray]:
+        """(geometry, texture) (M, F) stored on the body mesh."""
+        self.check_topology(body_model)
+        geometry = blender_data.read_codebook(self.body, "geometry")
+        texture = blender_data.read_codebook(self.body, "texture")
+        if geometry is None or texture is None:
+            raise UserError(f"'{self.armature.name}' has no features yet: start it from a dictionary entry or a "
+                            f"random sample (New Avatar), or fit it to a scan")
+        return geometry, texture
+
+    def write(self, geometry=None, texture=None) -> None:
+        """Store new codebooks (either may be None: unchanged)."""
+        for kind, codebook in (("geometry", geometry), ("texture", texture)):
+            if codebook is not None:
+                blender_data.write_codebook(self.body, kind, np.asarray(codebook, np.float32))
+
+    def posed_body(self, context) -> np.ndarray:
+        """The body's vertices in the armature's current pose, armature space (M, 3)."""
+        return blender_data.evaluated_vertices(self.body, context.evaluated_depsgraph_get())
+
+
+def avatar_of(obj) -> Avatar | None:
+    """The avatar an object belongs to (its armature, body, surface or scan), or None."""
+    if obj is None:
+        return None
+    role = obj.editable_humans.role
+    armature = obj if role == "ARMATURE" else obj.parent if role in {"BODY", "SURFACE", "SCAN"} else None
+    if armature is None or armature.editable_humans.role != "ARMATURE":
+        return None
+    children = {child.editable_humans.role: child for child in armature.children}
+    if "BODY" not in children:
+        return None
+    return Avatar(armature, children["BODY"], children.get("SURFACE"))
+
+
+def active(context) -> Avatar:
+    """The active object's avatar, out of Edit Mode: in Edit Mode the mesh's attributes (the
+    codebooks) are not readable, and leaving it later would write old ones back."""
+    avatar = avatar_of(context.active_object)
+    if avatar is None:
+        raise UserError("No active avatar: select an avatar's armature, body or surface (or add one with "
+                        "Humans > New Avatar)")
+    if avatar.body.mode == "EDIT":
+        bpy.ops.object.mode_set(mode="OBJECT")  # also stores the Edit Mode selection in the mesh
+        avatar.was_editing = True
+    return avatar
+
+
+def create(context, body_model, shape: dict, name: str = "Human") -> Avatar:
+    """New armature + skinned body mesh at the 3D cursor, standing on the floor, made active."""
+    if context.mode != "OBJECT":
+        bpy.ops.object.mode_set(mode="OBJECT")  # adding objects needs Object Mode
+    rest = body_model.rest(shape or None)
+    armature = blender_data.new_armature(
+        context, name, body_model.bone_names, body_model.bone_parents, rest.bone_matrices, rest.bone_lengths)
+    body = blender_data.new_body_mesh(context, f"{name} Body", rest.vertices, body_model.faces, armature)
+    blender_data.set_skin_weights(body, body_model.bone_names, body_model.skin_indices, body_model.skin_weights)
+    blender_data.set_region_groups(body, body_model.regions)
+    # Stand on the floor at the 3D cursor: the body model's origin is at the pelvis.
+    armature.location = context.scene.cursor.location
+    armature.location.z -= float(np.min(rest.vertices[:, 2]))
+    for obj, role in ((armature, "ARMATURE"), (body, "BODY")):
+        obj.editable_humans.role = role
+        obj.editable_humans.body_kind = body_model.kind
+        for key, value in (shape or {}).items():
+            if hasattr(obj.editable_humans.shape, key):  # Anny phenotypes (SMPL-X betas are not shown)
+                setattr(obj.editable_humans.shape, key, value)
+    for obj in context.view_layer.objects:
+        obj.select_set(False)
+    armature.select_set(True)
+    context.view_layer.objects.active = armature
+    return Avatar(armature, body, None)
+
+
+def by_name(armature_name: str) -> Avatar:
+    """The avatar whose armature has this name (long jobs re-find theirs when they finish:
+    Python references to Blender objects do not survive undo steps taken meanwhile)."""
+    avatar = avatar_of(bpy.data.objects.get(armature_name))
+    if avatar is None:
+        raise UserError(f"The avatar '{armature_name}' was deleted or renamed while the job ran: nothing was changed")
+    return avatar

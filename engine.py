@@ -1,0 +1,127 @@
+"""Loading the engine inside Blender: the checkpoint and body model named by the preferences,
+cached per path for the whole process (loading takes seconds, operators run often), torch
+threads and the cache folder from the preferences. Everything here runs on the main thread;
+the objects it returns are handed to worker threads read-only."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import bpy
+
+from .operators.base import UserError
+
+EXTENSION_DIR = Path(__file__).resolve().parent
+DEFAULT_CHECKPOINT = EXTENSION_DIR / "models" / "default.safetensors"
+CHECKPOINT_ENV = "EDITABLE_HUMANS_CHECKPOINT"  # overrides the preference (tests, scripts)
+
+_checkpoints: dict[tuple, object] = {}
+_decoders: dict[tuple, tuple] = {}
+
+
+def _preferences():
+    from .preferences import preferences
+
+    return preferences()
+
+
+def checkpoint_path() -> Path:
+    if os.environ.get(CHECKPOINT_ENV):
+        return Path(os.environ[CHECKPOINT_ENV])
+    prefs = _preferences()
+    if prefs is not None and prefs.checkpoint:
+        return Path(bpy.path.abspath(prefs.checkpoint))
+    return DEFAULT_CHECKPOINT
+
+
+def cache_folder() -> Path:
+    """The preference, else $EDITABLE_HUMANS_CACHE, else this extension's user folder (never
+    the extension's own folder, which is replaced on update)."""
+    prefs = _preferences()
+    if prefs is not None and prefs.cache_folder:
+        return Path(bpy.path.abspath(prefs.cache_folder))
+    if os.environ.get("EDITABLE_HUMANS_CACHE"):
+        return Path(os.environ["EDITABLE_HUMANS_CACHE"])
+    return Path(bpy.utils.extension_path_user(__package__, path="cache", create=True))
+
+
+def configure() -> None:
+    """Apply threads and cache folder before engine work (core reads the cache from the env)."""
+    import torch
+
+    os.environ["EDITABLE_HUMANS_CACHE"] = str(cache_folder())
+    prefs = _preferences()
+    threads = prefs.threads if prefs is not None else 0
+    torch.set_num_threads(threads or os.cpu_count() or 1)
+
+
+def device():
+    """The preferred torch device (CUDA only when this torch sees one)."""
+    import torch
+
+    prefs = _preferences()
+    if prefs is not None and prefs.device == "CUDA" and torch.cuda.is_available():
+        return torch.device("cuda")
+    return torch.device("cpu")
+
+
+def body_model(kind: str | None = None):
+    """The body model of this kind (default: the preference), loaded once per process."""
+    from .core.body import load_body
+
+    prefs = _preferences()
+    kind = kind or (prefs.body_model if prefs is not None else "anny")
+    if kind == "smplx":
+        folder = bpy.path.abspath(prefs.smplx_folder) if prefs is not None and prefs.smplx_folder else None
+        return load_body("smplx", folder=folder)
+    return load_body(kind)
+
+
+def checkpoint(body):
+    """The checkpoint of the preferences, checked against `body` (cached per path, file time and
+    body topology)."""
+    from .core.checkpoint import load_checkpoint
+
+    configure()
+    path = checkpoint_path()
+    if not path.is_file():
+        raise UserError(
+            f"No model checkpoint at {path}: set 'Model checkpoint' in Preferences > Add-ons > Editable "
+            f"Humans (or ${CHECKPOINT_ENV}), or install the extension build that ships models/default.safetensors")
+    key = (str(path.resolve()), path.stat().st_mtime_ns, body.kind, body.vertex_count)
+    if key not in _checkpoints:
+        _checkpoints[key] = load_checkpoint(path, body)
+    return _checkpoints[key]
+
+
+def decoders(model, where) -> tuple:
+    """The checkpoint's SDF and RGB decoders on device `where`, frozen and shared by every avatar
+    built from that checkpoint there."""
+    key = (id(model), str(where))
+    if key not in _decoders:
+        pair = model.decoders()
+        for decoder in pair:
+            decoder.requires_grad_(False).eval().to(where)
+        _decoders[key] = pair
+    return _decoders[key]
+
+
+def neural_avatar(model, body, body_vertices, geometry, texture):
+    """A NeuralAvatar on the preferred device from arrays: posed body vertices (M, 3), codebooks (M, F)."""
+    import torch
+
+    from .core.model import NeuralAvatar
+
+    where = device()
+    sdf, rgb = decoders(model, where)
+    tensors = [torch.as_tensor(a, dtype=torch.float32, device=where) for a in (body_vertices, geometry, texture)]
+    return NeuralAvatar(tensors[0], body.query_faces(), tensors[1], tensors[2], sdf, rgb)
+
+
+def load(avatar=None):
+    """(body model, checkpoint) for an avatar (its body kind, its topology checked) or, without
+    one, for a new avatar (the preferred body model)."""
+    body = body_model(avatar.kind if avatar is not None else None)
+    if avatar is not None:
+        avatar.check_topology(body)
+    return body, checkpoint(body)

@@ -1,0 +1,88 @@
+"""Extract the avatar's surface in the armature's current pose (marching cubes of the SDF, UV
+atlas, baked texture) as the avatar's surface mesh, skinned with the body's weights so that it
+follows the armature at once (a live preview until the next extraction)."""
+from __future__ import annotations
+
+import bpy
+import numpy as np
+
+from .long_job import LongJobOperator
+
+PREVIEW_VOXEL = 0.01  # metres
+WEIGHT_STEPS = 1024  # surface skin weights are rounded to 1/1024: vertex groups fill in few calls
+
+
+class EDITABLE_HUMANS_OT_extract(LongJobOperator):
+    """Extract (or update) the active avatar's textured surface from the body's current pose"""
+
+    bl_idname = "editable_humans.extract"
+    bl_label = "Extract Surface"
+
+    quality: bpy.props.EnumProperty(name="Quality", items=[
+        ("PREVIEW", "Preview", "1 cm voxels and vertex colours: quick"),
+        ("FINAL", "Final", "The engine's default grid (300^3-equivalent), UV atlas and baked texture"),
+    ])
+    voxel_size: bpy.props.FloatProperty(name="Voxel size", default=0.0, min=0.0, max=0.2, unit="LENGTH",
+                                        description="Overrides the quality's grid; 0: the quality's")
+    texture_size: bpy.props.IntProperty(name="Texture size", default=1024, min=64, max=8192)
+
+    def prepare(self, context):
+        from .. import avatars, blender_data, engine
+        from ..core.skin_transfer import transfer_skin
+        from ..core.workflow.extract import ExtractOptions, extract_steps
+
+        avatar = avatars.active(context)
+        body, model = engine.load(avatar)
+        vertices = avatar.posed_body(context)
+        neural = engine.neural_avatar(model, body, vertices, *avatar.codebooks(body))
+        transforms = blender_data.skinning_transforms(avatar.armature, body.bone_names)
+        final = self.quality == "FINAL"
+        options = ExtractOptions(voxel_size=self.voxel_size or (None if final else PREVIEW_VOXEL), atlas=final,
+                                 texture_size=self.texture_size)
+        name = avatar.armature.name
+
+        def steps():
+            mesh = yield from extract_steps(neural, options)
+            skin = transfer_skin(mesh.vertices, vertices, body.query_faces(), body.skin_indices, body.skin_weights,
+                                 transforms)
+            return mesh, skin
+
+        def apply(context, result):
+            mesh, skin = result
+            avatar = avatars.by_name(name)
+            data = blender_data.new_mesh(f"{name} Surface", skin.rest_vertices, mesh.faces, mesh.uv,
+                                         None if mesh.has_texture else mesh.vertex_colors)
+            image = blender_data.image_from_array(f"{name} Texture", mesh.texture / 255.0) if mesh.has_texture else None
+            data.materials.append(blender_data.surface_material(f"{name} Surface", image))
+            surface = avatar.surface
+            if surface is None:
+                surface = bpy.data.objects.new(f"{name} Surface", data)
+                context.collection.objects.link(surface)
+                surface.editable_humans.role = "SURFACE"
+                surface.editable_humans.body_kind = body.kind
+                blender_data.add_armature_modifier(surface, avatar.armature)
+            else:
+                old = surface.data
+                surface.data = data
+                surface.vertex_groups.clear()
+                remove_unused(old)
+            weights = np.round(skin.weights * WEIGHT_STEPS) / WEIGHT_STEPS
+            blender_data.set_skin_weights(surface, body.bone_names, skin.indices, weights)
+            avatar.body.hide_render = True  # renders show the surface; the body stays visible for editing
+            self.report({"INFO"}, f"Extracted '{surface.name}': {len(mesh.vertices)} vertices, {len(mesh.faces)} faces")
+
+        return steps(), apply
+
+
+def remove_unused(mesh) -> None:
+    """Drop a replaced surface mesh with its material and baked image when nothing else uses them."""
+    materials = [m for m in mesh.materials if m is not None]
+    if mesh.users == 0:
+        bpy.data.meshes.remove(mesh)
+    for material in materials:
+        images = [n.image for n in material.node_tree.nodes if n.type == "TEX_IMAGE" and n.image is not None]
+        if material.users == 0:
+            bpy.data.materials.remove(material)
+            for image in images:
+                if image.users <= 1:  # only its fake user
+                    bpy.data.images.remove(image)

@@ -1,0 +1,154 @@
+"""Fit a registered scan (paper Sec. 3.4): decoders frozen, a new geometry and texture codebook
+inverted from the scan. Import creates a new avatar in the registered shape and pose; Fit refits
+the active avatar."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import bpy
+from bpy_extras.io_utils import ImportHelper
+
+from .base import UserError
+from .long_job import LongJobOperator
+
+SCAN_FILTER = "*.obj;*.ply;*.glb;*.gltf"
+
+
+def scan_record(path: Path):
+    """The dataset record (scan + registered body files) of one scan file, found through the
+    CustomHumans / THuman2.0 layouts of core.scan."""
+    from ..core.scan.layouts import open_dataset
+
+    path = path.resolve()
+    if not path.is_file():
+        raise UserError(f"Scan file not found: {path}")
+    try:
+        records = list(open_dataset(path.parent.parent).records())
+    except ValueError:
+        records = []
+    record = next((r for r in records if r.scan_path.resolve() == path), None)
+    if record is None or (record.body_mesh is None and record.body_params is None):
+        raise UserError(
+            f"{path.name} has no registered body: expected {path.stem}_smpl.obj or {path.stem}.json beside it "
+            f"(CustomHumans layout) or mesh_smplx.obj / smplx_param.* (THuman2.0). Register it first: "
+            f"python -m core register --scan {path} --out {path.with_name(path.stem + '_smpl.obj')}")
+    return record
+
+
+def load_registered(path: Path, body):
+    """(scan, registered body, posed body vertices), refusing a body that does not sit in the scan."""
+    from ..core.scan.registration import check_registration
+
+    record = scan_record(path)
+    scan, registered = record.load()
+    vertices = registered.posed_vertices(body)
+    check_registration(scan, vertices, path.name)
+    return scan, registered, vertices
+
+
+class FitOperator(LongJobOperator):
+    """Shared by Import Scan and Fit: options, the job, and applying the codebooks."""
+
+    steps: bpy.props.IntProperty(name="Steps", default=300, min=1, max=5000, description="Optimisation budget")
+    geometry: bpy.props.BoolProperty(name="Geometry", default=True, description="Fit the geometry features")
+    texture: bpy.props.BoolProperty(name="Texture", default=True, description="Fit the texture features")
+    samples_mb: bpy.props.FloatProperty(name="Samples (MiB)", default=64.0, min=0.5, max=4096.0,
+                                        description="Ground-truth samples around the scan (cached per scan)")
+    points_per_step: bpy.props.IntProperty(name="Points per step", default=16384, min=256)
+    use_modal: bpy.props.BoolProperty(options={"HIDDEN", "SKIP_SAVE"})  # set by invoke: go modal after the browser
+
+    def fit_job(self, model, body, scan_path: Path, init):
+        """Load and check on the main thread (bad input fails at once), fit in the job."""
+        from ..core.workflow.fit import FitOptions, fit_scan_steps
+
+        if not (self.geometry or self.texture):
+            raise UserError("Nothing to fit: turn on Geometry and/or Texture")
+        scan, registered, vertices = load_registered(scan_path, body)
+        options = FitOptions(steps=self.steps, points_per_step=self.points_per_step, geometry=self.geometry,
+                             texture=self.texture)
+        steps = fit_scan_steps(model, body, scan, vertices, init, options, budget_bytes=int(self.samples_mb * 2**20))
+        return steps, scan, registered
+
+    def execute(self, context):
+        if self.use_modal and not bpy.app.background:
+            return self.start_modal(context)
+        return super().execute(context)
+
+
+class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
+    """Import a scan with its registered body and fit a new avatar to it"""
+
+    bl_idname = "editable_humans.import_scan"
+    bl_label = "Import Scan and Fit"
+
+    filter_glob: bpy.props.StringProperty(default=SCAN_FILTER, options={"HIDDEN"})
+
+    def invoke(self, context, event):
+        self.use_modal = True
+        return ImportHelper.invoke(self, context, event)
+
+    def prepare(self, context):
+        from .. import avatars, blender_data, engine
+        from ..core.synth.poses import axis_angle_to_rotations
+
+        body, model = engine.load()
+        path = Path(bpy.path.abspath(self.filepath))
+        steps, scan, registered = self.fit_job(model, body, path, None)
+
+        def apply(context, result):
+            geometry, texture = result
+            params = registered.params if registered.kind == body.kind else {}
+            avatar = avatars.create(context, body, params.get("shape", {}), path.stem)
+            if "pose" in params:
+                bones = params["pose"].get("bones", {})
+                blender_data.set_bone_poses(avatar.armature, body.bone_names, axis_angle_to_rotations(body, bones))
+            else:
+                self.report({"WARNING"}, f"{path.name}: the registration has no {body.kind} pose parameters; the "
+                                         f"avatar stands in the rest pose with the default shape")
+            avatar.write(geometry.numpy(), texture.numpy())
+            avatar.armature.editable_humans.scan_path = str(path)
+            reference = bpy.data.objects.new(f"{path.stem} Scan", blender_data.new_mesh(
+                f"{path.stem} Scan", scan.vertices, scan.faces, scan.face_uvs,
+                None if scan.has_texture else scan.vertex_colors))
+            image = blender_data.image_from_array(f"{path.stem} Scan", scan.texture / 255.0) if scan.has_texture else None
+            reference.data.materials.append(blender_data.surface_material(f"{path.stem} Scan", image))
+            context.collection.objects.link(reference)
+            reference.parent = avatar.armature
+            reference.editable_humans.role = "SCAN"
+            reference.hide_render = True
+            self.report({"INFO"}, f"Fitted '{avatar.armature.name}' to {path.name}")
+
+        return steps, apply
+
+
+class EDITABLE_HUMANS_OT_fit(FitOperator):
+    """Fit the active avatar's features to a registered scan (its own scan when no file is given)"""
+
+    bl_idname = "editable_humans.fit"
+    bl_label = "Fit to Scan"
+
+    filepath: bpy.props.StringProperty(name="Scan", subtype="FILE_PATH",
+                                       description="Registered scan; empty: the avatar's scan")
+
+    def prepare(self, context):
+        from .. import avatars, engine
+
+        avatar = avatars.active(context)
+        body, model = engine.load(avatar)
+        path = self.filepath or avatar.armature.editable_humans.scan_path
+        if not path:
+            raise UserError(f"'{avatar.armature.name}' has no scan: pick a registered scan file to fit")
+        # Fitting one kind keeps the other: start from the avatar's; both start from the model's mean.
+        init = None if (self.geometry and self.texture) else avatar.codebooks(body)
+        path = Path(bpy.path.abspath(path))
+        steps, _, _ = self.fit_job(model, body, path, init)
+        name = avatar.armature.name
+
+        def apply(context, result):
+            geometry, texture = result
+            avatar = avatars.by_name(name)
+            avatar.write(geometry.numpy() if self.geometry else None, texture.numpy() if self.texture else None)
+            avatar.armature.editable_humans.scan_path = str(path)
+            self.report({"INFO"}, f"Fitted '{avatar.armature.name}' to {path.name}")
+
+        return steps, apply

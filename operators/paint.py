@@ -1,0 +1,151 @@
+"""Paint and refit (paper Sec. 3.4, "Personalized texture drawing"): render views of the avatar
+into Blender images, keeping each pixel's surface point in a companion float image; after the
+artist paints on them (Image Editor, Texture Paint), refit only the texture features to the paint."""
+from __future__ import annotations
+
+import bpy
+import numpy as np
+
+from .base import UserError
+from .long_job import LongJobOperator
+
+RING_VIEW_NAMES = ("Front", "Left", "Back", "Right")  # core's ring cameras at 0/90/180/270 degrees
+# Custom properties of a paint-view image: its avatar's body, companion points image, the
+# fingerprint of the surface it shows, its camera (origin 3, rotation 9, focal) and view number.
+BODY, POINTS, FINGERPRINT, CAMERA, VIEW = (f"editable_humans_{k}" for k in ("body", "points", "fingerprint",
+                                                                              "camera", "view"))
+
+
+def view_images(body) -> list:
+    """The paint-view images rendered from this body, in view order."""
+    return sorted((i for i in bpy.data.images if i.get(BODY) == body and POINTS in i), key=lambda i: i[VIEW])
+
+
+def engine_avatar(context, avatar):
+    """(body model, NeuralAvatar) of an avatar in its current pose."""
+    from .. import engine
+
+    body, model = engine.load(avatar)
+    return body, engine.neural_avatar(model, body, avatar.posed_body(context), *avatar.codebooks(body))
+
+
+class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
+    """Render the active avatar into images to paint on (front/back/sides or the active camera)"""
+
+    bl_idname = "editable_humans.render_views"
+    bl_label = "Render Paint Views"
+
+    views: bpy.props.EnumProperty(name="Views", items=[
+        ("RING", "Front/Back/Sides", "Four cameras around the body"),
+        ("CAMERA", "Active Camera", "The scene's active camera"),
+    ])
+    resolution: bpy.props.IntProperty(name="Resolution", default=512, min=64, max=4096)
+
+    def prepare(self, context):
+        import torch
+
+        from .. import avatars, blender_data
+        from ..core.progress import Progress
+        from ..core.train.render import Camera
+        from ..core.workflow.refit import render_paint_views
+
+        avatar = avatars.active(context)
+        _, neural = engine_avatar(context, avatar)
+        cameras, names = None, RING_VIEW_NAMES
+        if self.views == "CAMERA":
+            camera = context.scene.camera
+            if camera is None:
+                raise UserError("The scene has no active camera: add one (or render Front/Back/Sides)")
+            origin, rotation, focal = blender_data.camera_in_space(camera, avatar.armature, self.resolution)
+            cameras = [Camera(torch.tensor(origin, dtype=torch.float32), torch.tensor(rotation, dtype=torch.float32),
+                              focal, self.resolution)]
+            names = (camera.name,)
+        resolution, name = self.resolution, avatar.armature.name
+
+        def steps():
+            yield Progress(0, 1, "rendering paint views")
+            return render_paint_views(neural, cameras, resolution)
+
+        def apply(context, views):
+            avatar = avatars.by_name(name)
+            for old in view_images(avatar.body):  # a new render replaces the avatar's views
+                if old[POINTS] is not None:
+                    bpy.data.images.remove(old[POINTS])
+                bpy.data.images.remove(old)
+            images = []
+            for k, (label, camera) in enumerate(zip(names, views.cameras)):
+                image = blender_data.image_from_array(f"{name} {label}", views.images[k])
+                points = np.concatenate([views.points[k], views.mask[k][..., None]], axis=2)
+                image[POINTS] = blender_data.image_from_array(f"{name} {label} Points", points, float_buffer=True)
+                image[BODY], image[FINGERPRINT], image[VIEW] = avatar.body, views.fingerprint, k
+                image[CAMERA] = [*camera.origin.tolist(), *camera.rotation.reshape(-1).tolist(), camera.focal]
+                images.append(image)
+            for area in context.screen.areas if context.screen else ():
+                if area.type == "IMAGE_EDITOR":
+                    area.spaces.active.image = images[0]
+            self.report({"INFO"}, f"Rendered {len(images)} paint view(s) of '{name}': paint on them, then Refit Texture")
+
+        return steps(), apply
+
+
+class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
+    """Refit the active avatar's texture features to its painted views (geometry is not touched)"""
+
+    bl_idname = "editable_humans.refit_texture"
+    bl_label = "Refit Texture"
+
+    image: bpy.props.StringProperty(name="Image", description="A painted view; empty: all views of the active avatar")
+    steps: bpy.props.IntProperty(name="Steps", default=200, min=1, max=5000)
+    only_changed: bpy.props.BoolProperty(name="Only painted areas", default=True,
+                                         description="Free only the features under painted pixels")
+
+    def prepare(self, context):
+        import torch
+
+        from .. import avatars, blender_data
+        from ..core.progress import Progress
+        from ..core.train.render import Camera
+        from ..core.workflow.refit import PaintViews, RefitOptions, avatar_fingerprint, refit_texture_steps
+
+        avatar = avatars.active(context)
+        _, neural = engine_avatar(context, avatar)
+        fingerprint = avatar_fingerprint(neural)
+        if self.image:
+            chosen = bpy.data.images.get(self.image)
+            if chosen is None or FINGERPRINT not in chosen or chosen.get(POINTS) is None:
+                raise UserError(f"Image '{self.image}' was not made by Render Paint Views: render the avatar's views "
+                                f"(Humans > Paint) and paint on those")
+            if chosen[BODY] != avatar.body:
+                raise UserError(f"Image '{self.image}' shows another avatar: make '{avatar.armature.name}' active or "
+                                f"paint on its own views")
+            fingerprint = chosen[FINGERPRINT]  # the engine refuses it if the avatar changed since
+        batch = [i for i in view_images(avatar.body) if i[FINGERPRINT] == fingerprint]
+        if not batch:
+            raise UserError(f"'{avatar.armature.name}' has no paint views of its current pose and geometry: "
+                            f"Render Paint Views (again), paint, then refit")
+        edited, points = [], []
+        for image in batch:
+            painted, where = blender_data.image_to_array(image), blender_data.image_to_array(image[POINTS])
+            if painted.shape != where.shape:
+                raise UserError(f"Image '{image.name}' was resized after rendering: render the views again")
+            edited.append(painted[..., :3])
+            points.append(where)
+        edited, points = np.stack(edited), np.stack(points)
+        mask = points[..., 3] > 0.5
+        cameras = [Camera(torch.tensor(i[CAMERA][:3]), torch.tensor(i[CAMERA][3:12]).reshape(3, 3), i[CAMERA][12],
+                          i.size[0]) for i in batch]
+        options, only_changed, name = RefitOptions(steps=self.steps), self.only_changed, avatar.armature.name
+
+        def steps():
+            yield Progress(0, options.steps, "colours of the rendered views")
+            surface = np.ascontiguousarray(points[..., :3])
+            rendered = np.zeros_like(edited)  # what the views showed before painting
+            rendered[mask] = neural.rgb(torch.from_numpy(surface[mask])).float().cpu().numpy()
+            views = PaintViews(rendered, mask, surface, cameras, fingerprint)
+            return (yield from refit_texture_steps(neural, views, edited, only_changed, options))
+
+        def apply(context, texture):
+            avatars.by_name(name).write(texture=texture.cpu().numpy())
+            self.report({"INFO"}, f"Refitted the texture of '{name}' to {len(batch)} painted view(s)")
+
+        return steps(), apply

@@ -1,0 +1,57 @@
+"""Swap features between avatars (paper Sec. 3.4, "Local editing"): copy the geometry and/or
+texture rows of selected body vertices (Edit Mode) or a vertex group from a source avatar."""
+from __future__ import annotations
+
+import bpy
+
+from .base import HardenedOperator, UserError
+
+
+class EDITABLE_HUMANS_OT_swap(HardenedOperator):
+    """Copy features from the source avatar into the active one, on the selected body vertices or a vertex group"""
+
+    bl_idname = "editable_humans.swap"
+    bl_label = "Swap Features"
+
+    source: bpy.props.StringProperty(name="Source", description="Armature of the avatar to copy from")
+    vertex_group: bpy.props.StringProperty(name="Vertex group", description="Empty: the Edit Mode selection")
+    geometry: bpy.props.BoolProperty(name="Geometry", default=True)
+    texture: bpy.props.BoolProperty(name="Texture", default=True)
+    feather: bpy.props.IntProperty(name="Feather", min=0, max=20, description="Rings of vertices blended at the seam")
+
+    def run(self, context):
+        from .. import avatars, blender_data, engine
+        from ..core.workflow.edit import swap
+
+        if not (self.geometry or self.texture):
+            raise UserError("Nothing to swap: turn on Geometry and/or Texture")
+        target = avatars.active(context)
+        source = avatars.avatar_of(bpy.data.objects.get(self.source))
+        if source is None:
+            raise UserError(f"No source avatar '{self.source}': pick the avatar to copy from in Humans > Edit")
+        if source.armature == target.armature:
+            raise UserError("The source is the active avatar itself: pick another avatar to copy from")
+        body, _ = engine.load(target)
+        if source.kind != target.kind or len(source.body.data.vertices) != len(target.body.data.vertices):
+            raise UserError(f"'{source.armature.name}' ({source.kind}, {len(source.body.data.vertices)} vertices) "
+                            f"and '{target.armature.name}' ({target.kind}, {len(target.body.data.vertices)} vertices) "
+                            f"have different body topologies: features only swap between avatars of one body model")
+        if self.vertex_group:
+            if self.vertex_group not in target.body.vertex_groups:
+                raise UserError(f"'{target.body.name}' has no vertex group '{self.vertex_group}'")
+            vertices = blender_data.vertex_group_members(target.body, self.vertex_group)
+            where = f"vertex group '{self.vertex_group}'"
+        else:
+            vertices = blender_data.selected_vertices(target.body)
+            where = "the selected vertices"
+        if not len(vertices):
+            raise UserError(f"No vertices to swap: {where} of '{target.body.name}' is empty (select body "
+                            f"vertices in Edit Mode, or choose a vertex group)")
+        geometry, texture = swap(*target.codebooks(body), *source.codebooks(body), vertices, geometry=self.geometry,
+                                 texture=self.texture, feather_rings=self.feather, faces=body.faces)
+        target.write(geometry if self.geometry else None, texture if self.texture else None)
+        if target.was_editing:
+            bpy.ops.object.mode_set(mode="EDIT")
+        self.report({"INFO"}, f"Copied {' and '.join(k for k in ('geometry', 'texture') if getattr(self, k))} of "
+                              f"{len(vertices)} vertices from '{source.armature.name}'")
+        return {"FINISHED"}

@@ -1,0 +1,39 @@
+"""Image Editor sidebar, tab "Humans": paint on the avatar's rendered views and refit its texture."""
+import bpy
+
+from .humans import active_avatar, draw_job
+
+
+class EDITABLE_HUMANS_PT_image_paint(bpy.types.Panel):
+    bl_idname = "EDITABLE_HUMANS_PT_image_paint"
+    bl_label = "Paint and Refit"
+    bl_space_type = "IMAGE_EDITOR"
+    bl_region_type = "UI"
+    bl_category = "Humans"
+
+    def draw(self, context):
+        from ..operators.paint import FINGERPRINT
+
+        layout = self.layout
+        busy = draw_job(layout)
+        column = layout.column()
+        column.enabled = not busy
+        avatar = active_avatar(context)
+        if avatar is None:
+            column.label(text="Select an avatar in the 3D View", icon="INFO")
+            return
+        settings = avatar.armature.editable_humans
+        column.label(text=f"Avatar: {avatar.armature.name}", icon="OUTLINER_OB_ARMATURE")
+        column.prop(settings, "views")
+        column.prop(settings, "view_resolution")
+        operator = column.operator("editable_humans.render_views", icon="RENDER_STILL")
+        operator.views, operator.resolution = settings.views, settings.view_resolution
+        space = context.space_data
+        image = getattr(space, "image", None)
+        if image is None or FINGERPRINT not in image:
+            column.label(text="Show one of the rendered views to paint it", icon="INFO")
+            return
+        column.prop(space, "ui_mode", text="Mode")  # Paint: Blender's texture paint on the view
+        column.operator("editable_humans.refit_texture", text="Refit Texture (All Views)", icon="TPAINT_HLT")
+        operator = column.operator("editable_humans.refit_texture", text="Refit Texture (This View)")
+        operator.image = image.name

@@ -1,0 +1,394 @@
+"""The artist's workflow through the installed extension: avatars, fit, swap, paint and refit,
+extraction in a pose, undo, save/reload, cancel, and bad input (each refused with a message and
+no change)."""
+import importlib
+import shutil
+
+import numpy as np
+import pytest
+
+FAST_FIT = dict(steps=3, samples_mb=1.0, points_per_step=2048)
+COARSE = dict(quality="PREVIEW", voxel_size=0.03)
+
+
+@pytest.fixture
+def ops(scene, checkpoint):
+    import bpy
+
+    return bpy.ops.editable_humans
+
+
+@pytest.fixture
+def scan_path(synth_dir):
+    return synth_dir / "0000" / "mesh-f00000.obj"
+
+
+def sub(installed, name):
+    """A module of the installed extension (engine, avatars: imported on first use)."""
+    return importlib.import_module(f"{installed.__name__}.{name}")
+
+
+def new_avatar(ops, **kwargs):
+    import bpy
+
+    assert ops.new_avatar(**kwargs) == {"FINISHED"}
+    return bpy.context.view_layer.objects.active
+
+
+def parts(installed, armature):
+    return sub(installed, 'avatars').avatar_of(armature)
+
+
+def codebooks(installed, armature):
+    body = parts(installed, armature).body
+    data = installed.blender_data
+    return data.read_codebook(body, "geometry"), data.read_codebook(body, "texture")
+
+
+def user_error(monkeypatch, operator, match, **kwargs):
+    """The user-facing path: the operator reports an error (RuntimeError from bpy.ops)."""
+    monkeypatch.setenv("EDITABLE_HUMANS_RAISE_ERRORS", "0")
+    with pytest.raises(RuntimeError, match=match):
+        operator(**kwargs)
+    monkeypatch.setenv("EDITABLE_HUMANS_RAISE_ERRORS", "1")
+
+
+def snapshot(installed):
+    """Everything the workflow may change: objects, images, meshes and every avatar's codebooks."""
+    import bpy
+
+    books = {o.name: codebooks(installed, o) for o in bpy.data.objects if o.editable_humans.role == "ARMATURE"}
+    return sorted(bpy.data.objects.keys()), sorted(bpy.data.images.keys()), sorted(bpy.data.meshes.keys()), books
+
+
+def assert_unchanged(installed, before):
+    after = snapshot(installed)
+    assert after[:3] == before[:3]
+    for name, (geometry, texture) in before[3].items():
+        np.testing.assert_array_equal(after[3][name][0], geometry)
+        np.testing.assert_array_equal(after[3][name][1], texture)
+
+
+def test_new_avatar_from_entry_and_from_samples(ops, installed):
+    from core.checkpoint import load_checkpoint
+
+    model = load_checkpoint(sub(installed, 'engine').checkpoint_path())
+    armature = new_avatar(ops, source="DICTIONARY", subject=1)
+    avatar = parts(installed, armature)
+    assert avatar.body.parent == armature and avatar.body.editable_humans.role == "BODY"
+    assert sum(a.name.startswith("editable_humans_") for a in avatar.body.data.attributes) == 4
+    geometry, texture = codebooks(installed, armature)
+    np.testing.assert_array_equal(geometry, model.dictionary.geometry[1].numpy())
+    np.testing.assert_array_equal(texture, model.dictionary.texture[1].numpy())
+
+    sampled = new_avatar(ops, source="SAMPLE", seed_geometry=1, seed_texture=2)
+    g1, t1 = codebooks(installed, sampled)
+    assert not np.array_equal(g1, geometry)
+    assert ops.sample(geometry=False, texture=True, seed_texture=7) == {"FINISHED"}
+    g2, t2 = codebooks(installed, sampled)
+    np.testing.assert_array_equal(g2, g1)  # texture sampled independently of geometry
+    assert not np.array_equal(t2, t1)
+
+
+def test_import_scan_fits_a_new_avatar_in_the_registered_shape(ops, installed, scan_path):
+    import json
+
+    import bpy
+
+    assert ops.import_scan(filepath=str(scan_path), **FAST_FIT) == {"FINISHED"}
+    armature = bpy.context.view_layer.objects.active
+    avatar = parts(installed, armature)
+    shape = json.loads(scan_path.with_suffix(".json").read_text())["body"]["shape"]
+    assert armature.editable_humans.shape.height == pytest.approx(shape["height"])
+    assert armature.editable_humans.scan_path == str(scan_path)
+    (scan,) = [o for o in armature.children if o.editable_humans.role == "SCAN"]
+    assert scan.data.materials[0].node_tree.nodes.get("Image Texture").image.size[0] == 1024
+    geometry, texture = codebooks(installed, armature)
+    assert geometry.shape == (13718, 32) and texture.shape == (13718, 32)
+    # The avatar's posed body is the registered one (the fit used it).
+    from core.scan.registration import load_body_mesh
+
+    registered = load_body_mesh(scan_path.with_name("mesh-f00000_smpl.obj"), up="y").vertices
+    assert np.abs(avatar.posed_body(bpy.context) - registered).max() < 1e-3
+
+
+def test_fit_is_one_undo_step(ops, installed, scan_path):
+    import bpy
+
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    name = armature.name
+    before = codebooks(installed, armature)
+    bpy.ops.ed.undo_push(message="before fit")  # the bpy module starts its undo system on the first push
+    # ("EXEC_DEFAULT", True): push an undo step, as Blender does for operators run from the UI.
+    assert ops.fit("EXEC_DEFAULT", True, filepath=str(scan_path), geometry=False, **FAST_FIT) == {"FINISHED"}
+    fitted = codebooks(installed, armature)
+    np.testing.assert_array_equal(fitted[0], before[0])  # geometry off: kept
+    assert not np.array_equal(fitted[1], before[1])
+    assert bpy.ops.ed.undo() == {"FINISHED"}
+    restored = codebooks(installed, bpy.data.objects[name])  # undo rebuilt the objects
+    np.testing.assert_array_equal(restored[1], before[1])
+
+
+def test_swap_on_a_vertex_group_changes_only_its_rows(ops, installed):
+    import bpy
+
+    source = new_avatar(ops, source="DICTIONARY", subject=1)
+    target = new_avatar(ops, source="DICTIONARY", subject=0)
+    before = codebooks(installed, target)
+    body = parts(installed, target).body
+    rows = installed.blender_data.vertex_group_members(body, "region_upper_body")
+    assert ops.swap(source=source.name, vertex_group="region_upper_body", texture=False) == {"FINISHED"}
+    after = codebooks(installed, target)
+    inside = np.zeros(13718, bool)
+    inside[rows] = True
+    np.testing.assert_array_equal(after[0][inside], codebooks(installed, source)[0][inside])
+    np.testing.assert_array_equal(after[0][~inside], before[0][~inside])
+    np.testing.assert_array_equal(after[1], before[1])  # texture off
+
+    # Edit Mode selection: two vertices, geometry and texture.
+    bpy.context.view_layer.objects.active = body
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="DESELECT")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    body.data.vertices[10].select = body.data.vertices[20].select = True
+    bpy.ops.object.mode_set(mode="EDIT")
+    assert ops.swap(source=source.name) == {"FINISHED"}
+    assert bpy.context.mode == "EDIT_MESH"
+    bpy.ops.object.mode_set(mode="OBJECT")
+    final = codebooks(installed, target)
+    changed = np.flatnonzero((final[1] != after[1]).any(1))
+    assert set(changed) <= {10, 20} and len(changed) > 0
+
+
+def test_swap_refuses_bad_input(ops, installed, monkeypatch):
+    import bpy
+
+    user_error(monkeypatch, ops.swap, "No active avatar", source="x")
+    source = new_avatar(ops, source="DICTIONARY", subject=1)
+    target = new_avatar(ops, source="DICTIONARY", subject=0)
+    before = snapshot(installed)
+    user_error(monkeypatch, ops.swap, "No source avatar 'nobody'", source="nobody")
+    user_error(monkeypatch, ops.swap, "source is the active avatar", source=target.name)
+    body = parts(installed, target).body
+    body.data.vertices.foreach_set("select", np.zeros(13718, bool))
+    user_error(monkeypatch, ops.swap, "No vertices to swap", source=source.name)
+    assert_unchanged(installed, before)
+
+    # A source of another topology (its body mesh edited): refused, nothing changes.
+    source_body = parts(installed, source).body
+    bpy.context.view_layer.objects.active = source_body
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="DESELECT")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    source_body.data.vertices[0].select = True
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.delete(type="VERT")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    bpy.context.view_layer.objects.active = target
+    target_before = codebooks(installed, target)
+    user_error(monkeypatch, ops.swap, "different body topologies", source=source.name, vertex_group="region_head")
+    np.testing.assert_array_equal(codebooks(installed, target)[0], target_before[0])
+    # The edited body itself as the target.
+    bpy.context.view_layer.objects.active = source
+    user_error(monkeypatch, ops.extract, "13717 vertices but its body model has 13718", **COARSE)
+
+
+def test_paint_views_and_refit_change_the_texture_only(ops, installed, monkeypatch):
+    import bpy
+
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    before = codebooks(installed, armature)
+    assert ops.render_views(resolution=64) == {"FINISHED"}
+    paint = installed.operators.paint
+    views = paint.view_images(parts(installed, armature).body)
+    assert [v.name for v in views] == [f"{armature.name} {n}" for n in paint.RING_VIEW_NAMES]
+    points = installed.blender_data.image_to_array(views[0][paint.POINTS])
+    mask = points[..., 3] > 0.5
+    assert mask.mean() > 0.05 and np.abs(points[mask, :3]).max() < 1.2  # surface points, armature space
+
+    # "Paint a logo": a red block over the middle of the front view.
+    pixels = installed.blender_data.image_to_array(views[0])
+    block = np.zeros(mask.shape, bool)
+    block[20:40, 24:40] = True
+    pixels[block & mask, :3] = (1.0, 0.0, 0.0)
+    views[0].pixels.foreach_set(np.ascontiguousarray(pixels[::-1]).ravel())
+    assert ops.refit_texture(steps=5) == {"FINISHED"}
+    geometry, texture = codebooks(installed, armature)
+    np.testing.assert_array_equal(geometry, before[0])
+    changed = (texture != before[1]).any(1)
+    assert 0 < changed.sum() < 2000  # only rows under the paint move
+
+    # Bad input: an image that is no paint view, and views of an older pose.
+    other = bpy.data.images.new("plain", 64, 64)
+    snap = snapshot(installed)
+    user_error(monkeypatch, ops.refit_texture, "'plain' was not made by Render Paint Views", image="plain")
+    armature.pose.bones["upperarm01.L"].rotation_quaternion = (0.9, 0.0, 0.0, 0.44)
+    user_error(monkeypatch, ops.refit_texture, "no paint views of its current pose")
+    assert_unchanged(installed, snap)
+    bpy.data.images.remove(other)
+
+
+def distance_to(points, vertices):
+    from scipy.spatial import cKDTree
+
+    return cKDTree(vertices).query(points)[0]
+
+
+def surface_vertices(installed, surface):
+    import bpy
+
+    return installed.blender_data.evaluated_vertices(surface, bpy.context.evaluated_depsgraph_get())
+
+
+def test_extraction_follows_the_pose_and_the_surface_follows_the_armature(ops, installed, tmp_path):
+    import bpy
+
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    avatar = parts(installed, armature)
+    rest_body = avatar.posed_body(bpy.context)
+    bones = armature.pose.bones
+    bones["upperarm01.L"].rotation_mode = "XYZ"
+    bones["upperarm01.L"].rotation_euler = (0.0, 0.0, 1.2)
+    bones["upperleg01.R"].rotation_mode = "XYZ"
+    bones["upperleg01.R"].rotation_euler = (0.8, 0.0, 0.0)
+    posed_body = avatar.posed_body(bpy.context)
+    moved = np.linalg.norm(posed_body - rest_body, axis=1) > 0.15
+    assert ops.extract(**COARSE) == {"FINISHED"}
+    surface = parts(installed, armature).surface
+    assert surface.parent == armature and surface.modifiers[0].type == "ARMATURE"
+    vertices = surface_vertices(installed, surface)
+    assert np.percentile(distance_to(vertices, posed_body), 95) < 0.08
+    # Near the moved limbs the surface is at the posed body, not at the rest pose.
+    near_limb = distance_to(vertices, posed_body[moved]) < 0.03
+    assert near_limb.sum() > 50
+    assert np.median(distance_to(vertices[near_limb], rest_body[moved])) > 0.1
+
+    # Live preview: a new pose moves the surface with the body before any re-extraction.
+    bones["upperarm01.L"].rotation_euler = (0.0, 0.0, -0.3)
+    new_body = avatar.posed_body(bpy.context)
+    follows = surface_vertices(installed, surface)
+    assert np.percentile(distance_to(follows, new_body), 95) < 0.08
+    assert np.abs(follows - vertices).max() > 0.2
+
+    # Blender's own exporters take the result.
+    bpy.context.view_layer.objects.active = surface
+    for obj in bpy.context.view_layer.objects:
+        obj.select_set(obj == surface)
+    assert bpy.ops.export_scene.gltf(filepath=str(tmp_path / "a.glb"), use_selection=True) == {"FINISHED"}
+    assert bpy.ops.wm.obj_export(filepath=str(tmp_path / "a.obj"), export_selected_objects=True) == {"FINISHED"}
+    assert (tmp_path / "a.glb").stat().st_size > 10_000 and (tmp_path / "a.obj").stat().st_size > 10_000
+
+
+def test_save_reload_extract_gives_the_same_surface(ops, installed, tmp_path):
+    import bpy
+
+    armature = new_avatar(ops, source="DICTIONARY", subject=1)
+    name = armature.name
+    armature.pose.bones["lowerarm01.R"].rotation_quaternion = (0.9, 0.3, 0.0, 0.0)
+    assert ops.extract(**COARSE) == {"FINISHED"}
+    first = surface_vertices(installed, parts(installed, armature).surface)
+    path = tmp_path / "avatar.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    bpy.context.view_layer.objects.active = bpy.data.objects[name]
+    assert ops.extract(**COARSE) == {"FINISHED"}
+    surfaces = [o for o in bpy.data.objects if o.editable_humans.role == "SURFACE"]
+    assert len(surfaces) == 1  # updated in place
+    np.testing.assert_allclose(surface_vertices(installed, surfaces[0]), first, atol=1e-5)
+
+
+def test_cancel_leaves_everything_as_it_was(ops, installed, scan_path, monkeypatch):
+    """The modal path's cancel: prepare, start the worker, cancel; apply never runs."""
+    long_job = installed.operators.long_job
+
+    def run_and_cancel(self, context):
+        steps, apply = self.prepare(context)
+        job = long_job.Job(self.bl_label, steps).start()
+        job.cancel()
+        assert job.wait(120) and job.cancelled
+        return {"CANCELLED"}
+
+    new_avatar(ops, source="DICTIONARY", subject=0)
+    before = snapshot(installed)
+    monkeypatch.setattr(long_job.LongJobOperator, "run", run_and_cancel)
+    for operator, kwargs in ((ops.fit, dict(filepath=str(scan_path), **FAST_FIT)), (ops.extract, COARSE),
+                             (ops.render_views, dict(resolution=64)), (ops.import_scan, dict(filepath=str(scan_path)))):
+        assert operator(**kwargs) == {"CANCELLED"}
+        assert_unchanged(installed, before)
+
+
+def test_second_long_job_is_refused(ops, installed, monkeypatch):
+    import threading
+
+    from core.progress import Progress
+
+    long_job = installed.operators.long_job
+    new_avatar(ops, source="DICTIONARY", subject=0)
+    gate = threading.Event()
+
+    def waiting():
+        gate.wait()
+        yield Progress(1, 1)
+
+    long_job.ACTIVE_JOB = long_job.Job("Fit to Scan", waiting()).start()
+    before = snapshot(installed)
+    try:
+        user_error(monkeypatch, ops.extract, "'Fit to Scan' is still running", **COARSE)
+        assert ops.cancel_job() == {"FINISHED"}
+    finally:
+        gate.set()
+        long_job.ACTIVE_JOB.wait(10)
+    assert long_job.ACTIVE_JOB.cancelled
+    assert_unchanged(installed, before)
+
+
+def test_bad_scans_and_checkpoints_are_refused(ops, installed, scan_path, checkpoint, tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from core.checkpoint import BodyIdentity, load_checkpoint, save_checkpoint
+
+    before = snapshot(installed)
+    user_error(monkeypatch, ops.extract, "No active avatar", **COARSE)
+    # Unregistered: the scan alone.
+    alone = tmp_path / "alone" / "0000"
+    alone.mkdir(parents=True)
+    for suffix in (".obj", ".mtl", ".png"):
+        shutil.copy(scan_path.with_suffix(suffix), alone)
+    user_error(monkeypatch, ops.import_scan, "has no registered body.*python -m core register",
+               filepath=str(alone / scan_path.name))
+    # Far away: the registered body moved 30 cm sideways.
+    far = tmp_path / "far" / "0000"
+    shutil.copytree(scan_path.parent, far)
+    smpl = far / "mesh-f00000_smpl.obj"
+    lines = []
+    for line in smpl.read_text().splitlines():
+        if line.startswith("v "):
+            _, x, y, z = line.split()[:4]
+            line = f"v {float(x) + 0.3} {y} {z}"
+        lines.append(line)
+    smpl.write_text("\n".join(lines) + "\n")
+    user_error(monkeypatch, ops.import_scan, "is not registered to it", filepath=str(far / scan_path.name))
+    # Missing, and made for another body topology.
+    monkeypatch.setenv("EDITABLE_HUMANS_CHECKPOINT", str(tmp_path / "none.safetensors"))
+    user_error(monkeypatch, ops.new_avatar, "No model checkpoint at .*none.safetensors.*Preferences")
+    model = load_checkpoint(checkpoint)
+    other = replace(model, body=BodyIdentity("anny", 13718, 27000, "0123456789abcdef"))
+    monkeypatch.setenv("EDITABLE_HUMANS_CHECKPOINT", str(save_checkpoint(tmp_path / "other.safetensors", other)))
+    user_error(monkeypatch, ops.new_avatar, "was made for body anny .*load it with the body it was trained on")
+    assert_unchanged(installed, before)
+
+
+def test_preferences_defaults(installed):
+    import bpy
+
+    prefs = bpy.context.preferences.addons[installed.__name__].preferences
+    assert prefs.checkpoint == "" and prefs.body_model == "anny" and prefs.device == "CPU"
+    assert sub(installed, 'engine').DEFAULT_CHECKPOINT.parent.parent == sub(installed, 'engine').EXTENSION_DIR
+    user_dir = bpy.utils.extension_path_user(installed.__name__)
+    prefs.cache_folder = ""
+    monkey_cache = sub(installed, 'engine').os.environ.pop("EDITABLE_HUMANS_CACHE")
+    try:
+        assert str(sub(installed, 'engine').cache_folder()).startswith(user_dir)
+        assert not str(sub(installed, 'engine').cache_folder()).startswith(str(sub(installed, 'engine').EXTENSION_DIR))
+    finally:
+        sub(installed, 'engine').os.environ["EDITABLE_HUMANS_CACHE"] = monkey_cache

@@ -1,0 +1,295 @@
+"""Fitting accuracy (DESIGN §7) and the baselines it is compared with, plus the `evaluate` command.
+
+Metrics, as the official tools/evaluate.py defines them, with one change: distances are from
+points sampled by area on one mesh to the other *surface* (closest point on its triangles), not
+to a second point sample, so a perfect prediction scores 0 instead of the sampling noise
+(~0.5 mm at 1M points). Chamfer: mean prediction->scan and scan->prediction distance, in mm,
+reported separately. Normal consistency: mean |n . n'| (face normals at the sample and at its
+closest point), averaged over both directions. F-score at tau = 1 cm (fraction, not %).
+
+Baselines on the same scans: the bare registered body, and SMPL+D (Alldieck et al. 2019 style):
+the body subdivided once, one free 3D offset per vertex fitted to the scan with a symmetric
+point-to-point loss and a Laplacian smoothness term, coloured per vertex from the scan.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator):
+    """`count` points uniform by area: (points (N, 3), face ids (N,), barycentrics (N, 3))."""
+    corners = vertices[faces]
+    areas = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    if not areas.sum() > 0:
+        raise ValueError("mesh has no area: nothing to sample")
+    face = rng.choice(len(faces), size=count, p=areas / areas.sum())
+    r1, r2 = np.sqrt(rng.random(count)), rng.random(count)
+    bary = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
+    return np.einsum("nk,nkc->nc", bary, corners[face]), face, bary
+
+
+def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    corners = vertices[faces]
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    return normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-20)
+
+
+def surface_metrics(pred_vertices, pred_faces, gt_vertices, gt_faces, points: int = 200_000, tau: float = 0.01,
+                    seed: int = 0) -> dict[str, float]:
+    """{"chamfer_pred_to_gt_mm", "chamfer_gt_to_pred_mm", "normal_consistency", "fscore", ...}."""
+    from ..scan.distance import MeshQuery
+
+    meshes = [(np.asarray(pred_vertices, np.float64), np.asarray(pred_faces, np.int64)),
+              (np.asarray(gt_vertices, np.float64), np.asarray(gt_faces, np.int64))]
+    rng = np.random.default_rng(seed)
+    distances, dots = [], []
+    for (src_v, src_f), (dst_v, dst_f) in (meshes, meshes[::-1]):
+        x, face, _ = sample_surface(src_v, src_f, points, rng)
+        hit = MeshQuery(dst_v, dst_f).closest(x)
+        distances.append(hit.distance)
+        dots.append(np.abs((_face_normals(src_v, src_f)[face] * _face_normals(dst_v, dst_f)[hit.face]).sum(1)))
+    precision, recall = (float((d <= tau).mean()) for d in distances)
+    return {
+        "chamfer_pred_to_gt_mm": float(distances[0].mean() * 1000),
+        "chamfer_gt_to_pred_mm": float(distances[1].mean() * 1000),
+        "normal_consistency": float((dots[0].mean() + dots[1].mean()) / 2),
+        "fscore": 2 * precision * recall / max(precision + recall, 1e-12),
+        "precision": precision,
+        "recall": recall,
+    }
+
+
+def subdivide_body(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One midpoint subdivision (each triangle -> 4), shared edge midpoints."""
+    import trimesh
+
+    return trimesh.remesh.subdivide(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
+
+
+def _laplacian(faces: np.ndarray, count: int):
+    """Uniform graph Laplacian L = I - D^-1 A as a torch sparse matrix."""
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    edges = np.unique(np.sort(np.concatenate([edges, edges[:, ::-1]]), axis=1), axis=0)
+    edges = np.concatenate([edges, edges[:, ::-1]])
+    degree = np.bincount(edges[:, 0], minlength=count).astype(np.float64)
+    values = -1.0 / degree[edges[:, 0]]
+    index = np.concatenate([edges.T, np.stack([np.arange(count)] * 2)], axis=1)
+    values = np.concatenate([values, np.ones(count)])
+    return torch.sparse_coo_tensor(torch.as_tensor(index), torch.as_tensor(values, dtype=torch.float32), (count, count)).coalesce()
+
+
+def smpl_d_fit(body_vertices, body_faces, scan, steps: int = 150, points: int = 50_000, smooth: float = 10.0,
+               lr: float = 2e-3, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """SMPL+D-style baseline: (vertices, faces, vertex colours in [0, 1]) of the once-subdivided
+    body with per-vertex offsets fitted to the scan (module doc)."""
+    from scipy.spatial import cKDTree
+
+    from ..scan.distance import MeshQuery
+
+    vertices, faces = subdivide_body(body_vertices, body_faces)
+    used = np.unique(faces)  # drop vertices no query face uses (Anny's eyes, tongue)
+    remap = np.full(len(vertices), -1)
+    remap[used] = np.arange(len(used))
+    vertices, faces = vertices[used], remap[faces]
+    rng = np.random.default_rng(seed)
+    scan_points = torch.as_tensor(sample_surface(scan.vertices, scan.faces, points, rng)[0], dtype=torch.float32)
+    scan_query = MeshQuery(scan.vertices, scan.faces)
+    base = torch.as_tensor(vertices, dtype=torch.float32)
+    offsets = torch.zeros_like(base, requires_grad=True)
+    laplacian = _laplacian(faces, len(vertices))
+    optimizer = torch.optim.Adam([offsets], lr=lr)
+    for _ in range(steps):
+        current = (base + offsets).detach().numpy()
+        to_scan = torch.as_tensor(scan_query.closest(current).point, dtype=torch.float32)  # mesh -> scan
+        nearest = torch.as_tensor(cKDTree(current).query(scan_points.numpy(), workers=-1)[1])  # scan -> mesh
+        moved = base + offsets
+        loss = (moved - to_scan).norm(dim=1).mean() + (moved[nearest] - scan_points).norm(dim=1).mean() \
+            + smooth * torch.sparse.mm(laplacian, moved).norm(dim=1).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    fitted = (base + offsets).detach().numpy().astype(np.float64)
+    hit = scan_query.closest(fitted)
+    colors = scan.colors_at(hit.face, hit.barycentric)
+    return fitted, faces, np.asarray(colors, np.float32)
+
+
+def vertex_color_error(vertices, colors, scan) -> float:
+    """Mean L1 (0..1 per channel) between per-vertex colours and the scan's colour at the
+    closest scan point."""
+    from ..scan.distance import MeshQuery
+
+    hit = MeshQuery(scan.vertices, scan.faces).closest(np.asarray(vertices, np.float64))
+    return float(np.abs(np.asarray(colors) - scan.colors_at(hit.face, hit.barycentric)).mean())
+
+
+@dataclass
+class ScanResult:
+    name: str
+    method: str
+    metrics: dict[str, float]
+
+
+def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolution_voxel: float | None = None,
+                     fit_options=None, smpl_d_steps: int = 150, points: int = 200_000,
+                     repose: bool = True, log=print) -> list[ScanResult]:
+    """Fit each scan's first frame with the model, compare with the baselines; with `repose`,
+    also repose the fitted avatar to the subject's second frame and score it there."""
+    from ..body import load_body
+    from ..checkpoint import load_checkpoint
+    from ..progress import run_steps
+    from ..scan.layouts import open_dataset
+    from .edit import repose as repose_avatar
+    from .extract import ExtractOptions, extract_steps
+    from .fit import FitOptions, fit_scan_steps
+    from ..model import NeuralAvatar
+
+    body = load_body("anny")
+    checkpoint = load_checkpoint(checkpoint_path, body)
+    records = list(open_dataset(data_dir).records())
+    by_subject: dict[str, list] = {}
+    for record in records:
+        by_subject.setdefault(record.subject, []).append(record)
+    subjects = sorted(by_subject)[:count] if count else sorted(by_subject)
+    extract = ExtractOptions(voxel_size=resolution_voxel, atlas=False)
+    sdf_net, rgb_net = checkpoint.decoders()
+    results = []
+    for subject in subjects:
+        frames = by_subject[subject]
+        scan, registered = frames[0].load()
+        body_vertices = registered.posed_vertices(body)
+        name = f"{subject}/{frames[0].frame}"
+        started = time.perf_counter()
+        geometry, texture = run_steps(fit_scan_steps(checkpoint, body, scan, body_vertices, options=fit_options or FitOptions()))
+        fit_seconds = time.perf_counter() - started
+        avatar = NeuralAvatar(torch.as_tensor(body_vertices, dtype=torch.float32), body.query_faces(), geometry, texture,
+                              sdf_net, rgb_net)
+        mesh = run_steps(extract_steps(avatar, extract))
+        ours = surface_metrics(mesh.vertices, mesh.faces, scan.vertices, scan.faces, points)
+        ours.update(rgb_l1=vertex_color_error(mesh.vertices, mesh.vertex_colors, scan), fit_seconds=fit_seconds)
+        results.append(ScanResult(name, "ours", ours))
+        bare = surface_metrics(body_vertices, body.query_faces(), scan.vertices, scan.faces, points)
+        results.append(ScanResult(name, "bare body", bare))
+        started = time.perf_counter()
+        d_v, d_f, d_c = smpl_d_fit(body_vertices, body.query_faces(), scan, steps=smpl_d_steps)
+        smpl_d = surface_metrics(d_v, d_f, scan.vertices, scan.faces, points)
+        smpl_d.update(rgb_l1=vertex_color_error(d_v, d_c, scan), fit_seconds=time.perf_counter() - started)
+        results.append(ScanResult(name, "SMPL+D", smpl_d))
+        log(f"{name}: ours {_short(ours)} | bare {_short(bare)} | SMPL+D {_short(smpl_d)}")
+        if repose and len(frames) > 1:
+            target_scan, target_registered = frames[1].load()
+            moved = repose_avatar(avatar, torch.as_tensor(target_registered.posed_vertices(body), dtype=torch.float32))
+            moved_mesh = run_steps(extract_steps(moved, extract))
+            reposed = surface_metrics(moved_mesh.vertices, moved_mesh.faces, target_scan.vertices, target_scan.faces, points)
+            results.append(ScanResult(f"{subject}/{frames[1].frame}", "ours, reposed", reposed))
+            log(f"  reposed to {frames[1].frame}: {_short(reposed)}")
+    return results
+
+
+def _short(metrics: dict) -> str:
+    return (f"CD {metrics['chamfer_pred_to_gt_mm']:.2f}/{metrics['chamfer_gt_to_pred_mm']:.2f} mm "
+            f"NC {metrics['normal_consistency']:.3f} F {metrics['fscore']:.3f}")
+
+
+METHODS = ("ours", "SMPL+D", "bare body", "ours, reposed")
+
+
+def summary(results: list[ScanResult]) -> dict[str, dict[str, float]]:
+    """Mean of each metric per method."""
+    out = {}
+    for method in METHODS:
+        rows = [r.metrics for r in results if r.method == method]
+        if rows:
+            out[method] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} | {"scans": len(rows)}
+    return out
+
+
+def markdown_table(results: list[ScanResult], command: str) -> str:
+    means = summary(results)
+    lines = ["| method | scans | CD pred->scan (mm) | CD scan->pred (mm) | NC | F-score (1 cm) | colour L1 |",
+             "|---|---|---|---|---|---|---|"]
+    for method, m in means.items():
+        colour = f"{m['rgb_l1']:.4f}" if "rgb_l1" in m else "-"
+        lines.append(f"| {method} | {m['scans']} | {m['chamfer_pred_to_gt_mm']:.3f} | {m['chamfer_gt_to_pred_mm']:.3f} | "
+                     f"{m['normal_consistency']:.3f} | {m['fscore']:.4f} | {colour} |")
+    return "\n".join(lines) + f"\n\nCommand: `{command}`\n"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--pred", type=Path, help="predicted mesh (OBJ/PLY/GLB) or folder of them")
+    parser.add_argument("--gt", type=Path, help="ground-truth scan or folder (same file names as --pred)")
+    parser.add_argument("--data", type=Path, help="held-out dataset folder: fit + baselines + table")
+    parser.add_argument("--checkpoint", type=Path, default=Path("models/default.safetensors"),
+                        help="model for --data (default models/default.safetensors)")
+    parser.add_argument("--scans", type=int, help="--data: evaluate the first N subjects")
+    parser.add_argument("--voxel", type=float, help="--data: marching-cubes voxel size in m (default 300^3-equivalent)")
+    parser.add_argument("--fit-steps", type=int, help="--data: fit step budget")
+    parser.add_argument("--points", type=int, default=200_000, help="surface samples per mesh and direction")
+    parser.add_argument("--table", type=Path, help="--data: write the markdown table here")
+    parser.add_argument("--json", type=Path, help="write all per-scan results as JSON")
+
+
+def run(args) -> int:
+    import shlex
+    import sys
+
+    if args.data is not None:
+        if not args.checkpoint.is_file():
+            raise SystemExit(f"No model at {args.checkpoint}: train one (python -m core train ...) or pass --checkpoint")
+        from .fit import FitOptions
+
+        options = FitOptions(**({"steps": args.fit_steps} if args.fit_steps else {}))
+        results = evaluate_dataset(args.data, args.checkpoint, args.scans, args.voxel, options, points=args.points)
+        command = "python -m core evaluate " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+        table = markdown_table(results, command)
+        print(table)
+        if args.table:
+            args.table.parent.mkdir(parents=True, exist_ok=True)
+            args.table.write_text(_document(table, args))
+    elif args.pred is not None and args.gt is not None:
+        results = _evaluate_files(args.pred, args.gt, args.points)
+        for r in results:
+            print(f"{r.name}: {_short(r.metrics)}")
+        if len(results) > 1:
+            print(f"mean: {_short(summary(results)['ours'])}")
+    else:
+        raise SystemExit("give --pred and --gt (meshes or folders), or --data (a held-out dataset)")
+    if args.json:
+        args.json.write_text(json.dumps([r.__dict__ for r in results], indent=1))
+    return 0
+
+
+def _evaluate_files(pred: Path, gt: Path, points: int) -> list[ScanResult]:
+    from ..scan.io import SCAN_SUFFIXES, load_scan
+
+    if pred.is_dir() != gt.is_dir():
+        raise SystemExit("--pred and --gt must both be files or both be folders")
+    if pred.is_dir():
+        pairs = [(p, gt / p.name) for p in sorted(pred.iterdir()) if p.suffix.lower() in SCAN_SUFFIXES]
+        missing = [str(g) for _, g in pairs if not g.is_file()]
+        if missing or not pairs:
+            raise SystemExit(f"no matching ground truth for {missing[:3]}" if missing else f"no meshes in {pred}")
+    else:
+        pairs = [(pred, gt)]
+    results = []
+    for p, g in pairs:
+        a, b = load_scan(p, units="m", up="z"), load_scan(g, units="auto", up="y")
+        results.append(ScanResult(p.name, "ours", surface_metrics(a.vertices, a.faces, b.vertices, b.faces, points)))
+    return results
+
+
+def _document(table: str, args) -> str:
+    return (
+        "# Evaluation\n\nFitting accuracy on a held-out generated set (DESIGN §7; metrics in "
+        "core/workflow/evaluate.py): each subject's first scan is fitted (decoders frozen) and extracted at the "
+        "default 300^3-equivalent grid; baselines on the same scans. 'ours, reposed' is the fitted avatar "
+        "reposed to the subject's second scan's body and scored against that scan.\n\n"
+        f"Model: `{args.checkpoint}`. Paper (SIZER, Table 1): ours 1.364/1.423 mm, NC 0.949, F 0.997; "
+        "SMPL+D 5.192/2.854 mm, 0.911, 0.962.\n\n" + table
+    )

@@ -1,0 +1,423 @@
+"""Extract the avatar's surface as a textured mesh (paper Sec. 3.4, Supp. B.5): marching cubes of
+the SDF around the posed body, coloured by the RGB decoder, UV-atlased and baked.
+
+Narrow band, coarse to fine: the grid has (n - 1) divisible by 2^levels on each axis. The
+coarsest lattice (every 2^levels-th point) is evaluated in full. Each finer level predicts its
+points by trilinear interpolation of the level above and evaluates only those whose prediction
+is within `band` cell sizes of zero; then, until nothing changes, every cell whose corners change
+sign but are not all evaluated gets its corners evaluated (the surface moved off the prediction).
+Far points keep their interpolated value, which has the sign of the evaluated points around them.
+Marching cubes then runs on the full volume. About 1-3% of the dense grid reaches the MLP.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..progress import Progress, Steps
+
+DENSE_EQUIVALENT = 300  # default grid: as many points as 300^3, isotropic, over the padded body
+PADDING = 0.1  # m around the body's bounds (clothing, hair)
+
+
+@dataclass
+class TexturedMesh:
+    """vertices (V, 3) float32 metres Z up; faces (F, 3) int32 counter-clockwise from outside;
+    normals (V, 3) float32 unit outward; vertex_colors (V, 3) float32 in [0, 1]; uv (V, 2) float32
+    (OBJ/Blender convention: v = 0 at the image's bottom) and texture (H, W, 3) uint8 (row 0 at
+    the top), both None without an atlas. Vertices on UV seams are split, so V counts copies."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    vertex_colors: np.ndarray
+    uv: np.ndarray | None = None
+    texture: np.ndarray | None = None
+
+    @property
+    def has_texture(self) -> bool:
+        return self.uv is not None and self.texture is not None
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A regular lattice: low corner (3,), spacing (3,), counts (3,) of points per axis."""
+
+    low: np.ndarray
+    spacing: np.ndarray
+    counts: tuple[int, int, int]
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.counts))
+
+    def points(self, index: np.ndarray) -> np.ndarray:
+        """World points (N, 3) of integer lattice indices (N, 3)."""
+        return self.low + index * self.spacing
+
+
+def make_grid(body_vertices, resolution=None, voxel_size: float | None = None, padding: float = PADDING,
+              levels: int = 0) -> Grid:
+    """The grid over the body's bounds grown by `padding`: `resolution` points per axis (an int
+    or 3 ints), or a cubic `voxel_size` in metres, or by default isotropic voxels giving as many
+    points as 300^3. Counts are rounded up to 1 + a multiple of 2^levels (bounds grow to match)."""
+    vertices = np.asarray(body_vertices, np.float64)
+    low, high = vertices.min(0) - padding, vertices.max(0) + padding
+    extent = high - low
+    if resolution is not None and voxel_size is not None:
+        raise ValueError("give resolution or voxel_size, not both")
+    if resolution is not None:
+        counts = np.broadcast_to(np.asarray(resolution, dtype=np.int64), (3,)).copy()
+        if (counts < 2).any():
+            raise ValueError(f"resolution must be >= 2 per axis, got {tuple(counts)}")
+        spacing = extent / (counts - 1)
+    else:
+        if voxel_size is None:
+            voxel_size = float(np.cbrt(np.prod(extent) / DENSE_EQUIVALENT ** 3))
+        if not voxel_size > 0:
+            raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
+        spacing = np.full(3, float(voxel_size))
+        counts = np.ceil(extent / spacing).astype(np.int64) + 1
+    step = 2 ** levels
+    counts = (np.ceil((counts - 1) / step).astype(np.int64) * step) + 1
+    centre = (low + high) / 2
+    return Grid(centre - (counts - 1) * spacing / 2, spacing, tuple(int(c) for c in counts))
+
+
+def _upsample(values: np.ndarray) -> np.ndarray:
+    """Trilinear x2 refinement of a lattice: (n) -> (2n - 1) per axis."""
+    for axis in range(3):
+        shape = list(values.shape)
+        shape[axis] = 2 * shape[axis] - 1
+        out = np.empty(shape, values.dtype)
+        take = lambda s: tuple(s if a == axis else slice(None) for a in range(3))
+        out[take(slice(0, None, 2))] = values
+        out[take(slice(1, None, 2))] = 0.5 * (values[take(slice(0, -1))] + values[take(slice(1, None))])
+        values = out
+    return values
+
+
+def _crossing_cells(values: np.ndarray) -> np.ndarray:
+    """(n-1)^3 bool: cells whose 8 corners do not all have the same sign."""
+    inside = values < 0
+    corners = [inside[i:i + inside.shape[0] - 1, j:j + inside.shape[1] - 1, k:k + inside.shape[2] - 1]
+               for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+    anyin, allin = corners[0].copy(), corners[0].copy()
+    for c in corners[1:]:
+        anyin |= c
+        allin &= c
+    return anyin & ~allin
+
+
+def _cell_corners(cells: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """Lattice points (bool, `shape`) that are corners of the flagged cells."""
+    out = np.zeros(shape, bool)
+    nx, ny, nz = cells.shape
+    for i in (0, 1):
+        for j in (0, 1):
+            for k in (0, 1):
+                out[i:i + nx, j:j + ny, k:k + nz] |= cells
+    return out
+
+
+def narrow_band_sdf(sdf, grid: Grid, levels: int = 4, band: float = 1.0, coarse_band: float = 2.0,
+                    max_closure: int = 8) -> Steps[tuple[np.ndarray, int]]:
+    """The SDF on `grid` ((n-1) divisible by 2^levels) evaluated coarse to fine (module doc).
+    sdf(points (N, 3) float32 ndarray) -> (N,) ndarray. Returns (volume float32, points
+    evaluated)."""
+    step = 2 ** levels
+    if any((c - 1) % step for c in grid.counts):
+        raise ValueError(f"grid counts {grid.counts} need (n - 1) divisible by {step}; use make_grid(levels={levels})")
+    evaluated = 0
+
+    def run(values: np.ndarray, known: np.ndarray, todo: np.ndarray, stride: int) -> None:
+        nonlocal evaluated
+        index = np.argwhere(todo)
+        if len(index):
+            values[todo] = sdf(grid.points(index * stride).astype(np.float32))
+            known |= todo
+            evaluated += len(index)
+
+    coarse_shape = tuple((c - 1) // step + 1 for c in grid.counts)
+    values = np.zeros(coarse_shape, np.float32)
+    known = np.zeros(coarse_shape, bool)
+    run(values, known, np.ones(coarse_shape, bool), step)
+    for level in range(levels - 1, -1, -1):
+        stride = 2 ** level
+        yield Progress(levels - level, levels + 1, f"narrow band: level {level}", {"evaluated": float(evaluated)})
+        values = _upsample(values)
+        parent_known = known
+        known = np.zeros(values.shape, bool)
+        known[::2, ::2, ::2] = parent_known
+        cell = float(grid.spacing.max() * stride)
+        width = band if level == 0 else coarse_band
+        run(values, known, (np.abs(values) < width * 2 * cell) & ~known, stride)
+        for _ in range(max_closure):  # cells crossing zero with predicted corners: evaluate them
+            missing = _cell_corners(_crossing_cells(values), values.shape) & ~known
+            if not missing.any():
+                break
+            run(values, known, missing, stride)
+    return values, evaluated
+
+
+def dense_sdf(sdf, grid: Grid, chunk: int = 1 << 18) -> np.ndarray:
+    """The SDF at every grid point (the reference narrow_band_sdf is measured against)."""
+    axes = [np.arange(c) for c in grid.counts]
+    index = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    out = np.empty(len(index), np.float32)
+    for lo in range(0, len(index), chunk):
+        out[lo:lo + chunk] = sdf(grid.points(index[lo:lo + chunk]).astype(np.float32))
+    return out.reshape(grid.counts)
+
+
+def avatar_sdf(avatar):
+    """numpy in, numpy out SDF of a NeuralAvatar, float32 (what the grid code calls)."""
+    dtype = avatar.body_vertices.dtype
+
+    def sdf(points: np.ndarray) -> np.ndarray:
+        return avatar.sdf(torch.from_numpy(points).to(dtype)).float().numpy()
+
+    return sdf
+
+
+def marching_cubes(volume: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """Zero level set of `volume` as (vertices (V, 3) float64 world, faces (F, 3) int64),
+    triangles counter-clockwise seen from outside (positive side)."""
+    from skimage.measure import marching_cubes as skimage_mc
+
+    if not (volume.min() < 0 < volume.max()):
+        raise ValueError("the SDF does not cross zero inside the grid: no surface to extract "
+                         "(is the codebook trained, the body inside the grid?)")
+    vertices, faces, _, _ = skimage_mc(volume, 0.0, spacing=tuple(grid.spacing), allow_degenerate=False)
+    return vertices + grid.low, faces[:, ::-1].astype(np.int64)  # skimage winds them inward for sdf < 0 inside
+
+
+def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The largest edge-connected piece (drops floaters), vertices renumbered."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    count = len(vertices)
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    graph = coo_matrix((np.ones(len(edges), bool), (edges[:, 0], edges[:, 1])), shape=(count, count))
+    _, labels = connected_components(graph, directed=False)
+    face_labels = labels[faces[:, 0]]
+    keep = faces[face_labels == np.bincount(face_labels).argmax()]
+    used = np.unique(keep)
+    remap = np.full(count, -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return vertices[used], remap[keep]
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (follow the winding)."""
+    corners = vertices[faces]
+    weighted = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normals = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(normals, faces[:, k], weighted)
+    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-20)
+
+
+def project_to_surface(avatar, vertices: np.ndarray, iterations: int = 1) -> np.ndarray:
+    """Newton steps x <- x - s(x) grad s / |grad s|^2 onto the zero level (after subdivision)."""
+    x = torch.from_numpy(np.asarray(vertices, np.float64))
+    for _ in range(iterations):
+        value, grad = avatar.sdf_and_grad(x.to(avatar.body_vertices.dtype))
+        value, grad = value.double(), grad.double()
+        x = x - (value / grad.square().sum(1).clamp_min(1e-12))[:, None] * grad
+    return x.numpy()
+
+
+def _orient_outward(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Flip all faces if the mesh's signed volume is negative (a consistently wound closed mesh)."""
+    corners = vertices[faces]
+    volume = np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])).sum() / 6
+    return faces if volume >= 0 else faces[:, ::-1].copy()
+
+
+def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric decimation to about `target_faces` (fast-simplification)."""
+    import fast_simplification
+
+    if len(faces) <= target_faces:
+        return vertices, faces
+    reduced_v, reduced_f = fast_simplification.simplify(
+        vertices.astype(np.float32), faces.astype(np.int32), target_reduction=1.0 - target_faces / len(faces))
+    return reduced_v.astype(np.float64), reduced_f.astype(np.int64)
+
+
+def atlas(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: int = 2):
+    """xatlas charts packed into a texture_size^2 image: (vmapping (V',), faces (F, 3), uv (V', 2))."""
+    import xatlas
+
+    pack = xatlas.PackOptions()
+    pack.resolution = texture_size
+    pack.padding = padding
+    pack.bilinear = True
+    charts = xatlas.Atlas()
+    charts.add_mesh(vertices.astype(np.float32), faces.astype(np.uint32))
+    charts.generate(xatlas.ChartOptions(), pack)
+    vmapping, indices, uvs = charts[0]
+    return vmapping.astype(np.int64), indices.astype(np.int64), uvs.astype(np.float32)
+
+
+def rasterize_uv(uv: np.ndarray, faces: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Texels (centres) covered by UV triangles: (texel rows, cols, face ids, barycentrics (N, 3)).
+    UVs in [0, 1], v up; row 0 is the image's top."""
+    pixel = np.stack([uv[:, 0] * size - 0.5, (1.0 - uv[:, 1]) * size - 0.5], axis=1)  # (x, y) texel coords
+    tri = pixel[faces]  # (F, 3, 2)
+    low = np.clip(np.floor(tri.min(1)), 0, size - 1).astype(np.int64)
+    high = np.clip(np.ceil(tri.max(1)), 0, size - 1).astype(np.int64)
+    width, height = high[:, 0] - low[:, 0] + 1, high[:, 1] - low[:, 1] + 1
+    count = width * height
+    face = np.repeat(np.arange(len(faces)), count)
+    offset = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+    x = low[face, 0] + offset % width[face]
+    y = low[face, 1] + offset // width[face]
+    a, b, c = tri[face, 0], tri[face, 1], tri[face, 2]
+    p = np.stack([x, y], axis=1).astype(np.float64)
+    v0, v1, v2 = b - a, c - a, p - a
+    den = v0[:, 0] * v1[:, 1] - v1[:, 0] * v0[:, 1]
+    den = np.where(np.abs(den) < 1e-12, 1e-12, den)
+    w1 = (v2[:, 0] * v1[:, 1] - v1[:, 0] * v2[:, 1]) / den
+    w2 = (v0[:, 0] * v2[:, 1] - v2[:, 0] * v0[:, 1]) / den
+    bary = np.stack([1 - w1 - w2, w1, w2], axis=1)
+    inside = (bary >= -1e-6).all(1)
+    # A texel covered by two triangles (shared edge) keeps one.
+    key = y[inside] * size + x[inside]
+    _, first = np.unique(key, return_index=True)
+    pick = np.flatnonzero(inside)[first]
+    return y[pick], x[pick], face[pick], np.clip(bary[pick], 0, 1) / np.clip(bary[pick], 0, 1).sum(1, keepdims=True)
+
+
+def dilate_texture(image: np.ndarray, filled: np.ndarray, rings: int) -> np.ndarray:
+    """Seam padding: grow the filled texels outward by `rings` texels (mean of filled
+    neighbours), so bilinear/mip-mapped lookups at chart borders do not see the background."""
+    image, filled = image.astype(np.float32).copy(), filled.copy()
+    for _ in range(rings):
+        total = np.zeros_like(image)
+        weight = np.zeros(filled.shape, np.float32)
+        for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1)):
+            shifted = np.roll(np.roll(filled, dy, 0), dx, 1)
+            total += np.roll(np.roll(image * filled[..., None], dy, 0), dx, 1)
+            weight += shifted
+        grow = ~filled & (weight > 0)
+        if not grow.any():
+            break
+        image[grow] = total[grow] / weight[grow, None]
+        filled = filled | grow
+    return image
+
+
+@dataclass(frozen=True)
+class ExtractOptions:
+    resolution: int | tuple[int, int, int] | None = None  # points per axis ...
+    voxel_size: float | None = None  # ... or metres per voxel; neither: 300^3-equivalent
+    padding: float = PADDING
+    levels: int = 4  # coarse-to-fine levels (coarsest spacing 2^levels voxels)
+    band: float = 1.0  # finest level: evaluate where |prediction| < band * 2 voxels
+    dense: bool = False  # evaluate every grid point (reference/benchmark)
+    subdivide: bool = False  # one midpoint subdivision, vertices projected back onto the surface
+    largest_component: bool = True
+    atlas: bool = True  # UV atlas + baked texture
+    texture_size: int = 1024
+    atlas_faces: int = 60_000  # decimate to about this many faces before atlasing (xatlas time)
+    seam_padding: int = 4  # texels grown around each chart
+
+
+def extract_steps(avatar, options: ExtractOptions = ExtractOptions(), **overrides) -> Steps[TexturedMesh]:
+    """The avatar's surface in its current pose as a TexturedMesh (module doc). Options as an
+    ExtractOptions or keywords (resolution=..., voxel_size=..., ...). Yields Progress per stage;
+    the avatar is only read."""
+    options = replace(options, **overrides)
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[name] = now - clock
+        clock = now
+
+    total = options.levels + 6
+    # The same grid with or without the band, so that dense is its exact reference.
+    grid = make_grid(avatar.body_vertices.detach().cpu().numpy(), options.resolution, options.voxel_size,
+                     options.padding, options.levels)
+    sdf = avatar_sdf(avatar)
+    yield Progress(0, total, f"grid {grid.counts[0]}x{grid.counts[1]}x{grid.counts[2]}")
+    if options.dense:
+        volume, evaluated = dense_sdf(sdf, grid), grid.size
+    else:
+        volume, evaluated = yield from narrow_band_sdf(sdf, grid, options.levels, options.band)
+    lap("sdf")
+    yield Progress(options.levels + 1, total, "marching cubes", {"evaluated_fraction": evaluated / grid.size})
+    vertices, faces = marching_cubes(volume, grid)
+    del volume
+    if options.largest_component:
+        vertices, faces = largest_component(vertices, faces)
+    faces = _orient_outward(vertices, faces)
+    lap("marching_cubes")
+    if options.subdivide:
+        yield Progress(options.levels + 2, total, "subdividing")
+        import trimesh
+
+        vertices, faces = trimesh.remesh.subdivide(vertices, faces)
+        vertices = project_to_surface(avatar, vertices)
+        lap("subdivide")
+    uv = texture = None
+    if options.atlas:
+        yield Progress(options.levels + 3, total, "UV atlas")
+        vertices, faces = decimate(vertices, faces, options.atlas_faces)
+        vmapping, faces, uv = atlas(vertices, faces, options.texture_size)
+        vertices = vertices[vmapping]
+        lap("atlas")
+        yield Progress(options.levels + 4, total, "baking texture")
+        texture = bake_texture(avatar, vertices, faces, uv, options.texture_size, options.seam_padding)
+        lap("bake")
+    yield Progress(options.levels + 5, total, "vertex colours")
+    colors = avatar.rgb(torch.from_numpy(vertices).to(avatar.body_vertices.dtype)).float().numpy()
+    normals = vertex_normals(vertices, faces)
+    lap("vertex_colors")
+    yield Progress(total, total, "done", {"evaluated_fraction": evaluated / grid.size, **timings})
+    return TexturedMesh(vertices.astype(np.float32), faces.astype(np.int32), normals.astype(np.float32),
+                        colors.astype(np.float32), uv, texture)
+
+
+def bake_texture(avatar, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, size: int, seam_padding: int) -> np.ndarray:
+    """(size, size, 3) uint8: the RGB field at each covered texel's 3D point, seams padded."""
+    rows, cols, face, bary = rasterize_uv(uv, faces, size)
+    points = np.einsum("nk,nkc->nc", bary, vertices[faces[face]])
+    colors = avatar.rgb(torch.from_numpy(points).to(avatar.body_vertices.dtype)).float().numpy()
+    image = np.zeros((size, size, 3), np.float32)
+    filled = np.zeros((size, size), bool)
+    image[rows, cols] = colors
+    filled[rows, cols] = True
+    image = dilate_texture(image, filled, seam_padding)
+    return np.round(np.clip(image, 0, 1) * 255).astype(np.uint8)
+
+
+def export_mesh(mesh: TexturedMesh, path: str | Path) -> Path:
+    """Write OBJ (+MTL+PNG), PLY (vertex colours) or GLB/glTF through trimesh. Textured formats
+    get the baked image when there is one, else vertex colours."""
+    import trimesh
+    from PIL import Image
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".obj", ".ply", ".glb", ".gltf"):
+        raise ValueError(f"Cannot export '{suffix}': use .obj, .ply, .glb or .gltf")
+    colors = np.round(np.clip(mesh.vertex_colors, 0, 1) * 255).astype(np.uint8)
+    if mesh.has_texture and suffix != ".ply":
+        material = trimesh.visual.material.SimpleMaterial(image=Image.fromarray(mesh.texture))
+        visual = trimesh.visual.TextureVisuals(uv=mesh.uv, image=Image.fromarray(mesh.texture), material=material)
+    else:
+        visual = trimesh.visual.ColorVisuals(vertex_colors=colors)
+    out = trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_normals=mesh.normals, visual=visual, process=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    out.export(path)
+    return path

@@ -1,0 +1,108 @@
+"""Swap (locality, feather), PCA sampling and reposing on the real Anny body."""
+import numpy as np
+import pytest
+import torch
+
+from core.model import NeuralAvatar
+from core.workflow import feather_weights, repose, sample_codebooks, swap
+from core.workflow.edit import ring_distances
+
+from .workflow_fixtures import avatar, perturbed, workflow_model  # noqa: F401  (fixtures)
+
+
+def _with(avatar, geometry, texture):
+    return NeuralAvatar(avatar.body_vertices, avatar.faces, geometry, texture, avatar.sdf_decoder, avatar.rgb_decoder)
+
+
+def _near_surface_points(avatar, count=40_000, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    base = avatar.body_vertices[torch.randint(len(avatar.body_vertices), (count,), generator=g)]
+    return base + 0.02 * torch.randn(count, 3, generator=g)
+
+
+@pytest.mark.parametrize("rings", [0, 2])
+def test_swap_is_local_and_copies_the_source(avatar, anny, rings):
+    region = anny.regions["upper_body"]
+    dst_g, dst_t = avatar.geometry_codebook.detach(), avatar.texture_codebook.detach()
+    src_g, src_t = perturbed(dst_g, 1), perturbed(dst_t, 2)
+    kept = dst_g.clone()
+    geometry, texture = swap(dst_g, dst_t, src_g, src_t, region, feather_rings=rings, faces=anny.faces)
+    assert torch.equal(dst_g, kept)
+    swapped, source = _with(avatar, geometry, texture), _with(avatar, src_g, src_t)
+    x = _near_surface_points(avatar)
+    corners = avatar.query.local_coords(x).vertex_ids.numpy()
+    distance = ring_distances(region, anny.faces, anny.vertex_count, rings + 2)
+    outside = (distance[corners] < 0).all(1)  # beyond the region's (rings + 2)-ring
+    inside = (distance[corners] == 0).all(1) & np.isin(corners, region).all(1)
+    # all three corners inside and none on the region's border ring: the source's features
+    border = ring_distances(np.setdiff1d(np.arange(anny.vertex_count), region), anny.faces, anny.vertex_count, 1)
+    inside &= (border[corners] != 1).all(1)
+    assert outside.sum() > 1000 and inside.sum() > 1000
+    before, after, src = avatar.sdf(x), swapped.sdf(x), source.sdf(x)
+    assert (after[outside] - before[outside]).abs().max() < 5e-4  # < 0.5 mm of SDF: the surface stays
+    assert torch.allclose(after[inside], src[inside], atol=1e-6)
+    assert (after[inside] - before[inside]).abs().max() > 1e-3  # the swap did something there
+
+
+def test_feather_weights_fall_off(anny):
+    region = anny.regions["head"]
+    w = feather_weights(region, anny.vertex_count, 3, anny.faces)
+    d = ring_distances(region, anny.faces, anny.vertex_count, 3)
+    assert (w[region] == 1).all() and (w[d < 0] == 0).all()
+    means = [w[d == k].mean() for k in (1, 2, 3)]
+    assert 1 > means[0] > means[1] > means[2] > 0
+
+
+def test_swap_refusals(anny):
+    a = torch.zeros(anny.vertex_count, 32)
+    with pytest.raises(ValueError, match="empty"):
+        swap(a, a, a, a, [])
+    with pytest.raises(ValueError, match="differ in shape"):
+        swap(a, a, torch.zeros(10, 32), a, [1])
+    with pytest.raises(ValueError, match="needs the body's faces"):
+        swap(a, a, a, a, [1], feather_rings=2)
+    g, t = swap(a.numpy(), a.numpy(), a.numpy() + 1, a.numpy(), [3], texture=False)
+    assert isinstance(g, np.ndarray) and g[3].min() == 1 and g.sum() == 32 and t.sum() == 0
+
+
+def test_sample_codebooks_seeded_and_independent(workflow_model, anny):
+    from core.checkpoint import Checkpoint
+    from core.model import Dictionary
+    from core.train.pca import fit_pca
+
+    checkpoint, _ = workflow_model
+    # a 3-entry dictionary around the model's, so that PCA statistics exist
+    geometry = torch.stack([perturbed(checkpoint.dictionary.geometry[0], s, 0.05) for s in range(3)])
+    texture = torch.stack([perturbed(checkpoint.dictionary.texture[0], s + 9, 0.05) for s in range(3)])
+    pca = {}
+    for kind, book in (("geometry", geometry), ("texture", texture)):
+        stats = fit_pca(book, 2)
+        pca.update({f"{kind}_mean": stats.mean, f"{kind}_basis": stats.basis, f"{kind}_std": stats.std})
+    many = Checkpoint(checkpoint.config, checkpoint.body, checkpoint.sdf_state, checkpoint.rgb_state,
+                      Dictionary(geometry, texture), pca)
+    g1, t1 = sample_codebooks(many, 1, 2)
+    g2, t2 = sample_codebooks(many, 1, 3)
+    assert torch.equal(g1, g2) and not torch.equal(t1, t2)
+    assert g1.shape == (anny.vertex_count, 32)
+    with pytest.raises(ValueError, match="no PCA statistics"):
+        sample_codebooks(Checkpoint(checkpoint.config, checkpoint.body, checkpoint.sdf_state, checkpoint.rgb_state,
+                                    checkpoint.dictionary), 0, 0)
+
+
+def test_repose_moves_the_surface_with_the_body(avatar, anny):
+    from core.synth.poses import pose_rotations
+
+    rest = anny.rest()
+    rotations = pose_rotations(anny, rest, "wave", jitter=0.0, rng=np.random.default_rng(0))
+    moved = repose(avatar, body=anny, rotations=rotations)
+    assert not torch.equal(moved.body_vertices, avatar.body_vertices)
+    # A point at the same face, barycentrics and offset along the normal keeps its SDF: the
+    # codebook moves with the body. Not exactly: the direction n the decoders see is in world axes.
+    def probe(a, face=5000):
+        v = a.body_vertices[a.faces[face]]
+        n = torch.nn.functional.normalize(torch.linalg.cross(v[1] - v[0], v[2] - v[0]), dim=0)
+        return (v.mean(0) + 0.01 * n)[None]
+
+    assert torch.allclose(avatar.sdf(probe(avatar)), moved.sdf(probe(moved)), atol=1e-3)
+    with pytest.raises(ValueError, match="same body topology"):
+        repose(avatar, torch.zeros(10, 3))

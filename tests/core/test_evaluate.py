@@ -1,0 +1,31 @@
+"""Metrics on known cases and the SMPL+D baseline on a generated scan."""
+import numpy as np
+
+from core.workflow.evaluate import smpl_d_fit, surface_metrics
+
+
+def _sphere(radius=0.5):
+    import trimesh
+
+    mesh = trimesh.creation.icosphere(subdivisions=5, radius=radius)
+    return mesh.vertices, mesh.faces
+
+
+def test_metrics_of_known_shapes():
+    v, f = _sphere()
+    same = surface_metrics(v, f, v, f, points=20_000)
+    assert same["chamfer_pred_to_gt_mm"] < 0.05 and same["normal_consistency"] > 0.999 and same["fscore"] == 1.0
+    bigger = surface_metrics(v * 1.01, f, v, f, points=20_000)  # 5 mm further out everywhere
+    assert abs(bigger["chamfer_pred_to_gt_mm"] - 5.0) < 0.2 and abs(bigger["chamfer_gt_to_pred_mm"] - 5.0) < 0.2
+    far = surface_metrics(v * 1.05, f, v, f, points=20_000)  # 25 mm: outside tau
+    assert far["fscore"] == 0.0
+
+
+def test_smpl_d_beats_the_bare_body(synth_records, anny):
+    scan, registered = synth_records[0].load()
+    body = np.asarray(registered.posed_vertices(anny))
+    bare = surface_metrics(body, anny.query_faces(), scan.vertices, scan.faces, points=20_000)
+    vertices, faces, colors = smpl_d_fit(body, anny.query_faces(), scan, steps=40, points=20_000)
+    fitted = surface_metrics(vertices, faces, scan.vertices, scan.faces, points=20_000)
+    assert fitted["chamfer_gt_to_pred_mm"] < 0.8 * bare["chamfer_gt_to_pred_mm"], (fitted, bare)
+    assert colors.shape == (len(vertices), 3) and 0 <= colors.min() and colors.max() <= 1

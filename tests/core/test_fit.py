@@ -1,0 +1,116 @@
+"""Fitting a held-out scan, texture refit from painted views, and cancelling both."""
+import numpy as np
+import pytest
+import torch
+
+from core.progress import run_steps
+from core.workflow import FitOptions, RefitOptions, refit_texture_steps, render_paint_views
+from core.workflow.fit import FitSamples, fit_scan_steps, fit_steps, mean_codebooks
+
+from .workflow_fixtures import avatar, held_out, workflow_model  # noqa: F401  (fixtures)
+
+FAST = FitOptions(steps=40, points_per_step=4096, min_steps=40, max_points=60_000)
+
+
+def _extract_metrics(checkpoint, anny, body_vertices, geometry, texture, scan):
+    from core.model import NeuralAvatar
+    from core.workflow.evaluate import surface_metrics
+    from core.workflow.extract import extract_steps
+
+    sdf, rgb = checkpoint.decoders()
+    fitted = NeuralAvatar(torch.as_tensor(body_vertices, dtype=torch.float32), anny.query_faces(), geometry, texture, sdf, rgb)
+    mesh = run_steps(extract_steps(fitted, voxel_size=0.008, atlas=False))
+    return surface_metrics(mesh.vertices, mesh.faces, scan.vertices, scan.faces, points=30_000)
+
+
+def test_fit_held_out_scan(workflow_model, held_out, anny):
+    checkpoint, shipped = workflow_model
+    scan, body_vertices = held_out
+    options = FitOptions(steps=150, points_per_step=8192, max_points=100_000) if shipped else FAST
+    start = mean_codebooks(checkpoint)
+    progress = []
+    geometry, texture = run_steps(fit_scan_steps(checkpoint, anny, scan, body_vertices, options=options), progress.append)
+    losses = [p.values["sdf"] for p in progress if p.values]
+    assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5])
+    fitted = _extract_metrics(checkpoint, anny, body_vertices, geometry, texture, scan)
+    if shipped:  # the issue's accuracy targets, at an 8 mm grid
+        assert fitted["chamfer_pred_to_gt_mm"] <= 2.0 and fitted["chamfer_gt_to_pred_mm"] <= 2.0, fitted
+        assert fitted["normal_consistency"] >= 0.94 and fitted["fscore"] >= 0.99, fitted
+    else:  # a 60-step stand-in: the fit must at least beat its starting point
+        before = _extract_metrics(checkpoint, anny, body_vertices, *start, scan)
+        assert fitted["chamfer_gt_to_pred_mm"] < before["chamfer_gt_to_pred_mm"], (fitted, before)
+
+
+def test_cancelled_fit_leaves_init_unchanged(workflow_model, held_out, anny):
+    checkpoint, _ = workflow_model
+    scan, body_vertices = held_out
+    init = tuple(c.clone() for c in mean_codebooks(checkpoint))
+    kept = tuple(c.clone() for c in init)
+    rng = np.random.default_rng(0)
+    points = torch.as_tensor(body_vertices[rng.integers(0, len(body_vertices), 5000)] + rng.normal(0, 0.02, (5000, 3)), dtype=torch.float32)
+    samples = FitSamples(points, torch.zeros(5000), torch.full((5000, 3), 0.5), torch.nn.functional.normalize(torch.randn(5000, 3), dim=1))
+    steps = fit_steps(checkpoint, body_vertices, anny.query_faces(), samples, init, FitOptions(steps=50, points_per_step=1024))
+    for _ in range(4):
+        next(steps)
+    steps.close()
+    assert all(torch.equal(a, b) for a, b in zip(init, kept))
+    assert torch.equal(checkpoint.dictionary.geometry.mean(0), kept[0])
+
+
+def test_fit_refuses_bad_codebooks(workflow_model, held_out, anny):
+    checkpoint, _ = workflow_model
+    _, body_vertices = held_out
+    samples = FitSamples(torch.zeros(10, 3), torch.zeros(10), torch.zeros(10, 3), torch.zeros(10, 3))
+    with pytest.raises(ValueError, match="initial geometry codebook must be"):
+        next(fit_steps(checkpoint, body_vertices, anny.query_faces(), samples, (torch.zeros(5, 32), torch.zeros(5, 32))))
+
+
+@pytest.fixture(scope="module")
+def views(avatar):
+    return render_paint_views(avatar, resolution=96)
+
+
+def test_refit_changes_only_texture_rows_under_the_paint(avatar, views):
+    edited = views.images.copy()
+    rows, cols = np.nonzero(views.mask[0])
+    r0, c0 = int(np.median(rows)), int(np.median(cols))
+    patch = (slice(r0 - 6, r0 + 6), slice(c0 - 6, c0 + 6))
+    edited[0][patch] = [1.0, 0.0, 0.0]
+    geometry_before = avatar.geometry_codebook.detach().clone()
+    texture_before = avatar.texture_codebook.detach().clone()
+    texture = run_steps(refit_texture_steps(avatar, views, edited, options=RefitOptions(steps=60, min_steps=60)))
+    assert torch.equal(avatar.geometry_codebook.detach(), geometry_before)  # inputs untouched
+    assert torch.equal(avatar.texture_codebook.detach(), texture_before)
+    moved = (texture != texture_before).any(1)
+    assert 0 < int(moved.sum()) < 0.1 * len(texture)
+    # The painted pixels moved toward the paint; the SDF is bit-identical everywhere.
+    from core.model import NeuralAvatar
+
+    refitted = NeuralAvatar(avatar.body_vertices, avatar.faces, avatar.geometry_codebook.detach(), texture,
+                            avatar.sdf_decoder, avatar.rgb_decoder)
+    painted = torch.from_numpy(views.points[0][patch][views.mask[0][patch]])
+    red = torch.tensor([1.0, 0.0, 0.0])
+    # (a strict decrease only: the 60-step stand-in's RGB decoder barely responds to features)
+    assert (refitted.rgb(painted) - red).abs().mean() < (avatar.rgb(painted) - red).abs().mean()
+    x = avatar.body_vertices[::7] + 0.03 * torch.randn(len(avatar.body_vertices[::7]), 3)
+    assert torch.equal(refitted.sdf(x), avatar.sdf(x))
+
+
+def test_refit_cancel_and_refusals(avatar, views):
+    edited = views.images.copy()
+    edited[views.mask] = 1.0 - edited[views.mask]
+    texture_before = avatar.texture_codebook.detach().clone()
+    steps = refit_texture_steps(avatar, views, edited, only_changed=False)
+    for _ in range(3):
+        next(steps)
+    steps.close()
+    assert torch.equal(avatar.texture_codebook.detach(), texture_before)
+    with pytest.raises(ValueError, match="do not differ"):
+        next(refit_texture_steps(avatar, views, views.images))
+    with pytest.raises(ValueError, match="render_paint_views made"):
+        next(refit_texture_steps(avatar, views, views.images[:, :50]))
+    from core.workflow import repose
+
+    moved = repose(avatar, avatar.body_vertices + 0.01)
+    with pytest.raises(ValueError, match="render the views again"):
+        next(refit_texture_steps(moved, views, edited))

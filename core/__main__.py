@@ -9,6 +9,7 @@ import sys
 # command -> (module relative to core, e.g. ".cli_info", one-line help). Modules are imported
 # only when their command runs.
 COMMANDS: dict[str, tuple[str, str]] = {
+    "evaluate": (".workflow.evaluate", "Fitting accuracy (Chamfer, NC, F-score) of meshes or of a model on a held-out set, with baselines"),
     "info": (".cli_info", "Body model, vertex/face counts, dictionary size and decoder config"),
     "register": (".register_cli", "Register the body model (pose and shape) to a raw scan: writes the posed body OBJ + parameter json"),
     "synth": (".synth.cli", "Generate synthetic clothed, textured scans (CustomHumans layout)"),

@@ -61,6 +61,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", nargs="*", default=list(DEFAULT_CASES), help="seed:pose (pose: tpose or a core.synth.poses name)")
     args = parser.parse_args()
+    import warp
+
+    warp.config.quiet = True  # its start-up banner would go to stdout, before the JSON
     from core.body import load_body
 
     body = load_body("anny")

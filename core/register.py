@@ -50,11 +50,12 @@ ANGLE_LIMITS = (
     ("lowerarm", 2.6), ("wrist", 1.2), ("upperleg", 2.0), ("lowerleg", 2.5), ("foot", 0.8),
 )
 CANDIDATE_STEPS = (15, 25)  # coarse steps for every start, then for the best quarter
-EARLY_COVERAGE = 0.4  # fraction of the scan within 5 cm of the best rigid start; a person in any pose has more
+FINALISTS = 2  # starts that get the trunk stage before one is chosen
+EARLY_COVERAGE = 0.3  # fraction of the scan within 5 cm of the best rigid start; a person in any pose has more
 # Per stage: (Geman-McClure scale, inside weight) factors. Wide and lenient first, so that a limb
 # that starts off its sleeve is still pulled in (a tight GM scale ignores it) and a body of the
 # wrong size is not squeezed into the torso by the inside term; then tight and strict.
-STAGE_ANNEALING = {"trunk": (3.0, 0.1), "limbs": (2.0, 0.3), "all": (1.0, 1.0)}
+STAGE_ANNEALING = {"start": (3.0, 0.1), "trunk": (3.0, 0.1), "limbs": (2.0, 0.3), "all": (1.0, 1.0)}
 FAR = 0.4  # metres: scan points farther from the body than this only count as outliers
 PERSON_SIZE = (0.8, 2.6)  # metres: the largest extent of one person, arms spread included
 INIT_POSES = ("auto", "apose", "tpose", "params")
@@ -194,7 +195,7 @@ def _register_steps(scan_vertices, scan_faces, body: BodyModel, options: Registe
     # Shape takes part from the start: the body's size and proportions decide where limbs can go.
     shape = ("shape",) if options.fit_shape and body.shape_names else ()
     candidates = _candidates(scan, options)
-    total = len(candidates) + n1 + n2 + n3
+    total = len(candidates) + min(FINALISTS, max(1, len(candidates))) * n1 + n2 + n3
     step = 0
 
     u = np.full(len(body.shape_names), 0.5)
@@ -202,41 +203,39 @@ def _register_steps(scan_vertices, scan_faces, body: BodyModel, options: Registe
         start = options.init_params
         u = np.array([start.shape.get(n, 0.5) for n in body.shape_names])
         shape_model.linearise(u)
-        state = _State.from_registration(start, rig, shape_model)
+        finalists = [_State.from_registration(start, rig, shape_model)]
         yield Progress(step, total, "starting from the given parameters")
     else:
         shape_model.linearise(u)
         # Successive halving: every hypothesis gets a few steps, the best quarter more.
+        fit.anneal(STAGE_ANNEALING["start"])
         states = [_State.initial(rig, shape_model, scan, rotation, pose) for rotation, pose in candidates]
         losses = []
         for state, (_, pose_name) in zip(states, candidates):
             losses.append(fit.run(state, shape_model, CANDIDATE_STEPS[0], ("global", "scale"), coarse=True))
             step += 1
             yield Progress(step, total, f"trying start {step}/{len(candidates)} ({pose_name})", {"loss": losses[-1]})
-        best = None
+        refined = []
         for index in np.argsort(losses)[:max(1, len(states) // 4)]:
-            loss = fit.run(states[index], shape_model, CANDIDATE_STEPS[1], ("global", "scale"), coarse=True)
-            if best is None or loss < best[0]:
-                best = (loss, states[index])
-            yield Progress(step, total, "refining the best starts", {"loss": loss})
-        state = best[1]
-        coverage = fit.coverage(state, shape_model)
+            refined.append((fit.run(states[index], shape_model, CANDIDATE_STEPS[1], ("global", "scale"), coarse=True), index))
+            yield Progress(step, total, "refining the best starts", {"loss": refined[-1][0]})
+        finalists = [states[index] for _, index in sorted(refined)[:FINALISTS]]
+        coverage = max(fit.coverage(state, shape_model) for state in finalists)
         if coverage < EARLY_COVERAGE:  # no start fits: say so now rather than after the whole fit
             raise RegistrationError(
                 f"this does not look like a person: the best of {len(candidates)} starts leaves "
                 f"{100 * (1 - coverage):.0f}% of the scan over 5 cm from the body. Check that the scan "
                 "holds exactly one person, or give landmarks for a hard pose")
-        # The candidate's scale becomes the height parameter (the body has no free scale).
-        u = _height_for_scale(shape_model, body, u, state.take_scale())
-        shape_model.linearise(u)
-        state.u = torch.tensor(u, dtype=torch.float64)
-    for name, count, groups in (
-        ("trunk", n1, ("global", "trunk") + shape),
-        ("limbs", n2, ("global", "trunk", "limbs") + shape),
-        ("all", n3, ("global", "trunk", "limbs") + shape),
-    ):
+        for state in finalists:  # the scale becomes the height parameter (the body has no free scale)
+            state.u = torch.tensor(_height_for_scale(shape_model, body, u, state.take_scale()), dtype=torch.float64)
+    stages = {"trunk": (n1, ("global", "trunk") + shape), "limbs": (n2, ("global", "trunk", "limbs") + shape),
+              "all": (n3, ("global", "trunk", "limbs") + shape)}
+
+    def run_stage(state: _State, name: str):
+        nonlocal step
+        count, groups = stages[name]
         fit.anneal(STAGE_ANNEALING[name])
-        done = 0
+        done, loss = 0, float("inf")
         while done < count:
             chunk = min(10, count - done)
             if shape and done % 30 == 0:  # follow the non-linear shape space
@@ -245,6 +244,16 @@ def _register_steps(scan_vertices, scan_faces, body: BodyModel, options: Registe
             done += chunk
             step += chunk
             yield Progress(step, total, f"fitting {name}", {"loss": loss})
+        return loss
+
+    # Front and back can look alike to a rigid fit (an A-pose is nearly symmetric): the finalists
+    # each get the trunk stage, where the pose tells them apart, and the lowest energy goes on.
+    trunk_losses = []
+    for state in finalists:
+        trunk_losses.append((yield from run_stage(state, "trunk")))
+    state = finalists[int(np.argmin(trunk_losses))]
+    for name in ("limbs", "all"):
+        yield from run_stage(state, name)
     result = _result(body, rig, shape_model, state, scan, scale, notes)
     result.diagnostics["seconds"] = time.perf_counter() - started
     _judge(result, notes)

@@ -5,14 +5,14 @@ set -eu
 cd "$(dirname "$0")/.."
 WORK=${1:-/work/data}
 PY=.venv/bin/python
-STEPS_3D=${STEPS_3D:-1800}     # 3D-only stage
-STEPS_2D=${STEPS_2D:-240}      # then both branches of the ablation continue this long
+STEPS_3D=${STEPS_3D:-800}      # 3D-only stage
+STEPS_2D=${STEPS_2D:-160}      # then both branches of the ablation continue this long
 mkdir -p "$WORK"
 # 1. Data: 32 training subjects x 2 poses (seed 1) and a held-out set of 6 x 2 (seed 2).
 [ -f "$WORK/train/synth.json" ] || $PY -m core synth --out "$WORK/train" --subjects 32 --poses 2 --seed 1
 [ -f "$WORK/test/synth.json" ] || $PY -m core synth --out "$WORK/test" --subjects 6 --poses 2 --seed 2
-# 2. 3D stage (official preset, 8192 points per scan and step for CPU).
-COMMON="--data $WORK/train --preset official --points-per-scan 8192 --batch-size 4 --seed 0"
+# 2. 3D stage (official preset, 4096 points per scan and step to fit a CPU time budget).
+COMMON="--data $WORK/train --preset official --points-per-scan 4096 --batch-size 4 --seed 0"
 $PY -m core train $COMMON --out "$WORK/run_3d" --steps "$STEPS_3D" --adversarial-from-epoch -1
 # 3. Ablation: the same state continued with and without the 2D adversarial stage.
 TOTAL=$((STEPS_3D + STEPS_2D))

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import signal
 import sys
 from pathlib import Path
 
@@ -65,6 +66,8 @@ def run(args: argparse.Namespace) -> int:
     say(f"Training {len(scans)} scans of {len(trainer.geometry)} subjects, {total} steps "
         f"({trainer.steps_per_epoch}/epoch), preset '{config.preset}', on {device} x {distributed.world}")
     bar = _progress_bar(total, trainer.step) if distributed.is_main else None
+    # SIGTERM (a cluster's time limit, `kill`) saves like Ctrl-C does.
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         for progress in trainer.run(total):
             if bar is not None:
@@ -83,6 +86,10 @@ def run(args: argparse.Namespace) -> int:
             write_log(args.out / "log.csv", trainer.history)
     say(f"Done: {args.out / 'model.safetensors'}")
     return 0
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 def _progress_bar(total: int, start: int):

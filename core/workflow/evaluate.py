@@ -81,7 +81,8 @@ def _laplacian(faces: np.ndarray, count: int):
     values = -1.0 / degree[edges[:, 0]]
     index = np.concatenate([edges.T, np.stack([np.arange(count)] * 2)], axis=1)
     values = np.concatenate([values, np.ones(count)])
-    return torch.sparse_coo_tensor(torch.as_tensor(index), torch.as_tensor(values, dtype=torch.float32), (count, count)).coalesce()
+    return torch.sparse_coo_tensor(torch.as_tensor(index), torch.as_tensor(values, dtype=torch.float32), (count, count),
+                                   check_invariants=True).coalesce()
 
 
 def smpl_d_fit(body_vertices, body_faces, scan, steps: int = 150, points: int = 50_000, smooth: float = 10.0,

@@ -25,6 +25,9 @@ class EDITABLE_HUMANS_OT_extract(LongJobOperator):
     voxel_size: bpy.props.FloatProperty(name="Voxel size", default=0.0, min=0.0, max=0.2, unit="LENGTH",
                                         description="Overrides the quality's grid; 0: the quality's")
     texture_size: bpy.props.IntProperty(name="Texture size", default=1024, min=64, max=8192)
+    atlas_faces: bpy.props.IntProperty(name="Atlas faces", default=60_000, min=1000,
+                                       description="Final: the surface is decimated to about this many faces "
+                                                   "before UV atlasing (atlasing time grows with it)")
 
     def prepare(self, context):
         from .. import avatars, blender_data, engine
@@ -38,7 +41,7 @@ class EDITABLE_HUMANS_OT_extract(LongJobOperator):
         transforms = blender_data.skinning_transforms(avatar.armature, body.bone_names)
         final = self.quality == "FINAL"
         options = ExtractOptions(voxel_size=self.voxel_size or (None if final else PREVIEW_VOXEL), atlas=final,
-                                 texture_size=self.texture_size)
+                                 texture_size=self.texture_size, atlas_faces=self.atlas_faces)
         name = avatar.armature.name
 
         def steps():

@@ -1,0 +1,86 @@
+"""One workflow step per command, headless, on a .blend (the steps examples/demo.py chains):
+
+    python examples/steps.py fit     --scan SCAN.obj [--steps 300]        --save avatar.blend
+    python examples/steps.py new     --entry 1 | --seeds G T               --blend B --save B
+    python examples/steps.py swap    --target A --source S --group region_upper_body [--feather 2] --blend B --save B
+    python examples/steps.py paint   --avatar A [--resolution 512]          --blend B --save B   # render views
+    python examples/steps.py refit   --avatar A                             --blend B --save B   # after painting
+    python examples/steps.py extract --avatar A [--final] [--glb out.glb]  --blend B --save B
+
+Common: --extension-dir (the built zip, default dist), --checkpoint (default: the shipped model).
+Painting itself happens in Blender's Image Editor on the images `paint` made, saved in the .blend.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("step", choices=["fit", "new", "swap", "paint", "refit", "extract"])
+    parser.add_argument("--extension-dir", type=Path, default=Path("dist"))
+    parser.add_argument("--checkpoint", type=Path, help="model checkpoint (default: the shipped one)")
+    parser.add_argument("--blend", type=Path, help=".blend to open first")
+    parser.add_argument("--save", type=Path, required=True, help=".blend to write")
+    parser.add_argument("--scan", type=Path)
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--entry", type=int, default=0)
+    parser.add_argument("--seeds", type=int, nargs=2, metavar=("GEOMETRY", "TEXTURE"))
+    parser.add_argument("--avatar", "--target", dest="avatar", help="armature name of the avatar to work on")
+    parser.add_argument("--source")
+    parser.add_argument("--group", default="region_upper_body")
+    parser.add_argument("--feather", type=int, default=0)
+    parser.add_argument("--resolution", type=int, default=512)
+    parser.add_argument("--final", action="store_true")
+    parser.add_argument("--glb", type=Path)
+    return parser.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else None)
+
+
+def main() -> int:
+    args = parse_args()
+    os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="editable_humans_blender_"))
+    import bpy
+
+    from demo import install_extension
+
+    package = install_extension(args.extension_dir.resolve())
+    if args.checkpoint:
+        bpy.context.preferences.addons[package.__name__].preferences.checkpoint = str(args.checkpoint.resolve())
+    if args.blend:
+        bpy.ops.wm.open_mainfile(filepath=str(args.blend.resolve()))
+    else:
+        bpy.ops.wm.read_homefile(use_empty=True)
+    if args.avatar:
+        bpy.context.view_layer.objects.active = bpy.data.objects[args.avatar]
+    ops = bpy.ops.editable_humans
+    if args.step == "fit":
+        ops.import_scan(filepath=str(args.scan.resolve()), steps=args.steps)
+    elif args.step == "new":
+        ops.new_avatar(**(dict(source="SAMPLE", seed_geometry=args.seeds[0], seed_texture=args.seeds[1])
+                          if args.seeds else dict(source="DICTIONARY", subject=args.entry)))
+    elif args.step == "swap":
+        ops.swap(source=args.source, vertex_group=args.group, feather=args.feather)
+    elif args.step == "paint":
+        ops.render_views(resolution=args.resolution)
+    elif args.step == "refit":
+        ops.refit_texture()
+    else:
+        ops.extract(quality="FINAL" if args.final else "PREVIEW")
+        if args.glb:
+            surface = package.avatars.avatar_of(bpy.context.view_layer.objects.active).surface
+            for obj in bpy.context.view_layer.objects:
+                obj.select_set(obj == surface)
+            bpy.ops.export_scene.gltf(filepath=str(args.glb.resolve()), use_selection=True)
+    print(f"active avatar: {bpy.context.view_layer.objects.active.name}")
+    bpy.ops.wm.save_as_mainfile(filepath=str(args.save.resolve()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,123 @@
+"""Panels' poll and draw through the real context. The bpy module cannot give a panel a real
+UILayout headless (wm.call_panel crashes without a display), so draw() runs against a layout
+that checks, on Blender's own RNA, every operator it references and every property it shows."""
+import importlib
+import threading
+
+import bpy
+import pytest
+
+
+class CheckingLayout:
+    """Records a draw: operator idnames and (owner, property) pairs must exist in Blender."""
+
+    def __init__(self, record):
+        self.record = record
+        self.enabled = True
+
+    def _child(self, *args, **kwargs):
+        return CheckingLayout(self.record)
+
+    row = column = box = split = grid_flow = _child
+
+    def panel(self, idname, default_closed=False):
+        return CheckingLayout(self.record), CheckingLayout(self.record)
+
+    def label(self, text="", icon="NONE"):
+        self.record["labels"].append(text)
+
+    def separator(self, **kwargs):
+        pass
+
+    def progress(self, factor=0.0, type="BAR", text=""):
+        self.record["progress"].append((factor, text))
+
+    def prop(self, owner, name, **kwargs):
+        assert name in owner.bl_rna.properties, f"{owner!r} has no property {name!r}"
+        self.record["props"].append(name)
+
+    def prop_search(self, owner, name, search_owner, search_name, **kwargs):
+        self.prop(owner, name)
+        self.prop(search_owner, search_name)
+
+    def operator(self, idname, **kwargs):
+        module, name = idname.split(".")
+        rna = getattr(getattr(bpy.ops, module), name).get_rna_type()  # KeyError: no such operator
+        self.record["operators"].append(idname)
+        return OperatorProperties(rna)
+
+
+class OperatorProperties:
+    """Stands for the OperatorProperties a real layout returns: only real properties are set."""
+
+    def __init__(self, rna):
+        object.__setattr__(self, "_rna", rna)
+
+    def __setattr__(self, name, value):
+        assert name in self._rna.properties, f"operator {self._rna.identifier} has no property {name!r}"
+
+
+def draw(panel_class, context=None):
+    record = {"labels": [], "props": [], "operators": [], "progress": []}
+    context = context or bpy.context
+    if hasattr(panel_class, "poll"):
+        assert panel_class.poll(context) in (True, False)
+    panel = type("Drawn", (), {"layout": CheckingLayout(record)})()
+    panel_class.draw(panel, context)
+    return record
+
+
+@pytest.fixture
+def avatar(scene, checkpoint):
+    assert bpy.ops.editable_humans.new_avatar(source="DICTIONARY") == {"FINISHED"}
+    return bpy.context.view_layer.objects.active
+
+
+def test_main_panel_without_and_with_an_avatar(scene, checkpoint, installed):
+    empty = draw(bpy.types.EDITABLE_HUMANS_PT_main)
+    assert "editable_humans.new_avatar" in empty["operators"] and "Select an avatar to edit it" in empty["labels"]
+    bpy.ops.editable_humans.new_avatar(source="DICTIONARY")
+    drawn = draw(bpy.types.EDITABLE_HUMANS_PT_main)
+    for idname in ("editable_humans.sample", "editable_humans.fit", "editable_humans.swap",
+                   "editable_humans.render_views", "editable_humans.refit_texture", "editable_humans.extract",
+                   "editable_humans.import_scan", "object.posemode_toggle", "export_scene.gltf", "wm.obj_export"):
+        assert idname in drawn["operators"]
+    assert {"swap_source", "swap_group", "vertex_groups", "quality", "scan_path"} <= set(drawn["props"])
+    assert any("features stored" in label for label in drawn["labels"])
+
+
+def test_panels_show_the_running_job_with_cancel(avatar, installed):
+    from core.progress import Progress
+
+    long_job = importlib.import_module(installed.__name__ + ".operators.long_job")
+    gate = threading.Event()
+
+    def steps():
+        yield Progress(3, 4, "fitting")
+        gate.wait()
+        yield Progress(4, 4, "fitting")
+
+    long_job.ACTIVE_JOB = job = long_job.Job("Fit to Scan", steps()).start()
+    try:
+        while job.progress is None:
+            job.wait(0.01)
+        drawn = draw(bpy.types.EDITABLE_HUMANS_PT_main)
+        assert drawn["progress"] == [(0.75, "Fit to Scan: [3/4] fitting")]
+        assert "editable_humans.cancel_job" in drawn["operators"]
+        assert bpy.types.EDITABLE_HUMANS_OT_cancel_job.poll(bpy.context)
+    finally:
+        gate.set()
+        job.wait(10)
+    assert not bpy.types.EDITABLE_HUMANS_OT_cancel_job.poll(bpy.context)
+
+
+def test_image_editor_panel_on_a_paint_view(avatar, installed):
+    area = bpy.context.screen.areas[0]
+    area.type = "IMAGE_EDITOR"
+    with bpy.context.temp_override(area=area):
+        first = draw(bpy.types.EDITABLE_HUMANS_PT_image_paint, bpy.context)
+        assert "Show one of the rendered views to paint it" in first["labels"]
+        assert bpy.ops.editable_humans.render_views(resolution=64) == {"FINISHED"}
+        area.spaces.active.image = bpy.data.images[f"{avatar.name} Front"]
+        drawn = draw(bpy.types.EDITABLE_HUMANS_PT_image_paint, bpy.context)
+    assert drawn["operators"].count("editable_humans.refit_texture") == 2 and "ui_mode" in drawn["props"]

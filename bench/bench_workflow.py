@@ -32,6 +32,7 @@ def _isolated(function, *args):
 
 
 def _measured(function, *args):
+    sys.stdout = sys.stderr  # library banners (warp) must not mix with the JSON on stdout
     started = time.perf_counter()
     result = function(*args)
     seconds = time.perf_counter() - started

@@ -326,7 +326,7 @@ class ExtractOptions:
     largest_component: bool = True
     atlas: bool = True  # UV atlas + baked texture
     texture_size: int = 1024
-    atlas_faces: int = 60_000  # decimate to about this many faces before atlasing (xatlas time)
+    atlas_faces: int = 20_000  # decimate to about this many before atlasing: xatlas took 77 s on 60k here
     seam_padding: int = 4  # texels grown around each chart
 
 

@@ -139,12 +139,20 @@ class Trainer:
         start = offset * self.config.batch_size
         return order[start:start + self.config.batch_size]
 
-    def face_ids(self, index: int) -> torch.Tensor:
-        """Closest body faces of a scan's samples: body and samples are fixed, so found once."""
-        if self._face_ids[index] is None:
-            points = self.scans[index].points.to(self.device, torch.float32)
-            self._face_ids[index] = self._queries[index].closest_faces(points)
-        return self._face_ids[index]
+    def face_ids(self, index: int, chosen: torch.Tensor) -> torch.Tensor:
+        """Closest body faces of some of a scan's samples. Body and samples are fixed, so each
+        point's face is found once, the first time a step draws it (drawing them all up front
+        costs minutes on a large dataset)."""
+        known = self._face_ids[index]
+        if known is None:
+            known = self._face_ids[index] = torch.full((len(self.scans[index].points),), -1, dtype=torch.int64,
+                                                       device=self.device)
+        chosen = chosen.to(self.device)
+        missing = torch.unique(chosen[known[chosen] < 0])
+        if len(missing):
+            points = self.scans[index].points[missing.cpu()].to(self.device, torch.float32)
+            known[missing] = self._queries[index].closest_faces(points)
+        return known[chosen]
 
     # -- losses -----------------------------------------------------------------------------------
     def scan_losses(self, index: int, step: int) -> dict[str, torch.Tensor]:
@@ -152,7 +160,7 @@ class Trainer:
         scan, cfg = self.scans[index], self.config
         chosen = torch.randint(len(scan.points), (cfg.points_per_scan,), generator=_generator(cfg.seed, 3, step, index))
         x = scan.points[chosen].to(self.device, torch.float32).requires_grad_(True)
-        local = self._queries[index].local_coords(x, self.face_ids(index)[chosen.to(self.device)])
+        local = self._queries[index].local_coords(x, self.face_ids(index, chosen))
         geometry, texture = self.geometry[scan.subject], self.texture[scan.subject]
         s = self.sdf_decoder(blend(geometry, local), local.uvd, local.n)[:, 0]
         c = self.rgb_decoder(blend(texture, local), local.uvd, local.n)

@@ -69,6 +69,7 @@ def body_model(kind: str | None = None):
     """The body model of this kind (default: the preference), loaded once per process."""
     from .core.body import load_body
 
+    configure()  # Anny builds its cache in the cache folder on first use
     prefs = _preferences()
     kind = kind or (prefs.body_model if prefs is not None else "anny")
     if kind == "smplx":
@@ -82,7 +83,6 @@ def checkpoint(body):
     body topology)."""
     from .core.checkpoint import load_checkpoint
 
-    configure()
     path = checkpoint_path()
     if not path.is_file():
         raise UserError(

@@ -69,6 +69,7 @@ class EDITABLE_HUMANS_OT_extract(LongJobOperator):
                 surface.data = data
                 surface.vertex_groups.clear()
                 remove_unused(old)
+                data.name = f"{name} Surface"  # the name the old mesh held (exporters show it)
             weights = np.round(skin.weights * WEIGHT_STEPS) / WEIGHT_STEPS
             blender_data.set_skin_weights(surface, body.bone_names, skin.indices, weights)
             avatar.body.hide_render = True  # renders show the surface; the body stays visible for editing

@@ -191,7 +191,7 @@ def main() -> int:
         armature.pose.bones[bone].rotation_mode = "XYZ"
         armature.pose.bones[bone].rotation_euler = euler
     bpy.context.view_layer.objects.active = armature
-    ops.extract(quality="FINAL", atlas_faces=20_000)  # fewer atlas faces than the engine's 60k: quicker
+    ops.extract(quality="FINAL")
     render(scene, out, "04_posed_final", "TEXTURE")
 
     surface = package.avatars.avatar_of(armature).surface

@@ -25,9 +25,9 @@ class EDITABLE_HUMANS_OT_extract(LongJobOperator):
     voxel_size: bpy.props.FloatProperty(name="Voxel size", default=0.0, min=0.0, max=0.2, unit="LENGTH",
                                         description="Overrides the quality's grid; 0: the quality's")
     texture_size: bpy.props.IntProperty(name="Texture size", default=1024, min=64, max=8192)
-    atlas_faces: bpy.props.IntProperty(name="Atlas faces", default=60_000, min=1000,
-                                       description="Final: the surface is decimated to about this many faces "
-                                                   "before UV atlasing (atlasing time grows with it)")
+    atlas_faces: bpy.props.IntProperty(name="Atlas faces", default=0, min=0,
+                                       description="Final: decimate to about this many faces before UV atlasing "
+                                                   "(atlasing time grows with it); 0: the engine's default")
 
     def prepare(self, context):
         from .. import avatars, blender_data, engine
@@ -41,7 +41,8 @@ class EDITABLE_HUMANS_OT_extract(LongJobOperator):
         transforms = blender_data.skinning_transforms(avatar.armature, body.bone_names)
         final = self.quality == "FINAL"
         options = ExtractOptions(voxel_size=self.voxel_size or (None if final else PREVIEW_VOXEL), atlas=final,
-                                 texture_size=self.texture_size, atlas_faces=self.atlas_faces)
+                                 texture_size=self.texture_size,
+                                 **({"atlas_faces": self.atlas_faces} if self.atlas_faces else {}))
         name = avatar.armature.name
 
         def steps():

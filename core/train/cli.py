@@ -45,11 +45,11 @@ def run(args: argparse.Namespace) -> int:
     distributed = init_distributed(device)
     if device.type == "cuda" and distributed.world > 1:
         device = torch.device("cuda", distributed.rank % torch.cuda.device_count())
-    adversarial = args.adversarial_from_epoch
-    config = load_config(args.config, args.preset, epochs=args.epochs, seed=args.seed,
-                         points_per_scan=args.points_per_scan, batch_size=args.batch_size,
-                         **({"adversarial_from_epoch": None if adversarial < 0 else adversarial}
-                            if adversarial is not None else {}))
+    overrides = {name: getattr(args, name) for name in ("epochs", "seed", "points_per_scan", "batch_size")
+                 if getattr(args, name) is not None}
+    if args.adversarial_from_epoch is not None:
+        overrides["adversarial_from_epoch"] = None if args.adversarial_from_epoch < 0 else args.adversarial_from_epoch
+    config = load_config(args.config, args.preset, **overrides)
     say = print if distributed.is_main else (lambda *a, **k: None)
     body = load_body("anny")
     say(f"Loading scans from {args.data} ...", flush=True)

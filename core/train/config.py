@@ -80,7 +80,8 @@ DEFAULT_PRESET = "official"
 
 
 def load_config(path: str | Path | None = None, preset: str = DEFAULT_PRESET, **overrides) -> TrainConfig:
-    """A preset, updated by a JSON file of options (which may name its own "preset"), then overrides."""
+    """A preset, updated by a JSON file of options (which may name its own "preset"), then
+    overrides (every one given is applied, None included: adversarial_from_epoch=None is off)."""
     data: dict = {}
     if path is not None:
         try:
@@ -92,5 +93,5 @@ def load_config(path: str | Path | None = None, preset: str = DEFAULT_PRESET, **
         raise ValueError(f"Unknown training preset '{preset}'; available: {sorted(PRESETS)}")
     base = PRESETS[preset].to_dict()
     base.update(data)
-    base.update({k: v for k, v in overrides.items() if v is not None})
+    base.update(overrides)
     return replace(TrainConfig.from_dict(base), preset=preset)

@@ -73,3 +73,16 @@ def test_torchrun_two_gloo_ranks_match_one_process(synth_dir, tmp_path):
         torch.testing.assert_close(one[key], two[key], rtol=1e-4, atol=1e-6)
     changed = [k for k in one if k.startswith("sdf.")]
     assert changed
+
+
+def test_config_presets_and_overrides(tmp_path):
+    assert load_config().preset == "official" and load_config().w_sdf == 100.0
+    paper = load_config(preset="paper")
+    assert (paper.w_sdf, paper.w_rgb, paper.betas, paper.batch_size, paper.pca_texture) == (1e3, 1e2, (0.0, 0.99), 8, 8)
+    assert load_config(adversarial_from_epoch=None).adversarial_from_epoch is None  # explicit None turns it off
+    options = tmp_path / "options.json"
+    options.write_text('{"preset": "paper", "epochs": 3}')
+    from_file = load_config(options, points_per_scan=512)
+    assert (from_file.preset, from_file.epochs, from_file.points_per_scan, from_file.w_sdf) == ("paper", 3, 512, 1e3)
+    with pytest.raises(ValueError, match="Unknown training option"):
+        load_config(learning_rate=1.0)

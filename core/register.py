@@ -5,7 +5,8 @@ The body must end up *inside* the clothing and close to it. The scan is normalis
 
 1. Candidates: the scan's principal axes give a few up/facing hypotheses; for each, and for an
    A-pose and a T-pose start, a similarity (rotation, translation, scale) of the template body
-   is fitted for a few steps; the lowest loss wins. The scale becomes the 'height' phenotype.
+   is fitted for a few steps; the lowest loss wins. The scale becomes shape: 'height', and 'age'
+   and the other parameters that change height where 'height' alone cannot reach it.
 2. Coarse-to-fine: global transform + trunk, then all major limbs, then shape with pose.
 
 Energy (metres): scan -> body coverage, Geman-McClure robust (loose garments and hair are far
@@ -50,12 +51,14 @@ ANGLE_LIMITS = (
     ("lowerarm", 2.6), ("wrist", 1.2), ("upperleg", 2.0), ("lowerleg", 2.5), ("foot", 0.8),
 )
 CANDIDATE_STEPS = (15, 25)  # coarse steps for every start, then for the best quarter
-FINALISTS = 2  # starts that get the trunk stage before one is chosen
+HEIGHT_SOLVE_STEPS = 4  # exact-body evaluations when the start size becomes shape (_height_for_scale)
+FINALISTS = 2  # starts that get the trunk and limbs stages before one is chosen
 EARLY_COVERAGE = 0.3  # fraction of the scan within 5 cm of the best rigid start; a person in any pose has more
-# Per stage: (Geman-McClure scale, inside weight) factors. Wide and lenient first, so that a limb
-# that starts off its sleeve is still pulled in (a tight GM scale ignores it) and a body of the
+# Per stage: (Geman-McClure scale, inside weight) factors. Wide and lenient while the pose is
+# found, so that a limb that starts off its sleeve is still pulled in (a tight GM scale ignores
+# it; a forearm in a loose jacket settled inside the jacket's torso at (2, 0.3)) and a body of the
 # wrong size is not squeezed into the torso by the inside term; then tight and strict.
-STAGE_ANNEALING = {"start": (3.0, 0.1), "trunk": (3.0, 0.1), "limbs": (2.0, 0.3), "all": (1.0, 1.0)}
+STAGE_ANNEALING = {"start": (3.0, 0.1), "trunk": (3.0, 0.1), "limbs": (3.0, 0.1), "all": (1.0, 1.0)}
 FAR = 0.4  # metres: scan points farther from the body than this only count as outliers
 PERSON_SIZE = (0.8, 2.6)  # metres: the largest extent of one person, arms spread included
 INIT_POSES = ("auto", "apose", "tpose", "params")
@@ -192,10 +195,9 @@ def _register_steps(scan_vertices, scan_faces, body: BodyModel, options: Registe
     landmarks = _landmarks(options.landmarks, scale, body)
     fit = _Fit(scan, rig, options, landmarks)
     n1, n2, n3 = options.iterations
-    # Shape takes part from the start: the body's size and proportions decide where limbs can go.
     shape = ("shape",) if options.fit_shape and body.shape_names else ()
     candidates = _candidates(scan, options)
-    total = len(candidates) + min(FINALISTS, max(1, len(candidates))) * n1 + n2 + n3
+    total = len(candidates) + min(FINALISTS, max(1, len(candidates))) * (n1 + n2) + n3
     step = 0
 
     u = np.full(len(body.shape_names), 0.5)
@@ -226,9 +228,12 @@ def _register_steps(scan_vertices, scan_faces, body: BodyModel, options: Registe
                 f"this does not look like a person: the best of {len(candidates)} starts leaves "
                 f"{100 * (1 - coverage):.0f}% of the scan over 5 cm from the body. Check that the scan "
                 "holds exactly one person, or give landmarks for a hard pose")
-        for state in finalists:  # the scale becomes the height parameter (the body has no free scale)
+        for state in finalists:  # the scale becomes shape (the body has no free scale)
             state.u = torch.tensor(_height_for_scale(shape_model, body, u, state.take_scale()), dtype=torch.float64)
-    stages = {"trunk": (n1, ("global", "trunk") + shape), "limbs": (n2, ("global", "trunk", "limbs") + shape),
+    # Shape stays at the start's size until the pose is found. Free from the start, under the
+    # lenient annealing, it inflated into loose garments ('weight') and traded leg length for
+    # torso under a skirt ('proportions'): a minimum the strict stage did not leave.
+    stages = {"trunk": (n1, ("global", "trunk")), "limbs": (n2, ("global", "trunk", "limbs")),
               "all": (n3, ("global", "trunk", "limbs") + shape)}
 
     def run_stage(state: _State, name: str):
@@ -238,7 +243,9 @@ def _register_steps(scan_vertices, scan_faces, body: BodyModel, options: Registe
         done, loss = 0, float("inf")
         while done < count:
             chunk = min(10, count - done)
-            if shape and done % 30 == 0:  # follow the non-linear shape space
+            # Around this state's shape (the finalists alternate), then following the non-linear
+            # shape space while it moves.
+            if done == 0 or ("shape" in groups and done % 30 == 0):
                 shape_model.linearise(state.u.detach().numpy())
             loss = fit.run(state, shape_model, chunk, groups)
             done += chunk
@@ -246,14 +253,17 @@ def _register_steps(scan_vertices, scan_faces, body: BodyModel, options: Registe
             yield Progress(step, total, f"fitting {name}", {"loss": loss})
         return loss
 
-    # Front and back can look alike to a rigid fit (an A-pose is nearly symmetric): the finalists
-    # each get the trunk stage, where the pose tells them apart, and the lowest energy goes on.
-    trunk_losses = []
+    # Front and back can look alike to a rigid fit (an A-pose is nearly symmetric, a crouch is as
+    # deep as it is wide): the finalists each get the trunk and limbs stages, where the pose tells
+    # them apart, and the lowest energy goes on. For a crouching scan (bench seed 4) the two
+    # trunk-stage energies were within 3% and picked the back once; after limbs: 0.21 vs 0.32
+    # (limbs annealed (2, 0.3) then).
+    losses = []
     for state in finalists:
-        trunk_losses.append((yield from run_stage(state, "trunk")))
-    state = finalists[int(np.argmin(trunk_losses))]
-    for name in ("limbs", "all"):
-        yield from run_stage(state, name)
+        yield from run_stage(state, "trunk")
+        losses.append((yield from run_stage(state, "limbs")))
+    state = finalists[int(np.argmin(losses))]
+    yield from run_stage(state, "all")
     result = _result(body, rig, shape_model, state, scan, scale, notes)
     result.diagnostics["seconds"] = time.perf_counter() - started
     _judge(result, notes)
@@ -532,15 +542,36 @@ def _tpose_rotvecs(rig: _Rig, shape_model: _ShapeModel) -> torch.Tensor:
 
 
 def _height_for_scale(shape_model: _ShapeModel, body: BodyModel, u: np.ndarray, scale: float) -> np.ndarray:
-    """Shape parameters whose rest height is `scale` times the current one ('height' moves)."""
+    """Shape parameters whose rest height is `scale` times the current one. 'height' moves first;
+    a height beyond its range (a 2.2 m adult needs 'age' too: 'height' alone reaches 2.14 m at
+    mean age) goes to the parameters still free, in proportion to their effect on height (the
+    smallest change of the shape prior). Chord steps with slopes at the linearisation point,
+    each checked on the exact body."""
     if "height" not in body.shape_names:
         return u
-    i = body.shape_names.index("height")
-    height = lambda v: float(np.ptp(v[:, 2]))
-    now = height(shape_model.v0.numpy())
-    slope = height((shape_model.v0 + shape_model.dv[i] * 0.1).numpy()) - now
-    u = u.copy()
-    u[i] = np.clip(u[i] + 0.1 * (scale * now - now) / slope, 0.0, 1.0)
+    names = body.shape_names
+    exact = lambda p: float(np.ptp(body.rest(dict(zip(names, p))).vertices[:, 2]))
+    now = float(np.ptp(shape_model.v0.numpy()[:, 2]))
+    slopes = np.array([float(np.ptp((shape_model.v0 + shape_model.dv[i] * 0.1).numpy()[:, 2])) - now
+                       for i in range(len(names))]) / 0.1
+    target, u, height = scale * now, u.copy(), now
+    for _ in range(HEIGHT_SOLVE_STEPS):
+        gap = target - height
+        if abs(gap) < 0.002:
+            break
+        # A parameter is free if moving it towards the target keeps it inside [0, 1].
+        rising = np.sign(gap) * slopes > 0
+        free = np.where(rising, u < 1.0, u > 0.0) & (np.abs(slopes) > 0.01)
+        first = names.index("height")
+        direction = np.zeros_like(u)
+        if free[first]:
+            direction[first] = slopes[first]
+        else:
+            direction[free] = slopes[free]
+        if not direction.any():
+            break
+        u = np.clip(u + direction * gap / (direction @ slopes), 0.0, 1.0)
+        height = exact(u)
     return u
 
 

@@ -34,9 +34,14 @@ class RegisteredBody:
 
             from ..synth.poses import axis_angle_to_rotations
 
+            pose = self.params.get("pose", {})
             rest = body.rest(self.params.get("shape", {}))
-            rotations = axis_angle_to_rotations(body, self.params.get("pose", {}).get("bones", {}))
-            return body.pose(rest, torch.as_tensor(rotations)[None])[0].numpy()
+            rotations = axis_angle_to_rotations(body, pose.get("bones", {}))
+            # The root's translation in its rest frame: registrations write it (core.register),
+            # the generator's bodies stand at the origin and leave it out.
+            translations = np.zeros((len(body.bone_names), 3))
+            translations[0] = pose.get("root_translation", (0.0, 0.0, 0.0))
+            return body.pose(rest, torch.as_tensor(rotations)[None], torch.from_numpy(translations)[None])[0].numpy()
         raise ValueError(
             f"{self.source}: posing '{self.kind}' parameters needs that body model; "
             f"use the registered mesh (*_smpl.obj / mesh_smplx.obj) instead"

@@ -1,4 +1,5 @@
 """Registration of the real Anny body to clothed synthetic scans with known parameters."""
+import json
 import warnings
 
 import numpy as np
@@ -8,6 +9,7 @@ import torch
 from bench.synthetic_scans import clothed_scan
 from core.body import load_body
 from core.register import RegisterOptions, Registration, RegistrationError, register, register_iter
+from core.scan.registration import load_body_params
 
 # glTF-style Y-up: (x, y, z) Z-up -> (x, z, -y)
 Z_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
@@ -23,7 +25,7 @@ def walking(body):
     return clothed_scan(body, seed=3, pose="walk")
 
 
-def test_recovers_a_clothed_walking_scan_given_in_millimetres_y_up(body, walking):
+def test_recovers_a_clothed_walking_scan_given_in_millimetres_y_up(body, walking, tmp_path):
     vertices, faces, truth = walking
     scan = 1000.0 * vertices @ Z_TO_Y_UP.T
     original = scan.copy()
@@ -44,6 +46,32 @@ def test_recovers_a_clothed_walking_scan_given_in_millimetres_y_up(body, walking
     # The parameter file round-trips to the same posed body through the body's own FK + LBS.
     again = Registration.from_json(result.to_json(body.bone_names), body)
     np.testing.assert_allclose(again.vertices, result.vertices, atol=1e-6)
+    # ... and through the dataset loader, root translation included (here about 3 cm).
+    params = tmp_path / "body.json"
+    params.write_text(json.dumps(result.to_json(body.bone_names)))
+    assert np.linalg.norm(result.translations[0]) > 0.01
+    np.testing.assert_allclose(load_body_params(params).posed_vertices(body), result.vertices, atol=1e-6)
+
+
+def test_landmarks_in_scan_units_pull_the_body(body, walking):
+    vertices, faces, truth = walking
+    # Start 10 cm off the truth; only the landmarks (given in mm, like the scan) and the priors
+    # act, so the body can only come back through them, scaled to metres.
+    start = Registration("anny", truth["shape"], truth["rotations"], np.zeros((len(body.bone_names), 3)),
+                         truth["vertices"], truth["joints"])
+    start.translations[0] = [0.1, 0.0, 0.0]
+    ids = np.random.default_rng(0).choice(np.unique(body.query_faces()), 40, replace=False)  # all over the body
+    landmarks = {i: 1000.0 * truth["vertices"][i] for i in ids}
+    options = RegisterOptions(init_pose="params", init_params=start, landmarks=landmarks, fit_shape=False,
+                              iterations=(0, 0, 60), w_cover=0.0, w_inside=0.0, w_attach=0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        result = register(1000.0 * vertices, faces, body, options)
+    moved = np.linalg.norm(result.vertices[ids] - truth["vertices"][ids], axis=1)
+    error = np.linalg.norm(result.vertices - truth["vertices"], axis=1).mean()
+    assert moved.mean() < 0.01 and error < 0.02, f"landmarks {100 * moved.mean():.2f} cm, body {100 * error:.2f} cm off"
+    with pytest.raises(ValueError, match="landmark vertex ids"):
+        register(vertices, faces, body, RegisterOptions(landmarks={body.vertex_count: (0.0, 0.0, 0.0)}))
 
 
 def test_refuses_a_sphere(body):

@@ -54,8 +54,10 @@ def main() -> int:
     figure, axes = plt.subplots(1, len(terms), figsize=(4 * len(terms), 3.2), squeeze=False)
     for axis, term in zip(axes[0], terms):
         for name, log in logs.items():
-            if term in log:
-                axis.plot(log["step"], smooth(log[term], args.window), label=name, linewidth=1)
+            if term in log:  # only the steps that have this term (adversarial ones are every 4th)
+                steps = [s for s, v in zip(log["step"], log[term]) if v == v]
+                values = [v for v in log[term] if v == v]
+                axis.plot(steps, smooth(values, args.window), label=name, linewidth=1)
         axis.set_title(term)
         axis.set_xlabel("step")
         axis.set_yscale("log")

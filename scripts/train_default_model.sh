@@ -5,27 +5,31 @@ set -eu
 cd "$(dirname "$0")/.."
 WORK=${1:-/work/data}
 PY=.venv/bin/python
-STEPS_3D=${STEPS_3D:-800}      # 3D-only stage
-STEPS_2D=${STEPS_2D:-160}      # then both branches of the ablation continue this long
+STEPS_BASE=${STEPS_BASE:-219}  # base stage (the shipped run: 219 steps, ~13.7 epochs)
+STEPS_MORE=${STEPS_MORE:-32}   # then both branches of the ablation continue this long
 mkdir -p "$WORK"
 # 1. Data: 32 training subjects x 2 poses (seed 1) and a held-out set of 6 x 2 (seed 2).
 [ -f "$WORK/train/synth.json" ] || $PY -m core synth --out "$WORK/train" --subjects 32 --poses 2 --seed 1
 [ -f "$WORK/test/synth.json" ] || $PY -m core synth --out "$WORK/test" --subjects 6 --poses 2 --seed 2
-# 2. 3D stage (official preset, 4096 points per scan and step to fit a CPU time budget).
+# 2. Base stage: official preset (its 2D stage starts at epoch 10), 4096 points per scan and
+#    step to fit a CPU time budget.
 COMMON="--data $WORK/train --preset official --points-per-scan 4096 --batch-size 4 --seed 0"
-$PY -m core train $COMMON --out "$WORK/run_3d" --steps "$STEPS_3D" --adversarial-from-epoch -1
-# 3. Ablation: the same state continued with and without the 2D adversarial stage.
-TOTAL=$((STEPS_3D + STEPS_2D))
+$PY -m core train $COMMON --out "$WORK/run_base" --steps "$STEPS_BASE"
+# 3. Ablation: the same state continued with the 2D stage (every 4th step) and without it.
+TOTAL=$((STEPS_BASE + STEPS_MORE))
 for branch in adv no_adv; do
   mkdir -p "$WORK/run_$branch"
-  cp "$WORK/run_3d/train_state.pt" "$WORK/run_$branch/train_state.pt"
+  cp "$WORK/run_base/train_state.pt" "$WORK/run_$branch/train_state.pt"
 done
 $PY -m core train $COMMON --out "$WORK/run_adv" --resume --steps "$TOTAL" --adversarial-from-epoch 0 &
 $PY -m core train $COMMON --out "$WORK/run_no_adv" --resume --steps "$TOTAL" --adversarial-from-epoch -1
 wait
-# 4. The shipped file: 4 dictionary entries + PCA statistics, int8.
-$PY scripts/export_model.py "$WORK/run_adv/model.safetensors" models/default.safetensors --entries 4
+# 4. The shipped file: 3 dictionary entries + PCA statistics, int8.
+$PY scripts/export_model.py "$WORK/run_adv/model.safetensors" models/default.safetensors --entries 3
 # 5. Figures.
-$PY scripts/plot_training.py --out docs/model_card/training_curves.png "$WORK/run_3d" "$WORK/run_adv" "$WORK/run_no_adv"
+$PY scripts/plot_training.py --out docs/model_card/training_curves.png "$WORK/run_base" "$WORK/run_adv" "$WORK/run_no_adv"
 $PY scripts/render_samples.py --out docs/model_card/samples.png \
-  --checkpoint "3D only=$WORK/run_no_adv/model.safetensors" --checkpoint "with 2D adversarial=$WORK/run_adv/model.safetensors"
+  --checkpoint "without 2D stage=$WORK/run_no_adv/model.safetensors" --checkpoint "with 2D stage=$WORK/run_adv/model.safetensors"
+# 6. Held-out fitting metrics (DESIGN 7) with the shipped model.
+$PY -m core evaluate --data "$WORK/test" --checkpoint models/default.safetensors --scans 5 --fit-steps 100 \
+  --voxel 0.008 --table docs/EVALUATION.md --json docs/model_card/evaluation.json

@@ -94,7 +94,10 @@ def frozen_decoders(model) -> tuple[FieldDecoder, FieldDecoder]:
 
 
 def mean_codebooks(checkpoint) -> tuple[torch.Tensor, torch.Tensor]:
-    """The dictionary mean (M, F) of geometry and texture: the official fit's start."""
+    """The dictionary mean (M, F) of geometry and texture: the official fit's start. The PCA
+    mean is that of the whole training dictionary, also when a shipped file keeps few entries."""
+    if "geometry_mean" in checkpoint.pca and "texture_mean" in checkpoint.pca:
+        return checkpoint.pca["geometry_mean"].float().clone(), checkpoint.pca["texture_mean"].float().clone()
     return checkpoint.dictionary.geometry.float().mean(0), checkpoint.dictionary.texture.float().mean(0)
 
 

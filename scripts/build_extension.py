@@ -27,7 +27,8 @@ PIP_PLATFORMS = {
 }
 # the engine's run-time packages; dependencies of these are fetched too
 WHEEL_REQUIREMENTS = ["torch==2.13.0", "anny==0.6.2", "trimesh==5.2.4", "xatlas==0.0.11", "scipy==1.17.1",
-                      "scikit-image==0.26.0", "fcpw==1.2.0", "safetensors==0.8.0"]
+                      "scikit-image==0.26.0", "fcpw==1.2.0", "safetensors==0.8.0", "warp-lang==1.19.0",
+                      "libigl==2.6.3", "fast-simplification==0.2.0", "rtree==1.4.1"]
 
 
 def blender_ext_tool() -> Path:

@@ -97,12 +97,15 @@ def test_repose_moves_the_surface_with_the_body(avatar, anny):
     moved = repose(avatar, body=anny, rotations=rotations)
     assert not torch.equal(moved.body_vertices, avatar.body_vertices)
     # A point at the same face, barycentrics and offset along the normal keeps its SDF: the
-    # codebook moves with the body. Not exactly: the direction n the decoders see is in world axes.
-    def probe(a, face=5000):
+    # codebook moves with the body. Only approximately (here within 2 cm, where the part moved
+    # > 5 cm): the direction n the decoders see is in world axes, as in the paper.
+    def probe(a, face):
         v = a.body_vertices[a.faces[face]]
         n = torch.nn.functional.normalize(torch.linalg.cross(v[1] - v[0], v[2] - v[0]), dim=0)
         return (v.mean(0) + 0.01 * n)[None]
 
-    assert torch.allclose(avatar.sdf(probe(avatar)), moved.sdf(probe(moved)), atol=1e-3)
+    shift = (moved.body_vertices - avatar.body_vertices).norm(dim=1)[avatar.faces].max(dim=1).values
+    rotated = int(torch.nonzero(shift > 0.05)[0])
+    assert torch.allclose(avatar.sdf(probe(avatar, rotated)), moved.sdf(probe(moved, rotated)), atol=0.02)
     with pytest.raises(ValueError, match="same body topology"):
         repose(avatar, torch.zeros(10, 3))

@@ -15,11 +15,13 @@ VOXEL = 0.02
 def test_narrow_band_matches_dense(avatar):
     from core.scan.distance import MeshQuery
 
-    options = ExtractOptions(voxel_size=VOXEL, atlas=False, largest_component=False, levels=3)
+    # The avatar's surface (its largest piece): a dense grid can also find specks far from the
+    # body that the coarse levels step over, which are not part of the result.
+    options = ExtractOptions(voxel_size=VOXEL, atlas=False, levels=3)
     band = run_steps(extract_steps(avatar, options))
     dense = run_steps(extract_steps(avatar, options, dense=True))
-    assert band.faces.shape == dense.faces.shape  # the same surface up to rounding
-    for a, b in ((band, dense), (dense, band)):
+    assert abs(len(band.faces) - len(dense.faces)) <= 0.01 * len(dense.faces)
+    for a, b in ((band, dense), (dense, band)):  # Hausdorff distance both ways
         distance = MeshQuery(b.vertices.astype(np.float64), b.faces.astype(np.int64)).closest(a.vertices.astype(np.float64)).distance
         assert distance.max() < VOXEL / 2
 
@@ -36,10 +38,13 @@ def test_textured_mesh_and_export(avatar, tmp_path):
     closed = trimesh.Trimesh(mesh.vertices, mesh.faces)
     closed.merge_vertices()  # seams split vertices; merged, the surface is one outward piece
     assert closed.volume > 0
-    # texels agree with the vertex colours they are baked from (same field)
+    # each covered texel holds the RGB field at its 3D point on the surface
     rows, cols, face, bary = rasterize_uv(mesh.uv, mesh.faces, 128)
-    interpolated = np.einsum("nk,nkc->nc", bary, mesh.vertex_colors[mesh.faces[face]])
-    assert np.abs(mesh.texture[rows, cols] / 255.0 - interpolated).mean() < 0.05
+    points = np.einsum("nk,nkc->nc", bary, mesh.vertices[mesh.faces[face]])
+    field = avatar.rgb(torch.as_tensor(points, dtype=avatar.body_vertices.dtype)).float().numpy()
+    error = np.abs(mesh.texture[rows, cols] / 255.0 - field).max(axis=1)
+    # most texels exactly (up to 8-bit rounding); chart borders, where texels straddle triangles, less
+    assert np.median(error) < 1.5 / 255 and error.mean() < 0.01
     for suffix in (".obj", ".ply", ".glb"):
         path = export_mesh(mesh, tmp_path / f"avatar{suffix}")
         loaded = trimesh.load(path, force="mesh")

@@ -286,10 +286,12 @@ def _evaluate_files(pred: Path, gt: Path, points: int) -> list[ScanResult]:
 
 
 def _document(table: str, args) -> str:
+    grid = f"{args.voxel * 1000:g} mm voxels" if args.voxel else "the default 300^3-equivalent grid"
+    steps = f" ({args.fit_steps} fit steps)" if args.fit_steps else ""
     return (
         "# Evaluation\n\nFitting accuracy on a held-out generated set (DESIGN §7; metrics in "
-        "core/workflow/evaluate.py): each subject's first scan is fitted (decoders frozen) and extracted at the "
-        "default 300^3-equivalent grid; baselines on the same scans. 'ours, reposed' is the fitted avatar "
+        f"core/workflow/evaluate.py): each subject's first scan is fitted{steps} (decoders frozen) and extracted at "
+        f"{grid}; baselines on the same scans. 'ours, reposed' is the fitted avatar "
         "reposed to the subject's second scan's body and scored against that scan.\n\n"
         f"Model: `{args.checkpoint}`. Paper (SIZER, Table 1): ours 1.364/1.423 mm, NC 0.949, F 0.997; "
         "SMPL+D 5.192/2.854 mm, 0.911, 0.962.\n\n" + table

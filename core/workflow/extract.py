@@ -179,7 +179,7 @@ def avatar_sdf(avatar):
     dtype = avatar.body_vertices.dtype
 
     def sdf(points: np.ndarray) -> np.ndarray:
-        return avatar.sdf(torch.from_numpy(points).to(dtype)).float().numpy()
+        return avatar.sdf(torch.from_numpy(points).to(dtype)).float().cpu().numpy()
 
     return sdf
 
@@ -228,9 +228,9 @@ def project_to_surface(avatar, vertices: np.ndarray, iterations: int = 1) -> np.
     x = torch.from_numpy(np.asarray(vertices, np.float64))
     for _ in range(iterations):
         value, grad = avatar.sdf_and_grad(x.to(avatar.body_vertices.dtype))
-        value, grad = value.double(), grad.double()
+        value, grad = value.double().cpu(), grad.double().cpu()
         x = x - (value / grad.square().sum(1).clamp_min(1e-12))[:, None] * grad
-    return x.numpy()
+    return x.cpu().numpy()
 
 
 def _orient_outward(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -380,7 +380,7 @@ def extract_steps(avatar, options: ExtractOptions = ExtractOptions(), **override
         texture = bake_texture(avatar, vertices, faces, uv, options.texture_size, options.seam_padding)
         lap("bake")
     yield Progress(options.levels + 5, total, "vertex colours")
-    colors = avatar.rgb(torch.from_numpy(vertices).to(avatar.body_vertices.dtype)).float().numpy()
+    colors = avatar.rgb(torch.from_numpy(vertices).to(avatar.body_vertices.dtype)).float().cpu().numpy()
     normals = vertex_normals(vertices, faces)
     lap("vertex_colors")
     yield Progress(total, total, "done", {"evaluated_fraction": evaluated / grid.size, **timings})
@@ -392,7 +392,7 @@ def bake_texture(avatar, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray
     """(size, size, 3) uint8: the RGB field at each covered texel's 3D point, seams padded."""
     rows, cols, face, bary = rasterize_uv(uv, faces, size)
     points = np.einsum("nk,nkc->nc", bary, vertices[faces[face]])
-    colors = avatar.rgb(torch.from_numpy(points).to(avatar.body_vertices.dtype)).float().numpy()
+    colors = avatar.rgb(torch.from_numpy(points).to(avatar.body_vertices.dtype)).float().cpu().numpy()
     image = np.zeros((size, size, 3), np.float32)
     filled = np.zeros((size, size), bool)
     image[rows, cols] = colors

@@ -84,7 +84,7 @@ def render_paint_views(avatar, cameras: list[Camera] | None = None, resolution: 
     if not cameras:
         raise ValueError("render_paint_views: no cameras")
     sdf_np = avatar_sdf(avatar)
-    grid = make_grid(vertices.numpy(), voxel_size=proxy_voxel, levels=3)
+    grid = make_grid(vertices.cpu().numpy(), voxel_size=proxy_voxel, levels=3)
     volume, _ = run_steps(narrow_band_sdf(sdf_np, grid, levels=3))
     proxy_v, proxy_f = largest_component(*marching_cubes(volume, grid))
     timings = {"proxy": time.perf_counter() - started}
@@ -102,8 +102,8 @@ def render_paint_views(avatar, cameras: list[Camera] | None = None, resolution: 
         surface = o + depth[:, None] * d
         image = np.zeros((size * size, 3), np.float32)
         where = np.zeros((size * size, 3), np.float32)
-        image[hit.numpy()] = avatar.rgb(surface.to(avatar.body_vertices.dtype)).float().numpy()
-        where[hit.numpy()] = surface.numpy()
+        image[hit.numpy()] = avatar.rgb(surface.to(avatar.body_vertices.dtype)).float().cpu().numpy()
+        where[hit.numpy()] = surface.cpu().numpy()
         images.append(image.reshape(size, size, 3))
         masks.append(hit.numpy().reshape(size, size))
         points.append(where.reshape(size, size, 3))
@@ -162,11 +162,11 @@ def refit_texture_steps(avatar, views: PaintViews, edited_images, only_changed: 
     local = FixedLocal(BodyQuery(avatar.body_vertices.detach().float(), avatar.faces), points, jacobian=False)
     texture = avatar.texture_codebook.detach().float().clone()
     if only_changed:
-        free = np.unique(local.vertex_ids[torch.from_numpy(changed[views.mask])].numpy())
-        reaches = torch.from_numpy(np.isin(local.vertex_ids.numpy(), free).any(1))
+        free = np.unique(local.vertex_ids[torch.from_numpy(changed[views.mask])].cpu().numpy())
+        reaches = torch.from_numpy(np.isin(local.vertex_ids.cpu().numpy(), free).any(1))
         rows_in_use = torch.nonzero(reaches)[:, 0]
     else:
-        free = np.unique(local.vertex_ids.numpy())
+        free = np.unique(local.vertex_ids.cpu().numpy())
         rows_in_use = torch.arange(len(local))
     free = torch.from_numpy(free)
     variable = texture[free].clone().requires_grad_(True)

@@ -40,7 +40,7 @@ def main() -> int:
         if data is None:
             data = Path(scratch) / "data"
             core_main(["synth", "--out", str(data), "--subjects", "2", "--poses", "2", "--seed", "5",
-                       "--faces", "20000", "--texture", "512", "--spacing", "0.008"])
+                       "--faces", "20000", "--texture", "1024", "--spacing", "0.008"])
         scans = run_steps(load_training_scans(data, body, budget_mb=4, render_views=True))
         results = {"device": args.device, "torch_threads": torch.get_num_threads(), "cpu": platform.processor(),
                    "scans": len(scans), "steps": args.steps}

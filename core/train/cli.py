@@ -84,6 +84,12 @@ def run(args: argparse.Namespace) -> int:
             bar.close()
         if distributed.is_main:
             write_log(args.out / "log.csv", trainer.history)
+        if distributed.world > 1:
+            # Leaving with a live gloo group can abort a rank at interpreter exit.
+            import torch.distributed as dist
+
+            dist.barrier()
+            dist.destroy_process_group()
     say(f"Done: {args.out / 'model.safetensors'}")
     return 0
 

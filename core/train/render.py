@@ -36,6 +36,11 @@ class Camera:
         directions = directions / directions.norm(dim=1, keepdim=True)
         return self.origin.expand_as(directions), directions
 
+    def image_rays(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The rays of every pixel, row by row (resolution^2, 3)."""
+        rows, cols = torch.meshgrid(torch.arange(self.resolution), torch.arange(self.resolution), indexing="ij")
+        return self.rays(rows.reshape(-1), cols.reshape(-1))
+
     def project(self, points: torch.Tensor) -> torch.Tensor:
         """(N, 2) pixel (row, col) of world points."""
         local = (points - self.origin) @ self.rotation.T
@@ -159,8 +164,7 @@ def render_mesh_views(vertices: np.ndarray, faces: np.ndarray, colour_at: Callab
     images = []
     for camera in cameras:
         size = camera.resolution
-        rows, cols = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
-        origins, directions = camera.rays(rows.reshape(-1), cols.reshape(-1))
+        origins, directions = camera.image_rays()
         face, bary = raycast(vertices, faces, origins, directions)
         hit = face >= 0
         image = torch.zeros(size * size, 6)

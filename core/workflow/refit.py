@@ -92,8 +92,7 @@ def render_paint_views(avatar, cameras: list[Camera] | None = None, resolution: 
     images, masks, points = [], [], []
     for camera in cameras:
         size = camera.resolution
-        rows, cols = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
-        origins, directions = camera.rays(rows.reshape(-1), cols.reshape(-1))
+        origins, directions = camera.image_rays()
         face, bary = raycast(proxy_v, proxy_f, origins, directions)
         hit = face >= 0
         first = torch.from_numpy(np.einsum("nk,nkc->nc", bary[hit].numpy(), proxy_v[proxy_f[face[hit].numpy()]])).float()

@@ -80,6 +80,8 @@ class BodyQuery:
         with torch.no_grad():
             self._face_normals, self._edge_normals, self._vertex_normals = _pseudo_normals(vertices.detach(), faces)
             self._across = _faces_across_edges(faces, len(vertices))
+            self._faces32 = faces.to(torch.int32).contiguous()
+            self._across32 = self._across.to(torch.int32).contiguous()
         finder = _WarpFinder if backend == "warp" else _FcpwFinder
         self._finder = finder(vertices.detach(), faces)
 
@@ -93,6 +95,8 @@ class BodyQuery:
         if len(x) == 0:
             return torch.zeros(0, dtype=torch.int64, device=self.device)
         with torch.no_grad():
+            if self._compiled_path(x.detach()):
+                return self._finder.local(x.detach(), self)[0]
             return self._refine(x.detach(), *self._finder.find(x.detach()))
 
     def _refine(self, x: torch.Tensor, faces: torch.Tensor, border: torch.Tensor | None) -> torch.Tensor:
@@ -116,7 +120,7 @@ class BodyQuery:
         squared = _dot(gap, gap).reshape(-1, 4)
         # Exact ties (the shared edge or vertex) go to the lowest face id, as a brute-force
         # argmin would: the face, hence (u, v), stays the same over the whole tie region.
-        tied = squared <= squared.min(dim=1, keepdim=True).values * (1 + 1e-9) + 1e-20
+        tied = squared <= squared.min(dim=1, keepdim=True).values * (1 + _tie_tolerance(x.dtype)) + 1e-20
         best = torch.where(tied, candidates, torch.iinfo(torch.int64).max).argmin(dim=1)
         faces = faces.clone()
         faces[border] = candidates.gather(1, best[:, None])[:, 0]
@@ -125,6 +129,9 @@ class BodyQuery:
     def local_coords(self, x: torch.Tensor, face_ids: torch.Tensor | None = None) -> LocalCoords:
         """Local coordinates of points x (N, 3); differentiable in x for the given (or found) faces."""
         x = self._check_points(x)
+        if face_ids is None and self._compiled_path(x):
+            face, bary, d, n, closest = self._finder.local(x, self)
+            return LocalCoords(face=face, vertex_ids=self.faces[face], bary=bary, d=d, n=n, closest=closest)
         if face_ids is None:
             face_ids = self.closest_faces(x)
         face_ids = torch.as_tensor(face_ids, dtype=torch.int64, device=self.device)
@@ -152,6 +159,14 @@ class BodyQuery:
             closest=closest,
         )
 
+    def _compiled_path(self, x: torch.Tensor) -> bool:
+        """Whether the warp kernel may compute the local coordinates in one pass: float32 and no
+        gradient wanted (inference, extraction, face finding). Otherwise (training and fitting
+        differentiate, tests run in float64) torch recomputes them for the found faces."""
+        wants_grad = torch.is_grad_enabled() and (x.requires_grad or self.vertices.requires_grad)
+        return (self.backend == "warp" and len(x) > 0 and not wants_grad
+                and x.dtype == torch.float32 and self.vertices.dtype == torch.float32)
+
     def _check_points(self, x: torch.Tensor) -> torch.Tensor:
         if not isinstance(x, torch.Tensor) or x.dim() != 2 or x.shape[1] != 3 or not x.is_floating_point():
             shape = tuple(x.shape) if hasattr(x, "shape") else type(x).__name__
@@ -159,6 +174,12 @@ class BodyQuery:
         if x.device != self.device:
             raise ValueError(f"query points are on {x.device} but the body is on {self.device}; move one of them")
         return x
+
+
+def _tie_tolerance(dtype: torch.dtype) -> float:
+    """Relative difference of squared distances treated as a tie: a few float32 ulps (2^-19, the
+    same in the warp kernel, whose fused multiply-adds round differently from torch), 1e-9 in float64."""
+    return 2.0 ** -19 if dtype == torch.float32 else 1e-9
 
 
 def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -254,8 +275,8 @@ def _cpu_threads() -> int:
 
 
 @functools.lru_cache(maxsize=1)
-def _warp_kernel():
-    """warp and its kernel, compiled once per process (cached on disk by warp)."""
+def _warp_kernels():
+    """warp and its kernels, compiled once per process (cached on disk by warp)."""
     import warp as wp
 
     wp.config.quiet = True
@@ -274,7 +295,114 @@ def _warp_kernel():
         if wp.min(wp.min(hit.u, hit.v), 1.0 - hit.u - hit.v) < 1.0e-5:
             border[i] = wp.uint8(1)
 
-    return wp, closest_face
+    # The float32 no-gradient path of BodyQuery.local_coords in one pass per point. It follows
+    # _closest_on_triangles, BodyQuery._refine and the sign/direction of local_coords step by step
+    # (tests/core/test_query.py compares the two paths).
+    @wp.func
+    def edge_closest(x: wp.vec3, start: wp.vec3, direction: wp.vec3, length2: float, numerator: float):
+        if length2 <= 0.0:
+            length2 = 1.0
+        t = wp.clamp(numerator / length2, 0.0, 1.0)
+        gap = x - start - t * direction
+        return t, wp.dot(gap, gap)
+
+    @wp.func
+    def closest_on_triangle(x: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+        ab = b - a
+        ac = c - a
+        ap = x - a
+        d00 = wp.dot(ab, ab)
+        d01 = wp.dot(ab, ac)
+        d11 = wp.dot(ac, ac)
+        d20 = wp.dot(ap, ab)
+        d21 = wp.dot(ap, ac)
+        den = d00 * d11 - d01 * d01
+        flat = den <= 0.0
+        if flat:
+            den = 1.0
+        w1 = (d11 * d20 - d01 * d21) / den
+        w2 = (d00 * d21 - d01 * d20) / den
+        w0 = 1.0 - w1 - w2
+        if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0 and not flat:
+            return wp.vec3(w0, w1, w2), 0
+        bc = c - b
+        t0, best = edge_closest(x, a, ab, d00, d20)
+        bary = wp.vec3(1.0 - t0, t0, 0.0)
+        feature = 1
+        if t0 <= 0.0:
+            feature = 4
+        elif t0 >= 1.0:
+            feature = 5
+        t1, dist1 = edge_closest(x, b, bc, wp.dot(bc, bc), wp.dot(x - b, bc))
+        if dist1 < best:
+            best = dist1
+            bary = wp.vec3(0.0, 1.0 - t1, t1)
+            feature = 2
+            if t1 <= 0.0:
+                feature = 5
+            elif t1 >= 1.0:
+                feature = 6
+        t2, dist2 = edge_closest(x, c, a - c, d11, -wp.dot(x - c, ac))
+        if dist2 < best:
+            bary = wp.vec3(t2, 0.0, 1.0 - t2)
+            feature = 3
+            if t2 <= 0.0:
+                feature = 6
+            elif t2 >= 1.0:
+                feature = 4
+        return bary, feature
+
+    @wp.kernel
+    def local_coords(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), vertices: wp.array(dtype=wp.vec3),
+                     triangles: wp.array(dtype=wp.vec3i), across: wp.array(dtype=wp.vec3i),
+                     face_normals: wp.array(dtype=wp.vec3), edge_normals: wp.array2d(dtype=wp.vec3),
+                     vertex_normals: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.int32),
+                     barys: wp.array(dtype=wp.vec3), distances: wp.array(dtype=float),
+                     directions: wp.array(dtype=wp.vec3), closests: wp.array(dtype=wp.vec3)):
+        i = wp.tid()
+        x = points[i]
+        hit = wp.mesh_query_point_no_sign(mesh, x, 1.0e30)
+        if not hit.result:
+            faces[i] = -1
+            return
+        face = hit.face
+        tri = triangles[face]
+        bary, feature = closest_on_triangle(x, vertices[tri[0]], vertices[tri[1]], vertices[tri[2]])
+        if wp.min(wp.min(hit.u, hit.v), 1.0 - hit.u - hit.v) < 1.0e-5:
+            gap = x - (bary[0] * vertices[tri[0]] + bary[1] * vertices[tri[1]] + bary[2] * vertices[tri[2]])
+            best = wp.dot(gap, gap)
+            neighbours = across[face]
+            for k in range(3):
+                other = neighbours[k]
+                t = triangles[other]
+                b, f = closest_on_triangle(x, vertices[t[0]], vertices[t[1]], vertices[t[2]])
+                gap = x - (b[0] * vertices[t[0]] + b[1] * vertices[t[1]] + b[2] * vertices[t[2]])
+                squared = wp.dot(gap, gap)
+                # ties (within _tie_tolerance) go to the lowest face id, as in BodyQuery._refine
+                tie = squared <= best * (1.0 + 1.9073486e-6) + 1.0e-20 and best <= squared * (1.0 + 1.9073486e-6) + 1.0e-20
+                if (tie and other < face) or (not tie and squared < best):
+                    face = other
+                    bary = b
+                    feature = f
+                best = wp.min(best, squared)
+            tri = triangles[face]
+        closest = bary[0] * vertices[tri[0]] + bary[1] * vertices[tri[1]] + bary[2] * vertices[tri[2]]
+        offset = x - closest
+        normal = face_normals[face]
+        if feature >= 4:
+            normal = vertex_normals[tri[feature - 4]]
+        elif feature >= 1:
+            normal = edge_normals[face, feature - 1]
+        distance = wp.length(offset)
+        if wp.dot(offset, normal) < 0.0:
+            distance = -distance
+        faces[i] = face
+        barys[i] = bary
+        distances[i] = distance
+        directions[i] = -offset / wp.max(wp.length(offset), 1.0e-6)
+        closests[i] = closest
+
+    return wp, closest_face, local_coords
 
 
 class _WarpFinder:
@@ -282,7 +410,7 @@ class _WarpFinder:
     threads (warp releases the GIL); on CUDA one launch on the device."""
 
     def __init__(self, vertices: torch.Tensor, faces: torch.Tensor):
-        wp, self._kernel = _warp_kernel()
+        wp, self._closest_face, self._local_coords = _warp_kernels()
         self._wp = wp
         self._device = "cpu" if vertices.device.type == "cpu" else f"cuda:{vertices.device.index or 0}"
         points = wp.from_torch(vertices.float().contiguous(), dtype=wp.vec3)
@@ -292,21 +420,48 @@ class _WarpFinder:
 
     def find(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Face ids and border flags (see BodyQuery._refine)."""
-        wp = self._wp
         points = x.float().contiguous()
         out = torch.empty(len(points), dtype=torch.int32, device=x.device)
         border = torch.empty(len(points), dtype=torch.uint8, device=x.device)
+        self._launch(self._closest_face, points, [], [out, border])
+        return _checked_faces(out.long(), points), border.bool()
+
+    def local(self, x: torch.Tensor, body: "BodyQuery") -> tuple[torch.Tensor, ...]:
+        """Float32 (face, bary, d, n, closest) of BodyQuery.local_coords, computed in the kernel."""
+        wp = self._wp
+        order = _spatial_order(x) if self._device == "cpu" and len(x) >= 65536 else None
+        points = (x if order is None else x[order]).contiguous()
+        n = len(points)
+        outs = [torch.empty(n, dtype=torch.int32, device=x.device), torch.empty(n, 3, device=x.device),
+                torch.empty(n, device=x.device), torch.empty(n, 3, device=x.device), torch.empty(n, 3, device=x.device)]
+        vectors = dict(dtype=wp.vec3)
+        shared = [wp.from_torch(body.vertices.contiguous(), **vectors),
+                  wp.from_torch(body._faces32, dtype=wp.vec3i), wp.from_torch(body._across32, dtype=wp.vec3i),
+                  wp.from_torch(body._face_normals.float().contiguous(), **vectors),
+                  wp.from_torch(body._edge_normals.float().contiguous(), dtype=wp.vec3),
+                  wp.from_torch(body._vertex_normals.float().contiguous(), **vectors)]
+        self._launch(self._local_coords, points, shared, outs)
+        face = _checked_faces(outs[0].long(), points)
+        outs[0] = face
+        if order is not None:
+            for k, value in enumerate(outs):
+                outs[k] = torch.empty_like(value).index_copy_(0, order, value)
+        return tuple(outs)
+
+    def _launch(self, kernel, points: torch.Tensor, shared: list, outs: list[torch.Tensor]) -> None:
+        """kernel(mesh, points, *shared, *outs) over the points, split over CPU threads."""
+        wp = self._wp
         threads = 1 if self._device != "cpu" else min(_cpu_threads(), max(1, len(points) // 4096))
         bounds = np.linspace(0, len(points), threads + 1).astype(int)
 
+        def wrap(value: torch.Tensor):
+            if value.dim() == 2 and value.shape[1] == 3 and value.is_floating_point():
+                return wp.from_torch(value, dtype=wp.vec3)
+            return wp.from_torch(value)
+
         def launch(lo: int, hi: int) -> None:
-            wp.launch(
-                self._kernel,
-                dim=hi - lo,
-                inputs=[self._mesh.id, wp.from_torch(points[lo:hi], dtype=wp.vec3), wp.from_torch(out[lo:hi]),
-                        wp.from_torch(border[lo:hi])],
-                device=self._device,
-            )
+            inputs = [self._mesh.id, wrap(points[lo:hi]), *shared, *(wrap(out[lo:hi]) for out in outs)]
+            wp.launch(kernel, dim=hi - lo, inputs=inputs, device=self._device)
 
         if threads == 1:
             launch(0, len(points))
@@ -317,7 +472,14 @@ class _WarpFinder:
             for worker in workers:
                 worker.join()
         wp.synchronize_device(self._device)
-        return _checked_faces(out.long(), points), border.bool()
+
+
+def _spatial_order(x: torch.Tensor, cell: float = 0.02) -> torch.Tensor:
+    """A permutation that visits the points cell by cell: neighbouring queries then walk the same
+    BVH nodes, which the CPU caches keep (about 25 % faster on 1M points here)."""
+    cells = ((x - x.min(dim=0).values) / cell).long()
+    size = cells.max(dim=0).values + 1
+    return torch.argsort((cells[:, 0] * size[1] + cells[:, 1]) * size[2] + cells[:, 2])
 
 
 class _FcpwFinder:

@@ -125,6 +125,34 @@ def test_ties_give_the_same_answer_from_every_face(posed):
         assert jumps.max() <= 1.5 * bounds[name] * step, name
 
 
+def test_compiled_path_matches_the_torch_path(posed):
+    """float32 without gradient goes through one warp kernel (with the spatial ordering of large
+    batches); it must give what the exact float64 torch path gives for the same points."""
+    _, vertices, faces = posed
+    query, exact_query = BodyQuery(vertices.float(), faces), BodyQuery(vertices, faces)
+    x = torch.cat([near_surface(vertices, 80_000, seed=3), near_surface(vertices, 100, sigma=0.5, seed=4)])
+    assert query._compiled_path(x.float()) and not exact_query._compiled_path(x)
+    fast, exact = query.local_coords(x.float()), exact_query.local_coords(x)
+    assert torch.equal(query.closest_faces(x.float()), fast.face)
+    assert (fast.d - exact.d).abs().max() < 1e-6
+    # Ties (closest point on a shared edge or vertex) may go to another face in float32; the
+    # closest point is then the same. Float32 resolves a closest point only to about
+    # sqrt(eps) |d| where a vertex and an edge (or two faces of a flat crease) nearly tie: tens
+    # of microns at a few cm, in a few points in a thousand. Far points (the last 100) have
+    # nearly equidistant closest points all over the body.
+    moved = (fast.closest - exact.closest).norm(dim=1)[:80_000]
+    assert (moved > 1e-5).float().mean() < 3e-3 and moved.max() < 1e-4
+    assert (fast.face == exact.face).float().mean() > 0.9
+    tri = query.vertices[query.faces[fast.face]]
+    assert ((fast.bary[..., None] * tri).sum(1) - fast.closest).abs().max() < 1e-6
+    assert (fast.bary >= 0).all() and (fast.bary.sum(1) - 1).abs().max() < 1e-6
+    assert ((x.float() + fast.d.abs()[:, None] * fast.n) - fast.closest).abs().max() < 1e-5
+    assert torch.equal(fast.vertex_ids, query.faces[fast.face])
+    with torch.enable_grad():  # a point that wants a gradient takes the torch path
+        grad_x = x[:10].float().requires_grad_(True)
+        assert query.local_coords(grad_x).d.requires_grad
+
+
 def test_bad_input_is_refused(posed):
     _, vertices, faces = posed
     query = BodyQuery(vertices, faces)

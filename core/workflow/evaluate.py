@@ -121,13 +121,19 @@ def smpl_d_fit(body_vertices, body_faces, scan, steps: int = 150, points: int = 
     return fitted, faces, np.asarray(colors, np.float32)
 
 
-def vertex_color_error(vertices, colors, scan) -> float:
-    """Mean L1 (0..1 per channel) between per-vertex colours and the scan's colour at the
-    closest scan point."""
-    from ..scan.distance import MeshQuery
+def surface_color_error(vertices, faces, colors, scan, points: int = 100_000, seed: int = 0) -> float:
+    """Mean L1 (0..1 per channel) between the scan's colour at points sampled on the scan and
+    the prediction's vertex colours interpolated at its closest surface point. Every method is
+    measured on the same scan points, so per-vertex colours copied from the scan (SMPL+D) do
+    not score 0 by construction: they still miss the texture between their vertices."""
+    from ..scan.distance import MeshQuery, interpolate
 
-    hit = MeshQuery(scan.vertices, scan.faces).closest(np.asarray(vertices, np.float64))
-    return float(np.abs(np.asarray(colors) - scan.colors_at(hit.face, hit.barycentric)).mean())
+    faces = np.asarray(faces, np.int64)
+    x, face, bary = sample_surface(np.asarray(scan.vertices, np.float64), np.asarray(scan.faces, np.int64), points,
+                                   np.random.default_rng(seed))
+    truth = np.asarray(scan.colors_at(face, bary), np.float32)
+    hit = MeshQuery(np.asarray(vertices, np.float64), faces).closest(x)
+    return float(np.abs(interpolate(np.asarray(colors, np.float32), faces, hit) - truth).mean())
 
 
 @dataclass
@@ -173,14 +179,14 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
                               sdf_net, rgb_net)
         mesh = run_steps(extract_steps(avatar, extract))
         ours = surface_metrics(mesh.vertices, mesh.faces, scan.vertices, scan.faces, points)
-        ours.update(rgb_l1=vertex_color_error(mesh.vertices, mesh.vertex_colors, scan), fit_seconds=fit_seconds)
+        ours.update(rgb_l1=surface_color_error(mesh.vertices, mesh.faces, mesh.vertex_colors, scan), fit_seconds=fit_seconds)
         results.append(ScanResult(name, "ours", ours))
         bare = surface_metrics(body_vertices, body.query_faces(), scan.vertices, scan.faces, points)
         results.append(ScanResult(name, "bare body", bare))
         started = time.perf_counter()
         d_v, d_f, d_c = smpl_d_fit(body_vertices, body.query_faces(), scan, steps=smpl_d_steps)
         smpl_d = surface_metrics(d_v, d_f, scan.vertices, scan.faces, points)
-        smpl_d.update(rgb_l1=vertex_color_error(d_v, d_c, scan), fit_seconds=time.perf_counter() - started)
+        smpl_d.update(rgb_l1=surface_color_error(d_v, d_f, d_c, scan), fit_seconds=time.perf_counter() - started)
         results.append(ScanResult(name, "SMPL+D", smpl_d))
         log(f"{name}: ours {_short(ours)} | bare {_short(bare)} | SMPL+D {_short(smpl_d)}")
         if repose and len(frames) > 1:

@@ -1,7 +1,7 @@
 """Metrics on known cases and the SMPL+D baseline on a generated scan."""
 import numpy as np
 
-from core.workflow.evaluate import smpl_d_fit, surface_metrics
+from core.workflow.evaluate import smpl_d_fit, surface_color_error, surface_metrics
 
 
 def _sphere(radius=0.5):
@@ -29,3 +29,27 @@ def test_smpl_d_beats_the_bare_body(synth_records, anny):
     fitted = surface_metrics(vertices, faces, scan.vertices, scan.faces, points=20_000)
     assert fitted["chamfer_gt_to_pred_mm"] < 0.8 * bare["chamfer_gt_to_pred_mm"], (fitted, bare)
     assert colors.shape == (len(vertices), 3) and 0 <= colors.min() and colors.max() <= 1
+
+
+
+def test_colour_error_is_measured_on_the_scan_surface(synth_records):
+    """Colours copied from the scan at the scan's own vertices still miss the texture between
+    them (the old per-vertex measure scored that 0); one mean colour misses more; copies at the
+    vertices of a once-subdivided scan miss less."""
+    import trimesh
+
+    from core.scan.distance import MeshQuery
+
+    scan, _ = synth_records[0].load()
+
+    def copied_colours(vertices):
+        hit = MeshQuery(scan.vertices, scan.faces).closest(vertices)
+        return scan.colors_at(hit.face, hit.barycentric)
+
+    at_vertices = copied_colours(scan.vertices)
+    copied = surface_color_error(scan.vertices, scan.faces, at_vertices, scan, points=20_000)
+    mean = np.broadcast_to(at_vertices.mean(0), at_vertices.shape)
+    flat = surface_color_error(scan.vertices, scan.faces, mean, scan, points=20_000)
+    finer_v, finer_f = trimesh.remesh.subdivide(scan.vertices, scan.faces)
+    finer = surface_color_error(finer_v, finer_f, copied_colours(finer_v), scan, points=20_000)
+    assert 0 < finer < copied < flat, (finer, copied, flat)

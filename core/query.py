@@ -277,10 +277,9 @@ def _cpu_threads() -> int:
 @functools.lru_cache(maxsize=1)
 def _warp_kernels():
     """warp and its kernels, compiled once per process (cached on disk by warp)."""
-    import warp as wp
+    from .warp_runtime import load_warp
 
-    wp.config.quiet = True
-    wp.init()
+    wp = load_warp()
 
     @wp.kernel
     def closest_face(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.int32),

@@ -33,10 +33,9 @@ class Closest:
 
 @functools.lru_cache(maxsize=1)
 def _kernels():
-    import warp as wp
+    from ..warp_runtime import load_warp
 
-    wp.config.quiet = True
-    wp.init()
+    wp = load_warp()
 
     @wp.kernel
     def query(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), use_sign: int,

@@ -70,10 +70,9 @@ def ring_cameras(centre: torch.Tensor, distance: float = 2.0, resolution: int = 
 
 @functools.lru_cache(maxsize=1)
 def _ray_kernel():
-    import warp as wp
+    from ..warp_runtime import load_warp
 
-    wp.config.quiet = True
-    wp.init()
+    wp = load_warp()
 
     @wp.kernel
     def cast(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),

@@ -54,7 +54,7 @@ class FitOperator(LongJobOperator):
     texture: bpy.props.BoolProperty(name="Texture", default=True, description="Fit the texture features")
     samples_mb: bpy.props.FloatProperty(name="Samples (MiB)", default=64.0, min=0.5, max=4096.0,
                                         description="Ground-truth samples around the scan (cached per scan)")
-    points_per_step: bpy.props.IntProperty(name="Points per step", default=16384, min=256)
+    points_per_step: bpy.props.IntProperty(name="Points per step", default=12288, min=256)
     use_modal: bpy.props.BoolProperty(options={"HIDDEN", "SKIP_SAVE"})  # set by invoke: go modal after the browser
 
     def fit_job(self, model, body, scan_path: Path, init):

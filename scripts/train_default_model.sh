@@ -7,6 +7,7 @@ WORK=${1:-/work/data}
 PY=.venv/bin/python
 STEPS_BASE=${STEPS_BASE:-219}  # base stage (the shipped run: 219 steps, ~13.7 epochs)
 STEPS_MORE=${STEPS_MORE:-32}   # then both branches of the ablation continue this long
+STEPS_LONG=${STEPS_LONG:-2008} # then the branch with the 2D stage continues to this step (shipped)
 mkdir -p "$WORK"
 # 1. Data: 32 training subjects x 2 poses (seed 1) and a held-out set of 6 x 2 (seed 2).
 [ -f "$WORK/train/synth.json" ] || $PY -m core synth --out "$WORK/train" --subjects 32 --poses 2 --seed 1
@@ -24,12 +25,16 @@ done
 $PY -m core train $COMMON --out "$WORK/run_adv" --resume --steps "$TOTAL" --adversarial-from-epoch 0 &
 $PY -m core train $COMMON --out "$WORK/run_no_adv" --resume --steps "$TOTAL" --adversarial-from-epoch -1
 wait
-# 4. The shipped file: 3 dictionary entries + PCA statistics, int8.
-$PY scripts/export_model.py "$WORK/run_adv/model.safetensors" models/default.safetensors --entries 3
-# 5. Figures.
-$PY scripts/plot_training.py --out docs/model_card/training_curves.png "$WORK/run_base" "$WORK/run_adv" "$WORK/run_no_adv"
+# 4. Long stage: the branch with the 2D stage continued (same preset and options).
+mkdir -p "$WORK/run_long"
+cp "$WORK/run_adv/train_state.pt" "$WORK/run_adv/log.csv" "$WORK/run_long/"
+$PY -m core train $COMMON --out "$WORK/run_long" --resume --steps "$STEPS_LONG"
+# 5. The shipped file: 3 dictionary entries + PCA statistics, int8.
+$PY scripts/export_model.py "$WORK/run_long/model.safetensors" models/default.safetensors --entries 3
+# 6. Figures.
+$PY scripts/plot_training.py --out docs/model_card/training_curves.png "$WORK/run_base" "$WORK/run_adv" "$WORK/run_no_adv" "$WORK/run_long"
 $PY scripts/render_samples.py --out docs/model_card/samples.png \
   --checkpoint "without 2D stage=$WORK/run_no_adv/model.safetensors" --checkpoint "with 2D stage=$WORK/run_adv/model.safetensors"
-# 6. Held-out fitting metrics (DESIGN 7) with the shipped model.
-$PY -m core evaluate --data "$WORK/test" --checkpoint models/default.safetensors --scans 5 --fit-steps 100 \
-  --voxel 0.008 --table docs/EVALUATION.md --json docs/model_card/evaluation.json
+# 7. Held-out fitting metrics (DESIGN 7) with the shipped model (default fit and grid).
+$PY -m core evaluate --data "$WORK/test" --checkpoint models/default.safetensors --scans 5 \
+  --table docs/EVALUATION.md --json docs/model_card/evaluation.json

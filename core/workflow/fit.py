@@ -28,7 +28,7 @@ class FitOptions:
     separate codebooks only the ratio normal : sdf matters for geometry."""
 
     steps: int = 300  # budget
-    points_per_step: int = 16384
+    points_per_step: int = 12288  # 16384 fit 5-10 % closer but took 40-43 s here (issue 6 target 40 s)
     lr_geometry: float = 5e-3
     lr_texture: float = 1e-2
     betas: tuple[float, float] = (0.9, 0.999)

@@ -433,15 +433,12 @@ class _WarpFinder:
         n = len(points)
         outs = [torch.empty(n, dtype=torch.int32, device=x.device), torch.empty(n, 3, device=x.device),
                 torch.empty(n, device=x.device), torch.empty(n, 3, device=x.device), torch.empty(n, 3, device=x.device)]
-        vectors = dict(dtype=wp.vec3)
-        shared = [wp.from_torch(body.vertices.contiguous(), **vectors),
+        shared = [wp.from_torch(body.vertices.contiguous(), dtype=wp.vec3),
                   wp.from_torch(body._faces32, dtype=wp.vec3i), wp.from_torch(body._across32, dtype=wp.vec3i),
-                  wp.from_torch(body._face_normals.float().contiguous(), **vectors),
-                  wp.from_torch(body._edge_normals.float().contiguous(), dtype=wp.vec3),
-                  wp.from_torch(body._vertex_normals.float().contiguous(), **vectors)]
+                  *(wp.from_torch(normals.float().contiguous(), dtype=wp.vec3)
+                    for normals in (body._face_normals, body._edge_normals, body._vertex_normals))]
         self._launch(self._local_coords, points, shared, outs)
-        face = _checked_faces(outs[0].long(), points)
-        outs[0] = face
+        outs[0] = _checked_faces(outs[0].long(), points)
         if order is not None:
             for k, value in enumerate(outs):
                 outs[k] = torch.empty_like(value).index_copy_(0, order, value)

@@ -4,7 +4,8 @@ For each point x: the closest face of the body, the barycentric weights of the c
 x_c on it, the signed distance d (positive outside) and the direction n = normalize(x_c - x).
 Finding the face is a compiled BVH query (no gradient); everything else is recomputed in torch
 for that face, so it is differentiable in x (and in the vertices) for a fixed face. Fitting can
-find the faces once and reuse them (`local_coords(x, face_ids)`).
+find the faces once and reuse them (`local_coords(x, face_ids)`). In float32 with no gradient
+wanted, one warp kernel computes all of it instead (the compiled path, same steps).
 
 Ties (points closest to an edge or a vertex, shared by several faces) give the same closest
 point, distance, direction and blended features whichever face the BVH returns: the weights are

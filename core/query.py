@@ -119,8 +119,9 @@ class BodyQuery:
         cand_bary, _ = _closest_on_triangles(points, tri[:, 0], tri[:, 1], tri[:, 2])
         gap = points - (cand_bary[..., None] * tri).sum(dim=1)
         squared = _dot(gap, gap).reshape(-1, 4)
-        # Exact ties (the shared edge or vertex) go to the lowest face id, as a brute-force
-        # argmin would: the face, hence (u, v), stays the same over the whole tie region.
+        # Ties (the shared edge or vertex, equal within _tie_tolerance) go to the lowest face id,
+        # as a brute-force argmin would: the face, hence (u, v), stays the same over the whole
+        # tie region.
         tied = squared <= squared.min(dim=1, keepdim=True).values * (1 + _tie_tolerance(x.dtype)) + 1e-20
         best = torch.where(tied, candidates, torch.iinfo(torch.int64).max).argmin(dim=1)
         faces = faces.clone()

@@ -5,7 +5,9 @@ Narrow band, coarse to fine: the grid has (n - 1) divisible by 2^levels on each 
 coarsest lattice (every 2^levels-th point) is evaluated in full. Each finer level predicts its
 points by trilinear interpolation of the level above and evaluates only those whose prediction
 is within `band` cell sizes of zero; then, until nothing changes, every cell whose corners change
-sign but are not all evaluated gets its corners evaluated (the surface moved off the prediction).
+sign but are not all evaluated gets its corners evaluated (the surface moved off the prediction):
+one pass over the level's grid finds them, after it only cells touching the points just evaluated
+are looked at.
 Far points keep their interpolated value, which has the sign of the evaluated points around them.
 Marching cubes then runs on the full volume. About 1-3% of the dense grid reaches the MLP.
 """
@@ -113,15 +115,43 @@ def _crossing_cells(values: np.ndarray) -> np.ndarray:
     return anyin & ~allin
 
 
+_CORNERS = np.array([(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)])  # a cell's corners from its low one
+
+
+def _flat_offsets(offsets: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """Lattice offsets (K, 3) as offsets of C-order flat indices in an array of `shape`."""
+    return offsets @ np.array([shape[1] * shape[2], shape[2], 1])
+
+
 def _cell_corners(cells: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
-    """Lattice points (bool, `shape`) that are corners of the flagged cells."""
+    """Flat indices of the lattice points that are corners of the flagged cells ((n-1)^3 bool)."""
     out = np.zeros(shape, bool)
     nx, ny, nz = cells.shape
-    for i in (0, 1):
-        for j in (0, 1):
-            for k in (0, 1):
-                out[i:i + nx, j:j + ny, k:k + nz] |= cells
-    return out
+    for i, j, k in _CORNERS:
+        out[i:i + nx, j:j + ny, k:k + nz] |= cells
+    return np.flatnonzero(out)
+
+
+def _unique(flat: np.ndarray, size: int) -> np.ndarray:
+    """The distinct flat indices, sorted (through a mask: cheaper than sorting millions)."""
+    mask = np.zeros(size, bool)
+    mask[flat] = True
+    return np.flatnonzero(mask)
+
+
+def _corners_of_crossing_cells_near(points: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Flat indices of the corners of the cells that touch one of the flat `points` and cross
+    zero: where a change of the values at `points` can have made new crossing cells."""
+    shape = values.shape
+    coords = np.unravel_index(points, shape)
+    # A cell with low corner p - o exists when 0 <= p - o <= n - 2 on every axis.
+    fits = [np.stack([c <= n - 2, c >= 1], axis=1) for c, n in zip(coords, shape)]
+    valid = fits[0][:, _CORNERS[:, 0]] & fits[1][:, _CORNERS[:, 1]] & fits[2][:, _CORNERS[:, 2]]
+    offsets = _flat_offsets(_CORNERS, shape)
+    cells = _unique((points[:, None] - offsets)[valid], values.size)
+    corners = cells[:, None] + offsets
+    inside = values.reshape(-1)[corners] < 0
+    return corners[inside.any(1) & ~inside.all(1)].reshape(-1)
 
 
 def narrow_band_sdf(sdf, grid: Grid, levels: int = 4, band: float = 1.0, coarse_band: float = 2.0,
@@ -134,18 +164,18 @@ def narrow_band_sdf(sdf, grid: Grid, levels: int = 4, band: float = 1.0, coarse_
         raise ValueError(f"grid counts {grid.counts} need (n - 1) divisible by {step}; use make_grid(levels={levels})")
     evaluated = 0
 
-    def run(values: np.ndarray, known: np.ndarray, todo: np.ndarray, stride: int) -> None:
+    def run(values: np.ndarray, known: np.ndarray, flat: np.ndarray, stride: int) -> None:
         nonlocal evaluated
-        index = np.argwhere(todo)
-        if len(index):
-            values[todo] = sdf(grid.points(index * stride).astype(np.float32))
-            known |= todo
-            evaluated += len(index)
+        if len(flat):
+            index = np.stack(np.unravel_index(flat, values.shape), axis=1)
+            values.reshape(-1)[flat] = sdf(grid.points(index * stride).astype(np.float32))
+            known.reshape(-1)[flat] = True
+            evaluated += len(flat)
 
     coarse_shape = tuple((c - 1) // step + 1 for c in grid.counts)
     values = np.zeros(coarse_shape, np.float32)
     known = np.zeros(coarse_shape, bool)
-    run(values, known, np.ones(coarse_shape, bool), step)
+    run(values, known, np.arange(values.size), step)
     for level in range(levels - 1, -1, -1):
         stride = 2 ** level
         yield Progress(levels - level, levels + 1, f"narrow band: level {level}", {"evaluated": float(evaluated)})
@@ -155,12 +185,16 @@ def narrow_band_sdf(sdf, grid: Grid, levels: int = 4, band: float = 1.0, coarse_
         known[::2, ::2, ::2] = parent_known
         cell = float(grid.spacing.max() * stride)
         width = band if level == 0 else coarse_band
-        run(values, known, (np.abs(values) < width * 2 * cell) & ~known, stride)
-        for _ in range(max_closure):  # cells crossing zero with predicted corners: evaluate them
-            missing = _cell_corners(_crossing_cells(values), values.shape) & ~known
-            if not missing.any():
+        run(values, known, np.flatnonzero((np.abs(values) < width * 2 * cell) & ~known), stride)
+        # Cells crossing zero with predicted corners: evaluate those corners, until none is left.
+        # One pass over the grid; after it, new such cells can only touch the points just evaluated.
+        candidates = _cell_corners(_crossing_cells(values), values.shape)
+        for _ in range(max_closure):
+            missing = _unique(candidates[~known.reshape(-1)[candidates]], values.size)
+            if not len(missing):
                 break
             run(values, known, missing, stride)
+            candidates = _corners_of_crossing_cells_near(missing, values)
     return values, evaluated
 
 
@@ -269,49 +303,56 @@ def atlas(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: i
 def rasterize_uv(uv: np.ndarray, faces: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Texels (centres) covered by UV triangles: (texel rows, cols, face ids, barycentrics (N, 3)).
     UVs in [0, 1], v up; row 0 is the image's top."""
-    pixel = np.stack([uv[:, 0] * size - 0.5, (1.0 - uv[:, 1]) * size - 0.5], axis=1)  # (x, y) texel coords
-    tri = pixel[faces]  # (F, 3, 2)
-    low = np.clip(np.floor(tri.min(1)), 0, size - 1).astype(np.int64)
-    high = np.clip(np.ceil(tri.max(1)), 0, size - 1).astype(np.int64)
-    width, height = high[:, 0] - low[:, 0] + 1, high[:, 1] - low[:, 1] + 1
+    x = (uv[:, 0].astype(np.float64) * size - 0.5)[faces]  # (F, 3) texel coordinates of the corners
+    y = ((1.0 - uv[:, 1].astype(np.float64)) * size - 0.5)[faces]
+    low_x, low_y = (np.clip(np.floor(c.min(1)), 0, size - 1).astype(np.int64) for c in (x, y))
+    width = np.clip(np.ceil(x.max(1)), 0, size - 1).astype(np.int64) - low_x + 1
+    height = np.clip(np.ceil(y.max(1)), 0, size - 1).astype(np.int64) - low_y + 1
+    # Barycentrics 1 and 2 are affine in the texel's (x, y): w = a x + b y + c, per face.
+    ex1, ey1, ex2, ey2 = x[:, 1] - x[:, 0], y[:, 1] - y[:, 0], x[:, 2] - x[:, 0], y[:, 2] - y[:, 0]
+    den = ex1 * ey2 - ex2 * ey1
+    den = np.where(np.abs(den) < 1e-12, 1e-12, den)
+    a1, b1, a2, b2 = ey2 / den, -ex2 / den, -ey1 / den, ex1 / den
+    affine = np.stack([a1, b1, -(a1 * x[:, 0] + b1 * y[:, 0]), a2, b2, -(a2 * x[:, 0] + b2 * y[:, 0])], axis=1)
     count = width * height
     face = np.repeat(np.arange(len(faces)), count)
     offset = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-    x = low[face, 0] + offset % width[face]
-    y = low[face, 1] + offset // width[face]
-    a, b, c = tri[face, 0], tri[face, 1], tri[face, 2]
-    p = np.stack([x, y], axis=1).astype(np.float64)
-    v0, v1, v2 = b - a, c - a, p - a
-    den = v0[:, 0] * v1[:, 1] - v1[:, 0] * v0[:, 1]
-    den = np.where(np.abs(den) < 1e-12, 1e-12, den)
-    w1 = (v2[:, 0] * v1[:, 1] - v1[:, 0] * v2[:, 1]) / den
-    w2 = (v0[:, 0] * v2[:, 1] - v2[:, 0] * v0[:, 1]) / den
-    bary = np.stack([1 - w1 - w2, w1, w2], axis=1)
-    inside = (bary >= -1e-6).all(1)
+    cols = low_x[face] + offset % width[face]
+    rows = low_y[face] + offset // width[face]
+    coefficients = affine[face]
+    w1 = coefficients[:, 0] * cols + coefficients[:, 1] * rows + coefficients[:, 2]
+    w2 = coefficients[:, 3] * cols + coefficients[:, 4] * rows + coefficients[:, 5]
+    inside = np.flatnonzero((w1 >= -1e-6) & (w2 >= -1e-6) & (w1 + w2 <= 1 + 1e-6))
     # A texel covered by two triangles (shared edge) keeps one.
-    key = y[inside] * size + x[inside]
-    _, first = np.unique(key, return_index=True)
-    pick = np.flatnonzero(inside)[first]
-    return y[pick], x[pick], face[pick], np.clip(bary[pick], 0, 1) / np.clip(bary[pick], 0, 1).sum(1, keepdims=True)
+    _, first = np.unique(rows[inside] * size + cols[inside], return_index=True)
+    pick = inside[first]
+    bary = np.clip(np.stack([1 - w1[pick] - w2[pick], w1[pick], w2[pick]], axis=1), 0, 1)
+    return rows[pick], cols[pick], face[pick], bary / bary.sum(1, keepdims=True)
 
 
 def dilate_texture(image: np.ndarray, filled: np.ndarray, rings: int) -> np.ndarray:
     """Seam padding: grow the filled texels outward by `rings` texels (mean of filled
-    neighbours), so bilinear/mip-mapped lookups at chart borders do not see the background."""
-    image, filled = image.astype(np.float32).copy(), filled.copy()
+    neighbours), so bilinear/mip-mapped lookups at chart borders do not see the background.
+    Works on a one-texel frame that is never filled, so neighbours need no bounds checks."""
+    height, width = filled.shape
+    image = np.pad(image.astype(np.float32), ((1, 1), (1, 1), (0, 0)))
+    filled = np.pad(filled, 1)
+    flat_image, flat_filled = image.reshape(-1, image.shape[2]), filled.reshape(-1)
+    shifts = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
+    offsets = np.array([dy * (width + 2) + dx for dy, dx in shifts])
     for _ in range(rings):
-        total = np.zeros_like(image)
-        weight = np.zeros(filled.shape, np.float32)
-        for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1)):
-            shifted = np.roll(np.roll(filled, dy, 0), dx, 1)
-            total += np.roll(np.roll(image * filled[..., None], dy, 0), dx, 1)
-            weight += shifted
-        grow = ~filled & (weight > 0)
-        if not grow.any():
+        near = np.zeros_like(filled)
+        for dy, dx in shifts:
+            near[1:-1, 1:-1] |= filled[1 + dy:height + 1 + dy, 1 + dx:width + 1 + dx]
+        grow = np.flatnonzero(near & ~filled)
+        if not len(grow):
             break
-        image[grow] = total[grow] / weight[grow, None]
-        filled = filled | grow
-    return image
+        neighbours = grow[:, None] + offsets
+        weight = flat_filled[neighbours]
+        total = (flat_image[neighbours] * weight[..., None]).sum(1)
+        flat_image[grow] = total / weight.sum(1, keepdims=True)
+        flat_filled[grow] = True
+    return image[1:-1, 1:-1]
 
 
 @dataclass(frozen=True)

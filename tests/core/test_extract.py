@@ -5,7 +5,7 @@ import torch
 
 from core.progress import run_steps
 from core.workflow import ExtractOptions, export_mesh, extract_steps
-from core.workflow.extract import make_grid, rasterize_uv
+from core.workflow.extract import Grid, _crossing_cells, dense_sdf, dilate_texture, make_grid, narrow_band_sdf, rasterize_uv
 
 from .workflow_fixtures import avatar, workflow_model  # noqa: F401  (fixtures)
 
@@ -24,6 +24,67 @@ def test_narrow_band_matches_dense(avatar):
     for a, b in ((band, dense), (dense, band)):  # Hausdorff distance both ways
         distance = MeshQuery(b.vertices.astype(np.float64), b.faces.astype(np.int64)).closest(a.vertices.astype(np.float64)).distance
         assert distance.max() < VOXEL / 2
+
+
+def _corners_of(cells: np.ndarray) -> np.ndarray:
+    corners = np.zeros(tuple(n + 1 for n in cells.shape), bool)
+    for i in (0, 1):
+        for j in (0, 1):
+            for k in (0, 1):
+                corners[i:i + cells.shape[0], j:j + cells.shape[1], k:k + cells.shape[2]] |= cells
+    return corners
+
+
+@pytest.mark.parametrize("band, coarse_band", [(1.0, 2.0), (0.1, 0.25)])
+def test_narrow_band_evaluates_every_crossing_cell(band, coarse_band):
+    # A large sphere cut by the grid's faces (the closure at the border), a thin shell and a
+    # small ball between coarse points. The narrow bands leave most of the work to the closure.
+    centres = np.array([[0.2, 0.3, 0.1], [0.9, 0.5, 0.3], [0.55, 0.8, 0.5]])
+
+    def sdf(points):
+        ball = np.linalg.norm(points - centres[0], axis=1) - 0.45
+        shell = np.abs(np.linalg.norm(points - centres[1], axis=1) - 0.2) - 0.012
+        speck = np.linalg.norm(points - centres[2], axis=1) - 0.03
+        return np.minimum(np.minimum(ball, shell), speck).astype(np.float32)
+
+    grid = Grid(np.zeros(3), np.full(3, 0.02), (65, 49, 33))
+    volume, evaluated = run_steps(narrow_band_sdf(sdf, grid, levels=4, band=band, coarse_band=coarse_band))
+    dense = dense_sdf(sdf, grid)
+    assert evaluated < 0.25 * grid.size
+    corners = _corners_of(_crossing_cells(volume))
+    # Every cell the surface crosses has all its corners evaluated: marching cubes sees true values.
+    assert np.array_equal(volume[corners], dense[corners])
+    if band == 1.0:  # the default band finds all of the dense grid's surface
+        assert np.array_equal(_crossing_cells(volume), _crossing_cells(dense))
+
+
+def test_rasterize_covers_each_texel_once_with_its_barycentrics():
+    # Two triangles tiling the UV square (v up, row 0 at the top) and one small one inside.
+    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.2, 0.2], [0.3, 0.2], [0.2, 0.3]], np.float32)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    rows, cols, face, bary = rasterize_uv(uv, faces, 16)
+    assert len(rows) == 256 and len(np.unique(rows * 16 + cols)) == 256
+    texel_uv = np.stack([(cols + 0.5) / 16, 1 - (rows + 0.5) / 16], axis=1)
+    assert np.allclose(np.einsum("nk,nkc->nc", bary, uv[faces[face]]), texel_uv, atol=1e-6)
+    assert np.array_equal(face, (texel_uv[:, 1] > texel_uv[:, 0]).astype(int))  # no texel on the diagonal
+    rows, cols, _, _ = rasterize_uv(uv, np.array([[4, 5, 6]]), 100)
+    centre = (np.arange(100) + 0.5) / 100  # u of column i, and v of row 99 - i
+    u, v = np.meshgrid(centre, centre[::-1])
+    expected = np.argwhere((u >= 0.2) & (v >= 0.2) & (u + v <= 0.5))
+    assert np.array_equal(np.stack([rows, cols], axis=1), expected)
+
+
+def test_seam_padding_grows_charts_by_the_mean_of_filled_neighbours():
+    image = np.zeros((6, 7, 3), np.float32)
+    filled = np.zeros((6, 7), bool)
+    image[0, 0], image[0, 2], image[5, 6] = (1, 0, 0), (0, 1, 0), (0, 0, 1)
+    filled[0, 0] = filled[0, 2] = filled[5, 6] = True
+    out = dilate_texture(image, filled, rings=1)
+    assert np.allclose(out[0, 1], (0.5, 0.5, 0)) and np.allclose(out[1, 1], (0.5, 0.5, 0))
+    assert np.allclose(out[1, 3], (0, 1, 0)) and np.allclose(out[4, 5], (0, 0, 1))
+    assert np.allclose(out[0, 6], 0) and np.allclose(out[3, 3], 0)  # nothing wraps around, one ring only
+    assert np.array_equal(out[filled], image[filled])
+    assert (dilate_texture(image, filled, rings=6).sum(2) > 0).all()
 
 
 def test_textured_mesh_and_export(avatar, tmp_path):

@@ -5,7 +5,7 @@ import bpy
 from ..core.body.anny_phenotypes import ANNY_PHENOTYPES
 
 
-def draw_job(layout) -> bool:
+def _draw_job(layout) -> bool:
     """Progress bar and Cancel for the running long job; True while one runs."""
     from ..operators import long_job
 
@@ -20,10 +20,15 @@ def draw_job(layout) -> bool:
     return True
 
 
-def active_avatar(context):
+def job_and_column(layout, context):
+    """Draws the running job's row; returns a column below it (greyed out while a job runs) and
+    the active avatar (None without one): how every Humans panel starts."""
     from ..avatars import avatar_of
 
-    return avatar_of(context.active_object)
+    busy = _draw_job(layout)
+    column = layout.column()
+    column.enabled = not busy
+    return column, avatar_of(context.active_object)
 
 
 class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
@@ -34,11 +39,7 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
     bl_category = "Humans"
 
     def draw(self, context):
-        layout = self.layout
-        busy = draw_job(layout)
-        avatar = active_avatar(context)
-        column = layout.column()
-        column.enabled = not busy
+        column, avatar = job_and_column(self.layout, context)
 
         header, body = column.panel("editable_humans_new", default_closed=avatar is not None)
         header.label(text="New Avatar", icon="ADD")

@@ -1,7 +1,7 @@
 """Image Editor sidebar, tab "Humans": paint on the avatar's rendered views and refit its texture."""
 import bpy
 
-from .humans import active_avatar, draw_job
+from .humans import job_and_column
 
 
 class EDITABLE_HUMANS_PT_image_paint(bpy.types.Panel):
@@ -14,11 +14,7 @@ class EDITABLE_HUMANS_PT_image_paint(bpy.types.Panel):
     def draw(self, context):
         from ..operators.paint import FINGERPRINT
 
-        layout = self.layout
-        busy = draw_job(layout)
-        column = layout.column()
-        column.enabled = not busy
-        avatar = active_avatar(context)
+        column, avatar = job_and_column(self.layout, context)
         if avatar is None:
             column.label(text="Select an avatar in the 3D View", icon="INFO")
             return

@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     from ..body import load_body
     from ..progress import run_steps
     from .data import load_training_scans
-    from .trainer import Trainer, init_distributed, resume_path
+    from .trainer import Trainer, TrainingDiverged, init_distributed, resume_path
 
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
                           "cpu" if args.device == "auto" else args.device)
@@ -79,6 +79,9 @@ def run(args: argparse.Namespace) -> int:
         if distributed.is_main:
             say(f"\nInterrupted at step {trainer.step}: saved {trainer.save()}; continue with --resume")
         return 130
+    except TrainingDiverged as error:  # nothing saved: the last saved state is the good one
+        print(f"\n{error}", file=sys.stderr)
+        return 1
     finally:
         if bar is not None:
             bar.close()

@@ -11,6 +11,7 @@ batch, so K ranks compute exactly what one process computes on the whole batch.
 """
 from __future__ import annotations
 
+import logging
 import math
 import os
 import time
@@ -33,6 +34,17 @@ from .render import approximate_joints, finite_difference_normals, march, patch_
 
 STATE_FILE = "train_state.pt"
 MODEL_FILE = "model.safetensors"
+MAX_SKIPPED_IN_A_ROW = 10  # updates with a non-finite loss or gradients skipped before training stops
+
+log = logging.getLogger(__name__)
+
+
+class TrainingDiverged(RuntimeError):
+    """Too many updates in a row had a non-finite loss or gradients."""
+
+
+def _finite_gradients(params) -> bool:
+    return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
 
 
 @dataclass
@@ -111,6 +123,7 @@ class Trainer:
             betas=config.betas,
         )
         self.step = 0
+        self.skipped_in_a_row = 0
         self.history: list[dict] = []
         self.colour_discriminator = PatchDiscriminator(config.patch_size).to(self.device)
         self.normal_discriminator = PatchDiscriminator(config.patch_size).to(self.device)
@@ -187,8 +200,24 @@ class Trainer:
                 and self.scans[mine[0]].real_views is not None:
             totals.update(self.adversarial_step(mine[0], self.dist.world))
         self._all_reduce_gradients(totals)
-        self.optimizer.step()
+        # A non-finite loss or gradient (after the all-reduce, so every rank agrees) would turn
+        # every weight it reaches into NaN for good: that update is skipped instead, the step counted.
+        params = [p for group in self.optimizer.param_groups for p in group["params"]]
+        if all(math.isfinite(value) for value in totals.values()) and _finite_gradients(params):
+            self.optimizer.step()
+            self.skipped_in_a_row = 0
+        else:
+            self.optimizer.zero_grad(set_to_none=False)
+            self.skipped_in_a_row += 1
+            totals["skipped"] = 1.0
+            log.warning("step %d: non-finite loss or gradients, update skipped", self.step)
         self.step += 1
+        if self.skipped_in_a_row >= MAX_SKIPPED_IN_A_ROW:
+            raise TrainingDiverged(
+                f"Training diverged: {self.skipped_in_a_row} updates in a row had a non-finite loss or gradients "
+                f"(steps {self.step - self.skipped_in_a_row + 1}-{self.step}). The last saved state is "
+                f"{self.out_dir / STATE_FILE}; resume from it with lower learning rates (lr_decoder, "
+                "lr_codebook in a --config file) or check the data")
         totals["loss"] = totals["sdf"] * self.config.w_sdf + totals["normal"] * self.config.w_normal \
             + totals["rgb"] * self.config.w_rgb + totals["reg"] * self.config.w_reg
         return totals
@@ -252,8 +281,12 @@ class Trainer:
                 d_loss = d_loss + lazy * cfg.r1_gamma / 2 * r1_penalty(disc, real[:, channels])
             (d_loss / share).backward()
             d_total = d_total + d_loss.detach()
-        self._all_reduce(list(self.discriminator_optimizer.param_groups[0]["params"]), [])
-        self.discriminator_optimizer.step()
+        discriminator_params = list(self.discriminator_optimizer.param_groups[0]["params"])
+        self._all_reduce(discriminator_params, [])
+        if _finite_gradients(discriminator_params):  # else NaN weights would poison every later step
+            self.discriminator_optimizer.step()
+        else:
+            log.warning("step %d: non-finite discriminator gradients, its update skipped", self.step)
         g_loss = generator_loss(self.colour_discriminator(fake[:, :3])) + generator_loss(self.normal_discriminator(fake[:, 3:]))
         path = self.path_length(fake, latent) if regularize else torch.zeros(())
         (cfg.w_adversarial * g_loss + lazy * cfg.w_path * path).div(share).backward()

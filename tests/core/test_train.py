@@ -1,5 +1,6 @@
-"""Training on generated scans: the loss goes down, resume is bit-exact, torchrun DDP matches a
-single process."""
+"""Training on generated scans: the loss goes down, resume is bit-exact, non-finite updates are
+skipped, torchrun DDP matches a single process."""
+import dataclasses
 import os
 import subprocess
 import sys
@@ -11,7 +12,7 @@ import torch
 from core.progress import run_steps
 from core.train.config import load_config
 from core.train.data import load_training_scans
-from core.train.trainer import Trainer
+from core.train.trainer import MAX_SKIPPED_IN_A_ROW, Trainer, TrainingDiverged
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = dict(points_per_scan=2048, batch_size=2, checkpoint_every=10_000, adversarial_from_epoch=None)
@@ -50,6 +51,29 @@ def test_resume_repeats_an_uninterrupted_run_bit_for_bit(scans, anny, tmp_path):
     run_steps(resumed.run(6))
     for a, b in zip(weights(straight), weights(resumed)):
         assert torch.equal(a, b)
+
+
+def test_updates_with_non_finite_gradients_are_skipped(scans, anny, tmp_path):
+    # A scan whose ground truth holds NaN (a corrupt file): the steps that draw it change no weight,
+    # the others train; with only such scans training stops and says so.
+    broken = dataclasses.replace(scans[0], sdf=torch.full_like(scans[0].sdf, float("nan")))
+    config = load_config(**{**SMALL, "batch_size": 1})
+    trainer = Trainer([broken, *scans[1:]], anny, config, tmp_path / "mixed")
+    drew_broken = []
+    for _ in range(4):  # two epochs: each scan twice
+        before = weights(trainer)
+        drew_broken.append(0 in trainer.global_batch(trainer.step))
+        losses = trainer.train_step()
+        unchanged = all(torch.equal(a, b) for a, b in zip(before, weights(trainer)))
+        assert unchanged == drew_broken[-1] == ("skipped" in losses)
+    assert sorted(drew_broken) == [False, False, True, True]
+    assert all(torch.isfinite(w).all() for w in weights(trainer))
+    stuck = Trainer([broken], anny, config, tmp_path / "stuck")
+    initial = weights(stuck)
+    with pytest.raises(TrainingDiverged, match=f"{MAX_SKIPPED_IN_A_ROW} updates in a row"):
+        run_steps(stuck.run(50))
+    assert stuck.step == MAX_SKIPPED_IN_A_ROW
+    assert all(torch.equal(a, b) for a, b in zip(initial, weights(stuck)))
 
 
 def test_torchrun_two_gloo_ranks_match_one_process(synth_dir, tmp_path):

@@ -293,9 +293,13 @@ def atlas(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: i
     pack.resolution = texture_size
     pack.padding = padding
     pack.bilinear = True
+    # Capping a chart's boundary at 1 m halves xatlas's time on extracted bodies (large charts are
+    # slow to grow and parameterise) for ~11 % fewer texels per m^2 (ARCHITECTURE.md).
+    chart = xatlas.ChartOptions()
+    chart.max_boundary_length = 1.0
     charts = xatlas.Atlas()
     charts.add_mesh(vertices.astype(np.float32), faces.astype(np.uint32))
-    charts.generate(xatlas.ChartOptions(), pack)
+    charts.generate(chart, pack)
     vmapping, indices, uvs = charts[0]
     return vmapping.astype(np.int64), indices.astype(np.int64), uvs.astype(np.float32)
 

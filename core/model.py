@@ -20,6 +20,11 @@ DEFAULT_MEMORY_BUDGET = 512 * 2**20  # bytes of activations per chunk during inf
 # Bytes per point of one chunk: local coordinates, the decoder inputs and hidden states of both
 # decoders and, for sdf_and_grad, autograd's copies of them (measured peak was ~2.5 KB/point).
 _BYTES_PER_POINT = 4096
+# On the CPU a chunk's local coordinates are decoded this many points at a time: a hidden state
+# is then 8 MB, below glibc's 32 MB mmap ceiling, so the allocator reuses freed blocks instead of
+# mapping fresh memory for every layer, whose page faults took half the decoding time here
+# (700k points: 2.3 s instead of 4.5 s; ARCHITECTURE.md).
+_CPU_DECODE_BLOCK = 16384
 
 
 @dataclass(frozen=True)
@@ -219,17 +224,26 @@ class NeuralAvatar(nn.Module):
 
     def sdf(self, x: torch.Tensor) -> torch.Tensor:
         """Signed distance (N,) of the avatar's surface at points x (N, 3)."""
-        return self._chunked(x, lambda part: self.decode(self.local(part), ("sdf",))["sdf"])
+        return self._chunked(x, lambda part: self._decoded(part, ("sdf",))[:, 0])
 
     def rgb(self, x: torch.Tensor) -> torch.Tensor:
         """Colour (N, 3) in [0, 1] at points x (N, 3)."""
-        return self._chunked(x, lambda part: self.decode(self.local(part), ("rgb",))["rgb"])
+        return self._chunked(x, lambda part: self._decoded(part, ("rgb",)))
 
     def sdf_and_rgb(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Both fields from one closest-point query: signed distance (N,), colour (N, 3)."""
-        both = self._chunked(x, lambda part: torch.cat(
-            [v.reshape(len(part), -1) for v in self.decode(self.local(part)).values()], dim=1))
+        both = self._chunked(x, lambda part: self._decoded(part, ("sdf", "rgb")))
         return both[:, 0], both[:, 1:]
+
+    def _decoded(self, x: torch.Tensor, fields: tuple[str, ...]) -> torch.Tensor:
+        """The fields at points x, side by side (N, 1 + 3), from one closest-point query."""
+        local = self.local(x)
+        block = _CPU_DECODE_BLOCK if x.device.type == "cpu" else max(1, len(x))
+        parts = []
+        for lo in range(0, max(1, len(x)), block):
+            out = self.decode(local.rows(lo, lo + block), fields)
+            parts.append(torch.cat([out[name] if out[name].dim() == 2 else out[name][:, None] for name in fields], dim=1))
+        return torch.cat(parts)
 
     def sdf_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Signed distance (N,) and its gradient in x (N, 3), e.g. for normals."""

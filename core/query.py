@@ -18,7 +18,7 @@ from __future__ import annotations
 import functools
 import os
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
@@ -46,6 +46,10 @@ class LocalCoords:
     def uvd(self) -> torch.Tensor:
         """x_l = (u, v, d), the decoders' positional input."""
         return torch.cat([self.bary[:, 1:], self.d[:, None]], dim=1)
+
+    def rows(self, lo: int, hi: int) -> "LocalCoords":
+        """The local coordinates of points lo..hi-1 (views, no copy)."""
+        return LocalCoords(*(getattr(self, f.name)[lo:hi] for f in fields(self)))
 
 
 def blend(codebook: torch.Tensor, local: LocalCoords) -> torch.Tensor:

@@ -116,3 +116,17 @@ def test_bad_codebook_shape_is_refused(avatar):
     with pytest.raises(ValueError, match="geometry codebook"):
         NeuralAvatar(model.body_vertices, model.faces, torch.zeros(10, 32), model.texture_codebook,
                      model.sdf_decoder, model.rgb_decoder)
+
+
+def test_inference_decodes_in_blocks_with_the_same_values(avatar):
+    from core.model import _CPU_DECODE_BLOCK
+
+    _, model = avatar
+    x = points_near(model.body_vertices, 2 * _CPU_DECODE_BLOCK + 777, seed=3)
+    with torch.no_grad():
+        whole = model.decode(model.local(x))  # one decode of every point, no blocks
+    sdf, rgb = model.sdf_and_rgb(x)
+    assert torch.allclose(sdf, whole["sdf"], atol=1e-6) and torch.allclose(rgb, whole["rgb"], atol=1e-6)
+    assert torch.allclose(model.sdf(x), whole["sdf"], atol=1e-6) and torch.allclose(model.rgb(x), whole["rgb"], atol=1e-6)
+    # the last, partial block lands at the end, in order
+    assert torch.allclose(model.sdf(x[-777:]), whole["sdf"][-777:], atol=1e-6)

@@ -8,6 +8,7 @@ Without --data it generates 4 small scans (2 subjects x 2 poses) into a temporar
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import platform
 import sys
@@ -25,6 +26,14 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
+    # Warp's start-up and module-load lines go to stdout: keep them off the JSON.
+    with contextlib.redirect_stdout(sys.stderr):
+        results = measure(args)
+    print(json.dumps(results, indent=1))
+    return 0
+
+
+def measure(args) -> dict:
     import torch
 
     from core.__main__ import main as core_main
@@ -57,8 +66,7 @@ def main() -> int:
             results[name] = {"iterations_per_second": round(args.steps / seconds, 4),
                              "seconds_per_iteration": round(seconds / args.steps, 3),
                              "batch": config.batch_size, "points_per_scan": config.points_per_scan}
-    print(json.dumps(results, indent=1))
-    return 0
+    return results
 
 
 if __name__ == "__main__":

@@ -20,11 +20,11 @@ from ..paths import anny_cache_dir
 def _anny_model():
     """The anny torch module, built once per process (its first build ever takes ~1 min and is
     cached under `core.paths.anny_cache_dir()`)."""
-    try:
-        import warp
+    try:  # initialised quietly before anny initialises it (anny's skinning, which we do not use)
+        from ..warp_runtime import load_warp
 
-        warp.config.quiet = True
-    except ImportError:  # warp only speeds up anny's own skinning, which we do not use
+        load_warp()
+    except ImportError:
         pass
     try:
         import anny

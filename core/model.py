@@ -23,7 +23,7 @@ _BYTES_PER_POINT = 4096
 # On the CPU a chunk's local coordinates are decoded this many points at a time: a hidden state
 # is then 8 MB, below glibc's 32 MB mmap ceiling, so the allocator reuses freed blocks instead of
 # mapping fresh memory for every layer, whose page faults took half the decoding time here
-# (700k points: 2.3 s instead of 4.5 s; ARCHITECTURE.md).
+# (700k points: 466k page faults without blocks, 24 with them; ARCHITECTURE.md).
 _CPU_DECODE_BLOCK = 16384
 
 
@@ -236,7 +236,7 @@ class NeuralAvatar(nn.Module):
         return both[:, 0], both[:, 1:]
 
     def _decoded(self, x: torch.Tensor, fields: tuple[str, ...]) -> torch.Tensor:
-        """The fields at points x, side by side (N, 1 + 3), from one closest-point query."""
+        """The fields at points x side by side (sdf one column, rgb three), from one closest-point query."""
         local = self.local(x)
         block = _CPU_DECODE_BLOCK if x.device.type == "cpu" else max(1, len(x))
         parts = []

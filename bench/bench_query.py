@@ -7,7 +7,6 @@ float32 near-tie refinement (BodyQuery.closest_faces); "local" adds the differen
 recomputation (BodyQuery.local_coords); "sdf_rgb" is NeuralAvatar.sdf_and_rgb (one query, both decoders).
 """
 import argparse
-import contextlib
 import json
 import os
 import platform
@@ -66,13 +65,7 @@ def main() -> None:
     parser.add_argument("--libraries", action="store_true",
                         help="also time the bare closest-face query of each candidate library (200k points)")
     args = parser.parse_args()
-    # Warp's start-up and module-load lines go to stdout: keep them off the JSON.
-    with contextlib.redirect_stdout(sys.stderr):
-        report = measure(args)
-    print(json.dumps(report, indent=1))
 
-
-def measure(args) -> dict:
     from core.body import load_body
     from core.model import Dictionary, NeuralAvatar, rgb_decoder, sdf_decoder
     from core.query import BodyQuery
@@ -99,8 +92,8 @@ def measure(args) -> dict:
     report = {}
     if args.libraries:
         report["library_faces_per_s"] = library_rates(vertices, faces, rng)
-    return {**report, "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-            "torch_threads": torch.get_num_threads(), "results": results}
+    print(json.dumps({**report, "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+                      "torch_threads": torch.get_num_threads(), "results": results}, indent=1))
 
 
 if __name__ == "__main__":

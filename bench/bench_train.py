@@ -26,7 +26,7 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
-    # Warp's start-up and module-load lines go to stdout: keep them off the JSON.
+    # The scan generator prints its summary line on stdout: keep it off the JSON.
     with contextlib.redirect_stdout(sys.stderr):
         results = measure(args)
     print(json.dumps(results, indent=1))

@@ -20,7 +20,6 @@ codebook is not fitted. Without a checkpoint the criterion is reported as not me
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import platform
@@ -115,10 +114,7 @@ def main() -> None:
     parser.add_argument("--voxel", type=float, default=0.01, help="extraction voxel size in metres (criterion)")
     parser.add_argument("--no-codebook", action="store_true", help="skip the codebook criterion")
     args = parser.parse_args()
-    # Warp's start-up and module-load lines go to stdout: keep them off the JSON.
-    with contextlib.redirect_stdout(sys.stderr):
-        report = run(args)
-    print(json.dumps(report, indent=1))
+    print(json.dumps(run(args), indent=1))
 
 
 def run(args) -> dict:

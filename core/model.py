@@ -27,6 +27,11 @@ _BYTES_PER_POINT = 4096
 _CPU_DECODE_BLOCK = 16384
 
 
+def _decode_block(x: torch.Tensor) -> int:
+    """Points decoded at a time: _CPU_DECODE_BLOCK on the CPU, all of them on a GPU."""
+    return _CPU_DECODE_BLOCK if x.device.type == "cpu" else max(1, len(x))
+
+
 @dataclass(frozen=True)
 class DecoderConfig:
     """Decoder and codebook hyper-parameters; the defaults are the official release's."""
@@ -238,7 +243,7 @@ class NeuralAvatar(nn.Module):
     def _decoded(self, x: torch.Tensor, fields: tuple[str, ...]) -> torch.Tensor:
         """The fields at points x side by side (sdf one column, rgb three), from one closest-point query."""
         local = self.local(x)
-        block = _CPU_DECODE_BLOCK if x.device.type == "cpu" else max(1, len(x))
+        block = _decode_block(x)
         parts = []
         for lo in range(0, max(1, len(x)), block):
             out = self.decode(local.rows(lo, lo + block), fields)
@@ -254,7 +259,7 @@ class NeuralAvatar(nn.Module):
                 (grad,) = torch.autograd.grad(value.sum(), part)
             return torch.cat([value.detach()[:, None], grad], dim=1)
 
-        both = self._chunked(x, one)
+        both = self._chunked(x, lambda chunk: torch.cat([one(part) for part in chunk.split(_decode_block(chunk))]))
         return both[:, 0], both[:, 1:]
 
     def _chunked(self, x: torch.Tensor, evaluate) -> torch.Tensor:

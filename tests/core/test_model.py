@@ -130,3 +130,10 @@ def test_inference_decodes_in_blocks_with_the_same_values(avatar):
     assert torch.allclose(model.sdf(x), whole["sdf"], atol=1e-6) and torch.allclose(model.rgb(x), whole["rgb"], atol=1e-6)
     # the last, partial block lands at the end, in order
     assert torch.allclose(model.sdf(x[-777:]), whole["sdf"][-777:], atol=1e-6)
+    # sdf_and_grad too: against one autograd pass over every point
+    x_grad = x.clone().requires_grad_(True)
+    value = model.decode(model.local(x_grad), ("sdf",))["sdf"]
+    (grad_whole,) = torch.autograd.grad(value.sum(), x_grad)
+    sdf_blocks, grad_blocks = model.sdf_and_grad(x)
+    assert torch.allclose(sdf_blocks, value.detach(), atol=1e-6)
+    assert torch.allclose(grad_blocks, grad_whole, atol=1e-5)

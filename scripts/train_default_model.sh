@@ -7,7 +7,7 @@ WORK=${1:-/work/data}
 PY=.venv/bin/python
 STEPS_BASE=${STEPS_BASE:-219}  # base stage (the shipped run: 219 steps, ~13.7 epochs)
 STEPS_MORE=${STEPS_MORE:-32}   # then both branches of the ablation continue this long
-STEPS_LONG=${STEPS_LONG:-2008} # then the branch with the 2D stage continues to this step (shipped)
+STEPS_LONG=${STEPS_LONG:-4350} # then the branch with the 2D stage continues to this step (shipped)
 mkdir -p "$WORK"
 # 1. Data: 32 training subjects x 2 poses (seed 1) and a held-out set of 6 x 2 (seed 2).
 [ -f "$WORK/train/synth.json" ] || $PY -m core synth --out "$WORK/train" --subjects 32 --poses 2 --seed 1

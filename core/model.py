@@ -18,7 +18,8 @@ from .query import BodyQuery, LocalCoords, blend
 
 DEFAULT_MEMORY_BUDGET = 512 * 2**20  # bytes of activations per chunk during inference
 # Bytes per point of one chunk: local coordinates, the decoder inputs and hidden states of both
-# decoders and, for sdf_and_grad, autograd's copies of them (measured peak was ~2.5 KB/point).
+# decoders and, for sdf_and_grad, autograd's copies of them (measured peak was ~2.5 KB/point
+# before CPU decoding went in blocks; on the CPU the blocks now bound the decoders' share).
 _BYTES_PER_POINT = 4096
 # On the CPU a chunk's local coordinates are decoded this many points at a time: a hidden state
 # is then 8 MB, below glibc's 32 MB mmap ceiling, so the allocator reuses freed blocks instead of
@@ -259,7 +260,10 @@ class NeuralAvatar(nn.Module):
                 (grad,) = torch.autograd.grad(value.sum(), part)
             return torch.cat([value.detach()[:, None], grad], dim=1)
 
-        both = self._chunked(x, lambda chunk: torch.cat([one(part) for part in chunk.split(_decode_block(chunk))]))
+        def in_blocks(chunk: torch.Tensor) -> torch.Tensor:  # the query too: its torch path keeps a graph
+            return torch.cat([one(part) for part in chunk.split(_decode_block(chunk))])
+
+        both = self._chunked(x, in_blocks)
         return both[:, 0], both[:, 1:]
 
     def _chunked(self, x: torch.Tensor, evaluate) -> torch.Tensor:

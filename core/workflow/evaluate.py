@@ -238,7 +238,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--voxel", type=float, help="--data: marching-cubes voxel size in m (default 300^3-equivalent)")
     parser.add_argument("--fit-steps", type=int, help="--data: fit step budget")
     parser.add_argument("--points", type=int, default=200_000, help="surface samples per mesh and direction")
-    parser.add_argument("--table", type=Path, help="--data: write the markdown table here")
+    parser.add_argument("--table", type=Path,
+                        help="--data: write the markdown table here (a new file, or the generated block of an "
+                             "existing one: the text around the block is kept)")
     parser.add_argument("--json", type=Path, help="write all per-scan results as JSON")
 
 
@@ -249,6 +251,8 @@ def run(args) -> int:
     if args.data is not None:
         if not args.checkpoint.is_file():
             raise SystemExit(f"No model at {args.checkpoint}: train one (python -m core train ...) or pass --checkpoint")
+        if args.table and args.table.exists():
+            generated_span(args.table)  # refuse a file without a generated block before the fits, not after
         from .fit import FitOptions
 
         options = FitOptions(**({"steps": args.fit_steps} if args.fit_steps else {}))
@@ -257,8 +261,7 @@ def run(args) -> int:
         table = markdown_table(results, command)
         print(table)
         if args.table:
-            args.table.parent.mkdir(parents=True, exist_ok=True)
-            args.table.write_text(_document(table, args))
+            write_generated(args.table, _document(table, args))
     elif args.pred is not None and args.gt is not None:
         results = _evaluate_files(args.pred, args.gt, args.points)
         for r in results:
@@ -289,6 +292,34 @@ def _evaluate_files(pred: Path, gt: Path, points: int) -> list[ScanResult]:
         a, b = load_scan(p, units="m", up="z"), load_scan(g, units="auto", up="y")
         results.append(ScanResult(p.name, "ours", surface_metrics(a.vertices, a.faces, b.vertices, b.faces, points)))
     return results
+
+
+GENERATED_BEGIN = "<!-- written by `python -m core evaluate --table`: begin -->"
+GENERATED_END = "<!-- written by `python -m core evaluate --table`: end -->"
+
+
+def generated_span(path: Path) -> tuple[int, int]:
+    """Where the generated block of an existing document starts and stops (characters)."""
+    text = path.read_text()
+    start = text.find(GENERATED_BEGIN)
+    stop = text.find(GENERATED_END, start + 1)
+    if start < 0 or stop < 0:
+        raise SystemExit(f"{path} exists but has no generated block, so --table would overwrite what is in it: "
+                         f"pass a new path, or put the lines {GENERATED_BEGIN} and {GENERATED_END} where the table goes")
+    return start, stop + len(GENERATED_END)
+
+
+def write_generated(path: Path, document: str) -> None:
+    """Write `document` as the generated block of `path`: the whole file when it is new, else in
+    place of the old block, keeping the text around it (analysis written by hand)."""
+    block = f"{GENERATED_BEGIN}\n{document}{GENERATED_END}"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(block + "\n")
+        return
+    start, stop = generated_span(path)
+    text = path.read_text()
+    path.write_text(text[:start] + block + text[stop:])
 
 
 def _document(table: str, args) -> str:

@@ -1,5 +1,8 @@
 """Metrics on known cases and the SMPL+D baseline on a generated scan."""
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from core.workflow.evaluate import smpl_d_fit, surface_color_error, surface_metrics
 
@@ -53,3 +56,28 @@ def test_colour_error_is_measured_on_the_scan_surface(synth_records):
     finer_v, finer_f = trimesh.remesh.subdivide(scan.vertices, scan.faces)
     finer = surface_color_error(finer_v, finer_f, copied_colours(finer_v), scan, points=20_000)
     assert 0 < finer < copied < flat, (finer, copied, flat)
+
+
+def test_table_replaces_only_its_block_and_refuses_a_file_without_one(tmp_path):
+    import argparse
+
+    from core.workflow.evaluate import GENERATED_BEGIN, GENERATED_END, add_arguments, run, write_generated
+
+    table = tmp_path / "EVALUATION.md"
+    write_generated(table, "# Evaluation\n\n| old table |\n")
+    assert table.read_text() == f"{GENERATED_BEGIN}\n# Evaluation\n\n| old table |\n{GENERATED_END}\n"
+    table.write_text("Intro by hand.\n\n" + table.read_text() + "\nAnalysis by hand.\n")
+    write_generated(table, "# Evaluation\n\n| new table |\n")
+    assert table.read_text() == (f"Intro by hand.\n\n{GENERATED_BEGIN}\n# Evaluation\n\n| new table |\n{GENERATED_END}\n"
+                                 "\nAnalysis by hand.\n")
+
+    notes = tmp_path / "notes.md"
+    notes.write_text("A page with no generated block.\n")
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    # The data folder does not exist: the refusal must come before any loading or fitting.
+    model = Path(__file__).resolve().parents[2] / "models" / "default.safetensors"
+    args = parser.parse_args(["--data", str(tmp_path / "missing"), "--checkpoint", str(model), "--table", str(notes)])
+    with pytest.raises(SystemExit, match="no generated block"):
+        run(args)
+    assert notes.read_text() == "A page with no generated block.\n"

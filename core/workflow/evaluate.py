@@ -252,7 +252,7 @@ def run(args) -> int:
         if not args.checkpoint.is_file():
             raise SystemExit(f"No model at {args.checkpoint}: train one (python -m core train ...) or pass --checkpoint")
         if args.table and args.table.exists():
-            generated_span(args.table)  # refuse a file without a generated block before the fits, not after
+            generated_span(args.table.read_text(), args.table)  # refuse a file without a generated block before the fits, not after
         from .fit import FitOptions
 
         options = FitOptions(**({"steps": args.fit_steps} if args.fit_steps else {}))
@@ -298,9 +298,8 @@ GENERATED_BEGIN = "<!-- written by `python -m core evaluate --table`: begin -->"
 GENERATED_END = "<!-- written by `python -m core evaluate --table`: end -->"
 
 
-def generated_span(path: Path) -> tuple[int, int]:
-    """Where the generated block of an existing document starts and stops (characters)."""
-    text = path.read_text()
+def generated_span(text: str, path: Path) -> tuple[int, int]:
+    """Where the generated block in `text` (the content of `path`) starts and stops (characters)."""
     start = text.find(GENERATED_BEGIN)
     stop = text.find(GENERATED_END, start + 1)
     if start < 0 or stop < 0:
@@ -317,8 +316,8 @@ def write_generated(path: Path, document: str) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(block + "\n")
         return
-    start, stop = generated_span(path)
     text = path.read_text()
+    start, stop = generated_span(text, path)
     path.write_text(text[:start] + block + text[stop:])
 
 

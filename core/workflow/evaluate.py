@@ -251,8 +251,8 @@ def run(args) -> int:
     if args.data is not None:
         if not args.checkpoint.is_file():
             raise SystemExit(f"No model at {args.checkpoint}: train one (python -m core train ...) or pass --checkpoint")
-        if args.table and args.table.exists():
-            generated_span(args.table.read_text(), args.table)  # refuse a file without a generated block before the fits, not after
+        if args.table and args.table.exists():  # refuse a page without a generated block before the fits
+            generated_span(args.table.read_text(), args.table)
         from .fit import FitOptions
 
         options = FitOptions(**({"steps": args.fit_steps} if args.fit_steps else {}))

@@ -28,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--points-per-scan", type=int, help="override sampled points per scan and step")
     parser.add_argument("--batch-size", type=int, help="override scans per step (global)")
     parser.add_argument("--seed", type=int, help="override the seed")
+    parser.add_argument("--lr-decay-from-step", type=int,
+                        help="from this step on, halve every learning rate each --lr-half-life-steps (default: constant)")
+    parser.add_argument("--lr-half-life-steps", type=int, help="steps per halving of the learning rates (default 500)")
     parser.add_argument("--resume", action="store_true", help="continue from RUN/train_state.pt")
     parser.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
     parser.add_argument("--cache", type=Path, help="ground-truth cache folder (default: the engine cache)")
@@ -45,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
     distributed = init_distributed(device)
     if device.type == "cuda" and distributed.world > 1:
         device = torch.device("cuda", distributed.rank % torch.cuda.device_count())
-    overrides = {name: getattr(args, name) for name in ("epochs", "seed", "points_per_scan", "batch_size")
+    overrides = {name: getattr(args, name) for name in ("epochs", "seed", "points_per_scan", "batch_size",
+                                                     "lr_decay_from_step", "lr_half_life_steps")
                  if getattr(args, name) is not None}
     if args.adversarial_from_epoch is not None:
         overrides["adversarial_from_epoch"] = None if args.adversarial_from_epoch < 0 else args.adversarial_from_epoch

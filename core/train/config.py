@@ -24,6 +24,11 @@ class TrainConfig:
     lr_codebook: float = 5e-4
     lr_discriminator: float = 1e-3
     betas: tuple[float, float] = (0.5, 0.999)
+    # Learning-rate decay (None: constant rates, as the official release trains): from this step
+    # on every rate halves each lr_half_life_steps. It is a function of the step, so a resumed
+    # run follows it whatever rate its saved optimiser held.
+    lr_decay_from_step: int | None = None
+    lr_half_life_steps: int = 500
     batch_size: int = 4  # scans per step (global, over all ranks)
     points_per_scan: int = 20480
     epochs: int = 100
@@ -48,8 +53,16 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.points_per_scan < 1 or self.epochs < 0:
             raise ValueError(f"batch_size, points_per_scan must be >= 1 and epochs >= 0: {self}")
+        if self.lr_half_life_steps < 1 or (self.lr_decay_from_step or 0) < 0:
+            raise ValueError(f"lr_half_life_steps must be >= 1 and lr_decay_from_step >= 0: {self}")
         if self.patch_size < 8 or self.patch_size & (self.patch_size - 1):
             raise ValueError(f"patch_size must be a power of two >= 8, got {self.patch_size}")
+
+    def lr_scale(self, step: int) -> float:
+        """The factor on every base learning rate at `step`."""
+        if self.lr_decay_from_step is None or step <= self.lr_decay_from_step:
+            return 1.0
+        return 0.5 ** ((step - self.lr_decay_from_step) / self.lr_half_life_steps)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -189,6 +189,7 @@ class Trainer:
         """One optimisation step on this rank's share of the global batch."""
         batch = self.global_batch(self.step)
         mine = batch[self.dist.rank::self.dist.world]
+        self._set_learning_rates()
         self.optimizer.zero_grad(set_to_none=False)
         totals = {k: 0.0 for k in ("sdf", "normal", "rgb", "reg")}
         for index in mine:
@@ -221,6 +222,13 @@ class Trainer:
         totals["loss"] = totals["sdf"] * self.config.w_sdf + totals["normal"] * self.config.w_normal \
             + totals["rgb"] * self.config.w_rgb + totals["reg"] * self.config.w_reg
         return totals
+
+    def _set_learning_rates(self) -> None:
+        cfg = self.config
+        scale = cfg.lr_scale(self.step)
+        decoders, codebooks = self.optimizer.param_groups
+        decoders["lr"], codebooks["lr"] = cfg.lr_decoder * scale, cfg.lr_codebook * scale
+        self.discriminator_optimizer.param_groups[0]["lr"] = cfg.lr_discriminator * scale
 
     # -- the 2D adversarial stage -------------------------------------------------------------
     @property
@@ -321,7 +329,8 @@ class Trainer:
         while self.step < total:
             losses = self.train_step()
             record = {"step": self.step, "epoch": self.step / self.steps_per_epoch,
-                      "seconds": time.perf_counter() - started, **losses}
+                      "seconds": time.perf_counter() - started, "lr_decoder": self.optimizer.param_groups[0]["lr"],
+                      **losses}
             self.history.append(record)
             if self.dist.is_main and self.step % self.config.checkpoint_every == 0:
                 self.save()

@@ -53,6 +53,24 @@ def test_resume_repeats_an_uninterrupted_run_bit_for_bit(scans, anny, tmp_path):
         assert torch.equal(a, b)
 
 
+def test_learning_rates_follow_the_decay_schedule_after_a_resume(scans, anny, tmp_path):
+    # A run trained at constant rates, resumed with a decay: the saved optimiser's rates give way
+    # to the schedule's (halving every 2 steps from step 2), on the decoders, codebooks and critics.
+    run_steps(Trainer(scans, anny, load_config(**SMALL), tmp_path).run(4))
+    config = load_config(**SMALL, lr_decay_from_step=2, lr_half_life_steps=2)
+    assert [config.lr_scale(step) for step in (0, 2, 3, 4, 6)] == [1.0, 1.0, 0.5 ** 0.5, 0.5, 0.25]
+    resumed = Trainer(scans, anny, config, tmp_path)
+    resumed.load_state_dict(torch.load(tmp_path / "train_state.pt", weights_only=False))
+    assert [group["lr"] for group in resumed.optimizer.param_groups] == [config.lr_decoder, config.lr_codebook]
+    run_steps(resumed.run(7))
+    decoders, codebooks = resumed.optimizer.param_groups
+    assert (decoders["lr"], codebooks["lr"]) == (config.lr_decoder * 0.25, config.lr_codebook * 0.25)
+    assert resumed.discriminator_optimizer.param_groups[0]["lr"] == config.lr_discriminator * 0.25
+    assert [record["lr_decoder"] for record in resumed.history[-3:]] == [config.lr_decoder * config.lr_scale(s) for s in (4, 5, 6)]
+    with pytest.raises(ValueError, match="lr_half_life_steps must be >= 1"):
+        load_config(lr_decay_from_step=0, lr_half_life_steps=0)
+
+
 def test_updates_with_non_finite_gradients_are_skipped(scans, anny, tmp_path):
     # A scan whose ground truth holds NaN (a corrupt file): the steps that draw it change no weight,
     # the others train; with only such scans training stops and says so.

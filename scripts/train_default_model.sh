@@ -7,7 +7,9 @@ WORK=${1:-/work/data}
 PY=.venv/bin/python
 STEPS_BASE=${STEPS_BASE:-219}  # base stage (the shipped run: 219 steps, ~13.7 epochs)
 STEPS_MORE=${STEPS_MORE:-32}   # then both branches of the ablation continue this long
-STEPS_LONG=${STEPS_LONG:-4350} # then the branch with the 2D stage continues to this step (shipped)
+DECAY_FROM=${DECAY_FROM:-4350} # then the branch with the 2D stage continues at constant rates to here,
+HALF_LIFE=${HALF_LIFE:-400}    # then every learning rate halves each HALF_LIFE steps
+STEPS_LONG=${STEPS_LONG:-5950} # up to this step (shipped)
 mkdir -p "$WORK"
 # 1. Data: 32 training subjects x 2 poses (seed 1) and a held-out set of 6 x 2 (seed 2).
 [ -f "$WORK/train/synth.json" ] || $PY -m core synth --out "$WORK/train" --subjects 32 --poses 2 --seed 1
@@ -25,10 +27,12 @@ done
 $PY -m core train $COMMON --out "$WORK/run_adv" --resume --steps "$TOTAL" --adversarial-from-epoch 0 &
 $PY -m core train $COMMON --out "$WORK/run_no_adv" --resume --steps "$TOTAL" --adversarial-from-epoch -1
 wait
-# 4. Long stage: the branch with the 2D stage continued (same preset and options).
+# 4. Long stage: the branch with the 2D stage continued (same preset and options), with a
+#    learning-rate decay at its end.
 mkdir -p "$WORK/run_long"
 cp "$WORK/run_adv/train_state.pt" "$WORK/run_adv/log.csv" "$WORK/run_long/"
-$PY -m core train $COMMON --out "$WORK/run_long" --resume --steps "$STEPS_LONG"
+$PY -m core train $COMMON --out "$WORK/run_long" --resume --steps "$STEPS_LONG" \
+  --lr-decay-from-step "$DECAY_FROM" --lr-half-life-steps "$HALF_LIFE"
 # 5. The shipped file: 3 dictionary entries + PCA statistics, int8.
 $PY scripts/export_model.py "$WORK/run_long/model.safetensors" models/default.safetensors --entries 3
 # 6. Figures.

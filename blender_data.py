@@ -245,17 +245,28 @@ def image_to_array(image) -> np.ndarray:
     return values.reshape(height, width, 4)[::-1].copy()
 
 
-def camera_in_space(camera, space, resolution: int) -> tuple[np.ndarray, np.ndarray, float]:
+def camera_in_space(camera, space, render, resolution: int) -> tuple[np.ndarray, np.ndarray, float]:
     """A Blender camera as the engine's pinhole camera in the local space of `space` (the
     armature): origin (3,), rotation (3, 3) rows right/up/forward, focal length in pixels of a
-    square `resolution` image (the wider sensor side spans the image)."""
+    square `resolution` image that spans the longer side of the camera's frame for the scene's
+    `render` settings (the frame centred in it). The frame follows data.sensor_fit as Blender
+    does: HORIZONTAL fits the sensor width to the frame's width, VERTICAL the sensor height to its
+    height, AUTO the sensor width to the longer side."""
     matrix = np.array(space.matrix_world.inverted() @ camera.matrix_world)
     axes = matrix[:3, :3] / np.linalg.norm(matrix[:3, :3], axis=0)
     rotation = np.stack([axes[:, 0], axes[:, 1], -axes[:, 2]])  # Blender cameras look down -Z
     data = camera.data
     if data.type != "PERSP":
         raise ValueError(f"camera '{camera.name}' is {data.type.lower()}: paint views need a perspective camera")
-    focal = data.lens / data.sensor_width * resolution
+    width = render.resolution_x * render.pixel_aspect_x  # the frame's shape, in square units
+    height = render.resolution_y * render.pixel_aspect_y
+    if data.sensor_fit == "HORIZONTAL":
+        sensor, fitted_side = data.sensor_width, width
+    elif data.sensor_fit == "VERTICAL":
+        sensor, fitted_side = data.sensor_height, height
+    else:  # AUTO
+        sensor, fitted_side = data.sensor_width, max(width, height)
+    focal = data.lens / sensor * fitted_side / max(width, height) * resolution
     return matrix[:3, 3], rotation, float(focal)
 
 

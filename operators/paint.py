@@ -45,9 +45,8 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
         import torch
 
         from .. import avatars, blender_data
-        from ..core.progress import Progress
         from ..core.train.render import Camera
-        from ..core.workflow.refit import render_paint_views
+        from ..core.workflow.refit import render_paint_views_steps
 
         avatar = avatars.active(context)
         _, neural = engine_avatar(context, avatar)
@@ -56,15 +55,12 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
             camera = context.scene.camera
             if camera is None:
                 raise UserError("The scene has no active camera: add one (or render Front/Back/Sides)")
-            origin, rotation, focal = blender_data.camera_in_space(camera, avatar.armature, self.resolution)
+            origin, rotation, focal = blender_data.camera_in_space(camera, avatar.armature, context.scene.render,
+                                                                   self.resolution)
             cameras = [Camera(torch.tensor(origin, dtype=torch.float32), torch.tensor(rotation, dtype=torch.float32),
                               focal, self.resolution)]
             names = (camera.name,)
-        resolution, name = self.resolution, avatar.armature.name
-
-        def steps():
-            yield Progress(0, 1, "rendering paint views")
-            return render_paint_views(neural, cameras, resolution)
+        name = avatar.armature.name
 
         def apply(context, views):
             avatar = avatars.by_name(name)
@@ -85,7 +81,7 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
                     area.spaces.active.image = images[0]
             self.report({"INFO"}, f"Rendered {len(images)} paint view(s) of '{name}': paint on them, then Refit Texture")
 
-        return steps(), apply
+        return render_paint_views_steps(neural, cameras, self.resolution), apply
 
 
 class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
@@ -118,8 +114,10 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
             if chosen[BODY] != avatar.body:
                 raise UserError(f"Image '{self.image}' shows another avatar: make '{avatar.armature.name}' active or "
                                 f"paint on its own views")
-            fingerprint = chosen[FINGERPRINT]  # the engine refuses it if the avatar changed since
-        batch = [i for i in view_images(avatar.body) if i[FINGERPRINT] == fingerprint]
+            batch = [chosen]  # the engine refuses it if the avatar changed since it was rendered
+            fingerprint = chosen[FINGERPRINT]
+        else:
+            batch = [i for i in view_images(avatar.body) if i[FINGERPRINT] == fingerprint]
         if not batch:
             raise UserError(f"'{avatar.armature.name}' has no paint views of its current pose and geometry: "
                             f"Render Paint Views (again), paint, then refit")

@@ -14,6 +14,7 @@ hold their rendered colour), so the paint does not bleed and all other rows stay
 from __future__ import annotations
 
 import hashlib
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,26 +72,32 @@ def _refine_hits(sdf, origins: torch.Tensor, directions: torch.Tensor, depth: to
     return torch.where(ok, t, depth)
 
 
-def render_paint_views(avatar, cameras: list[Camera] | None = None, resolution: int = 1024,
-                       proxy_voxel: float = 0.008) -> PaintViews:
+def render_paint_views_steps(avatar, cameras: list[Camera] | None = None, resolution: int = 1024,
+                             proxy_voxel: float = 0.008) -> Steps[PaintViews]:
     """Colour, hit mask and surface point per pixel, for `cameras` (default: the 4 ring cameras
-    at 0/90/180/270 degrees on a 2 m circle around the body, `resolution`^2 pixels)."""
-    import time
-
+    at 0/90/180/270 degrees on a 2 m circle around the body, `resolution`^2 pixels). Yields
+    Progress once for the proxy mesh and once per view."""
     started = time.perf_counter()
     vertices = avatar.body_vertices.detach().cpu().float()
     if cameras is None:
         cameras = ring_cameras(vertices.mean(0), resolution=resolution)
     if not cameras:
-        raise ValueError("render_paint_views: no cameras")
+        raise ValueError("render_paint_views: no cameras given: pass at least one (or None for the ring cameras)")
+    resolutions = sorted({c.resolution for c in cameras})
+    if len(resolutions) != 1:
+        raise ValueError(f"all paint cameras must have the same resolution, got {resolutions}: "
+                         f"give every camera one resolution")
+    total = len(cameras) + 1
+    yield Progress(0, total, "proxy surface for the paint views")
     sdf_np = avatar_sdf(avatar)
-    grid = make_grid(vertices.cpu().numpy(), voxel_size=proxy_voxel, levels=3)
+    grid = make_grid(vertices.numpy(), voxel_size=proxy_voxel, levels=3)
     volume, _ = run_steps(narrow_band_sdf(sdf_np, grid, levels=3))
     proxy_v, proxy_f = largest_component(*marching_cubes(volume, grid))
     timings = {"proxy": time.perf_counter() - started}
     sdf = lambda x: torch.from_numpy(sdf_np(x.numpy().astype(np.float32)))
     images, masks, points = [], [], []
-    for camera in cameras:
+    for k, camera in enumerate(cameras):
+        yield Progress(k + 1, total, f"rendering paint view {k + 1}/{len(cameras)}")
         size = camera.resolution
         origins, directions = camera.image_rays()
         face, bary = raycast(proxy_v, proxy_f, origins, directions)
@@ -107,9 +114,13 @@ def render_paint_views(avatar, cameras: list[Camera] | None = None, resolution: 
         masks.append(hit.numpy().reshape(size, size))
         points.append(where.reshape(size, size, 3))
     timings["total"] = time.perf_counter() - started
-    if len({c.resolution for c in cameras}) != 1:
-        raise ValueError("all paint cameras must have the same resolution")
     return PaintViews(np.stack(images), np.stack(masks), np.stack(points), list(cameras), avatar_fingerprint(avatar), timings)
+
+
+def render_paint_views(avatar, cameras: list[Camera] | None = None, resolution: int = 1024,
+                       proxy_voxel: float = 0.008) -> PaintViews:
+    """render_paint_views_steps run to its end."""
+    return run_steps(render_paint_views_steps(avatar, cameras, resolution, proxy_voxel))
 
 
 @dataclass(frozen=True)
@@ -155,26 +166,25 @@ def refit_texture_steps(avatar, views: PaintViews, edited_images, only_changed: 
     changed = views.mask & (np.abs(edited - views.images).max(-1) > options.change_threshold)
     if only_changed and not changed.any():
         raise ValueError("the edited images do not differ from the rendered views on the avatar: nothing to refit")
-    points = torch.from_numpy(views.points[views.mask])
-    targets = torch.from_numpy(edited[views.mask])
+    device = avatar.body_vertices.device  # every tensor below lives with the avatar (CPU or GPU)
+    points = torch.from_numpy(views.points[views.mask]).to(device)
+    targets = torch.from_numpy(edited[views.mask]).to(device)
     _, rgb_net = frozen_decoders(avatar)
     local = FixedLocal(BodyQuery(avatar.body_vertices.detach().float(), avatar.faces), points, jacobian=False)
     texture = avatar.texture_codebook.detach().float().clone()
     if only_changed:
-        free = np.unique(local.vertex_ids[torch.from_numpy(changed[views.mask])].cpu().numpy())
-        reaches = torch.from_numpy(np.isin(local.vertex_ids.cpu().numpy(), free).any(1))
-        rows_in_use = torch.nonzero(reaches)[:, 0]
+        free = local.vertex_ids[torch.from_numpy(changed[views.mask]).to(device)].unique()
+        rows_in_use = torch.nonzero(torch.isin(local.vertex_ids, free).any(1))[:, 0]
     else:
-        free = np.unique(local.vertex_ids.cpu().numpy())
-        rows_in_use = torch.arange(len(local))
-    free = torch.from_numpy(free)
+        free = local.vertex_ids.unique()
+        rows_in_use = torch.arange(len(local), device=device)
     variable = texture[free].clone().requires_grad_(True)
     optimizer = torch.optim.Adam([variable], lr=options.lr, betas=options.betas)
-    generator = torch.Generator().manual_seed(options.seed)
+    generator = torch.Generator().manual_seed(options.seed)  # on the CPU: the same pixels on every device
     count = min(options.pixels_per_step, len(rows_in_use))
     history: list[float] = []
     for step in range(1, options.steps + 1):
-        rows = rows_in_use[torch.randperm(len(rows_in_use), generator=generator)[:count]]
+        rows = rows_in_use[torch.randperm(len(rows_in_use), generator=generator)[:count].to(device)]
         codebook = texture.index_put((free,), variable)  # only the free rows carry gradients
         colour = rgb_net(local.blend(codebook, rows), local.uvd[rows], local.n[rows])
         loss = (colour - targets[rows]).abs().mean()

@@ -92,3 +92,62 @@ def test_codebook_round_trip_save_reload_and_duplicate(scene, installed, tmp_pat
 
     with pytest.raises(ValueError, match="has 13718 vertices but its body model has 10475"):
         data.write_codebook(reloaded, "geometry", np.zeros((10475, 32), np.float32))
+
+
+@pytest.mark.parametrize("width, height, fit", [(1080, 1920, "VERTICAL"), (1080, 1920, "HORIZONTAL"),
+                                                (1080, 1920, "AUTO"), (1920, 1080, "AUTO"), (1920, 1080, "VERTICAL")])
+def test_camera_in_space_projects_like_blender(scene, installed, width, height, fit):
+    import bpy
+    import torch
+    from bpy_extras.object_utils import world_to_camera_view
+    from mathutils import Vector
+
+    from core.train.render import Camera
+
+    scene.render.resolution_x, scene.render.resolution_y = width, height
+    data = bpy.data.cameras.new("Camera")
+    data.lens, data.sensor_width, data.sensor_height, data.sensor_fit = 50.0, 36.0, 20.0, fit
+    camera = bpy.data.objects.new("Camera", data)
+    space = bpy.data.objects.new("Space", None)  # stands for the armature
+    for obj in (camera, space):
+        scene.collection.objects.link(obj)
+    camera.location, camera.rotation_euler = (0.3, -3.0, 1.2), (1.4, 0.05, 0.2)
+    space.location, space.rotation_euler = (0.5, 0.2, -0.1), (0.1, 0.2, 0.7)
+    bpy.context.view_layer.update()
+    resolution = 512
+    blender_data = importlib.import_module(installed.__name__ + ".blender_data")
+    origin, rotation, focal = blender_data.camera_in_space(camera, space, scene.render, resolution)
+    engine = Camera(torch.tensor(origin, dtype=torch.float64), torch.tensor(rotation, dtype=torch.float64), focal,
+                    resolution)
+    points = np.array([[0.2, 0.1, 0.9], [-0.3, 0.0, 1.5], [0.1, -0.2, 0.4]])  # in the space's frame
+    centre, side = (resolution - 1) / 2, max(width, height)
+    for point, (row, col) in zip(points, engine.project(torch.tensor(points)).numpy()):
+        x, y, depth = world_to_camera_view(scene, camera, space.matrix_world @ Vector(point))
+        assert depth > 0
+        # The square image spans the frame's longer side, centred; Blender's y counts up from the bottom.
+        assert col == pytest.approx(centre + (x - 0.5) * width / side * resolution, abs=1e-3)
+        assert row == pytest.approx(centre - (y - 0.5) * height / side * resolution, abs=1e-3)
+
+
+def test_refit_this_view_refits_from_that_view_only(scene, checkpoint, installed):
+    import bpy
+
+    ops, data, paint = bpy.ops.editable_humans, installed.blender_data, installed.operators.paint
+    assert ops.new_avatar(source="DICTIONARY", subject=0) == {"FINISHED"}
+    armature = bpy.context.view_layer.objects.active
+    assert ops.render_views(resolution=64) == {"FINISHED"}
+    body = importlib.import_module(installed.__name__ + ".avatars").avatar_of(armature).body
+    front, _, back, _ = paint.view_images(body)
+    for view in (front, back):  # a red block on the middle of the front and of the back
+        pixels = data.image_to_array(view)
+        block = np.zeros(pixels.shape[:2], bool)
+        block[20:40, 24:40] = True
+        pixels[block & (data.image_to_array(view[paint.POINTS])[..., 3] > 0.5), :3] = (1.0, 0.0, 0.0)
+        view.pixels.foreach_set(np.ascontiguousarray(pixels[::-1]).ravel())
+    before = data.read_codebook(body, "texture")
+    moved = {}
+    for view in (front, back):
+        data.write_codebook(body, "texture", before)
+        assert ops.refit_texture(image=view.name, steps=5) == {"FINISHED"}
+        moved[view.name] = set(np.flatnonzero((data.read_codebook(body, "texture") != before).any(1)))
+    assert moved[front.name] and moved[back.name] and not moved[front.name] & moved[back.name]

@@ -10,6 +10,7 @@ import sys
 # only when their command runs.
 COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": (".workflow.evaluate", "Fitting accuracy (Chamfer, NC, F-score) of meshes or of a model on a held-out set, with baselines"),
+    "import-official": (".official", "Convert an official editable-humans .pth (SMPL-X) into an Editable Humans checkpoint"),
     "info": (".cli_info", "Body model, vertex/face counts, dictionary size and decoder config"),
     "register": (".register_cli", "Register the body model (pose and shape) to a raw scan: writes the posed body OBJ + parameter json"),
     "synth": (".synth.cli", "Generate synthetic clothed, textured scans (CustomHumans layout)"),
@@ -18,14 +19,24 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; bad input (a missing file, an unreadable checkpoint or json, a value a
+    command refuses) is printed as `error: ...` on stderr and returns 2, without a traceback."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = argparse.ArgumentParser(prog="python -m core", description="Editable Humans engine")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (module_name, help_text) in COMMANDS.items():
         module = importlib.import_module(module_name, __package__)
         module.add_arguments(sub.add_parser(name, help=help_text, description=help_text))
     args = parser.parse_args(argv)
+    args.argv = argv  # the command line as given, e.g. for evaluate's recorded command
     module = importlib.import_module(COMMANDS[args.command][0], __package__)
-    return int(module.run(args) or 0)
+    try:
+        return int(module.run(args) or 0)
+    # CheckpointError, RegistrationError and json.JSONDecodeError are ValueErrors; OSError covers
+    # missing or unreadable files (FileNotFoundError, IsADirectoryError, PermissionError).
+    except (ValueError, OSError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -5,6 +5,8 @@ The file holds `['sdf']` and `['rgb']` state dicts, each with `dictionary.featur
 `decoder.lout.weight/bias`. The layer shapes determine the config; our FieldDecoder uses the
 same layout under `embedder.*`, `layers.*`, `lout.*`. The subjects' posed SMPL-X meshes are not
 in the file (the release keeps them apart); pass them as `subject_vertices` to keep them.
+`python -m core import-official PTH --out FILE.safetensors [--smplx-dir D] [--gender G]` writes
+the imported checkpoint (without subject meshes).
 """
 from __future__ import annotations
 
@@ -82,3 +84,28 @@ def import_official(path: str | os.PathLike, body, subject_vertices: torch.Tenso
                             subject_vertices=subject_vertices)
     checkpoint.decoders()  # the weights fit the derived config
     return checkpoint
+
+
+def add_arguments(parser) -> None:
+    from .body.smplx_body import GENDERS
+
+    parser.add_argument("pth", type=Path, help="the release's .pth checkpoint (['sdf'] and ['rgb'] state dicts)")
+    parser.add_argument("--out", type=Path, required=True, help="Editable Humans checkpoint to write (.safetensors)")
+    parser.add_argument("--smplx-dir", help="folder with your SMPLX_<GENDER>.npz (default $EDITABLE_HUMANS_SMPLX_DIR, "
+                                            "else <cache>/smplx)")
+    parser.add_argument("--gender", default="neutral", choices=GENDERS, help="SMPL-X model file to bind to")
+
+
+def run(args) -> int:
+    from .body import load_body
+    from .checkpoint import save_checkpoint
+
+    if args.out.suffix != ".safetensors":
+        raise ValueError(f"--out {args.out}: an Editable Humans checkpoint is a .safetensors file")
+    body = load_body("smplx", folder=args.smplx_dir, gender=args.gender)
+    checkpoint = import_official(args.pth, body)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    path = save_checkpoint(args.out, checkpoint)
+    print(f"imported {args.pth} -> {path}: {checkpoint.dictionary.subjects} subjects, bound to "
+          f"{checkpoint.body.describe()}")
+    return 0

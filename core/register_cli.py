@@ -16,8 +16,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--scan", required=True, help="scan mesh (OBJ, PLY, GLB/glTF)")
     parser.add_argument("--out", required=True, help="registered body OBJ to write (its .json goes beside it)")
     parser.add_argument("--init-pose", default="auto", choices=("auto", "apose", "tpose", "params"),
-                        help="start pose: try A and T (auto), one of them, or the --params file")
-    parser.add_argument("--params", help="Anny parameter json to start from (with --init-pose params)")
+                        help="start pose: try A and T (auto, the default), one of them, or the --params file")
+    parser.add_argument("--params", help="Anny parameter json to start from (implies --init-pose params)")
     parser.add_argument("--landmarks", help='json {"body vertex id": [x, y, z]} in the scan file\'s frame and units')
     parser.add_argument("--units", default="auto", choices=("auto", "m", "cm", "mm"))
     parser.add_argument("--up", default="y", choices=("y", "z"), help="the scan file's up axis (y: research data, glTF)")
@@ -30,40 +30,45 @@ def run(args) -> int:
     import trimesh
 
     from .body import load_body
-    from .register import RegisterOptions, Registration, RegistrationError, register
+    from .register import RegisterOptions, Registration, register
     from .scan.io import UNIT_SCALE, detect_units, load_scan, to_engine_frame, z_up_to_y_up
 
-    if args.init_pose == "params" and not args.params:
-        print("error: --init-pose params needs --params FILE", file=sys.stderr)
-        return 2
+    # Bad input raises ValueError / OSError: `python -m core` prints it as `error: ...` (exit 2).
+    init_pose = "params" if args.params and args.init_pose == "auto" else args.init_pose
+    if init_pose == "params" and not args.params:
+        raise ValueError("--init-pose params needs --params FILE")
+    if args.params and init_pose != "params":
+        raise ValueError(f"--params starts from that file's pose, but --init-pose {init_pose} asks for another "
+                         f"start: drop one of the two")
     body = load_body(args.body)
-    try:
-        units = args.units
-        if units == "auto":  # known here too: the body is written back in the scan's units
-            units = detect_units(trimesh.load(args.scan, force="mesh", process=False).vertices, args.scan)
-        scan = load_scan(args.scan, units=units, up=args.up)
-    except (ValueError, FileNotFoundError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    scan = load_scan(args.scan, units=args.units, up=args.up)  # refuses a missing or broken file first
+    units = args.units
+    if units == "auto":  # known here too: the body is written back in the scan's units
+        units = detect_units(trimesh.load(args.scan, force="mesh", process=False).vertices, args.scan)
     scale = UNIT_SCALE[units]
     init = None
     if args.params:
-        init = Registration.from_json(json.loads(Path(args.params).read_text()), body)
+        try:
+            init = Registration.from_json(json.loads(Path(args.params).read_text()), body)
+        except ValueError as error:  # not json (json.JSONDecodeError is a ValueError) or not a parameter file
+            raise ValueError(f"--params {args.params}: {error}") from error
     landmarks = None
     if args.landmarks:
-        raw = json.loads(Path(args.landmarks).read_text())
-        points = to_engine_frame(np.array(list(raw.values()), dtype=float).reshape(-1, 3), args.up, scale)
-        landmarks = dict(zip((int(k) for k in raw), points))
-    options = RegisterOptions(init_pose=args.init_pose, init_params=init, landmarks=landmarks,
+        try:
+            raw = json.loads(Path(args.landmarks).read_text())
+            if not isinstance(raw, dict):
+                raise ValueError(f"the file holds a json {type(raw).__name__}, not an object")
+            points = to_engine_frame(np.array(list(raw.values()), dtype=float).reshape(-1, 3), args.up, scale)
+            landmarks = dict(zip((int(k) for k in raw), points))
+        except ValueError as error:  # not json, not an object, or not vertex id -> 3 numbers
+            raise ValueError(f'--landmarks {args.landmarks}: {error}; expected json {{"body vertex id": [x, y, z]}}') \
+                from error
+    options = RegisterOptions(init_pose=init_pose, init_params=init, landmarks=landmarks,
                               units="m", fit_shape=not args.no_shape)
-    try:
-        with warnings.catch_warnings():  # printed once below, from result.warnings
-            warnings.simplefilter("ignore", UserWarning)
-            result = register(scan.vertices, scan.faces, body, options,
-                              report=lambda p: print(p, file=sys.stderr, flush=True))
-    except RegistrationError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    with warnings.catch_warnings():  # printed once below, from result.warnings
+        warnings.simplefilter("ignore", UserWarning)
+        result = register(scan.vertices, scan.faces, body, options,
+                          report=lambda p: print(p, file=sys.stderr, flush=True))
     out = Path(args.out).with_suffix(".obj")
     out.parent.mkdir(parents=True, exist_ok=True)
     vertices = result.vertices / scale

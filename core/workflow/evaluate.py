@@ -157,13 +157,19 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
     from .fit import FitOptions, fit_scan_steps
     from ..model import NeuralAvatar
 
-    body = load_body("anny")
-    checkpoint = load_checkpoint(checkpoint_path, body)
     records = list(open_dataset(data_dir).records())
     by_subject: dict[str, list] = {}
     for record in records:
         by_subject.setdefault(record.subject, []).append(record)
     subjects = sorted(by_subject)[:count] if count else sorted(by_subject)
+    unregistered = [r.scan_path for subject in subjects for r in by_subject[subject]
+                    if r.body_mesh is None and r.body_params is None]
+    if unregistered:  # before the model loads and any fit runs: every fit needs the scan's body
+        raise ValueError(f"{unregistered[0]} has no registered body: register it first "
+                         f"(python -m core register --scan {unregistered[0]} ...)"
+                         + (f"; {len(unregistered) - 1} more scan(s) lack one too" if len(unregistered) > 1 else ""))
+    body = load_body("anny")
+    checkpoint = load_checkpoint(checkpoint_path, body)
     extract = ExtractOptions(voxel_size=resolution_voxel, atlas=False)
     sdf_net, rgb_net = checkpoint.decoders()
     results = []
@@ -230,7 +236,13 @@ def markdown_table(results: list[ScanResult], command: str) -> str:
 
 def add_arguments(parser) -> None:
     parser.add_argument("--pred", type=Path, help="predicted mesh (OBJ/PLY/GLB) or folder of them")
-    parser.add_argument("--gt", type=Path, help="ground-truth scan or folder (same file names as --pred)")
+    parser.add_argument("--pred-up", default="y", choices=("y", "z"),
+                        help="--pred files' up axis (default y, as Blender's glTF/OBJ exporters write; "
+                             "z: Blender-native data, core.workflow.export_mesh)")
+    parser.add_argument("--pred-units", default="m", choices=("auto", "m", "cm", "mm"),
+                        help="--pred files' units (default m, as Blender exports)")
+    parser.add_argument("--gt", type=Path, help="ground-truth scan or folder (same file names as --pred; Y up, "
+                                                "units detected, like every scan)")
     parser.add_argument("--data", type=Path, help="held-out dataset folder: fit + baselines + table")
     parser.add_argument("--checkpoint", type=Path, default=Path("models/default.safetensors"),
                         help="model for --data (default models/default.safetensors)")
@@ -246,24 +258,23 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     import shlex
-    import sys
 
     if args.data is not None:
         if not args.checkpoint.is_file():
             raise SystemExit(f"No model at {args.checkpoint}: train one (python -m core train ...) or pass --checkpoint")
         if args.table and args.table.exists():  # refuse a page without a generated block before the fits
             generated_span(args.table.read_text(), args.table)
+        command = "python -m core " + shlex.join(args.argv)  # args.argv: set by core.__main__.main
         from .fit import FitOptions
 
         options = FitOptions(**({"steps": args.fit_steps} if args.fit_steps else {}))
         results = evaluate_dataset(args.data, args.checkpoint, args.scans, args.voxel, options, points=args.points)
-        command = "python -m core evaluate " + " ".join(shlex.quote(a) for a in sys.argv[2:])
         table = markdown_table(results, command)
         print(table)
         if args.table:
             write_generated(args.table, _document(table, args))
     elif args.pred is not None and args.gt is not None:
-        results = _evaluate_files(args.pred, args.gt, args.points)
+        results = _evaluate_files(args.pred, args.gt, args.points, args.pred_units, args.pred_up)
         for r in results:
             print(f"{r.name}: {_short(r.metrics)}")
         if len(results) > 1:
@@ -275,7 +286,7 @@ def run(args) -> int:
     return 0
 
 
-def _evaluate_files(pred: Path, gt: Path, points: int) -> list[ScanResult]:
+def _evaluate_files(pred: Path, gt: Path, points: int, pred_units: str, pred_up: str) -> list[ScanResult]:
     from ..scan.io import SCAN_SUFFIXES, load_scan
 
     if pred.is_dir() != gt.is_dir():
@@ -289,7 +300,7 @@ def _evaluate_files(pred: Path, gt: Path, points: int) -> list[ScanResult]:
         pairs = [(pred, gt)]
     results = []
     for p, g in pairs:
-        a, b = load_scan(p, units="m", up="z"), load_scan(g, units="auto", up="y")
+        a, b = load_scan(p, units=pred_units, up=pred_up), load_scan(g, units="auto", up="y")
         results.append(ScanResult(p.name, "ours", surface_metrics(a.vertices, a.faces, b.vertices, b.faces, points)))
     return results
 

@@ -154,3 +154,35 @@ def test_info_command(tmp_path, anny_checkpoint, capsys):
     assert '"sdf_frequencies": 5' in out and "geometry_basis" in out
     assert main(["info"]) == 0
     assert "26692 faces in closest-point queries" in capsys.readouterr().out
+
+
+def test_import_official_command_writes_a_checkpoint_that_predicts_like_the_import(tmp_path, capsys):
+    from core.__main__ import main
+
+    folder = write_synthetic_smplx(tmp_path / "SMPLX_NEUTRAL.npz", rings=25, segments=419, components=20).parent
+    body = load_body("smplx", folder=str(folder))
+    generator = torch.Generator().manual_seed(3)
+    torch.save({"sdf": official_state(generator, 2, 10475, 5, 1), "rgb": official_state(generator, 2, 10475, 10, 3)},
+               tmp_path / "official.pth")
+    out = tmp_path / "models" / "imported.safetensors"
+    assert main(["import-official", str(tmp_path / "official.pth"), "--out", str(out), "--smplx-dir", str(folder)]) == 0
+    assert f"-> {out}: 2 subjects, bound to smplx (10475 vertices" in capsys.readouterr().out
+    written, imported = load_checkpoint(out, body=body), import_official(tmp_path / "official.pth", body)
+    assert written.config == imported.config and written.body == imported.body
+    vertices = torch.as_tensor(body.rest().vertices, dtype=torch.float32)
+    x = vertices[::40] + 0.01 * torch.randn(len(vertices[::40]), 3, generator=generator)
+    for subject in (0, 1):
+        ours, theirs = written.avatar(subject, vertices, body.query_faces()), imported.avatar(subject, vertices, body.query_faces())
+        assert torch.equal(ours.sdf(x), theirs.sdf(x)) and torch.equal(ours.rgb(x), theirs.rgb(x))
+    assert ours.sdf(x).std() > 0.05  # not a trivially flat field
+
+    # Bad input: one error line each, exit 2, nothing written.
+    for argv, message in (([str(tmp_path / "official.pth"), "--out", str(tmp_path / "x.pth")], "is a .safetensors file"),
+                          ([str(tmp_path / "missing.pth"), "--out", str(tmp_path / "x.safetensors"), "--smplx-dir",
+                            str(folder)], "No official checkpoint at"),
+                          ([str(tmp_path / "official.pth"), "--out", str(tmp_path / "x.safetensors"), "--smplx-dir",
+                            str(tmp_path / "nowhere")], "SMPL-X model file not found")):
+        assert main(["import-official", *argv]) == 2
+        error = capsys.readouterr().err
+        assert error.startswith("error: ") and message in error, (argv, error)
+    assert not (tmp_path / "x.safetensors").exists() and not (tmp_path / "x.pth").exists()

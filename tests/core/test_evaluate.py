@@ -81,3 +81,78 @@ def test_table_replaces_only_its_block_and_refuses_a_file_without_one(tmp_path):
     with pytest.raises(SystemExit, match="no generated block"):
         run(args)
     assert notes.read_text() == "A page with no generated block.\n"
+
+
+def test_pred_up_and_units_read_a_blender_export_like_the_engine_frame_original(synth_records, tmp_path):
+    """A prediction exported Y-up in millimetres scores the same as its Z-up metre original; read
+    in the wrong frame, it does not."""
+    import dataclasses
+    import json
+
+    from core.__main__ import main
+    from core.scan.io import save_scan
+
+    scan, _ = synth_records[0].load()
+    gt = tmp_path / "gt" / "scan.ply"
+    save_scan(scan, gt, up="y")
+    pred = dataclasses.replace(scan, vertices=scan.vertices * 1.01)  # a few mm off: non-trivial metrics
+    save_scan(pred, tmp_path / "z_up" / "scan.ply", up="z")
+    save_scan(dataclasses.replace(pred, vertices=pred.vertices * 1000), tmp_path / "y_up_mm" / "scan.ply", up="y")
+
+    def evaluate(folder, *options):
+        out = tmp_path / f"{folder}{len(options)}.json"
+        assert main(["evaluate", "--pred", str(tmp_path / folder / "scan.ply"), "--gt", str(gt), "--points", "20000",
+                     "--json", str(out), *options]) == 0
+        return json.loads(out.read_text())[0]["metrics"]
+
+    original = evaluate("z_up", "--pred-up", "z")
+    exported = evaluate("y_up_mm", "--pred-units", "mm")  # default --pred-up y
+    assert original == pytest.approx(exported, rel=1e-4, abs=1e-4), (original, exported)  # PLY stores float32
+    assert 1 < original["chamfer_pred_to_gt_mm"] < 10
+    wrong_frame = evaluate("z_up")  # a Z-up file read as Y-up: the body lies on its back
+    assert wrong_frame["chamfer_pred_to_gt_mm"] > 10 * original["chamfer_pred_to_gt_mm"]
+
+
+def test_data_refuses_a_scan_without_registered_body_before_fitting(synth_dir, tmp_path, capsys):
+    import shutil
+
+    from core.__main__ import main
+
+    unregistered = tmp_path / "data" / "0000"
+    unregistered.mkdir(parents=True)
+    for suffix in (".obj", ".mtl", ".png"):  # the scan, without its _smpl.obj and parameter json
+        shutil.copy(synth_dir / "0000" / f"mesh-f00000{suffix}", unregistered)
+    model = Path(__file__).resolve().parents[2] / "models" / "default.safetensors"
+    assert main(["evaluate", "--data", str(tmp_path / "data"), "--checkpoint", str(model)]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith(f"error: {unregistered / 'mesh-f00000.obj'} has no registered body: register it first "
+                            f"(python -m core register --scan "), error
+
+
+def test_bad_input_is_an_error_line_not_a_traceback(tmp_path):
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    missing = tmp_path / "missing"
+    for command in (["evaluate", "--data", str(missing)],
+                    ["info", "--checkpoint", str(missing / "model.safetensors")],
+                    ["register", "--scan", str(missing / "scan.obj"), "--out", str(tmp_path / "body.obj")]):
+        done = subprocess.run([sys.executable, "-m", "core", *command], cwd=root, capture_output=True, text=True)
+        assert done.returncode == 2 and "Traceback" not in done.stderr, (command, done.stderr)
+        assert done.stderr.strip().splitlines()[-1].startswith("error: ") and str(missing) in done.stderr, done.stderr
+
+
+def test_table_records_the_command_given_to_main(synth_dir, tmp_path):
+    """main(argv) from Python (here under pytest, whose sys.argv is something else) records argv."""
+    import shlex
+
+    from core.__main__ import main
+
+    model = Path(__file__).resolve().parents[2] / "models" / "default.safetensors"
+    argv = ["evaluate", "--data", str(synth_dir), "--checkpoint", str(model), "--scans", "1", "--fit-steps", "2",
+            "--voxel", "0.05", "--points", "2000", "--table", str(tmp_path / "EVALUATION.md")]
+    assert main(argv) == 0
+    text = (tmp_path / "EVALUATION.md").read_text()
+    assert f"Command: `python -m core {shlex.join(argv)}`" in text
+    assert "| ours | 1 |" in text and "| ours, reposed | 1 |" in text

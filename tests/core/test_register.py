@@ -106,3 +106,31 @@ def test_cancel_midway_leaves_inputs_and_torch_untouched(body, walking):
     np.testing.assert_array_equal(vertices, before_v)
     np.testing.assert_array_equal(faces, before_f)
     assert torch.get_num_threads() == threads
+
+
+def test_register_command_params_imply_the_params_start(body, walking, tmp_path, capsys):
+    import trimesh
+
+    from core.__main__ import main
+
+    vertices, faces, truth = walking
+    trimesh.Trimesh(vertices, faces, process=False).export(tmp_path / "scan.obj")
+    start = Registration("anny", truth["shape"], truth["rotations"], np.zeros((len(body.bone_names), 3)),
+                         truth["vertices"], truth["joints"])
+    (tmp_path / "start.json").write_text(json.dumps(start.to_json(body.bone_names)))
+    command = ["register", "--scan", str(tmp_path / "scan.obj"), "--up", "z", "--out", str(tmp_path / "body.obj"),
+               "--params", str(tmp_path / "start.json")]
+
+    assert main([*command, "--init-pose", "tpose"]) == 2  # two different starts asked for
+    assert "error: --params starts from that file's pose, but --init-pose tpose" in capsys.readouterr().err
+    (tmp_path / "landmarks.json").write_text("[1, 2, 3]")
+    assert main([*command, "--landmarks", str(tmp_path / "landmarks.json")]) == 2
+    assert f"error: --landmarks {tmp_path / 'landmarks.json'}: the file holds a json list" in capsys.readouterr().err
+    assert not (tmp_path / "body.obj").exists()
+
+    assert main(command) == 0  # --init-pose left at auto
+    progress = capsys.readouterr().err
+    assert "starting from the given parameters" in progress and "trying start" not in progress
+    result = json.loads((tmp_path / "body.json").read_text())
+    error = np.linalg.norm(Registration.from_json(result, body).vertices - truth["vertices"], axis=1).mean()
+    assert error < 0.02, f"mean vertex error {100 * error:.2f} cm"

@@ -63,7 +63,8 @@ class PatchDiscriminator(nn.Module):
             raise ValueError(f"expected {self.size}x{self.size} patches, got {tuple(patches.shape[-2:])}")
         x = self.blocks(F.leaky_relu(self.stem(patches), 0.2))
         # Minibatch stddev: lets D see the variety of a batch, which discourages mode collapse.
-        spread = x.std(dim=0, unbiased=False).mean().expand(x.shape[0], 1, *x.shape[2:])
+        # The epsilon keeps the gradient finite where the spread is 0 (a batch of one patch).
+        spread = (x.var(dim=0, unbiased=False) + 1e-8).sqrt().mean().expand(x.shape[0], 1, *x.shape[2:])
         x = F.leaky_relu(self.final_conv(torch.cat([x, spread], dim=1)), 0.2)
         return self.head(x).squeeze(1)
 

@@ -197,9 +197,12 @@ class Trainer:
             (self.weighted(losses) / len(batch)).backward()
             for key, value in losses.items():
                 totals[key] += float(value.detach()) / len(batch)
-        if mine and self.adversarial_active and self.step % self.config.adversarial_every == 0 \
-                and self.scans[mine[0]].real_views is not None:
-            totals.update(self.adversarial_step(mine[0], self.dist.world))
+        if self.adversarial_active and self.step % self.config.adversarial_every == 0:
+            # Decided from the global batch, so that every rank joins the step's collectives or none does.
+            chosen = self.adversarial_scans(batch)
+            contributors = sum(index is not None for index in chosen)
+            if contributors:
+                totals.update(self.adversarial_step(chosen[self.dist.rank], contributors))
         self._all_reduce_gradients(totals)
         # A non-finite loss or gradient (after the all-reduce, so every rank agrees) would turn
         # every weight it reaches into NaN for good: that update is skipped instead, the step counted.
@@ -273,28 +276,40 @@ class Trainer:
         as_patches = lambda items: torch.stack(items).reshape(len(items), 6, size, size).to(self.device)
         return as_patches(real), as_patches(fake), latent
 
-    def adversarial_step(self, index: int, share: int) -> dict[str, float]:
+    def adversarial_scans(self, batch: list[int]) -> list[int | None]:
+        """For each rank, the scan of its share of `batch` that its adversarial step renders (the
+        first with real views), or None. Every rank computes the same list."""
+        world = self.dist.world
+        return [next((i for i in batch[rank::world] if self.scans[i].real_views is not None), None)
+                for rank in range(world)]
+
+    def adversarial_step(self, index: int | None, share: int) -> dict[str, float]:
         """Update both discriminators, then add the generator's adversarial and path-length
-        gradients (scaled by 1/share) to the decoders and the whole dictionary."""
+        gradients (scaled by 1/share, `share` ranks having a scan) to the decoders and the whole
+        dictionary. A rank without a scan (index None) joins the discriminators' all-reduce with
+        zero gradients and adds nothing."""
         cfg = self.config
-        real, fake, latent = self.patches(index, self.step)
         # Lazy regularisation: every k-th adversarial update, weighted k times (StyleGAN2).
         lazy = self.config.regularize_every
         regularize = (self.step // cfg.adversarial_every) % lazy == 0
         self.discriminator_optimizer.zero_grad(set_to_none=False)
         d_total = torch.zeros(())
-        for disc, channels in ((self.colour_discriminator, slice(0, 3)), (self.normal_discriminator, slice(3, 6))):
-            d_loss = discriminator_loss(disc(real[:, channels]), disc(fake[:, channels].detach()))
-            if regularize:
-                d_loss = d_loss + lazy * cfg.r1_gamma / 2 * r1_penalty(disc, real[:, channels])
-            (d_loss / share).backward()
-            d_total = d_total + d_loss.detach()
+        if index is not None:
+            real, fake, latent = self.patches(index, self.step)
+            for disc, channels in ((self.colour_discriminator, slice(0, 3)), (self.normal_discriminator, slice(3, 6))):
+                d_loss = discriminator_loss(disc(real[:, channels]), disc(fake[:, channels].detach()))
+                if regularize:
+                    d_loss = d_loss + lazy * cfg.r1_gamma / 2 * r1_penalty(disc, real[:, channels])
+                (d_loss / share).backward()
+                d_total = d_total + d_loss.detach()
         discriminator_params = list(self.discriminator_optimizer.param_groups[0]["params"])
-        self._all_reduce(discriminator_params, [])
+        self._all_reduce(discriminator_params, {})
         if _finite_gradients(discriminator_params):  # else NaN weights would poison every later step
             self.discriminator_optimizer.step()
         else:
             log.warning("step %d: non-finite discriminator gradients, its update skipped", self.step)
+        if index is None:
+            return {"d_loss": 0.0, "g_loss": 0.0, "path": 0.0}
         g_loss = generator_loss(self.colour_discriminator(fake[:, :3])) + generator_loss(self.normal_discriminator(fake[:, 3:]))
         path = self.path_length(fake, latent) if regularize else torch.zeros(())
         (cfg.w_adversarial * g_loss + lazy * cfg.w_path * path).div(share).backward()
@@ -311,6 +326,9 @@ class Trainer:
             return
         import torch.distributed as dist
 
+        for p in params:
+            if p.grad is None:  # nothing reached p on this rank (e.g. its share was empty): it adds zeros
+                p.grad = torch.zeros_like(p)
         flat = torch.cat([p.grad.reshape(-1) for p in params]
                          + [torch.tensor(list(totals.values()), dtype=torch.float32, device=self.device)])
         dist.all_reduce(flat)

@@ -1,4 +1,9 @@
-"""PCA codebook sampling and the adversarial losses (paper Sec. 3.2-3.3)."""
+"""PCA codebook sampling and the adversarial losses (paper Sec. 3.2-3.3), and the 2D stage of a
+distributed run."""
+import time
+from datetime import timedelta
+
+import pytest
 import torch
 
 from core.train.adversarial import (
@@ -75,3 +80,103 @@ def test_discriminator_losses_r1_and_path_length_behave():
     torch.testing.assert_close(penalties[1], 4 * penalties[0], rtol=1e-4, atol=0)
     (gradient,) = torch.autograd.grad(penalties[0], gain)
     assert gradient > 0
+
+
+def _toy_scans(body) -> list:
+    """Three scans of the rest body with made-up samples: subjects 0, 1, 1, the last without real
+    views (the same on every rank: everything is drawn from fixed seeds)."""
+    from core.train.trainer import TrainingScan
+
+    generator = torch.Generator().manual_seed(7)
+    vertices = torch.as_tensor(body.rest().vertices, dtype=torch.float32)
+    scans = []
+    for number, (subject, with_views) in enumerate(((0, True), (1, True), (1, False))):
+        picked = torch.randint(len(vertices), (512,), generator=generator)
+        normal = torch.randn(512, 3, generator=generator)
+        scans.append(TrainingScan(
+            name=f"toy/{number}", subject=subject, body_vertices=vertices,
+            points=vertices[picked] + 0.01 * torch.randn(512, 3, generator=generator),
+            sdf=0.01 * torch.randn(512, generator=generator), rgb=torch.rand(512, 3, generator=generator),
+            normal=normal / normal.norm(dim=1, keepdim=True),
+            real_views=torch.rand(4, 6, 64, 64, generator=generator) if with_views else None))
+    return scans
+
+
+def _train_two_ranks(rank: int, init_file: str, out_dir: str) -> None:
+    """One rank of test_adversarial_stage_runs_on_two_ranks: a run with batch size 1 (one rank's
+    share is always empty), then one with batch size 2 (shares with and without real views)."""
+    import torch.distributed as dist
+
+    from core.body import load_body
+    from core.progress import run_steps
+    from core.train.config import load_config
+    from core.train.trainer import Distributed, Trainer
+
+    torch.set_num_threads(1)
+    # A rank left waiting in a collective fails after a minute instead of hanging the test.
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=2,
+                            timeout=timedelta(seconds=60))
+    try:
+        body, results = load_body("anny"), {}
+        for batch_size, steps in ((1, 3), (2, 4)):
+            config = load_config(points_per_scan=256, batch_size=batch_size, adversarial_from_epoch=0,
+                                 adversarial_every=1, regularize_every=2, patch_size=8, patches_per_step=2,
+                                 pca_geometry=1, pca_texture=1, checkpoint_every=10_000)
+            trainer = Trainer(_toy_scans(body), body, config, f"{out_dir}/batch{batch_size}",
+                              distributed=Distributed(rank, 2))
+            initial = [p.detach().clone() for p in trainer.colour_discriminator.parameters()]
+            chosen = [trainer.adversarial_scans(trainer.global_batch(step)) for step in range(steps)]
+            run_steps(trainer.run(steps))  # ends by checking that both ranks hold the same weights
+            results[batch_size] = {
+                "chosen": chosen, "history": trainer.history,
+                "discriminator": [p.detach().clone() for p in trainer.colour_discriminator.parameters()],
+                "initial": initial}
+        torch.save(results, f"{out_dir}/rank{rank}.pt")
+    finally:
+        dist.destroy_process_group()
+
+
+def test_discriminator_gradients_stay_finite_on_a_batch_of_one_patch():
+    # A one-patch batch has zero minibatch spread, where R1's double backward through a bare
+    # sqrt gives NaN weight gradients.
+    torch.manual_seed(0)
+    discriminator = PatchDiscriminator(size=16, width=8, max_width=16)
+    real = torch.rand(1, 3, 16, 16)
+    (discriminator_loss(discriminator(real), discriminator(torch.rand(1, 3, 16, 16)))
+     + r1_penalty(discriminator, real)).backward()
+    grads = [p.grad for p in discriminator.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    assert any(g.abs().sum() > 0 for g in grads)
+
+
+def test_adversarial_stage_runs_on_two_ranks(tmp_path):
+    # gloo on the CPU, as torchrun would run it. Every rank must join the adversarial step's
+    # collectives, including a rank whose share is empty or has no scan with real views.
+    import torch.multiprocessing as mp
+
+    processes = mp.spawn(_train_two_ranks, args=(str(tmp_path / "init"), str(tmp_path)), nprocs=2, join=False)
+    deadline = time.monotonic() + 600
+    while not processes.join(timeout=5):
+        if time.monotonic() > deadline:
+            for process in processes.processes:
+                process.kill()
+            pytest.fail("the two ranks did not finish in 10 minutes")
+    ranks = [torch.load(tmp_path / f"rank{rank}.pt", weights_only=False) for rank in range(2)]
+    for batch_size, steps in ((1, 3), (2, 4)):
+        first, second = ranks[0][batch_size], ranks[1][batch_size]
+        # What each step exercised: with batch size 1 rank 1 never has a scan; with batch size 2
+        # some step gives one rank the scan without views and the other a scan with them.
+        if batch_size == 1:
+            assert all(chosen[1] is None for chosen in first["chosen"])
+        else:
+            assert any(chosen.count(None) == 1 for chosen in first["chosen"]), first["chosen"]
+        assert first["chosen"] == second["chosen"]
+        assert [r["step"] for r in first["history"]] == list(range(1, steps + 1))
+        for chosen, mine, theirs in zip(first["chosen"], first["history"], second["history"]):
+            # The adversarial terms are logged on every rank when some rank had a scan with views.
+            assert mine.keys() == theirs.keys()
+            assert ({"d_loss", "g_loss", "path"} <= mine.keys()) == (chosen != [None, None])
+            assert {k: v for k, v in mine.items() if k != "seconds"} == {k: v for k, v in theirs.items() if k != "seconds"}
+        for a, b in zip(first["discriminator"], second["discriminator"]):
+            assert torch.equal(a, b)
+        assert not all(torch.equal(a, b) for a, b in zip(first["discriminator"], first["initial"]))

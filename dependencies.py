@@ -4,11 +4,23 @@ from __future__ import annotations
 import importlib
 import sys
 
-# import name -> pinned pip requirement (kept in step with requirements.txt)
+# import name -> pinned pip requirement: every run-time package of the engine (kept in step with
+# requirements.txt; scripts/build_extension.py bundles these as wheels, numpy aside).
 ENGINE_PACKAGES = {
     "numpy": "numpy==1.26.4",
     "torch": "torch==2.13.0",
     "anny": "anny==0.6.2",
+    "trimesh": "trimesh==5.2.4",
+    "xatlas": "xatlas==0.0.11",
+    "rtree": "rtree==1.4.1",
+    "scipy": "scipy==1.17.1",
+    "skimage": "scikit-image==0.26.0",
+    "fcpw": "fcpw==1.2.0",
+    "warp": "warp-lang==1.19.0",
+    "safetensors": "safetensors==0.8.0",
+    "fast_simplification": "fast-simplification==0.2.0",
+    "igl": "libigl==2.6.3",
+    "PIL": "pillow==13.0.0",
 }
 
 

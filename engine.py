@@ -14,6 +14,10 @@ from .operators.base import UserError
 EXTENSION_DIR = Path(__file__).resolve().parent
 DEFAULT_CHECKPOINT = EXTENSION_DIR / "models" / "default.safetensors"
 CHECKPOINT_ENV = "EDITABLE_HUMANS_CHECKPOINT"  # overrides the preference (tests, scripts)
+CACHE_ENV = "EDITABLE_HUMANS_CACHE"  # where core reads the cache folder from
+# The environment's own cache folder, read before configure() overwrites the variable with the
+# folder in use, so that clearing the preference falls back to it (not to the old preference).
+ENVIRONMENT_CACHE = os.environ.get(CACHE_ENV)
 
 _checkpoints: dict[tuple, object] = {}
 _decoders: dict[tuple, tuple] = {}
@@ -40,8 +44,8 @@ def cache_folder() -> Path:
     prefs = _preferences()
     if prefs is not None and prefs.cache_folder:
         return Path(bpy.path.abspath(prefs.cache_folder))
-    if os.environ.get("EDITABLE_HUMANS_CACHE"):
-        return Path(os.environ["EDITABLE_HUMANS_CACHE"])
+    if ENVIRONMENT_CACHE:
+        return Path(ENVIRONMENT_CACHE)
     return Path(bpy.utils.extension_path_user(__package__, path="cache", create=True))
 
 
@@ -49,7 +53,7 @@ def configure() -> None:
     """Apply threads and cache folder before engine work (core reads the cache from the env)."""
     import torch
 
-    os.environ["EDITABLE_HUMANS_CACHE"] = str(cache_folder())
+    os.environ[CACHE_ENV] = str(cache_folder())
     prefs = _preferences()
     threads = prefs.threads if prefs is not None else 0
     torch.set_num_threads(threads or os.cpu_count() or 1)

@@ -35,7 +35,7 @@ class EDITABLE_HUMANS_AP_preferences(bpy.types.AddonPreferences):
                                    description="CPU threads for torch; 0: all cores")
     cache_folder: bpy.props.StringProperty(
         name="Cache folder", subtype="DIR_PATH",
-        description="Ground-truth and body caches; empty: this extension's user folder")
+        description="Ground-truth and body caches; empty: $EDITABLE_HUMANS_CACHE if set, else this extension's user folder")
 
     def draw(self, context):
         from . import engine

@@ -104,9 +104,6 @@ class Registration:
     diagnostics: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
 
-    def vertices_in_scan_units(self) -> np.ndarray:
-        return self.vertices / self.scan_scale
-
     def to_json(self, bone_names: list[str]) -> dict:
         """The parameter file written beside the registered body OBJ: the generator's Anny json
         layout ({"body": {"model", "shape", "pose": {"bones"}}}, core/scan/registration.py) plus

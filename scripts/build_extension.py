@@ -25,10 +25,12 @@ PIP_PLATFORMS = {
     "windows-x64": "win_amd64",
     "macos-arm64": "macosx_11_0_arm64",
 }
-# the engine's run-time packages; dependencies of these are fetched too
-WHEEL_REQUIREMENTS = ["torch==2.13.0", "anny==0.6.2", "trimesh==5.2.4", "xatlas==0.0.11", "scipy==1.17.1",
-                      "scikit-image==0.26.0", "fcpw==1.2.0", "safetensors==0.8.0", "warp-lang==1.19.0",
-                      "libigl==2.6.3", "fast-simplification==0.2.0", "rtree==1.4.1"]
+sys.path.insert(0, str(ROOT))
+from dependencies import ENGINE_PACKAGES  # noqa: E402  (plain module: no bpy, no package import)
+
+# the engine's run-time packages, which the extension checks for; dependencies of these are
+# fetched too
+WHEEL_REQUIREMENTS = [requirement for name, requirement in ENGINE_PACKAGES.items() if name != "numpy"]
 
 
 def blender_ext_tool() -> Path:

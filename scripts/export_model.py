@@ -1,7 +1,7 @@
 """Shrink a trained checkpoint for shipping: keep the first K dictionary entries (avatars to start
 from) with the PCA statistics of the whole dictionary (for sampling), quantised to int8.
 
-    python scripts/export_model.py RUN/model.safetensors models/default.safetensors --entries 4
+    python scripts/export_model.py RUN/model.safetensors models/default.safetensors --entries 3
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("source", type=Path)
     parser.add_argument("target", type=Path)
-    parser.add_argument("--entries", type=int, default=4, help="dictionary entries to keep (default 4)")
+    parser.add_argument("--entries", type=int, default=3, help="dictionary entries to keep (default 3)")
     args = parser.parse_args()
     checkpoint = load_checkpoint(args.source)
     if not checkpoint.pca:

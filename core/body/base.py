@@ -41,10 +41,6 @@ class RestPose:
     def bone_heads(self) -> np.ndarray:
         return self.bone_matrices[:, :3, 3]
 
-    @property
-    def bone_tails(self) -> np.ndarray:
-        return self.bone_heads + self.bone_matrices[:, :3, 1] * self.bone_lengths[:, None]
-
 
 class BodyModel(ABC):
     """A rigged, fixed-topology body. Subclasses fill the attributes and implement `rest`."""

@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import torch
 
-TERMS = ("sdf", "normal", "rgb", "reg")
-
 
 def reconstruction_losses(
     sdf: torch.Tensor | None = None, target_sdf: torch.Tensor | None = None,

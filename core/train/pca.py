@@ -30,9 +30,6 @@ class PCAStats:
     def from_coefficients(self, coefficients: torch.Tensor) -> torch.Tensor:
         return self.mean + torch.einsum("cd,dmf->cmf", coefficients, self.basis)
 
-    def to(self, device=None, dtype=None) -> "PCAStats":
-        return PCAStats(*(t.to(device=device, dtype=dtype) for t in (self.mean, self.basis, self.std)))
-
 
 def fit_pca(dictionary: torch.Tensor, dims: int) -> PCAStats:
     """PCA statistics of a dictionary (N, M, F), keeping `dims` components (at most N - 1)."""

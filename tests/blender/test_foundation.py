@@ -146,3 +146,46 @@ def _operator_exists(name):
         return True
     except KeyError:
         return False
+
+
+def test_every_engine_package_is_checked_and_pinned_as_in_requirements(scene, monkeypatch):
+    import importlib
+
+    import bpy
+
+    dependencies = importlib.import_module(f"{PACKAGE}.dependencies")
+    pinned = set((ROOT / "requirements.txt").read_text().split())
+    assert set(dependencies.ENGINE_PACKAGES.values()) <= pinned
+    assert {"skimage", "warp", "fast_simplification", "igl", "PIL", "trimesh", "xatlas"} <= dependencies.ENGINE_PACKAGES.keys()
+    monkeypatch.setenv("EDITABLE_HUMANS_RAISE_ERRORS", "0")  # the user-facing path
+    for name in ("skimage", "PIL"):  # import names that differ from the pip names
+        monkeypatch.setitem(sys.modules, name, None)
+    with pytest.raises(RuntimeError, match=r"scikit-image==0\.26\.0, pillow==13\.0\.0.*"
+                                           r"pip install scikit-image==0\.26\.0 pillow==13\.0\.0"):
+        bpy.ops.editable_humans.add_body()
+
+
+def test_clearing_the_cache_preference_falls_back_to_the_environment(installed, tmp_path):
+    import importlib
+    import os
+
+    import bpy
+
+    engine = importlib.import_module(f"{PACKAGE}.engine")
+    prefs = bpy.context.preferences.addons[installed.__name__].preferences
+    before = os.environ.get("EDITABLE_HUMANS_CACHE")
+    prefs.cache_folder = ""
+    fallback = engine.cache_folder()  # $EDITABLE_HUMANS_CACHE as Blender started, else the user folder
+    try:
+        prefs.cache_folder = str(tmp_path / "chosen")
+        engine.configure()
+        assert engine.cache_folder() == tmp_path / "chosen" and os.environ["EDITABLE_HUMANS_CACHE"] == str(tmp_path / "chosen")
+        prefs.cache_folder = ""  # no restart: the next engine work uses the fallback again
+        engine.configure()
+        assert engine.cache_folder() == fallback and os.environ["EDITABLE_HUMANS_CACHE"] == str(fallback)
+    finally:
+        prefs.cache_folder = ""
+        if before is None:
+            os.environ.pop("EDITABLE_HUMANS_CACHE", None)
+        else:
+            os.environ["EDITABLE_HUMANS_CACHE"] = before

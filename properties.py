@@ -23,7 +23,20 @@ class EDITABLE_HUMANS_PG_phenotypes(bpy.types.PropertyGroup):
     __annotations__ = phenotype_properties()
 
 
-class EDITABLE_HUMANS_PG_object(bpy.types.PropertyGroup):
+class AvatarStart:
+    """The dictionary entry and sample seeds an avatar starts from (a mixin: the scene's settings
+    for the next avatar and each avatar's own)."""
+
+    subject: bpy.props.IntProperty(name="Entry", min=0, description="Dictionary entry (trained subject) to start from")
+    seed_geometry: bpy.props.IntProperty(name="Geometry seed", min=0, description="Seed of the geometry sample")
+    seed_texture: bpy.props.IntProperty(name="Texture seed", min=0, description="Seed of the texture sample")
+
+
+class EDITABLE_HUMANS_PG_new_avatar(AvatarStart, bpy.types.PropertyGroup):
+    """Where the next New Avatar starts (the scene's, like its phenotype sliders)."""
+
+
+class EDITABLE_HUMANS_PG_object(AvatarStart, bpy.types.PropertyGroup):
     """What an object is to Editable Humans."""
 
     role: bpy.props.EnumProperty(
@@ -42,9 +55,9 @@ class EDITABLE_HUMANS_PG_object(bpy.types.PropertyGroup):
     # Panel settings of the avatar (on its armature): saved with it, one set per avatar.
     scan_path: bpy.props.StringProperty(name="Scan", subtype="FILE_PATH",
                                         description="The scan this avatar was fitted to")
-    subject: bpy.props.IntProperty(name="Entry", min=0, description="Dictionary entry (trained subject) to start from")
-    seed_geometry: bpy.props.IntProperty(name="Geometry seed", min=0, description="Seed of the geometry sample")
-    seed_texture: bpy.props.IntProperty(name="Texture seed", min=0, description="Seed of the texture sample")
+    fit_steps: bpy.props.IntProperty(name="Steps", default=300, min=1, max=5000, description="Fit optimisation budget")
+    fit_geometry: bpy.props.BoolProperty(name="Geometry", default=True, description="Fit the geometry features")
+    fit_texture: bpy.props.BoolProperty(name="Texture", default=True, description="Fit the texture features")
     swap_source: bpy.props.PointerProperty(
         name="Source", type=bpy.types.Object, poll=lambda self, obj: obj.editable_humans.role == "ARMATURE",
         description="The avatar (armature) whose features are copied into this one")
@@ -65,17 +78,19 @@ class EDITABLE_HUMANS_PG_object(bpy.types.PropertyGroup):
     ])
 
 
-CLASSES = (EDITABLE_HUMANS_PG_phenotypes, EDITABLE_HUMANS_PG_object)
+CLASSES = (EDITABLE_HUMANS_PG_phenotypes, EDITABLE_HUMANS_PG_new_avatar, EDITABLE_HUMANS_PG_object)
 
 
 def register() -> None:
     register_classes(CLASSES)
     bpy.types.Object.editable_humans = bpy.props.PointerProperty(type=EDITABLE_HUMANS_PG_object)
     bpy.types.Scene.editable_humans_new_body = bpy.props.PointerProperty(type=EDITABLE_HUMANS_PG_phenotypes)
+    bpy.types.Scene.editable_humans_new_avatar = bpy.props.PointerProperty(type=EDITABLE_HUMANS_PG_new_avatar)
 
 
 def unregister() -> None:
-    for owner, name in ((bpy.types.Scene, "editable_humans_new_body"), (bpy.types.Object, "editable_humans")):
+    for owner, name in ((bpy.types.Scene, "editable_humans_new_avatar"), (bpy.types.Scene, "editable_humans_new_body"),
+                        (bpy.types.Object, "editable_humans")):
         if hasattr(owner, name):
             delattr(owner, name)
     unregister_classes(CLASSES)

@@ -13,10 +13,11 @@ non-watertight scans away from their holes. Colours: bilinear texture lookup at 
 (or interpolated vertex colours, or grey). Normals: interpolated area-weighted vertex normals.
 
 Cache: <cache_root>/groundtruth/<key>/ with one .npy per array (memory-mapped on read) and
-meta.json. The folder key hashes the scan's identity (its file path, else its content); meta.json
-holds the content hash of the scan (geometry + colours), of the body and of the sampling settings,
-so a changed scan, body or setting is recomputed in place. The point count comes from the byte
-budget: 32 bytes per point (float32 xyz, sdf, normal; uint8 rgb; uint8 kind).
+meta.json. The folder key hashes the scan's identity (its file path, else its content) and the
+point count, so budgets of different sizes (training's and a fit's) keep separate entries;
+meta.json holds the content hash of the scan (geometry + colours), of the body and of the sampling
+settings, so a changed scan, body or setting is recomputed in place. The point count comes from
+the byte budget: 32 bytes per point (float32 xyz, sdf, normal; uint8 rgb; uint8 kind).
 """
 from __future__ import annotations
 
@@ -33,7 +34,8 @@ from typing import Callable
 import numpy as np
 
 from .paths import cache_root
-from .scan.distance import MeshQuery
+from .progress import Progress, Steps, run_steps
+from .scan.distance import CHUNK, MeshQuery
 from .scan.io import Scan
 
 log = logging.getLogger(__name__)
@@ -83,10 +85,11 @@ def points_for_budget(budget_bytes: int) -> int:
     return count
 
 
-def sample_ground_truth(scan: Scan, count: int, body_vertices: np.ndarray | None = None,
-                        body_faces: np.ndarray | None = None, config: SamplingConfig = SamplingConfig(),
-                        progress: Callable[[int, int], None] | None = None) -> GroundTruth:
-    """`count` samples around the scan (see the module doc)."""
+def ground_truth_steps(scan: Scan, count: int, body_vertices: np.ndarray | None = None,
+                       body_faces: np.ndarray | None = None, config: SamplingConfig = SamplingConfig()
+                       ) -> Steps[GroundTruth]:
+    """`count` samples around the scan (see the module doc); yields Progress (off-surface samples
+    done / total) while their distances are found, chunk by chunk."""
     rng = np.random.default_rng(config.seed)
     shares = np.array([config.surface, config.near, config.body if body_vertices is not None else 0.0, config.space])
     if body_vertices is None:
@@ -113,18 +116,35 @@ def sample_ground_truth(scan: Scan, count: int, body_vertices: np.ndarray | None
     low, high = scan.vertices.min(0) - 0.1, scan.vertices.max(0) + 0.1
     space = low + rng.random((counts[3], 3)) * (high - low)
     queries = np.concatenate([near, body, space])
-    hit = MeshQuery(scan.vertices, scan.faces).closest(queries, sign="winding", progress=progress)
-    all_face = np.concatenate([face, hit.face])
-    all_bary = np.concatenate([bary, hit.barycentric])
+    mesh = MeshQuery(scan.vertices, scan.faces)
+    hits, message = [], "sampling the scan's ground truth"
+    yield Progress(0, len(queries), message)
+    for start in range(0, len(queries), CHUNK):
+        hits.append(mesh.closest(queries[start:start + CHUNK], sign="winding"))
+        yield Progress(min(start + CHUNK, len(queries)), len(queries), message)
+    distance = np.concatenate([hit.distance for hit in hits])
+    all_face = np.concatenate([face] + [hit.face for hit in hits])
+    all_bary = np.concatenate([bary] + [hit.barycentric for hit in hits])
     normals = np.einsum("nk,nkc->nc", all_bary, scan.vertex_normals()[scan.faces[all_face]])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     rgb = np.round(np.clip(scan.colors_at(all_face, all_bary), 0, 1) * 255).astype(np.uint8)
     return GroundTruth(
         points=np.concatenate([surface, queries]).astype(np.float32),
-        sdf=np.concatenate([np.zeros(counts[0]), hit.distance]).astype(np.float32),
+        sdf=np.concatenate([np.zeros(counts[0]), distance]).astype(np.float32),
         rgb=rgb, normals=normals.astype(np.float32),
         kind=np.repeat(np.arange(len(KINDS), dtype=np.uint8), counts),
     )
+
+
+def _reporter(progress: Callable[[int, int], None] | None) -> Callable[[Progress], None] | None:
+    return None if progress is None else lambda p: progress(p.step, p.total)
+
+
+def sample_ground_truth(scan: Scan, count: int, body_vertices: np.ndarray | None = None,
+                        body_faces: np.ndarray | None = None, config: SamplingConfig = SamplingConfig(),
+                        progress: Callable[[int, int], None] | None = None) -> GroundTruth:
+    """`ground_truth_steps` run to the end, `progress(done, total)` called at each step."""
+    return run_steps(ground_truth_steps(scan, count, body_vertices, body_faces, config), _reporter(progress))
 
 
 def _hash(*parts) -> str:
@@ -134,16 +154,17 @@ def _hash(*parts) -> str:
     return digest.hexdigest()[:20]
 
 
-def cached_ground_truth(scan: Scan, body_vertices: np.ndarray | None = None, body_faces: np.ndarray | None = None,
-                        budget_bytes: int = DEFAULT_BUDGET, config: SamplingConfig = SamplingConfig(),
-                        cache_dir: str | Path | None = None,
-                        progress: Callable[[int, int], None] | None = None) -> GroundTruth:
+def cached_ground_truth_steps(scan: Scan, body_vertices: np.ndarray | None = None,
+                              body_faces: np.ndarray | None = None, budget_bytes: int = DEFAULT_BUDGET,
+                              config: SamplingConfig = SamplingConfig(), cache_dir: str | Path | None = None
+                              ) -> Steps[GroundTruth]:
     """Ground truth for a scan, from the cache when scan, body, budget and settings are unchanged;
-    else sampled and written (atomically) within `budget_bytes`."""
+    else sampled (yielding `ground_truth_steps`' Progress) and written (atomically) within
+    `budget_bytes`. Closed while sampling, it writes nothing."""
     count = points_for_budget(budget_bytes)
     root = Path(cache_dir) if cache_dir else cache_root() / "groundtruth"
     identity = str(Path(scan.source).resolve()) if scan.source else scan.content_hash()
-    folder = root / _hash("scan", identity)
+    folder = root / _hash("scan", identity, count)
     body_hash = "none" if body_vertices is None else _hash(np.ascontiguousarray(body_vertices, np.float64).tobytes(),
                                                          np.ascontiguousarray(body_faces, np.int64).tobytes())
     meta = {"version": FORMAT_VERSION, "scan": scan.content_hash(), "body": body_hash, "points": count,
@@ -156,7 +177,7 @@ def cached_ground_truth(scan: Scan, body_vertices: np.ndarray | None = None, bod
             return GroundTruth(**arrays, from_cache=True)
         log.info("ground truth for %s is stale (scan, body or settings changed); recomputing", identity)
     start = time.perf_counter()
-    truth = sample_ground_truth(scan, count, body_vertices, body_faces, config, progress)
+    truth = yield from ground_truth_steps(scan, count, body_vertices, body_faces, config)
     meta["seconds"] = round(time.perf_counter() - start, 3)
     root.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=root, prefix=".tmp-"))
@@ -171,3 +192,12 @@ def cached_ground_truth(scan: Scan, body_vertices: np.ndarray | None = None, bod
         shutil.rmtree(folder)
     staging.rename(folder)
     return truth
+
+
+def cached_ground_truth(scan: Scan, body_vertices: np.ndarray | None = None, body_faces: np.ndarray | None = None,
+                        budget_bytes: int = DEFAULT_BUDGET, config: SamplingConfig = SamplingConfig(),
+                        cache_dir: str | Path | None = None,
+                        progress: Callable[[int, int], None] | None = None) -> GroundTruth:
+    """`cached_ground_truth_steps` run to the end, `progress(done, total)` called while sampling."""
+    return run_steps(cached_ground_truth_steps(scan, body_vertices, body_faces, budget_bytes, config, cache_dir),
+                     _reporter(progress))

@@ -12,34 +12,20 @@ from .base import UserError
 from .long_job import LongJobOperator
 
 SCAN_FILTER = "*.obj;*.ply;*.glb;*.gltf"
-
-
-def scan_record(path: Path):
-    """The dataset record (scan + registered body files) of one scan file, found through the
-    CustomHumans / THuman2.0 layouts of core.scan."""
-    from ..core.scan.layouts import open_dataset
-
-    path = path.resolve()
-    if not path.is_file():
-        raise UserError(f"Scan file not found: {path}")
-    try:
-        records = list(open_dataset(path.parent.parent).records())
-    except ValueError:
-        records = []
-    record = next((r for r in records if r.scan_path.resolve() == path), None)
-    if record is None or (record.body_mesh is None and record.body_params is None):
-        raise UserError(
-            f"{path.name} has no registered body: expected {path.stem}_smpl.obj or {path.stem}.json beside it "
-            f"(CustomHumans layout) or mesh_smplx.obj / smplx_param.* (THuman2.0). Register it first: "
-            f"python -m core register --scan {path} --out {path.with_name(path.stem + '_smpl.obj')}")
-    return record
+# core.train.data.DEFAULT_BUDGET_MB, so fits share the ground-truth cache with training and evaluation
+# (a literal: importing the engine here would import torch when Blender registers the extension).
+DEFAULT_SAMPLES_MB = 16.0
 
 
 def load_registered(path: Path, body):
     """(scan, registered body, posed body vertices), refusing a body that does not sit in the scan."""
+    from ..core.scan.layouts import scan_record
     from ..core.scan.registration import check_registration
 
-    record = scan_record(path)
+    try:
+        record = scan_record(path)
+    except FileNotFoundError as error:  # the user's pick, not a bug: reported without a traceback
+        raise UserError(str(error)) from error
     scan, registered = record.load()
     vertices = registered.posed_vertices(body)
     check_registration(scan, vertices, path.name)
@@ -52,8 +38,9 @@ class FitOperator(LongJobOperator):
     steps: bpy.props.IntProperty(name="Steps", default=300, min=1, max=5000, description="Optimisation budget")
     geometry: bpy.props.BoolProperty(name="Geometry", default=True, description="Fit the geometry features")
     texture: bpy.props.BoolProperty(name="Texture", default=True, description="Fit the texture features")
-    samples_mb: bpy.props.FloatProperty(name="Samples (MiB)", default=64.0, min=0.5, max=4096.0,
-                                        description="Ground-truth samples around the scan (cached per scan)")
+    samples_mb: bpy.props.FloatProperty(name="Samples (MiB)", default=DEFAULT_SAMPLES_MB, min=0.5, max=4096.0,
+                                        description="Ground-truth samples around the scan (cached per scan "
+                                                    "and size; the default is training's)")
     points_per_step: bpy.props.IntProperty(name="Points per step", default=12288, min=256)
     use_modal: bpy.props.BoolProperty(options={"HIDDEN", "SKIP_SAVE"})  # set by invoke: go modal after the browser
 
@@ -100,8 +87,12 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
             params = registered.params if registered.kind == body.kind else {}
             avatar = avatars.create(context, body, params.get("shape", {}), path.stem)
             if "pose" in params:
-                bones = params["pose"].get("bones", {})
-                blender_data.set_bone_poses(avatar.armature, body.bone_names, axis_angle_to_rotations(body, bones))
+                pose = params["pose"]
+                blender_data.set_bone_poses(avatar.armature, body.bone_names,
+                                            axis_angle_to_rotations(body, pose.get("bones", {})))
+                # The root bone's translation in its rest frame, as BodyModel.pose takes it
+                # (registrations write it; the generator's bodies stand at the origin).
+                avatar.armature.pose.bones[body.bone_names[0]].location = pose.get("root_translation", (0, 0, 0))
             else:
                 self.report({"WARNING"}, f"{path.name}: the registration has no {body.kind} pose parameters; the "
                                          f"avatar stands in the rest pose with the default shape")

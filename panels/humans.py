@@ -48,11 +48,17 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
             shape = body.column(align=True)
             for name in ANNY_PHENOTYPES:
                 shape.prop(settings, name, slider=True)
+            start = context.scene.editable_humans_new_avatar
             row = body.row(align=True)
+            row.prop(start, "subject")
             operator = row.operator("editable_humans.new_avatar", text="From Entry", icon="OUTLINER_OB_ARMATURE")
-            operator.source = "DICTIONARY"
+            operator.source, operator.subject = "DICTIONARY", start.subject
+            row = body.row(align=True)
+            row.prop(start, "seed_geometry", text="Geometry")
+            row.prop(start, "seed_texture", text="Texture")
             operator = row.operator("editable_humans.new_avatar", text="Random", icon="MOD_NOISE")
             operator.source = "SAMPLE"
+            operator.seed_geometry, operator.seed_texture = start.seed_geometry, start.seed_texture
             body.operator("editable_humans.import_scan", text="Import Scan and Fit...", icon="IMPORT")
             operator = body.operator("editable_humans.add_body", text="Body Only", icon="ARMATURE_DATA")
             for name in ANNY_PHENOTYPES:
@@ -83,8 +89,14 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
         header.label(text="Fit", icon="MOD_SHRINKWRAP")
         if body:
             body.prop(settings, "scan_path")
+            body.prop(settings, "fit_steps")
+            row = body.row(align=True)
+            row.prop(settings, "fit_geometry", toggle=True)
+            row.prop(settings, "fit_texture", toggle=True)
             operator = body.operator("editable_humans.fit", icon="PLAY")
             operator.filepath = settings.scan_path
+            operator.steps, operator.geometry, operator.texture = (settings.fit_steps, settings.fit_geometry,
+                                                                   settings.fit_texture)
 
         header, body = column.panel("editable_humans_edit")
         header.label(text="Edit", icon="MOD_DATA_TRANSFER")

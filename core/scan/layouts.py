@@ -1,7 +1,9 @@
 """Dataset folder layouts: CustomHumans (also what `python -m core synth` writes) and THuman2.0.
 
 CustomHumans:  <root>/<subject>/mesh-fXXXXX.{obj,mtl,png,json} with the registered body as
-               mesh-fXXXXX_smpl.obj beside it, or in <root>/../smplx/<subject>/ (the release's split).
+               mesh-fXXXXX_smpl.obj beside it, or in <root>/../smplx/<subject>/ (the release's split);
+               its parameters in mesh-fXXXXX_smpl.json beside it (`python -m core register`) or
+               mesh-fXXXXX.json (the generator).
 THuman2.0:     <root>/<subject>/<subject>.obj (+ material0.mtl/jpeg), fits in <root>/<subject>/ or
                <fits>/<subject>/ as mesh_smplx.obj and/or smplx_param.{pkl,json,npz}.
 Both are Y-up; units are detected per scan and the body gets the same conversion.
@@ -14,7 +16,7 @@ from typing import Iterator
 
 import numpy as np
 
-from ..scan.io import Scan, UNIT_SCALE, detect_units, load_scan
+from ..scan.io import SCAN_SUFFIXES, Scan, UNIT_SCALE, detect_units, load_scan
 from ..scan.registration import RegisteredBody, load_body_mesh, load_body_params
 
 
@@ -43,6 +45,17 @@ class ScanRecord:
         return scan, body
 
 
+def custom_humans_body_files(scan_path: Path, split_root: Path) -> tuple[Path | None, Path | None]:
+    """(body mesh, body parameters) of a scan in the CustomHumans layout, None where missing:
+    <stem>_smpl.obj beside the scan or in <split_root>/smplx/<subject>/; the parameters written
+    with that mesh (<stem>_smpl.json, by `python -m core register`), else <stem>.json (the generator)."""
+    stem, subject = scan_path.stem, scan_path.parent.name
+    meshes = [scan_path.parent / f"{stem}_smpl.obj", split_root / "smplx" / subject / f"{stem}_smpl.obj"]
+    body = next((m for m in meshes if m.is_file()), None)
+    params = ([body.with_suffix(".json")] if body else []) + [scan_path.with_suffix(".json")]
+    return body, next((p for p in params if p.is_file()), None)
+
+
 class CustomHumans:
     def __init__(self, root: str | Path):
         self.root = Path(root)
@@ -54,14 +67,18 @@ class CustomHumans:
             for mesh in sorted(folder.glob("mesh-f*.obj")):
                 if mesh.stem.endswith("_smpl"):
                     continue
-                candidates = [folder / f"{mesh.stem}_smpl.obj",
-                              self.root.parent / "smplx" / folder.name / f"{mesh.stem}_smpl.obj"]
-                body = next((c for c in candidates if c.is_file()), None)
-                params = mesh.with_suffix(".json")
-                yield ScanRecord(folder.name, mesh.stem, mesh, body, params if params.is_file() else None)
+                yield ScanRecord(folder.name, mesh.stem, mesh, *custom_humans_body_files(mesh, self.root.parent))
 
     def __len__(self) -> int:
         return sum(1 for _ in self.records())
+
+
+def thuman2_body_files(fit_dirs: list[Path]) -> tuple[Path | None, Path | None]:
+    """(mesh_smplx.obj, smplx_param.{json,npz,pkl}) in the first of fit_dirs holding each, None where missing."""
+    body = next((d / "mesh_smplx.obj" for d in fit_dirs if (d / "mesh_smplx.obj").is_file()), None)
+    params = next((d / f"smplx_param{s}" for d in fit_dirs for s in (".json", ".npz", ".pkl")
+                   if (d / f"smplx_param{s}").is_file()), None)
+    return body, params
 
 
 class THuman2:
@@ -77,10 +94,7 @@ class THuman2:
             if not mesh.is_file():
                 continue
             fit_dirs = [folder] + ([self.fits / folder.name] if self.fits else [])
-            body = next((d / "mesh_smplx.obj" for d in fit_dirs if (d / "mesh_smplx.obj").is_file()), None)
-            params = next((d / f"smplx_param{s}" for d in fit_dirs for s in (".json", ".npz", ".pkl")
-                           if (d / f"smplx_param{s}").is_file()), None)
-            yield ScanRecord(folder.name, folder.name, mesh, body, params)
+            yield ScanRecord(folder.name, folder.name, mesh, *thuman2_body_files(fit_dirs))
 
     def __len__(self) -> int:
         return sum(1 for _ in self.records())
@@ -99,3 +113,25 @@ def open_dataset(root: str | Path, fits: str | Path | None = None):
     raise ValueError(
         f"{root}: no CustomHumans (<subject>/mesh-fXXXXX.obj) or THuman2.0 (<id>/<id>.obj) scans found"
     )
+
+
+def scan_record(path: str | Path) -> ScanRecord:
+    """The record of one scan file in any scan format, its registered body found beside it: the
+    CustomHumans files (<stem>_smpl.obj / .json, also in the release's ../../smplx/<subject>/), or for
+    <id>/<id>.* the THuman2.0 ones (mesh_smplx.obj, smplx_param.*)."""
+    path = Path(path).resolve()
+    if not path.is_file():
+        raise FileNotFoundError(f"Scan file not found: {path}")
+    if path.suffix.lower() not in SCAN_SUFFIXES:
+        raise ValueError(f"{path.name}: unsupported scan format; use one of {list(SCAN_SUFFIXES)}")
+    folder = path.parent
+    body, params = custom_humans_body_files(path, folder.parent.parent)
+    if body is None and params is None and path.stem == folder.name:
+        body, params = thuman2_body_files([folder])
+    if body is None and params is None:
+        raise ValueError(
+            f"{path.name} has no registered body: expected {path.stem}_smpl.obj (and its .json) or "
+            f"{path.stem}.json beside it (CustomHumans layout), or mesh_smplx.obj / smplx_param.* beside "
+            f"<id>/<id>{path.suffix} (THuman2.0). Register it first: "
+            f"python -m core register --scan {path} --out {path.with_name(path.stem + '_smpl.obj')}")
+    return ScanRecord(folder.name, path.stem, path, body, params)

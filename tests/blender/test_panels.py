@@ -44,21 +44,26 @@ class CheckingLayout:
         module, name = idname.split(".")
         rna = getattr(getattr(bpy.ops, module), name).get_rna_type()  # KeyError: no such operator
         self.record["operators"].append(idname)
-        return OperatorProperties(rna)
+        properties = OperatorProperties(rna)
+        self.record["buttons"].append((idname, kwargs.get("text"), properties.values))
+        return properties
 
 
 class OperatorProperties:
-    """Stands for the OperatorProperties a real layout returns: only real properties are set."""
+    """Stands for the OperatorProperties a real layout returns: only real properties are set
+    (kept in `values`)."""
 
     def __init__(self, rna):
         object.__setattr__(self, "_rna", rna)
+        object.__setattr__(self, "values", {})
 
     def __setattr__(self, name, value):
         assert name in self._rna.properties, f"operator {self._rna.identifier} has no property {name!r}"
+        self.values[name] = value
 
 
 def draw(panel_class, context=None):
-    record = {"labels": [], "props": [], "operators": [], "progress": []}
+    record = {"labels": [], "props": [], "operators": [], "progress": [], "buttons": []}
     context = context or bpy.context
     if hasattr(panel_class, "poll"):
         assert panel_class.poll(context) in (True, False)
@@ -84,6 +89,24 @@ def test_main_panel_without_and_with_an_avatar(scene, checkpoint, installed):
         assert idname in drawn["operators"]
     assert {"swap_source", "swap_group", "vertex_groups", "quality", "scan_path"} <= set(drawn["props"])
     assert any("features stored" in label for label in drawn["labels"])
+
+
+def test_new_avatar_and_fit_buttons_pass_the_panel_settings(scene, checkpoint, installed):
+    start = bpy.context.scene.editable_humans_new_avatar
+    start.subject, start.seed_geometry, start.seed_texture = 1, 5, 7
+    empty = draw(bpy.types.EDITABLE_HUMANS_PT_main)
+    assert {"subject", "seed_geometry", "seed_texture"} <= set(empty["props"])
+    buttons = {text: values for idname, text, values in empty["buttons"] if idname == "editable_humans.new_avatar"}
+    assert buttons["From Entry"] == {"source": "DICTIONARY", "subject": 1}
+    assert buttons["Random"] == {"source": "SAMPLE", "seed_geometry": 5, "seed_texture": 7}
+    assert bpy.ops.editable_humans.new_avatar(**buttons["From Entry"]) == {"FINISHED"}
+    assert bpy.context.view_layer.objects.active.editable_humans.subject == 1
+    settings = bpy.context.view_layer.objects.active.editable_humans
+    settings.fit_steps, settings.fit_geometry, settings.fit_texture = 42, False, True
+    drawn = draw(bpy.types.EDITABLE_HUMANS_PT_main)
+    assert {"fit_steps", "fit_geometry", "fit_texture"} <= set(drawn["props"])
+    (fit,) = [values for idname, _, values in drawn["buttons"] if idname == "editable_humans.fit"]
+    assert fit == {"filepath": "", "steps": 42, "geometry": False, "texture": True}
 
 
 def test_panels_show_the_running_job_with_cancel(avatar, installed):

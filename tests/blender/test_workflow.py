@@ -378,17 +378,57 @@ def test_bad_scans_and_checkpoints_are_refused(ops, installed, scan_path, checkp
     assert_unchanged(installed, before)
 
 
-def test_preferences_defaults(installed):
+def test_preferences_defaults(installed, monkeypatch):
     import bpy
 
+    engine = sub(installed, 'engine')
     prefs = bpy.context.preferences.addons[installed.__name__].preferences
     assert prefs.checkpoint == "" and prefs.body_model == "anny" and prefs.device == "CPU"
-    assert sub(installed, 'engine').DEFAULT_CHECKPOINT.parent.parent == sub(installed, 'engine').EXTENSION_DIR
+    assert engine.DEFAULT_CHECKPOINT.parent.parent == engine.EXTENSION_DIR
     user_dir = bpy.utils.extension_path_user(installed.__name__)
     prefs.cache_folder = ""
-    monkey_cache = sub(installed, 'engine').os.environ.pop("EDITABLE_HUMANS_CACHE")
-    try:
-        assert str(sub(installed, 'engine').cache_folder()).startswith(user_dir)
-        assert not str(sub(installed, 'engine').cache_folder()).startswith(str(sub(installed, 'engine').EXTENSION_DIR))
-    finally:
-        sub(installed, 'engine').os.environ["EDITABLE_HUMANS_CACHE"] = monkey_cache
+    monkeypatch.setattr(engine, "ENVIRONMENT_CACHE", None)  # as if Blender started without the variable
+    assert str(engine.cache_folder()).startswith(user_dir)
+    assert not str(engine.cache_folder()).startswith(str(engine.EXTENSION_DIR))
+
+
+def test_import_scan_takes_a_registration_beside_a_ply_scan(ops, installed, scan_path, tmp_path):
+    """What `python -m core register --scan scan.ply --out scan_smpl.obj` writes, outside any
+    dataset layout: the avatar stands in its shape and pose, root translation included."""
+    import json
+
+    import bpy
+
+    from core.scan.io import Scan, save_scan, z_up_to_y_up
+    from core.scan.layouts import scan_record
+    from core.scan.registration import RegisteredBody, load_body_mesh
+
+    body, _ = sub(installed, "engine").load()
+    generated = scan_record(scan_path)
+    scan, registered = generated.load()
+    params = json.loads(generated.body_params.read_text())["body"]
+    translation = [0.12, -0.05, 0.08]
+    params["pose"]["root_translation"] = translation
+    posed = RegisteredBody("anny", params=params).posed_vertices(body)
+    shift = (posed - registered.posed_vertices(body))[0]  # rigid: the whole body moves
+    save_scan(Scan(scan.vertices + shift, scan.faces, scan.face_uvs, scan.texture), tmp_path / "scan.ply")
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in z_up_to_y_up(posed)]
+    lines += [f"f {a} {b} {c}" for a, b, c in body.faces + 1]
+    (tmp_path / "scan_smpl.obj").write_text("\n".join(lines) + "\n")
+    (tmp_path / "scan_smpl.json").write_text(json.dumps({"body": params}))
+
+    assert ops.import_scan(filepath=str(tmp_path / "scan.ply"), **FAST_FIT) == {"FINISHED"}
+    armature = bpy.context.view_layer.objects.active
+    assert armature.editable_humans.shape.height == pytest.approx(params["shape"]["height"])
+    np.testing.assert_allclose(armature.pose.bones[body.bone_names[0]].location, translation, atol=1e-6)
+    registered_mesh = load_body_mesh(tmp_path / "scan_smpl.obj", up="y").vertices
+    assert np.abs(parts(installed, armature).posed_body(bpy.context) - registered_mesh).max() < 1e-3
+
+
+def test_fit_samples_default_to_the_training_budget(installed):
+    import bpy
+
+    from core.train.data import DEFAULT_BUDGET_MB
+
+    for operator in (bpy.ops.editable_humans.fit, bpy.ops.editable_humans.import_scan):
+        assert operator.get_rna_type().properties["samples_mb"].default == DEFAULT_BUDGET_MB

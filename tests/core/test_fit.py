@@ -55,6 +55,35 @@ def test_cancelled_fit_leaves_init_unchanged(workflow_model, held_out, anny):
     assert torch.equal(mean_codebooks(checkpoint)[0], kept[0])  # the checkpoint is untouched too
 
 
+def test_fit_reports_ground_truth_sampling_and_cancels_before_writing(workflow_model, held_out, anny, tmp_path,
+                                                                      monkeypatch):
+    from core.groundtruth import cached_ground_truth
+    from core.train.data import DEFAULT_BUDGET_MB
+
+    checkpoint, _ = workflow_model
+    scan, body_vertices = held_out
+    monkeypatch.setenv("EDITABLE_HUMANS_CACHE", str(tmp_path))
+    cache = tmp_path / "groundtruth"
+    options = FitOptions(steps=2, points_per_step=1024, max_points=20_000)
+    # Progress comes while the ground truth is sampled, and closing there writes nothing.
+    steps = fit_scan_steps(checkpoint, anny, scan, body_vertices, options=options)
+    first, second = next(steps), next(steps)
+    assert first.message == second.message == "sampling the scan's ground truth"
+    assert first.step == 0 < second.step < second.total
+    steps.close()
+    assert not cache.exists() or not any(cache.iterdir())
+    progress = []
+    run_steps(fit_scan_steps(checkpoint, anny, scan, body_vertices, options=options), progress.append)
+    sampling = [p for p in progress if p.message == first.message]
+    assert len(sampling) >= 3 and progress[:len(sampling)] == sampling and sampling[-1].fraction == 1.0
+    # The fit's samples are training's (same budget, same cache entry); another budget keeps its own entry.
+    training_budget = int(DEFAULT_BUDGET_MB * 2**20)
+    assert cached_ground_truth(scan, body_vertices, anny.faces, budget_bytes=training_budget).from_cache
+    assert not cached_ground_truth(scan, body_vertices, anny.faces, budget_bytes=2**20).from_cache
+    assert cached_ground_truth(scan, body_vertices, anny.faces, budget_bytes=training_budget).from_cache
+    assert len([p for p in cache.iterdir() if not p.name.startswith(".")]) == 2
+
+
 def test_fit_refuses_bad_codebooks(workflow_model, held_out, anny):
     checkpoint, _ = workflow_model
     _, body_vertices = held_out

@@ -2,12 +2,13 @@
 import json
 import logging
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from core.scan.io import Scan, load_scan, save_scan, vertex_colours
-from core.scan.layouts import THuman2, open_dataset
+from core.scan.io import Scan, load_scan, save_scan, vertex_colours, z_up_to_y_up
+from core.scan.layouts import THuman2, open_dataset, scan_record
 from core.scan.registration import check_registration, load_body_mesh, load_body_params
 
 
@@ -146,3 +147,59 @@ def test_bad_input(loaded, tmp_path, anny, synth_records):
     bad.write_text(json.dumps({"betas": [float("nan")] * 10}))
     with pytest.raises(ValueError, match="NaN"):
         load_body_params(bad)
+
+
+def write_registered_scan(record, body, folder, name: str, root_translation) -> tuple[np.ndarray, dict]:
+    """What `python -m core register --scan <name> --out <stem>_smpl.obj` leaves beside a scan:
+    the record's scan moved with its body by a root translation, written as <name>, the posed body
+    as <stem>_smpl.obj (file frame, Y up) and its parameters as <stem>_smpl.json. Returns the
+    posed body (engine frame) and the parameters."""
+    from core.scan.registration import RegisteredBody
+
+    scan, registered = record.load()
+    params = json.loads(record.body_params.read_text())["body"]
+    params["pose"]["root_translation"] = list(root_translation)
+    posed = RegisteredBody("anny", params=params).posed_vertices(body)
+    shift = posed - registered.posed_vertices(body)  # a root translation moves the body rigidly
+    assert np.ptp(shift, axis=0).max() < 1e-6 and np.linalg.norm(shift[0]) > 0.05
+    save_scan(Scan(scan.vertices + shift[0], scan.faces, scan.face_uvs, scan.texture), folder / name)
+    stem = folder / Path(name).stem
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in z_up_to_y_up(posed)]
+    Path(f"{stem}_smpl.obj").write_text("\n".join(lines + [f"f {a} {b} {c}" for a, b, c in body.faces + 1]) + "\n")
+    Path(f"{stem}_smpl.json").write_text(json.dumps({"body": params, "registration": {"format": 1}}))
+    return posed, params
+
+
+def test_scan_record_finds_the_registered_body_beside_any_scan_file(synth_records, anny, tmp_path):
+    # A PLY outside any dataset layout, registered the way `python -m core register` writes it;
+    # a generator json of another pose beside it too: the parameters written with the mesh win.
+    posed, params = write_registered_scan(synth_records[0], anny, tmp_path, "scan.ply", (0.1, 0.0, 0.05))
+    shutil.copy(synth_records[0].body_params, tmp_path / "scan.json")
+    record = scan_record(tmp_path / "scan.ply")
+    assert record.body_mesh == tmp_path / "scan_smpl.obj" and record.body_params == tmp_path / "scan_smpl.json"
+    scan, registered = record.load()
+    np.testing.assert_allclose(registered.vertices, posed, atol=2e-6)
+    assert registered.params == params
+    from core.scan.registration import RegisteredBody
+
+    np.testing.assert_allclose(RegisteredBody("anny", params=registered.params).posed_vertices(anny), posed, atol=1e-9)
+    assert check_registration(scan, registered.vertices) < 0.03
+    # The CustomHumans layout finds a registration's json too.
+    subject = tmp_path / "dataset" / "0000"
+    posed, _ = write_registered_scan(synth_records[0], anny, subject, "mesh-f00000.obj", (0.0, 0.1, 0.0))
+    (found,) = open_dataset(tmp_path / "dataset").records()
+    assert found.body_params == subject / "mesh-f00000_smpl.json"
+    np.testing.assert_allclose(found.load()[1].posed_vertices(anny), posed, atol=2e-6)
+
+
+def test_scan_record_refusals(synth_records, tmp_path):
+    scan, _ = synth_records[0].load()
+    save_scan(scan, tmp_path / "alone.glb")
+    with pytest.raises(ValueError, match="alone.glb has no registered body.*python -m core register --scan .*alone.glb "
+                                         "--out .*alone_smpl.obj"):
+        scan_record(tmp_path / "alone.glb")
+    with pytest.raises(FileNotFoundError, match="Scan file not found"):
+        scan_record(tmp_path / "missing.ply")
+    (tmp_path / "notes.txt").write_text("not a scan")
+    with pytest.raises(ValueError, match="unsupported scan format"):
+        scan_record(tmp_path / "notes.txt")

@@ -237,8 +237,8 @@ def markdown_table(results: list[ScanResult], command: str) -> str:
 def add_arguments(parser) -> None:
     parser.add_argument("--pred", type=Path, help="predicted mesh (OBJ/PLY/GLB) or folder of them")
     parser.add_argument("--pred-up", default="y", choices=("y", "z"),
-                        help="--pred files' up axis (default y, as Blender's glTF/OBJ exporters write; "
-                             "z: Blender-native data, core.workflow.export_mesh)")
+                        help="--pred files' up axis (default y, as Blender's glTF/OBJ exporters and "
+                             "core.workflow.export_mesh write; z: Z-up files)")
     parser.add_argument("--pred-units", default="m", choices=("auto", "m", "cm", "mm"),
                         help="--pred files' units (default m, as Blender exports)")
     parser.add_argument("--gt", type=Path, help="ground-truth scan or folder (same file names as --pred; Y up, "

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..progress import Progress, Steps
+from ..progress import Progress, Result, Steps
 
 DENSE_EQUIVALENT = 300  # default grid: as many points as 300^3, isotropic, over the padded body
 PADDING = 0.1  # m around the body's bounds (clothing, hair)
@@ -398,7 +398,8 @@ def extract_steps(avatar, options: ExtractOptions = ExtractOptions(), **override
     if options.dense:
         volume, evaluated = dense_sdf(sdf, grid), grid.size
     else:
-        volume, evaluated = yield from narrow_band_sdf(sdf, grid, options.levels, options.band)
+        # Its levels are this extraction's steps 1..levels, reported against the extraction's total.
+        volume, evaluated = yield from _counted_against(total, narrow_band_sdf(sdf, grid, options.levels, options.band))
     lap("sdf")
     yield Progress(options.levels + 1, total, "marching cubes", {"evaluated_fraction": evaluated / grid.size})
     vertices, faces = marching_cubes(volume, grid)
@@ -433,6 +434,17 @@ def extract_steps(avatar, options: ExtractOptions = ExtractOptions(), **override
                         colors.astype(np.float32), uv, texture)
 
 
+def _counted_against(total: int, steps: Steps[Result]) -> Steps[Result]:
+    """`steps` with each Progress counted against `total`: for a sub-step whose step numbers are
+    already the caller's (so the caller's fractions never go back)."""
+    while True:
+        try:
+            progress = next(steps)
+        except StopIteration as done:
+            return done.value
+        yield replace(progress, total=total)
+
+
 def bake_texture(avatar, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, size: int, seam_padding: int) -> np.ndarray:
     """(size, size, 3) uint8: the RGB field at each covered texel's 3D point, seams padded."""
     rows, cols, face, bary = rasterize_uv(uv, faces, size)
@@ -446,11 +458,15 @@ def bake_texture(avatar, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray
     return np.round(np.clip(image, 0, 1) * 255).astype(np.uint8)
 
 
-def export_mesh(mesh: TexturedMesh, path: str | Path) -> Path:
+def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y") -> Path:
     """Write OBJ (+MTL+PNG), PLY (vertex colours) or GLB/glTF through trimesh. Textured formats
-    get the baked image when there is one, else vertex colours."""
+    get the baked image when there is one, else vertex colours. up: the file's up axis, "y" (as
+    glTF requires and scans, Blender's importers and `evaluate --pred` expect) or "z" (the
+    engine's frame)."""
     import trimesh
     from PIL import Image
+
+    from ..scan.io import z_up_to_y_up
 
     path = Path(path)
     suffix = path.suffix.lower()
@@ -462,7 +478,10 @@ def export_mesh(mesh: TexturedMesh, path: str | Path) -> Path:
         visual = trimesh.visual.TextureVisuals(uv=mesh.uv, image=Image.fromarray(mesh.texture), material=material)
     else:
         visual = trimesh.visual.ColorVisuals(vertex_colors=colors)
-    out = trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_normals=mesh.normals, visual=visual, process=False)
+    if up not in ("y", "z"):
+        raise ValueError(f"export_mesh: up must be 'y' or 'z', not {up!r}")
+    vertices, normals = (z_up_to_y_up(mesh.vertices), z_up_to_y_up(mesh.normals)) if up == "y" else (mesh.vertices, mesh.normals)
+    out = trimesh.Trimesh(vertices, mesh.faces, vertex_normals=normals, visual=visual, process=False)
     path.parent.mkdir(parents=True, exist_ok=True)
     out.export(path)
     return path

@@ -2,8 +2,11 @@
 import numpy as np
 import pytest
 import torch
+import trimesh
+from scipy.spatial import cKDTree
 
 from core.progress import run_steps
+from core.scan.io import load_scan
 from core.workflow import ExtractOptions, export_mesh, extract_steps
 from core.workflow.extract import Grid, _crossing_cells, dense_sdf, dilate_texture, make_grid, narrow_band_sdf, rasterize_uv
 
@@ -88,8 +91,6 @@ def test_seam_padding_grows_charts_by_the_mean_of_filled_neighbours():
 
 
 def test_textured_mesh_and_export(avatar, tmp_path):
-    import trimesh
-
     progress = []
     mesh = run_steps(extract_steps(avatar, voxel_size=0.015, texture_size=128, atlas_faces=4000), progress.append)
     assert progress[-1].values["evaluated_fraction"] < 0.25
@@ -110,8 +111,22 @@ def test_textured_mesh_and_export(avatar, tmp_path):
         path = export_mesh(mesh, tmp_path / f"avatar{suffix}")
         loaded = trimesh.load(path, force="mesh")
         assert len(loaded.faces) == len(mesh.faces)
+        # written Y up, so the scan loader (Y up by default) gives back the engine-frame surface
+        back = load_scan(path, units="m")
+        assert cKDTree(mesh.vertices).query(back.vertices)[0].max() < 1e-5
+    engine_frame = trimesh.load(export_mesh(mesh, tmp_path / "z_up.ply", up="z"), force="mesh")
+    assert np.allclose(engine_frame.vertices, mesh.vertices, atol=1e-6)
     with pytest.raises(ValueError, match="Cannot export"):
         export_mesh(mesh, tmp_path / "avatar.fbx")
+
+
+def test_progress_fractions_never_go_back(avatar):
+    # The narrow band's levels, then marching cubes, atlas, baking, colours: one rising bar.
+    progress = []
+    run_steps(extract_steps(avatar, voxel_size=0.03, levels=3, texture_size=64, atlas_faces=2000), progress.append)
+    fractions = [p.fraction for p in progress]
+    assert any(p.message.startswith("narrow band") for p in progress) and fractions[-1] == 1.0
+    assert all(a <= b for a, b in zip(fractions, fractions[1:])), [(p.message, p.fraction) for p in progress]
 
 
 def test_cancelled_extract_leaves_avatar_unchanged(avatar):

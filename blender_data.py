@@ -124,12 +124,15 @@ def selected_vertices(body) -> np.ndarray:
     return np.flatnonzero(selected)
 
 
-def set_bone_poses(armature, bone_names, rotations: np.ndarray) -> None:
+def set_bone_poses(armature, bone_names, rotations: np.ndarray, root_translation=(0.0, 0.0, 0.0)) -> None:
     """Pose bones' rotations (J, 3, 3) in their rest frames (`matrix_basis`), the inverse of
-    `local_bone_poses` for rotations; translations are cleared."""
-    for name, rotation in zip(bone_names, np.asarray(rotations, np.float64)):
+    `local_bone_poses` for rotations; the root bone (the first) takes `root_translation` in its
+    rest frame, as BodyModel.pose does, the other bones' translations are cleared."""
+    for j, (name, rotation) in enumerate(zip(bone_names, np.asarray(rotations, np.float64))):
         basis = np.eye(4)
         basis[:3, :3] = rotation
+        if j == 0:
+            basis[:3, 3] = root_translation
         armature.pose.bones[name].matrix_basis = Matrix(basis.tolist())
 
 
@@ -258,6 +261,9 @@ def camera_in_space(camera, space, render, resolution: int) -> tuple[np.ndarray,
     data = camera.data
     if data.type != "PERSP":
         raise ValueError(f"camera '{camera.name}' is {data.type.lower()}: paint views need a perspective camera")
+    if data.shift_x or data.shift_y:  # the engine's pinhole camera looks through the image centre
+        raise ValueError(f"camera '{camera.name}' has a lens shift ({data.shift_x:g}, {data.shift_y:g}): set Shift X "
+                         f"and Y to 0 for paint views")
     width = render.resolution_x * render.pixel_aspect_x  # the frame's shape, in square units
     height = render.resolution_y * render.pixel_aspect_y
     if data.sensor_fit == "HORIZONTAL":

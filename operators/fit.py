@@ -88,11 +88,10 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
             avatar = avatars.create(context, body, params.get("shape", {}), path.stem)
             if "pose" in params:
                 pose = params["pose"]
+                # Registrations write a root translation; the generator's bodies stand at the origin.
                 blender_data.set_bone_poses(avatar.armature, body.bone_names,
-                                            axis_angle_to_rotations(body, pose.get("bones", {})))
-                # The root bone's translation in its rest frame, as BodyModel.pose takes it
-                # (registrations write it; the generator's bodies stand at the origin).
-                avatar.armature.pose.bones[body.bone_names[0]].location = pose.get("root_translation", (0, 0, 0))
+                                            axis_angle_to_rotations(body, pose.get("bones", {})),
+                                            pose.get("root_translation", (0.0, 0.0, 0.0)))
             else:
                 self.report({"WARNING"}, f"{path.name}: the registration has no {body.kind} pose parameters; the "
                                          f"avatar stands in the rest pose with the default shape")

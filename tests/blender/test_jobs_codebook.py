@@ -127,6 +127,9 @@ def test_camera_in_space_projects_like_blender(scene, installed, width, height, 
         # The square image spans the frame's longer side, centred; Blender's y counts up from the bottom.
         assert col == pytest.approx(centre + (x - 0.5) * width / side * resolution, abs=1e-3)
         assert row == pytest.approx(centre - (y - 0.5) * height / side * resolution, abs=1e-3)
+    data.shift_x = 0.1  # an off-centre frame the engine's camera cannot look through: refused
+    with pytest.raises(ValueError, match="lens shift"):
+        blender_data.camera_in_space(camera, space, scene.render, resolution)
 
 
 def test_refit_this_view_refits_from_that_view_only(scene, checkpoint, installed):

@@ -42,7 +42,7 @@ log = logging.getLogger(__name__)
 
 KINDS = ("surface", "near", "body", "space")
 BYTES_PER_POINT = 12 + 4 + 12 + 3 + 1
-DEFAULT_BUDGET = 64 * 2**20  # 64 MiB per scan: ~2.1M points, ~10 s to build on 2 cores
+DEFAULT_BUDGET = 16 * 2**20  # per scan, for training, fits and evaluation alike: ~0.5M points, plenty for 20k-point steps
 FORMAT_VERSION = 1
 
 

@@ -12,7 +12,7 @@ from .base import UserError
 from .long_job import LongJobOperator
 
 SCAN_FILTER = "*.obj;*.ply;*.glb;*.gltf"
-# core.train.data.DEFAULT_BUDGET_MB, so fits share the ground-truth cache with training and evaluation
+# core.groundtruth.DEFAULT_BUDGET in MiB, so fits share the ground-truth cache with training and evaluation
 # (a literal: importing the engine here would import torch when Blender registers the extension).
 DEFAULT_SAMPLES_MB = 16.0
 

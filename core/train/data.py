@@ -7,13 +7,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..groundtruth import cached_ground_truth
+from ..groundtruth import DEFAULT_BUDGET, cached_ground_truth
 from ..progress import Progress, Steps
 from ..scan.layouts import open_dataset
 from .render import render_mesh_views, ring_cameras
 from .trainer import TrainingScan
 
-DEFAULT_BUDGET_MB = 16  # ground-truth bytes per scan: ~0.5 M points, plenty for 20k-point steps
+DEFAULT_BUDGET_MB = DEFAULT_BUDGET / 2**20  # the ground-truth budget per scan, in MiB (the CLI's unit)
 
 
 def load_training_scans(data_dir: str | Path, body, cache_dir: str | Path | None = None,

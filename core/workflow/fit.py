@@ -219,13 +219,11 @@ def fit_scan_steps(model, body, scan, body_vertices, init: tuple | None = None, 
                    budget_bytes: int | None = None) -> Steps[tuple[torch.Tensor, torch.Tensor]]:
     """fit_steps on a loaded Scan (core.scan) with its cached ground truth (core.groundtruth),
     yielding Progress while that is sampled too."""
-    from ..groundtruth import cached_ground_truth_steps
-    from ..train.data import DEFAULT_BUDGET_MB
+    from ..groundtruth import DEFAULT_BUDGET, cached_ground_truth_steps
 
     body_vertices = np.asarray(body_vertices, np.float64)
-    # The training budget, so scans already used for training hit the same cache entry.
-    budget = budget_bytes or int(DEFAULT_BUDGET_MB * 2**20)
-    truth = yield from cached_ground_truth_steps(scan, body_vertices, body.faces, budget_bytes=budget)
+    # By default training's budget, so scans already used for training hit the same cache entry.
+    truth = yield from cached_ground_truth_steps(scan, body_vertices, body.faces, budget_bytes=budget_bytes or DEFAULT_BUDGET)
     return (yield from fit_steps(model, body_vertices, body.query_faces(), FitSamples.from_ground_truth(truth),
                                  init, options))
 

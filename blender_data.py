@@ -191,8 +191,12 @@ def check_vertex_count(body, expected: int) -> None:
 
 
 def write_codebook(body, kind: str, codebook: np.ndarray) -> None:
-    """Store a (M, F) codebook ('geometry' or 'texture') on the body mesh."""
-    check_vertex_count(body, len(codebook))
+    """Store a (M, F) codebook ('geometry' or 'texture') on the body mesh, one row per vertex."""
+    # Only the mesh is at hand here, not the body model, so a mismatch can be either side's fault.
+    vertices = len(body.data.vertices)
+    if len(codebook) != vertices:
+        raise ValueError(f"the {kind} codebook has {len(codebook)} rows but '{body.name}' has {vertices} vertices: "
+                         f"undo any edit of the mesh, or load a checkpoint made for this body model")
     attributes = body.data.attributes
     names = codebook_attribute_names(kind, codebook.shape[1])
     for name in [a.name for a in attributes if a.name.startswith(f"{CODEBOOK_PREFIX}{kind}_") and a.name not in names]:

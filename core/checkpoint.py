@@ -19,6 +19,8 @@ from .model import DecoderConfig, Dictionary, FieldDecoder, NeuralAvatar, rgb_de
 
 FORMAT = "editable-humans-checkpoint"
 VERSION = 1
+OFFICIAL_IMPORT_HINT = ("an official editable-humans .pth converts with "
+                        "`python -m core import-official PTH --out FILE.safetensors`")
 
 
 class CheckpointError(ValueError):
@@ -145,13 +147,16 @@ def load_checkpoint(path: str | os.PathLike, body=None) -> Checkpoint:
             tensors = {key: handle.get_tensor(key) for key in handle.keys()}
     except Exception as error:  # safetensors raises its own error types for bad headers/data
         raise CheckpointError(
-            f"{path} is not a readable checkpoint ({error}); it may be truncated or corrupt: save or copy it again"
+            f"{path} is not a readable checkpoint ({error}); it may be truncated or corrupt: save or copy it again "
+            f"({OFFICIAL_IMPORT_HINT})"
         ) from error
     if metadata.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is a safetensors file but not an Editable Humans checkpoint (no '{FORMAT}' tag)")
+        raise CheckpointError(f"{path} is a safetensors file but not an Editable Humans checkpoint "
+                              f"(no '{FORMAT}' tag): {OFFICIAL_IMPORT_HINT}")
     version = metadata.get("version", "?")
     if version != str(VERSION):
-        raise CheckpointError(f"{path} has checkpoint version {version}; this engine reads version {VERSION}")
+        raise CheckpointError(f"{path} has checkpoint version {version}; this engine reads only version {VERSION}: "
+                              f"update Editable Humans, or train the model again with this one (python -m core train)")
     try:
         for key in json.loads(metadata.get("int8", "[]")):
             tensors[key] = tensors[key].float() * tensors.pop(_SCALE + key).float() / 127

@@ -128,7 +128,8 @@ class Registration:
         if not isinstance(params, Mapping) or "model" not in params:
             raise ValueError('not an Anny parameter file: expected {"body": {"model", "shape", "pose"}}')
         if params["model"] != body.kind:
-            raise ValueError(f"the parameters are for a '{params['model']}' body, not {body.kind}")
+            raise ValueError(f"the parameters are for a '{params['model']}' body, not {body.kind}: pass "
+                             f"--body {params['model']}, or start from {body.kind} parameters")
         pose = params.get("pose", {})
         rotations = np.repeat(np.eye(3)[None], len(body.bone_names), axis=0)
         for bone, rotvec in pose.get("bones", {}).items():
@@ -274,15 +275,17 @@ def _register_steps(scan_vertices, scan_faces, body: BodyModel, options: Registe
 def _check_scan(vertices: np.ndarray, faces: np.ndarray, units: str, notes: list[str]) -> float:
     """Validates the arrays and returns metres per scan unit."""
     if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) < 4:
-        raise RegistrationError(f"scan vertices must be an (N, 3) array, got shape {vertices.shape}")
+        raise RegistrationError(f"scan vertices must be an (N, 3) array, got shape {vertices.shape}: "
+                                f"re-export or repair the mesh")
     if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) < 4:
         raise RegistrationError(
             f"registration needs a triangle mesh (faces (F, 3)), got faces of shape {faces.shape}; "
-            "reconstruct a surface from a point cloud first")
+            "export a triangle mesh, or reconstruct a surface from a point cloud first")
     if not np.isfinite(vertices).all():
-        raise RegistrationError("scan vertices contain NaN or infinite coordinates")
+        raise RegistrationError("scan vertices contain NaN or infinite coordinates: re-export or repair the mesh")
     if faces.min() < 0 or faces.max() >= len(vertices):
-        raise RegistrationError(f"scan faces index vertices outside 0..{len(vertices) - 1}")
+        raise RegistrationError(f"scan faces index vertices outside 0..{len(vertices) - 1}: "
+                                f"re-export or repair the mesh")
     used = vertices[np.unique(faces)]
     if units == "auto":
         try:  # the same rule as every scan loader (core/scan/io.py)
@@ -311,7 +314,7 @@ def _prepare_scan(vertices: np.ndarray, faces: np.ndarray, notes: list[str],
     cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     area = 0.5 * np.linalg.norm(cross, axis=1)
     if area.sum() <= 0:
-        raise RegistrationError("the scan's triangles have no area")
+        raise RegistrationError("the scan's triangles have no area (all degenerate): re-export or repair the mesh")
     # Several person-sized pieces: several people (registering one would silently drop the others).
     graph = coo_matrix((np.ones(faces.size), (faces.ravel(), np.roll(faces, 1, axis=1).ravel())),
                        shape=(len(vertices), len(vertices)))

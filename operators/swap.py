@@ -38,7 +38,11 @@ class EDITABLE_HUMANS_OT_swap(HardenedOperator):
                             f"have different body topologies: features only swap between avatars of one body model")
         if self.vertex_group:
             if self.vertex_group not in target.body.vertex_groups:
-                raise UserError(f"'{target.body.name}' has no vertex group '{self.vertex_group}'")
+                regions = [g.name for g in target.body.vertex_groups if g.name.startswith(blender_data.REGION_PREFIX)]
+                listed = ", ".join(regions[:4]) + (", ..." if len(regions) > 4 else "")
+                raise UserError(f"'{target.body.name}' has no vertex group '{self.vertex_group}': pick one in "
+                                f"Humans > Edit > Group (regions: {listed or 'none'}), or leave it empty for the "
+                                f"Edit Mode selection")
             vertices = blender_data.vertex_group_members(target.body, self.vertex_group)
             where = f"vertex group '{self.vertex_group}'"
         else:

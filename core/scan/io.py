@@ -152,7 +152,8 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
     meshes = list(loaded.dump()) if isinstance(loaded, trimesh.Scene) else [loaded]
     meshes = [m for m in meshes if isinstance(m, trimesh.Trimesh) and len(m.faces)]
     if not meshes:
-        raise ValueError(f"{path.name}: the file holds no triangles (empty or point-cloud only)")
+        raise ValueError(f"{path.name}: the file holds no triangles (empty or point-cloud only): export a "
+                         f"triangle mesh, or reconstruct a surface first")
     vertices, faces, uvs, texture, colors = _merge(meshes, path, notes)
     if not np.isfinite(vertices).all():
         bad = int((~np.isfinite(vertices).all(axis=1)).sum())
@@ -260,14 +261,17 @@ def clean_scan(scan: Scan) -> Scan:
     """Refuse empty meshes and bad indices; drop degenerate triangles with a warning."""
     name = scan.source.name if scan.source else "scan"
     if len(scan.faces) == 0 or len(scan.vertices) < 3:
-        raise ValueError(f"{name}: the mesh is empty ({len(scan.vertices)} vertices, {len(scan.faces)} faces)")
+        raise ValueError(f"{name}: the mesh is empty ({len(scan.vertices)} vertices, {len(scan.faces)} faces): "
+                         f"re-export or repair the mesh")
     if scan.faces.min() < 0 or scan.faces.max() >= len(scan.vertices):
-        raise ValueError(f"{name}: face indices point outside the {len(scan.vertices)} vertices")
+        raise ValueError(f"{name}: face indices point outside the {len(scan.vertices)} vertices: "
+                         f"re-export or repair the mesh")
     areas = scan.face_areas()
     bad = (areas <= 1e-14) | (scan.faces[:, 0] == scan.faces[:, 1]) | (scan.faces[:, 1] == scan.faces[:, 2]) \
         | (scan.faces[:, 0] == scan.faces[:, 2])
     if bad.all():
-        raise ValueError(f"{name}: all {len(bad)} triangles are degenerate (zero area)")
+        raise ValueError(f"{name}: all {len(bad)} triangles are degenerate (zero area): "
+                         f"re-export or repair the mesh")
     if bad.any():
         _warn(scan.notes, f"{name}: dropped {int(bad.sum())} degenerate (zero-area) triangles")
         scan.faces = scan.faces[~bad]
@@ -295,7 +299,7 @@ def save_scan(scan: Scan, path: str | Path, up: str = "y") -> list[Path]:
         return [path]
     if suffix == ".glb":
         if not scan.has_texture:
-            raise ValueError("GLB export needs a textured scan")
+            raise ValueError("GLB export needs a textured scan: save this one as .ply (vertex colours) or .obj")
         from PIL import Image
 
         # glTF has per-vertex UVs: one vertex per face corner.

@@ -13,6 +13,7 @@ from ..body.base import BodyModel
 from ..scan.io import Scan, to_engine_frame
 
 SMPLX_KEYS = ("betas", "global_orient", "body_pose", "transl")
+REREGISTER_HINT = "re-run python -m core register --scan S --out <stem>_smpl.obj"
 
 
 @dataclass
@@ -28,7 +29,9 @@ class RegisteredBody:
             check_vertex_count(self.vertices, body, self.source)
             return self.vertices
         if self.kind != body.kind:
-            raise ValueError(f"{self.source}: parameters are for a '{self.kind}' body, not '{body.kind}'")
+            raise ValueError(f"{self.source}: parameters are for a '{self.kind}' body, not '{body.kind}': switch "
+                             f"'Body model' to {self.kind} in the extension's Preferences, or {REREGISTER_HINT} "
+                             f"--body {body.kind}")
         if self.kind == "anny":
             import torch
 
@@ -64,10 +67,10 @@ def load_body_mesh(path: str | Path, scale: float = 1.0, up: str = "y") -> Regis
         raise FileNotFoundError(f"Registered body not found: {path}")
     rows = [line[2:] for line in path.read_text(errors="replace").splitlines() if line.startswith("v ")]
     if not rows:
-        raise ValueError(f"{path.name}: no vertices in the registered body mesh")
+        raise ValueError(f"{path.name}: no vertices in the registered body mesh: {REREGISTER_HINT}")
     vertices = np.array([r.split()[:3] for r in rows], dtype=np.float64)
     if not np.isfinite(vertices).all():
-        raise ValueError(f"{path.name}: registered body has NaN or infinite vertices")
+        raise ValueError(f"{path.name}: registered body has NaN or infinite vertices: {REREGISTER_HINT}")
     kind = "smplx" if len(vertices) == 10475 else "anny" if len(vertices) == 13718 else "mesh"
     return RegisteredBody(kind, to_engine_frame(vertices, up, scale), source=path)
 
@@ -96,9 +99,11 @@ def load_body_params(path: str | Path) -> RegisteredBody:
         params = {k: np.asarray(v, dtype=np.float64) for k, v in data.items() if not isinstance(v, str)}
         for key, value in params.items():
             if not np.isfinite(value).all():
-                raise ValueError(f"{path.name}: SMPL-X parameter '{key}' holds NaN or infinite values")
+                raise ValueError(f"{path.name}: SMPL-X parameter '{key}' holds NaN or infinite values: "
+                                 f"{REREGISTER_HINT}")
         return RegisteredBody("smplx", params=params, source=path)
-    raise ValueError(f"{path.name}: neither Anny parameters nor SMPL-X parameters ({', '.join(SMPLX_KEYS)})")
+    raise ValueError(f"{path.name}: neither Anny parameters nor SMPL-X parameters ({', '.join(SMPLX_KEYS)}): "
+                     f"{REREGISTER_HINT}")
 
 
 def check_registration(scan: Scan, body_vertices: np.ndarray, name: str = "scan") -> float:

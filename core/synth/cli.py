@@ -20,7 +20,7 @@ def run(args) -> int:
     from . import write_dataset
 
     if args.subjects < 1 or args.poses < 1:
-        raise SystemExit("--subjects and --poses must be at least 1")
+        raise ValueError("--subjects and --poses must be at least 1")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     start = time.perf_counter()
     files = write_dataset(args.out, args.subjects, args.poses, args.seed, target_faces=args.faces,

@@ -261,7 +261,7 @@ def run(args) -> int:
 
     if args.data is not None:
         if not args.checkpoint.is_file():
-            raise SystemExit(f"No model at {args.checkpoint}: train one (python -m core train ...) or pass --checkpoint")
+            raise ValueError(f"No model at {args.checkpoint}: train one (python -m core train ...) or pass --checkpoint")
         if args.table and args.table.exists():  # refuse a page without a generated block before the fits
             generated_span(args.table.read_text(), args.table)
         command = "python -m core " + shlex.join(args.argv)  # args.argv: set by core.__main__.main
@@ -280,7 +280,7 @@ def run(args) -> int:
         if len(results) > 1:
             print(f"mean: {_short(summary(results)['ours'])}")
     else:
-        raise SystemExit("give --pred and --gt (meshes or folders), or --data (a held-out dataset)")
+        raise ValueError("give --pred and --gt (meshes or folders), or --data (a held-out dataset)")
     if args.json:
         args.json.write_text(json.dumps([r.__dict__ for r in results], indent=1))
     return 0
@@ -290,12 +290,12 @@ def _evaluate_files(pred: Path, gt: Path, points: int, pred_units: str, pred_up:
     from ..scan.io import SCAN_SUFFIXES, load_scan
 
     if pred.is_dir() != gt.is_dir():
-        raise SystemExit("--pred and --gt must both be files or both be folders")
+        raise ValueError("--pred and --gt must both be files or both be folders")
     if pred.is_dir():
         pairs = [(p, gt / p.name) for p in sorted(pred.iterdir()) if p.suffix.lower() in SCAN_SUFFIXES]
         missing = [str(g) for _, g in pairs if not g.is_file()]
         if missing or not pairs:
-            raise SystemExit(f"no matching ground truth for {missing[:3]}" if missing else f"no meshes in {pred}")
+            raise ValueError(f"no matching ground truth for {missing[:3]}" if missing else f"no meshes in {pred}")
     else:
         pairs = [(pred, gt)]
     results = []
@@ -314,7 +314,7 @@ def generated_span(text: str, path: Path) -> tuple[int, int]:
     start = text.find(GENERATED_BEGIN)
     stop = text.find(GENERATED_END, start + 1)
     if start < 0 or stop < 0:
-        raise SystemExit(f"{path} exists but has no generated block, so --table would overwrite what is in it: "
+        raise ValueError(f"{path} exists but has no generated block, so --table would overwrite what is in it: "
                          f"pass a new path, or put the lines {GENERATED_BEGIN} and {GENERATED_END} where the table goes")
     return start, stop + len(GENERATED_END)
 

@@ -165,7 +165,9 @@ def refit_texture_steps(avatar, views: PaintViews, edited_images, only_changed: 
     edited = _edited(views, edited_images)
     changed = views.mask & (np.abs(edited - views.images).max(-1) > options.change_threshold)
     if only_changed and not changed.any():
-        raise ValueError("the edited images do not differ from the rendered views on the avatar: nothing to refit")
+        raise ValueError("the edited images do not differ from the rendered views on the avatar: nothing to refit. "
+                         "Paint on a view first (Image Editor, Mode: Paint), or turn off 'Only painted areas' "
+                         "(only_changed=False) to refit to the views as they are")
     device = avatar.body_vertices.device  # every tensor below lives with the avatar (CPU or GPU)
     points = torch.from_numpy(views.points[views.mask]).to(device)
     targets = torch.from_numpy(edited[views.mask]).to(device)

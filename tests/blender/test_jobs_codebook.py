@@ -66,6 +66,7 @@ def test_second_long_job_is_refused_while_one_runs(installed, long_job):
 
 
 def test_codebook_round_trip_save_reload_and_duplicate(scene, installed, tmp_path):
+    import bmesh
     import bpy
 
     bpy.ops.editable_humans.add_body()
@@ -90,8 +91,17 @@ def test_codebook_round_trip_save_reload_and_duplicate(scene, installed, tmp_pat
     reloaded = bpy.data.objects["Human Body"]
     np.testing.assert_array_equal(data.read_codebook(reloaded, "geometry"), geometry)
 
-    with pytest.raises(ValueError, match="has 13718 vertices but its body model has 10475"):
+    # A codebook for another body (SMPL-X's 10475 vertices), then the right one on an edited mesh.
+    with pytest.raises(ValueError, match="geometry codebook has 10475 rows but 'Human Body' has 13718 vertices"):
         data.write_codebook(reloaded, "geometry", np.zeros((10475, 32), np.float32))
+    edited = bmesh.new()
+    edited.from_mesh(reloaded.data)
+    edited.verts.ensure_lookup_table()
+    bmesh.ops.delete(edited, geom=[edited.verts[0]], context="VERTS")
+    edited.to_mesh(reloaded.data)
+    edited.free()
+    with pytest.raises(ValueError, match="has 13718 rows but 'Human Body' has 13717 vertices: undo any edit"):
+        data.write_codebook(reloaded, "texture", texture)
 
 
 @pytest.mark.parametrize("width, height, fit", [(1080, 1920, "VERTICAL"), (1080, 1920, "HORIZONTAL"),

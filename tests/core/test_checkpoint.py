@@ -186,3 +186,20 @@ def test_import_official_command_writes_a_checkpoint_that_predicts_like_the_impo
         error = capsys.readouterr().err
         assert error.startswith("error: ") and message in error, (argv, error)
     assert not (tmp_path / "x.safetensors").exists() and not (tmp_path / "x.pth").exists()
+
+
+def test_refusals_say_what_to_do(tmp_path):
+    """An official .pth given as a checkpoint points at import-official; a version this engine
+    does not read says how to get one it does."""
+    from safetensors.torch import save_file
+
+    torch.save({"sdf": {}, "rgb": {}}, tmp_path / "official.pth")
+    with pytest.raises(CheckpointError, match="converts with `python -m core import-official PTH"):
+        load_checkpoint(tmp_path / "official.pth")
+    save_file({"x": torch.zeros(1)}, str(tmp_path / "other.safetensors"), metadata={"format": "something"})
+    with pytest.raises(CheckpointError, match="not an Editable Humans checkpoint .*import-official"):
+        load_checkpoint(tmp_path / "other.safetensors")
+    save_file({"x": torch.zeros(1)}, str(tmp_path / "v9.safetensors"),
+              metadata={"format": "editable-humans-checkpoint", "version": "9"})
+    with pytest.raises(CheckpointError, match="reads only version 1: update Editable Humans, or train the model again"):
+        load_checkpoint(tmp_path / "v9.safetensors")

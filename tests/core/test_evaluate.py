@@ -58,10 +58,9 @@ def test_colour_error_is_measured_on_the_scan_surface(synth_records):
     assert 0 < finer < copied < flat, (finer, copied, flat)
 
 
-def test_table_replaces_only_its_block_and_refuses_a_file_without_one(tmp_path):
-    import argparse
-
-    from core.workflow.evaluate import GENERATED_BEGIN, GENERATED_END, add_arguments, run, write_generated
+def test_table_replaces_only_its_block_and_refuses_a_file_without_one(tmp_path, capsys):
+    from core.__main__ import main
+    from core.workflow.evaluate import GENERATED_BEGIN, GENERATED_END, write_generated
 
     table = tmp_path / "EVALUATION.md"
     write_generated(table, "# Evaluation\n\n| old table |\n")
@@ -73,14 +72,34 @@ def test_table_replaces_only_its_block_and_refuses_a_file_without_one(tmp_path):
 
     notes = tmp_path / "notes.md"
     notes.write_text("A page with no generated block.\n")
-    parser = argparse.ArgumentParser()
-    add_arguments(parser)
     # The data folder does not exist: the refusal must come before any loading or fitting.
     model = Path(__file__).resolve().parents[2] / "models" / "default.safetensors"
-    args = parser.parse_args(["--data", str(tmp_path / "missing"), "--checkpoint", str(model), "--table", str(notes)])
-    with pytest.raises(SystemExit, match="no generated block"):
-        run(args)
+    argv = ["evaluate", "--data", str(tmp_path / "missing"), "--checkpoint", str(model), "--table", str(notes)]
+    assert main(argv) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("error: ") and "no generated block" in error and error.count("\n") == 1
     assert notes.read_text() == "A page with no generated block.\n"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["evaluate"], "give --pred and --gt"),
+    (["evaluate", "--checkpoint", "missing.safetensors", "--data", "."], "No model at missing.safetensors"),
+    (["synth", "--out", "unused", "--subjects", "0"], "--subjects and --poses must be at least 1"),
+])
+def test_bad_command_line_input_is_one_error_line_and_exit_2(argv, message, capsys):
+    from core.__main__ import main
+
+    assert main(argv) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("error: ") and message in error and error.count("\n") == 1
+
+
+def test_pred_and_gt_of_different_kinds_are_refused(tmp_path, capsys):
+    from core.__main__ import main
+
+    (tmp_path / "pred.ply").write_text("")
+    assert main(["evaluate", "--pred", str(tmp_path / "pred.ply"), "--gt", str(tmp_path)]) == 2
+    assert "must both be files or both be folders" in capsys.readouterr().err
 
 
 def test_pred_up_and_units_read_a_blender_export_like_the_engine_frame_original(synth_records, tmp_path):

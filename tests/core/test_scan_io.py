@@ -203,3 +203,57 @@ def test_scan_record_refusals(synth_records, tmp_path):
     (tmp_path / "notes.txt").write_text("not a scan")
     with pytest.raises(ValueError, match="unsupported scan format"):
         scan_record(tmp_path / "notes.txt")
+
+
+def test_bad_mesh_errors_say_how_to_repair(loaded, tmp_path, anny):
+    """Scan loading, cleaning, GLB export and registration name the problem and the repair."""
+    import trimesh
+
+    from core.register import register
+    from core.scan.io import clean_scan
+
+    scan, _ = loaded
+    trimesh.PointCloud(scan.vertices[:100]).export(str(tmp_path / "points.ply"))
+    with pytest.raises(ValueError, match="no triangles .*: export a triangle mesh, or reconstruct a surface first"):
+        load_scan(tmp_path / "points.ply")
+    repair = ": re-export or repair the mesh"
+    for vertices, faces, problem in ((np.zeros((0, 3)), np.zeros((0, 3), int), "the mesh is empty"),
+                                     (np.eye(3), np.array([[0, 1, 5]]), "face indices point outside"),
+                                     (np.eye(3), np.array([[0, 0, 1]]), "all 1 triangles are degenerate")):
+        with pytest.raises(ValueError, match=f"{problem}.*{repair}"):
+            clean_scan(Scan(vertices, faces))
+    with pytest.raises(ValueError, match="needs a textured scan: save this one as .ply .* or .obj"):
+        save_scan(Scan(scan.vertices, scan.faces), tmp_path / "plain.glb")
+    assert not (tmp_path / "plain.glb").exists()
+
+    person = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.7], [0.4, 0.0, 0.0], [0.0, 0.3, 0.0]])
+    triangles = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+    for vertices, faces, message in ((person[:, :2], triangles, rf"must be an \(N, 3\) array.*{repair}"),
+                                     (person, np.zeros((0, 3), int), "export a triangle mesh, or reconstruct"),
+                                     (np.where(np.eye(4, 3) > 0, np.nan, person), triangles, f"NaN.*{repair}"),
+                                     (person, triangles + 1, f"index vertices outside.*{repair}"),
+                                     (person, np.array([[0, 0, 1]] * 4), f"no area.*{repair}")):
+        with pytest.raises(ValueError, match=message):
+            register(vertices, faces, anny)
+
+
+def test_registered_body_errors_say_how_to_register_again(tmp_path, anny):
+    from core.register import Registration
+    from core.scan.registration import RegisteredBody
+
+    again = "re-run python -m core register --scan S --out <stem>_smpl.obj"
+    (tmp_path / "empty_smpl.obj").write_text("# no vertices\n")
+    with pytest.raises(ValueError, match=f"no vertices in the registered body mesh: {again}"):
+        load_body_mesh(tmp_path / "empty_smpl.obj")
+    (tmp_path / "nan_smpl.obj").write_text("v nan 0 0\nv 0 1 0\nv 0 0 1\n")
+    with pytest.raises(ValueError, match=f"NaN or infinite vertices: {again}"):
+        load_body_mesh(tmp_path / "nan_smpl.obj")
+    (tmp_path / "other.json").write_text(json.dumps({"height": 1.7}))
+    with pytest.raises(ValueError, match=f"neither Anny parameters nor SMPL-X parameters .*: {again}"):
+        load_body_params(tmp_path / "other.json")
+    smplx = RegisteredBody("smplx", params={"betas": np.zeros(10)}, source=tmp_path / "fit.json")
+    with pytest.raises(ValueError, match=f"for a 'smplx' body, not 'anny': switch 'Body model' to smplx in the "
+                                         f"extension's Preferences, or {again} --body anny"):
+        smplx.posed_vertices(anny)
+    with pytest.raises(ValueError, match="for a 'smplx' body, not anny: pass --body smplx, or start from anny"):
+        Registration.from_json({"body": {"model": "smplx"}}, anny)

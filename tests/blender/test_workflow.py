@@ -172,6 +172,8 @@ def test_swap_refuses_bad_input(ops, installed, monkeypatch):
     body = parts(installed, target).body
     body.data.vertices.foreach_set("select", np.zeros(13718, bool))
     user_error(monkeypatch, ops.swap, "No vertices to swap", source=source.name)
+    user_error(monkeypatch, ops.swap, r"no vertex group 'nope': pick one in Humans > Edit > Group \(regions: region_",
+               source=source.name, vertex_group="nope")
     assert_unchanged(installed, before)
 
     # A source of another topology (its body mesh edited): refused, nothing changes.
@@ -215,8 +217,18 @@ def test_paint_views_and_refit_change_the_texture_only(ops, installed, monkeypat
     assert ops.refit_texture(steps=5) == {"FINISHED"}
     geometry, texture = codebooks(installed, armature)
     np.testing.assert_array_equal(geometry, before[0])
-    changed = (texture != before[1]).any(1)
-    assert 0 < changed.sum() < 2000  # only rows under the paint move
+    # Only rows under the paint move: vertices of the body faces closest to the painted pixels' points.
+    import torch
+
+    from core.query import BodyQuery
+
+    avatar = parts(installed, armature)
+    faces = sub(installed, 'engine').body_model(avatar.kind).query_faces()
+    body = torch.as_tensor(avatar.posed_body(bpy.context), dtype=torch.float32)
+    painted = torch.from_numpy(np.ascontiguousarray(points[block & mask, :3]))
+    under = BodyQuery(body, faces).local_coords(painted).vertex_ids
+    changed = np.flatnonzero((texture != before[1]).any(1))
+    assert len(changed) > 0 and set(changed) <= set(under.flatten().tolist())
 
     # Bad input: an image that is no paint view, and views of an older pose.
     other = bpy.data.images.new("plain", 64, 64)
@@ -297,23 +309,64 @@ def test_save_reload_extract_gives_the_same_surface(ops, installed, tmp_path):
     np.testing.assert_allclose(surface_vertices(installed, surfaces[0]), first, atol=1e-5)
 
 
-def test_cancel_leaves_everything_as_it_was(ops, installed, scan_path, monkeypatch):
-    """The modal path's cancel: prepare, start the worker, cancel; apply never runs."""
-    long_job = installed.operators.long_job
+class Event:
+    """What modal() reads of a Blender event (Python cannot make Blender's own)."""
 
-    def run_and_cancel(self, context):
-        steps, apply = self.prepare(context)
-        job = long_job.Job(self.bl_label, steps).start()
-        job.cancel()
-        assert job.wait(120) and job.cancelled
-        return {"CANCELLED"}
+    def __init__(self, type, value="NOTHING"):
+        self.type, self.value = type, value
+
+
+def test_cancel_leaves_everything_as_it_was(ops, installed, scan_path, monkeypatch):
+    """The interactive path: the job starts in its worker thread, Esc cancels it while its first
+    step runs, the timer sees it stop, the operator ends CANCELLED; apply never runs."""
+    import threading
+    import time
+
+    import bpy
+
+    long_job = installed.operators.long_job
+    started, applied, esc_pressed = [], [], threading.Event()
+
+    def held_until_esc(steps):
+        esc_pressed.wait(60)  # so that the job is still running when Esc comes
+        return (yield from steps)
+
+    def start_interactively(self, context):
+        """What invoke does in an interactive Blender (bpy as a module always runs in background
+        mode, where invoke runs the job synchronously), with a spy on the real prepare's output."""
+        real_prepare = self.prepare
+
+        def prepare(context):
+            steps, apply = real_prepare(context)
+
+            def spied_apply(context, result):
+                applied.append(result)
+                return apply(context, result)
+
+            return held_until_esc(steps), spied_apply
+
+        self.prepare = prepare
+        started.append(self)
+        return self.start_modal(context)
 
     new_avatar(ops, source="DICTIONARY", subject=0)
     before = snapshot(installed)
-    monkeypatch.setattr(long_job.LongJobOperator, "run", run_and_cancel)
+    monkeypatch.setattr(long_job.LongJobOperator, "run", start_interactively)
     for operator, kwargs in ((ops.fit, dict(filepath=str(scan_path), **FAST_FIT)), (ops.extract, COARSE),
                              (ops.render_views, dict(resolution=64)), (ops.import_scan, dict(filepath=str(scan_path)))):
-        assert operator(**kwargs) == {"CANCELLED"}
+        esc_pressed.clear()
+        assert operator(**kwargs) == {"RUNNING_MODAL"}  # the modal handler now owns the operator
+        job = long_job.ACTIVE_JOB
+        assert job is started[-1]._job and not job.done
+        assert started[-1].modal(bpy.context, Event("ESC", "PRESS")) == {"PASS_THROUGH"}
+        esc_pressed.set()
+        deadline = time.monotonic() + 120
+        while (outcome := started[-1].modal(bpy.context, Event("TIMER"))) == {"RUNNING_MODAL"}:
+            assert time.monotonic() < deadline, f"{job.label} did not stop after Esc"
+            time.sleep(0.05)
+        assert outcome == {"CANCELLED"}
+        assert job.done and job.cancelled and job.result is None and job.error is None
+        assert applied == []
         assert_unchanged(installed, before)
 
 

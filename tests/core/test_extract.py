@@ -129,14 +129,31 @@ def test_progress_fractions_never_go_back(avatar):
     assert all(a <= b for a, b in zip(fractions, fractions[1:])), [(p.message, p.fraction) for p in progress]
 
 
-def test_cancelled_extract_leaves_avatar_unchanged(avatar):
+def test_cancelled_extract_leaves_avatar_unchanged(avatar, monkeypatch):
+    import core.workflow.extract as extract
+
+    meshed = []  # a spy on the stage after the narrow band: it still runs when called
+    real_marching_cubes = extract.marching_cubes
+
+    def spied_marching_cubes(*args):
+        meshed.append(1)
+        return real_marching_cubes(*args)
+
+    monkeypatch.setattr(extract, "marching_cubes", spied_marching_cubes)
     before = [t.detach().clone() for t in (avatar.geometry_codebook, avatar.texture_codebook, avatar.body_vertices)]
     steps = extract_steps(avatar, voxel_size=0.03)
-    next(steps)
-    next(steps)
+    progress = [next(steps), next(steps)]
+    assert progress[0].message.startswith("grid") and progress[1].message.startswith("narrow band")
     steps.close()
+    # Closed in the narrow band: the generator is finished and no later stage ran.
+    with pytest.raises(StopIteration):
+        next(steps)
+    assert meshed == []
     after = (avatar.geometry_codebook, avatar.texture_codebook, avatar.body_vertices)
     assert all(torch.equal(a, b.detach()) for a, b in zip(before, after))
+    # The spy does see the stage in a run that is not closed.
+    run_steps(extract_steps(avatar, voxel_size=0.03, atlas=False))
+    assert meshed == [1]
 
 
 def test_grid_options_and_refusals(avatar):

@@ -39,7 +39,28 @@ def test_fit_held_out_scan(workflow_model, held_out, anny):
     assert fitted["fscore"] >= before["fscore"], (fitted, before)
 
 
-def test_cancelled_fit_leaves_init_unchanged(workflow_model, held_out, anny):
+@pytest.fixture
+def adam_updates(monkeypatch):
+    """The number of Adam updates made in the test (a spy: each update still runs)."""
+    updates = []
+    real_step = torch.optim.Adam.step
+
+    def counted(self, *args, **kwargs):
+        updates.append(1)
+        return real_step(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", counted)
+    return updates
+
+
+def assert_closed_after(steps, updates, done):
+    """Closed: the generator is finished and made no update after its last Progress."""
+    with pytest.raises(StopIteration):
+        next(steps)
+    assert len(updates) == done
+
+
+def test_cancelled_fit_leaves_init_unchanged(workflow_model, held_out, anny, adam_updates):
     checkpoint, _ = workflow_model
     scan, body_vertices = held_out
     init = tuple(c.clone() for c in mean_codebooks(checkpoint))
@@ -48,9 +69,10 @@ def test_cancelled_fit_leaves_init_unchanged(workflow_model, held_out, anny):
     points = torch.as_tensor(body_vertices[rng.integers(0, len(body_vertices), 5000)] + rng.normal(0, 0.02, (5000, 3)), dtype=torch.float32)
     samples = FitSamples(points, torch.zeros(5000), torch.full((5000, 3), 0.5), torch.nn.functional.normalize(torch.randn(5000, 3), dim=1))
     steps = fit_steps(checkpoint, body_vertices, anny.query_faces(), samples, init, FitOptions(steps=50, points_per_step=1024))
-    for _ in range(4):
-        next(steps)
+    progress = [next(steps) for _ in range(4)]
+    assert [p.step for p in progress] == [0, 1, 2, 3]  # local coordinates, then one update per step
     steps.close()
+    assert_closed_after(steps, adam_updates, 3)
     assert all(torch.equal(a, b) for a, b in zip(init, kept))
     assert torch.equal(mean_codebooks(checkpoint)[0], kept[0])  # the checkpoint is untouched too
 
@@ -108,14 +130,18 @@ def test_refit_changes_only_texture_rows_under_the_paint(avatar, views):
     texture = run_steps(refit_texture_steps(avatar, views, edited, options=RefitOptions(steps=60, min_steps=60)))
     assert torch.equal(avatar.geometry_codebook.detach(), geometry_before)  # inputs untouched
     assert torch.equal(avatar.texture_codebook.detach(), texture_before)
-    moved = (texture != texture_before).any(1)
-    assert 0 < int(moved.sum()) < 0.1 * len(texture)
+    # Only rows under the paint moved: the vertices of the body faces closest to painted pixels' points.
+    from core.query import BodyQuery
+
+    painted = torch.from_numpy(views.points[0][patch][views.mask[0][patch]])
+    under = BodyQuery(avatar.body_vertices.detach().float(), avatar.faces).local_coords(painted).vertex_ids
+    moved = torch.nonzero((texture != texture_before).any(1))[:, 0]
+    assert len(moved) > 0 and set(moved.tolist()) <= set(under.flatten().tolist())
     # The painted pixels moved toward the paint; the SDF is bit-identical everywhere.
     from core.model import NeuralAvatar
 
     refitted = NeuralAvatar(avatar.body_vertices, avatar.faces, avatar.geometry_codebook.detach(), texture,
                             avatar.sdf_decoder, avatar.rgb_decoder)
-    painted = torch.from_numpy(views.points[0][patch][views.mask[0][patch]])
     red = torch.tensor([1.0, 0.0, 0.0])
     # (a strict decrease only: the 60-step stand-in's RGB decoder barely responds to features)
     assert (refitted.rgb(painted) - red).abs().mean() < (avatar.rgb(painted) - red).abs().mean()
@@ -123,14 +149,14 @@ def test_refit_changes_only_texture_rows_under_the_paint(avatar, views):
     assert torch.equal(refitted.sdf(x), avatar.sdf(x))
 
 
-def test_refit_cancel_and_refusals(avatar, views):
+def test_refit_cancel_and_refusals(avatar, views, adam_updates):
     edited = views.images.copy()
     edited[views.mask] = 1.0 - edited[views.mask]
     texture_before = avatar.texture_codebook.detach().clone()
     steps = refit_texture_steps(avatar, views, edited, only_changed=False)
-    for _ in range(3):
-        next(steps)
+    assert [next(steps).step for _ in range(3)] == [1, 2, 3]  # one update per step
     steps.close()
+    assert_closed_after(steps, adam_updates, 3)
     assert torch.equal(avatar.texture_codebook.detach(), texture_before)
     with pytest.raises(ValueError, match="do not differ"):
         next(refit_texture_steps(avatar, views, views.images))

@@ -22,10 +22,20 @@ def test_signed_distance_matches_exact_box():
     truth = sample_ground_truth(scan, 20_000, config=SamplingConfig(sigma=0.05))
     np.testing.assert_allclose(truth.sdf, _box_sdf(truth.points.astype(np.float64), half), atol=2e-6)
     assert (truth.sdf < 0).mean() > 0.2 and (truth.sdf > 0).mean() > 0.2
-    # Normals on the faces of a box are axis-aligned unit vectors.
     on = truth.kind == KINDS.index("surface")
     assert np.allclose(np.linalg.norm(truth.normals, axis=1), 1, atol=1e-5)
     assert np.all(np.abs(truth.sdf[on]) == 0)
+    # Normals are interpolated vertex normals: in the middle half of each side, whose triangles
+    # have no vertex on an edge of the box, each is the side's outward axis.
+    p = truth.points[on].astype(np.float64) / half
+    side = np.abs(p).argmax(axis=1)
+    in_plane = np.abs(p).copy()
+    in_plane[np.arange(len(p)), side] = 0
+    middle = in_plane.max(axis=1) < 0.45
+    assert middle.sum() > 0.15 * on.sum()
+    outward = np.zeros((middle.sum(), 3))
+    outward[np.arange(len(outward)), side[middle]] = np.sign(p[middle, side[middle]])
+    np.testing.assert_allclose(truth.normals[on][middle], outward, atol=1e-5)
 
 
 def test_sign_survives_a_hole():
@@ -92,9 +102,15 @@ def test_cache_hit_budget_and_invalidation(synth_records, anny, tmp_path):
     assert BYTES_PER_POINT * len(smaller) <= budget // 2
     batch = smaller.batch(512, np.random.default_rng(0))
     assert batch["points"].shape == (512, 3) and batch["rgb"].max() <= 1.0
-    # Body samples sit around the body: most of them within 15 cm of it.
+    # Body samples sit around the body: body-surface points moved by N(0, 5 cm) per axis, so at
+    # least P(chi_3 <= 3) = 97.1 % of them lie within 15 cm of the body surface (closer when the
+    # offset runs along it), and they are off the surface, not on it.
     body_points = smaller.points[smaller.kind == KINDS.index("body")]
     assert len(body_points) > 0.15 * len(smaller)
+    from core.scan.distance import MeshQuery
+
+    to_body = MeshQuery(vertices, anny.faces).closest(body_points).distance
+    assert np.mean(to_body < 0.15) > 0.95 and np.median(to_body) > 0.01
     with pytest.raises(ValueError, match="budget"):
         points_for_budget(1000)
 

@@ -44,9 +44,12 @@ def test_matches_exact_closest_points(posed, backend):
     inside = igl.winding_number(vertices.numpy(), faces, x.numpy()) > 0.5
     far = np.sqrt(squared) > 1e-4
     assert ((local.d.numpy() < 0) == inside)[far].all()
-    # The closest point lies on the reported face, n points from x to it, weights are convex.
-    tri = vertices[query.faces[local.face]]
-    np.testing.assert_allclose(local.closest.numpy(), (local.bary[..., None] * tri).sum(1).numpy(), atol=1e-12)
+    # The closest point is libigl's, and so is the blend of the reported vertices by the weights
+    # (a few near-ties aside: two faces at nearly the same distance); n points from x to it,
+    # weights are convex.
+    for point in (local.closest, (local.bary[..., None] * vertices[local.vertex_ids]).sum(1)):
+        off = np.linalg.norm(point.numpy() - closest, axis=1)
+        assert (off > 1e-5).mean() < 3e-3 and off.max() < 1e-3
     assert (local.bary >= 0).all() and torch.allclose(local.bary.sum(1), torch.ones(len(x), dtype=x.dtype))
     np.testing.assert_allclose((x + local.d.abs()[:, None] * local.n).numpy(), local.closest.numpy(), atol=1e-6)
 
@@ -143,11 +146,12 @@ def test_compiled_path_matches_the_torch_path(posed):
     moved = (fast.closest - exact.closest).norm(dim=1)[:80_000]
     assert (moved > 1e-5).float().mean() < 3e-3 and moved.max() < 1e-4
     assert (fast.face == exact.face).float().mean() > 0.9
-    tri = query.vertices[query.faces[fast.face]]
-    assert ((fast.bary[..., None] * tri).sum(1) - fast.closest).abs().max() < 1e-6
+    # The weights on the reported vertices give the exact path's closest point too (same bounds).
+    on_vertices = (fast.bary[..., None] * query.vertices[fast.vertex_ids]).sum(1).double()
+    off = (on_vertices - exact.closest).norm(dim=1)[:80_000]
+    assert (off > 1e-5).float().mean() < 3e-3 and off.max() < 1e-4
     assert (fast.bary >= 0).all() and (fast.bary.sum(1) - 1).abs().max() < 1e-6
     assert ((x.float() + fast.d.abs()[:, None] * fast.n) - fast.closest).abs().max() < 1e-5
-    assert torch.equal(fast.vertex_ids, query.faces[fast.face])
     with torch.enable_grad():  # a point that wants a gradient takes the torch path
         grad_x = x[:10].float().requires_grad_(True)
         assert query.local_coords(grad_x).d.requires_grad

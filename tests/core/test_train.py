@@ -94,7 +94,7 @@ def test_updates_with_non_finite_gradients_are_skipped(scans, anny, tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(initial, weights(stuck)))
 
 
-def test_torchrun_two_gloo_ranks_match_one_process(synth_dir, tmp_path):
+def test_torchrun_two_gloo_ranks_match_one_process(scans, anny, synth_dir, tmp_path):
     common = ["--data", str(synth_dir), "--steps", "3", "--batch-size", "2", "--points-per-scan", "1024",
               "--adversarial-from-epoch", "-1", "--budget-mb", "1"]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
@@ -113,8 +113,16 @@ def test_torchrun_two_gloo_ranks_match_one_process(synth_dir, tmp_path):
     assert one.keys() == two.keys()
     for key in one:
         torch.testing.assert_close(one[key], two[key], rtol=1e-4, atol=1e-6)
-    changed = [k for k in one if k.startswith("sdf.")]
-    assert changed
+    # The three steps trained both decoders: their weights left the initial ones (same seed and
+    # config as the runs) and stayed finite. Three Adam steps move a weight by a few learning rates
+    # at most; a start from another seed lies over 20x farther.
+    config = load_config(batch_size=2, points_per_scan=1024, adversarial_from_epoch=None)
+    initial = Trainer(scans, anny, config, tmp_path / "initial")
+    for name, decoder in (("sdf", initial.sdf_decoder), ("rgb", initial.rgb_decoder)):
+        start = decoder.state_dict()
+        assert all(torch.isfinite(one[f"{name}.{key}"]).all() for key in start), name
+        moved = max(float((one[f"{name}.{key}"] - value).abs().max()) for key, value in start.items())
+        assert 0 < moved <= 3 * 3 * config.lr_decoder, (name, moved)
 
 
 def test_config_presets_and_overrides(tmp_path):

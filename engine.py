@@ -15,9 +15,10 @@ EXTENSION_DIR = Path(__file__).resolve().parent
 DEFAULT_CHECKPOINT = EXTENSION_DIR / "models" / "default.safetensors"
 CHECKPOINT_ENV = "EDITABLE_HUMANS_CHECKPOINT"  # overrides the preference (tests, scripts)
 CACHE_ENV = "EDITABLE_HUMANS_CACHE"  # where core reads the cache folder from
-# The environment's own cache folder, read before configure() overwrites the variable with the
-# folder in use, so that clearing the preference falls back to it (not to the old preference).
-ENVIRONMENT_CACHE = os.environ.get(CACHE_ENV)
+# The environment's own cache folder, kept before configure() overwrites the variable with the
+# folder in use, so that clearing the preference falls back to it (not to the old preference);
+# kept in the process environment too, so a reload of the extension still finds the original.
+ENVIRONMENT_CACHE = os.environ.setdefault(CACHE_ENV + "_AT_START", os.environ.get(CACHE_ENV, "")) or None
 
 _checkpoints: dict[tuple, object] = {}
 _decoders: dict[tuple, tuple] = {}

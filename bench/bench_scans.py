@@ -1,7 +1,7 @@
 """Seconds and peak memory to generate one synthetic scan and to build the ground-truth cache of
 one 40k-face scan. Each part runs in its own process so peak RSS is its own.
 
-    EDITABLE_HUMANS_CACHE=/tmp/ac .venv/bin/python bench/bench_scans.py [--budget-mib 64]
+    EDITABLE_HUMANS_CACHE=/tmp/ac .venv/bin/python bench/bench_scans.py [--budget-mib 16]
 
 Prints JSON.
 """
@@ -65,7 +65,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--part", choices=["synth", "groundtruth"])
     parser.add_argument("--out")
-    parser.add_argument("--budget-mib", type=int, default=64)
+    parser.add_argument("--budget-mib", type=int, default=16, help="ground-truth budget (default 16, the engine's)")
     args = parser.parse_args()
     if args.part == "synth":
         print(json.dumps(bench_synth(Path(args.out))))

@@ -65,11 +65,10 @@ def fit_stage(checkpoint_path, data, index, fit_steps):
 
     from core.groundtruth import cached_ground_truth
     from core.progress import run_steps
-    from core.train.data import DEFAULT_BUDGET_MB
     from core.workflow import FitOptions, FitSamples, fit_steps as fit
 
     body, checkpoint, scan, vertices = _setup(checkpoint_path, index, data)
-    truth = cached_ground_truth(scan, vertices, body.faces, budget_bytes=int(DEFAULT_BUDGET_MB * 2**20))
+    truth = cached_ground_truth(scan, vertices, body.faces)  # the engine's default budget, as fits use
     started = time.perf_counter()
     geometry, texture = run_steps(fit(checkpoint, vertices, body.query_faces(), FitSamples.from_ground_truth(truth),
                                       options=FitOptions(steps=fit_steps)))

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+import traceback
 
-# command -> (module relative to core, e.g. ".cli_info", one-line help). Modules are imported
-# only when their command runs.
+# command -> (module relative to core, e.g. ".cli_info", one-line help)
+TRACEBACK_ENV = "EDITABLE_HUMANS_TRACEBACK"  # =1: an error shows its traceback too (debugging)
 COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": (".workflow.evaluate", "Fitting accuracy (Chamfer, NC, F-score) of meshes or of a model on a held-out set, with baselines"),
     "import-official": (".official", "Convert an official editable-humans .pth (SMPL-X) into an Editable Humans checkpoint"),
@@ -20,7 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def main(argv: list[str] | None = None) -> int:
     """Run one command; bad input (a missing file, an unreadable checkpoint or json, a value a
-    command refuses) is printed as `error: ...` on stderr and returns 2, without a traceback."""
+    command refuses) is printed as `error: ...` on stderr and returns 2, without a traceback
+    unless $EDITABLE_HUMANS_TRACEBACK is 1 (a ValueError may also be a bug worth a traceback)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = argparse.ArgumentParser(prog="python -m core", description="Editable Humans engine")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -35,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     # CheckpointError, RegistrationError and json.JSONDecodeError are ValueErrors; OSError covers
     # missing or unreadable files (FileNotFoundError, IsADirectoryError, PermissionError).
     except (ValueError, OSError) as error:
+        if os.environ.get(TRACEBACK_ENV) == "1":
+            traceback.print_exc()
         print(f"error: {error}", file=sys.stderr)
         return 2
 

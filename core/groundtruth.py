@@ -35,7 +35,7 @@ import numpy as np
 
 from .paths import cache_root
 from .progress import Progress, Steps, run_steps
-from .scan.distance import CHUNK, MeshQuery
+from .scan.distance import MeshQuery
 from .scan.io import Scan
 
 log = logging.getLogger(__name__)
@@ -116,15 +116,12 @@ def ground_truth_steps(scan: Scan, count: int, body_vertices: np.ndarray | None 
     low, high = scan.vertices.min(0) - 0.1, scan.vertices.max(0) + 0.1
     space = low + rng.random((counts[3], 3)) * (high - low)
     queries = np.concatenate([near, body, space])
-    mesh = MeshQuery(scan.vertices, scan.faces)
-    hits, message = [], "sampling the scan's ground truth"
+    message = "sampling the scan's ground truth"
     yield Progress(0, len(queries), message)
-    for start in range(0, len(queries), CHUNK):
-        hits.append(mesh.closest(queries[start:start + CHUNK], sign="winding"))
-        yield Progress(min(start + CHUNK, len(queries)), len(queries), message)
-    distance = np.concatenate([hit.distance for hit in hits])
-    all_face = np.concatenate([face] + [hit.face for hit in hits])
-    all_bary = np.concatenate([bary] + [hit.barycentric for hit in hits])
+    hit = yield from MeshQuery(scan.vertices, scan.faces).closest_steps(queries, sign="winding", message=message)
+    distance = hit.distance
+    all_face = np.concatenate([face, hit.face])
+    all_bary = np.concatenate([bary, hit.barycentric])
     normals = np.einsum("nk,nkc->nc", all_bary, scan.vertex_normals()[scan.faces[all_face]])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     rgb = np.round(np.clip(scan.colors_at(all_face, all_bary), 0, 1) * 255).astype(np.uint8)

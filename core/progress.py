@@ -35,3 +35,14 @@ def run_steps(steps: Steps[Result], report: Callable[[Progress], None] | None = 
             return stop.value
         if report is not None:
             report(progress)
+
+
+def relabelled(steps: Steps[Result], relabel: Callable[[Progress], Progress]) -> Steps[Result]:
+    """`steps` with each Progress passed through `relabel` (e.g. counted against a caller's
+    total), and the same result: for a sub-step whose own counting would make a bar go back."""
+    while True:
+        try:
+            progress = next(steps)
+        except StopIteration as stop:
+            return stop.value
+        yield relabel(progress)

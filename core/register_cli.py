@@ -27,11 +27,10 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     import numpy as np
-    import trimesh
 
     from .body import load_body
     from .register import RegisterOptions, Registration, register
-    from .scan.io import UNIT_SCALE, detect_units, load_scan, to_engine_frame, z_up_to_y_up
+    from .scan.io import UNIT_SCALE, load_scan, to_engine_frame, z_up_to_y_up
 
     # Bad input raises ValueError / OSError: `python -m core` prints it as `error: ...` (exit 2).
     init_pose = "params" if args.params and args.init_pose == "auto" else args.init_pose
@@ -42,10 +41,7 @@ def run(args) -> int:
                          f"start: drop one of the two")
     body = load_body(args.body)
     scan = load_scan(args.scan, units=args.units, up=args.up)  # refuses a missing or broken file first
-    units = args.units
-    if units == "auto":  # known here too: the body is written back in the scan's units
-        units = detect_units(trimesh.load(args.scan, force="mesh", process=False).vertices, args.scan)
-    scale = UNIT_SCALE[units]
+    scale = UNIT_SCALE[scan.file_units]  # the body is written back in the scan's units
     init = None
     if args.params:
         try:

@@ -16,9 +16,10 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
+
+from ..progress import Progress, Steps, run_steps
 
 CHUNK = 100_000  # queries per call: bounds memory and gives progress on big jobs
 
@@ -73,9 +74,13 @@ class MeshQuery:
             indices=wp.array(self.faces.astype(np.int32).ravel(), dtype=int),
         )
 
-    def closest(self, queries: np.ndarray, sign: str | None = None,
-                progress: Callable[[int, int], None] | None = None) -> Closest:
+    def closest(self, queries: np.ndarray, sign: str | None = None) -> Closest:
         """sign: None (unsigned), "normal" or "winding" (see the module doc)."""
+        return run_steps(self.closest_steps(queries, sign))
+
+    def closest_steps(self, queries: np.ndarray, sign: str | None = None,
+                      message: str = "closest points") -> Steps[Closest]:
+        """`closest` as a step generator: Progress after each chunk of the BVH and sign passes."""
         if sign not in (None, "normal", "winding"):
             raise ValueError(f"sign must be None, 'normal' or 'winding', not {sign!r}")
         wp = self._wp
@@ -91,15 +96,13 @@ class MeshQuery:
             points = wp.array((queries[start:stop] - self.centre).astype(np.float32), dtype=wp.vec3)
             wp.launch(self._kernel, dim=n, inputs=[self._mesh.id, points, int(sign == "normal"), out_d, out_f, out_uv])
             distance[start:stop], face[start:stop], uv[start:stop] = out_d.numpy(), out_f.numpy(), out_uv.numpy()
-            if progress is not None:
-                progress(stop // 2 if sign == "winding" else stop, total)
+            yield Progress(stop // 2 if sign == "winding" else stop, total, message)
         if sign == "winding":
-            # One call for all points: libigl rebuilds its tree per call (~1 s per 1M faces).
+            # Big batches: libigl rebuilds its tree per call (~1 s per 1M faces).
             for start in range(0, total, 4 * CHUNK):
                 stop = min(start + 4 * CHUNK, total)
                 distance[start:stop] = np.abs(distance[start:stop]) * self.winding_sign(queries[start:stop])
-                if progress is not None:
-                    progress((total + stop) // 2, total)
+                yield Progress((total + stop) // 2, total, message)
         bary = np.stack([uv[:, 0], uv[:, 1], 1.0 - uv.sum(axis=1)], axis=1)
         corners = self.vertices[self.faces[face]]
         point = np.einsum("nk,nkc->nc", bary, corners)

@@ -31,6 +31,7 @@ class Scan:
     vertex_colors: np.ndarray | None = None  # (V, 3) float32 in [0, 1]
     source: Path | None = None
     notes: list[str] = field(default_factory=list)
+    file_units: str = "m"  # the units of the file it was loaded from (given or detected)
 
     @property
     def has_texture(self) -> bool:
@@ -166,7 +167,7 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
     if units not in UNIT_SCALE:
         raise ValueError(f"units must be 'auto', 'm', 'cm' or 'mm', not {units!r}")
     vertices = to_engine_frame(vertices, up, UNIT_SCALE[units])
-    scan = Scan(vertices, faces, uvs, texture, colors, path, notes)
+    scan = Scan(vertices, faces, uvs, texture, colors, path, notes, units)
     return clean_scan(scan)
 
 

@@ -124,6 +124,9 @@ def scan_record(path: str | Path) -> ScanRecord:
         raise FileNotFoundError(f"Scan file not found: {path}")
     if path.suffix.lower() not in SCAN_SUFFIXES:
         raise ValueError(f"{path.name}: unsupported scan format; use one of {list(SCAN_SUFFIXES)}")
+    if path.stem.endswith("_smpl"):  # the file browser shows both; fitting the body to itself is no fit
+        raise ValueError(f"{path.name} is a registered body, not a scan: pick the scan beside it "
+                         f"({path.stem[:-len('_smpl')]}.*)")
     folder = path.parent
     body, params = custom_humans_body_files(path, folder.parent.parent)
     if body is None and params is None and path.stem == folder.name:

@@ -29,9 +29,9 @@ class RegisteredBody:
             check_vertex_count(self.vertices, body, self.source)
             return self.vertices
         if self.kind != body.kind:
-            raise ValueError(f"{self.source}: parameters are for a '{self.kind}' body, not '{body.kind}': switch "
-                             f"'Body model' to {self.kind} in the extension's Preferences, or {REREGISTER_HINT} "
-                             f"--body {body.kind}")
+            raise ValueError(f"{self.source}: parameters are for a '{self.kind}' body, not '{body.kind}': put the "
+                             f"registered mesh beside them (<stem>_smpl.obj, or mesh_smplx.obj for THuman2.0), or "
+                             f"{REREGISTER_HINT} --body {body.kind}")
         if self.kind == "anny":
             import torch
 

@@ -162,9 +162,11 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
     for record in records:
         by_subject.setdefault(record.subject, []).append(record)
     subjects = sorted(by_subject)[:count] if count else sorted(by_subject)
-    unregistered = [r.scan_path for subject in subjects for r in by_subject[subject]
+    # The first scan of a subject is fitted, its second the reposing target: both need their body,
+    # checked before the model loads and any fit runs.
+    unregistered = [r.scan_path for subject in subjects for r in by_subject[subject][:2]
                     if r.body_mesh is None and r.body_params is None]
-    if unregistered:  # before the model loads and any fit runs: every fit needs the scan's body
+    if unregistered:
         raise ValueError(f"{unregistered[0]} has no registered body: register it first "
                          f"(python -m core register --scan {unregistered[0]} ...)"
                          + (f"; {len(unregistered) - 1} more scan(s) lack one too" if len(unregistered) > 1 else ""))

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..progress import Progress, Result, Steps
+from ..progress import Progress, Steps, relabelled
 
 DENSE_EQUIVALENT = 300  # default grid: as many points as 300^3, isotropic, over the padded body
 PADDING = 0.1  # m around the body's bounds (clothing, hair)
@@ -399,7 +399,8 @@ def extract_steps(avatar, options: ExtractOptions = ExtractOptions(), **override
         volume, evaluated = dense_sdf(sdf, grid), grid.size
     else:
         # Its levels are this extraction's steps 1..levels, reported against the extraction's total.
-        volume, evaluated = yield from _counted_against(total, narrow_band_sdf(sdf, grid, options.levels, options.band))
+        volume, evaluated = yield from relabelled(narrow_band_sdf(sdf, grid, options.levels, options.band),
+                                                  lambda progress: replace(progress, total=total))
     lap("sdf")
     yield Progress(options.levels + 1, total, "marching cubes", {"evaluated_fraction": evaluated / grid.size})
     vertices, faces = marching_cubes(volume, grid)
@@ -432,17 +433,6 @@ def extract_steps(avatar, options: ExtractOptions = ExtractOptions(), **override
     yield Progress(total, total, "done", {"evaluated_fraction": evaluated / grid.size, **timings})
     return TexturedMesh(vertices.astype(np.float32), faces.astype(np.int32), normals.astype(np.float32),
                         colors.astype(np.float32), uv, texture)
-
-
-def _counted_against(total: int, steps: Steps[Result]) -> Steps[Result]:
-    """`steps` with each Progress counted against `total`: for a sub-step whose step numbers are
-    already the caller's (so the caller's fractions never go back)."""
-    while True:
-        try:
-            progress = next(steps)
-        except StopIteration as done:
-            return done.value
-        yield replace(progress, total=total)
 
 
 def bake_texture(avatar, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, size: int, seam_padding: int) -> np.ndarray:

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from ..model import FieldDecoder
-from ..progress import Progress, Steps
+from ..progress import Progress, Steps, relabelled
 from ..query import BodyQuery
 from ..train.losses import reconstruction_losses, weighted_loss
 
@@ -218,12 +218,14 @@ def fit_steps(model, body_vertices, faces, samples: FitSamples, init: tuple | No
 def fit_scan_steps(model, body, scan, body_vertices, init: tuple | None = None, options: FitOptions = FitOptions(),
                    budget_bytes: int | None = None) -> Steps[tuple[torch.Tensor, torch.Tensor]]:
     """fit_steps on a loaded Scan (core.scan) with its cached ground truth (core.groundtruth),
-    yielding Progress while that is sampled too."""
+    yielding Progress while that is sampled too: as step 0 of the fit, the share sampled in
+    values["sampled"], so that the fit's fraction never goes back."""
     from ..groundtruth import DEFAULT_BUDGET, cached_ground_truth_steps
 
     body_vertices = np.asarray(body_vertices, np.float64)
     # By default training's budget, so scans already used for training hit the same cache entry.
-    truth = yield from cached_ground_truth_steps(scan, body_vertices, body.faces, budget_bytes=budget_bytes or DEFAULT_BUDGET)
+    sampling = cached_ground_truth_steps(scan, body_vertices, body.faces, budget_bytes=budget_bytes or DEFAULT_BUDGET)
+    truth = yield from relabelled(sampling, lambda p: Progress(0, options.steps, p.message, {"sampled": p.fraction}))
     return (yield from fit_steps(model, body_vertices, body.query_faces(), FitSamples.from_ground_truth(truth),
                                  init, options))
 

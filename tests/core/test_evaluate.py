@@ -1,4 +1,5 @@
 """Metrics on known cases and the SMPL+D baseline on a generated scan."""
+import os
 from pathlib import Path
 
 import numpy as np
@@ -160,6 +161,11 @@ def test_bad_input_is_an_error_line_not_a_traceback(tmp_path):
         done = subprocess.run([sys.executable, "-m", "core", *command], cwd=root, capture_output=True, text=True)
         assert done.returncode == 2 and "Traceback" not in done.stderr, (command, done.stderr)
         assert done.stderr.strip().splitlines()[-1].startswith("error: ") and str(missing) in done.stderr, done.stderr
+    debugging = subprocess.run([sys.executable, "-m", "core", "info", "--checkpoint", str(missing / "model.safetensors")],
+                               cwd=root, capture_output=True, text=True,
+                               env={**os.environ, "EDITABLE_HUMANS_TRACEBACK": "1"})
+    assert debugging.returncode == 2 and "Traceback" in debugging.stderr
+    assert debugging.stderr.strip().splitlines()[-1].startswith("error: ")
 
 
 def test_table_records_the_command_given_to_main(synth_dir, tmp_path):

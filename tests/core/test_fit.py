@@ -29,7 +29,7 @@ def test_fit_held_out_scan(workflow_model, held_out, anny):
     start = mean_codebooks(checkpoint)
     progress = []
     geometry, texture = run_steps(fit_scan_steps(checkpoint, anny, scan, body_vertices, options=FAST), progress.append)
-    losses = [p.values["sdf"] for p in progress if p.values]
+    losses = [p.values["sdf"] for p in progress if "sdf" in p.values]
     assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5])
     fitted = _extract_metrics(checkpoint, anny, body_vertices, geometry, texture, scan)
     # The accuracy targets (Chamfer <= 2 mm, NC >= 0.94, F >= 0.99) are not reached by the
@@ -91,13 +91,15 @@ def test_fit_reports_ground_truth_sampling_and_cancels_before_writing(workflow_m
     steps = fit_scan_steps(checkpoint, anny, scan, body_vertices, options=options)
     first, second = next(steps), next(steps)
     assert first.message == second.message == "sampling the scan's ground truth"
-    assert first.step == 0 < second.step < second.total
+    assert first.values["sampled"] == 0 < second.values["sampled"] < 1
     steps.close()
     assert not cache.exists() or not any(cache.iterdir())
     progress = []
     run_steps(fit_scan_steps(checkpoint, anny, scan, body_vertices, options=options), progress.append)
     sampling = [p for p in progress if p.message == first.message]
-    assert len(sampling) >= 3 and progress[:len(sampling)] == sampling and sampling[-1].fraction == 1.0
+    assert len(sampling) >= 3 and progress[:len(sampling)] == sampling and sampling[-1].values["sampled"] == 1.0
+    fractions = [p.fraction for p in progress]  # one bar for sampling and fit: it never goes back
+    assert all(a <= b for a, b in zip(fractions, fractions[1:])) and fractions[-1] > 0
     # The fit's samples are training's (same budget, same cache entry); another budget keeps its own entry.
     training_budget = int(DEFAULT_BUDGET_MB * 2**20)
     assert cached_ground_truth(scan, body_vertices, anny.faces, budget_bytes=training_budget).from_cache

@@ -50,6 +50,9 @@ def test_matches_exact_closest_points(posed, backend):
     for point in (local.closest, (local.bary[..., None] * vertices[local.vertex_ids]).sum(1)):
         off = np.linalg.norm(point.numpy() - closest, axis=1)
         assert (off > 1e-5).mean() < 3e-3 and off.max() < 1e-3
+    # and face, weights and closest point agree exactly, near-ties included
+    tri = vertices[query.faces[local.face]]
+    np.testing.assert_allclose(local.closest.numpy(), (local.bary[..., None] * tri).sum(1).numpy(), atol=1e-12)
     assert (local.bary >= 0).all() and torch.allclose(local.bary.sum(1), torch.ones(len(x), dtype=x.dtype))
     np.testing.assert_allclose((x + local.d.abs()[:, None] * local.n).numpy(), local.closest.numpy(), atol=1e-6)
 
@@ -150,6 +153,9 @@ def test_compiled_path_matches_the_torch_path(posed):
     on_vertices = (fast.bary[..., None] * query.vertices[fast.vertex_ids]).sum(1).double()
     off = (on_vertices - exact.closest).norm(dim=1)[:80_000]
     assert (off > 1e-5).float().mean() < 3e-3 and off.max() < 1e-4
+    # the kernel's closest point, face and weights agree with each other everywhere
+    assert ((fast.bary[..., None] * query.vertices[query.faces[fast.face]]).sum(1) - fast.closest).abs().max() < 1e-6
+    assert torch.equal(fast.vertex_ids, query.faces[fast.face])
     assert (fast.bary >= 0).all() and (fast.bary.sum(1) - 1).abs().max() < 1e-6
     assert ((x.float() + fast.d.abs()[:, None] * fast.n) - fast.closest).abs().max() < 1e-5
     with torch.enable_grad():  # a point that wants a gradient takes the torch path

@@ -203,6 +203,9 @@ def test_scan_record_refusals(synth_records, tmp_path):
     (tmp_path / "notes.txt").write_text("not a scan")
     with pytest.raises(ValueError, match="unsupported scan format"):
         scan_record(tmp_path / "notes.txt")
+    body = synth_records[0].body_mesh  # picked by mistake: its own json would make it look registered
+    with pytest.raises(ValueError, match=f"{body.name} is a registered body, not a scan: pick the scan beside it"):
+        scan_record(body)
 
 
 def test_bad_mesh_errors_say_how_to_repair(loaded, tmp_path, anny):
@@ -252,8 +255,8 @@ def test_registered_body_errors_say_how_to_register_again(tmp_path, anny):
     with pytest.raises(ValueError, match=f"neither Anny parameters nor SMPL-X parameters .*: {again}"):
         load_body_params(tmp_path / "other.json")
     smplx = RegisteredBody("smplx", params={"betas": np.zeros(10)}, source=tmp_path / "fit.json")
-    with pytest.raises(ValueError, match=f"for a 'smplx' body, not 'anny': switch 'Body model' to smplx in the "
-                                         f"extension's Preferences, or {again} --body anny"):
+    with pytest.raises(ValueError, match=f"for a 'smplx' body, not 'anny': put the registered mesh beside them "
+                                         rf"\(<stem>_smpl.obj, or mesh_smplx.obj for THuman2.0\), or {again} --body anny"):
         smplx.posed_vertices(anny)
     with pytest.raises(ValueError, match="for a 'smplx' body, not anny: pass --body smplx, or start from anny"):
         Registration.from_json({"body": {"model": "smplx"}}, anny)

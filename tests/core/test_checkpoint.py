@@ -61,11 +61,12 @@ def test_corrupt_files_are_refused_clearly(tmp_path, anny_checkpoint):
     from safetensors.torch import save_file
 
     save_file({"x": torch.zeros(1)}, str(tmp_path / "other.safetensors"), metadata={"format": "something"})
-    with pytest.raises(CheckpointError, match="not an Editable Humans checkpoint"):
+    with pytest.raises(CheckpointError, match="not an Editable Humans checkpoint .*import-official"):
         load_checkpoint(tmp_path / "other.safetensors")
     save_file({"x": torch.zeros(1)}, str(tmp_path / "v9.safetensors"),
               metadata={"format": "editable-humans-checkpoint", "version": "9"})
-    with pytest.raises(CheckpointError, match="version 9"):
+    with pytest.raises(CheckpointError, match="version 9.* reads only version 1: update Editable Humans, or train "
+                                              "the model again"):
         load_checkpoint(tmp_path / "v9.safetensors")
 
 
@@ -188,18 +189,7 @@ def test_import_official_command_writes_a_checkpoint_that_predicts_like_the_impo
     assert not (tmp_path / "x.safetensors").exists() and not (tmp_path / "x.pth").exists()
 
 
-def test_refusals_say_what_to_do(tmp_path):
-    """An official .pth given as a checkpoint points at import-official; a version this engine
-    does not read says how to get one it does."""
-    from safetensors.torch import save_file
-
+def test_an_official_pth_given_as_a_checkpoint_points_at_import_official(tmp_path):
     torch.save({"sdf": {}, "rgb": {}}, tmp_path / "official.pth")
     with pytest.raises(CheckpointError, match="converts with `python -m core import-official PTH"):
         load_checkpoint(tmp_path / "official.pth")
-    save_file({"x": torch.zeros(1)}, str(tmp_path / "other.safetensors"), metadata={"format": "something"})
-    with pytest.raises(CheckpointError, match="not an Editable Humans checkpoint .*import-official"):
-        load_checkpoint(tmp_path / "other.safetensors")
-    save_file({"x": torch.zeros(1)}, str(tmp_path / "v9.safetensors"),
-              metadata={"format": "editable-humans-checkpoint", "version": "9"})
-    with pytest.raises(CheckpointError, match="reads only version 1: update Editable Humans, or train the model again"):
-        load_checkpoint(tmp_path / "v9.safetensors")

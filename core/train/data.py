@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..groundtruth import DEFAULT_BUDGET, cached_ground_truth
-from ..progress import Progress, Steps
+from ..groundtruth import DEFAULT_BUDGET, cached_ground_truth_steps
+from ..progress import Progress, Steps, relabelled
 from ..scan.layouts import open_dataset
 from .render import render_mesh_views, ring_cameras
 from .trainer import TrainingScan
@@ -33,13 +33,17 @@ def load_training_scans(data_dir: str | Path, body, cache_dir: str | Path | None
             raise ValueError(f"{record.scan_path} has no registered body: register it first "
                              f"(python -m core register --scan {record.scan_path} ...)")
         vertices = registered.posed_vertices(body)
-        truth = cached_ground_truth(scan, vertices, body.faces, budget_bytes=int(budget_mb * 2**20), cache_dir=cache_dir)
+        name = f"{record.subject}/{record.frame}"
+        sampling = cached_ground_truth_steps(scan, vertices, body.faces, budget_bytes=int(budget_mb * 2**20),
+                                             cache_dir=cache_dir)  # yields nothing on a cache hit
+        truth = yield from relabelled(sampling, lambda p: Progress(number, len(records), f"{name}: {p.message}",
+                                                                   {"sampled": p.fraction}))
         views = None
         if render_views:
             cameras = ring_cameras(torch.as_tensor(vertices, dtype=torch.float32).mean(0), resolution=resolution)
             views = render_mesh_views(scan.vertices, scan.faces, scan.colors_at, cameras)
         scans.append(TrainingScan(
-            name=f"{record.subject}/{record.frame}", subject=subjects[record.subject],
+            name=name, subject=subjects[record.subject],
             body_vertices=torch.as_tensor(vertices, dtype=torch.float32),
             points=torch.from_numpy(np.array(truth.points, np.float32)),
             sdf=torch.from_numpy(np.array(truth.sdf, np.float32)),
@@ -47,6 +51,5 @@ def load_training_scans(data_dir: str | Path, body, cache_dir: str | Path | None
             normal=torch.from_numpy(np.array(truth.normals, np.float32)),
             real_views=views,
         ))
-        yield Progress(number + 1, len(records), f"{record.subject}/{record.frame}"
-                       + (" (cached)" if truth.from_cache else ""))
+        yield Progress(number + 1, len(records), name + (" (cached)" if truth.from_cache else ""))
     return scans

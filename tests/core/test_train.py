@@ -23,6 +23,17 @@ def scans(synth_dir, anny):
     return run_steps(load_training_scans(synth_dir, anny, budget_mb=1))
 
 
+def test_loading_reports_the_sampling_of_each_scan_then_reads_the_cache(synth_dir, anny, tmp_path):
+    first, again = [], []
+    loaded = run_steps(load_training_scans(synth_dir, anny, cache_dir=tmp_path, budget_mb=1), first.append)
+    fractions = [p.fraction for p in first]
+    assert all(a <= b for a, b in zip(fractions, fractions[1:])) and fractions[-1] == 1.0  # one rising bar
+    sampling = [p for p in first if "sampled" in p.values]
+    assert {p.message.split(":")[0] for p in sampling} == {scan.name for scan in loaded}
+    run_steps(load_training_scans(synth_dir, anny, cache_dir=tmp_path, budget_mb=1), again.append)
+    assert [p.message for p in again] == [f"{scan.name} (cached)" for scan in loaded]
+
+
 def weights(trainer):
     return [p.detach().clone() for group in trainer.optimizer.param_groups for p in group["params"]]
 

@@ -119,7 +119,6 @@ def ground_truth_steps(scan: Scan, count: int, body_vertices: np.ndarray | None 
     message = "sampling the scan's ground truth"
     yield Progress(0, len(queries), message)
     hit = yield from MeshQuery(scan.vertices, scan.faces).closest_steps(queries, sign="winding", message=message)
-    distance = hit.distance
     all_face = np.concatenate([face, hit.face])
     all_bary = np.concatenate([bary, hit.barycentric])
     normals = np.einsum("nk,nkc->nc", all_bary, scan.vertex_normals()[scan.faces[all_face]])
@@ -127,7 +126,7 @@ def ground_truth_steps(scan: Scan, count: int, body_vertices: np.ndarray | None 
     rgb = np.round(np.clip(scan.colors_at(all_face, all_bary), 0, 1) * 255).astype(np.uint8)
     return GroundTruth(
         points=np.concatenate([surface, queries]).astype(np.float32),
-        sdf=np.concatenate([np.zeros(counts[0]), distance]).astype(np.float32),
+        sdf=np.concatenate([np.zeros(counts[0]), hit.distance]).astype(np.float32),
         rgb=rgb, normals=normals.astype(np.float32),
         kind=np.repeat(np.arange(len(KINDS), dtype=np.uint8), counts),
     )

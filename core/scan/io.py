@@ -132,6 +132,14 @@ def _warn(notes: list[str], message: str) -> None:
 
 # ----------------------------------------------------------------------------- loading
 
+def check_scan_file(path: Path) -> None:
+    """Refuse a path that is not an existing file in one of the scan formats."""
+    if not path.is_file():
+        raise FileNotFoundError(f"Scan file not found: {path}")
+    if path.suffix.lower() not in SCAN_SUFFIXES:
+        raise ValueError(f"{path.name}: unsupported scan format; use one of {list(SCAN_SUFFIXES)}")
+
+
 def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
     """A textured scan from OBJ(+MTL+image), PLY (vertex colours) or GLB/glTF.
 
@@ -140,10 +148,7 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
     import trimesh
 
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"Scan file not found: {path}")
-    if path.suffix.lower() not in SCAN_SUFFIXES:
-        raise ValueError(f"{path.name}: unsupported scan format; use one of {list(SCAN_SUFFIXES)}")
+    check_scan_file(path)
     notes: list[str] = []
     try:
         # maintain_order would keep one UV per position and break UV seams; _weld restores sharing.

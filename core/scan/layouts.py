@@ -16,7 +16,7 @@ from typing import Iterator
 
 import numpy as np
 
-from ..scan.io import SCAN_SUFFIXES, Scan, UNIT_SCALE, detect_units, load_scan
+from ..scan.io import Scan, UNIT_SCALE, check_scan_file, detect_units, load_scan
 from ..scan.registration import RegisteredBody, load_body_mesh, load_body_params
 
 
@@ -120,10 +120,7 @@ def scan_record(path: str | Path) -> ScanRecord:
     CustomHumans files (<stem>_smpl.obj / .json, also in the release's ../../smplx/<subject>/), or for
     <id>/<id>.* the THuman2.0 ones (mesh_smplx.obj, smplx_param.*)."""
     path = Path(path).resolve()
-    if not path.is_file():
-        raise FileNotFoundError(f"Scan file not found: {path}")
-    if path.suffix.lower() not in SCAN_SUFFIXES:
-        raise ValueError(f"{path.name}: unsupported scan format; use one of {list(SCAN_SUFFIXES)}")
+    check_scan_file(path)
     if path.stem.endswith("_smpl"):  # the file browser shows both; fitting the body to itself is no fit
         raise ValueError(f"{path.name} is a registered body, not a scan: pick the scan beside it "
                          f"({path.stem[:-len('_smpl')]}.*)")
@@ -132,9 +129,14 @@ def scan_record(path: str | Path) -> ScanRecord:
     if body is None and params is None and path.stem == folder.name:
         body, params = thuman2_body_files([folder])
     if body is None and params is None:
-        raise ValueError(
-            f"{path.name} has no registered body: expected {path.stem}_smpl.obj (and its .json) or "
-            f"{path.stem}.json beside it (CustomHumans layout), or mesh_smplx.obj / smplx_param.* beside "
-            f"<id>/<id>{path.suffix} (THuman2.0). Register it first: "
-            f"python -m core register --scan {path} --out {path.with_name(path.stem + '_smpl.obj')}")
+        raise unregistered_scan_error(
+            path, f"it looks for {path.stem}_smpl.obj (and its .json) or {path.stem}.json beside the scan "
+                  f"(CustomHumans layout), or mesh_smplx.obj / smplx_param.* beside <id>/<id>{path.suffix} (THuman2.0)")
     return ScanRecord(folder.name, path.stem, path, body, params)
+
+
+def unregistered_scan_error(scan_path: Path, detail: str = "") -> ValueError:
+    """The error for a scan without a registered body, with the command that makes one."""
+    out = scan_path.with_name(scan_path.stem + "_smpl.obj")
+    return ValueError(f"{scan_path} has no registered body: register it first (python -m core register --scan "
+                      f"{scan_path} --out {out})" + (f"; {detail}" if detail else ""))

@@ -9,7 +9,7 @@ import torch
 
 from ..groundtruth import DEFAULT_BUDGET, cached_ground_truth_steps
 from ..progress import Progress, Steps, relabelled
-from ..scan.layouts import open_dataset
+from ..scan.layouts import open_dataset, unregistered_scan_error
 from .render import render_mesh_views, ring_cameras
 from .trainer import TrainingScan
 
@@ -30,8 +30,7 @@ def load_training_scans(data_dir: str | Path, body, cache_dir: str | Path | None
     for number, record in enumerate(records):
         scan, registered = record.load()
         if registered is None:
-            raise ValueError(f"{record.scan_path} has no registered body: register it first "
-                             f"(python -m core register --scan {record.scan_path} ...)")
+            raise unregistered_scan_error(record.scan_path)
         vertices = registered.posed_vertices(body)
         name = f"{record.subject}/{record.frame}"
         sampling = cached_ground_truth_steps(scan, vertices, body.faces, budget_bytes=int(budget_mb * 2**20),

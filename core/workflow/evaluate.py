@@ -151,7 +151,7 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
     from ..body import load_body
     from ..checkpoint import load_checkpoint
     from ..progress import run_steps
-    from ..scan.layouts import open_dataset
+    from ..scan.layouts import open_dataset, unregistered_scan_error
     from .edit import repose as repose_avatar
     from .extract import ExtractOptions, extract_steps
     from .fit import FitOptions, fit_scan_steps
@@ -167,9 +167,8 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
     unregistered = [r.scan_path for subject in subjects for r in by_subject[subject][:2]
                     if r.body_mesh is None and r.body_params is None]
     if unregistered:
-        raise ValueError(f"{unregistered[0]} has no registered body: register it first "
-                         f"(python -m core register --scan {unregistered[0]} ...)"
-                         + (f"; {len(unregistered) - 1} more scan(s) lack one too" if len(unregistered) > 1 else ""))
+        more = f"{len(unregistered) - 1} more scan(s) lack one too" if len(unregistered) > 1 else ""
+        raise unregistered_scan_error(unregistered[0], more)
     body = load_body("anny")
     checkpoint = load_checkpoint(checkpoint_path, body)
     extract = ExtractOptions(voxel_size=resolution_voxel, atlas=False)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import bpy
 
-from .registration import register_classes, unregister_classes
-
 from .core.body.anny_phenotypes import ANNY_PHENOTYPES
+from .core.defaults import FIT_STEPS
+from .registration import register_classes, unregister_classes
 
 
 def phenotype_properties() -> dict:
@@ -55,7 +55,7 @@ class EDITABLE_HUMANS_PG_object(AvatarStart, bpy.types.PropertyGroup):
     # Panel settings of the avatar (on its armature): saved with it, one set per avatar.
     scan_path: bpy.props.StringProperty(name="Scan", subtype="FILE_PATH",
                                         description="The scan this avatar was fitted to")
-    fit_steps: bpy.props.IntProperty(name="Steps", default=300, min=1, max=5000, description="Fit optimisation budget")
+    fit_steps: bpy.props.IntProperty(name="Steps", default=FIT_STEPS, min=1, max=5000, description="Fit optimisation budget")
     fit_geometry: bpy.props.BoolProperty(name="Geometry", default=True, description="Fit the geometry features")
     fit_texture: bpy.props.BoolProperty(name="Texture", default=True, description="Fit the texture features")
     swap_source: bpy.props.PointerProperty(

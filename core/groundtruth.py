@@ -33,6 +33,7 @@ from typing import Callable
 
 import numpy as np
 
+from .defaults import GROUND_TRUTH_MB
 from .paths import cache_root
 from .progress import Progress, Steps, run_steps
 from .scan.distance import MeshQuery
@@ -42,7 +43,7 @@ log = logging.getLogger(__name__)
 
 KINDS = ("surface", "near", "body", "space")
 BYTES_PER_POINT = 12 + 4 + 12 + 3 + 1
-DEFAULT_BUDGET = 16 * 2**20  # per scan, for training, fits and evaluation alike: ~0.5M points, plenty for 20k-point steps
+DEFAULT_BUDGET = GROUND_TRUTH_MB * 2**20
 FORMAT_VERSION = 1
 
 

@@ -8,13 +8,11 @@ from pathlib import Path
 import bpy
 from bpy_extras.io_utils import ImportHelper
 
+from ..core.defaults import FIT_POINTS_PER_STEP, FIT_STEPS, GROUND_TRUTH_MB
 from .base import UserError
 from .long_job import LongJobOperator
 
 SCAN_FILTER = "*.obj;*.ply;*.glb;*.gltf"
-# core.groundtruth.DEFAULT_BUDGET in MiB, so fits share the ground-truth cache with training and evaluation
-# (a literal: importing the engine here would import torch when Blender registers the extension).
-DEFAULT_SAMPLES_MB = 16.0
 
 
 def load_registered(path: Path, body):
@@ -35,13 +33,13 @@ def load_registered(path: Path, body):
 class FitOperator(LongJobOperator):
     """Shared by Import Scan and Fit: options, the job, and applying the codebooks."""
 
-    steps: bpy.props.IntProperty(name="Steps", default=300, min=1, max=5000, description="Optimisation budget")
+    steps: bpy.props.IntProperty(name="Steps", default=FIT_STEPS, min=1, max=5000, description="Optimisation budget")
     geometry: bpy.props.BoolProperty(name="Geometry", default=True, description="Fit the geometry features")
     texture: bpy.props.BoolProperty(name="Texture", default=True, description="Fit the texture features")
-    samples_mb: bpy.props.FloatProperty(name="Samples (MiB)", default=DEFAULT_SAMPLES_MB, min=0.5, max=4096.0,
+    samples_mb: bpy.props.FloatProperty(name="Samples (MiB)", default=GROUND_TRUTH_MB, min=0.5, max=4096.0,
                                         description="Ground-truth samples around the scan (cached per scan "
                                                     "and size; the default is training's)")
-    points_per_step: bpy.props.IntProperty(name="Points per step", default=12288, min=256)
+    points_per_step: bpy.props.IntProperty(name="Points per step", default=FIT_POINTS_PER_STEP, min=256)
     use_modal: bpy.props.BoolProperty(options={"HIDDEN", "SKIP_SAVE"})  # set by invoke: go modal after the browser
 
     def fit_job(self, model, body, scan_path: Path, init):

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import torch
 
+from ..defaults import GROUND_TRUTH_MB
 from .config import DEFAULT_PRESET, PRESETS, load_config
 
 
@@ -34,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from RUN/train_state.pt")
     parser.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
     parser.add_argument("--cache", type=Path, help="ground-truth cache folder (default: the engine cache)")
-    parser.add_argument("--budget-mb", type=float, help="ground-truth cache size per scan in MiB (default 16)")
+    parser.add_argument("--budget-mb", type=float, help=f"ground-truth cache size per scan in MiB (default {GROUND_TRUTH_MB})")
 
 
 def run(args: argparse.Namespace) -> int:

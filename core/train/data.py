@@ -7,17 +7,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..groundtruth import DEFAULT_BUDGET, cached_ground_truth_steps
+from ..defaults import GROUND_TRUTH_MB
+from ..groundtruth import cached_ground_truth_steps
 from ..progress import Progress, Steps, relabelled
 from ..scan.layouts import open_dataset, unregistered_scan_error
 from .render import render_mesh_views, ring_cameras
 from .trainer import TrainingScan
 
-DEFAULT_BUDGET_MB = DEFAULT_BUDGET / 2**20  # the ground-truth budget per scan, in MiB (the CLI's unit)
-
 
 def load_training_scans(data_dir: str | Path, body, cache_dir: str | Path | None = None,
-                        budget_mb: float = DEFAULT_BUDGET_MB, render_views: bool = False,
+                        budget_mb: float = GROUND_TRUTH_MB, render_views: bool = False,
                         resolution: int = 256) -> Steps[list[TrainingScan]]:
     """All scans of `data_dir` (CustomHumans or THuman2.0 layout) as TrainingScans. Scans of the
     same subject folder share one dictionary entry."""

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..defaults import FIT_POINTS_PER_STEP, FIT_STEPS
 from ..model import FieldDecoder
 from ..progress import Progress, Steps, relabelled
 from ..query import BodyQuery
@@ -27,8 +28,8 @@ class FitOptions:
     0.999), start from the dictionary mean); weights the paper's eq. 4 ratios. With Adam and
     separate codebooks only the ratio normal : sdf matters for geometry."""
 
-    steps: int = 300  # budget
-    points_per_step: int = 12288  # 16384 fit 5-10 % closer but took 40-43 s here (issue 6 target 40 s)
+    steps: int = FIT_STEPS
+    points_per_step: int = FIT_POINTS_PER_STEP
     lr_geometry: float = 5e-3
     lr_texture: float = 1e-2
     betas: tuple[float, float] = (0.9, 0.999)

@@ -478,10 +478,16 @@ def test_import_scan_takes_a_registration_beside_a_ply_scan(ops, installed, scan
     assert np.abs(parts(installed, armature).posed_body(bpy.context) - registered_mesh).max() < 1e-3
 
 
-def test_fit_samples_default_to_the_training_budget(installed):
+def test_fit_operators_default_to_the_engine_fit(installed):
     import bpy
 
-    from core.train.data import DEFAULT_BUDGET_MB
+    from core.groundtruth import DEFAULT_BUDGET
+    from core.workflow.fit import FitOptions
 
+    engine = FitOptions()
     for operator in (bpy.ops.editable_humans.fit, bpy.ops.editable_humans.import_scan):
-        assert operator.get_rna_type().properties["samples_mb"].default == DEFAULT_BUDGET_MB
+        properties = operator.get_rna_type().properties
+        assert properties["samples_mb"].default * 2**20 == DEFAULT_BUDGET  # training's cache entry
+        assert (properties["steps"].default, properties["points_per_step"].default) == (
+            engine.steps, engine.points_per_step)
+    assert bpy.types.Object.bl_rna.properties["editable_humans"].fixed_type.properties["fit_steps"].default == engine.steps

@@ -80,7 +80,7 @@ def test_cancelled_fit_leaves_init_unchanged(workflow_model, held_out, anny, ada
 def test_fit_reports_ground_truth_sampling_and_cancels_before_writing(workflow_model, held_out, anny, tmp_path,
                                                                       monkeypatch):
     from core.groundtruth import cached_ground_truth
-    from core.train.data import DEFAULT_BUDGET_MB
+    from core.defaults import GROUND_TRUTH_MB
 
     checkpoint, _ = workflow_model
     scan, body_vertices = held_out
@@ -101,7 +101,7 @@ def test_fit_reports_ground_truth_sampling_and_cancels_before_writing(workflow_m
     fractions = [p.fraction for p in progress]  # one bar for sampling and fit: it never goes back
     assert all(a <= b for a, b in zip(fractions, fractions[1:])) and fractions[-1] > 0
     # The fit's samples are training's (same budget, same cache entry); another budget keeps its own entry.
-    training_budget = int(DEFAULT_BUDGET_MB * 2**20)
+    training_budget = GROUND_TRUTH_MB * 2**20
     assert cached_ground_truth(scan, body_vertices, anny.faces, budget_bytes=training_budget).from_cache
     assert not cached_ground_truth(scan, body_vertices, anny.faces, budget_bytes=2**20).from_cache
     assert cached_ground_truth(scan, body_vertices, anny.faces, budget_bytes=training_budget).from_cache

@@ -1,8 +1,9 @@
-"""Avatars as Blender objects (DESIGN §5): an armature (the root, holding the avatar's panel
+"""Avatars as Blender objects (docs/ARCHITECTURE.md, "Blender data model"): an armature (the root, holding the avatar's panel
 settings) with a child body mesh that carries the codebooks as point attributes, and an optional
 child surface mesh (the extracted, textured result). All state lives on these objects."""
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import bpy
@@ -44,14 +45,34 @@ class Avatar:
         return geometry, texture
 
     def write(self, geometry=None, texture=None) -> None:
-        """Store new codebooks (either may be None: unchanged)."""
-        for kind, codebook in (("geometry", geometry), ("texture", texture)):
-            if codebook is not None:
-                blender_data.write_codebook(self.body, kind, np.asarray(codebook, np.float32))
+        """Store new codebooks (either may be None: unchanged). A long job may finish while the
+        user edits the body: its Edit Mode is left for the write and taken up again."""
+        with out_of_edit_mode(self.body):
+            for kind, codebook in (("geometry", geometry), ("texture", texture)):
+                if codebook is not None:
+                    blender_data.write_codebook(self.body, kind, np.asarray(codebook, np.float32))
 
     def posed_body(self, context) -> np.ndarray:
         """The body's vertices in the armature's current pose, armature space (M, 3)."""
         return blender_data.evaluated_vertices(self.body, context.evaluated_depsgraph_get())
+
+
+@contextmanager
+def out_of_edit_mode(obj):
+    """Object Mode for obj during the block, then its Edit Mode again if it was in it (in Edit
+    Mode the mesh's attributes cannot be read or written, and leaving it would write old ones back)."""
+    if obj.mode != "EDIT":
+        yield
+        return
+    layer = bpy.context.view_layer
+    previous = layer.objects.active
+    layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="OBJECT")
+    try:
+        yield
+    finally:
+        bpy.ops.object.mode_set(mode="EDIT")
+        layer.objects.active = previous
 
 
 def avatar_of(obj) -> Avatar | None:

@@ -208,11 +208,21 @@ def write_codebook(body, kind: str, codebook: np.ndarray) -> None:
     body.data.update()
 
 
-def read_codebook(body, kind: str) -> np.ndarray | None:
-    """The (M, F) codebook of this kind stored on the body mesh, or None when it has none."""
+def _codebook_names(body, kind: str) -> list[str]:
     prefix = f"{CODEBOOK_PREFIX}{kind}_"
-    names = sorted((a.name for a in body.data.attributes if a.name.startswith(prefix)),
-                   key=lambda n: int(n[len(prefix):]))
+    return sorted((a.name for a in body.data.attributes if a.name.startswith(prefix)), key=lambda n: int(n[len(prefix):]))
+
+
+def has_codebook(body, kind: str) -> bool:
+    """Whether the body mesh stores a codebook of this kind (readable in Edit Mode too, where
+    the attributes' values are not)."""
+    return bool(_codebook_names(body, kind))
+
+
+def read_codebook(body, kind: str) -> np.ndarray | None:
+    """The (M, F) codebook of this kind stored on the body mesh, or None when it has none
+    (Object Mode: in Edit Mode the mesh's attribute values are not readable)."""
+    names = _codebook_names(body, kind)
     if not names:
         return None
     count = len(body.data.vertices)

@@ -6,16 +6,20 @@ import bpy
 from .registration import register_classes, unregister_classes
 
 
-def _devices(self, context):
-    items = [("CPU", "CPU", "Run the engine on the CPU")]
-    try:
-        import torch
+_DEVICE_ITEMS: list[tuple[str, str, str]] = []  # Blender needs Python to keep a dynamic enum's strings alive
 
-        if torch.cuda.is_available():
-            items.append(("CUDA", "CUDA", f"Run extraction and view rendering on {torch.cuda.get_device_name(0)}"))
-    except ImportError:  # the engine check reports missing packages when an operator runs
-        pass
-    return items
+
+def _devices(self, context):
+    if not _DEVICE_ITEMS:
+        _DEVICE_ITEMS.append(("CPU", "CPU", "Run the engine on the CPU"))
+        try:
+            import torch
+
+            if torch.cuda.is_available():
+                _DEVICE_ITEMS.append(("CUDA", "CUDA", f"Run extraction and view rendering on {torch.cuda.get_device_name(0)}"))
+        except ImportError:  # the engine check reports missing packages when an operator runs
+            pass
+    return _DEVICE_ITEMS
 
 
 class EDITABLE_HUMANS_AP_preferences(bpy.types.AddonPreferences):

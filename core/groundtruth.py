@@ -1,4 +1,4 @@
-"""Ground truth for the 3D losses (DESIGN §6, paper Sec. 3.2): points on and around a scan with
+"""Ground truth for the 3D losses (paper Sec. 3.2): points on and around a scan with
 their signed distance to it, its colour and its normal at the closest point, cached per scan.
 
 Samples (fractions of the total, fixed by `SamplingConfig`):

@@ -14,12 +14,11 @@ class EDITABLE_HUMANS_OT_add_body(HardenedOperator):
     __annotations__ = phenotype_properties()
 
     def run(self, context):
-        from .. import avatars
-        from ..core.body import load_body
+        from .. import avatars, engine
 
         if context.scene is None:
             raise UserError("No scene to add the body to: open or create a scene first")
-        body_model = load_body("anny")
+        body_model = engine.body_model("anny")  # the preferences' cache folder and threads
         avatars.create(context, body_model, {name: getattr(self, name) for name in ANNY_PHENOTYPES})
         self.report({"INFO"}, f"Added {body_model.kind} body: {body_model.vertex_count} vertices, "
                               f"{len(body_model.bone_names)} bones")

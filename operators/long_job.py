@@ -79,6 +79,9 @@ class LongJobOperator(HardenedOperator):
     """Subclasses implement `prepare(context) -> (steps, apply)`: `steps` a core step generator
     that reads only arrays, `apply(context, result)` the main-thread change to Blender data."""
 
+    # No redo panel: redoing would run the whole job again synchronously, with no Esc (and
+    # Import Scan would add a second avatar). The result is still one undo step.
+    bl_options = {"UNDO"}
     _job: Job | None = None
     _timer = None
     _apply: Callable | None = None
@@ -145,11 +148,18 @@ class LongJobOperator(HardenedOperator):
             return self.fail(error)
         return {"FINISHED"}
 
+    def cancel(self, context):
+        """Blender ends the modal handler itself (a file opened, a new one, quit): stop the job,
+        which then changes nothing."""
+        self._job.cancel()
+        self._finish_modal(context)
+
     def _finish_modal(self, context) -> None:
         window_manager = context.window_manager
         window_manager.event_timer_remove(self._timer)
         window_manager.progress_end()
-        context.workspace.status_text_set(None)
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
         redraw_panels(context)
 
 

@@ -20,12 +20,21 @@ class EDITABLE_HUMANS_OT_swap(HardenedOperator):
     feather: bpy.props.IntProperty(name="Feather", min=0, max=20, description="Rings of vertices blended at the seam")
 
     def run(self, context):
-        from .. import avatars, blender_data, engine
-        from ..core.workflow.edit import swap
+        from .. import avatars
 
         if not (self.geometry or self.texture):
             raise UserError("Nothing to swap: turn on Geometry and/or Texture")
         target = avatars.active(context)
+        try:
+            return self.swap_into(target)
+        finally:  # back to the selection, also when the swap is refused
+            if target.was_editing:
+                bpy.ops.object.mode_set(mode="EDIT")
+
+    def swap_into(self, target) -> set:
+        from .. import avatars, blender_data, engine
+        from ..core.workflow.edit import swap
+
         source = avatars.avatar_of(bpy.data.objects.get(self.source))
         if source is None:
             raise UserError(f"No source avatar '{self.source}': pick the avatar to copy from in Humans > Edit")
@@ -54,8 +63,6 @@ class EDITABLE_HUMANS_OT_swap(HardenedOperator):
         geometry, texture = swap(*target.codebooks(body), *source.codebooks(body), vertices, geometry=self.geometry,
                                  texture=self.texture, feather_rings=self.feather, faces=body.faces)
         target.write(geometry if self.geometry else None, texture if self.texture else None)
-        if target.was_editing:
-            bpy.ops.object.mode_set(mode="EDIT")
         self.report({"INFO"}, f"Copied {' and '.join(k for k in ('geometry', 'texture') if getattr(self, k))} of "
                               f"{len(vertices)} vertices from '{source.armature.name}'")
         return {"FINISHED"}

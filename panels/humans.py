@@ -70,7 +70,7 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
         settings = avatar.armature.editable_humans
         from .. import blender_data
 
-        has_features = blender_data.read_codebook(avatar.body, "geometry") is not None
+        has_features = blender_data.has_codebook(avatar.body, "geometry")
         header, body = column.panel("editable_humans_avatar")
         header.label(text=f"Avatar: {avatar.armature.name}", icon="OUTLINER_OB_ARMATURE")
         if body:

@@ -39,6 +39,6 @@ $PY scripts/export_model.py "$WORK/run_long/model.safetensors" models/default.sa
 $PY scripts/plot_training.py --window 15 --out docs/model_card/training_curves.png "$WORK/run_base" "$WORK/run_adv" "$WORK/run_no_adv" "$WORK/run_long"
 $PY scripts/render_samples.py --out docs/model_card/samples.png --seeds 1 2 3 \
   --checkpoint "without 2D stage=$WORK/run_no_adv/model.safetensors" --checkpoint "with 2D stage=$WORK/run_adv/model.safetensors"
-# 7. Held-out fitting metrics (DESIGN 7) with the shipped model (default fit and grid).
+# 7. Held-out fitting metrics (docs/EVALUATION.md) with the shipped model (default fit and grid).
 $PY -m core evaluate --data "$WORK/test" --checkpoint models/default.safetensors --scans 5 \
   --table docs/EVALUATION.md --json docs/model_card/evaluation.json

@@ -1,4 +1,4 @@
-"""The artist's workflow as engine calls (DESIGN §1): fit a scan, paint and refit the texture,
+"""The artist's workflow as engine calls: fit a scan, paint and refit the texture,
 swap rows between avatars, sample, repose, extract a textured mesh, evaluate. Long steps are
 generators (core.progress); nothing here modifies its inputs."""
 from .edit import feather_weights, repose, sample_codebooks, swap

@@ -1,4 +1,4 @@
-"""Fitting accuracy (DESIGN §7) and the baselines it is compared with, plus the `evaluate` command.
+"""Fitting accuracy (Chamfer, normal consistency, F-score, colour) and the baselines it is compared with, plus the `evaluate` command.
 
 Metrics, as the official tools/evaluate.py defines them, with one change: distances are from
 points sampled by area on one mesh to the other *surface* (closest point on its triangles), not
@@ -93,11 +93,10 @@ def smpl_d_fit(body_vertices, body_faces, scan, steps: int = 150, points: int = 
 
     from ..scan.distance import MeshQuery
 
-    vertices, faces = subdivide_body(body_vertices, body_faces)
-    used = np.unique(faces)  # drop vertices no query face uses (Anny's eyes, tongue)
-    remap = np.full(len(vertices), -1)
-    remap[used] = np.arange(len(used))
-    vertices, faces = vertices[used], remap[faces]
+    from .extract import without_unused_vertices
+
+    # without the vertices no query face uses (Anny's eyes, tongue)
+    vertices, faces = without_unused_vertices(*subdivide_body(body_vertices, body_faces))
     rng = np.random.default_rng(seed)
     scan_points = torch.as_tensor(sample_surface(scan.vertices, scan.faces, points, rng)[0], dtype=torch.float32)
     scan_query = MeshQuery(scan.vertices, scan.faces)
@@ -337,7 +336,7 @@ def _document(table: str, args) -> str:
     grid = f"{args.voxel * 1000:g} mm voxels" if args.voxel else "the default 300^3-equivalent grid"
     steps = f" ({args.fit_steps} fit steps)" if args.fit_steps else ""
     return (
-        "# Evaluation\n\nFitting accuracy on a held-out generated set (DESIGN §7; metrics in "
+        "# Evaluation\n\nFitting accuracy on a held-out generated set (metrics in "
         f"core/workflow/evaluate.py): each subject's first scan is fitted{steps} (decoders frozen) and extracted at "
         f"{grid}; baselines on the same scans. 'ours, reposed' is the fitted avatar "
         "reposed to the subject's second scan's body and scored against that scan.\n\n"

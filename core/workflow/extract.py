@@ -240,11 +240,15 @@ def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     graph = coo_matrix((np.ones(len(edges), bool), (edges[:, 0], edges[:, 1])), shape=(count, count))
     _, labels = connected_components(graph, directed=False)
     face_labels = labels[faces[:, 0]]
-    keep = faces[face_labels == np.bincount(face_labels).argmax()]
-    used = np.unique(keep)
-    remap = np.full(count, -1, np.int64)
+    return without_unused_vertices(vertices, faces[face_labels == np.bincount(face_labels).argmax()])
+
+
+def without_unused_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices some face uses, renumbered in order."""
+    used = np.unique(faces)
+    remap = np.full(len(vertices), -1, np.int64)
     remap[used] = np.arange(len(used))
-    return vertices[used], remap[keep]
+    return vertices[used], remap[faces]
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -258,12 +262,14 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def project_to_surface(avatar, vertices: np.ndarray, iterations: int = 1) -> np.ndarray:
-    """Newton steps x <- x - s(x) grad s / |grad s|^2 onto the zero level (after subdivision)."""
+    """Newton steps x <- x - s(x) grad s / |grad s|^2 onto the zero level (after subdivision).
+    A signed distance has |grad s| ~ 1; where a learned one's gradient nearly vanishes, |grad s|
+    counts as 0.5 at least, so no step is longer than 2 |s(x)|."""
     x = torch.from_numpy(np.asarray(vertices, np.float64))
     for _ in range(iterations):
         value, grad = avatar.sdf_and_grad(x.to(avatar.body_vertices.dtype))
         value, grad = value.double().cpu(), grad.double().cpu()
-        x = x - (value / grad.square().sum(1).clamp_min(1e-12))[:, None] * grad
+        x = x - (value / grad.square().sum(1).clamp_min(0.25))[:, None] * grad
     return x.cpu().numpy()
 
 
@@ -282,7 +288,11 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tupl
         return vertices, faces
     reduced_v, reduced_f = fast_simplification.simplify(
         vertices.astype(np.float32), faces.astype(np.int32), target_reduction=1.0 - target_faces / len(faces))
-    return reduced_v.astype(np.float64), reduced_f.astype(np.int64)
+    # Collapses can leave a fin: one triangle twice, once each way round. It bounds nothing, and
+    # its vertices' normals cancel, so both copies go.
+    _, inverse, counts = np.unique(np.sort(reduced_f, axis=1), axis=0, return_inverse=True, return_counts=True)
+    kept = reduced_f[counts[inverse.ravel()] == 1]
+    return without_unused_vertices(reduced_v.astype(np.float64), kept.astype(np.int64))
 
 
 def atlas(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: int = 2):
@@ -374,6 +384,12 @@ class ExtractOptions:
     atlas_faces: int = 20_000  # decimate to about this many before atlasing: xatlas took 77 s on 60k here
     seam_padding: int = 4  # texels grown around each chart
 
+    def __post_init__(self):
+        if self.subdivide and self.atlas:
+            raise ValueError("subdivide=True has no effect with atlas=True (the mesh is decimated to atlas_faces "
+                             "before the UV atlas; the baked texture holds the detail): use atlas=False for a "
+                             "subdivided vertex-coloured mesh")
+
 
 def extract_steps(avatar, options: ExtractOptions = ExtractOptions(), **overrides) -> Steps[TexturedMesh]:
     """The avatar's surface in its current pose as a TexturedMesh (module doc). Options as an
@@ -420,15 +436,17 @@ def extract_steps(avatar, options: ExtractOptions = ExtractOptions(), **override
     if options.atlas:
         yield Progress(options.levels + 3, total, "UV atlas")
         vertices, faces = decimate(vertices, faces, options.atlas_faces)
+        normals = vertex_normals(vertices, faces)  # before the atlas splits the seams: smooth across them
         vmapping, faces, uv = atlas(vertices, faces, options.texture_size)
-        vertices = vertices[vmapping]
+        vertices, normals = vertices[vmapping], normals[vmapping]
         lap("atlas")
         yield Progress(options.levels + 4, total, "baking texture")
         texture = bake_texture(avatar, vertices, faces, uv, options.texture_size, options.seam_padding)
         lap("bake")
     yield Progress(options.levels + 5, total, "vertex colours")
     colors = avatar.rgb(torch.from_numpy(vertices).to(avatar.body_vertices.dtype)).float().cpu().numpy()
-    normals = vertex_normals(vertices, faces)
+    if uv is None:
+        normals = vertex_normals(vertices, faces)
     lap("vertex_colors")
     yield Progress(total, total, "done", {"evaluated_fraction": evaluated / grid.size, **timings})
     return TexturedMesh(vertices.astype(np.float32), faces.astype(np.int32), normals.astype(np.float32),

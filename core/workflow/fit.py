@@ -2,10 +2,12 @@
 texture codebook to a registered scan with the 3D losses, GAN-inversion style.
 
 The body and the ground-truth samples are fixed during a fit, so the local coordinates of every
-sample (closest face, barycentrics, d, n) are computed once, together with their Jacobian in x:
-the SDF's spatial gradient for the normal term is then d s / d(x_l, n) (one double backward
-through the decoder) times that Jacobian, exactly what autograd through `local_coords` gives,
-without recomputing the geometry each step. Only the codebooks get gradients.
+sample (closest face, barycentrics, d, n) are computed once, together with their Jacobian in x.
+The normal term compares the scan's normals with d s / d(x_l, n) (one double backward through
+the decoder) times that Jacobian: the SDF's spatial gradient with the blended features held
+fixed in x, where training also moves them with the barycentrics. Measured on the held-out set
+(docs/ARCHITECTURE.md), the full gradient fits worse (Chamfer 1.317/1.210 mm, F 0.9717 against
+1.305/1.031 mm, F 0.9761), so the fit keeps this one. Only the codebooks get gradients.
 """
 from __future__ import annotations
 
@@ -130,6 +132,18 @@ class FixedLocal:
     def blend(self, codebook: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         return (codebook[self.vertex_ids[rows]] * self.bary[rows, :, None]).sum(dim=1)
 
+    def sdf_and_grad(self, sdf_net: FieldDecoder, geometry: torch.Tensor, rows: torch.Tensor,
+                     with_grad: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The SDF at the sample rows and, when asked, the gradient the normal loss compares with
+        the scan's normals (kept in the graph): d s/d(x_l, n) times the stored Jacobian, with the
+        blended features held fixed in x (module doc)."""
+        uvd, n = (t[rows].requires_grad_(with_grad) for t in (self.uvd, self.n))
+        s = sdf_net(self.blend(geometry, rows), uvd, n)[:, 0]
+        if not with_grad:
+            return s, None
+        d_uvd, d_n = torch.autograd.grad(s.sum(), (uvd, n), create_graph=True)
+        return s, torch.einsum("nk,nkc->nc", torch.cat([d_uvd, d_n], dim=1), self.jacobian[rows])
+
 
 def _check_codebooks(geometry, texture, vertex_count: int, feature_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
     out = []
@@ -191,13 +205,7 @@ def fit_steps(model, body_vertices, faces, samples: FitSamples, init: tuple | No
         optimizer.zero_grad(set_to_none=True)
         terms = {}
         if options.geometry:
-            uvd = local.uvd[rows].requires_grad_(use_normal)
-            n = local.n[rows].requires_grad_(use_normal)
-            s = sdf_net(local.blend(geometry, rows), uvd, n)[:, 0]
-            grad = None
-            if use_normal:
-                d_uvd, d_n = torch.autograd.grad(s.sum(), (uvd, n), create_graph=True)
-                grad = torch.einsum("nk,nkc->nc", torch.cat([d_uvd, d_n], dim=1), local.jacobian[rows])
+            s, grad = local.sdf_and_grad(sdf_net, geometry, rows, use_normal)
             terms.update(reconstruction_losses(s, samples.sdf[rows], grad, samples.normals[rows]))
         if options.texture:
             c = rgb_net(local.blend(texture, rows), local.uvd[rows], local.n[rows])

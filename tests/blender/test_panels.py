@@ -91,6 +91,25 @@ def test_main_panel_without_and_with_an_avatar(scene, checkpoint, installed):
     assert any("features stored" in label for label in drawn["labels"])
 
 
+def test_body_in_edit_mode_panel_and_a_job_result(avatar, installed):
+    """Edit Mode on the body (where swaps are selected): the panel draws in full, and a long
+    job ending then still stores its features and leaves the user editing."""
+    import numpy as np
+
+    avatars, blender_data = installed.avatars, installed.blender_data
+    target = avatars.avatar_of(avatar)
+    bpy.context.view_layer.objects.active = target.body
+    bpy.ops.object.mode_set(mode="EDIT")
+    drawn = draw(bpy.types.EDITABLE_HUMANS_PT_main)
+    assert {"editable_humans.swap", "editable_humans.extract", "editable_humans.fit"} <= set(drawn["operators"])
+    assert any("features stored" in label for label in drawn["labels"])
+    geometry = np.random.default_rng(0).normal(size=(len(target.body.data.vertices), 32)).astype(np.float32)
+    avatars.by_name(avatar.name).write(geometry=geometry)
+    assert target.body.mode == "EDIT"
+    bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_array_equal(blender_data.read_codebook(target.body, "geometry"), geometry)
+
+
 def test_new_avatar_and_fit_buttons_pass_the_panel_settings(scene, checkpoint, installed):
     start = bpy.context.scene.editable_humans_new_avatar
     start.subject, start.seed_geometry, start.seed_texture = 1, 5, 7

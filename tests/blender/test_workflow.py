@@ -368,6 +368,14 @@ def test_cancel_leaves_everything_as_it_was(ops, installed, scan_path, monkeypat
         assert job.done and job.cancelled and job.result is None and job.error is None
         assert applied == []
         assert_unchanged(installed, before)
+    # Blender itself ends the modal handler (a file opened or a new one): cancel() stops the job.
+    esc_pressed.clear()
+    assert ops.extract(**COARSE) == {"RUNNING_MODAL"}
+    job = long_job.ACTIVE_JOB
+    started[-1].cancel(bpy.context)
+    esc_pressed.set()
+    assert job.wait(120) and job.cancelled and job.result is None and applied == []
+    assert_unchanged(installed, before)
 
 
 def test_second_long_job_is_refused(ops, installed, monkeypatch):

@@ -100,6 +100,10 @@ def test_textured_mesh_and_export(avatar, tmp_path):
     closed = trimesh.Trimesh(mesh.vertices, mesh.faces)
     closed.merge_vertices()  # seams split vertices; merged, the surface is one outward piece
     assert closed.volume > 0
+    # the copies of a seam vertex share one smooth normal (each chart's own would facet the seams)
+    _, first, welded = np.unique(mesh.vertices, axis=0, return_index=True, return_inverse=True)
+    assert len(first) < len(mesh.vertices)
+    np.testing.assert_allclose(mesh.normals, mesh.normals[first[welded.ravel()]], atol=1e-6)
     # each covered texel holds the RGB field at its 3D point on the surface
     rows, cols, face, bary = rasterize_uv(mesh.uv, mesh.faces, 128)
     points = np.einsum("nk,nkc->nc", bary, mesh.vertices[mesh.faces[face]])
@@ -114,7 +118,7 @@ def test_textured_mesh_and_export(avatar, tmp_path):
         # written Y up, so the scan loader (Y up by default) gives back the engine-frame surface
         back = load_scan(path, units="m")
         assert cKDTree(mesh.vertices).query(back.vertices)[0].max() < 1e-5
-    engine_frame = trimesh.load(export_mesh(mesh, tmp_path / "z_up.ply", up="z"), force="mesh")
+    engine_frame = trimesh.load(export_mesh(mesh, tmp_path / "z_up.ply", up="z"), force="mesh", process=False)
     assert np.allclose(engine_frame.vertices, mesh.vertices, atol=1e-6)
     with pytest.raises(ValueError, match="Cannot export"):
         export_mesh(mesh, tmp_path / "avatar.fbx")
@@ -154,6 +158,21 @@ def test_cancelled_extract_leaves_avatar_unchanged(avatar, monkeypatch):
     # The spy does see the stage in a run that is not closed.
     run_steps(extract_steps(avatar, voxel_size=0.03, atlas=False))
     assert meshed == [1]
+
+
+def test_subdivided_vertex_coloured_mesh(avatar):
+    from core.workflow.extract import ExtractOptions
+
+    coarse = run_steps(extract_steps(avatar, voxel_size=0.02, atlas=False))
+    fine = run_steps(extract_steps(avatar, voxel_size=0.02, atlas=False, subdivide=True))
+    assert len(fine.faces) == 4 * len(coarse.faces)
+    fine_sdf, coarse_sdf = (avatar.sdf(torch.as_tensor(m.vertices, dtype=avatar.body_vertices.dtype)).abs()
+                            for m in (fine, coarse))
+    # projected onto the zero level (a Newton step) instead of the grid's linear interpolation
+    assert fine_sdf.median() < 0.1 * coarse_sdf.median()
+    assert fine_sdf.quantile(0.99) <= coarse_sdf.quantile(0.99)
+    with pytest.raises(ValueError, match="atlas=False"):
+        ExtractOptions(subdivide=True)
 
 
 def test_grid_options_and_refusals(avatar):

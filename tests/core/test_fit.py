@@ -23,6 +23,28 @@ def _extract_metrics(checkpoint, anny, body_vertices, geometry, texture, scan):
     return surface_metrics(mesh.vertices, mesh.faces, scan.vertices, scan.faces, points=30_000)
 
 
+def test_fit_normal_gradient_is_autograd_with_the_blend_held_fixed(workflow_model, anny):
+    from core.query import BodyQuery
+    from core.workflow.fit import FixedLocal
+
+    checkpoint, _ = workflow_model
+    sdf_net, _ = checkpoint.decoders()
+    vertices = torch.as_tensor(anny.rest().vertices, dtype=torch.float32)
+    query = BodyQuery(vertices, anny.query_faces())
+    rng = np.random.default_rng(3)
+    x = vertices[rng.integers(0, len(vertices), 2000)] + torch.as_tensor(rng.normal(0, 0.01, (2000, 3)), dtype=torch.float32)
+    geometry = checkpoint.dictionary.geometry[0].float()
+    s, grad = FixedLocal(query, x, jacobian=True).sdf_and_grad(sdf_net, geometry, torch.arange(len(x)), with_grad=True)
+    # autograd from x through the local coordinates and the decoder, the blend's weights detached
+    x = x.clone().requires_grad_(True)
+    local = query.local_coords(x)
+    features = (geometry[local.vertex_ids] * local.bary.detach()[..., None]).sum(dim=1)
+    expected_s = sdf_net(features, local.uvd, local.n)[:, 0]
+    (expected,) = torch.autograd.grad(expected_s.sum(), x)
+    torch.testing.assert_close(s, expected_s, atol=1e-6, rtol=0)
+    torch.testing.assert_close(grad, expected, atol=1e-3 * expected.norm(dim=1).max().item(), rtol=1e-3)
+
+
 def test_fit_held_out_scan(workflow_model, held_out, anny):
     checkpoint, _ = workflow_model
     scan, body_vertices = held_out

@@ -53,7 +53,19 @@ class Avatar:
                     blender_data.write_codebook(self.body, kind, np.asarray(codebook, np.float32))
 
     def posed_body(self, context) -> np.ndarray:
-        """The body's vertices in the armature's current pose, armature space (M, 3)."""
+        """The body's vertices in the armature's current pose, armature space (M, 3), as Blender
+        evaluates them: refused when that is not the posed body itself."""
+        skinning = [m for m in self.body.modifiers if m.type == "ARMATURE" and m.object == self.armature]
+        if self.body.hide_viewport or not skinning or not skinning[0].show_viewport:
+            raise UserError(f"'{self.body.name}' is not posed in the viewport (the object is disabled in viewports, "
+                            f"or its Armature modifier is off or gone), so the engine would see the rest pose: "
+                            f"enable the object (Outliner, monitor icon) and its Armature modifier on "
+                            f"'{self.armature.name}', then run this again")
+        others = [m.name for m in self.body.modifiers if m.show_viewport and m not in skinning]
+        if others:
+            raise UserError(f"'{self.body.name}' has other modifiers on ({', '.join(others)}): the engine needs the "
+                            f"posed body itself. Turn them off in the viewport or remove them (the surface is "
+                            f"the mesh to refine)")
         return blender_data.evaluated_vertices(self.body, context.evaluated_depsgraph_get())
 
 

@@ -2,7 +2,7 @@
 from ..registration import register_classes, unregister_classes
 from .add_body import EDITABLE_HUMANS_OT_add_body
 from .avatar import EDITABLE_HUMANS_OT_new_avatar, EDITABLE_HUMANS_OT_sample
-from .extract import EDITABLE_HUMANS_OT_extract
+from .extract import EDITABLE_HUMANS_OT_export_surface, EDITABLE_HUMANS_OT_extract
 from .fit import EDITABLE_HUMANS_OT_fit, EDITABLE_HUMANS_OT_import_scan
 from .long_job import EDITABLE_HUMANS_OT_cancel_job
 from .paint import EDITABLE_HUMANS_OT_refit_texture, EDITABLE_HUMANS_OT_render_views
@@ -18,6 +18,7 @@ CLASSES = (
     EDITABLE_HUMANS_OT_render_views,
     EDITABLE_HUMANS_OT_refit_texture,
     EDITABLE_HUMANS_OT_extract,
+    EDITABLE_HUMANS_OT_export_surface,
     EDITABLE_HUMANS_OT_cancel_job,
 )
 

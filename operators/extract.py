@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import bpy
 import numpy as np
+from bpy_extras.io_utils import ExportHelper
 
+from .base import HardenedOperator, UserError
 from .long_job import LongJobOperator
 
 PREVIEW_VOXEL = 0.01  # metres
@@ -91,3 +93,49 @@ def remove_unused(mesh) -> None:
             for image in images:
                 if image.users <= 1:  # only its fake user
                     bpy.data.images.remove(image)
+
+
+class EDITABLE_HUMANS_OT_export_surface(HardenedOperator, ExportHelper):
+    """Export the active avatar's surface alone (its mesh, material and baked texture) with Blender's glTF or OBJ exporter"""
+
+    bl_idname = "editable_humans.export_surface"
+    bl_label = "Export Surface"
+    bl_options = {"REGISTER"}  # writes a file, changes no data
+    needs_engine = False
+
+    filename_ext = ".glb"
+    file_format: bpy.props.EnumProperty(name="Format", items=[
+        ("GLB", "glTF binary (.glb)", "Mesh, UVs and the baked texture in one file"),
+        ("OBJ", "Wavefront (.obj)", "Mesh and UVs, with an .mtl material and the texture image"),
+    ])
+    filter_glob: bpy.props.StringProperty(default="*.glb;*.obj", options={"HIDDEN"})
+
+    def check(self, context):
+        self.filename_ext = ".glb" if self.file_format == "GLB" else ".obj"
+        return ExportHelper.check(self, context)
+
+    def run(self, context):
+        from .. import avatars
+
+        avatar = avatars.active(context)
+        if avatar.surface is None:
+            raise UserError(f"'{avatar.armature.name}' has no surface yet: Extract Surface first (Humans > Output)")
+        path = bpy.path.ensure_ext(bpy.path.abspath(self.filepath), ".glb" if self.file_format == "GLB" else ".obj")
+        layer = context.view_layer
+        selected, active_object = [o for o in layer.objects if o.select_get()], layer.objects.active
+        for obj in selected:
+            obj.select_set(False)
+        avatar.surface.select_set(True)
+        layer.objects.active = avatar.surface
+        try:  # the exporters write the selection: only the surface
+            if self.file_format == "GLB":
+                bpy.ops.export_scene.gltf(filepath=path, export_format="GLB", use_selection=True)
+            else:
+                bpy.ops.wm.obj_export(filepath=path, export_selected_objects=True, path_mode="COPY")
+        finally:
+            avatar.surface.select_set(False)
+            for obj in selected:
+                obj.select_set(True)
+            layer.objects.active = active_object
+        self.report({"INFO"}, f"Exported '{avatar.surface.name}' to {path}")
+        return {"FINISHED"}

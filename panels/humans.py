@@ -1,4 +1,4 @@
-"""3D View sidebar, tab "Humans": the running job, then avatar, fit, edit, pose, paint and output
+"""3D View sidebar, tab "Humans": the running job, then avatar, fit, edit, paint, pose and output
 sections for the active avatar (state lives on its objects; the panel only shows it)."""
 import bpy
 
@@ -144,5 +144,5 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
             operator.quality = settings.quality
             row = body.row(align=True)
             row.enabled = avatar.surface is not None
-            row.operator("export_scene.gltf", text="glTF")
-            row.operator("wm.obj_export", text="OBJ")
+            row.operator("editable_humans.export_surface", text="glTF").file_format = "GLB"
+            row.operator("editable_humans.export_surface", text="OBJ").file_format = "OBJ"

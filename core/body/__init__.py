@@ -11,7 +11,7 @@ _BASE_NAMES = ("BodyModel", "RestPose", "FINE_PARTS", "COARSE_REGIONS")
 @functools.lru_cache(maxsize=None)
 def load_body(kind: str = "anny", **options):
     """The body model (a base.BodyModel) of this kind, built once per process and options.
-    smplx: folder=None (else $EDITABLE_HUMANS_SMPLX_DIR), gender="neutral", num_betas,
+    smplx: folder=None (else $EDITABLE_HUMANS_SMPLX_DIR, else <cache>/smplx), gender="neutral", num_betas,
     num_expressions. mesh: path= an .npz with mesh_body.NPZ_KEYS."""
     if kind == "anny":
         from .anny_body import AnnyBody

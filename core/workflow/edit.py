@@ -92,10 +92,11 @@ def swap(dst_geometry, dst_texture, src_geometry, src_texture, vertex_ids, geome
     for (dst, src), wanted in zip(pairs, (geometry, texture)):
         out = dst.clone()
         if wanted:
-            w = torch.as_tensor(weights[touched], dtype=dst.dtype)[:, None]
-            rows = torch.as_tensor(touched)
+            w = torch.as_tensor(weights[touched], dtype=dst.dtype, device=dst.device)[:, None]
+            rows = torch.as_tensor(touched, device=dst.device)
+            source = src.to(dst.device, dst.dtype)[rows]
             # w == 1 rows copy the source exactly (no rounding through the blend)
-            out[rows] = torch.where(w == 1, src[rows].to(dst.dtype), dst[rows] + w * (src[rows].to(dst.dtype) - dst[rows]))
+            out[rows] = torch.where(w == 1, source, dst[rows] + w * (source - dst[rows]))
         results.append(out)
     return _like(results[0], dst_geometry), _like(results[1], dst_texture)
 

@@ -8,8 +8,9 @@ reported separately. Normal consistency: mean |n . n'| (face normals at the samp
 closest point), averaged over both directions. F-score at tau = 1 cm (fraction, not %).
 
 Baselines on the same scans: the bare registered body, and SMPL+D (Alldieck et al. 2019 style):
-the body subdivided once, one free 3D offset per vertex fitted to the scan with a symmetric
-point-to-point loss and a Laplacian smoothness term, coloured per vertex from the scan.
+the body subdivided once, one free 3D offset per vertex fitted to the scan with a two-way loss
+(each vertex to its closest point on the scan, each scan sample to its nearest vertex) and a
+Laplacian smoothness term, coloured per vertex from the scan.
 """
 from __future__ import annotations
 
@@ -178,8 +179,15 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
         scan, registered = frames[0].load()
         body_vertices = registered.posed_vertices(body)
         name = f"{subject}/{frames[0].frame}"
-        started = time.perf_counter()
-        geometry, texture = run_steps(fit_scan_steps(checkpoint, body, scan, body_vertices, options=fit_options or FitOptions()))
+        fit = fit_scan_steps(checkpoint, body, scan, body_vertices, options=fit_options or FitOptions())
+        started = None  # the fit's time: from its first progress after the ground-truth sampling
+
+        def time_the_fit(progress):
+            nonlocal started
+            if started is None and "sampled" not in progress.values:
+                started = time.perf_counter()
+
+        geometry, texture = run_steps(fit, time_the_fit)
         fit_seconds = time.perf_counter() - started
         avatar = NeuralAvatar(torch.as_tensor(body_vertices, dtype=torch.float32), body.query_faces(), geometry, texture,
                               sdf_net, rgb_net)

@@ -82,9 +82,10 @@ class FitSamples:
         return cls(*(torch.from_numpy(np.array(a, np.float32)) for a in (truth.points, truth.sdf, rgb, truth.normals)))
 
 
-def frozen_decoders(model) -> tuple[FieldDecoder, FieldDecoder]:
-    """Copies of the SDF and RGB decoders with no parameter gradients, from a Checkpoint, a
-    NeuralAvatar or an (sdf, rgb) pair; the caller's modules are never touched."""
+def frozen_decoders(model, device: torch.device | str = "cpu") -> tuple[FieldDecoder, FieldDecoder]:
+    """Float32 copies on `device` of the SDF and RGB decoders with no parameter gradients, from
+    a Checkpoint, a NeuralAvatar (on any device) or an (sdf, rgb) pair; the caller's modules are
+    never touched. The fit runs on the CPU, where its samples and codebooks are."""
     if hasattr(model, "decoders"):
         pair = model.decoders()
     elif hasattr(model, "sdf_decoder"):
@@ -93,7 +94,7 @@ def frozen_decoders(model) -> tuple[FieldDecoder, FieldDecoder]:
         pair = tuple(copy.deepcopy(decoder) for decoder in model)
     for decoder in pair:
         decoder.requires_grad_(False).eval()
-    return pair[0].float(), pair[1].float()
+    return pair[0].float().to(device), pair[1].float().to(device)
 
 
 def mean_codebooks(checkpoint) -> tuple[torch.Tensor, torch.Tensor]:

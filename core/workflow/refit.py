@@ -137,6 +137,10 @@ class RefitOptions:
     min_steps: int = 40
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.pixels_per_step < 1:
+            raise ValueError(f"RefitOptions.steps and pixels_per_step must be >= 1: {self}")
+
 
 def _edited(views: PaintViews, edited_images) -> np.ndarray:
     edited = np.asarray(edited_images)
@@ -171,7 +175,7 @@ def refit_texture_steps(avatar, views: PaintViews, edited_images, only_changed: 
     device = avatar.body_vertices.device  # every tensor below lives with the avatar (CPU or GPU)
     points = torch.from_numpy(views.points[views.mask]).to(device)
     targets = torch.from_numpy(edited[views.mask]).to(device)
-    _, rgb_net = frozen_decoders(avatar)
+    _, rgb_net = frozen_decoders(avatar, device)
     local = FixedLocal(BodyQuery(avatar.body_vertices.detach().float(), avatar.faces), points, jacobian=False)
     texture = avatar.texture_codebook.detach().float().clone()
     if only_changed:

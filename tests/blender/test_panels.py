@@ -85,7 +85,7 @@ def test_main_panel_without_and_with_an_avatar(scene, checkpoint, installed):
     drawn = draw(bpy.types.EDITABLE_HUMANS_PT_main)
     for idname in ("editable_humans.sample", "editable_humans.fit", "editable_humans.swap",
                    "editable_humans.render_views", "editable_humans.refit_texture", "editable_humans.extract",
-                   "editable_humans.import_scan", "object.posemode_toggle", "export_scene.gltf", "wm.obj_export"):
+                   "editable_humans.import_scan", "object.posemode_toggle", "editable_humans.export_surface"):
         assert idname in drawn["operators"]
     assert {"swap_source", "swap_group", "vertex_groups", "quality", "scan_path"} <= set(drawn["props"])
     assert any("features stored" in label for label in drawn["labels"])

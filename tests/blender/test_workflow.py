@@ -282,13 +282,33 @@ def test_extraction_follows_the_pose_and_the_surface_follows_the_armature(ops, i
     assert np.percentile(distance_to(follows, new_body), 95) < 0.08
     assert np.abs(follows - vertices).max() > 0.2
 
-    # Blender's own exporters take the result.
-    bpy.context.view_layer.objects.active = surface
-    for obj in bpy.context.view_layer.objects:
-        obj.select_set(obj == surface)
-    assert bpy.ops.export_scene.gltf(filepath=str(tmp_path / "a.glb"), use_selection=True) == {"FINISHED"}
-    assert bpy.ops.wm.obj_export(filepath=str(tmp_path / "a.obj"), export_selected_objects=True) == {"FINISHED"}
-    assert (tmp_path / "a.glb").stat().st_size > 10_000 and (tmp_path / "a.obj").stat().st_size > 10_000
+    # Export Surface writes the surface alone through Blender's exporters, whatever is selected.
+    import trimesh
+
+    layer = bpy.context.view_layer
+    for obj in layer.objects:
+        obj.select_set(True)
+    layer.objects.active = armature
+    assert ops.export_surface(filepath=str(tmp_path / "a.glb"), file_format="GLB") == {"FINISHED"}
+    assert ops.export_surface(filepath=str(tmp_path / "a"), file_format="OBJ") == {"FINISHED"}
+    assert all(obj.select_get() for obj in layer.objects) and layer.objects.active == armature
+    triangles = sum(len(p.vertices) - 2 for p in surface.data.polygons)
+    (glb,) = trimesh.load(tmp_path / "a.glb").geometry.values()
+    assert len(glb.faces) == triangles and len(glb.vertices) >= len(surface.data.vertices)
+    assert len(trimesh.load(tmp_path / "a.obj", force="mesh", process=False).faces) == triangles
+
+
+def test_a_body_blender_does_not_pose_is_refused(ops, installed, monkeypatch):
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    body = parts(installed, armature).body
+    before = snapshot(installed)
+    body.modifiers[0].show_viewport = False
+    user_error(monkeypatch, ops.extract, "is not posed in the viewport", **COARSE)
+    body.modifiers[0].show_viewport = True
+    body.modifiers.new("Smooth", "SUBSURF")
+    user_error(monkeypatch, ops.extract, r"other modifiers on \(Smooth\)", **COARSE)
+    body.modifiers.remove(body.modifiers["Smooth"])
+    assert_unchanged(installed, before)
 
 
 def test_save_reload_extract_gives_the_same_surface(ops, installed, tmp_path):

@@ -63,6 +63,11 @@ def test_swap_refusals(anny):
         swap(a, a, a, a, [1], feather_rings=2)
     g, t = swap(a.numpy(), a.numpy(), a.numpy() + 1, a.numpy(), [3], texture=False)
     assert isinstance(g, np.ndarray) and g[3].min() == 1 and g.sum() == 32 and t.sum() == 0
+    # codebooks off the CPU (meta: a device without data) stay there, feathered or not
+    on_device = torch.zeros(anny.vertex_count, 32, device="meta")
+    for rings in (0, 2):
+        g, t = swap(on_device, on_device, on_device, on_device, [3], feather_rings=rings, faces=anny.faces)
+        assert g.device.type == t.device.type == "meta" and g.shape == on_device.shape
 
 
 def test_sample_codebooks_seeded_and_independent(workflow_model, anny):

@@ -186,6 +186,8 @@ def test_refit_cancel_and_refusals(avatar, views, adam_updates):
         next(refit_texture_steps(avatar, views, views.images))
     with pytest.raises(ValueError, match="render_paint_views made"):
         next(refit_texture_steps(avatar, views, views.images[:, :50]))
+    with pytest.raises(ValueError, match="pixels_per_step must be >= 1"):
+        RefitOptions(pixels_per_step=0)  # an empty batch would refit nothing with a NaN loss
     from core.workflow import repose
 
     moved = repose(avatar, avatar.body_vertices + 0.01)

@@ -104,10 +104,11 @@ class Registration:
     diagnostics: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
 
-    def to_json(self, bone_names: list[str]) -> dict:
+    def to_json(self, bone_names: list[str], file_up: str = "y") -> dict:
         """The parameter file written beside the registered body OBJ: the generator's Anny json
         layout ({"body": {"model", "shape", "pose": {"bones"}}}, core/scan/registration.py) plus
-        the root translation and the registration's diagnostics (docs/ARCHITECTURE.md)."""
+        the root translation, the up axis of the scan and body files, and the registration's
+        diagnostics (docs/ARCHITECTURE.md)."""
         from scipy.spatial.transform import Rotation
 
         rotvecs = Rotation.from_matrix(self.rotations).as_rotvec()
@@ -115,7 +116,7 @@ class Registration:
         return {
             "body": {"model": self.body_kind, "shape": self.shape,
                      "pose": {"bones": bones, "root_translation": [float(x) for x in self.translations[0]]}},
-            "registration": {"format": REGISTRATION_FORMAT, "scan_scale": self.scan_scale,
+            "registration": {"format": REGISTRATION_FORMAT, "scan_scale": self.scan_scale, "up": file_up,
                              "diagnostics": self.diagnostics, "warnings": self.warnings},
         }
 

@@ -71,7 +71,7 @@ def run(args) -> int:
     vertices = z_up_to_y_up(vertices) if args.up == "y" else vertices
     lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices] + [f"f {a} {b} {c}" for a, b, c in body.faces + 1]
     out.write_text("\n".join(lines) + "\n")
-    out.with_suffix(".json").write_text(json.dumps(result.to_json(body.bone_names), indent=1))
+    out.with_suffix(".json").write_text(json.dumps(result.to_json(body.bone_names, args.up), indent=1))
     for note in scan.notes + result.warnings:
         print(f"warning: {note}", file=sys.stderr)
     d = result.diagnostics

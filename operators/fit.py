@@ -79,17 +79,20 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
         body, model = engine.load()
         path = Path(bpy.path.abspath(self.filepath))
         steps, scan, registered = self.fit_job(model, body, path, None)
+        # The avatar's shape and pose, checked now: a bad registration file is refused before the fit.
+        params = registered.params if registered.kind == body.kind else {}
+        shape = body.check_shape(params.get("shape", {}))
+        pose = params.get("pose")
+        if pose is not None:
+            # Registrations write a root translation; the generator's bodies stand at the origin.
+            rotations = axis_angle_to_rotations(body, pose.get("bones", {}))
+            root_translation = pose.get("root_translation", (0.0, 0.0, 0.0))
 
         def apply(context, result):
             geometry, texture = result
-            params = registered.params if registered.kind == body.kind else {}
-            avatar = avatars.create(context, body, params.get("shape", {}), path.stem)
-            if "pose" in params:
-                pose = params["pose"]
-                # Registrations write a root translation; the generator's bodies stand at the origin.
-                blender_data.set_bone_poses(avatar.armature, body.bone_names,
-                                            axis_angle_to_rotations(body, pose.get("bones", {})),
-                                            pose.get("root_translation", (0.0, 0.0, 0.0)))
+            avatar = avatars.create(context, body, shape, path.stem)
+            if pose is not None:
+                blender_data.set_bone_poses(avatar.armature, body.bone_names, rotations, root_translation)
             else:
                 self.report({"WARNING"}, f"{path.name}: the registration has no {body.kind} pose parameters; the "
                                          f"avatar stands in the rest pose with the default shape")

@@ -29,15 +29,17 @@ class ScanRecord:
     body_params: Path | None
 
     def load(self, units: str = "auto") -> tuple[Scan, RegisteredBody | None]:
-        """The scan (engine frame) and its registered body, converted the same way."""
-        scan = load_scan(self.scan_path, units=units, up="y")
+        """The scan (engine frame) and its registered body, converted the same way. The files are
+        Y up unless the registration says otherwise (`python -m core register --up z`)."""
+        params = load_body_params(self.body_params) if self.body_params is not None else None
+        up = params.file_up if params is not None else "y"
+        scan = load_scan(self.scan_path, units=units, up=up)
         body = None
         if self.body_mesh is not None:
             raw = load_body_mesh(self.body_mesh, scale=1.0, up="z")  # raw file coordinates
             scale = UNIT_SCALE[units if units != "auto" else detect_units(raw.vertices, self.body_mesh.name)]
-            body = load_body_mesh(self.body_mesh, scale=scale, up="y")
-        if self.body_params is not None:
-            params = load_body_params(self.body_params)
+            body = load_body_mesh(self.body_mesh, scale=scale, up=up)
+        if params is not None:
             if body is None:
                 body = params
             else:

@@ -22,6 +22,7 @@ class RegisteredBody:
     vertices: np.ndarray | None = None  # (M, 3) posed, engine frame
     params: dict = field(default_factory=dict)
     source: Path | None = None
+    file_up: str = "y"  # up axis of the scan and body files it came with (`register --up`)
 
     def posed_vertices(self, body: BodyModel) -> np.ndarray:
         """Vertices from the mesh, or by posing the body model with the parameters."""
@@ -94,7 +95,10 @@ def load_body_params(path: str | Path) -> RegisteredBody:
         raise ValueError(f"{path.name}: body parameters must be .json, .npz or .pkl")
     if isinstance(data, dict) and isinstance(data.get("body"), dict) and "model" in data["body"]:
         params = data["body"]
-        return RegisteredBody(params["model"], params=params, source=path)
+        file_up = data.get("registration", {}).get("up", "y")
+        if file_up not in ("y", "z"):
+            raise ValueError(f"{path.name}: registration.up must be 'y' or 'z', got {file_up!r}")
+        return RegisteredBody(params["model"], params=params, source=path, file_up=file_up)
     if isinstance(data, dict) and any(k in data for k in SMPLX_KEYS):
         params = {k: np.asarray(v, dtype=np.float64) for k, v in data.items() if not isinstance(v, str)}
         for key, value in params.items():

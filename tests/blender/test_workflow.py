@@ -2,6 +2,7 @@
 extraction in a pose, undo, save/reload, cancel, and bad input (each refused with a message and
 no change)."""
 import importlib
+import json
 import shutil
 
 import numpy as np
@@ -449,6 +450,13 @@ def test_bad_scans_and_checkpoints_are_refused(ops, installed, scan_path, checkp
         lines.append(line)
     smpl.write_text("\n".join(lines) + "\n")
     user_error(monkeypatch, ops.import_scan, "is not registered to it", filepath=str(far / scan_path.name))
+    # A pose for a bone the body lacks: refused before the fit (no half-made avatar after it).
+    odd = tmp_path / "odd" / "0000"
+    shutil.copytree(scan_path.parent, odd)
+    params = json.loads(scan_path.with_suffix(".json").read_text())
+    params["body"]["pose"]["bones"]["tail01"] = [0.0, 0.0, 0.5]
+    odd.joinpath(scan_path.with_suffix(".json").name).write_text(json.dumps(params))
+    user_error(monkeypatch, ops.import_scan, "Pose names bone 'tail01'", filepath=str(odd / scan_path.name))
     # Missing, and made for another body topology.
     monkeypatch.setenv("EDITABLE_HUMANS_CHECKPOINT", str(tmp_path / "none.safetensors"))
     user_error(monkeypatch, ops.new_avatar, "No model checkpoint at .*none.safetensors.*Preferences")

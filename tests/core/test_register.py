@@ -134,3 +134,12 @@ def test_register_command_params_imply_the_params_start(body, walking, tmp_path,
     result = json.loads((tmp_path / "body.json").read_text())
     error = np.linalg.norm(Registration.from_json(result, body).vertices - truth["vertices"], axis=1).mean()
     assert error < 0.02, f"mean vertex error {100 * error:.2f} cm"
+    # The files are Z up, and say so: a fit or import reads scan and body upright, as registered.
+    from core.scan.layouts import scan_record
+
+    assert result["registration"]["up"] == "z"
+    for suffix in (".obj", ".json"):
+        (tmp_path / f"body{suffix}").rename(tmp_path / f"scan_smpl{suffix}")
+    scan, registered = scan_record(tmp_path / "scan.obj").load()
+    np.testing.assert_allclose(scan.vertices, vertices, atol=1e-5)
+    assert np.linalg.norm(registered.posed_vertices(body) - truth["vertices"], axis=1).mean() < 0.02

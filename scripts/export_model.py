@@ -23,6 +23,8 @@ def main() -> int:
     parser.add_argument("target", type=Path)
     parser.add_argument("--entries", type=int, default=3, help="dictionary entries to keep (default 3)")
     args = parser.parse_args()
+    if args.entries < 1:
+        parser.error(f"--entries must be >= 1 (New Avatar starts from an entry), got {args.entries}")
     checkpoint = load_checkpoint(args.source)
     if not checkpoint.pca:
         raise SystemExit(f"{args.source} has no PCA statistics (trained on < 2 subjects): sampling would not work")

@@ -25,8 +25,9 @@ for branch in adv no_adv; do
   cp "$WORK/run_base/train_state.pt" "$WORK/run_$branch/train_state.pt"
 done
 $PY -m core train $COMMON --out "$WORK/run_adv" --resume --steps "$TOTAL" --adversarial-from-epoch 0 &
+adv=$!
 $PY -m core train $COMMON --out "$WORK/run_no_adv" --resume --steps "$TOTAL" --adversarial-from-epoch -1
-wait
+wait "$adv"  # a failed branch stops the script (a bare wait returns 0)
 # 4. Long stage: the branch with the 2D stage continued (same preset and options), with a
 #    learning-rate decay at its end.
 mkdir -p "$WORK/run_long"

@@ -95,8 +95,9 @@ class PathLengthRegularizer:
         self.decay = decay
         self.mean_length = 0.0
 
-    def __call__(self, images: torch.Tensor, coefficients: torch.Tensor) -> torch.Tensor:
-        noise = torch.randn_like(images) / math.sqrt(images.shape[-2] * images.shape[-1])
+    def __call__(self, images: torch.Tensor, coefficients: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """`generator` (CPU) draws the image noise: seeded per step, so a resumed run draws the same."""
+        noise = torch.randn(images.shape, generator=generator).to(images) / math.sqrt(images.shape[-2] * images.shape[-1])
         (gradient,) = torch.autograd.grad((images * noise).sum(), coefficients, create_graph=True)
         lengths = (gradient.pow(2).sum(dim=-1) + 1e-12).sqrt()  # eps: finite gradient at length 0
         target = self.mean_length + self.decay * (lengths.mean().item() - self.mean_length)

@@ -64,25 +64,30 @@ def run(args: argparse.Namespace) -> int:
                                           resolution=config.render_resolution),
                       lambda p: say(f"  {p}", flush=True))
     trainer = Trainer(scans, body, config, args.out, device=device, distributed=distributed)
-    if args.resume:
-        trainer.load_state_dict(torch.load(resume_path(args.out), weights_only=False))
+    if args.resume:  # onto this run's device, wherever the state was saved
+        trainer.load_state_dict(torch.load(resume_path(args.out), map_location=trainer.device, weights_only=False))
         say(f"Resumed at step {trainer.step}")
     total = args.steps if args.steps is not None else config.epochs * trainer.steps_per_epoch
     say(f"Training {len(scans)} scans of {len(trainer.geometry)} subjects, {total} steps "
         f"({trainer.steps_per_epoch}/epoch), preset '{config.preset}', on {device} x {distributed.world}")
     bar = _progress_bar(total, trainer.step) if distributed.is_main else None
-    # SIGTERM (a cluster's time limit, `kill`) saves like Ctrl-C does.
-    signal.signal(signal.SIGTERM, _interrupt)
+    stop = StopRequest()
     try:
-        for progress in trainer.run(total):
-            if bar is not None:
-                bar.set_postfix({k: f"{v:.3g}" for k, v in progress.values.items()}, refresh=False)
-                bar.update(1)
-            elif distributed.is_main and progress.step % config.log_every == 0:
-                say(str(progress), flush=True)
-    except KeyboardInterrupt:
+        with stop:
+            for progress in trainer.run(total):
+                if bar is not None:
+                    bar.set_postfix({k: f"{v:.3g}" for k, v in progress.values.items()}, refresh=False)
+                    bar.update(1)
+                elif distributed.is_main and progress.step % config.log_every == 0:
+                    say(str(progress), flush=True)
+                if trainer.on_any_rank(stop.requested):  # between steps, where the state is whole
+                    if distributed.is_main:
+                        say(f"\nStopped at step {trainer.step}: saved {trainer.save()}; continue with --resume")
+                    return 130
+    except KeyboardInterrupt:  # a second Ctrl-C or SIGTERM: at once, mid-step, so nothing is saved
         if distributed.is_main:
-            say(f"\nInterrupted at step {trainer.step}: saved {trainer.save()}; continue with --resume")
+            say(f"\nInterrupted during step {trainer.step + 1}: nothing saved; --resume continues from the "
+                f"last state saved in {args.out}, if any")
         return 130
     except TrainingDiverged as error:  # nothing saved: the last saved state is the good one
         print(f"\n{error}", file=sys.stderr)
@@ -102,8 +107,28 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
+class StopRequest:
+    """Ctrl-C or SIGTERM (a cluster's time limit, `kill`) asks training to stop after the step
+    under way, which is then saved whole; a second one stops at once (KeyboardInterrupt)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict = {}
+
+    def __enter__(self) -> "StopRequest":
+        self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print(f"\n{signal.Signals(signum).name}: stopping after this step (again: stop at once, unsaved)",
+              file=sys.stderr, flush=True)
 
 
 def _progress_bar(total: int, start: int):

@@ -55,6 +55,9 @@ class TrainConfig:
             raise ValueError(f"batch_size, points_per_scan must be >= 1 and epochs >= 0: {self}")
         if self.lr_half_life_steps < 1 or (self.lr_decay_from_step or 0) < 0:
             raise ValueError(f"lr_half_life_steps must be >= 1 and lr_decay_from_step >= 0: {self}")
+        counts = ("patches_per_step", "adversarial_every", "regularize_every", "log_every", "checkpoint_every")
+        if any(getattr(self, name) < 1 for name in counts):
+            raise ValueError(f"{', '.join(counts)} must be >= 1: {self}")
         if self.patch_size < 8 or self.patch_size & (self.patch_size - 1):
             raise ValueError(f"patch_size must be a power of two >= 8, got {self.patch_size}")
 
@@ -79,7 +82,8 @@ class TrainConfig:
 
 
 PRESETS = {
-    # The official release's config: what its published checkpoints were trained with.
+    # The official release's configuration values (weights, rates, batch, PCA, 2D stage); the
+    # loss formulas differ in places (docs/ARCHITECTURE.md, Training).
     "official": TrainConfig(),
     # The paper's Supp. B.4: lambda_sdf 1e3, lambda_rgb 1e2, lambda_n 1e-2 (inside L_sdf),
     # lambda_reg 1e-3, lambda_path 2, R1 gamma 10, Adam lr 1e-3 betas (0, 0.99), batch 8, PCA 16/8.

@@ -49,7 +49,7 @@ class Camera:
                             centre + self.focal * local[:, 0] / local[:, 2]], dim=1)
 
     def to_camera(self, vectors: torch.Tensor) -> torch.Tensor:
-        return vectors @ self.rotation.T
+        return vectors @ self.rotation.T.to(vectors)
 
 
 def ring_cameras(centre: torch.Tensor, distance: float = 2.0, resolution: int = 256, fov_degrees: float = 60.0) -> list[Camera]:
@@ -110,14 +110,14 @@ def march(sdf: Callable[[torch.Tensor], torch.Tensor], origins: torch.Tensor, di
     """First outside-to-inside sign change of `sdf` along each ray between near and far (N,):
     (surface points (N, 3), hit mask (N,)). No gradient."""
     with torch.no_grad():
-        steps = torch.linspace(0.0, 1.0, samples)
+        steps = torch.linspace(0.0, 1.0, samples, device=origins.device)
         depths = near[:, None] + (far - near)[:, None] * steps[None]  # (N, S)
         points = origins[:, None] + depths[..., None] * directions[:, None]
         values = sdf(points.reshape(-1, 3)).reshape(len(origins), samples)
         crossing = (values[:, :-1] > 0) & (values[:, 1:] <= 0)
         hit = crossing.any(dim=1)
         first = crossing.float().argmax(dim=1)
-        rows = torch.arange(len(origins))
+        rows = torch.arange(len(origins), device=origins.device)
         v0, v1 = values[rows, first], values[rows, first + 1]
         d0, d1 = depths[rows, first], depths[rows, first + 1]
         depth = d0 + (d1 - d0) * v0 / (v0 - v1).clamp_min(1e-9)  # secant step to the zero
@@ -127,7 +127,7 @@ def march(sdf: Callable[[torch.Tensor], torch.Tensor], origins: torch.Tensor, di
 
 def finite_difference_normals(sdf: Callable[[torch.Tensor], torch.Tensor], points: torch.Tensor, eps: float = 2e-3) -> torch.Tensor:
     """Unit normals from central differences of the SDF (differentiable in the SDF's parameters)."""
-    offsets = eps * torch.eye(3, dtype=points.dtype)
+    offsets = eps * torch.eye(3, dtype=points.dtype, device=points.device)
     shifted = torch.cat([points[:, None] + offsets, points[:, None] - offsets], dim=1)  # (N, 6, 3)
     values = sdf(shifted.reshape(-1, 3)).reshape(len(points), 2, 3)
     gradient = values[:, 0] - values[:, 1]

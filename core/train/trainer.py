@@ -7,7 +7,9 @@ repeats an uninterrupted one bit for bit and every rank of a distributed run agr
 batch. Distributed runs split each global batch over the ranks and sum the gradients with one
 all-reduce (the DistributedDataParallel scheme, done by hand because the normal loss needs a
 double backward, which the DDP wrapper does not support); the loss is normalised by the global
-batch, so K ranks compute exactly what one process computes on the whole batch.
+batch, so for the 3D losses K ranks compute exactly what one process computes on the whole
+batch. The 2D stage differs: each rank with a scan renders one (one process renders one in
+all), and each rank keeps its own running mean of the path lengths (rank 0's is saved).
 """
 from __future__ import annotations
 
@@ -254,10 +256,11 @@ class Trainer:
             local = query.local_coords(x)
             return self.sdf_decoder(blend(geometry, local), local.uvd, local.n)[:, 0]
 
+        # Cameras and pixels on the CPU (like the real views); the rays go to the training device.
         vertices = scan.body_vertices.float()
         joints = approximate_joints(vertices, self.body.skin_indices, self.body.skin_weights, self._patch_bones)
         cameras = ring_cameras(vertices.mean(0), resolution=scan.real_views.shape[-1])
-        low, high = vertices.min(0).values - 0.15, vertices.max(0).values + 0.15
+        low, high = (bound.to(self.device) for bound in (vertices.min(0).values - 0.15, vertices.max(0).values + 0.15))
         real, fake = [], []
         for _ in range(cfg.patches_per_step):
             view = int(torch.randint(len(cameras), (1,), generator=generator))
@@ -265,7 +268,7 @@ class Trainer:
             camera = cameras[view]
             rows, cols = patch_pixels(camera.project(joints[joint:joint + 1])[0], cfg.patch_size, camera.resolution)
             real.append(scan.real_views[view][:, rows, cols])
-            origins, directions = camera.rays(rows, cols)
+            origins, directions = (rays.to(self.device) for rays in camera.rays(rows, cols))
             near, far = _box_interval(origins, directions, low, high)
             points, hit = march(sdf, origins, directions, near, far)
             local = query.local_coords(points)
@@ -311,7 +314,7 @@ class Trainer:
         if index is None:
             return {"d_loss": 0.0, "g_loss": 0.0, "path": 0.0}
         g_loss = generator_loss(self.colour_discriminator(fake[:, :3])) + generator_loss(self.normal_discriminator(fake[:, 3:]))
-        path = self.path_length(fake, latent) if regularize else torch.zeros(())
+        path = self.path_length(fake, latent, _generator(cfg.seed, 6, self.step, index)) if regularize else torch.zeros(())
         (cfg.w_adversarial * g_loss + lazy * cfg.w_path * path).div(share).backward()
         for disc in (self.colour_discriminator, self.normal_discriminator):
             disc.zero_grad(set_to_none=False)  # the generator step must not train D
@@ -358,6 +361,16 @@ class Trainer:
             self.check_replicas()
         if self.dist.is_main:
             self.save()
+
+    def on_any_rank(self, flag: bool) -> bool:
+        """Whether flag is set on any rank (every rank gets the same answer)."""
+        if self.dist.world == 1:
+            return flag
+        import torch.distributed as dist
+
+        value = torch.tensor([float(flag)], device=self.device)
+        dist.all_reduce(value, op=dist.ReduceOp.MAX)
+        return bool(value.item())
 
     def check_replicas(self) -> None:
         """Every rank must end with rank 0's weights; raise if any parameter differs."""

@@ -136,6 +136,31 @@ def test_torchrun_two_gloo_ranks_match_one_process(scans, anny, synth_dir, tmp_p
         assert 0 < moved <= 3 * 3 * config.lr_decoder, (name, moved)
 
 
+def test_sigterm_stops_after_a_whole_step_that_resumes(synth_dir, tmp_path):
+    """SIGTERM (a cluster's time limit) mid-run: the step under way finishes, is saved, exit 130."""
+    import signal
+    import time
+
+    command = [sys.executable, "-m", "core", "train", "--data", str(synth_dir), "--out", str(tmp_path / "run"),
+               "--steps", "100000", "--batch-size", "1", "--points-per-scan", "512", "--adversarial-from-epoch",
+               "-1", "--budget-mb", "1"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    for line in process.stdout:  # plain log lines (no terminal): training has started once one shows a step
+        lines.append(line)
+        if line.startswith("Training "):
+            time.sleep(3)
+            process.send_signal(signal.SIGTERM)
+            break
+    output = "".join(lines) + process.communicate(timeout=120)[0]
+    assert process.returncode == 130, output
+    assert "SIGTERM: stopping after this step" in output and "continue with --resume" in output
+    state = torch.load(tmp_path / "run" / "train_state.pt", weights_only=False)
+    stopped = int(output.split("Stopped at step ")[1].split(":")[0])
+    assert state["step"] == stopped > 0
+
+
 def test_config_presets_and_overrides(tmp_path):
     assert load_config().preset == "official" and load_config().w_sdf == 100.0
     paper = load_config(preset="paper")
@@ -147,3 +172,5 @@ def test_config_presets_and_overrides(tmp_path):
     assert (from_file.preset, from_file.epochs, from_file.points_per_scan, from_file.w_sdf) == ("paper", 3, 512, 1e3)
     with pytest.raises(ValueError, match="Unknown training option"):
         load_config(learning_rate=1.0)
+    with pytest.raises(ValueError, match="checkpoint_every must be >= 1"):
+        load_config(checkpoint_every=0)  # a modulo by zero after the first step otherwise

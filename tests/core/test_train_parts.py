@@ -65,8 +65,12 @@ def test_discriminator_losses_r1_and_path_length_behave():
     regularizer = PathLengthRegularizer(decay=1.0)  # decay 1: the target is this batch's mean length
     coefficients = torch.randn(4, 3, requires_grad=True)
     images = torch.einsum("bc,chw->bhw", coefficients, torch.randn(3, 8, 8)).unsqueeze(1)
-    term = regularizer(images, coefficients)
+    term = regularizer(images, coefficients, torch.Generator().manual_seed(1))
     assert torch.isfinite(term) and term >= 0 and regularizer.mean_length > 0
+    # The noise comes from the given generator alone (a resumed run draws the same), not torch's global RNG.
+    again = PathLengthRegularizer(decay=1.0)
+    torch.manual_seed(123)
+    torch.testing.assert_close(again(images, coefficients, torch.Generator().manual_seed(1)), term)
     # With the running mean at 0 (decay 0) the penalty is E|J^T y|^2: it grows with the generator's
     # gain, so minimising it pulls path lengths towards the target.
     gain = torch.tensor(1.0, requires_grad=True)
@@ -76,7 +80,8 @@ def test_discriminator_losses_r1_and_path_length_behave():
         torch.manual_seed(5)
         at_zero = PathLengthRegularizer(decay=0.0)
         coefficients = torch.randn(4, 3, requires_grad=True)
-        penalties.append(at_zero(gain * scale * torch.einsum("bc,chw->bhw", coefficients, pattern)[:, None], coefficients))
+        penalties.append(at_zero(gain * scale * torch.einsum("bc,chw->bhw", coefficients, pattern)[:, None], coefficients,
+                                 torch.Generator().manual_seed(6)))
     torch.testing.assert_close(penalties[1], 4 * penalties[0], rtol=1e-4, atol=0)
     (gradient,) = torch.autograd.grad(penalties[0], gain)
     assert gradient > 0

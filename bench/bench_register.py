@@ -82,7 +82,7 @@ def bench_case(body, seed: int, pose: str, checkpoint=None, fit: FitSettings | N
             result = register(vertices, faces, body)
     except RegistrationError as error:  # a refused person scan is a failed case, not a crash
         return {"seed": seed, "pose": pose, "garments": truth["garments"], "refused": str(error),
-                "vertex_error_m": float("nan"), "joint_error_m": float("nan"),
+                "vertex_error_m": None, "joint_error_m": None,
                 "seconds": round(time.perf_counter() - start, 2), "meets_targets": False}
     seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu
     vertex_error = float(np.linalg.norm(result.vertices - truth["vertices"], axis=1).mean())
@@ -114,7 +114,7 @@ def main() -> None:
     parser.add_argument("--voxel", type=float, default=0.01, help="extraction voxel size in metres (criterion)")
     parser.add_argument("--no-codebook", action="store_true", help="skip the codebook criterion")
     args = parser.parse_args()
-    print(json.dumps(run(args), indent=1))
+    print(json.dumps(run(args), indent=1, allow_nan=False))
 
 
 def run(args) -> dict:
@@ -139,11 +139,14 @@ def run(args) -> dict:
         seed, pose = case.split(":")
         cases.append(bench_case(body, int(seed), pose, checkpoint, FitSettings(args.fit_steps, args.fit_points, args.voxel)))
         print(json.dumps(cases[-1]), file=sys.stderr, flush=True)
-    summary = {k: round(float(np.mean([c[k] for c in cases])), 5) for k in ("vertex_error_m", "joint_error_m", "seconds")}
+    registered = [c for c in cases if "refused" not in c]  # a refused case has no errors to average (null)
+    summary = {k: round(float(np.mean([c[k] for c in registered])), 5) if registered else None
+               for k in ("vertex_error_m", "joint_error_m")}
+    summary["seconds"] = round(float(np.mean([c["seconds"] for c in cases])), 5)
     summary["max_seconds"] = max(c["seconds"] for c in cases)
     if checkpoint is not None:
         ratios = [c["codebook"]["ratio"] for c in cases if "codebook" in c]
-        summary["max_chamfer_ratio"] = max(ratios) if ratios else float("nan")
+        summary["max_chamfer_ratio"] = max(ratios) if ratios else None
     summary["all_meet_targets"] = all(c["meets_targets"] for c in cases)
     return {
         "bench": "register", "machine": f"{platform.machine()}, {os.cpu_count()} CPUs (shared)",

@@ -34,7 +34,7 @@ import torch
 
 from .body.base import BodyModel, RestPose
 from .progress import Progress, Steps, run_steps
-from .scan.io import UNIT_SCALE, detect_units
+from .scan.io import UNIT_SCALE, detect_units, signed_volume
 
 # The bones registration moves, per body kind; all other bones keep their initial local pose.
 MAJOR_BONES = {
@@ -334,8 +334,7 @@ def _prepare_scan(vertices: np.ndarray, faces: np.ndarray, notes: list[str],
     edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
     _, edge_count = np.unique(edges, axis=0, return_counts=True)
     closed = bool((edge_count == 2).all())
-    volume = np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])).sum() / 6.0
-    if volume < 0:
+    if signed_volume(vertices, faces) < 0:
         cross = -cross
         notes.append("the scan's triangles face inwards; their orientation was flipped for registration")
     if not closed:

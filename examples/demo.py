@@ -52,6 +52,16 @@ def core_command(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "core", *args], cwd=ROOT, check=True)
 
 
+def use_engine_cache() -> None:
+    """The engine's own cache folder for the generator's subprocesses and the installed extension
+    alike (else the extension builds Anny, ~1 min and ~800 MB, again in its user folder)."""
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    from core.paths import cache_root
+
+    os.environ.setdefault("EDITABLE_HUMANS_CACHE", str(cache_root()))
+
+
 def install_extension(extension_dir: Path):
     import bpy
 
@@ -133,6 +143,7 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     # Keep Blender's user folders inside out/ so the demo never touches a real Blender set-up.
     os.environ.setdefault("BLENDER_USER_RESOURCES", str(out / "blender_user"))
+    use_engine_cache()
     import bpy
 
     package = install_extension(args.extension_dir.resolve())

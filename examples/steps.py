@@ -13,7 +13,9 @@ Painting itself happens in Blender's Image Editor on the images `paint` made, sa
 from __future__ import annotations
 
 import argparse
+import atexit
 import os
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -44,10 +46,13 @@ def parse_args() -> argparse.Namespace:
 
 def main() -> int:
     args = parse_args()
-    os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="editable_humans_blender_"))
-    import bpy
+    if "BLENDER_USER_RESOURCES" not in os.environ:  # a throw-away Blender set-up, removed at exit
+        os.environ["BLENDER_USER_RESOURCES"] = tempfile.mkdtemp(prefix="editable_humans_blender_")
+        atexit.register(shutil.rmtree, os.environ["BLENDER_USER_RESOURCES"], ignore_errors=True)
+    from demo import install_extension, use_engine_cache
 
-    from demo import install_extension
+    use_engine_cache()
+    import bpy
 
     package = install_extension(args.extension_dir.resolve())
     if args.checkpoint:

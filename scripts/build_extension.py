@@ -19,11 +19,14 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-# pip platform tags for each Blender platform name
+# pip platform tags each Blender platform runs (pip matches a wheel's tag exactly): Blender 5.0
+# on Linux needs glibc 2.28, so wheels built for older glibc (2_17 = manylinux2014) run too,
+# and some pinned packages (safetensors, xatlas) publish only those.
 PIP_PLATFORMS = {
-    "linux-x64": "manylinux_2_28_x86_64",
-    "windows-x64": "win_amd64",
-    "macos-arm64": "macosx_11_0_arm64",
+    "linux-x64": ["manylinux_2_28_x86_64", "manylinux_2_27_x86_64", "manylinux_2_24_x86_64",
+                  "manylinux_2_17_x86_64", "manylinux2014_x86_64"],
+    "windows-x64": ["win_amd64"],
+    "macos-arm64": ["macosx_11_0_arm64"],
 }
 sys.path.insert(0, str(ROOT))
 from dependencies import ENGINE_PACKAGES  # noqa: E402  (plain module: no bpy, no package import)
@@ -59,7 +62,8 @@ def stage_with_wheels(stage: Path, platforms: list[str]) -> None:
     for platform in platforms:
         subprocess.run(
             [sys.executable, "-m", "pip", "download", "--only-binary=:all:", "--python-version", "3.11",
-             "--platform", PIP_PLATFORMS[platform], "--dest", str(wheels_dir), *WHEEL_REQUIREMENTS],
+             *(f"--platform={tag}" for tag in PIP_PLATFORMS[platform]), "--dest", str(wheels_dir),
+             *WHEEL_REQUIREMENTS],
             check=True,
         )
     for bundled in wheels_dir.glob("numpy-*.whl"):  # Blender ships its own numpy

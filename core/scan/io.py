@@ -189,13 +189,17 @@ def _merge(meshes, path: Path, notes: list[str]):
         colors = None
         if visual.kind == "vertex":
             colors = np.asarray(visual.vertex_colors)[:, :3].astype(np.float32) / 255.0
+        elif "color" in mesh.vertex_attributes:  # OBJ "v x y z r g b" beside UVs (the texture may be missing)
+            raw = np.asarray(mesh.vertex_attributes["color"], dtype=np.float32)[:, :3]
+            colors = raw / 255.0 if raw.max() > 1.0 else raw
         parts.append((np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64),
                       None if uv is None else np.asarray(uv, dtype=np.float64), image, colors))
     textured = [p for p in parts if p[3] is not None]
     if not textured and any(p[2] is not None for p in parts):
         missing = _referenced_textures(path)
-        _warn(notes, f"{path.name}: texture {missing or '(none named)'} not found or unreadable; "
-                     f"colours fall back to {'vertex colours' if any(p[4] is not None for p in parts) else 'grey'}")
+        _warn(notes, f"{path.name}: texture {missing or '(none named)'} not found or unreadable (put the image "
+                     f"beside the file, with the name its material gives, forward slashes); colours fall back to "
+                     f"{'vertex colours' if any(p[4] is not None for p in parts) else 'grey'}")
     if textured and len(textured) < len(parts):
         _warn(notes, f"{path.name}: {len(parts) - len(textured)} untextured part(s) are painted grey")
     images = [np.asarray(p[3].convert("RGB")) for p in textured]
@@ -213,9 +217,13 @@ def _merge(meshes, path: Path, notes: list[str]):
             im = images[image_index]
             image_index += 1
             atlas[offset: offset + im.shape[0], : im.shape[1]] = im
-            u = np.mod(uv[:, 0], 1.0) * im.shape[1] / width
-            v = 1.0 - (offset + (1.0 - np.mod(uv[:, 1], 1.0)) * im.shape[0]) / height
-            corner_uv = np.stack([u, v], axis=1)[faces]
+            # Tiled UVs come back into [0, 1] a whole face at a time (a per-corner wrap would tear a
+            # face that touches u or v = 1 across the texture), then into this image's atlas strip.
+            corner = uv[faces]
+            corner = np.clip(corner - np.floor(corner.min(axis=1, keepdims=True)), 0.0, 1.0)
+            u = corner[..., 0] * im.shape[1] / width
+            v = 1.0 - (offset + (1.0 - corner[..., 1]) * im.shape[0]) / height
+            corner_uv = np.stack([u, v], axis=-1)
             offset += im.shape[0]
         elif atlas is not None:
             corner_uv[:] = [0.5 * 8 / width, 4.0 / height]  # the grey strip at the bottom
@@ -263,8 +271,15 @@ def _weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return vertices[first[order]], rank[inverse.ravel()][faces]
 
 
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """The volume a closed triangle mesh encloses: > 0 when its triangles face outwards."""
+    corners = vertices[faces]
+    return float(np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])).sum() / 6.0)
+
+
 def clean_scan(scan: Scan) -> Scan:
-    """Refuse empty meshes and bad indices; drop degenerate triangles with a warning."""
+    """Refuse empty meshes and bad indices; drop degenerate triangles and turn an inside-out scan
+    (inward triangles, as after a mirrored export) outwards, with a warning."""
     name = scan.source.name if scan.source else "scan"
     if len(scan.faces) == 0 or len(scan.vertices) < 3:
         raise ValueError(f"{name}: the mesh is empty ({len(scan.vertices)} vertices, {len(scan.faces)} faces): "
@@ -283,6 +298,14 @@ def clean_scan(scan: Scan) -> Scan:
         scan.faces = scan.faces[~bad]
         if scan.face_uvs is not None:
             scan.face_uvs = scan.face_uvs[~bad]
+    # Inward triangles would make every sign wrong (the winding number is -1 inside). Only a clearly
+    # negative volume counts: an open or partial scan's volume says little about its orientation.
+    box = float(np.prod(np.ptp(scan.vertices, axis=0)))
+    if signed_volume(scan.vertices, scan.faces) < -0.05 * box:
+        _warn(scan.notes, f"{name}: the triangles face inwards (the mesh is inside out); turned to face outwards")
+        scan.faces = scan.faces[:, ::-1].copy()
+        if scan.face_uvs is not None:
+            scan.face_uvs = scan.face_uvs[:, ::-1].copy()
     return scan
 
 

@@ -100,7 +100,14 @@ def load_body_params(path: str | Path) -> RegisteredBody:
             raise ValueError(f"{path.name}: registration.up must be 'y' or 'z', got {file_up!r}")
         return RegisteredBody(params["model"], params=params, source=path, file_up=file_up)
     if isinstance(data, dict) and any(k in data for k in SMPLX_KEYS):
-        params = {k: np.asarray(v, dtype=np.float64) for k, v in data.items() if not isinstance(v, str)}
+        params = {}
+        for key, value in data.items():  # numbers only: fits also store gender strings, names, dicts
+            try:
+                array = np.asarray(value)
+            except ValueError:  # ragged nested lists
+                continue
+            if array.dtype.kind in "biuf":
+                params[key] = array.astype(np.float64)
         for key, value in params.items():
             if not np.isfinite(value).all():
                 raise ValueError(f"{path.name}: SMPL-X parameter '{key}' holds NaN or infinite values: "

@@ -275,9 +275,9 @@ def project_to_surface(avatar, vertices: np.ndarray, iterations: int = 1) -> np.
 
 def _orient_outward(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Flip all faces if the mesh's signed volume is negative (a consistently wound closed mesh)."""
-    corners = vertices[faces]
-    volume = np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])).sum() / 6
-    return faces if volume >= 0 else faces[:, ::-1].copy()
+    from ..scan.io import signed_volume
+
+    return faces if signed_volume(vertices, faces) >= 0 else faces[:, ::-1].copy()
 
 
 def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray]:

@@ -254,9 +254,65 @@ def test_registered_body_errors_say_how_to_register_again(tmp_path, anny):
     (tmp_path / "other.json").write_text(json.dumps({"height": 1.7}))
     with pytest.raises(ValueError, match=f"neither Anny parameters nor SMPL-X parameters .*: {again}"):
         load_body_params(tmp_path / "other.json")
+    # SMPL-X fits that also store strings (gender) or nested values: only the numbers are read
+    np.savez(tmp_path / "smplx_param.npz", betas=np.ones(10), body_pose=np.zeros(63), gender="male")
+    assert set(load_body_params(tmp_path / "smplx_param.npz").params) == {"betas", "body_pose"}
+    (tmp_path / "fit.json").write_text(json.dumps({"betas": [0.5] * 10, "gender": "female", "extra": {"a": 1}}))
+    assert load_body_params(tmp_path / "fit.json").params["betas"].tolist() == [0.5] * 10
     smplx = RegisteredBody("smplx", params={"betas": np.zeros(10)}, source=tmp_path / "fit.json")
     with pytest.raises(ValueError, match=f"for a 'smplx' body, not 'anny': put the registered mesh beside them "
                                          rf"\(<stem>_smpl.obj, or mesh_smplx.obj for THuman2.0\), or {again} --body anny"):
         smplx.posed_vertices(anny)
     with pytest.raises(ValueError, match="for a 'smplx' body, not anny: pass --body smplx, or start from anny"):
         Registration.from_json({"body": {"model": "smplx"}}, anny)
+
+
+def test_an_inside_out_scan_is_turned_outwards(tmp_path):
+    """A closed scan with inward triangles (a mirrored export) loads facing out, with a note,
+    so that its ground truth is negative inside."""
+    import trimesh
+
+    from core.groundtruth import sample_ground_truth
+
+    capsule = trimesh.creation.capsule(height=1.4, radius=0.15, count=[24, 24])
+    inside_out = trimesh.Trimesh(capsule.vertices, capsule.faces[:, ::-1], process=False)
+    inside_out.export(tmp_path / "inside_out.ply")
+    scan = load_scan(tmp_path / "inside_out.ply", units="m", up="z")
+    assert any("inside out" in note for note in scan.notes)
+    truth = sample_ground_truth(scan, 20_000)
+    axis = np.linalg.norm(truth.points[:, :2], axis=1)
+    inner = (axis < 0.1) & (np.abs(truth.points[:, 2]) < 0.6)
+    assert inner.sum() > 20 and (truth.sdf[inner] < 0).all()
+    capsule.export(tmp_path / "outward.ply")
+    assert not any("inside out" in note for note in load_scan(tmp_path / "outward.ply", units="m").notes)
+
+
+def test_faces_at_the_texture_border_sample_their_own_side(tmp_path):
+    """A face whose corners touch u = 1 (or lie in the next UV tile) samples the texels beside
+    it, not the opposite edge of the image."""
+    import trimesh
+    from PIL import Image
+
+    texture = np.zeros((64, 64, 3), np.uint8)
+    texture[:, :32] = (255, 0, 0)  # left half red
+    texture[:, 32:] = (0, 0, 255)  # right half blue
+    vertices = np.array([[0.0, 0, 0], [1.0, 0, 0], [1.0, 1.7, 0], [0.0, 1.7, 0]])
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    for name, uv in (("edge", [[0.8, 0.2], [1.0, 0.2], [1.0, 0.8], [0.8, 0.8]]),
+                     ("tiled", [[1.8, 0.2], [2.0, 0.2], [2.0, 0.8], [1.8, 0.8]])):
+        mesh = trimesh.Trimesh(vertices, faces, process=False,
+                               visual=trimesh.visual.TextureVisuals(uv=np.array(uv), image=Image.fromarray(texture)))
+        mesh.export(tmp_path / f"{name}.obj")
+        scan = load_scan(tmp_path / f"{name}.obj", units="m")
+        colours = scan.colors_at(np.array([0, 1]), np.full((2, 3), 1 / 3))
+        np.testing.assert_allclose(colours, [[0, 0, 1], [0, 0, 1]], atol=0.02, err_msg=name)
+
+
+def test_obj_vertex_colours_are_kept_when_its_texture_is_missing(tmp_path):
+    corners = "".join(f"v {x} {y} 0 1 0 0\n" for x, y in ((0, 0), (1, 0), (1, 1.7), (0, 1.7)))
+    (tmp_path / "scan.mtl").write_text("newmtl skin\nmap_Kd textures\\missing.png\n")
+    (tmp_path / "scan.obj").write_text("mtllib scan.mtl\n" + corners + "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
+                                       "usemtl skin\nf 1/1 2/2 3/3\nf 1/1 3/3 4/4\n")
+    scan = load_scan(tmp_path / "scan.obj", units="m")
+    assert any("fall back to vertex colours" in note for note in scan.notes)
+    np.testing.assert_allclose(vertex_colours(scan), [[1, 0, 0]] * 4)

@@ -3,6 +3,7 @@ settings) with a child body mesh that carries the codebooks as point attributes,
 child surface mesh (the extracted, textured result). All state lives on these objects."""
 from __future__ import annotations
 
+import math
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -124,9 +125,13 @@ def create(context, body_model, shape: dict, name: str = "Human") -> Avatar:
     body = blender_data.new_body_mesh(context, f"{name} Body", rest.vertices, body_model.faces, armature)
     blender_data.set_skin_weights(body, body_model.bone_names, body_model.skin_indices, body_model.skin_weights)
     blender_data.set_region_groups(body, body_model.regions)
-    # Stand on the floor at the 3D cursor: the body model's origin is at the pelvis.
+    # Stand on the floor at the 3D cursor: the body model's origin is at the pelvis. A Y-up body
+    # frame (SMPL-X) turns upright: +90 degrees about X, Blender's own Y-up import mapping; the
+    # avatar's objects keep the body frame in armature space, which the engine works in.
+    if body_model.up_axis == "y":
+        armature.rotation_euler = (math.pi / 2, 0.0, 0.0)
     armature.location = context.scene.cursor.location
-    armature.location.z -= float(np.min(rest.vertices[:, 2]))
+    armature.location.z -= float(np.min(rest.vertices[:, {"z": 2, "y": 1}[body_model.up_axis]]))
     for obj, role in ((armature, "ARMATURE"), (body, "BODY")):
         obj.editable_humans.role = role
         obj.editable_humans.body_kind = body_model.kind

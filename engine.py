@@ -20,8 +20,9 @@ CACHE_ENV = "EDITABLE_HUMANS_CACHE"  # where core reads the cache folder from
 # kept in the process environment too, so a reload of the extension still finds the original.
 ENVIRONMENT_CACHE = os.environ.setdefault(CACHE_ENV + "_AT_START", os.environ.get(CACHE_ENV, "")) or None
 
-_checkpoints: dict[tuple, object] = {}
-_decoders: dict[tuple, tuple] = {}
+# The checkpoint in use, its identity (path, file time, body) and its decoders per device: one
+# at a time, so switching or rewriting the file frees the old one (and its GPU copies).
+_loaded: dict = {"key": None, "model": None, "decoders": {}}
 
 
 def _preferences():
@@ -78,14 +79,17 @@ def body_model(kind: str | None = None):
     prefs = _preferences()
     kind = kind or (prefs.body_model if prefs is not None else "anny")
     if kind == "smplx":
+        from .core.body.smplx_body import smplx_dir
+
+        # the folder resolved now (preference, env, cache folder), so the per-folder cache follows a change
         folder = bpy.path.abspath(prefs.smplx_folder) if prefs is not None and prefs.smplx_folder else None
-        return load_body("smplx", folder=folder)
+        return load_body("smplx", folder=str(smplx_dir(folder)))
     return load_body(kind)
 
 
 def checkpoint(body):
-    """The checkpoint of the preferences, checked against `body` (cached per path, file time and
-    body topology)."""
+    """The checkpoint of the preferences, checked against `body` (kept while path, file time and
+    body topology stay the same)."""
     from .core.checkpoint import load_checkpoint
 
     path = checkpoint_path()
@@ -94,21 +98,21 @@ def checkpoint(body):
             f"No model checkpoint at {path}: set 'Model checkpoint' in Preferences > Add-ons > Editable "
             f"Humans (or ${CHECKPOINT_ENV}), or install the extension build that ships models/default.safetensors")
     key = (str(path.resolve()), path.stat().st_mtime_ns, body.kind, body.vertex_count)
-    if key not in _checkpoints:
-        _checkpoints[key] = load_checkpoint(path, body)
-    return _checkpoints[key]
+    if _loaded["key"] != key:
+        _loaded.update(key=key, model=load_checkpoint(path, body), decoders={})
+    return _loaded["model"]
 
 
 def decoders(model, where) -> tuple:
     """The checkpoint's SDF and RGB decoders on device `where`, frozen and shared by every avatar
-    built from that checkpoint there."""
-    key = (id(model), str(where))
-    if key not in _decoders:
+    built from the checkpoint in use there (another model's are made afresh)."""
+    shared = _loaded["decoders"] if model is _loaded["model"] else {}
+    if str(where) not in shared:
         pair = model.decoders()
         for decoder in pair:
             decoder.requires_grad_(False).eval().to(where)
-        _decoders[key] = pair
-    return _decoders[key]
+        shared[str(where)] = pair
+    return shared[str(where)]
 
 
 def neural_avatar(model, body, body_vertices, geometry, texture):

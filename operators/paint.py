@@ -49,7 +49,7 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
         from ..core.workflow.refit import render_paint_views_steps
 
         avatar = avatars.active(context)
-        _, neural = engine_avatar(context, avatar)
+        body, neural = engine_avatar(context, avatar)
         cameras, names = None, RING_VIEW_NAMES
         if self.views == "CAMERA":
             camera = context.scene.camera
@@ -81,7 +81,7 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
                     area.spaces.active.image = images[0]
             self.report({"INFO"}, f"Rendered {len(images)} paint view(s) of '{name}': paint on them, then Refit Texture")
 
-        return render_paint_views_steps(neural, cameras, self.resolution), apply
+        return render_paint_views_steps(neural, cameras, self.resolution, up_axis=body.up_axis), apply
 
 
 class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):

@@ -31,7 +31,7 @@ COARSE_REGIONS = {
 
 @dataclass(frozen=True)
 class RestPose:
-    """One body shape in its rest pose, in metres, in the body's own frame (Z up)."""
+    """One body shape in its rest pose, in metres, in the body's own frame (`BodyModel.up_axis` up)."""
 
     vertices: np.ndarray  # (M, 3) float64
     bone_matrices: np.ndarray  # (J, 4, 4) float64, world-from-bone
@@ -46,6 +46,7 @@ class BodyModel(ABC):
     """A rigged, fixed-topology body. Subclasses fill the attributes and implement `rest`."""
 
     kind: str  # "anny", "smplx", "mesh", ...
+    up_axis: str = "z"  # the body frame's up axis: "z" (Anny, Blender) or "y" (SMPL-X, its decoders' frame)
     faces: np.ndarray  # (F, 3) int64 triangles
     bone_names: list[str]
     bone_parents: np.ndarray  # (J,) int64, -1 for roots; parents come before children

@@ -61,6 +61,7 @@ def _fine_part(joint: str) -> str:
 
 class SMPLXBody(BodyModel):
     kind = "smplx"
+    up_axis = "y"
     shape_range = (-5.0, 5.0)  # betas and expression coefficients, in standard deviations
 
     def __init__(self, folder: str | os.PathLike | None = None, gender: str = "neutral",

@@ -30,13 +30,21 @@ class ScanRecord:
 
     def load(self, units: str = "auto") -> tuple[Scan, RegisteredBody | None]:
         """The scan (engine frame) and its registered body, converted the same way. The files are
-        Y up unless the registration says otherwise (`python -m core register --up z`)."""
+        Y up unless the registration says otherwise (`python -m core register --up z`). With an
+        SMPL-X body the engine frame is SMPL-X's own, Y up like the files: its decoders (the
+        official ones) take directions in that frame, so those files keep their axes."""
         params = load_body_params(self.body_params) if self.body_params is not None else None
         up = params.file_up if params is not None else "y"
+        raw = load_body_mesh(self.body_mesh, scale=1.0, up="z") if self.body_mesh is not None else None  # file coordinates
+        kind = raw.kind if raw is not None else params.kind if params is not None else None
+        if kind == "smplx":
+            if up != "y":
+                raise ValueError(f"{self.scan_path.name}: SMPL-X registrations are read in SMPL-X's Y-up frame; "
+                                 f"save the scan and body Y up")
+            up = "z"  # no axis change: the Y-up file frame is the engine frame
         scan = load_scan(self.scan_path, units=units, up=up)
         body = None
-        if self.body_mesh is not None:
-            raw = load_body_mesh(self.body_mesh, scale=1.0, up="z")  # raw file coordinates
+        if raw is not None:
             scale = UNIT_SCALE[units if units != "auto" else detect_units(raw.vertices, self.body_mesh.name)]
             body = load_body_mesh(self.body_mesh, scale=scale, up=up)
         if params is not None:

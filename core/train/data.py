@@ -38,7 +38,8 @@ def load_training_scans(data_dir: str | Path, body, cache_dir: str | Path | None
                                                                    {"sampled": p.fraction}))
         views = None
         if render_views:
-            cameras = ring_cameras(torch.as_tensor(vertices, dtype=torch.float32).mean(0), resolution=resolution)
+            cameras = ring_cameras(torch.as_tensor(vertices, dtype=torch.float32).mean(0), resolution=resolution,
+                                   up_axis=body.up_axis)
             views = render_mesh_views(scan.vertices, scan.faces, scan.colors_at, cameras)
         scans.append(TrainingScan(
             name=name, subject=subjects[record.subject],

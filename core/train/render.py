@@ -52,19 +52,26 @@ class Camera:
         return vectors @ self.rotation.T.to(vectors)
 
 
-def ring_cameras(centre: torch.Tensor, distance: float = 2.0, resolution: int = 256, fov_degrees: float = 60.0) -> list[Camera]:
-    """4 cameras on a horizontal circle (Z up) around `centre`, looking at it."""
+def ring_cameras(centre: torch.Tensor, distance: float = 2.0, resolution: int = 256, fov_degrees: float = 60.0,
+                 up_axis: str = "z") -> list[Camera]:
+    """4 cameras on a horizontal circle around `centre`, looking at it: front, left, back, right
+    of a body facing -Y with Z up (Anny), or facing +Z with Y up (SMPL-X, up_axis "y": the same
+    ring in that frame)."""
+    if up_axis not in ("y", "z"):
+        raise ValueError(f"up_axis must be 'y' or 'z', got {up_axis!r}")
+    # Z up -> Y up, (x, y, z) -> (x, z, -y): the inverse of Blender's Y-up import mapping
+    to_frame = (lambda v: v) if up_axis == "z" else (lambda v: torch.stack([v[..., 0], v[..., 2], -v[..., 1]], dim=-1))
     focal = resolution / 2 / math.tan(math.radians(fov_degrees) / 2)
     cameras = []
     for angle in (0.0, 90.0, 180.0, 270.0):
         a = math.radians(angle)
-        origin = centre + distance * torch.tensor([math.sin(a), -math.cos(a), 0.0])  # 0 deg: in front (-Y)
-        forward = (centre - origin) / (centre - origin).norm()
+        offset = distance * torch.tensor([math.sin(a), -math.cos(a), 0.0])  # 0 deg: in front (-Y)
+        forward = -offset / offset.norm()
         up = torch.tensor([0.0, 0.0, 1.0])
         right = torch.linalg.cross(forward, up)
         right = right / right.norm()
-        cameras.append(Camera(origin.float(), torch.stack([right, torch.linalg.cross(right, forward), forward]).float(),
-                              focal, resolution))
+        rotation = torch.stack([right, torch.linalg.cross(right, forward), forward])
+        cameras.append(Camera((centre + to_frame(offset)).float(), to_frame(rotation).float(), focal, resolution))
     return cameras
 
 

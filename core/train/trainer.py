@@ -259,7 +259,7 @@ class Trainer:
         # Cameras and pixels on the CPU (like the real views); the rays go to the training device.
         vertices = scan.body_vertices.float()
         joints = approximate_joints(vertices, self.body.skin_indices, self.body.skin_weights, self._patch_bones)
-        cameras = ring_cameras(vertices.mean(0), resolution=scan.real_views.shape[-1])
+        cameras = ring_cameras(vertices.mean(0), resolution=scan.real_views.shape[-1], up_axis=self.body.up_axis)
         low, high = (bound.to(self.device) for bound in (vertices.min(0).values - 0.15, vertices.max(0).values + 0.15))
         real, fake = [], []
         for _ in range(cfg.patches_per_step):

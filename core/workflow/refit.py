@@ -73,14 +73,15 @@ def _refine_hits(sdf, origins: torch.Tensor, directions: torch.Tensor, depth: to
 
 
 def render_paint_views_steps(avatar, cameras: list[Camera] | None = None, resolution: int = 1024,
-                             proxy_voxel: float = 0.008) -> Steps[PaintViews]:
+                             proxy_voxel: float = 0.008, up_axis: str = "z") -> Steps[PaintViews]:
     """Colour, hit mask and surface point per pixel, for `cameras` (default: the 4 ring cameras
-    at 0/90/180/270 degrees on a 2 m circle around the body, `resolution`^2 pixels). Yields
-    Progress once for the proxy mesh and once per view."""
+    at 0/90/180/270 degrees on a 2 m circle around the body, `resolution`^2 pixels, around the
+    body frame's `up_axis`: BodyModel.up_axis). Yields Progress once for the proxy mesh and once
+    per view."""
     started = time.perf_counter()
     vertices = avatar.body_vertices.detach().cpu().float()
     if cameras is None:
-        cameras = ring_cameras(vertices.mean(0), resolution=resolution)
+        cameras = ring_cameras(vertices.mean(0), resolution=resolution, up_axis=up_axis)
     if not cameras:
         raise ValueError("render_paint_views: no cameras given: pass at least one (or None for the ring cameras)")
     resolutions = sorted({c.resolution for c in cameras})
@@ -118,9 +119,9 @@ def render_paint_views_steps(avatar, cameras: list[Camera] | None = None, resolu
 
 
 def render_paint_views(avatar, cameras: list[Camera] | None = None, resolution: int = 1024,
-                       proxy_voxel: float = 0.008) -> PaintViews:
+                       proxy_voxel: float = 0.008, up_axis: str = "z") -> PaintViews:
     """render_paint_views_steps run to its end."""
-    return run_steps(render_paint_views_steps(avatar, cameras, resolution, proxy_voxel))
+    return run_steps(render_paint_views_steps(avatar, cameras, resolution, proxy_voxel, up_axis))
 
 
 @dataclass(frozen=True)

@@ -189,3 +189,26 @@ def test_clearing_the_cache_preference_falls_back_to_the_environment(installed, 
             os.environ.pop("EDITABLE_HUMANS_CACHE", None)
         else:
             os.environ["EDITABLE_HUMANS_CACHE"] = before
+
+
+def test_a_y_up_body_stands_upright_on_the_floor(scene, installed, tmp_path):
+    """SMPL-X's frame is Y up: its armature turns +90 degrees about X, the body keeps its own
+    frame in armature space, and its lowest point touches the floor at the cursor."""
+    import importlib
+
+    import bpy
+
+    from core.body.smplx_body import SMPLXBody
+    from tests.core.synthetic_smplx import write_synthetic_smplx
+
+    write_synthetic_smplx(tmp_path / "SMPLX_NEUTRAL.npz")
+    body_model = SMPLXBody(tmp_path)
+    avatars = importlib.import_module(f"{installed.__name__}.avatars")
+    avatar = avatars.create(bpy.context, body_model, {}, "Y-up")
+    rest = body_model.rest().vertices
+    local = np.array([v.co[:] for v in avatar.body.data.vertices])
+    np.testing.assert_allclose(local, rest, atol=1e-5)  # the engine's frame, unrotated, in armature space
+    bpy.context.view_layer.update()  # the new transforms into matrix_world
+    world = np.array([(avatar.body.matrix_world @ v.co)[:] for v in avatar.body.data.vertices])
+    height = np.ptp(rest[:, 1])
+    assert abs(world[:, 2].min()) < 1e-4 and np.ptp(world[:, 2]) == pytest.approx(height, rel=1e-4)

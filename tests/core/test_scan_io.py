@@ -104,6 +104,16 @@ def test_thuman_layout(synth_records, tmp_path):
     np.testing.assert_allclose(loaded_body.vertices, body.vertices, atol=2e-6)
     with pytest.raises(ValueError, match="no CustomHumans"):
         open_dataset(tmp_path / "thuman" / "0525")
+    # With an SMPL-X body (10,475 vertices) the Y-up files keep their axes: SMPL-X's own frame.
+    smplx = tmp_path / "smplx" / "0526"
+    smplx.mkdir(parents=True)
+    shutil.copy(subject / "0525.obj", smplx / "0526.obj")
+    rows = body.vertices[np.arange(10475) % len(body.vertices)] @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]])
+    (smplx / "mesh_smplx.obj").write_text("".join(f"v {x} {y} {z}\n" for x, y, z in rows))
+    smplx_scan, smplx_body = next(open_dataset(tmp_path / "smplx").records()).load()
+    assert smplx_body.kind == "smplx"
+    np.testing.assert_allclose(smplx_scan.vertices, z_up_to_y_up(scan.vertices), atol=2e-6)
+    np.testing.assert_allclose(smplx_body.vertices, rows, atol=2e-6)
 
 
 def test_bad_input(loaded, tmp_path, anny, synth_records):

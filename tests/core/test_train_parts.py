@@ -185,3 +185,22 @@ def test_adversarial_stage_runs_on_two_ranks(tmp_path):
         for a, b in zip(first["discriminator"], second["discriminator"]):
             assert torch.equal(a, b)
         assert not all(torch.equal(a, b) for a, b in zip(first["discriminator"], first["initial"]))
+
+
+def test_ring_cameras_of_a_y_up_body_see_what_the_z_up_ring_sees():
+    """SMPL-X's frame is Y up (facing +Z): its ring is the Z-up ring in that frame, so each view
+    shows the same side of the body at the same pixels."""
+    from core.scan.io import z_up_to_y_up
+    from core.train.render import ring_cameras
+
+    centre = torch.tensor([0.1, -0.2, 0.9])
+    points = centre + 0.4 * torch.randn(50, 3, generator=torch.Generator().manual_seed(0))
+    z_up = ring_cameras(centre, resolution=64)
+    y_up = ring_cameras(torch.as_tensor(z_up_to_y_up(centre.numpy())), resolution=64, up_axis="y")
+    for a, b in zip(z_up, y_up):
+        torch.testing.assert_close(b.project(torch.as_tensor(z_up_to_y_up(points.numpy()))), a.project(points))
+        torch.testing.assert_close(b.rotation[1], torch.tensor([0.0, 1.0, 0.0]))  # image up = +Y
+    torch.testing.assert_close(y_up[0].origin - y_up[0].rotation.new_tensor(z_up_to_y_up(centre.numpy())),
+                               torch.tensor([0.0, 0.0, 2.0]))  # the front view looks at the face (+Z)
+    with pytest.raises(ValueError, match="up_axis"):
+        ring_cameras(centre, up_axis="x")

@@ -76,19 +76,25 @@ class Scan:
 
 
 def bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear lookup (N, 3) float32 in [0, 1]; UVs wrap (glTF/OBJ REPEAT)."""
+    """Bilinear lookup (N, 3) float32 in [0, 1] at a Scan's atlas coordinates, which lie in
+    [0, 1] (tiles were folded in at loading; u = 1 is the right edge, not the left one again).
+    Only the texels read are converted, not the whole (possibly 8K) image."""
     height, width = image.shape[:2]
-    x = np.mod(uv[:, 0], 1.0) * width - 0.5
-    y = (1.0 - np.mod(uv[:, 1], 1.0)) * height - 0.5
+    uv = np.clip(uv, 0.0, 1.0)
+    x = uv[:, 0] * width - 0.5
+    y = (1.0 - uv[:, 1]) * height - 0.5
     x0, y0 = np.floor(x), np.floor(y)
     fx, fy = (x - x0)[:, None], (y - y0)[:, None]
     x0 = x0.astype(np.int64)
     y0 = y0.astype(np.int64)
     xs = np.clip([x0, x0 + 1], 0, width - 1)
     ys = np.clip([y0, y0 + 1], 0, height - 1)
-    img = image.astype(np.float32) / 255.0
-    top = img[ys[0], xs[0]] * (1 - fx) + img[ys[0], xs[1]] * fx
-    bottom = img[ys[1], xs[0]] * (1 - fx) + img[ys[1], xs[1]] * fx
+
+    def texels(rows, cols):
+        return image[rows, cols].astype(np.float32) / 255.0
+
+    top = texels(ys[0], xs[0]) * (1 - fx) + texels(ys[0], xs[1]) * fx
+    bottom = texels(ys[1], xs[0]) * (1 - fx) + texels(ys[1], xs[1]) * fx
     return (top * (1 - fy) + bottom * fy).astype(np.float32)
 
 

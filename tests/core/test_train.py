@@ -139,7 +139,6 @@ def test_torchrun_two_gloo_ranks_match_one_process(scans, anny, synth_dir, tmp_p
 def test_sigterm_stops_after_a_whole_step_that_resumes(synth_dir, tmp_path):
     """SIGTERM (a cluster's time limit) mid-run: the step under way finishes, is saved, exit 130."""
     import signal
-    import time
 
     command = [sys.executable, "-m", "core", "train", "--data", str(synth_dir), "--out", str(tmp_path / "run"),
                "--steps", "100000", "--batch-size", "1", "--points-per-scan", "512", "--adversarial-from-epoch",
@@ -147,10 +146,9 @@ def test_sigterm_stops_after_a_whole_step_that_resumes(synth_dir, tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines = []
-    for line in process.stdout:  # plain log lines (no terminal): training has started once one shows a step
+    for line in process.stdout:  # plain log lines (no terminal): the first after "Training" is a step's
         lines.append(line)
-        if line.startswith("Training "):
-            time.sleep(3)
+        if len(lines) > 1 and lines[-2].startswith("Training "):
             process.send_signal(signal.SIGTERM)
             break
     output = "".join(lines) + process.communicate(timeout=120)[0]

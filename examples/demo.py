@@ -53,13 +53,14 @@ def core_command(*args: str) -> None:
 
 
 def use_engine_cache() -> None:
-    """The engine's own cache folder for the generator's subprocesses and the installed extension
-    alike (else the extension builds Anny, ~1 min and ~800 MB, again in its user folder)."""
+    """Anny's model data from the engine's user cache for the generator's subprocesses and the
+    installed extension alike (else the extension builds it, ~1 min and ~800 MB, again in its
+    user folder)."""
     if str(ROOT) not in sys.path:
         sys.path.insert(0, str(ROOT))
     from core.paths import cache_root
 
-    os.environ.setdefault("EDITABLE_HUMANS_CACHE", str(cache_root()))
+    os.environ.setdefault("ANNY_CACHE_DIR", str(cache_root() / "anny"))
 
 
 def install_extension(extension_dir: Path):

@@ -3,6 +3,8 @@ atlas, baked texture) as the avatar's surface mesh, skinned with the body's weig
 follows the armature at once (a live preview until the next extraction)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import bpy
 import numpy as np
 from bpy_extras.io_utils import ExportHelper
@@ -96,46 +98,74 @@ def remove_unused(mesh) -> None:
 
 
 class EDITABLE_HUMANS_OT_export_surface(HardenedOperator, ExportHelper):
-    """Export the active avatar's surface alone (its mesh, material and baked texture) with Blender's glTF or OBJ exporter"""
+    """Export the active avatar's surface alone, as posed (mesh, UVs and baked texture), with Blender's glTF or OBJ exporter"""
 
     bl_idname = "editable_humans.export_surface"
     bl_label = "Export Surface"
-    bl_options = {"REGISTER"}  # writes a file, changes no data
+    bl_options = {"REGISTER"}  # writes files, changes no data
     needs_engine = False
 
     filename_ext = ".glb"
     file_format: bpy.props.EnumProperty(name="Format", items=[
         ("GLB", "glTF binary (.glb)", "Mesh, UVs and the baked texture in one file"),
-        ("OBJ", "Wavefront (.obj)", "Mesh and UVs, with an .mtl material and the texture image"),
+        ("OBJ", "Wavefront (.obj)", "Mesh and UVs, with an .mtl material and the texture as <name>.png beside it"),
     ])
     filter_glob: bpy.props.StringProperty(default="*.glb;*.obj", options={"HIDDEN"})
 
+    def extension(self) -> str:
+        return ".glb" if self.file_format == "GLB" else ".obj"
+
+    def invoke(self, context, event):
+        self.filename_ext = self.extension()  # the browser's default name takes the chosen format's
+        return ExportHelper.invoke(self, context, event)
+
     def check(self, context):
-        self.filename_ext = ".glb" if self.file_format == "GLB" else ".obj"
+        self.filename_ext = self.extension()
         return ExportHelper.check(self, context)
 
     def run(self, context):
         from .. import avatars
 
         avatar = avatars.active(context)
-        if avatar.surface is None:
+        surface = avatar.surface
+        if surface is None:
             raise UserError(f"'{avatar.armature.name}' has no surface yet: Extract Surface first (Humans > Output)")
-        path = bpy.path.ensure_ext(bpy.path.abspath(self.filepath), ".glb" if self.file_format == "GLB" else ".obj")
+        if not surface.visible_get():
+            raise UserError(f"'{surface.name}' is hidden: show it (Outliner eye and monitor icons) to export it")
+        path = Path(bpy.path.abspath(self.filepath)).with_suffix(self.extension())
         layer = context.view_layer
         selected, active_object = [o for o in layer.objects if o.select_get()], layer.objects.active
-        for obj in selected:
-            obj.select_set(False)
-        avatar.surface.select_set(True)
-        layer.objects.active = avatar.surface
-        try:  # the exporters write the selection: only the surface
+        try:  # the exporters write the selection: only the surface, with its Armature modifier applied
+            for obj in selected:
+                obj.select_set(False)
+            surface.select_set(True)
+            layer.objects.active = surface
             if self.file_format == "GLB":
-                bpy.ops.export_scene.gltf(filepath=path, export_format="GLB", use_selection=True)
+                bpy.ops.export_scene.gltf(filepath=str(path), export_format="GLB", use_selection=True,
+                                          export_apply=True, export_skins=False)
             else:
-                bpy.ops.wm.obj_export(filepath=path, export_selected_objects=True, path_mode="COPY")
+                export_obj(surface, path)
         finally:
-            avatar.surface.select_set(False)
+            surface.select_set(False)
             for obj in selected:
                 obj.select_set(True)
             layer.objects.active = active_object
-        self.report({"INFO"}, f"Exported '{avatar.surface.name}' to {path}")
+        self.report({"INFO"}, f"Exported '{surface.name}' to {path}")
         return {"FINISHED"}
+
+
+def export_obj(surface, path: Path) -> None:
+    """The selected surface as OBJ + MTL, its baked image (packed in the .blend) written beside
+    them as <name>.png and named by the MTL; modifiers (the pose) applied, as the OBJ exporter does."""
+    images = [n.image for m in surface.data.materials if m is not None for n in m.node_tree.nodes
+              if n.type == "TEX_IMAGE" and n.image is not None]
+    kept = [(image, image.filepath_raw) for image in images]
+    try:
+        for k, image in enumerate(images):
+            beside = path.with_name(f"{path.stem}.png" if len(images) == 1 else f"{path.stem}_{k}.png")
+            image.save_render(str(beside))
+            image.filepath_raw = str(beside)
+        bpy.ops.wm.obj_export(filepath=str(path), export_selected_objects=True, path_mode="STRIP")
+    finally:
+        for image, filepath in kept:
+            image.filepath_raw = filepath

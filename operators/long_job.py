@@ -150,7 +150,10 @@ class LongJobOperator(HardenedOperator):
 
     def cancel(self, context):
         """Blender ends the modal handler itself (a file opened, a new one, quit): stop the job,
-        which then changes nothing."""
+        which then changes nothing. Also called when a file browser opened by invoke is closed
+        before any job started."""
+        if self._job is None:
+            return
         self._job.cancel()
         self._finish_modal(context)
 

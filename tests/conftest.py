@@ -13,9 +13,10 @@ if str(ROOT) not in sys.path:
 from core.paths import cache_root  # noqa: E402  (after the path; imports no torch)
 
 os.environ.setdefault("EDITABLE_HUMANS_RAISE_ERRORS", "1")  # operators re-raise under tests
-# One cache for the engine and the installed extension (else the extension would build Anny
-# again in its throw-away user folder), kept between runs.
-os.environ.setdefault("EDITABLE_HUMANS_CACHE", str(cache_root()))
+# Anny's model data (~800 MB, ~1 min to build) from the user cache for the engine and the
+# installed extension alike, kept between runs; other caches stay per test (tests/core/conftest.py)
+# or in the throw-away Blender folder.
+os.environ.setdefault("ANNY_CACHE_DIR", str(cache_root() / "anny"))
 # Blender's user folders (extensions, config) go to a throw-away place, set before bpy imports,
 # so that installing the extension in tests never touches a real Blender set-up; removed at exit.
 os.environ["BLENDER_USER_RESOURCES"] = tempfile.mkdtemp(prefix="editable_humans_blender_")

@@ -1,6 +1,7 @@
 """Textured scans in and out: OBJ+MTL+image, PLY with vertex colours, GLB/glTF.
 
-Inside the engine a scan is Z-up, in metres (Blender's and Anny's convention). Research data
+Inside the engine a scan is Z-up, in metres (Blender's and Anny's convention; with an SMPL-X
+body, `core.scan.layouts` keeps SMPL-X's own Y-up frame instead). Research data
 (CustomHumans, THuman2.0, glTF by its spec) is Y-up; `load_scan` converts at this boundary only,
 and detects millimetres/centimetres from the scan's size. Every conversion, repair or fallback is
 logged as a warning and kept in `Scan.notes`, so nothing changes silently.
@@ -24,7 +25,7 @@ UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
 @dataclass
 class Scan:
-    vertices: np.ndarray  # (V, 3) float64, Z up, metres
+    vertices: np.ndarray  # (V, 3) float64, engine frame (Z up; an SMPL-X body's Y up), metres
     faces: np.ndarray  # (F, 3) int64, counter-clockwise seen from outside
     face_uvs: np.ndarray | None = None  # (F, 3, 2) per-corner UVs, OBJ convention (v = 0 at the image bottom)
     texture: np.ndarray | None = None  # (H, W, 3) uint8, row 0 at the top
@@ -307,7 +308,8 @@ def clean_scan(scan: Scan) -> Scan:
     # Inward triangles would make every sign wrong (the winding number is -1 inside). Only a clearly
     # negative volume counts: an open or partial scan's volume says little about its orientation.
     box = float(np.prod(np.ptp(scan.vertices, axis=0)))
-    if signed_volume(scan.vertices, scan.faces) < -0.05 * box:
+    centred = scan.vertices - scan.vertices.mean(axis=0)  # an open scan's volume depends less on the origin
+    if box > 0 and signed_volume(centred, scan.faces) < -0.05 * box:
         _warn(scan.notes, f"{name}: the triangles face inwards (the mesh is inside out); turned to face outwards")
         scan.faces = scan.faces[:, ::-1].copy()
         if scan.face_uvs is not None:

@@ -51,7 +51,7 @@ def _finite_gradients(params) -> bool:
 
 @dataclass
 class TrainingScan:
-    """One registered scan with its ground-truth samples (engine frame: Z up, metres)."""
+    """One registered scan with its ground-truth samples (engine frame: the body's, metres)."""
 
     name: str
     subject: int  # dictionary entry; several poses of one person share it

@@ -28,7 +28,7 @@ PADDING = 0.1  # m around the body's bounds (clothing, hair)
 
 @dataclass
 class TexturedMesh:
-    """vertices (V, 3) float32 metres Z up; faces (F, 3) int32 counter-clockwise from outside;
+    """vertices (V, 3) float32 metres, in the body frame (Z up; SMPL-X's Y up); faces (F, 3) int32 counter-clockwise from outside;
     normals (V, 3) float32 unit outward; vertex_colors (V, 3) float32 in [0, 1]; uv (V, 2) float32
     (OBJ/Blender convention: v = 0 at the image's bottom) and texture (H, W, 3) uint8 (row 0 at
     the top), both None without an atlas. Vertices on UV seams are split, so V counts copies."""
@@ -466,15 +466,15 @@ def bake_texture(avatar, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray
     return np.round(np.clip(image, 0, 1) * 255).astype(np.uint8)
 
 
-def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y") -> Path:
+def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y", frame_up: str = "z") -> Path:
     """Write OBJ (+MTL+PNG), PLY (vertex colours) or GLB/glTF through trimesh. Textured formats
     get the baked image when there is one, else vertex colours. up: the file's up axis, "y" (as
-    glTF requires and scans, Blender's importers and `evaluate --pred` expect) or "z" (the
-    engine's frame)."""
+    glTF requires and scans, Blender's importers and `evaluate --pred` expect) or "z";
+    frame_up: the mesh's own, the body model's `up_axis` ("z" for Anny, "y" for SMPL-X)."""
     import trimesh
     from PIL import Image
 
-    from ..scan.io import z_up_to_y_up
+    from ..scan.io import y_up_to_z_up, z_up_to_y_up
 
     path = Path(path)
     suffix = path.suffix.lower()
@@ -486,9 +486,10 @@ def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y") -> Path:
         visual = trimesh.visual.TextureVisuals(uv=mesh.uv, image=Image.fromarray(mesh.texture), material=material)
     else:
         visual = trimesh.visual.ColorVisuals(vertex_colors=colors)
-    if up not in ("y", "z"):
-        raise ValueError(f"export_mesh: up must be 'y' or 'z', not {up!r}")
-    vertices, normals = (z_up_to_y_up(mesh.vertices), z_up_to_y_up(mesh.normals)) if up == "y" else (mesh.vertices, mesh.normals)
+    if up not in ("y", "z") or frame_up not in ("y", "z"):
+        raise ValueError(f"export_mesh: up and frame_up must be 'y' or 'z', not {up!r}, {frame_up!r}")
+    turn = (lambda v: v) if up == frame_up else z_up_to_y_up if up == "y" else y_up_to_z_up
+    vertices, normals = turn(mesh.vertices), turn(mesh.normals)
     out = trimesh.Trimesh(vertices, mesh.faces, vertex_normals=normals, visual=visual, process=False)
     path.parent.mkdir(parents=True, exist_ok=True)
     out.export(path)

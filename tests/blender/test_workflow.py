@@ -285,18 +285,26 @@ def test_extraction_follows_the_pose_and_the_surface_follows_the_armature(ops, i
 
     # Export Surface writes the surface alone through Blender's exporters, whatever is selected.
     import trimesh
+    from mathutils import Vector
 
+    assert ops.extract(quality="FINAL", voxel_size=0.03, texture_size=128) == {"FINISHED"}  # textured, coarse
+    surface = parts(installed, armature).surface
+    follows = surface_vertices(installed, surface)
     layer = bpy.context.view_layer
     for obj in layer.objects:
         obj.select_set(True)
     layer.objects.active = armature
     assert ops.export_surface(filepath=str(tmp_path / "a.glb"), file_format="GLB") == {"FINISHED"}
-    assert ops.export_surface(filepath=str(tmp_path / "a"), file_format="OBJ") == {"FINISHED"}
+    assert ops.export_surface(filepath=str(tmp_path / "a.glb"), file_format="OBJ") == {"FINISHED"}  # -> a.obj
     assert all(obj.select_get() for obj in layer.objects) and layer.objects.active == armature
     triangles = sum(len(p.vertices) - 2 for p in surface.data.polygons)
-    (glb,) = trimesh.load(tmp_path / "a.glb").geometry.values()
-    assert len(glb.faces) == triangles and len(glb.vertices) >= len(surface.data.vertices)
-    assert len(trimesh.load(tmp_path / "a.obj", force="mesh", process=False).faces) == triangles
+    posed = np.array([armature.matrix_world @ Vector(v) for v in follows])  # world space, as shown
+    for name in ("a.glb", "a.obj"):  # both Y up; both as posed on screen, not the stored rest pose
+        exported = trimesh.load(tmp_path / name, force="mesh", process=False)
+        assert len(exported.faces) == triangles, name
+        blender_frame = np.asarray(exported.vertices) @ np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]])
+        assert distance_to(blender_frame, posed).max() < 1e-4, name
+    assert "map_Kd a.png" in (tmp_path / "a.mtl").read_text() and (tmp_path / "a.png").stat().st_size > 1000
 
 
 def test_a_body_blender_does_not_pose_is_refused(ops, installed, monkeypatch):

@@ -120,6 +120,9 @@ def test_textured_mesh_and_export(avatar, tmp_path):
         assert cKDTree(mesh.vertices).query(back.vertices)[0].max() < 1e-5
     engine_frame = trimesh.load(export_mesh(mesh, tmp_path / "z_up.ply", up="z"), force="mesh", process=False)
     assert np.allclose(engine_frame.vertices, mesh.vertices, atol=1e-6)
+    # a mesh in a Y-up body frame (SMPL-X) is written Y up as it is
+    y_up_frame = trimesh.load(export_mesh(mesh, tmp_path / "y_frame.ply", frame_up="y"), force="mesh", process=False)
+    assert np.allclose(y_up_frame.vertices, mesh.vertices, atol=1e-6)
     with pytest.raises(ValueError, match="Cannot export"):
         export_mesh(mesh, tmp_path / "avatar.fbx")
 

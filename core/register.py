@@ -753,8 +753,9 @@ def _result(body: BodyModel, rig: _Rig, shape_model: _ShapeModel, state: _State,
     axis = int(np.abs(up).argmax())
     if axis != 2 or up[axis] < 0:
         notes.append(f"the scan's up axis is {'+' if up[axis] > 0 else '-'}{'XYZ'[axis]}, not +Z: the body "
-                     "was registered in the scan's own frame (root rotated); convert the scan to Z-up "
-                     "on import to work upright in Blender")
+                     "was registered in the scan's own frame (root rotated). If the file's up axis is "
+                     "not the one it was read with, register again with the other --up (y or z) to "
+                     "work upright in Blender")
     return Registration(body.kind, shape, rotations, translations, vertices, joints, scale, diagnostics, notes)
 
 

@@ -179,6 +179,10 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
     if units not in UNIT_SCALE:
         raise ValueError(f"units must be 'auto', 'm', 'cm' or 'mm', not {units!r}")
     vertices = to_engine_frame(vertices, up, UNIT_SCALE[units])
+    extent = np.ptp(vertices, axis=0)
+    if up == "y" and extent[2] < 0.5 * extent.max():  # a standing person read with the wrong up axis lies down
+        _warn(notes, f"{path.name}: read Y up, the scan lies on its side (height {extent[2]:.2f} m of a "
+                     f"{extent.max():.2f} m extent): if the file is Z up, read it with up='z' (--up z)")
     scan = Scan(vertices, faces, uvs, texture, colors, path, notes, units)
     return clean_scan(scan)
 

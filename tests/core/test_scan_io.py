@@ -326,3 +326,13 @@ def test_obj_vertex_colours_are_kept_when_its_texture_is_missing(tmp_path):
     scan = load_scan(tmp_path / "scan.obj", units="m")
     assert any("fall back to vertex colours" in note for note in scan.notes)
     np.testing.assert_allclose(vertex_colours(scan), [[1, 0, 0]] * 4)
+
+
+def test_a_z_up_file_read_y_up_says_it_lies_on_its_side(tmp_path, loaded):
+    import trimesh
+
+    trimesh.creation.capsule(height=1.4, radius=0.15).export(tmp_path / "z_up.ply")  # standing along Z
+    lying = load_scan(tmp_path / "z_up.ply", units="m")
+    assert any("lies on its side" in note and "up='z'" in note for note in lying.notes)
+    assert not any("lies on its side" in note for note in load_scan(tmp_path / "z_up.ply", units="m", up="z").notes)
+    assert not any("lies on its side" in note for note in loaded[0].notes)  # a Y-up scan read Y up

@@ -66,6 +66,10 @@ class Checkpoint:
 
     @classmethod
     def from_decoders(cls, body, sdf: FieldDecoder, rgb: FieldDecoder, dictionary: Dictionary, **extra) -> "Checkpoint":
+        """One config is stored for both decoders, so they must share it."""
+        if sdf.config != rgb.config:
+            raise ValueError(f"the SDF and RGB decoders have different configs ({sdf.config} and {rgb.config}): "
+                             f"a checkpoint stores one; build both from the same DecoderConfig")
         return cls(sdf.config, BodyIdentity.of(body), sdf.state_dict(), rgb.state_dict(), dictionary, **extra)
 
     def decoders(self) -> tuple[FieldDecoder, FieldDecoder]:
@@ -97,8 +101,16 @@ _SCALE = "int8_scale."
 
 
 def _quantize(tensor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    scale = tensor.abs().amax(dim=-1, keepdim=True).clamp_min(1e-12).to(torch.float16)
-    return torch.round(tensor / scale.float() * 127).to(torch.int8), scale
+    if not torch.isfinite(tensor).all():
+        raise ValueError("compact save: a tensor holds NaN or infinite values; save it without compact=True "
+                         "to keep them, or fix the model")
+    # Scales stay in float16's normal range (below it they round coarsely, above it to inf), and
+    # the rounded values within +-127, so nothing wraps round in int8.
+    largest = tensor.abs().amax(dim=-1, keepdim=True)
+    scale = largest.clamp(2.0**-14, 65504.0).to(torch.float16)
+    if (largest > 65504.0).any():
+        raise ValueError("compact save: values above 65504 do not fit its float16 scales; save without compact=True")
+    return torch.round(tensor / scale.float() * 127).clamp(-127, 127).to(torch.int8), scale
 
 
 def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint, compact: bool = False) -> Path:
@@ -153,7 +165,10 @@ def load_checkpoint(path: str | os.PathLike, body=None) -> Checkpoint:
     if metadata.get("format") != FORMAT:
         raise CheckpointError(f"{path} is a safetensors file but not an Editable Humans checkpoint "
                               f"(no '{FORMAT}' tag): {OFFICIAL_IMPORT_HINT}")
-    version = metadata.get("version", "?")
+    version = metadata.get("version")
+    if version is None:
+        raise CheckpointError(f"{path} has no checkpoint version in its metadata: the file is malformed; save or "
+                              f"copy it again")
     if version != str(VERSION):
         raise CheckpointError(f"{path} has checkpoint version {version}; this engine reads only version {VERSION}: "
                               f"update Editable Humans, or train the model again with this one (python -m core train)")
@@ -178,6 +193,16 @@ def load_checkpoint(path: str | os.PathLike, body=None) -> Checkpoint:
         raise CheckpointError(
             f"{path}: codebooks have {dictionary.vertex_count} rows but the body identity says {identity.vertex_count} vertices"
         )
+    subjects, vertices = dictionary.subjects, identity.vertex_count
+    bodies = checkpoint.subject_vertices
+    if bodies is not None and tuple(bodies.shape) != (subjects, vertices, 3):
+        raise CheckpointError(f"{path}: subject_vertices has shape {tuple(bodies.shape)}, expected "
+                              f"({subjects}, {vertices}, 3): save the checkpoint again")
+    for kind, width in (("geometry", dictionary.geometry.shape[-1]), ("texture", dictionary.texture.shape[-1])):
+        mean = checkpoint.pca.get(f"{kind}_mean")
+        if mean is not None and tuple(mean.shape) != (vertices, width):
+            raise CheckpointError(f"{path}: pca.{kind}_mean has shape {tuple(mean.shape)}, expected ({vertices}, "
+                                  f"{width}): save the checkpoint again")
     checkpoint.decoders()  # the weights fit the config
     if body is not None:
         identity.check(body, str(path))

@@ -17,10 +17,15 @@ from torch import nn
 from .query import BodyQuery, LocalCoords, blend
 
 DEFAULT_MEMORY_BUDGET = 512 * 2**20  # bytes of activations per chunk during inference
-# Bytes per point of one chunk: local coordinates, the decoder inputs and hidden states of both
-# decoders and, for sdf_and_grad, autograd's copies of them (measured peak was ~2.5 KB/point
-# before CPU decoding went in blocks; on the CPU the blocks now bound the decoders' share).
+# Bytes per point of one chunk at the official width (128) in float32: local coordinates, the
+# decoder inputs and hidden states of both decoders and, for sdf_and_grad, autograd's copies of
+# them (3.1 KB measured for sdf_and_grad). They grow with the hidden width and the element size.
 _BYTES_PER_POINT = 4096
+
+
+def _bytes_per_point(config: "DecoderConfig", dtype: torch.dtype) -> int:
+    element = torch.empty((), dtype=dtype).element_size()
+    return int(_BYTES_PER_POINT * max(1.0, config.hidden_dim / 128) * element / 4)
 # On the CPU a chunk's local coordinates are decoded this many points at a time: a hidden state
 # is then 8 MB, below glibc's 32 MB mmap ceiling, so the allocator reuses freed blocks instead of
 # mapping fresh memory for every layer, whose page faults took half the decoding time here
@@ -253,6 +258,10 @@ class NeuralAvatar(nn.Module):
 
     def sdf_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Signed distance (N,) and its gradient in x (N, 3), e.g. for normals."""
+        if torch.is_inference_mode_enabled():
+            raise RuntimeError("sdf_and_grad needs autograd: call it outside torch.inference_mode() "
+                               "(it keeps no graph itself)")
+
         def one(part: torch.Tensor) -> torch.Tensor:
             with torch.enable_grad():
                 part = part.detach().requires_grad_(True)
@@ -271,6 +280,6 @@ class NeuralAvatar(nn.Module):
         if x.dim() != 2 or x.shape[1] != 3:
             raise ValueError(f"query points must have shape (N, 3), got {tuple(x.shape)}")
         x = x.to(device=self.body_vertices.device, dtype=self.body_vertices.dtype)
-        chunk = max(1024, self.memory_budget // _BYTES_PER_POINT)
+        chunk = max(1024, self.memory_budget // _bytes_per_point(self.sdf_decoder.config, self.body_vertices.dtype))
         with torch.no_grad():
             return torch.cat([evaluate(part) for part in x.split(chunk)]) if len(x) else evaluate(x)

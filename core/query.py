@@ -68,6 +68,9 @@ class BodyQuery:
         vertices = torch.as_tensor(vertices)
         if vertices.dim() != 2 or vertices.shape[1] != 3 or not vertices.is_floating_point():
             raise ValueError(f"vertices must be a float (M, 3) tensor, got {tuple(vertices.shape)} {vertices.dtype}")
+        if vertices.dtype not in (torch.float32, torch.float64):  # e.g. an avatar moved with .half()
+            raise ValueError(f"vertices must be float32 or float64, got {vertices.dtype}: in half precision "
+                             f"closest points lose whole triangles (use .float())")
         faces = torch.as_tensor(faces, dtype=torch.int64, device=vertices.device)
         if faces.dim() != 2 or faces.shape[1] != 3 or len(faces) == 0:
             raise ValueError(f"faces must be a non-empty (F, 3) integer array, got {tuple(faces.shape)}")

@@ -1,5 +1,7 @@
 """Checkpoint round trip, refusals, corrupt files, and the official `.pth` import against the
 official forward pass written out from the paper/config facts."""
+import dataclasses
+
 import igl
 import numpy as np
 import pytest
@@ -9,6 +11,7 @@ from core.body import load_body
 from core.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
 from core.model import DecoderConfig, Dictionary, rgb_decoder, sdf_decoder
 from core.official import import_official
+from core.train.pca import fit_pca
 from tests.core.synthetic_smplx import write_synthetic_smplx
 
 
@@ -17,7 +20,8 @@ def anny_checkpoint():
     torch.manual_seed(0)
     body = load_body("anny")
     books = Dictionary.random(3, body.vertex_count)
-    pca = {"geometry_mean": torch.randn(16), "geometry_basis": torch.randn(16, 8)}
+    stats = fit_pca(books.geometry, 2)
+    pca = {"geometry_mean": stats.mean, "geometry_basis": stats.basis, "geometry_std": stats.std}
     return body, Checkpoint.from_decoders(body, sdf_decoder(), rgb_decoder(), books, pca=pca)
 
 
@@ -35,6 +39,13 @@ def test_round_trip(tmp_path, anny_checkpoint):
     assert torch.equal(before.sdf(x), after.sdf(x)) and torch.equal(before.rgb(x), after.rgb(x))
     with pytest.raises(IndexError, match="3 subjects"):
         loaded.avatar(3, vertices, body.query_faces())
+    # statistics or subject bodies of another layout are refused at loading
+    bad = dataclasses.replace(checkpoint, pca={**checkpoint.pca, "geometry_mean": torch.zeros(5)})
+    with pytest.raises(CheckpointError, match=r"pca.geometry_mean has shape \(5,\)"):
+        load_checkpoint(save_checkpoint(tmp_path / "bad_pca.safetensors", bad))
+    bad = dataclasses.replace(checkpoint, subject_vertices=torch.zeros(5, 7))
+    with pytest.raises(CheckpointError, match=r"subject_vertices has shape \(5, 7\)"):
+        load_checkpoint(save_checkpoint(tmp_path / "bad_bodies.safetensors", bad))
 
 
 def test_other_topology_is_refused(tmp_path, anny_checkpoint):

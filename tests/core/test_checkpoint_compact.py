@@ -24,3 +24,31 @@ def test_compact_round_trip(anny, tmp_path):
     assert torch.equal(loaded.pca["geometry_std"], stats.std)  # 1-d tensors stay float32
     for key, value in checkpoint.sdf_state.items():
         assert torch.equal(loaded.sdf_state[key], value)  # decoders stay exact
+
+
+def test_compact_keeps_the_sign_of_tiny_rows_and_refuses_what_it_cannot_hold():
+    """Scales stay in float16's normal range and values within +-127: rows with a largest value
+    below float16's normals (6e-5) used to wrap round in int8 and flip sign."""
+    import pytest
+
+    from core.checkpoint import _quantize
+
+    rows = torch.tensor([[8.5e-8, 0.0, -4e-8], [1.04e-6, 5e-7, 0.0], [0.3, -0.1, 0.02]])
+    q, scale = _quantize(rows)
+    decoded = q.float() * scale.float() / 127
+    assert q.abs().max() <= 127 and (torch.sign(decoded) * torch.sign(rows) >= 0).all()  # rounded, never flipped
+    assert ((decoded - rows).abs() <= rows.abs().amax(dim=-1, keepdim=True) * 0.005 + 2.0**-14 / 127).all()
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        _quantize(torch.tensor([[float("nan"), 1.0]]))
+    with pytest.raises(ValueError, match="above 65504"):
+        _quantize(torch.tensor([[7e4, 1.0]]))
+
+
+def test_one_config_for_both_decoders(anny):
+    import pytest
+
+    from core.model import DecoderConfig
+
+    with pytest.raises(ValueError, match="different configs"):
+        Checkpoint.from_decoders(anny, sdf_decoder(), rgb_decoder(DecoderConfig(hidden_dim=64)),
+                                 Dictionary.random(1, anny.vertex_count))

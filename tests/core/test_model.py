@@ -118,6 +118,15 @@ def test_bad_codebook_shape_is_refused(avatar):
                      model.sdf_decoder, model.rgb_decoder)
 
 
+def test_half_precision_and_inference_mode_are_refused_clearly(avatar):
+    body, model = avatar
+    x = model.body_vertices[:10].float() + 0.01
+    with pytest.raises(ValueError, match="float32 or float64"):
+        copy.deepcopy(model).half().sdf(x)
+    with torch.inference_mode(), pytest.raises(RuntimeError, match="outside torch.inference_mode"):
+        model.sdf_and_grad(x)
+
+
 def test_inference_decodes_in_blocks_with_the_same_values(avatar):
     from core.model import _CPU_DECODE_BLOCK
 

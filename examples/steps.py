@@ -4,7 +4,7 @@
     python examples/steps.py new     --entry 1 | --seeds G T               --blend B --save B
     python examples/steps.py swap    --target A --source S --group region_upper_body [--feather 2] --blend B --save B
     python examples/steps.py paint   --avatar A [--resolution 512]          --blend B --save B   # render views
-    python examples/steps.py refit   --avatar A                             --blend B --save B   # after painting
+    python examples/steps.py refit   --avatar A [--everywhere]              --blend B --save B   # after painting
     python examples/steps.py extract --avatar A [--final] [--glb out.glb]  --blend B --save B
 
 Common: --extension-dir (the built zip, default dist), --checkpoint (default: the shipped model).
@@ -41,11 +41,23 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--resolution", type=int, default=512)
     parser.add_argument("--final", action="store_true")
     parser.add_argument("--glb", type=Path)
-    return parser.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else None)
+    parser.add_argument("--everywhere", action="store_true", help="refit: to the whole views, not only painted areas")
+    args = parser.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else None)
+    if args.step == "fit" and args.scan is None:
+        parser.error("fit needs --scan SCAN (a scan with its registered body beside it)")
+    return args
 
 
 def main() -> int:
     args = parse_args()
+    try:
+        return run(args)
+    except (RuntimeError, ValueError, KeyError) as error:  # an operator's report, or a bad name: one line
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+
+def run(args: argparse.Namespace) -> int:
     if "BLENDER_USER_RESOURCES" not in os.environ:  # a throw-away Blender set-up, removed at exit
         os.environ["BLENDER_USER_RESOURCES"] = tempfile.mkdtemp(prefix="editable_humans_blender_")
         atexit.register(shutil.rmtree, os.environ["BLENDER_USER_RESOURCES"], ignore_errors=True)
@@ -62,6 +74,8 @@ def main() -> int:
     else:
         bpy.ops.wm.read_homefile(use_empty=True)
     if args.avatar:
+        if args.avatar not in bpy.data.objects:
+            raise ValueError(f"no object '{args.avatar}' in the .blend: pass an avatar's armature name (--avatar)")
         bpy.context.view_layer.objects.active = bpy.data.objects[args.avatar]
     ops = bpy.ops.editable_humans
     if args.step == "fit":
@@ -74,14 +88,11 @@ def main() -> int:
     elif args.step == "paint":
         ops.render_views(resolution=args.resolution)
     elif args.step == "refit":
-        ops.refit_texture()
+        ops.refit_texture(only_changed=not args.everywhere)
     else:
         ops.extract(quality="FINAL" if args.final else "PREVIEW")
         if args.glb:
-            surface = package.avatars.avatar_of(bpy.context.view_layer.objects.active).surface
-            for obj in bpy.context.view_layer.objects:
-                obj.select_set(obj == surface)
-            bpy.ops.export_scene.gltf(filepath=str(args.glb.resolve()), use_selection=True)
+            ops.export_surface(filepath=str(args.glb.resolve()), file_format="GLB")
     print(f"active avatar: {bpy.context.view_layer.objects.active.name}")
     bpy.ops.wm.save_as_mainfile(filepath=str(args.save.resolve()))
     return 0

@@ -13,7 +13,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from core.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
+from core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
 from core.model import Dictionary  # noqa: E402
 
 
@@ -25,7 +25,10 @@ def main() -> int:
     args = parser.parse_args()
     if args.entries < 1:
         parser.error(f"--entries must be >= 1 (New Avatar starts from an entry), got {args.entries}")
-    checkpoint = load_checkpoint(args.source)
+    try:
+        checkpoint = load_checkpoint(args.source)
+    except CheckpointError as error:
+        parser.error(str(error))
     if not checkpoint.pca:
         raise SystemExit(f"{args.source} has no PCA statistics (trained on < 2 subjects): sampling would not work")
     keep = min(args.entries, checkpoint.dictionary.subjects)

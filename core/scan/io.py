@@ -182,7 +182,8 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
     extent = np.ptp(vertices, axis=0)
     if up == "y" and extent[2] < 0.5 * extent.max():  # a standing person read with the wrong up axis lies down
         _warn(notes, f"{path.name}: read Y up, the scan lies on its side (height {extent[2]:.2f} m of a "
-                     f"{extent.max():.2f} m extent): if the file is Z up, read it with up='z' (--up z)")
+                     f"{extent.max():.2f} m extent): if the file is Z up, read it with up='z' (--up z; "
+                     f"for evaluate's --pred, --pred-up z)")
     scan = Scan(vertices, faces, uvs, texture, colors, path, notes, units)
     return clean_scan(scan)
 

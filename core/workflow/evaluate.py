@@ -249,7 +249,7 @@ def add_arguments(parser) -> None:
                              "core.workflow.export_mesh write; z: Z-up files)")
     parser.add_argument("--pred-units", default="m", choices=("auto", "m", "cm", "mm"),
                         help="--pred files' units (default m, as Blender exports)")
-    parser.add_argument("--gt", type=Path, help="ground-truth scan or folder (same file names as --pred; Y up, "
+    parser.add_argument("--gt", type=Path, help="ground-truth scan or folder (same file stems as --pred, any format; Y up, "
                                                 "units detected, like every scan)")
     parser.add_argument("--data", type=Path, help="held-out dataset folder: fit + baselines + table")
     parser.add_argument("--checkpoint", type=Path, default=Path("models/default.safetensors"),
@@ -300,10 +300,14 @@ def _evaluate_files(pred: Path, gt: Path, points: int, pred_units: str, pred_up:
     if pred.is_dir() != gt.is_dir():
         raise ValueError("--pred and --gt must both be files or both be folders")
     if pred.is_dir():
-        pairs = [(p, gt / p.name) for p in sorted(pred.iterdir()) if p.suffix.lower() in SCAN_SUFFIXES]
-        missing = [str(g) for _, g in pairs if not g.is_file()]
-        if missing or not pairs:
-            raise ValueError(f"no matching ground truth for {missing[:3]}" if missing else f"no meshes in {pred}")
+        # paired by file stem, so a .glb prediction finds its .obj scan
+        truth = {g.stem: g for g in sorted(gt.iterdir()) if g.suffix.lower() in SCAN_SUFFIXES}
+        meshes = [p for p in sorted(pred.iterdir()) if p.suffix.lower() in SCAN_SUFFIXES]
+        missing = [p.name for p in meshes if p.stem not in truth]
+        if missing or not meshes:
+            raise ValueError(f"no ground truth in {gt} with the name of {missing[:3]} (any mesh format)" if missing
+                             else f"no meshes in {pred}")
+        pairs = [(p, truth[p.stem]) for p in meshes]
     else:
         pairs = [(pred, gt)]
     results = []

@@ -131,6 +131,12 @@ def test_pred_up_and_units_read_a_blender_export_like_the_engine_frame_original(
     assert 1 < original["chamfer_pred_to_gt_mm"] < 10
     wrong_frame = evaluate("z_up")  # a Z-up file read as Y-up: the body lies on its back
     assert wrong_frame["chamfer_pred_to_gt_mm"] > 10 * original["chamfer_pred_to_gt_mm"]
+    # Folders pair files by stem, whatever their formats: a .glb prediction with its .ply scan.
+    save_scan(pred, tmp_path / "as_glb" / "scan.glb", up="y")
+    out = tmp_path / "folders.json"
+    assert main(["evaluate", "--pred", str(tmp_path / "as_glb"), "--gt", str(gt.parent), "--points", "20000",
+                 "--json", str(out)]) == 0
+    assert json.loads(out.read_text())[0]["metrics"] == pytest.approx(original, rel=1e-3, abs=1e-3)
 
 
 def test_data_refuses_a_scan_without_registered_body_before_fitting(synth_dir, tmp_path, capsys):

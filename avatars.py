@@ -67,7 +67,13 @@ class Avatar:
             raise UserError(f"'{self.body.name}' has other modifiers on ({', '.join(others)}): the engine needs the "
                             f"posed body itself. Turn them off in the viewport or remove them (the surface is "
                             f"the mesh to refine)")
-        return blender_data.evaluated_vertices(self.body, context.evaluated_depsgraph_get())
+        vertices = blender_data.evaluated_vertices(self.body, context.evaluated_depsgraph_get())
+        # In armature space, where the engine, the bones and the surface work: a body moved off its
+        # armature (G in the viewport) is taken where it is seen.
+        relative = np.array(self.armature.matrix_world.inverted() @ self.body.matrix_world)
+        if not np.allclose(relative, np.eye(4), atol=1e-9):
+            vertices = vertices @ relative[:3, :3].T + relative[:3, 3]
+        return vertices
 
 
 @contextmanager

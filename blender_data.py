@@ -67,8 +67,13 @@ def new_mesh(name: str, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray 
 
 def add_armature_modifier(obj, armature) -> None:
     """Parent `obj` to `armature` (identity, so armature space is the object's space) and deform
-    it by its vertex groups."""
+    it by its vertex groups: one Armature modifier. Run again on an object moved or re-rigged
+    since, it puts it back the same way."""
     obj.parent = armature
+    obj.matrix_parent_inverse.identity()
+    obj.matrix_basis.identity()
+    for old in [m for m in obj.modifiers if m.type == "ARMATURE"]:
+        obj.modifiers.remove(old)
     modifier = obj.modifiers.new("Armature", "ARMATURE")
     modifier.object = armature
     modifier.use_vertex_groups = True

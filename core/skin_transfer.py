@@ -5,6 +5,13 @@ Each surface vertex takes the barycentric blend of the skin weights of its close
 posed body, and is moved back to the rest pose by the inverse of its blended bone transform
 (inverse linear blend skinning): LBS with the same weights and transforms then gives the
 surface back exactly where it was extracted, and any other pose moves it like the body.
+
+The weights are rounded to 1/`weight_steps` before the inversion (rows summing to exactly 1; few
+distinct values, so Blender's vertex groups fill in few calls), so the inversion uses the weights
+Blender applies. Where
+the blend of the weights' transforms is near-singular (bones twisted far apart, a bone scaled to
+0), its inverse would throw the rest vertex metres away: such a vertex follows its single
+best-conditioned bone instead, which still gives it back exactly in this pose.
 """
 from __future__ import annotations
 
@@ -24,8 +31,11 @@ class SurfaceSkin:
     weights: np.ndarray
 
 
+MIN_CONDITION = 0.1  # smallest / largest singular value of a vertex's blended 3x3 kept as a blend
+
+
 def transfer_skin(surface_vertices, body_vertices, body_faces, skin_indices, skin_weights, transforms,
-                  slots: int = 4) -> SurfaceSkin:
+                  slots: int = 4, weight_steps: int = 1024) -> SurfaceSkin:
     """surface_vertices (V, 3) and body_vertices (M, 3) in the same (posed) space; body_faces
     (F, 3); skin_indices/weights (M, K) the body's sparse weights; transforms (J, 4, 4) each
     bone's posed @ inverse(rest) matrix in that space (what LBS applies)."""
@@ -54,8 +64,32 @@ def transfer_skin(surface_vertices, body_vertices, body_faces, skin_indices, ski
     out_weights = np.zeros((count, slots))
     indices[vertex[keep], rank[keep]] = bone[keep]
     out_weights[vertex[keep], rank[keep]] = summed[keep]
-    out_weights /= np.maximum(out_weights.sum(1, keepdims=True), 1e-12)
-    blended = np.einsum("vk,vkij->vij", out_weights, np.asarray(transforms, np.float64)[indices])
+    out_weights = _rounded(out_weights / np.maximum(out_weights.sum(1, keepdims=True), 1e-12), weight_steps)
+    per_slot = np.asarray(transforms, np.float64)[indices]  # (V, slots, 4, 4)
+    blended = np.einsum("vk,vkij->vij", out_weights, per_slot)
+    weak = _condition(blended[:, :3, :3]) < MIN_CONDITION
+    if weak.any():  # one bone each: the best-conditioned of the vertex's weighted ones
+        quality = np.where(out_weights[weak] > 0, _condition(per_slot[weak][..., :3, :3]), -1.0)
+        single = np.zeros((int(weak.sum()), slots))
+        single[np.arange(len(single)), quality.argmax(axis=1)] = 1.0
+        out_weights[weak] = single
+        blended[weak] = np.einsum("vk,vkij->vij", single, per_slot[weak])
     posed = np.asarray(surface_vertices, np.float64)
-    rest = np.linalg.solve(blended[:, :3, :3], (posed - blended[:, :3, 3])[..., None])[..., 0]
+    # pinv: a vertex whose every bone is singular (all scaled to 0) stays finite instead of raising
+    rest = np.einsum("vij,vj->vi", np.linalg.pinv(blended[:, :3, :3]), posed - blended[:, :3, 3])
     return SurfaceSkin(rest, indices, out_weights)
+
+
+def _condition(matrices: np.ndarray) -> np.ndarray:
+    """Smallest over largest singular value of each 3x3 (0 for a zero matrix)."""
+    values = np.linalg.svd(matrices, compute_uv=False)
+    return values[..., -1] / np.maximum(values[..., 0], 1e-300)
+
+
+def _rounded(weights: np.ndarray, steps: int) -> np.ndarray:
+    """Weights rounded to 1/steps, each row's heaviest slot taking the remainder so rows sum to 1."""
+    rounded = np.round(weights * steps)
+    heaviest = weights.argmax(axis=1)
+    rows = np.arange(len(weights))
+    rounded[rows, heaviest] += steps - rounded.sum(axis=1)
+    return rounded / steps

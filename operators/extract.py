@@ -6,14 +6,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import bpy
-import numpy as np
 from bpy_extras.io_utils import ExportHelper
 
 from .base import HardenedOperator, UserError
 from .long_job import LongJobOperator
 
 PREVIEW_VOXEL = 0.01  # metres
-WEIGHT_STEPS = 1024  # surface skin weights are rounded to 1/1024: vertex groups fill in few calls
 
 
 class EDITABLE_HUMANS_OT_extract(LongJobOperator):
@@ -68,15 +66,14 @@ class EDITABLE_HUMANS_OT_extract(LongJobOperator):
                 context.collection.objects.link(surface)
                 surface.editable_humans.role = "SURFACE"
                 surface.editable_humans.body_kind = body.kind
-                blender_data.add_armature_modifier(surface, avatar.armature)
             else:
                 old = surface.data
                 surface.data = data
                 surface.vertex_groups.clear()
                 remove_unused(old)
                 data.name = f"{name} Surface"  # the name the old mesh held (exporters show it)
-            weights = np.round(skin.weights * WEIGHT_STEPS) / WEIGHT_STEPS
-            blender_data.set_skin_weights(surface, body.bone_names, skin.indices, weights)
+            blender_data.add_armature_modifier(surface, avatar.armature)  # also undoes a move or a modifier change
+            blender_data.set_skin_weights(surface, body.bone_names, skin.indices, skin.weights)
             avatar.body.hide_render = True  # renders show the surface; the body stays visible for editing
             self.report({"INFO"}, f"Extracted '{surface.name}': {len(mesh.vertices)} vertices, {len(mesh.faces)} faces")
 

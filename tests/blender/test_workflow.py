@@ -320,6 +320,26 @@ def test_a_body_blender_does_not_pose_is_refused(ops, installed, monkeypatch):
     assert_unchanged(installed, before)
 
 
+def test_a_body_moved_off_its_armature_is_extracted_where_it_is_seen(ops, installed):
+    """G on the body mesh (an easy slip) moves it away from its armature: the engine takes it
+    where it is seen, and a re-extraction puts a moved surface back on the armature."""
+    import bpy
+
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    avatar = parts(installed, armature)
+    avatar.body.location = (0.3, 0.0, 0.0)
+    bpy.context.view_layer.update()
+    assert ops.extract(**COARSE) == {"FINISHED"}
+    surface = parts(installed, armature).surface
+    body_world = np.array([avatar.body.matrix_world @ v.co for v in avatar.body.data.vertices])
+    surface_world = np.array([surface.matrix_world @ v.co for v in surface.data.vertices])
+    assert np.percentile(distance_to(surface_world, body_world), 95) < 0.08
+    surface.location = (0.0, 1.0, 0.0)
+    assert ops.extract(**COARSE) == {"FINISHED"}
+    surface = parts(installed, armature).surface
+    assert np.allclose(np.array(surface.matrix_local), np.eye(4))
+
+
 def test_save_reload_extract_gives_the_same_surface(ops, installed, tmp_path):
     import bpy
 

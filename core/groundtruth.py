@@ -165,7 +165,7 @@ def cached_ground_truth_steps(scan: Scan, body_vertices: np.ndarray | None = Non
     body_hash = "none" if body_vertices is None else _hash(np.ascontiguousarray(body_vertices, np.float64).tobytes(),
                                                          np.ascontiguousarray(body_faces, np.int64).tobytes())
     meta = {"version": FORMAT_VERSION, "scan": scan.content_hash(), "body": body_hash, "points": count,
-            "config": asdict(config), "source": str(scan.source) if scan.source else None}
+            "config": asdict(config), "source": identity}  # resolved: any path to the same file hits
     meta_path = folder / "meta.json"
     if meta_path.is_file():
         stored = json.loads(meta_path.read_text())

@@ -12,7 +12,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--poses", type=int, default=3, help="poses per subject (the first is the A-pose)")
     parser.add_argument("--seed", type=int, default=0, help="same seed, same files")
     parser.add_argument("--faces", type=int, default=40_000, help="target triangle count per scan")
-    parser.add_argument("--texture", type=int, default=2048, help="texture size in pixels")
+    parser.add_argument("--texture", type=int, default=2048,
+                        help="texture size in pixels (grown, with a warning, for a scan whose decimation kept every face)")
     parser.add_argument("--spacing", type=float, default=0.006, help="marching-cubes grid spacing (m)")
 
 

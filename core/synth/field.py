@@ -4,8 +4,10 @@ f(x) = min( d_body(x) - max_layers(offset_layer(x)),  volume_layers(x) )
 
 d_body is the signed distance to the posed body (libigl, winding-number sign); each offset layer
 pushes the surface out by its thickness where its mask covers the closest body point; volumes
-(skirts, hair) are analytic shapes in a bone's rest frame. The body is strictly inside
-(f < 0 on it, since every layer is at least SKIN_OFFSET out), and marching cubes of a field that
+(skirts, hair) are analytic shapes in a bone's rest frame. The field is negative on the body
+(every layer is at least SKIN_OFFSET out); the meshed scan holds the body up to the meshing
+and decimation error (a few body vertices on hands, arms and head end up to ~3 mm outside at the
+default spacing). Marching cubes of a field that
 is positive on the grid border gives a closed, manifold mesh. The grid is refined only in a
 narrow band around the surface (coarse-to-fine), which keeps distance queries to ~15% of the
 fine grid.

@@ -21,7 +21,7 @@ from ..scan.io import Scan, save_scan, z_up_to_y_up
 from ..synth.field import pose_subject, sample_grid
 from ..synth.outfit import Subject, body_attributes, sample_subject
 from ..synth.poses import POSES, pose_rotations, rotations_to_axis_angle
-from ..synth.texture import atlas, paint
+from ..synth.texture import atlas, paint, texture_size_for
 
 log = logging.getLogger(__name__)
 GENERATOR_VERSION = 1
@@ -62,8 +62,13 @@ def generate_subject(seed: int, poses: int | list[str] = 3, spacing: float = 0.0
         values, origin = sample_grid(posed, spacing)
         vertices, faces = mesh_field(values, origin, spacing, target_faces, f"subject {seed} pose {name}")
         _, layer, coords = posed.evaluate(vertices)
-        face_uvs, cell = atlas(len(faces), texture_size)
-        texture = paint(subject.garments, marks, layer[faces], coords[faces], cell, texture_size, seed * 100 + index)
+        size = texture_size
+        if size < texture_size_for(len(faces)):  # decimation kept all faces (mesh_field): the atlas grows
+            size = texture_size_for(len(faces))
+            log.warning("subject %d pose %s: %d faces need a %d px texture instead of %d px", seed, name,
+                        len(faces), size, texture_size)
+        face_uvs, cell = atlas(len(faces), size)
+        texture = paint(subject.garments, marks, layer[faces], coords[faces], cell, size, seed * 100 + index)
         scan = Scan(vertices, faces, face_uvs.astype(np.float32), texture)
         scans.append(SynthScan(scan, posed.vertices, subject, name, rotations, time.perf_counter() - start))
     return scans

@@ -16,7 +16,7 @@ import numpy as np
 from ..body.base import FINE_PARTS, BodyModel, RestPose
 
 PART = {name: index for index, name in enumerate(FINE_PARTS)}
-SKIN_OFFSET = 0.0015  # exposed skin sits 1.5 mm out, so the body is strictly inside the scan
+SKIN_OFFSET = 0.0015  # exposed skin sits 1.5 mm out, so the body is inside the field's surface
 # Fingers and ears are thinner than the marching-cubes grid; more offset there keeps them inside
 # the scan (scanners fuse fingers the same way).
 SKIN_EXTRA = {"hands": 0.003, "head": 0.001}

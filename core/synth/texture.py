@@ -17,12 +17,21 @@ from ..synth.outfit import Garment, Landmarks
 MARGIN = 1.0  # pixels between a triangle and its cell border
 
 
+MIN_CELL = 4  # pixels per face cell
+
+
+def texture_size_for(face_count: int) -> int:
+    """The smallest texture whose atlas has a MIN_CELL-pixel cell for every face."""
+    return MIN_CELL * int(np.ceil(np.sqrt(face_count)))
+
+
 def atlas(face_count: int, resolution: int) -> tuple[np.ndarray, int]:
     """Per-corner UVs (F, 3, 2) in OBJ convention (v up) and the cell size in pixels."""
     cols = int(np.ceil(np.sqrt(face_count)))
     cell = resolution // cols
-    if cell < 4:
-        raise ValueError(f"A {resolution} px texture is too small for {face_count} faces; use >= {4 * cols} px")
+    if cell < MIN_CELL:
+        raise ValueError(f"A {resolution} px texture is too small for {face_count} faces; use >= "
+                         f"{texture_size_for(face_count)} px")
     index = np.arange(face_count)
     origin = np.stack([index % cols, index // cols], axis=1) * cell  # (F, 2) pixel x, y
     corners = np.array([[MARGIN, MARGIN], [cell - MARGIN, MARGIN], [MARGIN, cell - MARGIN]])

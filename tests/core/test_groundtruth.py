@@ -1,5 +1,7 @@
 """Ground-truth sampling and its cache: exact distances on a watertight mesh, signs that survive a
 hole, colours from the texture, cache hits/invalidation/budget, a 1M-face scan."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -91,6 +93,12 @@ def test_cache_hit_budget_and_invalidation(synth_records, anny, tmp_path):
     second = cached_ground_truth(scan, vertices, anny.faces, budget_bytes=budget, cache_dir=tmp_path)
     assert second.from_cache
     np.testing.assert_array_equal(second.sdf, first.sdf)
+    # The same file reached by another path (relative, as a dataset folder gives it): the same entry.
+    import dataclasses
+    import os
+
+    relative = dataclasses.replace(scan, source=Path(os.path.relpath(scan.source)))
+    assert cached_ground_truth(relative, vertices, anny.faces, budget_bytes=budget, cache_dir=tmp_path).from_cache
     # The scan file changes (a vertex moves): the cache for that file is recomputed in place.
     scan.vertices = scan.vertices.copy()
     scan.vertices[0] += 0.01

@@ -73,3 +73,14 @@ def test_same_subject_across_poses(synth_records):
     assert metas[0]["outfit"] == metas[1]["outfit"]
     assert metas[0]["body"]["shape"] == metas[1]["body"]["shape"]
     assert metas[1]["body"]["pose"]["bones"]  # a real pose, not the rest pose
+
+
+def test_a_scan_that_keeps_every_face_gets_a_texture_big_enough(anny):
+    """Subject 1000's A-pose cannot be decimated closed (two sheets touch): the generator keeps all
+    marching-cubes faces and grows the texture to hold them, instead of failing."""
+    from core.synth.generate import generate_subject
+    from core.synth.texture import texture_size_for
+
+    (item,) = generate_subject(1000, ["a_pose"], texture_size=1024, body=anny)
+    assert len(item.scan.faces) > 100_000  # decimation's target is 40k
+    assert item.scan.texture.shape[0] == texture_size_for(len(item.scan.faces)) > 1024

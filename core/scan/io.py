@@ -162,6 +162,8 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
         loaded = trimesh.load(str(path), process=False)
     except Exception as error:  # trimesh raises many types on broken files
         raise ValueError(f"{path.name}: could not be read as a mesh ({error})") from error
+    for geometry in loaded.geometry.values() if isinstance(loaded, trimesh.Scene) else [loaded]:
+        _colours_as_visual(geometry)
     meshes = list(loaded.dump()) if isinstance(loaded, trimesh.Scene) else [loaded]
     meshes = [m for m in meshes if isinstance(m, trimesh.Trimesh) and len(m.faces)]
     if not meshes:
@@ -186,6 +188,23 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
                      f"for evaluate's --pred, --pred-up z)")
     scan = Scan(vertices, faces, uvs, texture, colors, path, notes, units)
     return clean_scan(scan)
+
+
+def _colours_as_visual(mesh) -> None:
+    """glTF vertex colours beside a material without texture coordinates (Blender's export of a
+    vertex-coloured surface) sit in the visual's attributes, which a scene's dump drops: they
+    become the mesh's colour visual."""
+    import trimesh
+
+    visual = getattr(mesh, "visual", None)
+    if visual is None or visual.kind != "texture" or getattr(visual, "uv", None) is not None:
+        return
+    colours = visual.vertex_attributes.get("color") if hasattr(visual, "vertex_attributes") else None
+    if colours is None or len(colours) != len(mesh.vertices):
+        return
+    colours = np.asarray(colours, np.float64)[:, :3]
+    colours = colours / 255.0 if colours.max() > 1.0 else colours
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.round(colours * 255).astype(np.uint8))
 
 
 def _merge(meshes, path: Path, notes: list[str]):

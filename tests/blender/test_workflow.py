@@ -287,6 +287,12 @@ def test_extraction_follows_the_pose_and_the_surface_follows_the_armature(ops, i
     import trimesh
     from mathutils import Vector
 
+    # A vertex-coloured (preview) export reads back with its colours, as evaluate and Import read it.
+    from core.scan.io import load_scan
+
+    assert ops.export_surface(filepath=str(tmp_path / "preview.glb"), file_format="GLB") == {"FINISHED"}
+    preview = load_scan(tmp_path / "preview.glb", units="m")
+    assert preview.vertex_colors is not None and not any("grey" in note for note in preview.notes)
     assert ops.extract(quality="FINAL", voxel_size=0.03, texture_size=128) == {"FINISHED"}  # textured, coarse
     surface = parts(installed, armature).surface
     follows = surface_vertices(installed, surface)

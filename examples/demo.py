@@ -206,11 +206,7 @@ def main() -> int:
     ops.extract(quality="FINAL")
     render(scene, out, "04_posed_final", "TEXTURE")
 
-    surface = package.avatars.avatar_of(armature).surface
-    for obj in bpy.context.view_layer.objects:
-        obj.select_set(obj == surface)
-    bpy.context.view_layer.objects.active = surface
-    bpy.ops.export_scene.gltf(filepath=str(out / "avatar.glb"), use_selection=True)
+    ops.export_surface(filepath=str(out / "avatar.glb"), file_format="GLB")  # the surface alone, as posed
     bpy.ops.wm.save_as_mainfile(filepath=str(out / "demo.blend"))
     say(f"glb: {out / 'avatar.glb'}")
     say(f"blend: {out / 'demo.blend'}")

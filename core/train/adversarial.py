@@ -96,13 +96,22 @@ class PathLengthRegularizer:
         self.mean_length = 0.0
 
     def __call__(self, images: torch.Tensor, coefficients: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-        """`generator` (CPU) draws the image noise: seeded per step, so a resumed run draws the same."""
+        """The penalty of one process: its lengths pulled towards the running mean they update."""
+        lengths = self.lengths(images, coefficients, generator)
+        return (lengths - self.update(lengths.mean().item())).pow(2).mean()
+
+    def lengths(self, images: torch.Tensor, coefficients: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """|J^T y| per sample (in the graph). `generator` (CPU) draws the image noise y: seeded
+        per step, so a resumed run draws the same."""
         noise = torch.randn(images.shape, generator=generator).to(images) / math.sqrt(images.shape[-2] * images.shape[-1])
         (gradient,) = torch.autograd.grad((images * noise).sum(), coefficients, create_graph=True)
-        lengths = (gradient.pow(2).sum(dim=-1) + 1e-12).sqrt()  # eps: finite gradient at length 0
-        target = self.mean_length + self.decay * (lengths.mean().item() - self.mean_length)
-        self.mean_length = target
-        return (lengths - target).pow(2).mean()
+        return (gradient.pow(2).sum(dim=-1) + 1e-12).sqrt()  # eps: finite gradient at length 0
+
+    def update(self, batch_mean: float) -> float:
+        """Move the running mean towards this step's mean length (all ranks' in a distributed
+        run, so that every rank keeps the same); returns it, the penalty's target."""
+        self.mean_length = self.mean_length + self.decay * (batch_mean - self.mean_length)
+        return self.mean_length
 
     def state_dict(self) -> dict:
         return {"mean_length": self.mean_length}

@@ -9,7 +9,7 @@ all-reduce (the DistributedDataParallel scheme, done by hand because the normal 
 double backward, which the DDP wrapper does not support); the loss is normalised by the global
 batch, so for the 3D losses K ranks compute exactly what one process computes on the whole
 batch. The 2D stage differs: each rank with a scan renders one (one process renders one in
-all), and each rank keeps its own running mean of the path lengths (rank 0's is saved).
+all); the running mean of the path lengths is the ranks' mean, the same on every rank.
 """
 from __future__ import annotations
 
@@ -312,13 +312,30 @@ class Trainer:
         else:
             log.warning("step %d: non-finite discriminator gradients, its update skipped", self.step)
         if index is None:
+            if regularize:
+                self._update_path_length(None)  # joins the ranks' mean of the path lengths
             return {"d_loss": 0.0, "g_loss": 0.0, "path": 0.0}
         g_loss = generator_loss(self.colour_discriminator(fake[:, :3])) + generator_loss(self.normal_discriminator(fake[:, 3:]))
-        path = self.path_length(fake, latent, _generator(cfg.seed, 6, self.step, index)) if regularize else torch.zeros(())
+        path = torch.zeros(())
+        if regularize:
+            lengths = self.path_length.lengths(fake, latent, _generator(cfg.seed, 6, self.step, index))
+            path = (lengths - self._update_path_length(lengths.mean().item())).pow(2).mean()
         (cfg.w_adversarial * g_loss + lazy * cfg.w_path * path).div(share).backward()
         for disc in (self.colour_discriminator, self.normal_discriminator):
             disc.zero_grad(set_to_none=False)  # the generator step must not train D
         return {"d_loss": float(d_total) / share, "g_loss": float(g_loss.detach()) / share, "path": float(path.detach()) / share}
+
+    def _update_path_length(self, mean_length: float | None) -> float:
+        """The path-length target from every rank's mean length (None: this rank rendered no
+        scan), so all ranks keep one running mean. Every rank calls it on a regularised step."""
+        if self.dist.world > 1:
+            import torch.distributed as dist
+
+            sums = torch.tensor([mean_length or 0.0, float(mean_length is not None)], dtype=torch.float64,
+                                device=self.device)
+            dist.all_reduce(sums)
+            mean_length = float(sums[0] / sums[1])
+        return self.path_length.update(mean_length)
 
     def _all_reduce_gradients(self, totals: dict[str, float]) -> None:
         self._all_reduce([p for group in self.optimizer.param_groups for p in group["params"]], totals)

@@ -133,7 +133,7 @@ def _train_two_ranks(rank: int, init_file: str, out_dir: str) -> None:
             chosen = [trainer.adversarial_scans(trainer.global_batch(step)) for step in range(steps)]
             run_steps(trainer.run(steps))  # ends by checking that both ranks hold the same weights
             results[batch_size] = {
-                "chosen": chosen, "history": trainer.history,
+                "chosen": chosen, "history": trainer.history, "path_mean": trainer.path_length.mean_length,
                 "discriminator": [p.detach().clone() for p in trainer.colour_discriminator.parameters()],
                 "initial": initial}
         torch.save(results, f"{out_dir}/rank{rank}.pt")
@@ -184,6 +184,7 @@ def test_adversarial_stage_runs_on_two_ranks(tmp_path):
             assert {k: v for k, v in mine.items() if k != "seconds"} == {k: v for k, v in theirs.items() if k != "seconds"}
         for a, b in zip(first["discriminator"], second["discriminator"]):
             assert torch.equal(a, b)
+        assert first["path_mean"] == second["path_mean"] > 0  # one running mean (rank 0's is saved)
         assert not all(torch.equal(a, b) for a, b in zip(first["discriminator"], first["initial"]))
 
 

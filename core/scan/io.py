@@ -106,8 +106,11 @@ def y_up_to_z_up(points: np.ndarray) -> np.ndarray:
     return np.stack([points[..., 0], -points[..., 2], points[..., 1]], axis=-1)
 
 
-def z_up_to_y_up(points: np.ndarray) -> np.ndarray:
-    return np.stack([points[..., 0], points[..., 2], -points[..., 1]], axis=-1)
+def z_up_to_y_up(points):
+    """engine (x, y, z) -> file (x, z, -y), the inverse; numpy arrays or torch tensors."""
+    turned = points[..., [0, 2, 1]]  # a copy in both
+    turned[..., 2] = -turned[..., 2]
+    return turned
 
 
 def detect_units(vertices: np.ndarray, name: str) -> str:
@@ -202,9 +205,13 @@ def _colours_as_visual(mesh) -> None:
     colours = visual.vertex_attributes.get("color") if hasattr(visual, "vertex_attributes") else None
     if colours is None or len(colours) != len(mesh.vertices):
         return
-    colours = np.asarray(colours, np.float64)[:, :3]
-    colours = colours / 255.0 if colours.max() > 1.0 else colours
-    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.round(colours * 255).astype(np.uint8))
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.round(_unit_colours(colours) * 255).astype(np.uint8))
+
+
+def _unit_colours(values) -> np.ndarray:
+    """(V, 3) float32 colours in [0, 1] from floats in [0, 1] or 0..255 values (files hold either)."""
+    colours = np.asarray(values, np.float32)[:, :3]
+    return colours / 255.0 if colours.max() > 1.0 else colours
 
 
 def _merge(meshes, path: Path, notes: list[str]):
@@ -221,8 +228,7 @@ def _merge(meshes, path: Path, notes: list[str]):
         if visual.kind == "vertex":
             colors = np.asarray(visual.vertex_colors)[:, :3].astype(np.float32) / 255.0
         elif "color" in mesh.vertex_attributes:  # OBJ "v x y z r g b" beside UVs (the texture may be missing)
-            raw = np.asarray(mesh.vertex_attributes["color"], dtype=np.float32)[:, :3]
-            colors = raw / 255.0 if raw.max() > 1.0 else raw
+            colors = _unit_colours(mesh.vertex_attributes["color"])
         parts.append((np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64),
                       None if uv is None else np.asarray(uv, dtype=np.float64), image, colors))
     textured = [p for p in parts if p[3] is not None]

@@ -10,13 +10,13 @@ Both are Y-up; units are detected per scan and the body gets the same conversion
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
-from ..scan.io import Scan, UNIT_SCALE, check_scan_file, detect_units, load_scan
+from ..scan.io import Scan, UNIT_SCALE, check_scan_file, detect_units, load_scan, to_engine_frame
 from ..scan.registration import RegisteredBody, load_body_mesh, load_body_params
 
 
@@ -46,7 +46,7 @@ class ScanRecord:
         body = None
         if raw is not None:
             scale = UNIT_SCALE[units if units != "auto" else detect_units(raw.vertices, self.body_mesh.name)]
-            body = load_body_mesh(self.body_mesh, scale=scale, up=up)
+            body = replace(raw, vertices=to_engine_frame(raw.vertices, up, scale))
         if params is not None:
             if body is None:
                 body = params

@@ -59,8 +59,9 @@ def ring_cameras(centre: torch.Tensor, distance: float = 2.0, resolution: int = 
     ring in that frame)."""
     if up_axis not in ("y", "z"):
         raise ValueError(f"up_axis must be 'y' or 'z', got {up_axis!r}")
-    # Z up -> Y up, (x, y, z) -> (x, z, -y): the inverse of Blender's Y-up import mapping
-    to_frame = (lambda v: v) if up_axis == "z" else (lambda v: torch.stack([v[..., 0], v[..., 2], -v[..., 1]], dim=-1))
+    from ..scan.io import z_up_to_y_up
+
+    to_frame = (lambda v: v) if up_axis == "z" else z_up_to_y_up
     focal = resolution / 2 / math.tan(math.radians(fov_degrees) / 2)
     cameras = []
     for angle in (0.0, 90.0, 180.0, 270.0):

@@ -18,6 +18,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from core.defaults import GROUND_TRUTH_MB  # noqa: E402  (after the path; no torch)
 
 
 def _peak_mib() -> float:
@@ -65,7 +66,8 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--part", choices=["synth", "groundtruth"])
     parser.add_argument("--out")
-    parser.add_argument("--budget-mib", type=int, default=16, help="ground-truth budget (default 16, the engine's)")
+    parser.add_argument("--budget-mib", type=int, default=GROUND_TRUTH_MB,
+                        help=f"ground-truth budget (default {GROUND_TRUTH_MB}, the engine's)")
     args = parser.parse_args()
     if args.part == "synth":
         print(json.dumps(bench_synth(Path(args.out))))

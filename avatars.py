@@ -19,7 +19,6 @@ class Avatar:
     armature: bpy.types.Object
     body: bpy.types.Object
     surface: bpy.types.Object | None
-    was_editing: bool = False  # `active` left the body's Edit Mode (swap goes back to it)
 
     @property
     def kind(self) -> str:
@@ -37,17 +36,17 @@ class Avatar:
 
     def codebooks(self, body_model) -> tuple[np.ndarray, np.ndarray]:
         """(geometry, texture) (M, F) stored on the body mesh."""
-        self.check_topology(body_model)
-        geometry = blender_data.read_codebook(self.body, "geometry")
-        texture = blender_data.read_codebook(self.body, "texture")
+        with out_of_edit_mode(self.body):  # also stores Edit Mode changes, which check_topology sees
+            self.check_topology(body_model)
+            geometry = blender_data.read_codebook(self.body, "geometry")
+            texture = blender_data.read_codebook(self.body, "texture")
         if geometry is None or texture is None:
             raise UserError(f"'{self.armature.name}' has no features yet: start it from a dictionary entry or a "
                             f"random sample (New Avatar), or fit it to a scan")
         return geometry, texture
 
     def write(self, geometry=None, texture=None) -> None:
-        """Store new codebooks (either may be None: unchanged). A long job may finish while the
-        user edits the body: its Edit Mode is left for the write and taken up again."""
+        """Store new codebooks (either may be None: unchanged), in Edit Mode too."""
         with out_of_edit_mode(self.body):
             for kind, codebook in (("geometry", geometry), ("texture", texture)):
                 if codebook is not None:
@@ -67,7 +66,8 @@ class Avatar:
             raise UserError(f"'{self.body.name}' has other modifiers on ({', '.join(others)}): the engine needs the "
                             f"posed body itself. Turn them off in the viewport or remove them (the surface is "
                             f"the mesh to refine)")
-        vertices = blender_data.evaluated_vertices(self.body, context.evaluated_depsgraph_get())
+        with out_of_edit_mode(self.body):  # Edit Mode evaluates without the Armature modifier
+            vertices = blender_data.evaluated_vertices(self.body, context.evaluated_depsgraph_get())
         # In armature space, where the engine, the bones and the surface work: a body moved off its
         # armature (G in the viewport) is taken where it is seen.
         relative = np.array(self.armature.matrix_world.inverted() @ self.body.matrix_world)
@@ -78,8 +78,10 @@ class Avatar:
 
 @contextmanager
 def out_of_edit_mode(obj):
-    """Object Mode for obj during the block, then its Edit Mode again if it was in it (in Edit
-    Mode the mesh's attributes cannot be read or written, and leaving it would write old ones back)."""
+    """Object Mode for obj during the block, then its Edit Mode again if it was in it: in Edit
+    Mode the mesh's attributes cannot be read or written (leaving it would write old ones back).
+    The one way the add-on leaves Edit Mode, so that the user stays in it (selecting swaps) through
+    every operator and through a long job that ends meanwhile."""
     if obj.mode != "EDIT":
         yield
         return
@@ -109,15 +111,11 @@ def avatar_of(obj) -> Avatar | None:
 
 
 def active(context) -> Avatar:
-    """The active object's avatar, out of Edit Mode: in Edit Mode the mesh's attributes (the
-    codebooks) are not readable, and leaving it later would write old ones back."""
+    """The active object's avatar (its reads and writes leave Edit Mode only while they run)."""
     avatar = avatar_of(context.active_object)
     if avatar is None:
         raise UserError("No active avatar: select an avatar's armature, body or surface (or add one with "
                         "Humans > New Avatar)")
-    if avatar.body.mode == "EDIT":
-        bpy.ops.object.mode_set(mode="OBJECT")  # also stores the Edit Mode selection in the mesh
-        avatar.was_editing = True
     return avatar
 
 

@@ -131,22 +131,23 @@ class EDITABLE_HUMANS_OT_export_surface(HardenedOperator, ExportHelper):
             raise UserError(f"'{surface.name}' is hidden: show it (Outliner eye and monitor icons) to export it")
         path = Path(bpy.path.abspath(self.filepath)).with_suffix(self.extension())
         layer = context.view_layer
-        selected, active_object = [o for o in layer.objects if o.select_get()], layer.objects.active
-        try:  # the exporters write the selection: only the surface, with its Armature modifier applied
-            for obj in selected:
-                obj.select_set(False)
-            surface.select_set(True)
-            layer.objects.active = surface
-            if self.file_format == "GLB":
-                bpy.ops.export_scene.gltf(filepath=str(path), export_format="GLB", use_selection=True,
-                                          export_apply=True, export_skins=False)
-            else:
-                export_obj(surface, path)
-        finally:
-            surface.select_set(False)
-            for obj in selected:
-                obj.select_set(True)
-            layer.objects.active = active_object
+        with avatars.out_of_edit_mode(avatar.body):  # the exporters work on Object Mode data
+            selected, active_object = [o for o in layer.objects if o.select_get()], layer.objects.active
+            try:  # the exporters write the selection: only the surface, with its Armature modifier applied
+                for obj in selected:
+                    obj.select_set(False)
+                surface.select_set(True)
+                layer.objects.active = surface
+                if self.file_format == "GLB":
+                    bpy.ops.export_scene.gltf(filepath=str(path), export_format="GLB", use_selection=True,
+                                              export_apply=True, export_skins=False)
+                else:
+                    export_obj(surface, path)
+            finally:
+                surface.select_set(False)
+                for obj in selected:
+                    obj.select_set(True)
+                layer.objects.active = active_object
         self.report({"INFO"}, f"Exported '{surface.name}' to {path}")
         return {"FINISHED"}
 

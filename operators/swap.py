@@ -20,21 +20,12 @@ class EDITABLE_HUMANS_OT_swap(HardenedOperator):
     feather: bpy.props.IntProperty(name="Feather", min=0, max=20, description="Rings of vertices blended at the seam")
 
     def run(self, context):
-        from .. import avatars
+        from .. import avatars, blender_data, engine
+        from ..core.workflow.edit import swap
 
         if not (self.geometry or self.texture):
             raise UserError("Nothing to swap: turn on Geometry and/or Texture")
         target = avatars.active(context)
-        try:
-            return self.swap_into(target)
-        finally:  # back to the selection, also when the swap is refused
-            if target.was_editing:
-                bpy.ops.object.mode_set(mode="EDIT")
-
-    def swap_into(self, target) -> set:
-        from .. import avatars, blender_data, engine
-        from ..core.workflow.edit import swap
-
         source = avatars.avatar_of(bpy.data.objects.get(self.source))
         if source is None:
             raise UserError(f"No source avatar '{self.source}': pick the avatar to copy from in Humans > Edit")

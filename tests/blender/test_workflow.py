@@ -161,6 +161,35 @@ def test_swap_on_a_vertex_group_changes_only_its_rows(ops, installed):
     assert set(changed) <= {10, 20} and len(changed) > 0
 
 
+def test_operators_keep_the_user_in_edit_mode(ops, installed, tmp_path):
+    """With the body in Edit Mode (selecting a swap), the operators read the posed body and the
+    features, store their results and leave the user editing."""
+    import bpy
+
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    avatar = parts(installed, armature)
+    bone = armature.pose.bones["upperarm01.L"]
+    bone.rotation_mode = "XYZ"
+    bone.rotation_euler = (0.0, 0.0, 1.2)
+    posed = avatar.posed_body(bpy.context)
+    before = codebooks(installed, armature)
+    bpy.context.view_layer.objects.active = avatar.body
+    bpy.ops.object.mode_set(mode="EDIT")
+    np.testing.assert_allclose(avatar.posed_body(bpy.context), posed, atol=1e-6)  # the pose, not the rest
+    assert avatar.body.mode == "EDIT"
+    assert ops.sample(geometry=False, texture=True, seed_texture=3) == {"FINISHED"}
+    assert ops.extract(**COARSE) == {"FINISHED"}
+    assert ops.export_surface(filepath=str(tmp_path / "surface.glb"), file_format="GLB") == {"FINISHED"}
+    assert bpy.context.mode == "EDIT_MESH" and bpy.context.view_layer.objects.active == avatar.body
+    bpy.ops.object.mode_set(mode="OBJECT")
+    after = codebooks(installed, armature)
+    np.testing.assert_array_equal(after[0], before[0])
+    assert not np.array_equal(after[1], before[1])
+    vertices = surface_vertices(installed, parts(installed, armature).surface)
+    assert np.percentile(distance_to(vertices, posed), 95) < 0.08
+    assert (tmp_path / "surface.glb").stat().st_size > 0
+
+
 def test_swap_refuses_bad_input(ops, installed, monkeypatch):
     import bpy
 

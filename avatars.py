@@ -30,7 +30,7 @@ class Avatar:
             raise UserError(f"'{self.armature.name}' is a {self.kind} avatar but the engine body is "
                             f"{body_model.kind}: switch 'Body model' in the preferences")
         try:
-            blender_data.check_vertex_count(self.body, body_model.vertex_count)
+            blender_data.check_topology(self.body, body_model.vertex_count, body_model.faces)
         except ValueError as error:
             raise UserError(str(error)) from error
 
@@ -104,18 +104,33 @@ def avatar_of(obj) -> Avatar | None:
     armature = obj if role == "ARMATURE" else obj.parent if role in {"BODY", "SURFACE", "SCAN"} else None
     if armature is None or armature.editable_humans.role != "ARMATURE":
         return None
-    children = {child.editable_humans.role: child for child in armature.children}
+    children = {}
+    for child in sorted(armature.children, key=lambda c: c.name):
+        children.setdefault(child.editable_humans.role, child)
+    if role in {"BODY", "SURFACE"}:
+        children[role] = obj  # of a copy still parented beside the original (which `active` refuses)
     if "BODY" not in children:
         return None
     return Avatar(armature, children["BODY"], children.get("SURFACE"))
 
 
-def active(context) -> Avatar:
-    """The active object's avatar (its reads and writes leave Edit Mode only while they run)."""
+def active(context, changes: bool = True) -> Avatar:
+    """The active object's avatar (its reads and writes leave Edit Mode only while they run);
+    `changes`: the operator will change it, so it must not be linked from another file."""
     avatar = avatar_of(context.active_object)
     if avatar is None:
         raise UserError("No active avatar: select an avatar's armature, body or surface (or add one with "
                         "Humans > New Avatar)")
+    for role in ("BODY", "SURFACE"):
+        same = [child.name for child in avatar.armature.children if child.editable_humans.role == role]
+        if len(same) > 1:
+            raise UserError(f"'{avatar.armature.name}' has {len(same)} {role.lower()} meshes ({', '.join(same)}): a "
+                            f"copy (Shift+D) is still parented to it. Delete the copy or clear its parent "
+                            f"(Alt+P > Clear Parent), then run this again")
+    linked = [obj for obj in (avatar.armature, avatar.body, avatar.body.data) if obj.library is not None]
+    if changes and linked:
+        raise UserError(f"'{avatar.armature.name}' is linked from {linked[0].library.filepath}, so it cannot change "
+                        f"here: Object > Library Override > Make, or Object > Relations > Make Local")
     return avatar
 
 

@@ -8,6 +8,7 @@ import numpy as np
 from mathutils import Matrix
 
 REGION_PREFIX = "region_"  # region vertex groups; bone groups carry the bare bone name
+MADE_HERE = "editable_humans_made"  # on the materials and images the add-on creates (and may remove)
 
 
 def new_armature(
@@ -186,12 +187,21 @@ def codebook_attribute_names(kind: str, features: int) -> list[str]:
     return [f"{CODEBOOK_PREFIX}{kind}_{i}" for i in range(features // FLOATS_PER_ATTRIBUTE)]
 
 
-def check_vertex_count(body, expected: int) -> None:
+def check_topology(body, expected_vertices: int, expected_faces: np.ndarray) -> None:
+    """Refuse a body mesh whose vertices or triangles are not the body model's (the codebook rows
+    pair with the body model's vertices by index)."""
     count = len(body.data.vertices)
-    if count != expected:
+    if count != expected_vertices:
         raise ValueError(
-            f"'{body.name}' has {count} vertices but its body model has {expected}: the avatar only "
+            f"'{body.name}' has {count} vertices but its body model has {expected_vertices}: the avatar only "
             f"works on the unedited body mesh. Undo the mesh edit, or add a new avatar"
+        )
+    corners = np.empty(len(body.data.loops), dtype=np.int64)
+    body.data.loops.foreach_get("vertex_index", corners)
+    if corners.shape != (expected_faces.size,) or not np.array_equal(corners, expected_faces.ravel()):
+        raise ValueError(
+            f"'{body.name}' has the body model's vertex count but not its triangles (vertices sorted or faces "
+            f"edited?): the avatar only works on the unedited body mesh. Undo the mesh edit, or add a new avatar"
         )
 
 
@@ -241,9 +251,11 @@ def read_codebook(body, kind: str) -> np.ndarray | None:
 
 # Images: arrays are (H, W, C) with row 0 at the top (the engine's convention); Blender stores
 # pixels bottom row first, RGBA.
-def image_from_array(name: str, pixels: np.ndarray, float_buffer: bool = False) -> bpy.types.Image:
+def image_from_array(name: str, pixels: np.ndarray, float_buffer: bool = False,
+                     fake_user: bool = False) -> bpy.types.Image:
     """A new packed image (saved inside the .blend) from (H, W, 3|4) values in [0, 1] (colour
-    images: sRGB values in a byte image) or any floats (float_buffer, linear, not colour)."""
+    images: sRGB values in a byte image) or any floats (float_buffer, linear, not colour).
+    `fake_user` keeps an image no material uses (paint views) in the saved file."""
     pixels = np.asarray(pixels, np.float32)
     height, width, channels = pixels.shape
     if channels == 3:
@@ -252,7 +264,8 @@ def image_from_array(name: str, pixels: np.ndarray, float_buffer: bool = False) 
     if float_buffer:
         image.colorspace_settings.is_data = True  # positions, not colours: no view transform
     image.pixels.foreach_set(np.ascontiguousarray(pixels[::-1]).ravel())
-    image.use_fake_user = True  # kept in the .blend while no material uses it
+    image.use_fake_user = fake_user
+    image[MADE_HERE] = True
     image.pack()
     return image
 
@@ -299,6 +312,7 @@ def surface_material(name: str, image=None) -> bpy.types.Material:
     """A Principled material coloured by `image` through the UV map, or by the "Col" colour
     attribute (vertex colours) without one; both export through glTF."""
     material = bpy.data.materials.new(name)
+    material[MADE_HERE] = True
     if material.node_tree is None:  # Blender < 5 makes materials without nodes
         material.use_nodes = True
     nodes, links = material.node_tree.nodes, material.node_tree.links

@@ -59,21 +59,31 @@ class EDITABLE_HUMANS_OT_extract(LongJobOperator):
             data = blender_data.new_mesh(f"{name} Surface", skin.rest_vertices, mesh.faces, mesh.uv,
                                          None if mesh.has_texture else mesh.vertex_colors)
             image = blender_data.image_from_array(f"{name} Texture", mesh.texture / 255.0) if mesh.has_texture else None
-            data.materials.append(blender_data.surface_material(f"{name} Surface", image))
+            material = blender_data.surface_material(f"{name} Surface", image)
             surface = avatar.surface
             if surface is None:
+                data.materials.append(material)
                 surface = bpy.data.objects.new(f"{name} Surface", data)
                 context.collection.objects.link(surface)
                 surface.editable_humans.role = "SURFACE"
                 surface.editable_humans.body_kind = body.kind
-            else:
-                old = surface.data
-                surface.data = data
-                surface.vertex_groups.clear()
-                remove_unused(old)
-                data.name = f"{name} Surface"  # the name the old mesh held (exporters show it)
-            blender_data.add_armature_modifier(surface, avatar.armature)  # also undoes a move or a modifier change
-            blender_data.set_skin_weights(surface, body.bone_names, skin.indices, skin.weights)
+            # The surface's mesh, vertex groups and modifier cannot change in Edit Mode (the user
+            # may have entered it while the job ran).
+            with avatars.out_of_edit_mode(surface):
+                if surface.data is not data:
+                    old = surface.data
+                    # A material the user put on the surface stays in its slot; ours is replaced,
+                    # and stays one slot away when the user's covers the surface.
+                    made = blender_data.MADE_HERE
+                    slots = [m if m is not None and made not in m else material for m in old.materials] or [material]
+                    for slot in slots if material in slots else [*slots, material]:
+                        data.materials.append(slot)
+                    surface.data = data
+                    surface.vertex_groups.clear()
+                    remove_unused(old)
+                    data.name = f"{name} Surface"  # the name the old mesh held (exporters show it)
+                blender_data.add_armature_modifier(surface, avatar.armature)  # also undoes a move or a modifier change
+                blender_data.set_skin_weights(surface, body.bone_names, skin.indices, skin.weights)
             avatar.body.hide_render = True  # renders show the surface; the body stays visible for editing
             self.report({"INFO"}, f"Extracted '{surface.name}': {len(mesh.vertices)} vertices, {len(mesh.faces)} faces")
 
@@ -81,8 +91,11 @@ class EDITABLE_HUMANS_OT_extract(LongJobOperator):
 
 
 def remove_unused(mesh) -> None:
-    """Drop a replaced surface mesh with its material and baked image when nothing else uses them."""
-    materials = [m for m in mesh.materials if m is not None]
+    """Drop a replaced surface mesh with the materials and baked images the add-on made for it
+    when nothing else uses them (the user's own are left to Blender)."""
+    from ..blender_data import MADE_HERE
+
+    materials = [m for m in mesh.materials if m is not None and MADE_HERE in m]
     if mesh.users == 0:
         bpy.data.meshes.remove(mesh)
     for material in materials:
@@ -90,7 +103,7 @@ def remove_unused(mesh) -> None:
         if material.users == 0:
             bpy.data.materials.remove(material)
             for image in images:
-                if image.users <= 1:  # only its fake user
+                if image.users == 0 and MADE_HERE in image:
                     bpy.data.images.remove(image)
 
 
@@ -123,7 +136,7 @@ class EDITABLE_HUMANS_OT_export_surface(HardenedOperator, ExportHelper):
     def run(self, context):
         from .. import avatars
 
-        avatar = avatars.active(context)
+        avatar = avatars.active(context, changes=False)
         surface = avatar.surface
         if surface is None:
             raise UserError(f"'{avatar.armature.name}' has no surface yet: Extract Surface first (Humans > Output)")

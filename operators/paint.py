@@ -48,7 +48,7 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
         from ..core.train.render import Camera
         from ..core.workflow.refit import render_paint_views_steps
 
-        avatar = avatars.active(context)
+        avatar = avatars.active(context, changes=False)  # the views are new images
         body, neural = engine_avatar(context, avatar)
         cameras, names = None, RING_VIEW_NAMES
         if self.views == "CAMERA":
@@ -70,9 +70,10 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
                 bpy.data.images.remove(old)
             images = []
             for k, (label, camera) in enumerate(zip(names, views.cameras)):
-                image = blender_data.image_from_array(f"{name} {label}", views.images[k])
+                image = blender_data.image_from_array(f"{name} {label}", views.images[k], fake_user=True)
                 points = np.concatenate([views.points[k], views.mask[k][..., None]], axis=2)
-                image[POINTS] = blender_data.image_from_array(f"{name} {label} Points", points, float_buffer=True)
+                image[POINTS] = blender_data.image_from_array(f"{name} {label} Points", points, float_buffer=True,
+                                                              fake_user=True)
                 image[BODY], image[FINGERPRINT], image[VIEW] = avatar.body, views.fingerprint, k
                 image[CAMERA] = [*camera.origin.tolist(), *camera.rotation.reshape(-1).tolist(), camera.focal]
                 images.append(image)

@@ -26,7 +26,11 @@ class EDITABLE_HUMANS_OT_swap(HardenedOperator):
         if not (self.geometry or self.texture):
             raise UserError("Nothing to swap: turn on Geometry and/or Texture")
         target = avatars.active(context)
-        source = avatars.avatar_of(bpy.data.objects.get(self.source))
+        namesakes = [obj for obj in bpy.data.objects if obj.name == self.source]
+        if len(namesakes) > 1:  # a local and a linked object may share a name
+            raise UserError(f"{len(namesakes)} objects are named '{self.source}' (one linked from "
+                            f"{next(o.library.filepath for o in namesakes if o.library)}): rename the local one")
+        source = avatars.avatar_of(namesakes[0] if namesakes else None)
         if source is None:
             raise UserError(f"No source avatar '{self.source}': pick the avatar to copy from in Humans > Edit")
         if source.armature == target.armature:

@@ -78,7 +78,10 @@ def axis_angle_to_rotations(body: BodyModel, bones: dict[str, list[float]]) -> n
     for bone, vector in bones.items():
         if bone not in body.bone_names:
             raise ValueError(f"Pose names bone '{bone}', which the {body.kind} body does not have")
-        vector = np.asarray(vector, dtype=float)
+        try:
+            vector = np.asarray(vector, dtype=float).reshape(3)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"Pose of bone '{bone}' is {vector!r}: an axis-angle rotation is 3 numbers") from error
         angle = np.linalg.norm(vector)
         if angle > 1e-12:
             rotations[body.bone_names.index(bone)] = _rotation(vector / angle, angle)

@@ -462,6 +462,79 @@ def test_cancel_leaves_everything_as_it_was(ops, installed, scan_path, monkeypat
     assert_unchanged(installed, before)
 
 
+def test_surface_update_keeps_the_users_material_and_their_edit_mode(ops, installed, monkeypatch):
+    """Update Surface interactively while the user edits the surface: the update waits for no
+    one, leaves them in Edit Mode, and keeps the material they put on the surface."""
+    import time
+
+    import bpy
+
+    long_job = installed.operators.long_job
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    assert ops.extract(quality="FINAL", voxel_size=0.03, texture_size=64) == {"FINISHED"}
+    surface = parts(installed, armature).surface
+    baked = surface.data.materials[0].node_tree.nodes["Image Texture"].image
+    assert not baked.use_fake_user  # its material keeps it; a deleted surface does not leave it behind
+    mine = bpy.data.materials.new("Mine")
+    surface.data.materials[0] = mine
+    started = []
+
+    def start_interactively(self, context):
+        started.append(self)
+        return self.start_modal(context)
+
+    monkeypatch.setattr(long_job.LongJobOperator, "run", start_interactively)
+    assert ops.extract(**COARSE) == {"RUNNING_MODAL"}
+    bpy.context.view_layer.objects.active = surface
+    bpy.ops.object.mode_set(mode="EDIT")
+    while (outcome := started[-1].modal(bpy.context, Event("TIMER"))) == {"RUNNING_MODAL"}:
+        time.sleep(0.05)
+    assert outcome == {"FINISHED"} and surface.mode == "EDIT"
+    bpy.ops.object.mode_set(mode="OBJECT")
+    materials = list(surface.data.materials)
+    assert materials[0] == mine and len(materials) == 2  # the new baked colours one slot away
+    assert {g.name for g in surface.vertex_groups} >= {"root", "upperarm01.L"}
+    assert [m.type for m in surface.modifiers] == ["ARMATURE"]
+    vertices = surface_vertices(installed, surface)
+    assert np.percentile(distance_to(vertices, parts(installed, armature).posed_body(bpy.context)), 95) < 0.08
+
+
+def test_copies_reordered_bodies_and_linked_avatars_are_refused(ops, installed, monkeypatch, tmp_path):
+    import bpy
+
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    body = parts(installed, armature).body
+    # Shift+D on the body alone: a second body mesh under the armature.
+    copy = body.copy()
+    copy.data = body.data.copy()
+    bpy.context.collection.objects.link(copy)
+    assert copy.parent == armature
+    user_error(monkeypatch, ops.sample, "has 2 body meshes", texture=True)
+    bpy.data.objects.remove(copy)
+    # Sort Elements (vertex count kept, order not): the rows would pair with other vertices.
+    bpy.context.view_layer.objects.active = body
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="SELECT")
+    bpy.ops.mesh.sort_elements(type="RANDOMIZE", elements={"VERT"})
+    bpy.ops.object.mode_set(mode="OBJECT")
+    user_error(monkeypatch, ops.extract, "not its triangles", **COARSE)
+    # An avatar linked from another file (File > Link) beside a local one of the same name.
+    path = tmp_path / "library.blend"
+    new_avatar(ops, source="DICTIONARY", subject=1)
+    local = bpy.context.view_layer.objects.active
+    bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True)
+    with bpy.data.libraries.load(str(path), link=True) as (source, target):
+        target.objects = [n for n in source.objects if n.startswith(local.name)]
+    for obj in target.objects:
+        bpy.context.collection.objects.link(obj)
+    linked = next(o for o in target.objects if o.name == local.name)
+    assert linked.library is not None and linked != local
+    bpy.context.view_layer.objects.active = linked
+    user_error(monkeypatch, ops.sample, "is linked from .*library.blend", texture=True)
+    new_avatar(ops, source="DICTIONARY", subject=0)
+    user_error(monkeypatch, ops.swap, f"2 objects are named '{local.name}'", source=local.name, vertex_group="region_head")
+
+
 def test_second_long_job_is_refused(ops, installed, monkeypatch):
     import threading
 
@@ -520,6 +593,12 @@ def test_bad_scans_and_checkpoints_are_refused(ops, installed, scan_path, checkp
     params["body"]["pose"]["bones"]["tail01"] = [0.0, 0.0, 0.5]
     odd.joinpath(scan_path.with_suffix(".json").name).write_text(json.dumps(params))
     user_error(monkeypatch, ops.import_scan, "Pose names bone 'tail01'", filepath=str(odd / scan_path.name))
+    bone = "upperarm01.L"
+    del params["body"]["pose"]["bones"]["tail01"]
+    params["body"]["pose"]["bones"][bone] = [0.1, 0.2]  # an axis-angle rotation cut short
+    odd.joinpath(scan_path.with_suffix(".json").name).write_text(json.dumps(params))
+    user_error(monkeypatch, ops.import_scan, f"Pose of bone '{bone}' is \\[0.1, 0.2\\]: an axis-angle rotation is 3",
+               filepath=str(odd / scan_path.name))
     # Missing, and made for another body topology.
     monkeypatch.setenv("EDITABLE_HUMANS_CHECKPOINT", str(tmp_path / "none.safetensors"))
     user_error(monkeypatch, ops.new_avatar, "No model checkpoint at .*none.safetensors.*Preferences")

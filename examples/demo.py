@@ -35,13 +35,28 @@ STANDIN = ["--steps", "40", "--batch-size", "2", "--points-per-scan", "2048", "-
 PREVIEW = dict(quality="PREVIEW", voxel_size=0.012)  # quick surfaces for the step renders
 
 
+def at_least(minimum: int):
+    """An argparse type: an integer >= minimum (the operators' properties would clamp it silently)."""
+    def parse(text: str) -> int:
+        value = int(text)
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"{value} is below {minimum}")
+        return value
+    return parse
+
+
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--extension-dir", type=Path, default=Path("dist"), help="folder with the built zip")
     parser.add_argument("--out", type=Path, default=Path("out"), help="output folder")
-    parser.add_argument("--fit-steps", type=int, default=60, help="fit optimisation steps (engine default 300)")
+    parser.add_argument("--fit-steps", type=at_least(1), default=60, help="fit optimisation steps (engine default 300)")
     # Under `blender --background --python demo.py -- ARGS` the script's own arguments follow "--".
-    return parser.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else None)
+    args = parser.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else None)
+    try:
+        args.out.resolve().mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        parser.error(f"--out {args.out}: {error.strerror or error}")
+    return args
 
 
 def say(message: str) -> None:
@@ -141,7 +156,6 @@ def paint_logo(package, image) -> None:
 def main() -> int:
     args = parse_args()
     out = args.out.resolve()
-    out.mkdir(parents=True, exist_ok=True)
     # Keep Blender's user folders inside out/ so the demo never touches a real Blender set-up.
     os.environ.setdefault("BLENDER_USER_RESOURCES", str(out / "blender_user"))
     use_engine_cache()

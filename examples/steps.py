@@ -21,6 +21,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from demo import at_least, install_extension, use_engine_cache  # noqa: E402 (the folder just added)
 
 
 def parse_args() -> argparse.Namespace:
@@ -31,20 +32,24 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--blend", type=Path, help=".blend to open first")
     parser.add_argument("--save", type=Path, required=True, help=".blend to write")
     parser.add_argument("--scan", type=Path)
-    parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--entry", type=int, default=0)
-    parser.add_argument("--seeds", type=int, nargs=2, metavar=("GEOMETRY", "TEXTURE"))
+    parser.add_argument("--steps", type=at_least(1), default=300)
+    parser.add_argument("--entry", type=at_least(0), default=0)
+    parser.add_argument("--seeds", type=at_least(0), nargs=2, metavar=("GEOMETRY", "TEXTURE"))
     parser.add_argument("--avatar", "--target", dest="avatar", help="armature name of the avatar to work on")
-    parser.add_argument("--source")
+    parser.add_argument("--source", help="swap: armature name of the avatar to copy from")
     parser.add_argument("--group", default="region_upper_body")
-    parser.add_argument("--feather", type=int, default=0)
-    parser.add_argument("--resolution", type=int, default=512)
+    parser.add_argument("--feather", type=at_least(0), default=0)
+    parser.add_argument("--resolution", type=at_least(64), default=512)
     parser.add_argument("--final", action="store_true")
     parser.add_argument("--glb", type=Path)
     parser.add_argument("--everywhere", action="store_true", help="refit: to the whole views, not only painted areas")
     args = parser.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else None)
     if args.step == "fit" and args.scan is None:
         parser.error("fit needs --scan SCAN (a scan with its registered body beside it)")
+    if args.step == "swap" and args.source is None:
+        parser.error("swap needs --source S (the armature name of the avatar to copy from)")
+    if not args.save.resolve().parent.is_dir():
+        parser.error(f"--save {args.save}: the folder {args.save.resolve().parent} does not exist")
     return args
 
 
@@ -52,7 +57,9 @@ def main() -> int:
     args = parse_args()
     try:
         return run(args)
-    except (RuntimeError, ValueError, KeyError) as error:  # an operator's report, or a bad name: one line
+    except RuntimeError:  # an operator's report, which Blender has printed already
+        return 2
+    except (ValueError, KeyError) as error:  # a bad name: one line
         print(f"error: {error}", file=sys.stderr)
         return 2
 
@@ -61,8 +68,6 @@ def run(args: argparse.Namespace) -> int:
     if "BLENDER_USER_RESOURCES" not in os.environ:  # a throw-away Blender set-up, removed at exit
         os.environ["BLENDER_USER_RESOURCES"] = tempfile.mkdtemp(prefix="editable_humans_blender_")
         atexit.register(shutil.rmtree, os.environ["BLENDER_USER_RESOURCES"], ignore_errors=True)
-    from demo import install_extension, use_engine_cache
-
     use_engine_cache()
     import bpy
 

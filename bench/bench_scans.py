@@ -48,15 +48,16 @@ def bench_groundtruth(out: Path, budget_mib: int) -> dict:
     body = load_body("anny")
     scan, registered = next(open_dataset(out).records()).load()
     vertices = registered.posed_vertices(body)
-    cache = Path(tempfile.mkdtemp())
-    start, cpu = time.perf_counter(), time.process_time()
-    truth = cached_ground_truth(scan, vertices, body.faces, budget_bytes=budget_mib * 2**20, cache_dir=cache)
-    build, build_cpu = time.perf_counter() - start, time.process_time() - cpu
-    start = time.perf_counter()
-    again = cached_ground_truth(scan, vertices, body.faces, budget_bytes=budget_mib * 2**20, cache_dir=cache)
-    read = time.perf_counter() - start
-    assert again.from_cache
-    size = sum(f.stat().st_size for f in next(cache.iterdir()).iterdir())
+    with tempfile.TemporaryDirectory() as scratch:
+        cache = Path(scratch)
+        start, cpu = time.perf_counter(), time.process_time()
+        truth = cached_ground_truth(scan, vertices, body.faces, budget_bytes=budget_mib * 2**20, cache_dir=cache)
+        build, build_cpu = time.perf_counter() - start, time.process_time() - cpu
+        start = time.perf_counter()
+        again = cached_ground_truth(scan, vertices, body.faces, budget_bytes=budget_mib * 2**20, cache_dir=cache)
+        read = time.perf_counter() - start
+        assert again.from_cache
+        size = sum(f.stat().st_size for f in next(cache.iterdir()).iterdir())
     return {"scan_faces": int(len(scan.faces)), "points": len(truth), "budget_mib": budget_mib,
             "cache_mib": round(size / 2**20, 2), "seconds_build": round(build, 2), "cpu_seconds_build": round(build_cpu, 2),
             "seconds_cached_read": round(read, 3), "peak_rss_mib": round(_peak_mib(), 1)}
@@ -75,12 +76,16 @@ def main() -> None:
     if args.part == "groundtruth":
         print(json.dumps(bench_groundtruth(Path(args.out), args.budget_mib)))
         return
-    out = Path(tempfile.mkdtemp())
+    if args.budget_mib < 1:
+        parser.error(f"--budget-mib must be >= 1, got {args.budget_mib}")
     results = {}
-    for part in ("synth", "groundtruth"):
-        done = subprocess.run([sys.executable, __file__, "--part", part, "--out", str(out),
-                               "--budget-mib", str(args.budget_mib)], capture_output=True, text=True, check=True)
-        results[part] = json.loads(done.stdout.strip().splitlines()[-1])
+    with tempfile.TemporaryDirectory() as out:  # the generated scan, removed after the run
+        for part in ("synth", "groundtruth"):
+            done = subprocess.run([sys.executable, __file__, "--part", part, "--out", out,
+                                   "--budget-mib", str(args.budget_mib)], capture_output=True, text=True)
+            if done.returncode:
+                sys.exit(f"bench_scans --part {part} failed:\n{done.stderr.strip()}")
+            results[part] = json.loads(done.stdout.strip().splitlines()[-1])
     results["load_average_1min"] = round(__import__("os").getloadavg()[0], 1)  # shared machine: say how busy
     print(json.dumps(results, indent=1))
 

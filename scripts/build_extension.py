@@ -84,7 +84,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--platform", action="append", choices=sorted(PIP_PLATFORMS),
                         help="with --with-wheels: target platform(s), default linux-x64")
     args = parser.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
+    if args.platform and not args.with_wheels:
+        parser.error("--platform chooses the bundled wheels: add --with-wheels")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        parser.error(f"--out {args.out}: {error.strerror or error}")
     if args.with_wheels:
         stage = args.out / "stage"
         stage_with_wheels(stage, args.platform or ["linux-x64"])

@@ -44,13 +44,24 @@ def main() -> int:
     parser.add_argument("--out", type=Path, required=True, help="PNG to write")
     parser.add_argument("--window", type=int, default=25, help="moving-average window in steps")
     args = parser.parse_args()
+    if args.window < 1:
+        parser.error(f"--window must be >= 1, got {args.window}")
+    if args.out.suffix.lower() != ".png":
+        parser.error(f"--out {args.out}: the figure is a PNG, name it *.png")
+    logs = {}
+    for run in args.runs:
+        try:
+            logs[run.name] = read_log(run / "log.csv")
+        except (OSError, ValueError) as error:
+            parser.error(f"{run / 'log.csv'}: {error} (a run folder of `python -m core train` holds it)")
+    terms = [t for t in TERMS if any(t in log for log in logs.values())]
+    if not terms:
+        parser.error(f"no loss columns ({', '.join(TERMS)}) in the logs of {', '.join(map(str, args.runs))}")
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    logs = {run.name: read_log(run / "log.csv") for run in args.runs}
-    terms = [t for t in TERMS if any(t in log for log in logs.values())]
     figure, axes = plt.subplots(1, len(terms), figsize=(4 * len(terms), 3.2), squeeze=False)
     for axis, term in zip(axes[0], terms):
         for name, log in logs.items():

@@ -57,6 +57,10 @@ def main() -> int:
     parser.add_argument("--size", type=int, default=256, help="width of each render in pixels")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
+    if any("=" not in entry for entry in args.checkpoint):
+        parser.error("--checkpoint takes LABEL=PATH, e.g. --checkpoint 'shipped=models/default.safetensors'")
+    if args.size < 32 or args.voxel_size <= 0:
+        parser.error(f"--size must be >= 32 and --voxel-size > 0, got {args.size} and {args.voxel_size}")
     import torch
     from PIL import Image, ImageDraw
 
@@ -98,4 +102,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    try:
+        raise SystemExit(main())
+    except (ValueError, OSError) as error:  # a checkpoint that cannot be read or has no PCA statistics
+        raise SystemExit(f"error: {error}")

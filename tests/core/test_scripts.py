@@ -1,0 +1,39 @@
+"""The research scripts as run from a shell: a figure from real run logs, and bad arguments
+refused in one line before any work."""
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def script(name, *args):
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / name), *map(str, args)], capture_output=True,
+                          text=True, timeout=300, cwd=ROOT)
+
+
+def test_plot_training_draws_run_logs_and_refuses_folders_without_one(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = "".join(f"{step},{1.0 / step},{0.5 / step},,\n" for step in range(1, 40))
+    (run / "log.csv").write_text("step,loss,sdf,g_loss,d_loss\n" + rows)  # adversarial terms empty, as logged
+    done = script("plot_training.py", run, "--out", tmp_path / "curves.png", "--window", 5)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for args, message in (([tmp_path, "--out", tmp_path / "x.png"], "log.csv: [Errno 2]"),
+                          ([run, "--out", tmp_path / "x.png", "--window", 0], "--window must be >= 1"),
+                          ([run, "--out", tmp_path / "x.txt"], "name it *.png")):
+        failed = script("plot_training.py", *args)
+        assert failed.returncode == 2 and message in failed.stderr and "Traceback" not in failed.stderr, failed.stderr
+
+
+def test_render_samples_and_build_extension_refuse_bad_arguments(tmp_path):
+    for name, args, message in (
+            ("render_samples.py", ["--checkpoint", "models/default.safetensors", "--out", tmp_path / "s.png"],
+             "--checkpoint takes LABEL=PATH"),
+            ("render_samples.py", ["--checkpoint", f"a={tmp_path / 'none'}", "--out", tmp_path / "s.png"],
+             "error: No checkpoint at"),
+            ("build_extension.py", ["--platform", "linux-x64", "--out", tmp_path / "dist"], "add --with-wheels")):
+        failed = script(name, *args)
+        assert failed.returncode != 0 and message in failed.stderr and "Traceback" not in failed.stderr, failed.stderr
+    assert not list(tmp_path.iterdir())

@@ -65,6 +65,8 @@ def main() -> None:
     parser.add_argument("--libraries", action="store_true",
                         help="also time the bare closest-face query of each candidate library (200k points)")
     args = parser.parse_args()
+    if args.repeats < 1 or min(args.sizes) < 1:
+        parser.error(f"--repeats and --sizes must be >= 1, got {args.repeats} and {args.sizes}")
 
     from core.body import load_body
     from core.model import Dictionary, NeuralAvatar, rgb_decoder, sdf_decoder

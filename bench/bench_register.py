@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import sys
 import time
 import warnings
@@ -114,6 +115,9 @@ def main() -> None:
     parser.add_argument("--voxel", type=float, default=0.01, help="extraction voxel size in metres (criterion)")
     parser.add_argument("--no-codebook", action="store_true", help="skip the codebook criterion")
     args = parser.parse_args()
+    bad = [case for case in args.cases if not re.fullmatch(r"\d+:\w+", case)]
+    if bad or not args.cases:
+        parser.error(f"--cases takes SEED:POSE items such as 1:a_pose, got {bad or 'none'}")
     print(json.dumps(run(args), indent=1, allow_nan=False))
 
 

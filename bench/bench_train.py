@@ -26,6 +26,8 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
+    if args.steps < 1:
+        parser.error(f"--steps must be >= 1, got {args.steps}")
     # The scan generator prints its summary line on stdout: keep it off the JSON.
     with contextlib.redirect_stdout(sys.stderr):
         results = measure(args)

@@ -149,6 +149,10 @@ def main() -> int:
     parser.add_argument("--no-smpl-d", action="store_true")
     parser.add_argument("--no-dense", action="store_true", help="skip the (slow) dense reference extraction")
     args = parser.parse_args()
+    if args.scans < 1 or args.fit_steps < 1:
+        parser.error(f"--scans and --fit-steps must be >= 1, got {args.scans} and {args.fit_steps}")
+    if not args.data.is_dir():
+        parser.error(f"--data {args.data} is not a folder (make one: python -m core synth --out FOLDER)")
     if not args.checkpoint.is_file():
         print(json.dumps({"error": f"no model at {args.checkpoint}: the shipped model is not trained yet; "
                                    f"pass --checkpoint RUN/model.safetensors"}))

@@ -197,6 +197,11 @@ class NeuralAvatar(nn.Module):
                     f"{name} codebook must be ({count}, {width}) for a {count}-vertex body and "
                     f"{width}-feature decoder, got {tuple(codebook.shape)}"
                 )
+        dtypes = {codebook.dtype for codebook in (geometry_codebook, texture_codebook)}
+        dtypes |= {parameter.dtype for decoder in (sdf_decoder, rgb_decoder) for parameter in decoder.parameters()}
+        if len(dtypes) > 1:
+            raise ValueError(f"codebooks and decoders must share one dtype, got {sorted(map(str, dtypes))}: convert "
+                             f"them first (e.g. .float()), or move the avatar as a whole with .to(dtype)")
         # One dtype for everything: the BVH, local coordinates and decoders (`.to(dtype)` keeps it).
         self.register_buffer("body_vertices", body_vertices.to(geometry_codebook.dtype).clone())
         self.register_buffer("faces", torch.as_tensor(faces, dtype=torch.int64).clone())
@@ -207,6 +212,7 @@ class NeuralAvatar(nn.Module):
         self.memory_budget = memory_budget
         self.backend = backend
         self._query: BodyQuery | None = None
+        self._query_version = -1  # of body_vertices when the BVH was built (in-place edits count)
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -216,8 +222,9 @@ class NeuralAvatar(nn.Module):
     @property
     def query(self) -> BodyQuery:
         vertices = self.body_vertices
-        if self._query is None or self._query.vertices is not vertices:
+        if self._query is None or self._query.vertices is not vertices or self._query_version != vertices._version:
             self._query = BodyQuery(vertices, self.faces, backend=self.backend)
+            self._query_version = vertices._version
         return self._query
 
     def local(self, x: torch.Tensor, face_ids: torch.Tensor | None = None) -> LocalCoords:

@@ -88,8 +88,10 @@ class BodyQuery:
         with torch.no_grad():
             self._face_normals, self._edge_normals, self._vertex_normals = _pseudo_normals(vertices.detach(), faces)
             self._across = _faces_across_edges(faces, len(vertices))
+            self._vertex_face = _lowest_face_per_vertex(faces, len(vertices))
             self._faces32 = faces.to(torch.int32).contiguous()
             self._across32 = self._across.to(torch.int32).contiguous()
+            self._vertex_face32 = self._vertex_face.to(torch.int32).contiguous()
         finder = _WarpFinder if backend == "warp" else _FcpwFinder
         self._finder = finder(vertices.detach(), faces)
 
@@ -111,7 +113,9 @@ class BodyQuery:
         """The BVH compares distances in float32, so where two faces are within ~1e-7 m of each
         other it may return the one whose closest point is on its border while the true closest
         point is just inside the neighbour: a tiny jump in the blended features. Checking the
-        faces across the border edges in x's precision removes it. `border` flags the points
+        faces across the border edges in x's precision removes it. Then a closest point on an
+        edge or a vertex is on every face sharing it (a tie): the face is chosen from the mesh,
+        not from distances that differ by rounding (_canonical_faces). `border` flags the points
         whose BVH closest point is (nearly) on the face's border; None: find them here."""
         vertices = self.vertices.to(x.dtype)
         if border is None:
@@ -123,17 +127,26 @@ class BodyQuery:
         candidates = torch.cat([faces[border, None], self._across[faces[border]]], dim=1)  # (S, 4)
         points = x[border, None].expand(-1, 4, 3).reshape(-1, 3)
         tri = vertices[self.faces[candidates.reshape(-1)]]
-        cand_bary, _ = _closest_on_triangles(points, tri[:, 0], tri[:, 1], tri[:, 2])
+        cand_bary, cand_feature = _closest_on_triangles(points, tri[:, 0], tri[:, 1], tri[:, 2])
         gap = points - (cand_bary[..., None] * tri).sum(dim=1)
         squared = _dot(gap, gap).reshape(-1, 4)
-        # Ties (the shared edge or vertex, equal within _tie_tolerance) go to the lowest face id,
-        # as a brute-force argmin would: the face, hence (u, v), stays the same over the whole
-        # tie region.
+        # Near-equal distances (within _tie_tolerance) go to the lowest face id.
         tied = squared <= squared.min(dim=1, keepdim=True).values * (1 + _tie_tolerance(x.dtype)) + 1e-20
-        best = torch.where(tied, candidates, torch.iinfo(torch.int64).max).argmin(dim=1)
+        best = torch.where(tied, candidates, torch.iinfo(torch.int64).max).argmin(dim=1)[:, None]
         faces = faces.clone()
-        faces[border] = candidates.gather(1, best[:, None])[:, 0]
+        faces[border] = self._canonical_faces(candidates.gather(1, best)[:, 0],
+                                              cand_feature.reshape(-1, 4).gather(1, best)[:, 0])
         return faces
+
+    def _canonical_faces(self, faces: torch.Tensor, feature: torch.Tensor) -> torch.Tensor:
+        """The face that answers for a closest point on an edge (the lower id of its two faces)
+        or a vertex (the lowest id around it), so that the face, hence (u, v), is one over the
+        whole region of points closest to that edge or vertex."""
+        on_edge = (feature >= _EDGE) & (feature < _VERTEX)
+        across = self._across[faces].gather(1, (feature - _EDGE).clamp(0, 2)[:, None])[:, 0]
+        corner = self.faces[faces].gather(1, (feature - _VERTEX).clamp(0, 2)[:, None])[:, 0]
+        faces = torch.where(on_edge, torch.minimum(faces, across), faces)
+        return torch.where(feature >= _VERTEX, self._vertex_face[corner], faces)
 
     def local_coords(self, x: torch.Tensor, face_ids: torch.Tensor | None = None) -> LocalCoords:
         """Local coordinates of points x (N, 3); differentiable in x for the given (or found) faces."""
@@ -259,6 +272,13 @@ def _faces_across_edges(faces: torch.Tensor, vertex_count: int) -> torch.Tensor:
     return across.reshape(-1, 3)
 
 
+def _lowest_face_per_vertex(faces: torch.Tensor, vertex_count: int) -> torch.Tensor:
+    """(M,) the lowest id of the faces around each vertex (len(faces) for a vertex in none)."""
+    lowest = torch.full((vertex_count,), len(faces), dtype=torch.int64, device=faces.device)
+    ids = torch.arange(len(faces), device=faces.device).repeat_interleave(3)
+    return lowest.scatter_reduce_(0, faces.reshape(-1), ids, reduce="amin")
+
+
 def _pseudo_normals(vertices: torch.Tensor, faces: torch.Tensor):
     """Unit face normals (F, 3), edge normals (F, 3 edges, 3) summing the faces that share the
     edge, and angle-weighted vertex normals (M, 3) (Baerentzen & Aanaes' pseudo-normals)."""
@@ -363,6 +383,7 @@ def _warp_kernels():
     @wp.kernel
     def local_coords(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), vertices: wp.array(dtype=wp.vec3),
                      triangles: wp.array(dtype=wp.vec3i), across: wp.array(dtype=wp.vec3i),
+                     vertex_faces: wp.array(dtype=wp.int32),
                      face_normals: wp.array(dtype=wp.vec3), edge_normals: wp.array2d(dtype=wp.vec3),
                      vertex_normals: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.int32),
                      barys: wp.array(dtype=wp.vec3), distances: wp.array(dtype=float),
@@ -394,6 +415,24 @@ def _warp_kernels():
                     feature = f
                 best = wp.min(best, squared)
             tri = triangles[face]
+        # The face for a closest point on an edge or a vertex, as BodyQuery._canonical_faces.
+        if feature >= 4:
+            vertex = tri[feature - 4]
+            lowest = vertex_faces[vertex]
+            if lowest != face:
+                face = lowest
+                tri = triangles[face]
+                for k in range(3):
+                    if tri[k] == vertex:
+                        bary = wp.vec3(0.0, 0.0, 0.0)
+                        bary[k] = 1.0
+                        feature = 4 + k
+        elif feature >= 1:
+            other = across[face][feature - 1]
+            if other < face:
+                face = other
+                tri = triangles[face]
+                bary, feature = closest_on_triangle(x, vertices[tri[0]], vertices[tri[1]], vertices[tri[2]])
         closest = bary[0] * vertices[tri[0]] + bary[1] * vertices[tri[1]] + bary[2] * vertices[tri[2]]
         offset = x - closest
         normal = face_normals[face]
@@ -444,6 +483,7 @@ class _WarpFinder:
                 torch.empty(n, device=x.device), torch.empty(n, 3, device=x.device), torch.empty(n, 3, device=x.device)]
         shared = [wp.from_torch(body.vertices.contiguous(), dtype=wp.vec3),
                   wp.from_torch(body._faces32, dtype=wp.vec3i), wp.from_torch(body._across32, dtype=wp.vec3i),
+                  wp.from_torch(body._vertex_face32),
                   *(wp.from_torch(normals.float().contiguous(), dtype=wp.vec3)
                     for normals in (body._face_normals, body._edge_normals, body._vertex_normals))]
         self._launch(self._local_coords, points, shared, outs)

@@ -97,9 +97,11 @@ def test_sdf_and_grad_and_chunking(avatar):
     assert same.float().mean() > 0.9
     close = torch.isclose(central, grad[:, 0], rtol=1e-3, atol=1e-3)
     assert close[same].float().mean() > 0.99  # the odd point sits on a ReLU kink or region border
-    # a tiny memory budget splits into many chunks and gives the same values
+    # a tiny memory budget splits into many chunks (of the 1024-point floor) with the same values
+    many = points_near(model.body_vertices, 3000, seed=5).double()
+    whole = model64.sdf(many)
     model64.memory_budget = 1
-    assert torch.allclose(model64.sdf(x), value) and model64.rgb(torch.zeros(0, 3)).shape == (0, 3)
+    assert torch.allclose(model64.sdf(many), whole) and model64.rgb(torch.zeros(0, 3)).shape == (0, 3)
     # float32 and float64 agree to float32 precision where they pick the same face (at exact
     # ties the face, so the per-face (u, v), may differ)
     agree = model.local(x.float()).face == faces
@@ -116,6 +118,25 @@ def test_bad_codebook_shape_is_refused(avatar):
     with pytest.raises(ValueError, match="geometry codebook"):
         NeuralAvatar(model.body_vertices, model.faces, torch.zeros(10, 32), model.texture_codebook,
                      model.sdf_decoder, model.rgb_decoder)
+
+
+def test_codebooks_of_another_dtype_are_refused(avatar):
+    _, model = avatar
+    with pytest.raises(ValueError, match=r"one dtype, got \['torch.float32', 'torch.float64'\]"):
+        NeuralAvatar(model.body_vertices, model.faces, model.geometry_codebook.double(), model.texture_codebook,
+                     model.sdf_decoder, model.rgb_decoder)
+
+
+def test_the_bvh_follows_body_vertices_changed_in_place(avatar):
+    _, model = avatar
+    moved = copy.deepcopy(model)
+    x = points_near(model.body_vertices, 200, seed=6)
+    before = moved.sdf(x)  # builds the BVH
+    with torch.no_grad():
+        moved.body_vertices += torch.tensor([0.0, 0.0, 0.05])  # the body lifted 5 cm, same tensor
+    lifted = moved.sdf(x)
+    shifted = copy.deepcopy(moved)  # a copy builds its BVH afresh: the reference
+    assert torch.equal(lifted, shifted.sdf(x)) and not torch.allclose(lifted, before)
 
 
 def test_half_precision_and_inference_mode_are_refused_clearly(avatar):

@@ -129,6 +129,31 @@ def test_ties_give_the_same_answer_from_every_face(posed):
     for name, values in fields.items():
         jumps = (values[1:] - values[:-1]).norm(dim=1)
         assert jumps.max() <= 1.5 * bounds[name] * step, name
+    # Points closest to that edge (in its wedge, 5 mm off) or to a vertex (off it along its
+    # normal) get one face, hence one (u, v), in float64 and in float32 (one warp kernel):
+    # the lower id of the edge's two faces, the lowest id around the vertex. Rounding decided it
+    # before, and (u, v) flipped from point to point.
+    ends = vertices[sorted(set(faces[a_face]) & set(faces[b_face]))]
+    side = (normals[a_face] + normals[b_face]) / (normals[a_face] + normals[b_face]).norm() * (1 if convex else -1)
+    wedge = ends[0] + torch.linspace(0.2, 0.8, 400, dtype=torch.float64)[:, None] * (ends[1] - ends[0]) + 0.005 * side
+    fast_query = BodyQuery(vertices.float(), faces)
+    assert set(query.local_coords(wedge).face.tolist()) == {min(a_face, b_face)}
+    assert set(fast_query.local_coords(wedge.float()).face.tolist()) == {min(a_face, b_face)}
+    lowest = {}
+    for face_id, corners in enumerate(faces):
+        for vertex in corners:
+            lowest.setdefault(int(vertex), face_id)
+    checked = 0
+    for vertex in np.unique(faces[::300, 0]):
+        x = vertices[vertex] + torch.linspace(0.002, 0.008, 50, dtype=torch.float64)[:, None] * query._vertex_normals[vertex]
+        local = query.local_coords(x)
+        at_vertex = (local.bary * (local.vertex_ids == vertex)).sum(1) == 1
+        if not at_vertex.all():  # the vertex is not the closest feature all along (a concave corner)
+            continue
+        assert set(local.face.tolist()) == {lowest[int(vertex)]}
+        assert set(fast_query.local_coords(x.float()).face.tolist()) == {lowest[int(vertex)]}
+        checked += 1
+    assert checked > 20
 
 
 def test_compiled_path_matches_the_torch_path(posed):
@@ -148,7 +173,7 @@ def test_compiled_path_matches_the_torch_path(posed):
     # nearly equidistant closest points all over the body.
     moved = (fast.closest - exact.closest).norm(dim=1)[:80_000]
     assert (moved > 1e-5).float().mean() < 3e-3 and moved.max() < 1e-4
-    assert (fast.face == exact.face).float().mean() > 0.9
+    assert (fast.face == exact.face).float().mean() > 0.995  # ties go to one face on both paths
     # The weights on the reported vertices give the exact path's closest point too (same bounds).
     on_vertices = (fast.bary[..., None] * query.vertices[fast.vertex_ids]).sum(1).double()
     off = (on_vertices - exact.closest).norm(dim=1)[:80_000]

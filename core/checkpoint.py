@@ -116,9 +116,13 @@ def _quantize(tensor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint, compact: bool = False) -> Path:
     """Write atomically (a partial file never replaces a good one); `compact` quantises the
     dictionaries, PCA statistics and subject bodies to int8."""
+    from safetensors import SafetensorError
     from safetensors.torch import save_file
 
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"Cannot save the checkpoint: {path} is a folder; give a file name such as "
+                                f"{path / 'model.safetensors'}")
     tensors = {f"sdf.{k}": v for k, v in checkpoint.sdf_state.items()}
     tensors.update({f"rgb.{k}": v for k, v in checkpoint.rgb_state.items()})
     tensors["dictionary.geometry"] = checkpoint.dictionary.geometry
@@ -141,8 +145,18 @@ def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint, compact: bo
         "int8": json.dumps(quantized),
     }
     partial = path.with_name(path.name + ".partial")
-    save_file(tensors, str(partial), metadata=metadata)
-    os.replace(partial, path)
+    try:
+        save_file(tensors, str(partial), metadata=metadata)
+        # safetensors writes through a private (0600) temporary file: give the usual mode instead.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(partial, 0o666 & ~umask)
+        os.replace(partial, path)
+    except SafetensorError as error:  # its own type for what is an OSError (a missing or read-only folder)
+        raise OSError(f"Cannot write the checkpoint {path} ({error}): check that its folder exists and is "
+                      f"writable") from error
+    finally:
+        partial.unlink(missing_ok=True)  # there only after a failure
     return path
 
 

@@ -29,13 +29,19 @@ def main() -> int:
         checkpoint = load_checkpoint(args.source)
     except CheckpointError as error:
         parser.error(str(error))
+    if args.target.exists() and args.target.samefile(args.source):
+        parser.error(f"the target {args.target} is the source file: its shrunk copy would replace it; give another "
+                     f"target")
     if not checkpoint.pca:
         raise SystemExit(f"{args.source} has no PCA statistics (trained on < 2 subjects): sampling would not work")
     keep = min(args.entries, checkpoint.dictionary.subjects)
     dictionary = Dictionary(checkpoint.dictionary.geometry[:keep], checkpoint.dictionary.texture[:keep])
     bodies = checkpoint.subject_vertices[:keep] if checkpoint.subject_vertices is not None else None
-    args.target.parent.mkdir(parents=True, exist_ok=True)
-    save_checkpoint(args.target, replace(checkpoint, dictionary=dictionary, subject_vertices=bodies), compact=True)
+    try:
+        args.target.parent.mkdir(parents=True, exist_ok=True)
+        save_checkpoint(args.target, replace(checkpoint, dictionary=dictionary, subject_vertices=bodies), compact=True)
+    except (OSError, ValueError) as error:  # a folder or unwritable target, values int8 cannot hold
+        raise SystemExit(f"error: {error}") from error
     print(f"{args.target}: {keep} of {checkpoint.dictionary.subjects} entries, "
           f"{args.target.stat().st_size / 2**20:.1f} MiB")
     return 0

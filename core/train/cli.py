@@ -9,12 +9,13 @@ import argparse
 import csv
 import signal
 import sys
+import tempfile
 from pathlib import Path
 
 import torch
 
 from ..defaults import GROUND_TRUTH_MB
-from .config import DEFAULT_PRESET, PRESETS, load_config
+from .config import DEFAULT_PRESET, FLAG_OPTIONS, PRESETS, load_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,30 +43,41 @@ def run(args: argparse.Namespace) -> int:
     from ..body import load_body
     from ..progress import run_steps
     from .data import load_training_scans
-    from .trainer import Trainer, TrainingDiverged, init_distributed, resume_path
+    from .trainer import STATE_FILE, Trainer, TrainingDiverged, init_distributed, resume_path
 
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                          "cpu" if args.device == "auto" else args.device)
+    # Every option is checked before the scans load (minutes) and training starts (hours).
+    device = parse_device(args.device)
     distributed = init_distributed(device)
     if device.type == "cuda" and distributed.world > 1:
         device = torch.device("cuda", distributed.rank % torch.cuda.device_count())
-    overrides = {name: getattr(args, name) for name in ("epochs", "seed", "points_per_scan", "batch_size",
-                                                     "lr_decay_from_step", "lr_half_life_steps")
-                 if getattr(args, name) is not None}
-    if args.adversarial_from_epoch is not None:
-        overrides["adversarial_from_epoch"] = None if args.adversarial_from_epoch < 0 else args.adversarial_from_epoch
+    overrides = {name: getattr(args, name) for name in FLAG_OPTIONS if getattr(args, name) is not None}
+    if overrides.get("adversarial_from_epoch", 0) < 0:
+        overrides["adversarial_from_epoch"] = None
     config = load_config(args.config, args.preset, **overrides)
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps must be >= 1 (the total, resumed steps included), got {args.steps}")
+    if args.steps is None and config.epochs < 1:
+        raise ValueError("epochs is 0 (set by --epochs or --config): nothing would be trained; give --epochs or "
+                         "--steps of 1 or more")
+    if args.budget_mb is not None and not args.budget_mb > 0:
+        raise ValueError(f"--budget-mb must be > 0 (MiB of ground truth per scan), got {args.budget_mb}")
+    if args.resume:
+        state = load_state(resume_path(args.out), device)
+    elif (args.out / STATE_FILE).exists():
+        raise ValueError(f"--out {args.out} already holds a run ({STATE_FILE}): pass --resume to continue it, "
+                         f"or choose another --out")
+    check_writable(args.out)
     say = print if distributed.is_main else (lambda *a, **k: None)
     body = load_body("anny")
     say(f"Loading scans from {args.data} ...", flush=True)
-    budget = {"budget_mb": args.budget_mb} if args.budget_mb else {}
+    budget = {"budget_mb": args.budget_mb} if args.budget_mb is not None else {}
     scans = run_steps(load_training_scans(args.data, body, cache_dir=args.cache, **budget,
                                           render_views=config.adversarial_from_epoch is not None,
                                           resolution=config.render_resolution),
                       lambda p: say(f"  {p}", flush=True))
     trainer = Trainer(scans, body, config, args.out, device=device, distributed=distributed)
-    if args.resume:  # onto this run's device, wherever the state was saved
-        trainer.load_state_dict(torch.load(resume_path(args.out), map_location=trainer.device, weights_only=False))
+    if args.resume:
+        trainer.load_state_dict(state)
         say(f"Resumed at step {trainer.step}")
     total = args.steps if args.steps is not None else config.epochs * trainer.steps_per_epoch
     say(f"Training {len(scans)} scans of {len(trainer.geometry)} subjects, {total} steps "
@@ -105,6 +117,45 @@ def run(args: argparse.Namespace) -> int:
             dist.destroy_process_group()
     say(f"Done: {args.out / 'model.safetensors'}")
     return 0
+
+
+def parse_device(text: str) -> torch.device:
+    """--device: cpu, cuda, cuda:N (a device this machine has) or auto (cuda where available)."""
+    if text == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    kind, colon, index = text.partition(":")
+    if text != "cpu" and (kind != "cuda" or colon and not index.isdigit()):
+        raise ValueError(f"--device {text} is not a device: use --device cpu, cuda, cuda:N or auto")
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {text}: CUDA is not available to this PyTorch (no GPU, or a CPU-only build); "
+                         f"use --device cpu or auto")
+    if index and int(index) >= torch.cuda.device_count():
+        raise ValueError(f"--device {text}: this machine has {torch.cuda.device_count()} CUDA device(s), "
+                         f"cuda:0 to cuda:{torch.cuda.device_count() - 1}; use one of them or --device auto")
+    return torch.device(text)
+
+
+def load_state(path: Path, device: torch.device) -> dict:
+    """The training state to resume, onto this run's device wherever it was saved."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=False)
+    except Exception as error:  # torch and pickle raise many types for a truncated or foreign file
+        raise ValueError(f"--resume: {path} is not a readable training state ({str(error).split('. ')[0]}); it may "
+                         f"be truncated: restore it, or start again without --resume into another --out") from error
+    if not isinstance(state, dict) or "step" not in state:
+        raise ValueError(f"--resume: {path} is not a training state saved by `python -m core train`; restore it, "
+                         f"or start again without --resume into another --out")
+    return state
+
+
+def check_writable(out: Path) -> None:
+    """Make --out and write a file there now rather than fail at the first save."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=out).close()
+    except OSError as error:
+        raise OSError(f"--out {out} is not a writable folder ({error.strerror or error}): choose another --out") \
+            from error
 
 
 class StopRequest:

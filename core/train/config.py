@@ -9,6 +9,17 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
+from types import NoneType, UnionType
+from typing import get_args, get_origin, get_type_hints
+
+# The options `python -m core train` also takes as flags (batch_size: --batch-size); the others
+# come from --config only. Error messages say which to fix.
+FLAG_OPTIONS = ("epochs", "seed", "points_per_scan", "batch_size", "lr_decay_from_step", "lr_half_life_steps",
+                "adversarial_from_epoch")
+# The smallest value of the counts (checkpoint_every 0 would be a modulo by zero; None is allowed).
+_MINIMUM = {"batch_size": 1, "points_per_scan": 1, "epochs": 0, "lr_half_life_steps": 1, "lr_decay_from_step": 0,
+            "patches_per_step": 1, "adversarial_every": 1, "regularize_every": 1, "log_every": 1,
+            "checkpoint_every": 1}
 
 
 @dataclass(frozen=True)
@@ -51,15 +62,16 @@ class TrainConfig:
     checkpoint_every: int = 200  # steps
 
     def __post_init__(self) -> None:
-        if self.batch_size < 1 or self.points_per_scan < 1 or self.epochs < 0:
-            raise ValueError(f"batch_size, points_per_scan must be >= 1 and epochs >= 0: {self}")
-        if self.lr_half_life_steps < 1 or (self.lr_decay_from_step or 0) < 0:
-            raise ValueError(f"lr_half_life_steps must be >= 1 and lr_decay_from_step >= 0: {self}")
-        counts = ("patches_per_step", "adversarial_every", "regularize_every", "log_every", "checkpoint_every")
-        if any(getattr(self, name) < 1 for name in counts):
-            raise ValueError(f"{', '.join(counts)} must be >= 1: {self}")
+        for name, kind in get_type_hints(type(self)).items():
+            value = getattr(self, name)
+            if not _fits(value, kind):
+                raise ValueError(f"{name} must be {_describe(kind)}, got {value!r} {_source(name)}")
+        for name, low in _MINIMUM.items():
+            value = getattr(self, name)
+            if value is not None and value < low:
+                raise ValueError(f"{name} must be >= {low}, got {value} {_source(name)}")
         if self.patch_size < 8 or self.patch_size & (self.patch_size - 1):
-            raise ValueError(f"patch_size must be a power of two >= 8, got {self.patch_size}")
+            raise ValueError(f"patch_size must be a power of two >= 8, got {self.patch_size} {_source('patch_size')}")
 
     def lr_scale(self, step: int) -> float:
         """The factor on every base learning rate at `step`."""
@@ -76,9 +88,35 @@ class TrainConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"Unknown training option(s) {unknown}; known: {sorted(known)}")
-        if "betas" in data:
+        if isinstance(data.get("betas"), list):  # JSON has no tuples
             data = {**data, "betas": tuple(data["betas"])}
         return cls(**data)
+
+
+def _fits(value, kind) -> bool:
+    """Whether `value` is of the annotated type `kind`; JSON's integers count as floats, its
+    booleans as neither (True would pass as an int)."""
+    if get_origin(kind) is UnionType:
+        return any(_fits(value, option) for option in get_args(kind))
+    if get_origin(kind) is tuple:
+        options = get_args(kind)
+        return isinstance(value, tuple) and len(value) == len(options) and all(map(_fits, value, options))
+    if isinstance(value, bool):
+        return kind is bool
+    return isinstance(value, (int, float)) if kind is float else isinstance(value, kind)
+
+
+def _describe(kind) -> str:
+    if get_origin(kind) is UnionType:
+        return " or ".join(_describe(option) for option in get_args(kind))
+    if get_origin(kind) is tuple:
+        return f"a list of {len(get_args(kind))} numbers"
+    return {int: "an integer", float: "a number", str: "a string", NoneType: "null"}[kind]
+
+
+def _source(name: str) -> str:
+    flag = f"--{name.replace('_', '-')} or " if name in FLAG_OPTIONS else ""
+    return f"(set by {flag}--config)"
 
 
 PRESETS = {
@@ -105,8 +143,11 @@ def load_config(path: str | Path | None = None, preset: str = DEFAULT_PRESET, **
             data = json.loads(Path(path).read_text())
         except (OSError, json.JSONDecodeError) as error:
             raise ValueError(f"Cannot read training config {path}: {error}") from error
+        if not isinstance(data, dict):
+            raise ValueError(f'Training config {path} must hold a JSON object of options such as {{"batch_size": 4}}, '
+                             f"not {json.dumps(data)[:40]}")
         preset = data.pop("preset", preset)
-    if preset not in PRESETS:
+    if not isinstance(preset, str) or preset not in PRESETS:
         raise ValueError(f"Unknown training preset '{preset}'; available: {sorted(PRESETS)}")
     base = PRESETS[preset].to_dict()
     base.update(data)

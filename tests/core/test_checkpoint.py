@@ -1,6 +1,10 @@
 """Checkpoint round trip, refusals, corrupt files, and the official `.pth` import against the
 official forward pass written out from the paper/config facts."""
 import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import igl
 import numpy as np
@@ -13,6 +17,8 @@ from core.model import DecoderConfig, Dictionary, rgb_decoder, sdf_decoder
 from core.official import import_official
 from core.train.pca import fit_pca
 from tests.core.synthetic_smplx import write_synthetic_smplx
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -79,6 +85,60 @@ def test_corrupt_files_are_refused_clearly(tmp_path, anny_checkpoint):
     with pytest.raises(CheckpointError, match="version 9.* reads only version 1: update Editable Humans, or train "
                                               "the model again"):
         load_checkpoint(tmp_path / "v9.safetensors")
+
+
+def test_a_failed_save_is_an_os_error_naming_the_path_and_leaves_nothing(tmp_path, anny_checkpoint, monkeypatch):
+    _, checkpoint = anny_checkpoint
+    folder = tmp_path / "models"
+    folder.mkdir()
+    with pytest.raises(IsADirectoryError, match=f"{folder} is a folder; give a file name such as"):
+        save_checkpoint(folder, checkpoint)
+    missing = tmp_path / "nowhere" / "model.safetensors"
+    with pytest.raises(OSError, match=f"Cannot write the checkpoint {missing} .*check that its folder exists"):
+        save_checkpoint(missing, checkpoint)
+
+    def full_disk(source, target):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        save_checkpoint(folder / "model.safetensors", checkpoint)
+    assert list(tmp_path.rglob("*")) == [folder]
+
+
+def test_a_saved_checkpoint_has_the_mode_the_umask_gives(tmp_path, anny_checkpoint):
+    _, checkpoint = anny_checkpoint
+    for umask in (0o022, 0o002, 0o077):
+        previous = os.umask(umask)
+        try:
+            path = save_checkpoint(tmp_path / "model.safetensors", checkpoint)
+        finally:
+            os.umask(previous)
+        assert path.stat().st_mode & 0o777 == 0o666 & ~umask, oct(umask)
+
+
+def test_export_model_refuses_its_source_and_a_folder_in_one_line(tmp_path, anny_checkpoint):
+    _, checkpoint = anny_checkpoint
+    source = save_checkpoint(tmp_path / "model.safetensors", checkpoint)
+    original = source.read_bytes()
+    folder = tmp_path / "shipped"
+    folder.mkdir()
+
+    def export(target):
+        return subprocess.run([sys.executable, str(ROOT / "scripts" / "export_model.py"), str(source), str(target)],
+                              capture_output=True, text=True)
+
+    same = export(tmp_path / "." / "model.safetensors")
+    assert same.returncode == 2 and "is the source file" in same.stderr, same.stderr
+    assert source.read_bytes() == original
+    into_folder = export(folder)
+    assert into_folder.returncode != 0 and "Traceback" not in into_folder.stderr, into_folder.stderr
+    assert into_folder.stderr.strip().splitlines() == [f"error: Cannot save the checkpoint: {folder} is a folder; "
+                                                       f"give a file name such as {folder / 'model.safetensors'}"]
+    assert list(folder.iterdir()) == []
+    shipped = export(folder / "default.safetensors")
+    assert shipped.returncode == 0, shipped.stderr
+    assert load_checkpoint(folder / "default.safetensors").dictionary.subjects == 3
 
 
 def official_state(generator, subjects, vertices, frequencies, out):

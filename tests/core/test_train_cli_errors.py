@@ -1,0 +1,145 @@
+"""`python -m core train` refuses bad input with one `error: ...` line (exit 2) before the scans load,
+and leaves nothing written; a run folder is continued only with --resume."""
+import json
+import os
+import shutil
+
+import pytest
+import torch
+
+from core.__main__ import main
+from core.train.config import load_config
+
+SMALL = ["--steps", "1", "--batch-size", "2", "--points-per-scan", "1024", "--adversarial-from-epoch", "-1",
+         "--budget-mb", "1"]
+
+
+@pytest.fixture
+def refuse_loading(monkeypatch):
+    """Every check here comes before the scans load: loading them fails the test."""
+    def load(*args, **kwargs):
+        raise AssertionError("the scans were loaded before the bad input was refused")
+
+    monkeypatch.setattr("core.train.data.load_training_scans", load)
+
+
+def train_error(capsys, tmp_path, *options: str, out=None) -> str:
+    """The one error line of a refused `train` run on an empty data folder."""
+    out = tmp_path / "run" if out is None else out
+    code = main(["train", "--data", str(tmp_path), "--out", str(out), *options])
+    printed, errors = capsys.readouterr()
+    assert code == 2, printed + errors
+    lines = errors.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), errors
+    return lines[0]
+
+
+def test_the_device_is_checked_first(tmp_path, capsys, monkeypatch, refuse_loading):
+    assert "--device gpu is not a device: use --device cpu, cuda, cuda:N or auto" in train_error(
+        capsys, tmp_path, "--device", "gpu")
+    assert "is not a device" in train_error(capsys, tmp_path, "--device", "cuda:x")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for device in ("cuda", "cuda:0"):
+        message = train_error(capsys, tmp_path, "--device", device)
+        assert "CUDA is not available" in message and message.endswith("use --device cpu or auto")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    assert "--device cuda:1: this machine has 1 CUDA device(s), cuda:0 to cuda:0" in train_error(
+        capsys, tmp_path, "--device", "cuda:1")
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_resume_file_is_checked_before_the_scans_load(tmp_path, capsys, refuse_loading):
+    run = tmp_path / "run"
+    assert "--resume: no train_state.pt in" in train_error(capsys, tmp_path, "--resume")
+    run.mkdir()
+    state = run / "train_state.pt"
+    torch.save({"step": 3, "weights": torch.zeros(10_000)}, state)
+    state.write_bytes(state.read_bytes()[:5000])  # cut short, as by a full disk
+    cut = train_error(capsys, tmp_path, "--resume")
+    assert f"--resume: {state} is not a readable training state" in cut and "truncated" in cut and len(cut) < 300
+    state.write_text("step = 3\n")
+    assert f"--resume: {state} is not a readable training state" in train_error(capsys, tmp_path, "--resume")
+    torch.save([1, 2], state)
+    assert f"--resume: {state} is not a training state saved by" in train_error(capsys, tmp_path, "--resume")
+
+
+@pytest.mark.parametrize("options, expected", [
+    ([1, 2], 'must hold a JSON object of options such as {"batch_size": 4}, not [1, 2]'),
+    ({"batch_size": "four"}, "batch_size must be an integer, got 'four' (set by --batch-size or --config)"),
+    ({"batch_size": 2.5}, "batch_size must be an integer, got 2.5"),
+    ({"batch_size": True}, "batch_size must be an integer, got True"),
+    ({"betas": 5}, "betas must be a list of 2 numbers, got 5 (set by --config)"),
+    ({"betas": [0.5, "x"]}, "betas must be a list of 2 numbers, got (0.5, 'x')"),
+    ({"betas": [0.5, 0.9, 0.99]}, "betas must be a list of 2 numbers"),
+    ({"w_sdf": None}, "w_sdf must be a number, got None"),
+    ({"lr_decay_from_step": "soon"}, "lr_decay_from_step must be an integer or null, got 'soon'"),
+    ({"preset": ["paper"]}, "Unknown training preset '['paper']'"),
+    ({"patch_size": 12}, "patch_size must be a power of two >= 8, got 12 (set by --config)"),
+    ({"checkpoint_every": 0}, "checkpoint_every must be >= 1, got 0 (set by --config)"),
+])
+def test_a_config_of_the_wrong_shape_or_type_is_named(tmp_path, capsys, refuse_loading, options, expected):
+    path = tmp_path / "options.json"
+    path.write_text(json.dumps(options))
+    message = train_error(capsys, tmp_path, "--config", str(path))
+    assert expected in message and len(message) < 200, message
+
+
+def test_flag_values_are_named_by_their_flag_and_allowed_values_pass(tmp_path, capsys, refuse_loading):
+    message = train_error(capsys, tmp_path, "--batch-size", "0")
+    assert message == "error: batch_size must be >= 1, got 0 (set by --batch-size or --config)"
+    assert "lr_half_life_steps must be >= 1, got 0 (set by --lr-half-life-steps" in train_error(
+        capsys, tmp_path, "--lr-half-life-steps", "0")
+    # Null where an option may be off, an integer for a float, a list for betas.
+    path = tmp_path / "options.json"
+    path.write_text('{"lr_decay_from_step": null, "adversarial_from_epoch": null, "w_sdf": 100, "betas": [0, 0.9]}')
+    config = load_config(path, lr_decay_from_step=None)
+    assert (config.lr_decay_from_step, config.adversarial_from_epoch, config.w_sdf, config.betas) == (
+        None, None, 100, (0, 0.9))
+
+
+def test_steps_epochs_and_budget_must_be_positive(tmp_path, capsys, refuse_loading):
+    for steps in ("0", "-3"):
+        assert f"--steps must be >= 1 (the total, resumed steps included), got {steps}" in train_error(
+            capsys, tmp_path, "--steps", steps)
+    assert "nothing would be trained" in train_error(capsys, tmp_path, "--epochs", "0")
+    for budget in ("0", "-1", "nan"):
+        assert "--budget-mb must be > 0" in train_error(capsys, tmp_path, "--budget-mb", budget)
+    assert not (tmp_path / "run").exists()
+
+
+def test_an_existing_run_is_not_overwritten_without_resume(tmp_path, capsys, refuse_loading):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "train_state.pt").write_bytes(b"a run's state")
+    (run / "log.csv").write_text("step\n1\n")
+    message = train_error(capsys, tmp_path)
+    assert f"--out {run} already holds a run (train_state.pt): pass --resume to continue it, or choose another " \
+           f"--out" in message
+    assert sorted(p.name for p in run.iterdir()) == ["log.csv", "train_state.pt"]
+    assert (run / "train_state.pt").read_bytes() == b"a run's state"
+
+
+def test_an_unwritable_out_is_refused_before_the_scans_load(tmp_path, capsys, refuse_loading):
+    taken = tmp_path / "a_file"
+    taken.write_text("not a folder")
+    assert f"--out {taken} is not a writable folder" in train_error(capsys, tmp_path, out=taken)
+    assert f"--out {taken / 'run'} is not a writable folder" in train_error(capsys, tmp_path, out=taken / "run")
+    assert taken.read_text() == "not a folder"
+
+
+def test_a_state_copied_into_a_new_folder_resumes_there(synth_dir, tmp_path, capsys):
+    # As scripts/train_default_model.sh branches a run: copy its train_state.pt, then --resume.
+    first, branch = tmp_path / "first", tmp_path / "branch"
+    assert main(["train", "--data", str(synth_dir), "--out", str(first), *SMALL]) == 0
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (first / "model.safetensors").stat().st_mode & 0o777 == 0o666 & ~umask
+    branch.mkdir()
+    shutil.copy(first / "train_state.pt", branch)
+    capsys.readouterr()
+    assert main(["train", "--data", str(synth_dir), "--out", str(branch), "--resume", *SMALL, "--steps", "2"]) == 0
+    assert "Resumed at step 1" in capsys.readouterr().out
+    assert torch.load(branch / "train_state.pt", weights_only=False)["step"] == 2
+    assert main(["train", "--data", str(synth_dir), "--out", str(first), *SMALL]) == 2
+    assert "pass --resume to continue it" in capsys.readouterr().err

@@ -446,8 +446,11 @@ class Trainer:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         path = self.out_dir / STATE_FILE
         partial = path.with_suffix(".partial")
-        torch.save(self.state_dict(), partial)
-        os.replace(partial, path)
+        try:
+            torch.save(self.state_dict(), partial)
+            os.replace(partial, path)
+        finally:
+            partial.unlink(missing_ok=True)  # there only after a failure (a full disk)
         save_checkpoint(self.out_dir / MODEL_FILE, self.checkpoint())
         return path
 

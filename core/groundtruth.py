@@ -16,8 +16,9 @@ Cache: <cache_root>/groundtruth/<key>/ with one .npy per array (memory-mapped on
 meta.json. The folder key hashes the scan's identity (its file path, else its content) and the
 point count, so budgets of different sizes (training's and a fit's) keep separate entries;
 meta.json holds the content hash of the scan (geometry + colours), of the body and of the sampling
-settings, so a changed scan, body or setting is recomputed in place. The point count comes from
-the byte budget: 32 bytes per point (float32 xyz, sdf, normal; uint8 rgb; uint8 kind).
+settings, so a changed scan, body or setting is recomputed in place (so is an entry that cannot be
+read). The point count comes from the byte budget: 32 bytes per point (float32 xyz, sdf, normal;
+uint8 rgb; uint8 kind).
 """
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ from .scan.io import Scan
 log = logging.getLogger(__name__)
 
 KINDS = ("surface", "near", "body", "space")
+ARRAYS = ("points", "sdf", "rgb", "normals", "kind")  # one .npy each in a cache entry
 BYTES_PER_POINT = 12 + 4 + 12 + 3 + 1
 DEFAULT_BUDGET = GROUND_TRUTH_MB * 2**20
 FORMAT_VERSION = 1
@@ -166,29 +168,48 @@ def cached_ground_truth_steps(scan: Scan, body_vertices: np.ndarray | None = Non
                                                          np.ascontiguousarray(body_faces, np.int64).tobytes())
     meta = {"version": FORMAT_VERSION, "scan": scan.content_hash(), "body": body_hash, "points": count,
             "config": asdict(config), "source": identity}  # resolved: any path to the same file hits
-    meta_path = folder / "meta.json"
-    if meta_path.is_file():
-        stored = json.loads(meta_path.read_text())
-        if {k: stored.get(k) for k in meta} == meta:
-            arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in ("points", "sdf", "rgb", "normals", "kind")}
-            return GroundTruth(**arrays, from_cache=True)
-        log.info("ground truth for %s is stale (scan, body or settings changed); recomputing", identity)
+    cached = _read_entry(folder, meta)
+    if cached is not None:
+        return cached
     start = time.perf_counter()
     truth = yield from ground_truth_steps(scan, count, body_vertices, body_faces, config)
     meta["seconds"] = round(time.perf_counter() - start, 3)
     root.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=root, prefix=".tmp-"))
-    for name in ("points", "sdf", "rgb", "normals", "kind"):
-        np.save(staging / f"{name}.npy", getattr(truth, name))
-    (staging / "meta.json").write_text(json.dumps(meta, indent=1))
-    size = sum(f.stat().st_size for f in staging.iterdir())
-    if size > budget_bytes:  # cannot happen with BYTES_PER_POINT right; refuse rather than overrun
-        shutil.rmtree(staging)
-        raise RuntimeError(f"ground-truth cache would take {size} bytes, over the {budget_bytes} budget")
-    if folder.exists():
-        shutil.rmtree(folder)
-    staging.rename(folder)
+    try:  # a failed or interrupted write (disk full, Ctrl-C) leaves no staging folder behind
+        for name in ARRAYS:
+            np.save(staging / f"{name}.npy", getattr(truth, name))
+        (staging / "meta.json").write_text(json.dumps(meta, indent=1))
+        size = sum(f.stat().st_size for f in staging.iterdir())
+        if size > budget_bytes:  # cannot happen with BYTES_PER_POINT right; refuse rather than overrun
+            raise RuntimeError(f"ground-truth cache would take {size} bytes, over the {budget_bytes} budget")
+        if folder.exists():
+            shutil.rmtree(folder)
+        staging.rename(folder)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)  # gone already once renamed
     return truth
+
+
+def _read_entry(folder: Path, meta: dict) -> GroundTruth | None:
+    """The cache entry in `folder` when it was written for `meta` and is whole, else None (the
+    caller then recomputes it and replaces the folder). An entry that cannot be read (cut short
+    by a crash or a full disk, a file missing) is recomputed like a stale one, with a warning,
+    instead of failing every later run."""
+    if not folder.exists():
+        return None
+    try:
+        stored = json.loads((folder / "meta.json").read_text())
+        if not isinstance(stored, dict) or {k: stored.get(k) for k in meta} != meta:
+            log.info("ground truth for %s is stale (scan, body or settings changed); recomputing", meta["source"])
+            return None
+        arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in ARRAYS}
+        if any(len(array) != meta["points"] for array in arrays.values()):
+            raise ValueError(f"arrays of {sorted({len(a) for a in arrays.values()})} points, not {meta['points']}")
+        return GroundTruth(**arrays, from_cache=True)
+    except (OSError, ValueError, EOFError) as error:  # json's and numpy's errors on cut-short files are ValueErrors
+        log.warning("ground-truth cache entry %s is unreadable (%s): recomputing it", folder, error)
+        return None
 
 
 def cached_ground_truth(scan: Scan, body_vertices: np.ndarray | None = None, body_faces: np.ndarray | None = None,

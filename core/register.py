@@ -275,9 +275,12 @@ def _register_steps(scan_vertices, scan_faces, body: BodyModel, options: Registe
 
 def _check_scan(vertices: np.ndarray, faces: np.ndarray, units: str, notes: list[str]) -> float:
     """Validates the arrays and returns metres per scan unit."""
-    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) < 4:
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
         raise RegistrationError(f"scan vertices must be an (N, 3) array, got shape {vertices.shape}: "
                                 f"re-export or repair the mesh")
+    if len(vertices) < 4:
+        raise RegistrationError(f"the scan has only {len(vertices)} vertices, too few to register a body to "
+                                f"(a scanned person has thousands): re-export or repair the mesh")
     if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) < 4:
         raise RegistrationError(
             f"registration needs a triangle mesh (faces (F, 3)), got faces of shape {faces.shape}; "

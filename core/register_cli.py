@@ -7,6 +7,7 @@ parameters go beside it (`BODY.json`, schema in docs/ARCHITECTURE.md, "Registrat
 from __future__ import annotations
 
 import json
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -30,7 +31,7 @@ def run(args) -> int:
 
     from .body import load_body
     from .register import RegisterOptions, Registration, register
-    from .scan.io import UNIT_SCALE, load_scan, to_engine_frame, z_up_to_y_up
+    from .scan.io import UNIT_SCALE, load_scan, prepare_output, to_engine_frame, z_up_to_y_up
 
     # Bad input raises ValueError / OSError: `python -m core` prints it as `error: ...` (exit 2).
     init_pose = "params" if args.params and args.init_pose == "auto" else args.init_pose
@@ -39,6 +40,8 @@ def run(args) -> int:
     if args.params and init_pose != "params":
         raise ValueError(f"--params starts from that file's pose, but --init-pose {init_pose} asks for another "
                          f"start: drop one of the two")
+    out = Path(args.out).with_suffix(".obj")
+    _refuse_overwriting_the_scan(Path(args.scan), out)
     body = load_body(args.body)
     scan = load_scan(args.scan, units=args.units, up=args.up)  # refuses a missing or broken file first
     scale = UNIT_SCALE[scan.file_units]  # the body is written back in the scan's units
@@ -59,22 +62,48 @@ def run(args) -> int:
         except ValueError as error:  # not json, not an object, or not vertex id -> 3 numbers
             raise ValueError(f'--landmarks {args.landmarks}: {error}; expected json {{"body vertex id": [x, y, z]}}') \
                 from error
+    for path in (out, out.with_suffix(".json")):  # before the registration's minutes
+        prepare_output(path, "--out")
     options = RegisterOptions(init_pose=init_pose, init_params=init, landmarks=landmarks,
                               units="m", fit_shape=not args.no_shape)
     with warnings.catch_warnings():  # printed once below, from result.warnings
         warnings.simplefilter("ignore", UserWarning)
         result = register(scan.vertices, scan.faces, body, options,
                           report=lambda p: print(p, file=sys.stderr, flush=True))
-    out = Path(args.out).with_suffix(".obj")
-    out.parent.mkdir(parents=True, exist_ok=True)
     vertices = result.vertices / scale
     vertices = z_up_to_y_up(vertices) if args.up == "y" else vertices
     lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices] + [f"f {a} {b} {c}" for a, b, c in body.faces + 1]
-    out.write_text("\n".join(lines) + "\n")
-    out.with_suffix(".json").write_text(json.dumps(result.to_json(body.bone_names, args.up), indent=1))
+    # The parameters are renamed into place first: alone, they still pose the same body.
+    _write_together({out.with_suffix(".json"): json.dumps(result.to_json(body.bone_names, args.up), indent=1),
+                     out: "\n".join(lines) + "\n"})
     for note in scan.notes + result.warnings:
         print(f"warning: {note}", file=sys.stderr)
     d = result.diagnostics
     print(f"registered {args.scan} -> {out} in {d['seconds']:.1f} s: mean scan-to-body "
           f"{100 * d['mean_scan_to_body_m']:.2f} cm, {100 * d['inside_fraction']:.1f}% of the body inside")
     return 0
+
+
+def _refuse_overwriting_the_scan(scan: Path, out: Path) -> None:
+    """The body OBJ and its .json must not replace the scan or the scan's own .json (the generator's
+    and CustomHumans' parameter file): `--out` named like the scan would destroy both."""
+    inputs = {scan.resolve(), scan.with_suffix(".json").resolve()}
+    if {out.resolve(), out.with_suffix(".json").resolve()} & inputs:
+        raise ValueError(f"--out {out} would overwrite the scan {scan} or its parameter file "
+                         f"{scan.with_suffix('.json')}: write the body beside them, e.g. --out "
+                         f"{scan.with_name(scan.stem + '_smpl.obj')}")
+
+
+def _write_together(files: dict[Path, str]) -> None:
+    """Write each file under a temporary name beside it, then rename them all into place: a failed
+    or interrupted write (disk full, Ctrl-C) leaves none of them new, never a body OBJ without its
+    parameters."""
+    staged = {path.with_name(f".{path.name}.partial"): (path, text) for path, text in files.items()}
+    try:
+        for temporary, (_, text) in staged.items():
+            temporary.write_text(text)
+        for temporary, (path, _) in staged.items():
+            os.replace(temporary, path)
+    finally:
+        for temporary in staged:
+            temporary.unlink(missing_ok=True)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -147,7 +148,7 @@ def check_scan_file(path: Path) -> None:
     if not path.is_file():
         raise FileNotFoundError(f"Scan file not found: {path}")
     if path.suffix.lower() not in SCAN_SUFFIXES:
-        raise ValueError(f"{path.name}: unsupported scan format; use one of {list(SCAN_SUFFIXES)}")
+        raise ValueError(f"{path}: unsupported scan format; use one of {list(SCAN_SUFFIXES)}")
 
 
 def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
@@ -164,29 +165,29 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
         # maintain_order would keep one UV per position and break UV seams; _weld restores sharing.
         loaded = trimesh.load(str(path), process=False)
     except Exception as error:  # trimesh raises many types on broken files
-        raise ValueError(f"{path.name}: could not be read as a mesh ({error})") from error
+        raise ValueError(f"{path}: could not be read as a mesh ({error})") from error
     for geometry in loaded.geometry.values() if isinstance(loaded, trimesh.Scene) else [loaded]:
         _colours_as_visual(geometry)
     meshes = list(loaded.dump()) if isinstance(loaded, trimesh.Scene) else [loaded]
     meshes = [m for m in meshes if isinstance(m, trimesh.Trimesh) and len(m.faces)]
     if not meshes:
-        raise ValueError(f"{path.name}: the file holds no triangles (empty or point-cloud only): export a "
+        raise ValueError(f"{path}: the file holds no triangles (empty or point-cloud only): export a "
                          f"triangle mesh, or reconstruct a surface first")
     vertices, faces, uvs, texture, colors = _merge(meshes, path, notes)
     if not np.isfinite(vertices).all():
         bad = int((~np.isfinite(vertices).all(axis=1)).sum())
-        raise ValueError(f"{path.name}: {bad} vertices are NaN or infinite; repair the file before use")
+        raise ValueError(f"{path}: {bad} vertices are NaN or infinite; repair the file before use")
     if units == "auto":
-        units = detect_units(vertices, path.name)
+        units = detect_units(vertices, str(path))
         if units != "m":
-            _warn(notes, f"{path.name}: scan looks like it is in {units} (largest extent "
+            _warn(notes, f"{path}: scan looks like it is in {units} (largest extent "
                          f"{np.ptp(vertices, axis=0).max():g}); converted to metres")
     if units not in UNIT_SCALE:
         raise ValueError(f"units must be 'auto', 'm', 'cm' or 'mm', not {units!r}")
     vertices = to_engine_frame(vertices, up, UNIT_SCALE[units])
     extent = np.ptp(vertices, axis=0)
     if up == "y" and extent[2] < 0.5 * extent.max():  # a standing person read with the wrong up axis lies down
-        _warn(notes, f"{path.name}: read Y up, the scan lies on its side (height {extent[2]:.2f} m of a "
+        _warn(notes, f"{path}: read Y up, the scan lies on its side (height {extent[2]:.2f} m of a "
                      f"{extent.max():.2f} m extent): if the file is Z up, read it with up='z' (--up z; "
                      f"for evaluate's --pred, --pred-up z)")
     scan = Scan(vertices, faces, uvs, texture, colors, path, notes, units)
@@ -234,12 +235,16 @@ def _merge(meshes, path: Path, notes: list[str]):
     textured = [p for p in parts if p[3] is not None]
     if not textured and any(p[2] is not None for p in parts):
         missing = _referenced_textures(path)
-        _warn(notes, f"{path.name}: texture {missing or '(none named)'} not found or unreadable (put the image "
+        _warn(notes, f"{path}: texture {missing or '(none named)'} not found or unreadable (put the image "
                      f"beside the file, with the name its material gives, forward slashes); colours fall back to "
                      f"{'vertex colours' if any(p[4] is not None for p in parts) else 'grey'}")
     if textured and len(textured) < len(parts):
-        _warn(notes, f"{path.name}: {len(parts) - len(textured)} untextured part(s) are painted grey")
-    images = [np.asarray(p[3].convert("RGB")) for p in textured]
+        _warn(notes, f"{path}: {len(parts) - len(textured)} untextured part(s) are painted grey")
+    try:  # PIL decodes lazily: a truncated or corrupt image fails here, not at loading
+        images = [np.asarray(p[3].convert("RGB")) for p in textured]
+    except (OSError, ValueError) as error:
+        raise ValueError(f"{path}: its texture {_referenced_textures(path) or '(embedded)'} cannot be decoded "
+                         f"({error}): replace it with an intact copy, or re-export the scan") from error
     # Stack textures vertically into one atlas, remapping each part's v range.
     width = max((im.shape[1] for im in images), default=0)
     height = sum(im.shape[0] for im in images) + (8 if len(textured) < len(parts) else 0)
@@ -278,7 +283,7 @@ def _merge(meshes, path: Path, notes: list[str]):
         colors = np.zeros((len(welded), 3), np.float32)
         colors[faces.ravel()] = np.concatenate(all_c)[np.concatenate(all_f).ravel()]
     if atlas is None and not has_colors and not any("fall back" in n for n in notes):
-        _warn(notes, f"{path.name}: no texture and no vertex colours; colours are grey")
+        _warn(notes, f"{path}: no texture and no vertex colours; colours are grey")
     return welded, faces, (np.concatenate(all_uv).astype(np.float32) if atlas is not None else None), atlas, colors
 
 
@@ -317,7 +322,7 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
 def clean_scan(scan: Scan) -> Scan:
     """Refuse empty meshes and bad indices; drop degenerate triangles and turn an inside-out scan
     (inward triangles, as after a mirrored export) outwards, with a warning."""
-    name = scan.source.name if scan.source else "scan"
+    name = str(scan.source) if scan.source else "scan"
     if len(scan.faces) == 0 or len(scan.vertices) < 3:
         raise ValueError(f"{name}: the mesh is empty ({len(scan.vertices)} vertices, {len(scan.faces)} faces): "
                          f"re-export or repair the mesh")
@@ -348,6 +353,21 @@ def clean_scan(scan: Scan) -> Scan:
 
 
 # ----------------------------------------------------------------------------- writing
+
+def prepare_output(path: Path, option: str, folder: bool = False) -> None:
+    """Create the folder an output file goes into (`folder`: the output folder itself) before any
+    long work, so that a location that cannot be written fails at once, naming the option."""
+    target = Path(path) if folder else Path(path).parent
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise OSError(f"{option} {path}: cannot create the folder {target} ({error.strerror or error}): "
+                      f"pick a writable location") from error
+    if not os.access(target, os.W_OK | os.X_OK):
+        raise PermissionError(f"{option} {path}: the folder {target} is not writable: pick a writable location")
+    if not folder and Path(path).is_dir():
+        raise IsADirectoryError(f"{option} {path} is a folder: give a file path")
+
 
 def save_scan(scan: Scan, path: str | Path, up: str = "y") -> list[Path]:
     """Write .obj (+ .mtl + .png beside it), .ply (vertex colours) or .glb; returns the files."""

@@ -68,10 +68,14 @@ def load_body_mesh(path: str | Path, scale: float = 1.0, up: str = "y") -> Regis
         raise FileNotFoundError(f"Registered body not found: {path}")
     rows = [line[2:] for line in path.read_text(errors="replace").splitlines() if line.startswith("v ")]
     if not rows:
-        raise ValueError(f"{path.name}: no vertices in the registered body mesh: {REREGISTER_HINT}")
-    vertices = np.array([r.split()[:3] for r in rows], dtype=np.float64)
+        raise ValueError(f"{path}: no vertices in the registered body mesh: {REREGISTER_HINT}")
+    try:
+        vertices = np.array([r.split()[:3] for r in rows], dtype=np.float64)
+    except ValueError as error:  # a cut-off or garbled line: too few or non-numeric coordinates
+        raise ValueError(f"{path}: a vertex line of the registered body is broken ({error}): "
+                         f"{REREGISTER_HINT}") from error
     if not np.isfinite(vertices).all():
-        raise ValueError(f"{path.name}: registered body has NaN or infinite vertices: {REREGISTER_HINT}")
+        raise ValueError(f"{path}: registered body has NaN or infinite vertices: {REREGISTER_HINT}")
     kind = "smplx" if len(vertices) == 10475 else "anny" if len(vertices) == 13718 else "mesh"
     return RegisteredBody(kind, to_engine_frame(vertices, up, scale), source=path)
 
@@ -84,20 +88,24 @@ def load_body_params(path: str | Path) -> RegisteredBody:
     if not path.is_file():
         raise FileNotFoundError(f"Body parameters not found: {path}")
     suffix = path.suffix.lower()
-    if suffix == ".json":
-        data = json.loads(path.read_text())
-    elif suffix == ".npz":
-        data = dict(np.load(path, allow_pickle=False))
-    elif suffix == ".pkl":
-        with open(path, "rb") as handle:
-            data = pickle.load(handle)
-    else:
-        raise ValueError(f"{path.name}: body parameters must be .json, .npz or .pkl")
+    if suffix not in (".json", ".npz", ".pkl"):
+        raise ValueError(f"{path}: body parameters must be .json, .npz or .pkl")
+    try:
+        if suffix == ".json":
+            data = json.loads(path.read_text())
+        elif suffix == ".npz":
+            data = dict(np.load(path, allow_pickle=False))
+        else:
+            with open(path, "rb") as handle:
+                data = pickle.load(handle)
+    except Exception as error:  # truncated or corrupt: json, zip and pickle each raise their own types
+        raise ValueError(f"{path}: the body parameters cannot be read ({type(error).__name__}: {error}): "
+                         f"restore the file or {REREGISTER_HINT}") from error
     if isinstance(data, dict) and isinstance(data.get("body"), dict) and "model" in data["body"]:
         params = data["body"]
         file_up = data.get("registration", {}).get("up", "y")
         if file_up not in ("y", "z"):
-            raise ValueError(f"{path.name}: registration.up must be 'y' or 'z', got {file_up!r}")
+            raise ValueError(f"{path}: registration.up must be 'y' or 'z', got {file_up!r}")
         return RegisteredBody(params["model"], params=params, source=path, file_up=file_up)
     if isinstance(data, dict) and any(k in data for k in SMPLX_KEYS):
         params = {}
@@ -110,10 +118,10 @@ def load_body_params(path: str | Path) -> RegisteredBody:
                 params[key] = array.astype(np.float64)
         for key, value in params.items():
             if not np.isfinite(value).all():
-                raise ValueError(f"{path.name}: SMPL-X parameter '{key}' holds NaN or infinite values: "
+                raise ValueError(f"{path}: SMPL-X parameter '{key}' holds NaN or infinite values: "
                                  f"{REREGISTER_HINT}")
         return RegisteredBody("smplx", params=params, source=path)
-    raise ValueError(f"{path.name}: neither Anny parameters nor SMPL-X parameters ({', '.join(SMPLX_KEYS)}): "
+    raise ValueError(f"{path}: neither Anny parameters nor SMPL-X parameters ({', '.join(SMPLX_KEYS)}): "
                      f"{REREGISTER_HINT}")
 
 

@@ -3,29 +3,51 @@ CustomHumans layout (see core.synth.generate.write_dataset)."""
 from __future__ import annotations
 
 import logging
+import shutil
 import time
+from pathlib import Path
+
+MIN_FACES = 1000  # fewer cannot hold a person's shape (decimating to a handful fails outright)
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--out", required=True, help="output folder (created)")
+    parser.add_argument("--out", required=True, help="output folder (created; must be new or empty)")
     parser.add_argument("--subjects", type=int, default=2, help="number of subjects (outfits)")
     parser.add_argument("--poses", type=int, default=3, help="poses per subject (the first is the A-pose)")
     parser.add_argument("--seed", type=int, default=0, help="same seed, same files")
-    parser.add_argument("--faces", type=int, default=40_000, help="target triangle count per scan")
+    parser.add_argument("--faces", type=int, default=40_000, help="target triangle count per scan (at least 1000)")
     parser.add_argument("--texture", type=int, default=2048,
                         help="texture size in pixels (grown, with a warning, for a scan whose decimation kept every face)")
     parser.add_argument("--spacing", type=float, default=0.006, help="marching-cubes grid spacing (m)")
 
 
 def run(args) -> int:
+    from ..scan.io import prepare_output
     from . import write_dataset
 
     if args.subjects < 1 or args.poses < 1:
         raise ValueError("--subjects and --poses must be at least 1")
+    if args.faces < MIN_FACES:
+        raise ValueError(f"--faces must be at least {MIN_FACES} triangles per scan, not {args.faces} (default 40000)")
+    if args.texture < 1:
+        raise ValueError(f"--texture must be a size of at least 1 pixel, not {args.texture} (default 2048)")
+    if not args.spacing > 0:  # also refuses nan
+        raise ValueError(f"--spacing must be a positive grid spacing in metres, not {args.spacing:g} (default 0.006)")
+    out = Path(args.out)
+    prepare_output(out, "--out", folder=True)
+    if any(out.iterdir()):  # old subject folders would stay, unlisted in synth.json, and be trained on too
+        raise ValueError(f"--out {out} is not empty: synth writes a whole new dataset; give a new or empty "
+                         f"folder, or delete this one first")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     start = time.perf_counter()
-    files = write_dataset(args.out, args.subjects, args.poses, args.seed, target_faces=args.faces,
-                          texture_size=args.texture, spacing=args.spacing)
+    try:
+        files = write_dataset(out, args.subjects, args.poses, args.seed, target_faces=args.faces,
+                              texture_size=args.texture, spacing=args.spacing)
+    except BaseException:
+        # The folder was empty: a failed or interrupted run leaves it so, and running again is not refused.
+        for child in out.iterdir():
+            shutil.rmtree(child) if child.is_dir() else child.unlink()
+        raise
     print(f"wrote {args.subjects * args.poses} scans ({len(files)} files) to {args.out} "
           f"in {time.perf_counter() - start:.1f} s")
     return 0

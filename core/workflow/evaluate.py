@@ -18,6 +18,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -143,11 +144,26 @@ class ScanResult:
     metrics: dict[str, float]
 
 
+def _stage_reporter(report: Callable[[str], None], name: str, stage: str) -> Callable:
+    """A run_steps reporter that passes `name: stage [step/total] ...` to `report` at each new
+    message and each tenth of the way: a few lines a stage, not one per step."""
+    seen = set()
+
+    def show(progress) -> None:
+        key = (progress.message, int(10 * progress.fraction))
+        if key not in seen:
+            seen.add(key)
+            report(f"{name}: {stage} {progress}")
+    return show
+
+
 def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolution_voxel: float | None = None,
                      fit_options=None, smpl_d_steps: int = 150, points: int = 200_000,
-                     repose: bool = True, log=print) -> list[ScanResult]:
+                     repose: bool = True, log=print, report: Callable[[str], None] = lambda line: None
+                     ) -> list[ScanResult]:
     """Fit each scan's first frame with the model, compare with the baselines; with `repose`,
-    also repose the fitted avatar to the subject's second frame and score it there."""
+    also repose the fitted avatar to the subject's second frame and score it there. `log` gets
+    each subject's metrics, `report` the progress of each subject's stages (minutes each)."""
     from ..body import load_body
     from ..checkpoint import load_checkpoint
     from ..progress import run_steps
@@ -161,7 +177,7 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
     by_subject: dict[str, list] = {}
     for record in records:
         by_subject.setdefault(record.subject, []).append(record)
-    subjects = sorted(by_subject)[:count] if count else sorted(by_subject)
+    subjects = sorted(by_subject)[:count] if count is not None else sorted(by_subject)
     # The first scan of a subject is fitted, its second the reposing target: both need their body,
     # checked before the model loads and any fit runs.
     unregistered = [r.scan_path for subject in subjects for r in by_subject[subject][:2]
@@ -181,22 +197,25 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
         name = f"{subject}/{frames[0].frame}"
         fit = fit_scan_steps(checkpoint, body, scan, body_vertices, options=fit_options or FitOptions())
         started = None  # the fit's time: from its first progress after the ground-truth sampling
+        show_fit = _stage_reporter(report, name, "fit")
 
         def time_the_fit(progress):
             nonlocal started
             if started is None and "sampled" not in progress.values:
                 started = time.perf_counter()
+            show_fit(progress)
 
         geometry, texture = run_steps(fit, time_the_fit)
         fit_seconds = time.perf_counter() - started
         avatar = NeuralAvatar(torch.as_tensor(body_vertices, dtype=torch.float32), body.query_faces(), geometry, texture,
                               sdf_net, rgb_net)
-        mesh = run_steps(extract_steps(avatar, extract))
+        mesh = run_steps(extract_steps(avatar, extract), _stage_reporter(report, name, "extraction"))
         ours = surface_metrics(mesh.vertices, mesh.faces, scan.vertices, scan.faces, points)
         ours.update(rgb_l1=surface_color_error(mesh.vertices, mesh.faces, mesh.vertex_colors, scan), fit_seconds=fit_seconds)
         results.append(ScanResult(name, "ours", ours))
         bare = surface_metrics(body_vertices, body.query_faces(), scan.vertices, scan.faces, points)
         results.append(ScanResult(name, "bare body", bare))
+        report(f"{name}: SMPL+D baseline ({smpl_d_steps} steps)")
         started = time.perf_counter()
         d_v, d_f, d_c = smpl_d_fit(body_vertices, body.query_faces(), scan, steps=smpl_d_steps)
         smpl_d = surface_metrics(d_v, d_f, scan.vertices, scan.faces, points)
@@ -206,7 +225,8 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
         if repose and len(frames) > 1:
             target_scan, target_registered = frames[1].load()
             moved = repose_avatar(avatar, torch.as_tensor(target_registered.posed_vertices(body), dtype=torch.float32))
-            moved_mesh = run_steps(extract_steps(moved, extract))
+            moved_mesh = run_steps(extract_steps(moved, extract),
+                                   _stage_reporter(report, name, f"extraction reposed to {frames[1].frame}"))
             reposed = surface_metrics(moved_mesh.vertices, moved_mesh.faces, target_scan.vertices, target_scan.faces, points)
             results.append(ScanResult(f"{subject}/{frames[1].frame}", "ours, reposed", reposed))
             log(f"  reposed to {frames[1].frame}: {_short(reposed)}")
@@ -264,31 +284,56 @@ def add_arguments(parser) -> None:
     parser.add_argument("--json", type=Path, help="write all per-scan results as JSON")
 
 
+def _check_options(args) -> None:
+    """Refuse, before any loading or fitting, options that would be ignored or misread."""
+    data_only = [f"--{name.replace('_', '-')}" for name in ("scans", "voxel", "fit_steps", "table")
+                 if getattr(args, name) is not None]
+    if args.data is not None and (args.pred is not None or args.gt is not None):
+        raise ValueError("--data evaluates a held-out dataset, --pred/--gt compare meshes: give one or the other")
+    if args.data is None and (args.pred is None or args.gt is None):
+        raise ValueError("give --pred and --gt (meshes or folders), or --data (a held-out dataset)")
+    if args.data is None and data_only:
+        raise ValueError(f"{', '.join(data_only)}: only for --data (a held-out dataset), ignored by --pred/--gt; "
+                         f"drop {'it' if len(data_only) == 1 else 'them'}, or pass --data")
+    for option, value in (("--scans", args.scans), ("--fit-steps", args.fit_steps), ("--points", args.points)):
+        if value is not None and value < 1:
+            raise ValueError(f"{option} must be at least 1, not {value}")
+    if args.voxel is not None and not args.voxel > 0:
+        raise ValueError(f"--voxel must be a positive size in metres, not {args.voxel:g}")
+
+
 def run(args) -> int:
     import shlex
+    import sys
 
+    from ..scan.io import prepare_output
+
+    _check_options(args)
     if args.data is not None:
         if not args.checkpoint.is_file():
             raise ValueError(f"No model at {args.checkpoint}: train one (python -m core train ...) or pass --checkpoint")
         if args.table and args.table.exists():  # refuse a page without a generated block before the fits
             generated_span(args.table.read_text(), args.table)
+    for option, path in (("--table", args.table), ("--json", args.json)):  # before the fits too
+        if path is not None:
+            prepare_output(path, option)
+    if args.data is not None:
         command = "python -m core " + shlex.join(args.argv)  # args.argv: set by core.__main__.main
         from .fit import FitOptions
 
-        options = FitOptions(**({"steps": args.fit_steps} if args.fit_steps else {}))
-        results = evaluate_dataset(args.data, args.checkpoint, args.scans, args.voxel, options, points=args.points)
+        options = FitOptions(**({"steps": args.fit_steps} if args.fit_steps is not None else {}))
+        results = evaluate_dataset(args.data, args.checkpoint, args.scans, args.voxel, options, points=args.points,
+                                   report=lambda line: print(line, file=sys.stderr, flush=True))
         table = markdown_table(results, command)
         print(table)
         if args.table:
             write_generated(args.table, _document(table, args))
-    elif args.pred is not None and args.gt is not None:
+    else:
         results = _evaluate_files(args.pred, args.gt, args.points, args.pred_units, args.pred_up)
         for r in results:
             print(f"{r.name}: {_short(r.metrics)}")
         if len(results) > 1:
             print(f"mean: {_short(summary(results)['ours'])}")
-    else:
-        raise ValueError("give --pred and --gt (meshes or folders), or --data (a held-out dataset)")
     if args.json:
         args.json.write_text(json.dumps([r.__dict__ for r in results], indent=1))
     return 0

@@ -1,4 +1,5 @@
 """Metrics on known cases and the SMPL+D baseline on a generated scan."""
+import json
 import os
 from pathlib import Path
 
@@ -174,16 +175,26 @@ def test_bad_input_is_an_error_line_not_a_traceback(tmp_path):
     assert debugging.stderr.strip().splitlines()[-1].startswith("error: ")
 
 
-def test_table_records_the_command_given_to_main(synth_dir, tmp_path):
-    """main(argv) from Python (here under pytest, whose sys.argv is something else) records argv."""
+def test_table_records_the_command_given_to_main(synth_dir, tmp_path, capsys):
+    """main(argv) from Python (here under pytest, whose sys.argv is something else) records argv;
+    --json and --table make their folders; each stage of each subject shows its progress on stderr
+    (minutes each with the defaults), a few lines a stage."""
     import shlex
 
     from core.__main__ import main
 
     model = Path(__file__).resolve().parents[2] / "models" / "default.safetensors"
     argv = ["evaluate", "--data", str(synth_dir), "--checkpoint", str(model), "--scans", "1", "--fit-steps", "2",
-            "--voxel", "0.05", "--points", "2000", "--table", str(tmp_path / "EVALUATION.md")]
+            "--voxel", "0.05", "--points", "2000", "--table", str(tmp_path / "docs" / "EVALUATION.md"),
+            "--json", str(tmp_path / "results" / "evaluation.json")]
     assert main(argv) == 0
-    text = (tmp_path / "EVALUATION.md").read_text()
+    text = (tmp_path / "docs" / "EVALUATION.md").read_text()
     assert f"Command: `python -m core {shlex.join(argv)}`" in text
     assert "| ours | 1 |" in text and "| ours, reposed | 1 |" in text
+    assert {r["method"] for r in json.loads((tmp_path / "results" / "evaluation.json").read_text())} == \
+        {"ours", "bare body", "SMPL+D", "ours, reposed"}
+    progress = capsys.readouterr().err.splitlines()
+    for stage in ("fit [0/2] ", "fit [2/2] ", "extraction [0/",  # the ground truth may be cached already
+                  "SMPL+D baseline (150 steps)", "extraction reposed to mesh-f00001 [0/"):
+        assert any(line.startswith(f"0000/mesh-f00000: {stage}") for line in progress), (stage, progress)
+    assert len(progress) < 40, progress

@@ -138,3 +138,48 @@ def test_million_face_scan_with_progress(synth_records):
     off = truth.kind != KINDS.index("surface")
     reference = MeshQuery(scan.vertices, scan.faces).closest(truth.points[off], sign="winding").distance
     np.testing.assert_allclose(truth.sdf[off], reference, atol=1e-5)
+
+
+
+@pytest.mark.parametrize("damage", ["truncated meta.json", "truncated points.npy", "missing sdf.npy",
+                                    "short kind.npy"])
+def test_an_unreadable_cache_entry_is_recomputed(damage, tmp_path, caplog):
+    """A crash or full disk can leave an entry cut short: it is recomputed (with a warning), not a
+    failure of every later train or evaluate until someone deletes it."""
+    box = trimesh.creation.box(extents=(0.4, 0.3, 1.6)).subdivide()
+    scan = Scan(np.asarray(box.vertices), np.asarray(box.faces))
+    first = cached_ground_truth(scan, budget_bytes=2**20, cache_dir=tmp_path)
+    (folder,) = tmp_path.iterdir()
+    name = damage.split()[-1]
+    if damage.startswith("truncated"):
+        data = (folder / name).read_bytes()
+        (folder / name).write_bytes(data[: len(data) // 2])
+    elif damage.startswith("missing"):
+        (folder / name).unlink()
+    else:  # a whole .npy of the wrong length
+        np.save(folder / name, np.asarray(first.kind[:10]))
+    again = cached_ground_truth(scan, budget_bytes=2**20, cache_dir=tmp_path)
+    assert not again.from_cache and f"ground-truth cache entry {folder} is unreadable" in caplog.text
+    np.testing.assert_array_equal(again.sdf, first.sdf)
+    assert cached_ground_truth(scan, budget_bytes=2**20, cache_dir=tmp_path).from_cache
+    assert [p.name for p in tmp_path.iterdir()] == [folder.name]
+
+
+def test_an_interrupted_cache_write_leaves_no_staging_folder(tmp_path, monkeypatch):
+    box = trimesh.creation.box(extents=(0.4, 0.3, 1.6)).subdivide()
+    scan = Scan(np.asarray(box.vertices), np.asarray(box.faces))
+    real_save, saved = np.save, []
+
+    def interrupted_save(path, array, *args, **kwargs):
+        saved.append(path)
+        if len(saved) == 2:
+            raise KeyboardInterrupt
+        real_save(path, array, *args, **kwargs)
+
+    monkeypatch.setattr(np, "save", interrupted_save)
+    with pytest.raises(KeyboardInterrupt):
+        cached_ground_truth(scan, budget_bytes=2**20, cache_dir=tmp_path)
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.setattr(np, "save", real_save)
+    assert not cached_ground_truth(scan, budget_bytes=2**20, cache_dir=tmp_path).from_cache
+    assert cached_ground_truth(scan, budget_bytes=2**20, cache_dir=tmp_path).from_cache

@@ -1,6 +1,7 @@
 """Scan and registered-body loading on generated scans: formats, units, up axis, layouts, bad input."""
 import json
 import logging
+import re
 import shutil
 from pathlib import Path
 
@@ -336,3 +337,27 @@ def test_a_z_up_file_read_y_up_says_it_lies_on_its_side(tmp_path, loaded):
     assert any("lies on its side" in note and "up='z'" in note for note in lying.notes)
     assert not any("lies on its side" in note for note in load_scan(tmp_path / "z_up.ply", units="m", up="z").notes)
     assert not any("lies on its side" in note for note in loaded[0].notes)  # a Y-up scan read Y up
+
+
+def test_broken_files_in_a_dataset_are_named_by_their_full_path(synth_dir, tmp_path):
+    """Every subject has a mesh-f00000.*: the message must say which subject's file is broken."""
+    subject = tmp_path / "0003"
+    shutil.copytree(synth_dir / "0000", subject)
+    scan, params, body = (subject / f"mesh-f00000{end}" for end in (".obj", ".json", "_smpl.obj"))
+
+    def refused(path, message):
+        return pytest.raises(ValueError, match=f"^{re.escape(str(path))}: {message}")
+
+    png = scan.with_suffix(".png")
+    png.write_bytes(png.read_bytes()[: png.stat().st_size // 2])  # PIL decodes it lazily, past the header
+    with refused(scan, r"its texture \['mesh-f00000.png'\] cannot be decoded \(image file is truncated.*\): replace"):
+        load_scan(scan)
+    params.write_text(params.read_text()[:40])
+    with refused(params, r"the body parameters cannot be read \(JSONDecodeError: .*\): restore the file or re-run"):
+        load_body_params(params)
+    scan.write_text(scan.read_text()[:300])  # cut off before the first triangle
+    with refused(scan, "the file holds no triangles"):
+        load_scan(scan)
+    body.write_text(body.read_text()[:500])  # cut off in the middle of a vertex line
+    with refused(body, "a vertex line of the registered body is broken"):
+        load_body_mesh(body)

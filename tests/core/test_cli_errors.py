@@ -1,0 +1,147 @@
+"""Bad command lines are refused at once, as one `error: ...` line (exit 2), before any long work
+and without touching the inputs or leaving half-written outputs."""
+import io
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from core.__main__ import main
+
+MODEL = Path(__file__).resolve().parents[2] / "models" / "default.safetensors"
+# Small enough that the old code, which accepted some of the refused values, still ended quickly.
+SYNTH = ["synth", "--subjects", "1", "--poses", "1", "--faces", "2000", "--texture", "64", "--spacing", "0.03"]
+
+
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.startswith("error: ")]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+@pytest.fixture
+def scan_copy(synth_dir, tmp_path) -> Path:
+    """A scan with its generator parameter json, as in a CustomHumans-layout subject folder."""
+    folder = tmp_path / "0000"
+    folder.mkdir()
+    for suffix in (".obj", ".mtl", ".png", ".json"):
+        shutil.copy(synth_dir / "0000" / f"mesh-f00000{suffix}", folder)
+    return folder / "mesh-f00000.obj"
+
+
+@pytest.mark.parametrize("argv, message", [
+    ([*SYNTH, "--spacing", "0"], "--spacing must be a positive grid spacing in metres, not 0"),
+    ([*SYNTH, "--spacing", "-0.01"], "--spacing must be a positive"),
+    ([*SYNTH, "--spacing", "nan"], "--spacing must be a positive"),
+    ([*SYNTH, "--faces", "0"], "--faces must be at least 1000"),
+    ([*SYNTH, "--faces", "-5"], "--faces must be at least 1000"),
+    ([*SYNTH, "--texture", "0"], "--texture must be a size of at least 1 pixel, not 0"),
+    ([*SYNTH, "--texture", "-3"], "--texture must be a size of at least 1 pixel"),
+    (["evaluate", "--data", "missing", "--checkpoint", str(MODEL), "--scans", "0"], "--scans must be at least 1, not 0"),
+    (["evaluate", "--data", "missing", "--checkpoint", str(MODEL), "--scans", "-2"], "--scans must be at least 1"),
+    (["evaluate", "--data", "missing", "--checkpoint", str(MODEL), "--fit-steps", "0"], "--fit-steps must be at least 1"),
+    (["evaluate", "--data", "missing", "--checkpoint", str(MODEL), "--points", "0"], "--points must be at least 1"),
+    (["evaluate", "--pred", "a.ply", "--gt", "b.ply", "--points", "-5"], "--points must be at least 1, not -5"),
+    (["evaluate", "--data", "missing", "--pred", "a.ply", "--gt", "b.ply"], "give one or the other"),
+    (["evaluate", "--pred", "a.ply", "--gt", "b.ply", "--table", "t.md"], "--table: only for --data"),
+])
+def test_bad_values_are_refused_first(argv, message, tmp_path, capsys):
+    argv = [str(tmp_path / a) if a in ("missing", "a.ply", "b.ply", "t.md") else a for a in argv]
+    if argv[0] == "synth":
+        argv[1:1] = ["--out", str(tmp_path / "out")]
+    assert main(argv) == 2
+    assert message in _error_line(capsys)
+    assert not (tmp_path / "out").exists() and not (tmp_path / "t.md").exists()
+
+
+def test_register_refuses_to_overwrite_the_scan_or_its_parameters(scan_copy, capsys):
+    before = {p.name: p.read_bytes() for p in scan_copy.parent.iterdir()}
+    same_file = scan_copy.parent / ".." / "0000" / "mesh-f00000.obj"
+    for out in (scan_copy, scan_copy.with_suffix(".ply"), same_file):  # --out X.ply writes X.obj and X.json
+        assert main(["register", "--scan", str(scan_copy), "--out", str(out)]) == 2
+        line = _error_line(capsys)
+        assert "would overwrite the scan" in line and f"--out {scan_copy.with_name('mesh-f00000_smpl.obj')}" in line
+    assert {p.name: p.read_bytes() for p in scan_copy.parent.iterdir()} == before
+
+
+def test_register_says_a_three_vertex_scan_has_too_few_vertices(tmp_path, capsys):
+    (tmp_path / "tri.obj").write_text("v 0 0 0\nv 0.4 0 0\nv 0 1.7 0\nf 1 2 3\n")
+    assert main(["register", "--scan", str(tmp_path / "tri.obj"), "--out", str(tmp_path / "tri_smpl.obj")]) == 2
+    assert "the scan has only 3 vertices, too few to register a body to" in _error_line(capsys)
+
+
+def _unwritable_locations(tmp_path, scan, synth_dir):
+    """A path below a regular file: no folder can be made there."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    return [
+        (["register", "--scan", str(scan), "--out", str(blocker / "body.obj")], "--out"),
+        (["evaluate", "--data", str(synth_dir), "--checkpoint", str(MODEL), "--fit-steps", "1", "--points", "100",
+          "--voxel", "0.1", "--json", str(blocker / "r.json")], "--json"),
+        (["evaluate", "--data", str(synth_dir), "--checkpoint", str(MODEL), "--fit-steps", "1", "--points", "100",
+          "--voxel", "0.1", "--table", str(blocker / "t.md")], "--table"),
+        ([*SYNTH, "--out", str(blocker / "data")], "--out"),
+    ]
+
+
+def test_output_locations_are_checked_before_the_work(scan_copy, synth_dir, tmp_path, capsys):
+    for argv, option in _unwritable_locations(tmp_path, scan_copy, synth_dir):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        line = err.strip().splitlines()[-1]
+        assert line.startswith(f"error: {option} {tmp_path / 'a_file'}/") and "cannot create the folder" in line, err
+        assert "pick a writable location" in line
+        assert "trying start" not in err  # refused before registering
+
+
+def test_register_leaves_neither_file_when_the_second_write_fails(scan_copy, synth_dir, anny, monkeypatch, capsys):
+    """A disk that fills up between the two files: no body OBJ without its parameters, no
+    temporary files. The registration itself is stubbed (it takes tens of seconds)."""
+    from core.register import Registration
+
+    registered = Registration.from_json(json.loads((synth_dir / "0000" / "mesh-f00000.json").read_text()), anny)
+    registered.diagnostics = {"seconds": 0.0, "mean_scan_to_body_m": 0.0, "inside_fraction": 1.0}
+    monkeypatch.setattr("core.register.register", lambda *args, **kwargs: registered)
+    real_open, writes = io.open, []
+
+    def full_disk_on_second_write(file, mode="r", *args, **kwargs):
+        if "w" in mode:
+            writes.append(file)
+            if len(writes) == 2:
+                raise OSError(28, "No space left on device")
+        return real_open(file, mode, *args, **kwargs)
+
+    out = scan_copy.with_name("mesh-f00000_smpl.obj")
+    before = sorted(p.name for p in scan_copy.parent.iterdir())
+    monkeypatch.setattr(io, "open", full_disk_on_second_write)
+    assert main(["register", "--scan", str(scan_copy), "--out", str(out)]) == 2
+    assert "No space left on device" in _error_line(capsys)
+    assert sorted(p.name for p in scan_copy.parent.iterdir()) == before
+    monkeypatch.setattr(io, "open", real_open)
+    assert main(["register", "--scan", str(scan_copy), "--out", str(out)]) == 0
+    assert sorted(p.name for p in scan_copy.parent.iterdir()) == sorted(before + [out.name, "mesh-f00000_smpl.json"])
+    assert json.loads(out.with_suffix(".json").read_text())["body"]["model"] == "anny"
+
+
+def test_synth_refuses_a_folder_that_is_not_empty(tmp_path, capsys):
+    old = tmp_path / "data" / "0007"
+    old.mkdir(parents=True)
+    (old / "mesh-f00000.obj").write_text("an old subject")
+    assert main([*SYNTH, "--out", str(tmp_path / "data")]) == 2
+    assert f"--out {tmp_path / 'data'} is not empty" in _error_line(capsys)
+    assert [p.name for p in (tmp_path / "data").iterdir()] == ["0007"]
+
+
+def test_synth_that_stops_midway_leaves_its_folder_empty(tmp_path, monkeypatch):
+    """An interrupted run leaves nothing (scripts/train_default_model.sh runs synth again while the
+    folder lacks synth.json, which a refusal of the half-written folder would stop)."""
+    def interrupted(out, *args, **kwargs):
+        (Path(out) / "0000").mkdir(parents=True)
+        (Path(out) / "0000" / "mesh-f00000.obj").write_text("half a dataset")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("core.synth.write_dataset", interrupted)
+    assert main([*SYNTH, "--out", str(tmp_path / "data")]) != 0  # core.__main__ turns Ctrl-C into a line
+    assert list((tmp_path / "data").iterdir()) == []

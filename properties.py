@@ -5,7 +5,7 @@ from __future__ import annotations
 import bpy
 
 from .core.body.anny_phenotypes import ANNY_PHENOTYPES
-from .core.defaults import FIT_STEPS
+from .core.defaults import FIT_STEPS, REFIT_STEPS
 from .registration import register_classes, unregister_classes
 
 
@@ -72,6 +72,11 @@ class EDITABLE_HUMANS_PG_object(AvatarStart, bpy.types.PropertyGroup):
         ("CAMERA", "Active Camera", "The scene's active camera"),
     ])
     view_resolution: bpy.props.IntProperty(name="Resolution", default=512, min=64, max=4096)
+    refit_steps: bpy.props.IntProperty(name="Steps", default=REFIT_STEPS, min=1, max=5000,
+                                       description="Texture refit optimisation budget")
+    refit_only_changed: bpy.props.BoolProperty(name="Only painted areas", default=True,
+                                               description="Free only the features under painted pixels; off: "
+                                                           "refit to the whole views as they are")
     quality: bpy.props.EnumProperty(name="Quality", items=[
         ("PREVIEW", "Preview", "1 cm voxels, vertex colours: quick"),
         ("FINAL", "Final", "The engine's default grid (300^3-equivalent), UV atlas and baked texture"),

@@ -1,11 +1,13 @@
 """Operators: thin wrappers that gather inputs, call the engine in core/, apply the result."""
+import bpy
+
 from ..registration import register_classes, unregister_classes
 from .add_body import EDITABLE_HUMANS_OT_add_body
 from .avatar import EDITABLE_HUMANS_OT_new_avatar, EDITABLE_HUMANS_OT_sample
 from .extract import EDITABLE_HUMANS_OT_export_surface, EDITABLE_HUMANS_OT_extract
 from .fit import EDITABLE_HUMANS_OT_fit, EDITABLE_HUMANS_OT_import_scan
 from .long_job import EDITABLE_HUMANS_OT_cancel_job
-from .paint import EDITABLE_HUMANS_OT_refit_texture, EDITABLE_HUMANS_OT_render_views
+from .paint import EDITABLE_HUMANS_OT_refit_texture, EDITABLE_HUMANS_OT_render_views, pack_painted_views
 from .swap import EDITABLE_HUMANS_OT_swap
 
 CLASSES = (
@@ -25,7 +27,11 @@ CLASSES = (
 
 def register() -> None:
     register_classes(CLASSES)
+    if pack_painted_views not in bpy.app.handlers.save_pre:
+        bpy.app.handlers.save_pre.append(pack_painted_views)
 
 
 def unregister() -> None:
+    if pack_painted_views in bpy.app.handlers.save_pre:
+        bpy.app.handlers.save_pre.remove(pack_painted_views)
     unregister_classes(CLASSES)

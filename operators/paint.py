@@ -6,19 +6,38 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
+from ..core.defaults import REFIT_STEPS
 from .base import UserError
 from .long_job import LongJobOperator
 
 RING_VIEW_NAMES = ("Front", "Left", "Back", "Right")  # core's ring cameras at 0/90/180/270 degrees
-# Custom properties of a paint-view image: its avatar's body, companion points image, the
-# fingerprint of the surface it shows, its camera (origin 3, rotation 9, focal) and view number.
-BODY, POINTS, FINGERPRINT, CAMERA, VIEW = (f"editable_humans_{k}" for k in ("body", "points", "fingerprint",
-                                                                              "camera", "view"))
+# Custom properties of a paint-view image: its avatar's body, companion images (the surface
+# point and mask of each pixel; the view as rendered, which painting leaves alone), the
+# fingerprint of the surface it shows, its camera (origin 3, rotation 9, focal), view number and
+# label (Front, ..., or the camera's name).
+BODY, POINTS, RENDERED, FINGERPRINT, CAMERA, VIEW, LABEL = (
+    f"editable_humans_{k}" for k in ("body", "points", "rendered", "fingerprint", "camera", "view", "label"))
 
 
 def view_images(body) -> list:
     """The paint-view images rendered from this body, in view order."""
-    return sorted((i for i in bpy.data.images if i.get(BODY) == body and POINTS in i), key=lambda i: i[VIEW])
+    return sorted((i for i in bpy.data.images if i.get(BODY) == body and FINGERPRINT in i), key=lambda i: i[VIEW])
+
+
+def remove_view(image) -> None:
+    for companion in (image.get(POINTS), image.get(RENDERED)):
+        if companion is not None:
+            bpy.data.images.remove(companion)
+    bpy.data.images.remove(image)
+
+
+@bpy.app.handlers.persistent
+def pack_painted_views(*_) -> None:
+    """Before a save: paint lives in the image buffer, and the packed copy the .blend keeps is
+    the render until packed again."""
+    for image in bpy.data.images:
+        if FINGERPRINT in image and image.is_dirty:
+            image.pack()
 
 
 def engine_avatar(context, avatar):
@@ -61,20 +80,29 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
                               focal, self.resolution)]
             names = (camera.name,)
         name = avatar.armature.name
+        # A render replaces the views of the same names; paint not refitted yet is not thrown away.
+        painted = [i.name for i in view_images(avatar.body) if i.get(LABEL, names[0]) in names and i.is_dirty]
+        if painted:
+            raise UserError(f"{', '.join(painted)} hold paint not refitted yet: Refit Texture first, or drop the "
+                            f"paint (Image > Reload) and render again")
 
         def apply(context, views):
             avatar = avatars.by_name(name)
-            for old in view_images(avatar.body):  # a new render replaces the avatar's views
-                if old[POINTS] is not None:
-                    bpy.data.images.remove(old[POINTS])
-                bpy.data.images.remove(old)
+            empty = [label for label, mask in zip(names, views.mask) if not mask.any()]
+            if empty:
+                raise UserError(f"The {', '.join(empty)} view shows nothing of '{name}': aim the camera at the avatar")
+            for old in view_images(avatar.body):
+                if old.get(LABEL, names[0]) in names:
+                    remove_view(old)
             images = []
             for k, (label, camera) in enumerate(zip(names, views.cameras)):
                 image = blender_data.image_from_array(f"{name} {label}", views.images[k], fake_user=True)
                 points = np.concatenate([views.points[k], views.mask[k][..., None]], axis=2)
                 image[POINTS] = blender_data.image_from_array(f"{name} {label} Points", points, float_buffer=True,
                                                               fake_user=True)
-                image[BODY], image[FINGERPRINT], image[VIEW] = avatar.body, views.fingerprint, k
+                image[RENDERED] = blender_data.image_from_array(f"{name} {label} Rendered", views.images[k],
+                                                                fake_user=True)
+                image[BODY], image[FINGERPRINT], image[VIEW], image[LABEL] = avatar.body, views.fingerprint, k, label
                 image[CAMERA] = [*camera.origin.tolist(), *camera.rotation.reshape(-1).tolist(), camera.focal]
                 images.append(image)
             for area in context.screen.areas if context.screen else ():
@@ -92,7 +120,7 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
     bl_label = "Refit Texture"
 
     image: bpy.props.StringProperty(name="Image", description="A painted view; empty: all views of the active avatar")
-    steps: bpy.props.IntProperty(name="Steps", default=200, min=1, max=5000)
+    steps: bpy.props.IntProperty(name="Steps", default=REFIT_STEPS, min=1, max=5000)
     only_changed: bpy.props.BoolProperty(name="Only painted areas", default=True,
                                          description="Free only the features under painted pixels")
 
@@ -109,7 +137,7 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
         fingerprint = avatar_fingerprint(neural)
         if self.image:
             chosen = bpy.data.images.get(self.image)
-            if chosen is None or FINGERPRINT not in chosen or chosen.get(POINTS) is None:
+            if chosen is None or FINGERPRINT not in chosen:
                 raise UserError(f"Image '{self.image}' was not made by Render Paint Views: render the avatar's views "
                                 f"(Humans > Paint) and paint on those")
             if chosen[BODY] != avatar.body:
@@ -122,15 +150,25 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
         if not batch:
             raise UserError(f"'{avatar.armature.name}' has no paint views of its current pose and geometry: "
                             f"Render Paint Views (again), paint, then refit")
-        edited, points = [], []
+        edited, points, before = [], [], []
         for image in batch:
+            if image.get(POINTS) is None or image.get(RENDERED) is None:
+                raise UserError(f"The companion images of '{image.name}' ('... Points', '... Rendered') were deleted: "
+                                f"render the views again")
+            if image.colorspace_settings.name != "sRGB":  # the pixels would be read as other colours
+                raise UserError(f"Image '{image.name}' is in the {image.colorspace_settings.name} colour space: set "
+                                f"it back to sRGB (Image Editor sidebar, Image > Color Space)")
             painted, where = blender_data.image_to_array(image), blender_data.image_to_array(image[POINTS])
-            if painted.shape != where.shape:
+            if not painted.shape == where.shape == (*tuple(image[RENDERED].size)[::-1], 4):
                 raise UserError(f"Image '{image.name}' was resized after rendering: render the views again")
             edited.append(painted[..., :3])
             points.append(where)
-        edited, points = np.stack(edited), np.stack(points)
+            before.append(blender_data.image_to_array(image[RENDERED])[..., :3])
+        edited, points, before = np.stack(edited), np.stack(points), np.stack(before)
         mask = points[..., 3] > 0.5
+        # The paint: what differs from the views as rendered. Elsewhere the refit keeps the colours
+        # the avatar has now (a texture sampled, swapped or refitted since the render stays).
+        painted = np.abs(edited - before).max(-1) > RefitOptions().change_threshold
         cameras = [Camera(torch.tensor(i[CAMERA][:3]), torch.tensor(i[CAMERA][3:12]).reshape(3, 3), i[CAMERA][12],
                           i.size[0]) for i in batch]
         options, only_changed, name = RefitOptions(steps=self.steps), self.only_changed, avatar.armature.name
@@ -138,13 +176,19 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
         def steps():
             yield Progress(0, options.steps, "colours of the rendered views")
             surface = np.ascontiguousarray(points[..., :3])
-            rendered = np.zeros_like(edited)  # what the views showed before painting
-            rendered[mask] = neural.rgb(torch.from_numpy(surface[mask])).float().cpu().numpy()
-            views = PaintViews(rendered, mask, surface, cameras, fingerprint)
-            return (yield from refit_texture_steps(neural, views, edited, only_changed, options))
+            current = np.zeros_like(edited)  # the views in the avatar's colours of now
+            current[mask] = neural.rgb(torch.from_numpy(surface[mask])).float().cpu().numpy()
+            views = PaintViews(current, mask, surface, cameras, fingerprint)
+            targets = np.where(painted[..., None], edited, current) if only_changed else edited
+            return (yield from refit_texture_steps(neural, views, targets, only_changed, options))
+
+        views_used = [image.name for image in batch]
 
         def apply(context, texture):
             avatars.by_name(name).write(texture=texture.cpu().numpy())
+            for image_name in views_used:  # the paint, refitted, is kept in the .blend
+                if image_name in bpy.data.images:
+                    bpy.data.images[image_name].pack()
             self.report({"INFO"}, f"Refitted the texture of '{name}' to {len(batch)} painted view(s)")
 
         return steps(), apply

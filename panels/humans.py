@@ -122,7 +122,9 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
             body.prop(settings, "view_resolution")
             operator = body.operator("editable_humans.render_views", icon="RENDER_STILL")
             operator.views, operator.resolution = settings.views, settings.view_resolution
-            body.operator("editable_humans.refit_texture", icon="TPAINT_HLT")
+            refit_settings(body, settings)
+            operator = body.operator("editable_humans.refit_texture", icon="TPAINT_HLT")
+            operator.steps, operator.only_changed = settings.refit_steps, settings.refit_only_changed
             body.label(text="Paint the views in the Image Editor", icon="INFO")
 
         header, body = column.panel("editable_humans_pose")
@@ -146,3 +148,10 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
             row.enabled = avatar.surface is not None
             row.operator("editable_humans.export_surface", text="glTF").file_format = "GLB"
             row.operator("editable_humans.export_surface", text="OBJ").file_format = "OBJ"
+
+
+def refit_settings(layout, settings) -> None:
+    """The texture refit's settings, drawn in both panels."""
+    row = layout.row(align=True)
+    row.prop(settings, "refit_steps")
+    row.prop(settings, "refit_only_changed", toggle=True)

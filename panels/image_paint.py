@@ -1,7 +1,7 @@
 """Image Editor sidebar, tab "Humans": paint on the avatar's rendered views and refit its texture."""
 import bpy
 
-from .humans import job_and_column
+from .humans import job_and_column, refit_settings
 
 
 class EDITABLE_HUMANS_PT_image_paint(bpy.types.Panel):
@@ -30,6 +30,7 @@ class EDITABLE_HUMANS_PT_image_paint(bpy.types.Panel):
             column.label(text="Show one of the rendered views to paint it", icon="INFO")
             return
         column.prop(space, "ui_mode", text="Mode")  # Paint: Blender's texture paint on the view
-        column.operator("editable_humans.refit_texture", text="Refit Texture (All Views)", icon="TPAINT_HLT")
-        operator = column.operator("editable_humans.refit_texture", text="Refit Texture (This View)")
-        operator.image = image.name
+        refit_settings(column, settings)
+        for text, chosen in (("Refit Texture (All Views)", ""), ("Refit Texture (This View)", image.name)):
+            operator = column.operator("editable_humans.refit_texture", text=text, icon="TPAINT_HLT")
+            operator.image, operator.steps, operator.only_changed = chosen, settings.refit_steps, settings.refit_only_changed

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..defaults import REFIT_STEPS
 from ..progress import Progress, Steps, run_steps
 from ..query import BodyQuery
 from ..train.render import Camera, raycast, ring_cameras
@@ -128,7 +129,7 @@ def render_paint_views(avatar, cameras: list[Camera] | None = None, resolution: 
 class RefitOptions:
     """Official 2D fit: Adam lr 5e-3, betas (0.9, 0.999), L1 colour."""
 
-    steps: int = 200
+    steps: int = REFIT_STEPS
     pixels_per_step: int = 16384
     lr: float = 5e-3
     betas: tuple[float, float] = (0.9, 0.999)
@@ -165,8 +166,8 @@ def refit_texture_steps(avatar, views: PaintViews, edited_images, only_changed: 
     (V, R, R, 3|4) float in [0, 1] or uint8, same layout as views.images. Returns the new
     texture codebook (M, F) float32; the avatar is not modified."""
     if views.fingerprint != avatar_fingerprint(avatar):
-        raise ValueError("these views were rendered from a different avatar, pose or geometry: "
-                         "render the views again (render_paint_views) before painting")
+        raise ValueError("these views were rendered from a different avatar, pose or geometry: render the "
+                         "views again (Render Paint Views; render_paint_views in scripts) and paint on those")
     edited = _edited(views, edited_images)
     changed = views.mask & (np.abs(edited - views.images).max(-1) > options.change_threshold)
     if only_changed and not changed.any():

@@ -183,6 +183,12 @@ def test_clearing_the_cache_preference_falls_back_to_the_environment(installed, 
         prefs.cache_folder = ""  # no restart: the next engine work uses the fallback again
         engine.configure()
         assert engine.cache_folder() == fallback and os.environ["EDITABLE_HUMANS_CACHE"] == str(fallback)
+        # A file where the folder should be: refused naming the preference, the environment unchanged.
+        (tmp_path / "a_file").write_text("")
+        prefs.cache_folder = str(tmp_path / "a_file")
+        with pytest.raises(engine.UserError, match="cannot be used .*Preferences > Add-ons > Editable Humans > Cache"):
+            engine.configure()
+        assert os.environ["EDITABLE_HUMANS_CACHE"] == str(fallback)
     finally:
         prefs.cache_folder = ""
         if before is None:

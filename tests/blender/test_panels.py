@@ -161,5 +161,10 @@ def test_image_editor_panel_on_a_paint_view(avatar, installed):
         assert "Show one of the rendered views to paint it" in first["labels"]
         assert bpy.ops.editable_humans.render_views(resolution=64) == {"FINISHED"}
         area.spaces.active.image = bpy.data.images[f"{avatar.name} Front"]
+        avatar.editable_humans.refit_steps, avatar.editable_humans.refit_only_changed = 77, False
         drawn = draw(bpy.types.EDITABLE_HUMANS_PT_image_paint, bpy.context)
     assert drawn["operators"].count("editable_humans.refit_texture") == 2 and "ui_mode" in drawn["props"]
+    refits = [values for idname, _, values in drawn["buttons"] if idname == "editable_humans.refit_texture"]
+    assert {"refit_steps", "refit_only_changed"} <= set(drawn["props"])
+    assert all(v["steps"] == 77 and v["only_changed"] is False for v in refits)
+    assert [v["image"] for v in refits] == ["", f"{avatar.name} Front"]

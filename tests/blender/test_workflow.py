@@ -282,6 +282,68 @@ def surface_vertices(installed, surface):
     return installed.blender_data.evaluated_vertices(surface, bpy.context.evaluated_depsgraph_get())
 
 
+def paint_block(installed, view, colour=(1.0, 0.0, 0.0)):
+    """A colour block on the middle of a view, on the body only; the painted pixel mask."""
+    data, paint = sub(installed, "blender_data"), sub(installed, "operators.paint")
+    pixels = data.image_to_array(view)
+    block = np.zeros(pixels.shape[:2], bool)
+    block[20:40, 24:40] = True
+    block &= data.image_to_array(view[paint.POINTS])[..., 3] > 0.5
+    pixels[block, :3] = colour
+    view.pixels.foreach_set(np.ascontiguousarray(pixels[::-1]).ravel())
+    return block
+
+
+def test_paint_is_kept_through_texture_changes_renders_and_saves(ops, installed, monkeypatch, tmp_path):
+    """Paint, then change the texture (a sample): the refit applies the paint on top of the new
+    texture; unrefitted paint is not thrown away by a new render and is saved with the file."""
+    import bpy
+
+    data, paint = sub(installed, "blender_data"), sub(installed, "operators.paint")
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    body = parts(installed, armature).body
+    assert ops.render_views(resolution=64) == {"FINISHED"}
+    front = paint.view_images(body)[0]
+    block = paint_block(installed, front)
+    assert front.is_dirty
+    # Unrefitted paint: a new render of the same views is refused, and a save keeps the paint.
+    user_error(monkeypatch, ops.render_views, "hold paint not refitted yet", resolution=64)
+    path, name = tmp_path / "painted.blend", armature.name
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    armature = bpy.data.objects[name]
+    body = parts(installed, armature).body
+    front = paint.view_images(body)[0]
+    np.testing.assert_allclose(data.image_to_array(front)[block, :3], [(1.0, 0.0, 0.0)] * int(block.sum()), atol=1e-6)
+    bpy.context.view_layer.objects.active = armature
+    # The texture changes after the render: the refit frees only the painted features and keeps the rest.
+    assert ops.sample(geometry=False, texture=True, seed_texture=7) == {"FINISHED"}
+    sampled = data.read_codebook(body, "texture")
+    assert ops.refit_texture(steps=20) == {"FINISHED"}
+    refitted = data.read_codebook(body, "texture")
+    moved = np.flatnonzero((refitted != sampled).any(1))
+    assert 0 < len(moved) < 600  # the rows under the block (a texture-wide undo moved thousands)
+    assert not paint.view_images(body)[0].is_dirty  # refitted: packed, a new render may replace it
+    assert ops.render_views(resolution=64) == {"FINISHED"}
+    # A camera view keeps the ring views; one that sees nothing of the avatar is refused.
+    camera = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
+    bpy.context.collection.objects.link(camera)
+    bpy.context.scene.camera = camera
+    camera.location, camera.rotation_euler = (0.0, -4.0, 1.0), (1.5708, 0.0, 0.0)
+    assert ops.render_views(views="CAMERA", resolution=64) == {"FINISHED"}
+    assert len(paint.view_images(body)) == 5
+    camera.rotation_euler = (1.5708, 0.0, 3.1416)  # looking away
+    user_error(monkeypatch, ops.render_views, "shows nothing of", views="CAMERA", resolution=64)
+    assert len(paint.view_images(body)) == 5
+    # Views the refit cannot read right are refused, naming what to do.
+    front = paint.view_images(body)[0]
+    front.colorspace_settings.name = "Linear Rec.709"
+    user_error(monkeypatch, ops.refit_texture, "colour space: set it back to sRGB", image=front.name)
+    front.colorspace_settings.name = "sRGB"
+    bpy.data.images.remove(front[paint.POINTS])
+    user_error(monkeypatch, ops.refit_texture, "companion images .* were deleted: render the views again")
+
+
 def test_extraction_follows_the_pose_and_the_surface_follows_the_armature(ops, installed, tmp_path):
     import bpy
 

@@ -12,7 +12,7 @@ class EDITABLE_HUMANS_PT_image_paint(bpy.types.Panel):
     bl_category = "Humans"
 
     def draw(self, context):
-        from ..operators.paint import FINGERPRINT
+        from ..operators.paint import BODY, FINGERPRINT
 
         column, avatar = job_and_column(self.layout, context)
         if avatar is None:
@@ -28,6 +28,11 @@ class EDITABLE_HUMANS_PT_image_paint(bpy.types.Panel):
         image = getattr(space, "image", None)
         if image is None or FINGERPRINT not in image:
             column.label(text="Show one of the rendered views to paint it", icon="INFO")
+            return
+        if image.get(BODY) != avatar.body:  # the refit works on the active avatar
+            owner = image.get(BODY)
+            column.label(text=f"This view shows '{owner.parent.name if owner and owner.parent else 'another avatar'}': "
+                              f"make it active in the 3D View to refit it", icon="ERROR")
             return
         column.prop(space, "ui_mode", text="Mode")  # Paint: Blender's texture paint on the view
         refit_settings(column, settings)

@@ -168,3 +168,9 @@ def test_image_editor_panel_on_a_paint_view(avatar, installed):
     assert {"refit_steps", "refit_only_changed"} <= set(drawn["props"])
     assert all(v["steps"] == 77 and v["only_changed"] is False for v in refits)
     assert [v["image"] for v in refits] == ["", f"{avatar.name} Front"]
+    # A view of another avatar: no refit buttons (they work on the active avatar), a pointer instead.
+    assert bpy.ops.editable_humans.new_avatar(source="DICTIONARY", subject=1) == {"FINISHED"}
+    with bpy.context.temp_override(area=area):
+        other = draw(bpy.types.EDITABLE_HUMANS_PT_image_paint, bpy.context)
+    assert "editable_humans.refit_texture" not in other["operators"]
+    assert any(f"This view shows '{avatar.name}'" in label for label in other["labels"])

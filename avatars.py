@@ -130,7 +130,8 @@ def active(context, changes: bool = True) -> Avatar:
     linked = [obj for obj in (avatar.armature, avatar.body, avatar.body.data) if obj.library is not None]
     if changes and linked:
         raise UserError(f"'{avatar.armature.name}' is linked from {linked[0].library.filepath}, so it cannot change "
-                        f"here: Object > Library Override > Make, or Object > Relations > Make Local")
+                        f"here: make it local with its mesh (select the armature and body, Object > Relations > "
+                        f"Make Local > Selected Objects and Data)")
     return avatar
 
 

@@ -89,9 +89,11 @@ class BodyQuery:
             self._face_normals, self._edge_normals, self._vertex_normals = _pseudo_normals(vertices.detach(), faces)
             self._across = _faces_across_edges(faces, len(vertices))
             self._vertex_face = _lowest_face_per_vertex(faces, len(vertices))
+            self._edge_face = _lowest_face_per_edge(faces, len(vertices))
             self._faces32 = faces.to(torch.int32).contiguous()
             self._across32 = self._across.to(torch.int32).contiguous()
             self._vertex_face32 = self._vertex_face.to(torch.int32).contiguous()
+            self._edge_face32 = self._edge_face.to(torch.int32).contiguous()
         finder = _WarpFinder if backend == "warp" else _FcpwFinder
         self._finder = finder(vertices.detach(), faces)
 
@@ -139,13 +141,13 @@ class BodyQuery:
         return faces
 
     def _canonical_faces(self, faces: torch.Tensor, feature: torch.Tensor) -> torch.Tensor:
-        """The face that answers for a closest point on an edge (the lower id of its two faces)
-        or a vertex (the lowest id around it), so that the face, hence (u, v), is one over the
-        whole region of points closest to that edge or vertex."""
+        """The face that answers for a closest point on an edge or a vertex (the lowest id of the
+        faces around it), so that the face, hence (u, v), is one over the whole region of points
+        closest to that edge or vertex."""
         on_edge = (feature >= _EDGE) & (feature < _VERTEX)
-        across = self._across[faces].gather(1, (feature - _EDGE).clamp(0, 2)[:, None])[:, 0]
+        edge_face = self._edge_face[faces].gather(1, (feature - _EDGE).clamp(0, 2)[:, None])[:, 0]
         corner = self.faces[faces].gather(1, (feature - _VERTEX).clamp(0, 2)[:, None])[:, 0]
-        faces = torch.where(on_edge, torch.minimum(faces, across), faces)
+        faces = torch.where(on_edge, edge_face, faces)
         return torch.where(feature >= _VERTEX, self._vertex_face[corner], faces)
 
     def local_coords(self, x: torch.Tensor, face_ids: torch.Tensor | None = None) -> LocalCoords:
@@ -272,6 +274,15 @@ def _faces_across_edges(faces: torch.Tensor, vertex_count: int) -> torch.Tensor:
     return across.reshape(-1, 3)
 
 
+def _lowest_face_per_edge(faces: torch.Tensor, vertex_count: int) -> torch.Tensor:
+    """(F, 3) the lowest id of the faces on each face's edge k (two on a manifold edge, more on a
+    non-manifold one)."""
+    unique, inverse = torch.unique(_edge_keys(faces, vertex_count).reshape(-1), return_inverse=True)
+    lowest = torch.full((len(unique),), len(faces), dtype=torch.int64, device=faces.device)
+    ids = torch.arange(len(faces), device=faces.device).repeat_interleave(3)
+    return lowest.scatter_reduce_(0, inverse, ids, reduce="amin")[inverse].reshape(-1, 3)
+
+
 def _lowest_face_per_vertex(faces: torch.Tensor, vertex_count: int) -> torch.Tensor:
     """(M,) the lowest id of the faces around each vertex (len(faces) for a vertex in none)."""
     lowest = torch.full((vertex_count,), len(faces), dtype=torch.int64, device=faces.device)
@@ -383,7 +394,7 @@ def _warp_kernels():
     @wp.kernel
     def local_coords(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), vertices: wp.array(dtype=wp.vec3),
                      triangles: wp.array(dtype=wp.vec3i), across: wp.array(dtype=wp.vec3i),
-                     vertex_faces: wp.array(dtype=wp.int32),
+                     edge_faces: wp.array(dtype=wp.vec3i), vertex_faces: wp.array(dtype=wp.int32),
                      face_normals: wp.array(dtype=wp.vec3), edge_normals: wp.array2d(dtype=wp.vec3),
                      vertex_normals: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.int32),
                      barys: wp.array(dtype=wp.vec3), distances: wp.array(dtype=float),
@@ -428,8 +439,8 @@ def _warp_kernels():
                         bary[k] = 1.0
                         feature = 4 + k
         elif feature >= 1:
-            other = across[face][feature - 1]
-            if other < face:
+            other = edge_faces[face][feature - 1]
+            if other != face:
                 face = other
                 tri = triangles[face]
                 bary, feature = closest_on_triangle(x, vertices[tri[0]], vertices[tri[1]], vertices[tri[2]])
@@ -483,7 +494,7 @@ class _WarpFinder:
                 torch.empty(n, device=x.device), torch.empty(n, 3, device=x.device), torch.empty(n, 3, device=x.device)]
         shared = [wp.from_torch(body.vertices.contiguous(), dtype=wp.vec3),
                   wp.from_torch(body._faces32, dtype=wp.vec3i), wp.from_torch(body._across32, dtype=wp.vec3i),
-                  wp.from_torch(body._vertex_face32),
+                  wp.from_torch(body._edge_face32, dtype=wp.vec3i), wp.from_torch(body._vertex_face32),
                   *(wp.from_torch(normals.float().contiguous(), dtype=wp.vec3)
                     for normals in (body._face_normals, body._edge_normals, body._vertex_normals))]
         self._launch(self._local_coords, points, shared, outs)

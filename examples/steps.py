@@ -57,7 +57,9 @@ def main() -> int:
     args = parse_args()
     try:
         return run(args)
-    except RuntimeError:  # an operator's report, which Blender has printed already
+    except RuntimeError as error:
+        if not str(error).startswith("Error:"):  # else an operator's report, which Blender has printed already
+            print(f"error: {error}", file=sys.stderr)
         return 2
     except (ValueError, KeyError) as error:  # a bad name: one line
         print(f"error: {error}", file=sys.stderr)

@@ -31,6 +31,26 @@ def remove_view(image) -> None:
     bpy.data.images.remove(image)
 
 
+def new_paint(pixels: np.ndarray, rendered: np.ndarray) -> np.ndarray:
+    """(H, W) the pixels of a view that differ from its Rendered companion: paint no refit has
+    used yet (a refit copies the view it used there)."""
+    from ..core.workflow.refit import RefitOptions
+
+    return np.abs(pixels[..., :3] - rendered[..., :3]).max(-1) > RefitOptions().change_threshold
+
+
+def has_paint(image) -> bool:
+    """Whether a view holds new paint on the body."""
+    from .. import blender_data
+
+    rendered, points = image.get(RENDERED), image.get(POINTS)
+    if rendered is None or points is None or tuple(rendered.size) != tuple(image.size):
+        return False  # refit refuses such a view with its own message
+    on_body = blender_data.image_to_array(points)[..., 3] > 0.5
+    paint = new_paint(blender_data.image_to_array(image), blender_data.image_to_array(rendered))
+    return bool(paint[on_body].any())
+
+
 @bpy.app.handlers.persistent
 def pack_painted_views(*_) -> None:
     """Before a save: paint lives in the image buffer, and the packed copy the .blend keeps is
@@ -81,10 +101,10 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
             names = (camera.name,)
         name = avatar.armature.name
         # A render replaces the views of the same names; paint not refitted yet is not thrown away.
-        painted = [i.name for i in view_images(avatar.body) if i.get(LABEL, names[0]) in names and i.is_dirty]
+        painted = [i.name for i in view_images(avatar.body) if i.get(LABEL, names[0]) in names and has_paint(i)]
         if painted:
-            raise UserError(f"{', '.join(painted)} hold paint not refitted yet: Refit Texture first, or drop the "
-                            f"paint (Image > Reload) and render again")
+            raise UserError(f"{', '.join(painted)} hold paint not refitted yet: Refit Texture first, or delete those "
+                            f"images (Outliner > Blender File > Images) to drop the paint, then render again")
 
         def apply(context, views):
             avatar = avatars.by_name(name)
@@ -150,7 +170,7 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
         if not batch:
             raise UserError(f"'{avatar.armature.name}' has no paint views of its current pose and geometry: "
                             f"Render Paint Views (again), paint, then refit")
-        edited, points, before = [], [], []
+        edited, points, painted = [], [], []
         for image in batch:
             if image.get(POINTS) is None or image.get(RENDERED) is None:
                 raise UserError(f"The companion images of '{image.name}' ('... Points', '... Rendered') were deleted: "
@@ -158,17 +178,16 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
             if image.colorspace_settings.name != "sRGB":  # the pixels would be read as other colours
                 raise UserError(f"Image '{image.name}' is in the {image.colorspace_settings.name} colour space: set "
                                 f"it back to sRGB (Image Editor sidebar, Image > Color Space)")
-            painted, where = blender_data.image_to_array(image), blender_data.image_to_array(image[POINTS])
-            if not painted.shape == where.shape == (*tuple(image[RENDERED].size)[::-1], 4):
+            view, where = blender_data.image_to_array(image), blender_data.image_to_array(image[POINTS])
+            if not view.shape == where.shape == (*tuple(image[RENDERED].size)[::-1], 4):
                 raise UserError(f"Image '{image.name}' was resized after rendering: render the views again")
-            edited.append(painted[..., :3])
+            # The paint: what differs from the view as rendered (or last refitted). Elsewhere the
+            # refit keeps the colours the avatar has now (a texture sampled or swapped meanwhile stays).
+            painted.append(new_paint(view, blender_data.image_to_array(image[RENDERED])))
+            edited.append(view[..., :3])
             points.append(where)
-            before.append(blender_data.image_to_array(image[RENDERED])[..., :3])
-        edited, points, before = np.stack(edited), np.stack(points), np.stack(before)
+        edited, points, painted = np.stack(edited), np.stack(points), np.stack(painted)
         mask = points[..., 3] > 0.5
-        # The paint: what differs from the views as rendered. Elsewhere the refit keeps the colours
-        # the avatar has now (a texture sampled, swapped or refitted since the render stays).
-        painted = np.abs(edited - before).max(-1) > RefitOptions().change_threshold
         cameras = [Camera(torch.tensor(i[CAMERA][:3]), torch.tensor(i[CAMERA][3:12]).reshape(3, 3), i[CAMERA][12],
                           i.size[0]) for i in batch]
         options, only_changed, name = RefitOptions(steps=self.steps), self.only_changed, avatar.armature.name
@@ -186,9 +205,12 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
 
         def apply(context, texture):
             avatars.by_name(name).write(texture=texture.cpu().numpy())
-            for image_name in views_used:  # the paint, refitted, is kept in the .blend
-                if image_name in bpy.data.images:
-                    bpy.data.images[image_name].pack()
+            for image_name in views_used:  # the paint, refitted: kept in the .blend, no longer new
+                image = bpy.data.images.get(image_name)
+                if image is not None and image.get(RENDERED) is not None:
+                    image[RENDERED].pixels.foreach_set(np.asarray(image.pixels, np.float32))
+                    image[RENDERED].pack()
+                    image.pack()
             self.report({"INFO"}, f"Refitted the texture of '{name}' to {len(batch)} painted view(s)")
 
         return steps(), apply

@@ -17,12 +17,14 @@ mkdir -p "$WORK"
 # 2. Base stage: official preset (its 2D stage starts at epoch 10), 4096 points per scan and
 #    step to fit a CPU time budget.
 COMMON="--data $WORK/train --preset official --points-per-scan 4096 --batch-size 4 --seed 0"
-$PY -m core train $COMMON --out "$WORK/run_base" --steps "$STEPS_BASE"
+# A rerun (after a failure or Ctrl-C) continues each stage from its saved state.
+resume() { if [ -f "$1/train_state.pt" ]; then echo --resume; fi; }
+$PY -m core train $COMMON --out "$WORK/run_base" --steps "$STEPS_BASE" $(resume "$WORK/run_base")
 # 3. Ablation: the same state continued with the 2D stage (every 4th step) and without it.
 TOTAL=$((STEPS_BASE + STEPS_MORE))
 for branch in adv no_adv; do
   mkdir -p "$WORK/run_$branch"
-  cp "$WORK/run_base/train_state.pt" "$WORK/run_$branch/train_state.pt"
+  [ -f "$WORK/run_$branch/train_state.pt" ] || cp "$WORK/run_base/train_state.pt" "$WORK/run_$branch/train_state.pt"
 done
 $PY -m core train $COMMON --out "$WORK/run_adv" --resume --steps "$TOTAL" --adversarial-from-epoch 0 &
 adv=$!
@@ -31,7 +33,7 @@ wait "$adv"  # a failed branch stops the script (a bare wait returns 0)
 # 4. Long stage: the branch with the 2D stage continued (same preset and options), with a
 #    learning-rate decay at its end.
 mkdir -p "$WORK/run_long"
-cp "$WORK/run_adv/train_state.pt" "$WORK/run_adv/log.csv" "$WORK/run_long/"
+[ -f "$WORK/run_long/train_state.pt" ] || cp "$WORK/run_adv/train_state.pt" "$WORK/run_adv/log.csv" "$WORK/run_long/"
 $PY -m core train $COMMON --out "$WORK/run_long" --resume --steps "$STEPS_LONG" \
   --lr-decay-from-step "$DECAY_FROM" --lr-half-life-steps "$HALF_LIFE"
 # 5. The shipped file: 3 dictionary entries + PCA statistics, int8.

@@ -316,6 +316,7 @@ def test_paint_is_kept_through_texture_changes_renders_and_saves(ops, installed,
     front = paint.view_images(body)[0]
     np.testing.assert_allclose(data.image_to_array(front)[block, :3], [(1.0, 0.0, 0.0)] * int(block.sum()), atol=1e-6)
     bpy.context.view_layer.objects.active = armature
+    user_error(monkeypatch, ops.render_views, "hold paint not refitted yet", resolution=64)  # saved, not refitted
     # The texture changes after the render: the refit frees only the painted features and keeps the rest.
     assert ops.sample(geometry=False, texture=True, seed_texture=7) == {"FINISHED"}
     sampled = data.read_codebook(body, "texture")
@@ -324,6 +325,7 @@ def test_paint_is_kept_through_texture_changes_renders_and_saves(ops, installed,
     moved = np.flatnonzero((refitted != sampled).any(1))
     assert 0 < len(moved) < 600  # the rows under the block (a texture-wide undo moved thousands)
     assert not paint.view_images(body)[0].is_dirty  # refitted: packed, a new render may replace it
+    user_error(monkeypatch, ops.refit_texture, "do not differ")  # that paint is used: nothing new to refit
     assert ops.render_views(resolution=64) == {"FINISHED"}
     # A camera view keeps the ring views; one that sees nothing of the avatar is refused.
     camera = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))

@@ -156,6 +156,18 @@ def test_ties_give_the_same_answer_from_every_face(posed):
     assert checked > 20
 
 
+def test_a_non_manifold_edge_answers_with_one_face():
+    """Three faces on one edge (a fin): points closest to the edge all get its lowest face."""
+    angles = np.radians([0, 10, 20])
+    vertices = torch.tensor([[0, 0, 0], [0, 0, 1]] + [[np.cos(t), np.sin(t), 0.5] for t in angles], dtype=torch.float64)
+    faces = torch.tensor([[2, 0, 1], [0, 1, 3], [4, 1, 0]])  # the fin's faces, corners in different orders
+    rng = np.random.default_rng(0)
+    x = torch.tensor(np.column_stack([-1 + 0.05 * rng.standard_normal(400), 0.05 * rng.standard_normal(400),
+                                      0.2 + 0.6 * rng.random(400)]))
+    assert set(BodyQuery(vertices, faces).local_coords(x).face.tolist()) == {0}
+    assert set(BodyQuery(vertices.float(), faces).local_coords(x.float()).face.tolist()) == {0}
+
+
 def test_compiled_path_matches_the_torch_path(posed):
     """float32 without gradient goes through one warp kernel (with the spatial ordering of large
     batches); it must give what the exact float64 torch path gives for the same points."""

@@ -87,12 +87,20 @@ def out_of_edit_mode(obj):
         return
     layer = bpy.context.view_layer
     previous = layer.objects.active
+    editing = [o for o in layer.objects if o.mode == "EDIT"]  # Object Mode is for all of them at once
     layer.objects.active = obj
     bpy.ops.object.mode_set(mode="OBJECT")
     try:
         yield
     finally:
+        # Edit Mode comes back for the selected objects only: select those that were editing, then
+        # put their selection back.
+        unselected = [o for o in editing if not o.select_get()]
+        for other in unselected:
+            other.select_set(True)
         bpy.ops.object.mode_set(mode="EDIT")
+        for other in unselected:
+            other.select_set(False)
         layer.objects.active = previous
 
 

@@ -181,6 +181,17 @@ def test_operators_keep_the_user_in_edit_mode(ops, installed, tmp_path):
     assert ops.extract(**COARSE) == {"FINISHED"}
     assert ops.export_surface(filepath=str(tmp_path / "surface.glb"), file_format="GLB") == {"FINISHED"}
     assert bpy.context.mode == "EDIT_MESH" and bpy.context.view_layer.objects.active == avatar.body
+    # Several objects in Edit Mode, one of them not selected: all stay in it, selections kept.
+    bpy.ops.object.mode_set(mode="OBJECT")
+    cube = bpy.data.objects.new("Cube", bpy.data.meshes.new("Cube"))
+    bpy.context.collection.objects.link(cube)
+    for obj in (cube, avatar.body):
+        obj.select_set(True)
+    bpy.context.view_layer.objects.active = avatar.body
+    bpy.ops.object.mode_set(mode="EDIT")
+    cube.select_set(False)
+    assert ops.sample(geometry=False, texture=True, seed_texture=4) == {"FINISHED"}
+    assert cube.mode == "EDIT" and avatar.body.mode == "EDIT" and not cube.select_get()
     bpy.ops.object.mode_set(mode="OBJECT")
     after = codebooks(installed, armature)
     np.testing.assert_array_equal(after[0], before[0])

@@ -3,6 +3,8 @@ into Blender images, keeping each pixel's surface point in a companion float ima
 artist paints on them (Image Editor, Texture Paint), refit only the texture features to the paint."""
 from __future__ import annotations
 
+import copy
+
 import bpy
 import numpy as np
 
@@ -11,6 +13,7 @@ from .base import UserError
 from .long_job import LongJobOperator
 
 RING_VIEW_NAMES = ("Front", "Left", "Back", "Right")  # core's ring cameras at 0/90/180/270 degrees
+REFIT_WARNING_ERROR = 0.08  # mean colour error (0-1) on the painted pixels above which a refit warns
 # Custom properties of a paint-view image: its avatar's body, companion images (the surface
 # point and mask of each pixel; the view as rendered, which painting leaves alone), the
 # fingerprint of the surface it shows, its camera (origin 3, rotation 9, focal), view number and
@@ -199,11 +202,20 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
             current[mask] = neural.rgb(torch.from_numpy(surface[mask])).float().cpu().numpy()
             views = PaintViews(current, mask, surface, cameras, fingerprint)
             targets = np.where(painted[..., None], edited, current) if only_changed else edited
-            return (yield from refit_texture_steps(neural, views, targets, only_changed, options))
+            texture = yield from refit_texture_steps(neural, views, targets, only_changed, options)
+            # How close the paint comes back: the decoder cannot reach every colour (saturated
+            # hues come back duller), which the artist should hear of.
+            checked = mask & painted if (mask & painted).any() else mask
+            refitted = copy.deepcopy(neural)
+            with torch.no_grad():
+                refitted.texture_codebook.copy_(texture)
+                colours = refitted.rgb(torch.from_numpy(surface[checked])).float().cpu().numpy()
+            return texture, float(np.abs(colours - edited[checked]).mean())
 
         views_used = [image.name for image in batch]
 
-        def apply(context, texture):
+        def apply(context, result):
+            texture, error = result
             avatars.by_name(name).write(texture=texture.cpu().numpy())
             for image_name in views_used:  # the paint, refitted: kept in the .blend, no longer new
                 image = bpy.data.images.get(image_name)
@@ -211,6 +223,12 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
                     image[RENDERED].pixels.foreach_set(np.asarray(image.pixels, np.float32))
                     image[RENDERED].pack()
                     image.pack()
-            self.report({"INFO"}, f"Refitted the texture of '{name}' to {len(batch)} painted view(s)")
+            if error > REFIT_WARNING_ERROR:
+                self.report({"WARNING"}, f"Refitted the texture of '{name}', but the paint comes back {error:.2f} off on "
+                                         f"average (colours 0-1): more Steps may help; some colours (saturated hues) "
+                                         f"are out of the model's reach")
+            else:
+                self.report({"INFO"}, f"Refitted the texture of '{name}' to {len(batch)} painted view(s) (paint "
+                                      f"matched to {error:.3f} on average)")
 
         return steps(), apply

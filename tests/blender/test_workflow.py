@@ -3,6 +3,7 @@ extraction in a pose, undo, save/reload, cancel, and bad input (each refused wit
 no change)."""
 import importlib
 import json
+import re
 import shutil
 
 import numpy as np
@@ -305,7 +306,7 @@ def paint_block(installed, view, colour=(1.0, 0.0, 0.0)):
     return block
 
 
-def test_paint_is_kept_through_texture_changes_renders_and_saves(ops, installed, monkeypatch, tmp_path):
+def test_paint_is_kept_through_texture_changes_renders_and_saves(ops, installed, monkeypatch, tmp_path, capfd):
     """Paint, then change the texture (a sample): the refit applies the paint on top of the new
     texture; unrefitted paint is not thrown away by a new render and is saved with the file."""
     import bpy
@@ -331,7 +332,11 @@ def test_paint_is_kept_through_texture_changes_renders_and_saves(ops, installed,
     # The texture changes after the render: the refit frees only the painted features and keeps the rest.
     assert ops.sample(geometry=False, texture=True, seed_texture=7) == {"FINISHED"}
     sampled = data.read_codebook(body, "texture")
+    capfd.readouterr()
     assert ops.refit_texture(steps=20) == {"FINISHED"}
+    # The report says how far the paint comes back: pure red after 20 steps, far (a warning).
+    reported = re.search(r"Warning: .*the paint comes back ([0-9.]+) off", capfd.readouterr().out)
+    assert reported and 0.08 < float(reported.group(1)) < 1
     refitted = data.read_codebook(body, "texture")
     moved = np.flatnonzero((refitted != sampled).any(1))
     assert 0 < len(moved) < 600  # the rows under the block (a texture-wide undo moved thousands)

@@ -16,10 +16,12 @@ from typing import get_args, get_origin, get_type_hints
 # come from --config only. Error messages say which to fix.
 FLAG_OPTIONS = ("epochs", "seed", "points_per_scan", "batch_size", "lr_decay_from_step", "lr_half_life_steps",
                 "adversarial_from_epoch")
-# The smallest value of the counts (checkpoint_every 0 would be a modulo by zero; None is allowed).
+# The smallest value of the counts (checkpoint_every 0 would be a modulo by zero; None is allowed),
+# the PCA sizes and the render, and of the loss weights (NaN fails every bound).
 _MINIMUM = {"batch_size": 1, "points_per_scan": 1, "epochs": 0, "lr_half_life_steps": 1, "lr_decay_from_step": 0,
             "patches_per_step": 1, "adversarial_every": 1, "regularize_every": 1, "log_every": 1,
-            "checkpoint_every": 1}
+            "checkpoint_every": 1, "pca_geometry": 1, "pca_texture": 1, "render_resolution": 32,
+            **dict.fromkeys(("w_sdf", "w_normal", "w_rgb", "w_reg", "w_adversarial", "r1_gamma", "w_path"), 0.0)}
 
 
 @dataclass(frozen=True)
@@ -68,7 +70,7 @@ class TrainConfig:
                 raise ValueError(f"{name} must be {_describe(kind)}, got {value!r} {_source(name)}")
         for name, low in _MINIMUM.items():
             value = getattr(self, name)
-            if value is not None and value < low:
+            if value is not None and not value >= low:
                 raise ValueError(f"{name} must be >= {low}, got {value} {_source(name)}")
         if self.patch_size < 8 or self.patch_size & (self.patch_size - 1):
             raise ValueError(f"patch_size must be a power of two >= 8, got {self.patch_size} {_source('patch_size')}")

@@ -77,6 +77,10 @@ def test_the_resume_file_is_checked_before_the_scans_load(tmp_path, capsys, refu
     ({"preset": ["paper"]}, "Unknown training preset '['paper']'"),
     ({"patch_size": 12}, "patch_size must be a power of two >= 8, got 12 (set by --config)"),
     ({"checkpoint_every": 0}, "checkpoint_every must be >= 1, got 0 (set by --config)"),
+    ({"pca_texture": 0}, "pca_texture must be >= 1, got 0 (set by --config)"),
+    ({"w_sdf": -1}, "w_sdf must be >= 0.0, got -1 (set by --config)"),
+    ({"render_resolution": 8}, "render_resolution must be >= 32, got 8"),
+    ({"w_rgb": float("nan")}, "w_rgb must be >= 0.0, got nan"),
 ])
 def test_a_config_of_the_wrong_shape_or_type_is_named(tmp_path, capsys, refuse_loading, options, expected):
     path = tmp_path / "options.json"

@@ -174,7 +174,12 @@ def export_obj(surface, path: Path) -> None:
     try:
         for k, image in enumerate(images):
             beside = path.with_name(f"{path.stem}.png" if len(images) == 1 else f"{path.stem}_{k}.png")
-            image.save_render(str(beside))
+            copy = image.copy()  # its own pixels (save_render would apply the scene's view transform)
+            try:
+                copy.file_format = "PNG"
+                copy.save(filepath=str(beside))
+            finally:
+                bpy.data.images.remove(copy)
             image.filepath_raw = str(beside)
         bpy.ops.wm.obj_export(filepath=str(path), export_selected_objects=True, path_mode="STRIP")
     finally:

@@ -420,6 +420,14 @@ def test_extraction_follows_the_pose_and_the_surface_follows_the_armature(ops, i
         blender_frame = np.asarray(exported.vertices) @ np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]])
         assert distance_to(blender_frame, posed).max() < 1e-4, name
     assert "map_Kd a.png" in (tmp_path / "a.mtl").read_text() and (tmp_path / "a.png").stat().st_size > 1000
+    # The PNG holds the baked pixels themselves, whatever the scene's view transform (AgX here).
+    from PIL import Image
+
+    baked = surface.data.materials[0].node_tree.nodes["Image Texture"].image
+    written = np.asarray(Image.open(tmp_path / "a.png").convert("RGBA"), np.float32)[::-1] / 255
+    stored = np.asarray(baked.pixels[:], np.float32).reshape(written.shape)
+    assert bpy.context.scene.view_settings.view_transform != "Standard"
+    assert np.abs(written - stored).max() < 1.5 / 255
 
 
 def test_a_body_blender_does_not_pose_is_refused(ops, installed, monkeypatch):

@@ -96,7 +96,9 @@ class Checkpoint:
 
 # compact=True stores the large float tensors as int8 with one float16 scale per row (last axis):
 # 4x smaller than float32, ~0.4% of each row's largest value as error. The shipped model uses it.
-_COMPACT_PREFIXES = ("dictionary.", "pca.", "subject_vertices")
+# Subject bodies stay float32: a vertex's scale is its largest coordinate, so int8 moved vertices
+# by up to 4 mm, which folded thin faces (the nose) and flipped the SDF's sign far in front.
+_COMPACT_PREFIXES = ("dictionary.", "pca.")
 _SCALE = "int8_scale."
 
 
@@ -115,7 +117,7 @@ def _quantize(tensor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint, compact: bool = False) -> Path:
     """Write atomically (a partial file never replaces a good one); `compact` quantises the
-    dictionaries, PCA statistics and subject bodies to int8."""
+    dictionaries and PCA statistics to int8."""
     from safetensors import SafetensorError
     from safetensors.torch import save_file
 

@@ -10,18 +10,20 @@ def test_compact_round_trip(anny, tmp_path):
     torch.manual_seed(0)
     dictionary = Dictionary.random(3, anny.vertex_count)
     stats = fit_pca(dictionary.geometry, 2)
+    bodies = torch.as_tensor(anny.rest().vertices, dtype=torch.float32).expand(3, -1, -1) + torch.randn(3, 1, 3)
     checkpoint = Checkpoint.from_decoders(anny, sdf_decoder(), rgb_decoder(), dictionary,
                                           pca={"geometry_mean": stats.mean, "geometry_basis": stats.basis,
-                                               "geometry_std": stats.std})
+                                               "geometry_std": stats.std}, subject_vertices=bodies)
     full, small = tmp_path / "full.safetensors", tmp_path / "small.safetensors"
     save_checkpoint(full, checkpoint)
     save_checkpoint(small, checkpoint, compact=True)
-    assert small.stat().st_size < 0.3 * full.stat().st_size
+    assert small.stat().st_size < 0.35 * full.stat().st_size  # the float32 bodies are 0.5 MB of 5
     loaded = load_checkpoint(small, anny)
     for before, after in ((dictionary.geometry, loaded.dictionary.geometry), (stats.basis, loaded.pca["geometry_basis"])):
         row_range = before.abs().amax(dim=-1, keepdim=True)
         assert ((before - after).abs() <= row_range * 0.005 + 1e-7).all()
     assert torch.equal(loaded.pca["geometry_std"], stats.std)  # 1-d tensors stay float32
+    assert torch.equal(loaded.subject_vertices, bodies)  # bodies stay float32 (int8 moved vertices by mm)
     for key, value in checkpoint.sdf_state.items():
         assert torch.equal(loaded.sdf_state[key], value)  # decoders stay exact
 

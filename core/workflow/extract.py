@@ -62,30 +62,42 @@ class Grid:
         return self.low + index * self.spacing
 
 
+MAX_GRID_POINTS = 2.5e8  # ~1 GB per float32 volume, 9x the default 300^3 (a ~2 mm voxel over a body)
+
+
 def make_grid(body_vertices, resolution=None, voxel_size: float | None = None, padding: float = PADDING,
               levels: int = 0) -> Grid:
     """The grid over the body's bounds grown by `padding`: `resolution` points per axis (an int
     or 3 ints), or a cubic `voxel_size` in metres, or by default isotropic voxels giving as many
-    points as 300^3. Counts are rounded up to 1 + a multiple of 2^levels (bounds grow to match)."""
+    points as 300^3. Counts are rounded up to 1 + a multiple of 2^levels: a resolution then
+    spreads over the same bounds (finer), a voxel size grows the bounds. Grids above
+    MAX_GRID_POINTS are refused before any work."""
     vertices = np.asarray(body_vertices, np.float64)
     low, high = vertices.min(0) - padding, vertices.max(0) + padding
     extent = high - low
     if resolution is not None and voxel_size is not None:
         raise ValueError("give resolution or voxel_size, not both")
+    step = 2 ** levels
     if resolution is not None:
-        counts = np.broadcast_to(np.asarray(resolution, dtype=np.int64), (3,)).copy()
-        if (counts < 2).any():
-            raise ValueError(f"resolution must be >= 2 per axis, got {tuple(counts)}")
+        given = np.asarray(resolution)
+        if given.shape not in ((), (3,)) or given.dtype.kind not in "iu" or (given < 2).any():
+            raise ValueError(f"resolution must be an integer >= 2, or 3 of them (points per axis), got {resolution!r}")
+        # Rounded up to the coarse-to-fine step first, then spread over the bounds: finer, not wider.
+        counts = (np.ceil((np.broadcast_to(given, (3,)) - 1) / step).astype(np.int64) * step) + 1
         spacing = extent / (counts - 1)
     else:
         if voxel_size is None:
             voxel_size = float(np.cbrt(np.prod(extent) / DENSE_EQUIVALENT ** 3))
-        if not voxel_size > 0:
-            raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
+        if not 0 < voxel_size < np.inf:
+            raise ValueError(f"voxel_size must be a positive length in metres, got {voxel_size}")
         spacing = np.full(3, float(voxel_size))
         counts = np.ceil(extent / spacing).astype(np.int64) + 1
-    step = 2 ** levels
-    counts = (np.ceil((counts - 1) / step).astype(np.int64) * step) + 1
+        counts = (np.ceil((counts - 1) / step).astype(np.int64) * step) + 1
+    if np.prod(counts.astype(np.float64)) > MAX_GRID_POINTS:  # before any work: the volume alone is 4 bytes a point
+        finest = float(np.cbrt(np.prod(extent) / MAX_GRID_POINTS))
+        raise ValueError(f"a grid of {counts[0]}x{counts[1]}x{counts[2]} points ({np.prod(counts.astype(np.float64)):.2g}) "
+                         f"is more than this machine should hold ({MAX_GRID_POINTS:.2g} points): use a voxel size of "
+                         f"at least {finest * 1000:.1f} mm, or fewer points per axis")
     centre = (low + high) / 2
     return Grid(centre - (counts - 1) * spacing / 2, spacing, tuple(int(c) for c in counts))
 
@@ -385,6 +397,13 @@ class ExtractOptions:
     seam_padding: int = 4  # texels grown around each chart
 
     def __post_init__(self):
+        checks = {"levels": self.levels >= 0, "padding": self.padding >= 0, "band": self.band > 0,
+                  "texture_size": self.texture_size >= 16, "atlas_faces": self.atlas_faces >= 100,
+                  "seam_padding": self.seam_padding >= 0}
+        bad = [f"{name}={getattr(self, name)!r}" for name, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"extraction options out of range: {', '.join(bad)} (levels >= 0, padding >= 0 m, "
+                             f"band > 0, texture_size >= 16 px, atlas_faces >= 100, seam_padding >= 0 texels)")
         if self.subdivide and self.atlas:
             raise ValueError("subdivide=True has no effect with atlas=True (the mesh is decimated to atlas_faces "
                              "before the UV atlas; the baked texture holds the detail): use atlas=False for a "
@@ -482,7 +501,9 @@ def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y", frame_up: s
         raise ValueError(f"Cannot export '{suffix}': use .obj, .ply, .glb or .gltf")
     colors = np.round(np.clip(mesh.vertex_colors, 0, 1) * 255).astype(np.uint8)
     if mesh.has_texture and suffix != ".ply":
-        material = trimesh.visual.material.SimpleMaterial(image=Image.fromarray(mesh.texture))
+        # Named after the file: OBJ's .mtl and .png beside it (trimesh's "material.*" by default,
+        # which a second export to the same folder overwrote).
+        material = trimesh.visual.material.SimpleMaterial(image=Image.fromarray(mesh.texture), name=path.stem)
         visual = trimesh.visual.TextureVisuals(uv=mesh.uv, image=Image.fromarray(mesh.texture), material=material)
     else:
         visual = trimesh.visual.ColorVisuals(vertex_colors=colors)
@@ -492,5 +513,5 @@ def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y", frame_up: s
     vertices, normals = turn(mesh.vertices), turn(mesh.normals)
     out = trimesh.Trimesh(vertices, mesh.faces, vertex_normals=normals, visual=visual, process=False)
     path.parent.mkdir(parents=True, exist_ok=True)
-    out.export(path)
+    out.export(path, **({"mtl_name": f"{path.stem}.mtl"} if suffix == ".obj" else {}))
     return path

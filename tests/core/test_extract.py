@@ -8,7 +8,8 @@ from scipy.spatial import cKDTree
 from core.progress import run_steps
 from core.scan.io import load_scan
 from core.workflow import ExtractOptions, export_mesh, extract_steps
-from core.workflow.extract import Grid, _crossing_cells, dense_sdf, dilate_texture, make_grid, narrow_band_sdf, rasterize_uv
+from core.workflow.extract import (ExtractOptions, Grid, _crossing_cells, dense_sdf, dilate_texture, make_grid,
+                                   narrow_band_sdf, rasterize_uv)
 
 from .workflow_fixtures import avatar, workflow_model  # noqa: F401  (fixtures)
 
@@ -125,6 +126,11 @@ def test_textured_mesh_and_export(avatar, tmp_path):
     assert np.allclose(y_up_frame.vertices, mesh.vertices, atol=1e-6)
     with pytest.raises(ValueError, match="Cannot export"):
         export_mesh(mesh, tmp_path / "avatar.fbx")
+    # Two textured OBJs in one folder keep their own material and texture files.
+    export_mesh(mesh, tmp_path / "second.obj")
+    assert (tmp_path / "avatar.mtl").is_file() and (tmp_path / "second.mtl").is_file()
+    assert "map_Kd second.png" in (tmp_path / "second.mtl").read_text()
+    assert "mtllib avatar.mtl" in (tmp_path / "avatar.obj").read_text()
 
 
 def test_progress_fractions_never_go_back(avatar):
@@ -188,3 +194,21 @@ def test_grid_options_and_refusals(avatar):
         make_grid(vertices, resolution=10, voxel_size=0.01)
     with pytest.raises(ValueError, match=">= 2"):
         make_grid(vertices, resolution=1)
+    # A count off the coarse-to-fine step is rounded up and spread over the same bounds (finer).
+    low, high = vertices.min(0) - 0.1, vertices.max(0) + 0.1
+    for resolution in (2, 18, (2, 3, 5)):
+        rounded = make_grid(vertices, resolution=resolution, padding=0.1, levels=4)
+        far_corner = rounded.low + (np.array(rounded.counts) - 1) * rounded.spacing
+        np.testing.assert_allclose(rounded.low, low, atol=1e-9)
+        np.testing.assert_allclose(far_corner, high, atol=1e-9)
+    for bad in (2.5, (10, 10), "20"):
+        with pytest.raises(ValueError, match="resolution must be an integer"):
+            make_grid(vertices, resolution=bad)
+    for bad in (0.0, -0.01, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="voxel_size must be a positive length"):
+            make_grid(vertices, voxel_size=bad)
+    with pytest.raises(ValueError, match=r"more than this machine should hold \(2\.5e\+08 points\).* at least \d\.\d mm"):
+        make_grid(vertices, voxel_size=0.001)  # 1 mm: 5 GB of volume alone, refused before any work
+    for options in ({"texture_size": 0}, {"atlas_faces": 3}, {"levels": -1}, {"padding": -0.5}):
+        with pytest.raises(ValueError, match="extraction options out of range: " + next(iter(options))):
+            ExtractOptions(**options)

@@ -8,8 +8,7 @@ from scipy.spatial import cKDTree
 from core.progress import run_steps
 from core.scan.io import load_scan
 from core.workflow import ExtractOptions, export_mesh, extract_steps
-from core.workflow.extract import (ExtractOptions, Grid, _crossing_cells, dense_sdf, dilate_texture, make_grid,
-                                   narrow_band_sdf, rasterize_uv)
+from core.workflow.extract import Grid, _crossing_cells, dense_sdf, dilate_texture, make_grid, narrow_band_sdf, rasterize_uv
 
 from .workflow_fixtures import avatar, workflow_model  # noqa: F401  (fixtures)
 

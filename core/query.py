@@ -427,19 +427,12 @@ def _warp_kernels():
                 best = wp.min(best, squared)
             tri = triangles[face]
         # The face for a closest point on an edge or a vertex, as BodyQuery._canonical_faces.
-        if feature >= 4:
-            vertex = tri[feature - 4]
-            lowest = vertex_faces[vertex]
-            if lowest != face:
-                face = lowest
-                tri = triangles[face]
-                for k in range(3):
-                    if tri[k] == vertex:
-                        bary = wp.vec3(0.0, 0.0, 0.0)
-                        bary[k] = 1.0
-                        feature = 4 + k
-        elif feature >= 1:
-            other = edge_faces[face][feature - 1]
+        if feature >= 1:
+            other = face
+            if feature >= 4:
+                other = vertex_faces[tri[feature - 4]]
+            else:
+                other = edge_faces[face][feature - 1]
             if other != face:
                 face = other
                 tri = triangles[face]

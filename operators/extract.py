@@ -144,7 +144,8 @@ class EDITABLE_HUMANS_OT_export_surface(HardenedOperator, ExportHelper):
             raise UserError(f"'{surface.name}' is hidden: show it (Outliner eye and monitor icons) to export it")
         path = Path(bpy.path.abspath(self.filepath)).with_suffix(self.extension())
         layer = context.view_layer
-        with avatars.out_of_edit_mode(avatar.body):  # the exporters work on Object Mode data
+        # The exporters work on Object Mode data (body or surface may be in Edit Mode).
+        with avatars.out_of_edit_mode(avatar.body), avatars.out_of_edit_mode(surface):
             selected, active_object = [o for o in layer.objects if o.select_get()], layer.objects.active
             try:  # the exporters write the selection: only the surface, with its Armature modifier applied
                 for obj in selected:

@@ -173,7 +173,7 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
         if not batch:
             raise UserError(f"'{avatar.armature.name}' has no paint views of its current pose and geometry: "
                             f"Render Paint Views (again), paint, then refit")
-        edited, points, painted = [], [], []
+        read, edited, points, painted = [], [], [], []
         for image in batch:
             if image.get(POINTS) is None or image.get(RENDERED) is None:
                 raise UserError(f"The companion images of '{image.name}' ('... Points', '... Rendered') were deleted: "
@@ -187,6 +187,7 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
             # The paint: what differs from the view as rendered (or last refitted). Elsewhere the
             # refit keeps the colours the avatar has now (a texture sampled or swapped meanwhile stays).
             painted.append(new_paint(view, blender_data.image_to_array(image[RENDERED])))
+            read.append(view)
             edited.append(view[..., :3])
             points.append(where)
         edited, points, painted = np.stack(edited), np.stack(points), np.stack(painted)
@@ -212,15 +213,15 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
                 colours = refitted.rgb(torch.from_numpy(surface[checked])).float().cpu().numpy()
             return texture, float(np.abs(colours - edited[checked]).mean())
 
-        views_used = [image.name for image in batch]
+        used = {image.name: np.ascontiguousarray(view[::-1]).ravel() for image, view in zip(batch, read)}
 
         def apply(context, result):
             texture, error = result
             avatars.by_name(name).write(texture=texture.cpu().numpy())
-            for image_name in views_used:  # the paint, refitted: kept in the .blend, no longer new
+            for image_name, pixels in used.items():  # the paint refitted: kept in the .blend, no longer new
                 image = bpy.data.images.get(image_name)
                 if image is not None and image.get(RENDERED) is not None:
-                    image[RENDERED].pixels.foreach_set(np.asarray(image.pixels, np.float32))
+                    image[RENDERED].pixels.foreach_set(pixels)  # as the refit read it (later strokes stay new)
                     image[RENDERED].pack()
                     image.pack()
             if error > REFIT_WARNING_ERROR:

@@ -194,6 +194,12 @@ def test_operators_keep_the_user_in_edit_mode(ops, installed, tmp_path):
     assert ops.sample(geometry=False, texture=True, seed_texture=4) == {"FINISHED"}
     assert cube.mode == "EDIT" and avatar.body.mode == "EDIT" and not cube.select_get()
     bpy.ops.object.mode_set(mode="OBJECT")
+    surface = parts(installed, armature).surface  # the surface in Edit Mode: exported, and left so
+    bpy.context.view_layer.objects.active = surface
+    bpy.ops.object.mode_set(mode="EDIT")
+    assert ops.export_surface(filepath=str(tmp_path / "editing.glb"), file_format="GLB") == {"FINISHED"}
+    assert surface.mode == "EDIT" and (tmp_path / "editing.glb").stat().st_size > 0
+    bpy.ops.object.mode_set(mode="OBJECT")
     after = codebooks(installed, armature)
     np.testing.assert_array_equal(after[0], before[0])
     assert not np.array_equal(after[1], before[1])

@@ -53,17 +53,15 @@ def cache_folder() -> Path:
 
 def configure() -> None:
     """Apply threads and cache folder before engine work (core reads the cache from the env)."""
-    import tempfile
-
     import torch
+
+    from .core.paths import prepare_output
 
     folder = cache_folder()
     try:  # a file, a read-only place: said now, naming the preference, not as a raw OS error later
-        folder.mkdir(parents=True, exist_ok=True)
-        tempfile.TemporaryFile(dir=folder).close()
+        prepare_output(folder, "The cache folder", folder=True)
     except OSError as error:
-        raise UserError(f"The cache folder {folder} cannot be used ({error.strerror or error}): choose a writable "
-                        f"folder in Preferences > Add-ons > Editable Humans > Cache folder, or clear it") from error
+        raise UserError(f"{error} (Preferences > Add-ons > Editable Humans > Cache folder, or clear it)") from error
     os.environ[CACHE_ENV] = str(folder)
     prefs = _preferences()
     threads = prefs.threads if prefs is not None else 0

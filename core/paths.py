@@ -1,4 +1,5 @@
-"""Where the engine keeps its caches. One root, overridable, never inside the extension."""
+"""Where the engine keeps its caches (one root, overridable, never inside the extension), and the
+check of an output location before long work."""
 from __future__ import annotations
 
 import os
@@ -19,3 +20,18 @@ def anny_cache_dir() -> Path:
     path = Path(env) if env else cache_root() / "anny"
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def prepare_output(path: Path, option: str, folder: bool = False) -> None:
+    """Create the folder an output file goes into (`folder`: the output folder itself) before any
+    long work, so that a location that cannot be written fails at once, naming the option."""
+    target = Path(path) if folder else Path(path).parent
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise OSError(f"{option} {path}: cannot create the folder {target} ({error.strerror or error}): "
+                      f"pick a writable location") from error
+    if not os.access(target, os.W_OK | os.X_OK):
+        raise PermissionError(f"{option} {path}: the folder {target} is not writable: pick a writable location")
+    if not folder and Path(path).is_dir():
+        raise IsADirectoryError(f"{option} {path} is a folder: give a file path")

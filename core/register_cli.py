@@ -31,7 +31,8 @@ def run(args) -> int:
 
     from .body import load_body
     from .register import RegisterOptions, Registration, register
-    from .scan.io import UNIT_SCALE, load_scan, prepare_output, to_engine_frame, z_up_to_y_up
+    from .paths import prepare_output
+    from .scan.io import UNIT_SCALE, load_scan, to_engine_frame, z_up_to_y_up
 
     # Bad input raises ValueError / OSError: `python -m core` prints it as `error: ...` (exit 2).
     init_pose = "params" if args.params and args.init_pose == "auto" else args.init_pose

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -353,21 +352,6 @@ def clean_scan(scan: Scan) -> Scan:
 
 
 # ----------------------------------------------------------------------------- writing
-
-def prepare_output(path: Path, option: str, folder: bool = False) -> None:
-    """Create the folder an output file goes into (`folder`: the output folder itself) before any
-    long work, so that a location that cannot be written fails at once, naming the option."""
-    target = Path(path) if folder else Path(path).parent
-    try:
-        target.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise OSError(f"{option} {path}: cannot create the folder {target} ({error.strerror or error}): "
-                      f"pick a writable location") from error
-    if not os.access(target, os.W_OK | os.X_OK):
-        raise PermissionError(f"{option} {path}: the folder {target} is not writable: pick a writable location")
-    if not folder and Path(path).is_dir():
-        raise IsADirectoryError(f"{option} {path} is a folder: give a file path")
-
 
 def save_scan(scan: Scan, path: str | Path, up: str = "y") -> list[Path]:
     """Write .obj (+ .mtl + .png beside it), .ply (vertex colours) or .glb; returns the files."""

@@ -22,7 +22,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from ..scan.io import prepare_output
+    from ..paths import prepare_output
     from . import write_dataset
 
     if args.subjects < 1 or args.poses < 1:

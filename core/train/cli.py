@@ -9,12 +9,12 @@ import argparse
 import csv
 import signal
 import sys
-import tempfile
 from pathlib import Path
 
 import torch
 
 from ..defaults import GROUND_TRUTH_MB
+from ..paths import prepare_output
 from .config import DEFAULT_PRESET, FLAG_OPTIONS, PRESETS, load_config
 
 
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     elif (args.out / STATE_FILE).exists():
         raise ValueError(f"--out {args.out} already holds a run ({STATE_FILE}): pass --resume to continue it, "
                          f"or choose another --out")
-    check_writable(args.out)
+    prepare_output(args.out, "--out", folder=True)
     say = print if distributed.is_main else (lambda *a, **k: None)
     body = load_body("anny")
     say(f"Loading scans from {args.data} ...", flush=True)
@@ -146,16 +146,6 @@ def load_state(path: Path, device: torch.device) -> dict:
         raise ValueError(f"--resume: {path} is not a training state saved by `python -m core train`; restore it, "
                          f"or start again without --resume into another --out")
     return state
-
-
-def check_writable(out: Path) -> None:
-    """Make --out and write a file there now rather than fail at the first save."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        tempfile.TemporaryFile(dir=out).close()
-    except OSError as error:
-        raise OSError(f"--out {out} is not a writable folder ({error.strerror or error}): choose another --out") \
-            from error
 
 
 class StopRequest:

@@ -306,7 +306,7 @@ def run(args) -> int:
     import shlex
     import sys
 
-    from ..scan.io import prepare_output
+    from ..paths import prepare_output
 
     _check_options(args)
     if args.data is not None:

@@ -127,8 +127,8 @@ def test_an_existing_run_is_not_overwritten_without_resume(tmp_path, capsys, ref
 def test_an_unwritable_out_is_refused_before_the_scans_load(tmp_path, capsys, refuse_loading):
     taken = tmp_path / "a_file"
     taken.write_text("not a folder")
-    assert f"--out {taken} is not a writable folder" in train_error(capsys, tmp_path, out=taken)
-    assert f"--out {taken / 'run'} is not a writable folder" in train_error(capsys, tmp_path, out=taken / "run")
+    assert f"--out {taken}: cannot create the folder {taken}" in train_error(capsys, tmp_path, out=taken)
+    assert f"--out {taken / 'run'}: cannot create the folder" in train_error(capsys, tmp_path, out=taken / "run")
     assert taken.read_text() == "not a folder"
 
 

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from core.cli_types import at_least  # noqa: E402
 
 
 def timed(fn, repeats: int) -> float:
@@ -59,14 +60,12 @@ def library_rates(vertices: torch.Tensor, faces: np.ndarray, rng) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[100_000, 1_000_000])
+    parser.add_argument("--sizes", type=at_least(1), nargs="+", default=[100_000, 1_000_000])
     parser.add_argument("--backends", nargs="+", default=["warp", "fcpw"])
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=at_least(1), default=2)
     parser.add_argument("--libraries", action="store_true",
                         help="also time the bare closest-face query of each candidate library (200k points)")
     args = parser.parse_args()
-    if args.repeats < 1 or min(args.sizes) < 1:
-        parser.error(f"--repeats and --sizes must be >= 1, got {args.repeats} and {args.sizes}")
 
     from core.body import load_body
     from core.model import Dictionary, NeuralAvatar, rgb_decoder, sdf_decoder

@@ -18,7 +18,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from core.defaults import GROUND_TRUTH_MB  # noqa: E402  (after the path; no torch)
+from core.cli_types import at_least  # noqa: E402  (after the path; no torch)
+from core.defaults import GROUND_TRUTH_MB  # noqa: E402
 
 
 def _peak_mib() -> float:
@@ -67,7 +68,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--part", choices=["synth", "groundtruth"])
     parser.add_argument("--out")
-    parser.add_argument("--budget-mib", type=int, default=GROUND_TRUTH_MB,
+    parser.add_argument("--budget-mib", type=at_least(1), default=GROUND_TRUTH_MB,
                         help=f"ground-truth budget (default {GROUND_TRUTH_MB}, the engine's)")
     args = parser.parse_args()
     if args.part == "synth":
@@ -76,8 +77,6 @@ def main() -> None:
     if args.part == "groundtruth":
         print(json.dumps(bench_groundtruth(Path(args.out), args.budget_mib)))
         return
-    if args.budget_mib < 1:
-        parser.error(f"--budget-mib must be >= 1, got {args.budget_mib}")
     results = {}
     with tempfile.TemporaryDirectory() as out:  # the generated scan, removed after the run
         for part in ("synth", "groundtruth"):

@@ -18,16 +18,15 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from core.cli_types import at_least  # noqa: E402
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path)
-    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--steps", type=at_least(1), default=10)
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
-    if args.steps < 1:
-        parser.error(f"--steps must be >= 1, got {args.steps}")
     # The scan generator prints its summary line on stdout: keep it off the JSON.
     with contextlib.redirect_stdout(sys.stderr):
         results = measure(args)

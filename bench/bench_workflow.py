@@ -22,6 +22,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from core.cli_types import at_least  # noqa: E402
 
 
 def _isolated(function, *args):
@@ -144,13 +145,11 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, required=True, help="held-out dataset (CustomHumans layout)")
     parser.add_argument("--checkpoint", type=Path, default=ROOT / "models" / "default.safetensors")
-    parser.add_argument("--scans", type=int, default=5, help="subjects to fit")
-    parser.add_argument("--fit-steps", type=int, default=300)
+    parser.add_argument("--scans", type=at_least(1), default=5, help="subjects to fit")
+    parser.add_argument("--fit-steps", type=at_least(1), default=300)
     parser.add_argument("--no-smpl-d", action="store_true")
     parser.add_argument("--no-dense", action="store_true", help="skip the (slow) dense reference extraction")
     args = parser.parse_args()
-    if args.scans < 1 or args.fit_steps < 1:
-        parser.error(f"--scans and --fit-steps must be >= 1, got {args.scans} and {args.fit_steps}")
     if not args.data.is_dir():
         parser.error(f"--data {args.data} is not a folder (make one: python -m core synth --out FOLDER)")
     if not args.checkpoint.is_file():

@@ -28,21 +28,13 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the engine's core, for the scans and the shared argument types
+from core.cli_types import at_least  # noqa: E402
 SYNTH_ARGS = ["--subjects", "2", "--poses", "1", "--seed", "3", "--faces", "20000", "--texture", "1024",
               "--spacing", "0.008"]
 STANDIN = ["--steps", "40", "--batch-size", "2", "--points-per-scan", "2048", "--adversarial-from-epoch", "-1",
            "--budget-mb", "1"]
 PREVIEW = dict(quality="PREVIEW", voxel_size=0.012)  # quick surfaces for the step renders
-
-
-def at_least(minimum: int):
-    """An argparse type: an integer >= minimum (the operators' properties would clamp it silently)."""
-    def parse(text: str) -> int:
-        value = int(text)
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"{value} is below {minimum}")
-        return value
-    return parse
 
 
 def parse_args() -> argparse.Namespace:
@@ -71,8 +63,6 @@ def use_engine_cache() -> None:
     """Anny's model data from the engine's user cache for the generator's subprocesses and the
     installed extension alike (else the extension builds it, ~1 min and ~800 MB, again in its
     user folder)."""
-    if str(ROOT) not in sys.path:
-        sys.path.insert(0, str(ROOT))
     from core.paths import cache_root
 
     os.environ.setdefault("ANNY_CACHE_DIR", str(cache_root() / "anny"))

@@ -21,7 +21,8 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from demo import at_least, install_extension, use_engine_cache  # noqa: E402 (the folder just added)
+from demo import install_extension, use_engine_cache  # noqa: E402 (the folder just added; it adds the root)
+from core.cli_types import at_least  # noqa: E402
 
 
 def parse_args() -> argparse.Namespace:

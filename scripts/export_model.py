@@ -1,5 +1,6 @@
 """Shrink a trained checkpoint for shipping: keep the first K dictionary entries (avatars to start
-from) with the PCA statistics of the whole dictionary (for sampling), quantised to int8.
+from) with the PCA statistics of the whole dictionary (for sampling); dictionary and PCA are
+quantised to int8, the entries' bodies stay float32.
 
     python scripts/export_model.py RUN/model.safetensors models/default.safetensors --entries 3
 """
@@ -14,6 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
+from core.cli_types import at_least  # noqa: E402
 from core.model import Dictionary  # noqa: E402
 
 
@@ -21,10 +23,9 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("source", type=Path)
     parser.add_argument("target", type=Path)
-    parser.add_argument("--entries", type=int, default=3, help="dictionary entries to keep (default 3)")
+    parser.add_argument("--entries", type=at_least(1), default=3,
+                        help="dictionary entries to keep (default 3; New Avatar starts from one)")
     args = parser.parse_args()
-    if args.entries < 1:
-        parser.error(f"--entries must be >= 1 (New Avatar starts from an entry), got {args.entries}")
     try:
         checkpoint = load_checkpoint(args.source)
     except CheckpointError as error:

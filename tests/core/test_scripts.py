@@ -33,7 +33,9 @@ def test_render_samples_and_build_extension_refuse_bad_arguments(tmp_path):
              "--checkpoint takes LABEL=PATH"),
             ("render_samples.py", ["--checkpoint", f"a={tmp_path / 'none'}", "--out", tmp_path / "s.png"],
              "error: No checkpoint at"),
-            ("build_extension.py", ["--platform", "linux-x64", "--out", tmp_path / "dist"], "add --with-wheels")):
+            ("build_extension.py", ["--platform", "linux-x64", "--out", tmp_path / "dist"], "add --with-wheels"),
+            ("export_model.py", ["models/default.safetensors", tmp_path / "e.safetensors", "--entries", "0"],
+             "--entries: 0 is below 1")):
         failed = script(name, *args)
         assert failed.returncode != 0 and message in failed.stderr and "Traceback" not in failed.stderr, failed.stderr
     assert not list(tmp_path.iterdir())

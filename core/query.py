@@ -274,20 +274,24 @@ def _faces_across_edges(faces: torch.Tensor, vertex_count: int) -> torch.Tensor:
     return across.reshape(-1, 3)
 
 
+def _lowest_face(corner_keys: torch.Tensor, key_count: int, face_count: int) -> torch.Tensor:
+    """(key_count,) the lowest id of the faces whose corners (F*3 keys, three per face) hold each
+    key (face_count for a key none holds)."""
+    lowest = torch.full((key_count,), face_count, dtype=torch.int64, device=corner_keys.device)
+    ids = torch.arange(face_count, device=corner_keys.device).repeat_interleave(3)
+    return lowest.scatter_reduce_(0, corner_keys, ids, reduce="amin")
+
+
 def _lowest_face_per_edge(faces: torch.Tensor, vertex_count: int) -> torch.Tensor:
     """(F, 3) the lowest id of the faces on each face's edge k (two on a manifold edge, more on a
     non-manifold one)."""
     unique, inverse = torch.unique(_edge_keys(faces, vertex_count).reshape(-1), return_inverse=True)
-    lowest = torch.full((len(unique),), len(faces), dtype=torch.int64, device=faces.device)
-    ids = torch.arange(len(faces), device=faces.device).repeat_interleave(3)
-    return lowest.scatter_reduce_(0, inverse, ids, reduce="amin")[inverse].reshape(-1, 3)
+    return _lowest_face(inverse, len(unique), len(faces))[inverse].reshape(-1, 3)
 
 
 def _lowest_face_per_vertex(faces: torch.Tensor, vertex_count: int) -> torch.Tensor:
     """(M,) the lowest id of the faces around each vertex (len(faces) for a vertex in none)."""
-    lowest = torch.full((vertex_count,), len(faces), dtype=torch.int64, device=faces.device)
-    ids = torch.arange(len(faces), device=faces.device).repeat_interleave(3)
-    return lowest.scatter_reduce_(0, faces.reshape(-1), ids, reduce="amin")
+    return _lowest_face(faces.reshape(-1), vertex_count, len(faces))
 
 
 def _pseudo_normals(vertices: torch.Tensor, faces: torch.Tensor):

@@ -3,8 +3,6 @@ into Blender images, keeping each pixel's surface point in a companion float ima
 artist paints on them (Image Editor, Texture Paint), refit only the texture features to the paint."""
 from __future__ import annotations
 
-import copy
-
 import bpy
 import numpy as np
 
@@ -203,15 +201,15 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
             current[mask] = neural.rgb(torch.from_numpy(surface[mask])).float().cpu().numpy()
             views = PaintViews(current, mask, surface, cameras, fingerprint)
             targets = np.where(painted[..., None], edited, current) if only_changed else edited
-            texture = yield from refit_texture_steps(neural, views, targets, only_changed, options)
-            # How close the paint comes back: the decoder cannot reach every colour (saturated
-            # hues come back duller), which the artist should hear of.
-            checked = mask & painted if (mask & painted).any() else mask
-            refitted = copy.deepcopy(neural)
-            with torch.no_grad():
-                refitted.texture_codebook.copy_(texture)
-                colours = refitted.rgb(torch.from_numpy(surface[checked])).float().cpu().numpy()
-            return texture, float(np.abs(colours - edited[checked]).mean())
+            refit = refit_texture_steps(neural, views, targets, only_changed, options)
+            error = None
+            while True:  # as `yield from`, keeping the last step's paint error for the report
+                try:
+                    progress = next(refit)
+                except StopIteration as stop:
+                    return stop.value, error
+                error = progress.values.get("paint_error", error)
+                yield progress
 
         used = {image.name: np.ascontiguousarray(view[::-1]).ravel() for image, view in zip(batch, read)}
 

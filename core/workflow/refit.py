@@ -207,4 +207,12 @@ def refit_texture_steps(avatar, views: PaintViews, edited_images, only_changed: 
             break
     result = texture.clone()
     result[free] = variable.detach()
+    # How close the paint comes back (the decoder cannot reach every colour: saturated hues come
+    # back duller), over the painted pixels, or every pixel when refitting everywhere.
+    checked = torch.nonzero(torch.from_numpy(changed[views.mask]).to(device))[:, 0] if changed.any() \
+        else torch.arange(len(local), device=device)
+    with torch.no_grad():
+        colour = rgb_net(local.blend(result, checked), local.uvd[checked], local.n[checked])
+    yield Progress(step, options.steps, "paint matched",
+                   {"paint_error": (colour - targets[checked]).abs().mean().item()})
     return result

@@ -151,7 +151,9 @@ def test_refit_changes_only_texture_rows_under_the_paint(avatar, views):
     edited[0][patch] = [1.0, 0.0, 0.0]
     geometry_before = avatar.geometry_codebook.detach().clone()
     texture_before = avatar.texture_codebook.detach().clone()
-    texture = run_steps(refit_texture_steps(avatar, views, edited, options=RefitOptions(steps=60, min_steps=60)))
+    progress = []
+    texture = run_steps(refit_texture_steps(avatar, views, edited, options=RefitOptions(steps=60, min_steps=60)),
+                        progress.append)
     assert torch.equal(avatar.geometry_codebook.detach(), geometry_before)  # inputs untouched
     assert torch.equal(avatar.texture_codebook.detach(), texture_before)
     # Only rows under the paint moved: the vertices of the body faces closest to painted pixels' points.
@@ -169,6 +171,9 @@ def test_refit_changes_only_texture_rows_under_the_paint(avatar, views):
     red = torch.tensor([1.0, 0.0, 0.0])
     # (a strict decrease only: the 60-step stand-in's RGB decoder barely responds to features)
     assert (refitted.rgb(painted) - red).abs().mean() < (avatar.rgb(painted) - red).abs().mean()
+    # The last step reports that error on the painted pixels (what Blender's refit warns with).
+    reported = progress[-1].values["paint_error"]
+    assert abs(reported - (refitted.rgb(painted) - red).abs().mean().item()) < 1e-4
     x = avatar.body_vertices[::7] + 0.03 * torch.randn(len(avatar.body_vertices[::7]), 3)
     assert torch.equal(refitted.sdf(x), avatar.sdf(x))
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 
 from .model import DecoderConfig, Dictionary, FieldDecoder, NeuralAvatar, rgb_decoder, sdf_decoder
+from .paths import replaced_when_written
 
 FORMAT = "editable-humans-checkpoint"
 VERSION = 1
@@ -146,19 +147,16 @@ def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint, compact: bo
         "body": json.dumps(asdict(checkpoint.body)),
         "int8": json.dumps(quantized),
     }
-    partial = path.with_name(path.name + ".partial")
     try:
-        save_file(tensors, str(partial), metadata=metadata)
-        # safetensors writes through a private (0600) temporary file: give the usual mode instead.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(partial, 0o666 & ~umask)
-        os.replace(partial, path)
+        with replaced_when_written(path) as partial:
+            save_file(tensors, str(partial), metadata=metadata)
+            # safetensors writes through a private (0600) temporary file: give the usual mode instead.
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(partial, 0o666 & ~umask)
     except SafetensorError as error:  # its own type for what is an OSError (a missing or read-only folder)
         raise OSError(f"Cannot write the checkpoint {path} ({error}): check that its folder exists and is "
                       f"writable") from error
-    finally:
-        partial.unlink(missing_ok=True)  # there only after a failure
     return path
 
 

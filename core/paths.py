@@ -3,6 +3,7 @@ check of an output location before long work."""
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -35,3 +36,15 @@ def prepare_output(path: Path, option: str, folder: bool = False) -> None:
         raise PermissionError(f"{option} {path}: the folder {target} is not writable: pick a writable location")
     if not folder and Path(path).is_dir():
         raise IsADirectoryError(f"{option} {path} is a folder: give a file path")
+
+
+@contextmanager
+def replaced_when_written(path: Path):
+    """A temporary name beside `path` to write to: it replaces `path` when the block ends without
+    an error and is removed otherwise (a full disk, Ctrl-C), so `path` is never half written."""
+    temporary = path.with_name(f".{path.name}.partial")
+    try:
+        yield temporary
+        os.replace(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)  # there only after a failure

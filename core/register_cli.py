@@ -7,10 +7,12 @@ parameters go beside it (`BODY.json`, schema in docs/ARCHITECTURE.md, "Registrat
 from __future__ import annotations
 
 import json
-import os
 import sys
 import warnings
+from contextlib import ExitStack
 from pathlib import Path
+
+from .paths import replaced_when_written
 
 
 def add_arguments(parser) -> None:
@@ -74,9 +76,9 @@ def run(args) -> int:
     vertices = result.vertices / scale
     vertices = z_up_to_y_up(vertices) if args.up == "y" else vertices
     lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices] + [f"f {a} {b} {c}" for a, b, c in body.faces + 1]
-    # The parameters are renamed into place first: alone, they still pose the same body.
-    _write_together({out.with_suffix(".json"): json.dumps(result.to_json(body.bone_names, args.up), indent=1),
-                     out: "\n".join(lines) + "\n"})
+    # The parameters (last) are renamed into place first: alone, they still pose the same body.
+    _write_together({out: "\n".join(lines) + "\n",
+                     out.with_suffix(".json"): json.dumps(result.to_json(body.bone_names, args.up), indent=1)})
     for note in scan.notes + result.warnings:
         print(f"warning: {note}", file=sys.stderr)
     d = result.diagnostics
@@ -99,12 +101,7 @@ def _write_together(files: dict[Path, str]) -> None:
     """Write each file under a temporary name beside it, then rename them all into place: a failed
     or interrupted write (disk full, Ctrl-C) leaves none of them new, never a body OBJ without its
     parameters."""
-    staged = {path.with_name(f".{path.name}.partial"): (path, text) for path, text in files.items()}
-    try:
-        for temporary, (_, text) in staged.items():
+    with ExitStack() as stack:  # renamed in the reverse order: the last file given first
+        temporaries = [stack.enter_context(replaced_when_written(path)) for path in files]
+        for temporary, text in zip(temporaries, files.values()):
             temporary.write_text(text)
-        for temporary, (path, _) in staged.items():
-            os.replace(temporary, path)
-    finally:
-        for temporary in staged:
-            temporary.unlink(missing_ok=True)

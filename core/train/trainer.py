@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from ..checkpoint import BodyIdentity, Checkpoint, save_checkpoint
+from ..paths import replaced_when_written
 from ..model import DecoderConfig, Dictionary, rgb_decoder, sdf_decoder
 from ..progress import Progress, Steps
 from ..query import BodyQuery, blend
@@ -445,12 +446,8 @@ class Trainer:
         """The training state (for --resume) and the model checkpoint, both written atomically."""
         self.out_dir.mkdir(parents=True, exist_ok=True)
         path = self.out_dir / STATE_FILE
-        partial = path.with_suffix(".partial")
-        try:
+        with replaced_when_written(path) as partial:
             torch.save(self.state_dict(), partial)
-            os.replace(partial, path)
-        finally:
-            partial.unlink(missing_ok=True)  # there only after a failure (a full disk)
         save_checkpoint(self.out_dir / MODEL_FILE, self.checkpoint())
         return path
 

@@ -54,6 +54,35 @@ def _fine_part(bone: str) -> str:
     raise ValueError(f"Anny bone '{bone}' has no body part; extend _fine_part")
 
 
+DIAGONAL_TIE = 1e-9  # relative difference of a quad's diagonals below which they tie
+
+
+def _anny_quads(faces: np.ndarray) -> np.ndarray:
+    """(Q, 4) quads [a, b, c, d] back from anny's triangles, which split each quad into a
+    consecutive pair: [a b c], [c d a] or [a b d], [d b c]."""
+    first, second = faces[0::2], faces[1::2]
+    along_ac = (second[:, 0] == first[:, 2]) & (second[:, 2] == first[:, 0])
+    along_bd = (second[:, 0] == first[:, 2]) & (second[:, 1] == first[:, 1])
+    if len(faces) % 2 or not (along_ac | along_bd).all():
+        raise RuntimeError("anny's triangles are not its quads split in pairs: install the pinned anny==0.6.2")
+    return np.stack([first[:, 0], first[:, 1], np.where(along_ac, first[:, 2], second[:, 2]),
+                     np.where(along_ac, second[:, 1], first[:, 2])], 1)
+
+
+def _split_quads_canonically(faces: np.ndarray, template: np.ndarray) -> np.ndarray:
+    """Anny's triangles with every quad split the same way on every machine. anny splits each
+    quad along the shorter diagonal; on 56 quads (the eyeballs, mirror-symmetric) the two
+    lengths agree to the last bits, so rounding chose, and the triangles and the topology hash
+    differed between machines (a checkpoint made on one was refused on another). Here ties go to
+    the (b, d) diagonal, anny's choice for exactly equal lengths."""
+    a, b, c, d = _anny_quads(faces).T
+    ac = np.linalg.norm(template[a] - template[c], axis=1)
+    bd = np.linalg.norm(template[b] - template[d], axis=1)
+    split_ac = np.stack([np.stack([a, b, c], 1), np.stack([c, d, a], 1)], 1)
+    split_bd = np.stack([np.stack([a, b, d], 1), np.stack([d, b, c], 1)], 1)
+    return np.where((ac < bd * (1 - DIAGONAL_TIE))[:, None, None], split_ac, split_bd).reshape(-1, 3)
+
+
 class AnnyBody(BodyModel):
     kind = "anny"
     shape_range = (0.0, 1.0)
@@ -66,7 +95,8 @@ class AnnyBody(BodyModel):
                 f"anny exposes phenotypes {self.shape_names}, Editable Humans expects "
                 f"{tuple(ANNY_PHENOTYPES)}: install the pinned anny==0.6.2"
             )
-        self.faces = model.faces.cpu().numpy().astype(np.int64)
+        self.faces = _split_quads_canonically(model.faces.cpu().numpy().astype(np.int64),
+                                              model.template_vertices.detach().cpu().numpy())
         self.bone_names = list(model.bone_labels)
         self.bone_parents = np.asarray(model.bone_parents, dtype=np.int64)
         self.skin_indices = model.vertex_bone_indices.cpu().numpy().astype(np.int64)

@@ -19,6 +19,30 @@ def test_anny_topology(body):
     np.testing.assert_allclose(body.skin_weights.sum(1), 1.0, atol=1e-9)
 
 
+def test_anny_triangles_do_not_depend_on_rounding(body):
+    """Every machine splits the quads the same way: the shipped model's topology hash was refused
+    on one whose rounding split 14 eyeball quads the other way."""
+    from core.body.anny_body import _anny_model, _anny_quads, _split_quads_canonically
+
+    model = _anny_model()
+    faces = model.faces.cpu().numpy().astype(np.int64)
+    template = model.template_vertices.detach().cpu().numpy()
+    assert np.array_equal(_split_quads_canonically(faces, template), body.faces)
+    quads = _anny_quads(faces)
+    assert np.array_equal(np.sort(_anny_quads(body.faces), 1), np.sort(quads, 1))  # anny's quads, split
+    # A few ulps of noise in the template flip a plain comparison of the diagonals (anny's rule)
+    # on some quads, and leave the split alone.
+    noisy = template * (1 + np.random.default_rng(0).uniform(-4e-16, 4e-16, template.shape))
+
+    def shorter_ac(vertices):
+        a, b, c, d = (vertices[quads[:, i]] for i in range(4))
+        return np.linalg.norm(a - c, axis=1) < np.linalg.norm(b - d, axis=1)
+
+    assert (shorter_ac(noisy) != shorter_ac(template)).any()
+    assert np.array_equal(_split_quads_canonically(faces, noisy), body.faces)
+    assert body.topology_hash() == "0bfa78859612afc2"  # the shipped model's (models/default.safetensors)
+
+
 def test_regions_partition_and_cover(body):
     fine = [body.regions[p] for p in FINE_PARTS]
     assert all(len(r) > 0 for r in fine)

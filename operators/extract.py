@@ -8,6 +8,7 @@ from pathlib import Path
 import bpy
 from bpy_extras.io_utils import ExportHelper
 
+from ..core.defaults import EXTRACT_PADDING
 from .base import HardenedOperator, UserError
 from .long_job import LongJobOperator
 
@@ -26,6 +27,9 @@ class EDITABLE_HUMANS_OT_extract(LongJobOperator):
     ])
     voxel_size: bpy.props.FloatProperty(name="Voxel size", default=0.0, min=0.0, max=0.2, unit="LENGTH",
                                         description="Overrides the quality's grid; 0: the quality's")
+    padding: bpy.props.FloatProperty(name="Padding", default=EXTRACT_PADDING, min=0.0, max=1.0, unit="LENGTH",
+                                     description="Room around the body's bounds for clothing and hair; a surface "
+                                                 "that reaches the grid's border is closed flat there")
     texture_size: bpy.props.IntProperty(name="Texture size", default=1024, min=64, max=8192)
     atlas_faces: bpy.props.IntProperty(name="Atlas faces", default=0, min=0,
                                        description="Final: decimate to about this many faces before UV atlasing "
@@ -43,7 +47,7 @@ class EDITABLE_HUMANS_OT_extract(LongJobOperator):
         transforms = blender_data.skinning_transforms(avatar.armature, body.bone_names)
         final = self.quality == "FINAL"
         options = ExtractOptions(voxel_size=self.voxel_size or (None if final else PREVIEW_VOXEL), atlas=final,
-                                 texture_size=self.texture_size,
+                                 texture_size=self.texture_size, padding=self.padding,
                                  **({"atlas_faces": self.atlas_faces} if self.atlas_faces else {}))
         name = avatar.armature.name
 
@@ -86,6 +90,9 @@ class EDITABLE_HUMANS_OT_extract(LongJobOperator):
                 blender_data.set_skin_weights(surface, body.bone_names, skin.indices, skin.weights)
             avatar.body.hide_render = True  # renders show the surface; the body stays visible for editing
             self.report({"INFO"}, f"Extracted '{surface.name}': {len(mesh.vertices)} vertices, {len(mesh.faces)} faces")
+            if mesh.capped_at_border:
+                self.report({"WARNING"}, f"'{surface.name}' reaches the edge of the extraction grid and is cut flat "
+                                         f"there: extract again with more Padding (now {self.padding:.2f} m)")
 
         return steps(), apply
 

@@ -16,14 +16,15 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
 
+from ..defaults import EXTRACT_PADDING
 from ..progress import Progress, Steps, relabelled
 
 DENSE_EQUIVALENT = 300  # default grid: as many points as 300^3, isotropic, over the padded body
-PADDING = 0.1  # m around the body's bounds (clothing, hair)
 
 
 @dataclass
@@ -31,7 +32,9 @@ class TexturedMesh:
     """vertices (V, 3) float32 metres, in the body frame (Z up; SMPL-X's Y up); faces (F, 3) int32 counter-clockwise from outside;
     normals (V, 3) float32 unit outward; vertex_colors (V, 3) float32 in [0, 1]; uv (V, 2) float32
     (OBJ/Blender convention: v = 0 at the image's bottom) and texture (H, W, 3) uint8 (row 0 at
-    the top), both None without an atlas. Vertices on UV seams are split, so V counts copies."""
+    the top), both None without an atlas. Vertices on UV seams are split, so V counts copies.
+    capped_at_border: the surface reached the grid's border and was closed flat there (more
+    padding gives the rest of it)."""
 
     vertices: np.ndarray
     faces: np.ndarray
@@ -39,6 +42,7 @@ class TexturedMesh:
     vertex_colors: np.ndarray
     uv: np.ndarray | None = None
     texture: np.ndarray | None = None
+    capped_at_border: bool = False
 
     @property
     def has_texture(self) -> bool:
@@ -65,7 +69,7 @@ class Grid:
 MAX_GRID_POINTS = 2.5e8  # ~1 GB per float32 volume, 9x the default 300^3 (a ~2 mm voxel over a body)
 
 
-def make_grid(body_vertices, resolution=None, voxel_size: float | None = None, padding: float = PADDING,
+def make_grid(body_vertices, resolution=None, voxel_size: float | None = None, padding: float = EXTRACT_PADDING,
               levels: int = 0) -> Grid:
     """The grid over the body's bounds grown by `padding`: `resolution` points per axis (an int
     or 3 ints), or a cubic `voxel_size` in metres, or by default isotropic voxels giving as many
@@ -230,16 +234,22 @@ def avatar_sdf(avatar):
     return sdf
 
 
-def marching_cubes(volume: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
-    """Zero level set of `volume` as (vertices (V, 3) float64 world, faces (F, 3) int64),
-    triangles counter-clockwise seen from outside (positive side)."""
+def marching_cubes(volume: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Zero level set of `volume` as (vertices (V, 3) float64 world, faces (F, 3) int64, capped),
+    triangles counter-clockwise seen from outside (positive side). Where the inside reaches the
+    grid's border the volume gets a frame of outside values, so the mesh is closed there (an open
+    one has no inside for the orientation, the atlas or a 3D printer); `capped` says it was."""
     from skimage.measure import marching_cubes as skimage_mc
 
     if not (volume.min() < 0 < volume.max()):
         raise ValueError("the SDF does not cross zero inside the grid: no surface to extract "
                          "(is the codebook trained, the body inside the grid?)")
+    capped = any((np.moveaxis(volume, axis, 0)[end] < 0).any() for axis in range(3) for end in (0, -1))
+    low = grid.low
+    if capped:
+        volume, low = np.pad(volume, 1, constant_values=float(grid.spacing.max())), low - grid.spacing
     vertices, faces, _, _ = skimage_mc(volume, 0.0, spacing=tuple(grid.spacing), allow_degenerate=False)
-    return vertices + grid.low, faces[:, ::-1].astype(np.int64)  # skimage winds them inward for sdf < 0 inside
+    return vertices + low, faces[:, ::-1].astype(np.int64), capped  # skimage winds them inward for sdf < 0 inside
 
 
 def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -326,9 +336,15 @@ def atlas(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: i
     return vmapping.astype(np.int64), indices.astype(np.int64), uvs.astype(np.float32)
 
 
-def rasterize_uv(uv: np.ndarray, faces: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Texels (centres) covered by UV triangles: (texel rows, cols, face ids, barycentrics (N, 3)).
-    UVs in [0, 1], v up; row 0 is the image's top."""
+RASTER_BLOCK = 1 << 21  # candidate texels per block of faces (an 8192^2 atlas at once peaked at 11.9 GB, in blocks 0.87)
+
+
+def rasterize_uv(uv: np.ndarray, faces: np.ndarray, size: int, block: int = RASTER_BLOCK
+                 ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Texels (centres) covered by UV triangles, in blocks of faces whose bounding boxes hold
+    about `block` texels: (texel rows, cols, face ids, barycentrics (N, 3)) per block. A texel on
+    the edge of two triangles goes to the lower face id. UVs in [0, 1], v up; row 0 is the
+    image's top."""
     x = (uv[:, 0].astype(np.float64) * size - 0.5)[faces]  # (F, 3) texel coordinates of the corners
     y = ((1.0 - uv[:, 1].astype(np.float64)) * size - 0.5)[faces]
     low_x, low_y = (np.clip(np.floor(c.min(1)), 0, size - 1).astype(np.int64) for c in (x, y))
@@ -341,19 +357,28 @@ def rasterize_uv(uv: np.ndarray, faces: np.ndarray, size: int) -> tuple[np.ndarr
     a1, b1, a2, b2 = ey2 / den, -ex2 / den, -ey1 / den, ex1 / den
     affine = np.stack([a1, b1, -(a1 * x[:, 0] + b1 * y[:, 0]), a2, b2, -(a2 * x[:, 0] + b2 * y[:, 0])], axis=1)
     count = width * height
-    face = np.repeat(np.arange(len(faces)), count)
-    offset = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-    cols = low_x[face] + offset % width[face]
-    rows = low_y[face] + offset // width[face]
-    coefficients = affine[face]
-    w1 = coefficients[:, 0] * cols + coefficients[:, 1] * rows + coefficients[:, 2]
-    w2 = coefficients[:, 3] * cols + coefficients[:, 4] * rows + coefficients[:, 5]
-    inside = np.flatnonzero((w1 >= -1e-6) & (w2 >= -1e-6) & (w1 + w2 <= 1 + 1e-6))
-    # A texel covered by two triangles (shared edge) keeps one.
-    _, first = np.unique(rows[inside] * size + cols[inside], return_index=True)
-    pick = inside[first]
-    bary = np.clip(np.stack([1 - w1[pick] - w2[pick], w1[pick], w2[pick]], axis=1), 0, 1)
-    return rows[pick], cols[pick], face[pick], bary / bary.sum(1, keepdims=True)
+    ends = np.cumsum(count)
+    taken = np.zeros(size * size, bool)  # by the blocks before
+    start = 0
+    while start < len(faces):
+        before = ends[start - 1] if start else 0
+        stop = max(start + 1, int(np.searchsorted(ends, before + block, side="right")))
+        face = np.repeat(np.arange(start, stop), count[start:stop])
+        offset = np.arange(ends[stop - 1] - before) - np.repeat(ends[start:stop] - count[start:stop] - before,
+                                                                count[start:stop])
+        cols = low_x[face] + offset % width[face]
+        rows = low_y[face] + offset // width[face]
+        coefficients = affine[face]
+        w1 = coefficients[:, 0] * cols + coefficients[:, 1] * rows + coefficients[:, 2]
+        w2 = coefficients[:, 3] * cols + coefficients[:, 4] * rows + coefficients[:, 5]
+        inside = np.flatnonzero((w1 >= -1e-6) & (w2 >= -1e-6) & (w1 + w2 <= 1 + 1e-6))
+        key, first = np.unique(rows[inside] * size + cols[inside], return_index=True)
+        fresh = ~taken[key]
+        taken[key] = True
+        pick = inside[first[fresh]]
+        bary = np.clip(np.stack([1 - w1[pick] - w2[pick], w1[pick], w2[pick]], axis=1), 0, 1)
+        yield rows[pick], cols[pick], face[pick], bary / bary.sum(1, keepdims=True)
+        start = stop
 
 
 def dilate_texture(image: np.ndarray, filled: np.ndarray, rings: int) -> np.ndarray:
@@ -385,7 +410,7 @@ def dilate_texture(image: np.ndarray, filled: np.ndarray, rings: int) -> np.ndar
 class ExtractOptions:
     resolution: int | tuple[int, int, int] | None = None  # points per axis ...
     voxel_size: float | None = None  # ... or metres per voxel; neither: 300^3-equivalent
-    padding: float = PADDING
+    padding: float = EXTRACT_PADDING
     levels: int = 4  # coarse-to-fine levels (coarsest spacing 2^levels voxels)
     band: float = 1.0  # finest level: evaluate where |prediction| < band * 2 voxels
     dense: bool = False  # evaluate every grid point (reference/benchmark)
@@ -438,7 +463,7 @@ def extract_steps(avatar, options: ExtractOptions = ExtractOptions(), **override
                                                   lambda progress: replace(progress, total=total))
     lap("sdf")
     yield Progress(options.levels + 1, total, "marching cubes", {"evaluated_fraction": evaluated / grid.size})
-    vertices, faces = marching_cubes(volume, grid)
+    vertices, faces, capped = marching_cubes(volume, grid)
     del volume
     if options.largest_component:
         vertices, faces = largest_component(vertices, faces)
@@ -467,20 +492,20 @@ def extract_steps(avatar, options: ExtractOptions = ExtractOptions(), **override
     if uv is None:
         normals = vertex_normals(vertices, faces)
     lap("vertex_colors")
-    yield Progress(total, total, "done", {"evaluated_fraction": evaluated / grid.size, **timings})
+    yield Progress(total, total, "done", {"evaluated_fraction": evaluated / grid.size, "capped_at_border": capped,
+                                          **timings})
     return TexturedMesh(vertices.astype(np.float32), faces.astype(np.int32), normals.astype(np.float32),
-                        colors.astype(np.float32), uv, texture)
+                        colors.astype(np.float32), uv, texture, capped)
 
 
 def bake_texture(avatar, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, size: int, seam_padding: int) -> np.ndarray:
     """(size, size, 3) uint8: the RGB field at each covered texel's 3D point, seams padded."""
-    rows, cols, face, bary = rasterize_uv(uv, faces, size)
-    points = np.einsum("nk,nkc->nc", bary, vertices[faces[face]])
-    colors = avatar.rgb(torch.from_numpy(points).to(avatar.body_vertices.dtype)).float().cpu().numpy()
     image = np.zeros((size, size, 3), np.float32)
     filled = np.zeros((size, size), bool)
-    image[rows, cols] = colors
-    filled[rows, cols] = True
+    for rows, cols, face, bary in rasterize_uv(uv, faces, size):
+        points = np.einsum("nk,nkc->nc", bary, vertices[faces[face]])
+        image[rows, cols] = avatar.rgb(torch.from_numpy(points).to(avatar.body_vertices.dtype)).float().cpu().numpy()
+        filled[rows, cols] = True
     image = dilate_texture(image, filled, seam_padding)
     return np.round(np.clip(image, 0, 1) * 255).astype(np.uint8)
 

@@ -94,7 +94,8 @@ def render_paint_views_steps(avatar, cameras: list[Camera] | None = None, resolu
     sdf_np = avatar_sdf(avatar)
     grid = make_grid(vertices.numpy(), voxel_size=proxy_voxel, levels=3)
     volume, _ = run_steps(narrow_band_sdf(sdf_np, grid, levels=3))
-    proxy_v, proxy_f = largest_component(*marching_cubes(volume, grid))
+    proxy_v, proxy_f, _ = marching_cubes(volume, grid)
+    proxy_v, proxy_f = largest_component(proxy_v, proxy_f)
     timings = {"proxy": time.perf_counter() - started}
     sdf = lambda x: torch.from_numpy(sdf_np(x.numpy().astype(np.float32)))
     images, masks, points = [], [], []

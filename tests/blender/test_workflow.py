@@ -449,6 +449,26 @@ def test_a_body_blender_does_not_pose_is_refused(ops, installed, monkeypatch):
     assert_unchanged(installed, before)
 
 
+def test_a_surface_cut_by_the_grid_is_closed_and_the_user_warned(ops, installed, capfd):
+    import trimesh
+
+    import bpy
+
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    # No padding, and voxels that divide the body's height into 64 (a count the grid keeps, so
+    # its top and bottom are the head's and the soles'): hair and shoes pass the border.
+    height = np.ptp(parts(installed, armature).posed_body(bpy.context)[:, 2])
+    capfd.readouterr()
+    assert ops.extract(quality="PREVIEW", voxel_size=height / 64 * (1 + 1e-6), padding=0.0) == {"FINISHED"}
+    assert re.search(r"Warning: .*reaches the edge of the extraction grid.*more Padding", capfd.readouterr().out)
+    surface = parts(installed, armature).surface
+    mesh = surface.data
+    faces = np.array([p.vertices[:] for p in mesh.polygons])
+    assert trimesh.Trimesh(surface_vertices(installed, surface), faces, process=False).is_watertight
+    assert ops.extract(**COARSE) == {"FINISHED"}  # the default padding holds the whole surface
+    assert "reaches the edge" not in capfd.readouterr().out
+
+
 def test_a_body_moved_off_its_armature_is_extracted_where_it_is_seen(ops, installed):
     """G on the body mesh (an easy slip) moves it away from its armature: the engine takes it
     where it is seen, and a re-extraction puts a moved surface back on the armature."""

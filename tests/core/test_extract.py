@@ -61,20 +61,36 @@ def test_narrow_band_evaluates_every_crossing_cell(band, coarse_band):
         assert np.array_equal(_crossing_cells(volume), _crossing_cells(dense))
 
 
+def rasterized(uv, faces, size, **block):
+    """rasterize_uv's blocks joined."""
+    return tuple(np.concatenate(parts) for parts in zip(*rasterize_uv(uv, faces, size, **block)))
+
+
 def test_rasterize_covers_each_texel_once_with_its_barycentrics():
     # Two triangles tiling the UV square (v up, row 0 at the top) and one small one inside.
     uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.2, 0.2], [0.3, 0.2], [0.2, 0.3]], np.float32)
     faces = np.array([[0, 1, 2], [0, 2, 3]])
-    rows, cols, face, bary = rasterize_uv(uv, faces, 16)
+    rows, cols, face, bary = rasterized(uv, faces, 16)
     assert len(rows) == 256 and len(np.unique(rows * 16 + cols)) == 256
     texel_uv = np.stack([(cols + 0.5) / 16, 1 - (rows + 0.5) / 16], axis=1)
     assert np.allclose(np.einsum("nk,nkc->nc", bary, uv[faces[face]]), texel_uv, atol=1e-6)
     assert np.array_equal(face, (texel_uv[:, 1] > texel_uv[:, 0]).astype(int))  # no texel on the diagonal
-    rows, cols, _, _ = rasterize_uv(uv, np.array([[4, 5, 6]]), 100)
+    rows, cols, _, _ = rasterized(uv, np.array([[4, 5, 6]]), 100)
     centre = (np.arange(100) + 0.5) / 100  # u of column i, and v of row 99 - i
     u, v = np.meshgrid(centre, centre[::-1])
     expected = np.argwhere((u >= 0.2) & (v >= 0.2) & (u + v <= 0.5))
     assert np.array_equal(np.stack([rows, cols], axis=1), expected)
+    # In blocks (an 8192^2 atlas at once peaked at 11.9 GB): the same texels, faces and weights, each
+    # texel once, also where blocks meet on an edge (the fan's faces share edges).
+    angles = np.linspace(0, 2 * np.pi, 41)[:-1]
+    fan_uv = np.concatenate([[[0.5, 0.5]], 0.5 + 0.45 * np.stack([np.cos(angles), np.sin(angles)], 1)]).astype(np.float32)
+    fan = np.stack([np.zeros(40, int), 1 + np.arange(40), 1 + (np.arange(40) + 1) % 40], 1)
+    whole, blocks = rasterized(fan_uv, fan, 64, block=1 << 30), rasterized(fan_uv, fan, 64, block=300)
+    assert len(list(rasterize_uv(fan_uv, fan, 64, block=300))) > 5
+    order = [np.argsort(r * 64 + c) for r, c, _, _ in (whole, blocks)]
+    for a, b in zip(whole, blocks):
+        assert np.array_equal(a[order[0]], b[order[1]])
+    assert len(np.unique(blocks[0] * 64 + blocks[1])) == len(blocks[0])
 
 
 def test_seam_padding_grows_charts_by_the_mean_of_filled_neighbours():
@@ -105,7 +121,7 @@ def test_textured_mesh_and_export(avatar, tmp_path):
     assert len(first) < len(mesh.vertices)
     np.testing.assert_allclose(mesh.normals, mesh.normals[first[welded.ravel()]], atol=1e-6)
     # each covered texel holds the RGB field at its 3D point on the surface
-    rows, cols, face, bary = rasterize_uv(mesh.uv, mesh.faces, 128)
+    rows, cols, face, bary = rasterized(mesh.uv, mesh.faces, 128)
     points = np.einsum("nk,nkc->nc", bary, mesh.vertices[mesh.faces[face]])
     field = avatar.rgb(torch.as_tensor(points, dtype=avatar.body_vertices.dtype)).float().numpy()
     error = np.abs(mesh.texture[rows, cols] / 255.0 - field).max(axis=1)
@@ -166,6 +182,25 @@ def test_cancelled_extract_leaves_avatar_unchanged(avatar, monkeypatch):
     # The spy does see the stage in a run that is not closed.
     run_steps(extract_steps(avatar, voxel_size=0.03, atlas=False))
     assert meshed == [1]
+
+
+def test_a_surface_cut_by_the_grid_is_closed_and_flagged(avatar):
+    # No padding and a resolution (spread over the bounds, not rounded outward): the clothed
+    # surface passes the body's bounds and meets the grid's border, where marching cubes alone
+    # leaves holes.
+    cut_options = dict(resolution=(49, 33, 97), atlas=False, padding=0.0)
+    progress = []
+    cut = run_steps(extract_steps(avatar, **cut_options), progress.append)
+    whole = run_steps(extract_steps(avatar, voxel_size=VOXEL, atlas=False))
+    assert cut.capped_at_border and progress[-1].values["capped_at_border"]
+    assert not whole.capped_at_border
+    for mesh in (cut, whole):
+        tri = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+        assert tri.is_watertight and tri.volume > 0  # closed, and wound outward
+    grid = make_grid(avatar.body_vertices.numpy(), cut_options["resolution"], padding=0.0, levels=4)
+    high = grid.low + (np.array(grid.counts) - 1) * grid.spacing
+    beyond = np.maximum(grid.low - cut.vertices, cut.vertices - high) / grid.spacing
+    assert 0 < beyond.max() <= 1 + 1e-4  # the cap lies in the frame's voxel
 
 
 def test_subdivided_vertex_coloured_mesh(avatar):

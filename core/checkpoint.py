@@ -119,8 +119,7 @@ def _quantize(tensor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint, compact: bool = False) -> Path:
     """Write atomically (a partial file never replaces a good one); `compact` quantises the
     dictionaries and PCA statistics to int8."""
-    from safetensors import SafetensorError
-    from safetensors.torch import save_file
+    from safetensors.torch import save
 
     path = Path(path)
     if path.is_dir():
@@ -147,16 +146,15 @@ def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint, compact: bo
         "body": json.dumps(asdict(checkpoint.body)),
         "int8": json.dumps(quantized),
     }
+    # Bytes written through open(), so the file gets the umask's mode (save_file writes a 0600 file,
+    # and reading the umask means setting it, which races with other threads).
+    data = save(tensors, metadata=metadata)
     try:
         with replaced_when_written(path) as partial:
-            save_file(tensors, str(partial), metadata=metadata)
-            # safetensors writes through a private (0600) temporary file: give the usual mode instead.
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(partial, 0o666 & ~umask)
-    except SafetensorError as error:  # its own type for what is an OSError (a missing or read-only folder)
-        raise OSError(f"Cannot write the checkpoint {path} ({error}): check that its folder exists and is "
-                      f"writable") from error
+            partial.write_bytes(data)
+    except OSError as error:
+        raise OSError(f"Cannot write the checkpoint {path} ({error.strerror or error}): check that its folder "
+                      f"exists, is writable and has room") from error
     return path
 
 

@@ -86,10 +86,11 @@ class BodyQuery:
         self.faces = faces
         self.backend = backend
         with torch.no_grad():
-            self._face_normals, self._edge_normals, self._vertex_normals = _pseudo_normals(vertices.detach(), faces)
+            edges = _edge_ids(faces, len(vertices))
+            self._face_normals, self._edge_normals, self._vertex_normals = _pseudo_normals(vertices.detach(), faces, edges)
             self._across = _faces_across_edges(faces, len(vertices))
             self._vertex_face = _lowest_face_per_vertex(faces, len(vertices))
-            self._edge_face = _lowest_face_per_edge(faces, len(vertices))
+            self._edge_face = _lowest_face_per_edge(edges, len(faces))
             self._faces32 = faces.to(torch.int32).contiguous()
             self._across32 = self._across.to(torch.int32).contiguous()
             self._vertex_face32 = self._vertex_face.to(torch.int32).contiguous()
@@ -261,6 +262,12 @@ def _edge_keys(faces: torch.Tensor, vertex_count: int) -> torch.Tensor:
     return ends.min(dim=2).values * vertex_count + ends.max(dim=2).values
 
 
+def _edge_ids(faces: torch.Tensor, vertex_count: int) -> tuple[torch.Tensor, int]:
+    """(F*3,) an id in 0..E-1 per face corner k's edge (corner k, corner k+1), and E."""
+    unique, inverse = torch.unique(_edge_keys(faces, vertex_count).reshape(-1), return_inverse=True)
+    return inverse, len(unique)
+
+
 def _faces_across_edges(faces: torch.Tensor, vertex_count: int) -> torch.Tensor:
     """(F, 3) the face on the other side of each edge (the face itself on a border edge; one of
     them on a non-manifold edge)."""
@@ -282,11 +289,11 @@ def _lowest_face(corner_keys: torch.Tensor, key_count: int, face_count: int) -> 
     return lowest.scatter_reduce_(0, corner_keys, ids, reduce="amin")
 
 
-def _lowest_face_per_edge(faces: torch.Tensor, vertex_count: int) -> torch.Tensor:
+def _lowest_face_per_edge(edges: tuple[torch.Tensor, int], face_count: int) -> torch.Tensor:
     """(F, 3) the lowest id of the faces on each face's edge k (two on a manifold edge, more on a
-    non-manifold one)."""
-    unique, inverse = torch.unique(_edge_keys(faces, vertex_count).reshape(-1), return_inverse=True)
-    return _lowest_face(inverse, len(unique), len(faces))[inverse].reshape(-1, 3)
+    non-manifold one); edges from _edge_ids."""
+    ids, count = edges
+    return _lowest_face(ids, count, face_count)[ids].reshape(-1, 3)
 
 
 def _lowest_face_per_vertex(faces: torch.Tensor, vertex_count: int) -> torch.Tensor:
@@ -294,15 +301,16 @@ def _lowest_face_per_vertex(faces: torch.Tensor, vertex_count: int) -> torch.Ten
     return _lowest_face(faces.reshape(-1), vertex_count, len(faces))
 
 
-def _pseudo_normals(vertices: torch.Tensor, faces: torch.Tensor):
+def _pseudo_normals(vertices: torch.Tensor, faces: torch.Tensor, edges: tuple[torch.Tensor, int]):
     """Unit face normals (F, 3), edge normals (F, 3 edges, 3) summing the faces that share the
-    edge, and angle-weighted vertex normals (M, 3) (Baerentzen & Aanaes' pseudo-normals)."""
+    edge (edges from _edge_ids), and angle-weighted vertex normals (M, 3) (Baerentzen & Aanaes'
+    pseudo-normals)."""
     tri = vertices[faces]  # (F, 3, 3)
     face_normals = F.normalize(torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=1), dim=1)
-    unique, inverse = torch.unique(_edge_keys(faces, len(vertices)).reshape(-1), return_inverse=True)
-    edge_sum = torch.zeros(len(unique), 3, dtype=vertices.dtype, device=vertices.device)
-    edge_sum.index_add_(0, inverse, face_normals.repeat_interleave(3, dim=0))
-    edge_normals = F.normalize(edge_sum[inverse], dim=1).reshape(-1, 3, 3)
+    ids, count = edges
+    edge_sum = torch.zeros(count, 3, dtype=vertices.dtype, device=vertices.device)
+    edge_sum.index_add_(0, ids, face_normals.repeat_interleave(3, dim=0))
+    edge_normals = F.normalize(edge_sum[ids], dim=1).reshape(-1, 3, 3)
     angles = []
     for k in range(3):
         u = tri[:, (k + 1) % 3] - tri[:, k]

@@ -9,8 +9,8 @@
 
 Writes under --out: demo.blend, avatar.glb, and a Workbench render after each step (00_scan.png,
 01_fitted.png, 02_swapped.png, 03_painted.png, 04_posed_final.png: each step's before/after is
-a consecutive pair). Every step is one `bpy.ops.editable_humans.*` call, as in a script run with
-`blender --background --python`.
+a consecutive pair). Every avatar edit is one `bpy.ops.editable_humans.*` call, as in a script run
+with `blender --background --python` (posing sets pose bones directly, as an artist does).
 
     .venv/bin/python scripts/build_extension.py --out dist
     .venv/bin/python examples/demo.py --extension-dir dist --out out

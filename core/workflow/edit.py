@@ -61,6 +61,8 @@ def feather_weights(vertex_ids, vertex_count: int, rings: int = 0, faces=None) -
 
 
 def _vertex_set(vertex_ids, vertex_count: int) -> np.ndarray:
+    if np.asarray(vertex_ids).dtype == bool:  # as int64 a mask would be the ids 0 and 1
+        raise ValueError("vertex_ids are ids, not a mask: pass np.flatnonzero(mask)")
     ids = np.unique(np.asarray(vertex_ids, dtype=np.int64).reshape(-1))
     if len(ids) == 0:
         raise ValueError("the vertex set is empty: select some body vertices (or a vertex group) first")
@@ -114,10 +116,11 @@ def pca_stats(checkpoint, kind: str) -> PCAStats:
 def sample_codebooks(checkpoint, seed_geometry: int, seed_texture: int, scale: float = 1.0):
     """A random avatar: geometry and texture codebooks (M, F) float32 torch drawn independently
     from the checkpoint's PCA Gaussians (paper Sec. 3.2), each from its own seed; scale < 1
-    stays closer to the mean."""
+    stays closer to the mean. Each kind draws from its own stream (2 seed, 2 seed + 1), so equal
+    seeds do not give the two the same whitened coordinates."""
     out = []
-    for kind, seed in (("geometry", seed_geometry), ("texture", seed_texture)):
-        generator = torch.Generator().manual_seed(int(seed))
+    for stream, (kind, seed) in enumerate((("geometry", seed_geometry), ("texture", seed_texture))):
+        generator = torch.Generator().manual_seed(2 * int(seed) + stream)
         out.append(pca_stats(checkpoint, kind).sample(1, generator, scale)[0])
     return out[0], out[1]
 

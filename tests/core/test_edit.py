@@ -89,6 +89,16 @@ def test_sample_codebooks_seeded_and_independent(workflow_model, anny):
     g2, t2 = sample_codebooks(many, 1, 3)
     assert torch.equal(g1, g2) and not torch.equal(t1, t2)
     assert g1.shape == (anny.vertex_count, 32)
+    # Equal seeds (the panel's default 0/0): the two kinds' whitened PCA coordinates differ.
+    from core.workflow.edit import pca_stats
+
+    for seed in (0, 5):
+        whitened = [torch.einsum("mf,dmf->d", book - stats.mean, stats.basis) / stats.std
+                    for book, stats in zip(sample_codebooks(many, seed, seed),
+                                           (pca_stats(many, "geometry"), pca_stats(many, "texture")))]
+        assert not torch.allclose(whitened[0], whitened[1], atol=1e-3)
+    with pytest.raises(ValueError, match="not a mask"):
+        swap(g1, t1, g2, t2, np.zeros(anny.vertex_count, bool))
     with pytest.raises(ValueError, match="no PCA statistics"):
         sample_codebooks(Checkpoint(checkpoint.config, checkpoint.body, checkpoint.sdf_state, checkpoint.rgb_state,
                                     checkpoint.dictionary), 0, 0)

@@ -115,6 +115,8 @@ def vertex_group_members(body, group_name: str) -> np.ndarray:
     if group is None:
         raise KeyError(f"'{body.name}' has no vertex group '{group_name}'")
     index = group.index
+    if body.mode == "EDIT":
+        body.update_from_editmode()  # assignments made in Edit Mode reach mesh data only on sync
     return np.array(
         [v.index for v in body.data.vertices if any(g.group == index and g.weight > 0 for g in v.groups)],
         dtype=np.int64,

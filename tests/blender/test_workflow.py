@@ -161,6 +161,18 @@ def test_swap_on_a_vertex_group_changes_only_its_rows(ops, installed):
     changed = np.flatnonzero((final[1] != after[1]).any(1))
     assert set(changed) <= {10, 20} and len(changed) > 0
 
+    # A vertex group made and assigned (Ctrl+G) in Edit Mode, swapped before leaving it.
+    body.data.vertices[10].select = body.data.vertices[20].select = False
+    body.data.vertices[30].select = body.data.vertices[40].select = True
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.object.vertex_group_add()
+    body.vertex_groups.active.name = "mine"
+    bpy.ops.object.vertex_group_assign()
+    assert ops.swap(source=source.name, vertex_group="mine") == {"FINISHED"}
+    bpy.ops.object.mode_set(mode="OBJECT")
+    changed = np.flatnonzero((codebooks(installed, target)[1] != final[1]).any(1))
+    assert set(changed) <= {30, 40} and len(changed) > 0
+
 
 def test_operators_keep_the_user_in_edit_mode(ops, installed, tmp_path):
     """With the body in Edit Mode (selecting a swap), the operators read the posed body and the

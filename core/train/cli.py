@@ -51,8 +51,6 @@ def run(args: argparse.Namespace) -> int:
     if device.type == "cuda" and distributed.world > 1:
         device = torch.device("cuda", distributed.rank % torch.cuda.device_count())
     overrides = {name: getattr(args, name) for name in FLAG_OPTIONS if getattr(args, name) is not None}
-    if overrides.get("adversarial_from_epoch", 0) < 0:
-        overrides["adversarial_from_epoch"] = None
     config = load_config(args.config, args.preset, **overrides)
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be >= 1 (the total, resumed steps included), got {args.steps}")

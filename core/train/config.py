@@ -48,7 +48,7 @@ class TrainConfig:
     # PCA codebook sampling
     pca_geometry: int = 16
     pca_texture: int = 16
-    # 2D adversarial stage (None: off)
+    # 2D adversarial stage (None or negative: off, stored as None)
     adversarial_from_epoch: int | None = 10
     w_adversarial: float = 1.0
     r1_gamma: float = 10.0
@@ -68,6 +68,8 @@ class TrainConfig:
             value = getattr(self, name)
             if not _fits(value, kind):
                 raise ValueError(f"{name} must be {_describe(kind)}, got {value!r} {_source(name)}")
+        if self.adversarial_from_epoch is not None and self.adversarial_from_epoch < 0:
+            object.__setattr__(self, "adversarial_from_epoch", None)  # as --help says of -1
         for name, low in _MINIMUM.items():
             value = getattr(self, name)
             if value is not None and not value >= low:

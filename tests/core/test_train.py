@@ -164,6 +164,11 @@ def test_config_presets_and_overrides(tmp_path):
     paper = load_config(preset="paper")
     assert (paper.w_sdf, paper.w_rgb, paper.betas, paper.batch_size, paper.pca_texture) == (1e3, 1e2, (0.0, 0.99), 8, 8)
     assert load_config(adversarial_from_epoch=None).adversarial_from_epoch is None  # explicit None turns it off
+    off = tmp_path / "off.json"  # a negative start is off, as for --adversarial-from-epoch -1
+    off.write_text('{"adversarial_from_epoch": -1}')
+    assert load_config(off).adversarial_from_epoch is None
+    assert load_config(adversarial_from_epoch=-3).adversarial_from_epoch is None
+    assert load_config(adversarial_from_epoch=0).adversarial_from_epoch == 0
     options = tmp_path / "options.json"
     options.write_text('{"preset": "paper", "epochs": 3}')
     from_file = load_config(options, points_per_scan=512)

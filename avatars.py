@@ -41,8 +41,8 @@ class Avatar:
             geometry = blender_data.read_codebook(self.body, "geometry")
             texture = blender_data.read_codebook(self.body, "texture")
         if geometry is None or texture is None:
-            raise UserError(f"'{self.armature.name}' has no features yet: start it from a dictionary entry or a "
-                            f"random sample (New Avatar), or fit it to a scan")
+            raise UserError(f"'{self.armature.name}' has no features yet: sample or fit both Geometry and Texture "
+                            f"first, or start from a dictionary entry or a random sample (New Avatar)")
         return geometry, texture
 
     def write(self, geometry=None, texture=None) -> None:

@@ -71,6 +71,11 @@ class EDITABLE_HUMANS_OT_sample(HardenedOperator):
             avatar.codebooks(body)  # the kind not sampled is kept: it must be there
         geometry, texture = sample_codebooks(model, self.seed_geometry, self.seed_texture)
         avatar.write(geometry.numpy() if self.geometry else None, texture.numpy() if self.texture else None)
+        settings = avatar.armature.editable_humans  # the seeds used (the redo panel may have changed them)
+        if self.geometry:
+            settings.seed_geometry = self.seed_geometry
+        if self.texture:
+            settings.seed_texture = self.seed_texture
         self.report({"INFO"}, f"Sampled {' and '.join(k for k in ('geometry', 'texture') if getattr(self, k))} "
                               f"for '{avatar.armature.name}'")
         return {"FINISHED"}

@@ -36,9 +36,10 @@ class FitOperator(LongJobOperator):
     steps: bpy.props.IntProperty(name="Steps", default=FIT_STEPS, min=1, max=5000, description="Optimisation budget")
     geometry: bpy.props.BoolProperty(name="Geometry", default=True, description="Fit the geometry features")
     texture: bpy.props.BoolProperty(name="Texture", default=True, description="Fit the texture features")
-    samples_mb: bpy.props.FloatProperty(name="Samples (MiB)", default=GROUND_TRUTH_MB, min=0.5, max=4096.0,
-                                        description="Ground-truth samples around the scan (cached per scan "
-                                                    "and size; the default is training's)")
+    samples_mb: bpy.props.FloatProperty(name="Samples (MiB)", default=GROUND_TRUTH_MB, min=0.5, max=GROUND_TRUTH_MB,
+                                        description="Ground-truth samples around the scan (cached per scan and "
+                                                    "size): less is quicker and coarser; the default, training's, "
+                                                    "already holds more points than a fit uses")
     points_per_step: bpy.props.IntProperty(name="Points per step", default=FIT_POINTS_PER_STEP, min=256)
     use_modal: bpy.props.BoolProperty(options={"HIDDEN", "SKIP_SAVE"})  # set by invoke: go modal after the browser
 
@@ -132,6 +133,8 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
         # Fitting one kind keeps the other: start from the avatar's; both start from the model's mean.
         init = None if (self.geometry and self.texture) else avatar.codebooks(body)
         path = Path(bpy.path.abspath(path))
+        own_scan = avatar.armature.editable_humans.scan_path
+        other_scan = not own_scan or Path(bpy.path.abspath(own_scan)).resolve() != path.resolve()
         steps, _, _ = self.fit_job(model, body, path, init)
         name = avatar.armature.name
 
@@ -141,5 +144,9 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
             avatar.write(geometry.numpy() if self.geometry else None, texture.numpy() if self.texture else None)
             avatar.armature.editable_humans.scan_path = str(path)
             self.report({"INFO"}, f"Fitted '{avatar.armature.name}' to {path.name}")
+            if other_scan:  # the features were fitted on that scan's registered body, not on this avatar's
+                self.report({"WARNING"}, f"'{avatar.armature.name}' keeps its own shape and pose, so it now wears "
+                                         f"what {path.name} wears on its own body; Import Scan and Fit makes an "
+                                         f"avatar in the scan's shape and pose")
 
         return steps, apply

@@ -90,6 +90,8 @@ def test_new_avatar_from_entry_and_from_samples(ops, installed):
     g2, t2 = codebooks(installed, sampled)
     np.testing.assert_array_equal(g2, g1)  # texture sampled independently of geometry
     assert not np.array_equal(t2, t1)
+    settings = sampled.editable_humans  # the panel's seeds follow what was sampled (also from the redo panel)
+    assert (settings.seed_geometry, settings.seed_texture) == (1, 7)
 
 
 def test_import_scan_fits_a_new_avatar_in_the_registered_shape(ops, installed, scan_path):
@@ -114,7 +116,7 @@ def test_import_scan_fits_a_new_avatar_in_the_registered_shape(ops, installed, s
     assert np.abs(avatar.posed_body(bpy.context) - registered).max() < 1e-3
 
 
-def test_fit_is_one_undo_step(ops, installed, scan_path):
+def test_fit_is_one_undo_step(ops, installed, scan_path, capfd):
     import bpy
 
     armature = new_avatar(ops, source="DICTIONARY", subject=0)
@@ -122,13 +124,22 @@ def test_fit_is_one_undo_step(ops, installed, scan_path):
     before = codebooks(installed, armature)
     bpy.ops.ed.undo_push(message="before fit")  # the bpy module starts its undo system on the first push
     # ("EXEC_DEFAULT", True): push an undo step, as Blender does for operators run from the UI.
+    capfd.readouterr()
     assert ops.fit("EXEC_DEFAULT", True, filepath=str(scan_path), geometry=False, **FAST_FIT) == {"FINISHED"}
+    # A dictionary avatar fitted to a scan keeps its shape and pose: said, as Import Scan is the other way.
+    assert re.search(r"Warning: .*keeps its own shape and pose.*Import Scan and Fit", capfd.readouterr().out)
     fitted = codebooks(installed, armature)
     np.testing.assert_array_equal(fitted[0], before[0])  # geometry off: kept
     assert not np.array_equal(fitted[1], before[1])
     assert bpy.ops.ed.undo() == {"FINISHED"}
     restored = codebooks(installed, bpy.data.objects[name])  # undo rebuilt the objects
     np.testing.assert_array_equal(restored[1], before[1])
+    # Refitting an avatar to its own scan says nothing more.
+    imported = new_avatar(ops, source="DICTIONARY", subject=1)
+    imported.editable_humans.scan_path = str(scan_path)
+    capfd.readouterr()
+    assert ops.fit(geometry=False, **FAST_FIT) == {"FINISHED"}
+    assert "keeps its own shape" not in capfd.readouterr().out
 
 
 def test_swap_on_a_vertex_group_changes_only_its_rows(ops, installed):

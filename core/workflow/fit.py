@@ -48,8 +48,13 @@ class FitOptions:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.steps < 1 or self.points_per_step < 1:
-            raise ValueError(f"FitOptions.steps and points_per_step must be >= 1: {self}")
+        checks = {"steps": self.steps >= 1, "points_per_step": self.points_per_step >= 1, "patience": self.patience >= 1,
+                  "min_steps": self.min_steps >= 0, "max_points": self.max_points >= 1,
+                  "tolerance": self.tolerance >= 0}  # patience 0 never stopped: the mean of no steps is NaN
+        bad = [f"{name}={getattr(self, name)!r}" for name, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"FitOptions out of range: {', '.join(bad)} (steps, points_per_step, patience and "
+                             f"max_points >= 1, min_steps >= 0, tolerance >= 0)")
         if not (self.geometry or self.texture):
             raise ValueError("FitOptions: nothing to fit (geometry and texture both off)")
 

@@ -136,6 +136,10 @@ def test_fit_refuses_bad_codebooks(workflow_model, held_out, anny):
     samples = FitSamples(torch.zeros(10, 3), torch.zeros(10), torch.zeros(10, 3), torch.zeros(10, 3))
     with pytest.raises(ValueError, match="initial geometry codebook must be"):
         next(fit_steps(checkpoint, body_vertices, anny.query_faces(), samples, (torch.zeros(5, 32), torch.zeros(5, 32))))
+    # Options out of range are named (patience 0 never stopped: its plateau test compared NaNs).
+    for bad in ({"patience": 0}, {"max_points": 0}, {"tolerance": -1.0}, {"min_steps": -1}, {"steps": 0}):
+        with pytest.raises(ValueError, match=f"FitOptions out of range: {next(iter(bad))}="):
+            FitOptions(**bad)
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,8 @@ FLAG_OPTIONS = ("epochs", "seed", "points_per_scan", "batch_size", "lr_decay_fro
 _MINIMUM = {"batch_size": 1, "points_per_scan": 1, "epochs": 0, "lr_half_life_steps": 1, "lr_decay_from_step": 0,
             "patches_per_step": 1, "adversarial_every": 1, "regularize_every": 1, "log_every": 1,
             "checkpoint_every": 1, "pca_geometry": 1, "pca_texture": 1, "render_resolution": 32,
-            **dict.fromkeys(("w_sdf", "w_normal", "w_rgb", "w_reg", "w_adversarial", "r1_gamma", "w_path"), 0.0)}
+            **dict.fromkeys(("w_sdf", "w_normal", "w_rgb", "w_reg", "w_adversarial", "r1_gamma", "w_path",
+                             "lr_decoder", "lr_codebook", "lr_discriminator"), 0.0)}
 
 
 @dataclass(frozen=True)
@@ -36,7 +37,7 @@ class TrainConfig:
     lr_decoder: float = 1e-3
     lr_codebook: float = 5e-4
     lr_discriminator: float = 1e-3
-    betas: tuple[float, float] = (0.5, 0.999)
+    betas: tuple[float, float] = (0.5, 0.999)  # Adam's, each in [0, 1)
     # Learning-rate decay (None: constant rates, as the official release trains): from this step
     # on every rate halves each lr_half_life_steps. It is a function of the step, so a resumed
     # run follows it whatever rate its saved optimiser held.
@@ -76,6 +77,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= {low}, got {value} {_source(name)}")
         if self.patch_size < 8 or self.patch_size & (self.patch_size - 1):
             raise ValueError(f"patch_size must be a power of two >= 8, got {self.patch_size} {_source('patch_size')}")
+        if not all(0 <= beta < 1 for beta in self.betas):
+            raise ValueError(f"betas must be two numbers in [0, 1), got {list(self.betas)} {_source('betas')}")
 
     def lr_scale(self, step: int) -> float:
         """The factor on every base learning rate at `step`."""

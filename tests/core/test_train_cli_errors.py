@@ -81,6 +81,11 @@ def test_the_resume_file_is_checked_before_the_scans_load(tmp_path, capsys, refu
     ({"w_sdf": -1}, "w_sdf must be >= 0.0, got -1 (set by --config)"),
     ({"render_resolution": 8}, "render_resolution must be >= 32, got 8"),
     ({"w_rgb": float("nan")}, "w_rgb must be >= 0.0, got nan"),
+    # Adam would refuse these only after the scans load, naming no option.
+    ({"lr_decoder": -1}, "lr_decoder must be >= 0.0, got -1 (set by --config)"),
+    ({"lr_discriminator": float("nan")}, "lr_discriminator must be >= 0.0, got nan"),
+    ({"betas": [0.5, 1.5]}, "betas must be two numbers in [0, 1), got [0.5, 1.5] (set by --config)"),
+    ({"betas": [-0.1, 0.9]}, "betas must be two numbers in [0, 1), got [-0.1, 0.9]"),
 ])
 def test_a_config_of_the_wrong_shape_or_type_is_named(tmp_path, capsys, refuse_loading, options, expected):
     path = tmp_path / "options.json"

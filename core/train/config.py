@@ -54,7 +54,7 @@ class TrainConfig:
     w_adversarial: float = 1.0
     r1_gamma: float = 10.0
     w_path: float = 2.0
-    patch_size: int = 32  # pixels per side of the rendered patches
+    patch_size: int = 32  # pixels per side of the rendered patches, at most render_resolution
     patches_per_step: int = 2
     adversarial_every: int = 4  # steps between adversarial updates (rendering is the costly part)
     regularize_every: int = 4  # lazy R1 and path-length terms (StyleGAN2), scaled up to match
@@ -77,6 +77,10 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= {low}, got {value} {_source(name)}")
         if self.patch_size < 8 or self.patch_size & (self.patch_size - 1):
             raise ValueError(f"patch_size must be a power of two >= 8, got {self.patch_size} {_source('patch_size')}")
+        if self.patch_size > self.render_resolution:
+            raise ValueError(f"patch_size {self.patch_size} is larger than render_resolution {self.render_resolution}, "
+                             f"the views the real patches are cut from: lower patch_size or raise render_resolution "
+                             f"{_source('patch_size')}")
         if not all(0 <= beta < 1 for beta in self.betas):
             raise ValueError(f"betas must be two numbers in [0, 1), got {list(self.betas)} {_source('betas')}")
 

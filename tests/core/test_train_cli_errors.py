@@ -86,6 +86,8 @@ def test_the_resume_file_is_checked_before_the_scans_load(tmp_path, capsys, refu
     ({"lr_discriminator": float("nan")}, "lr_discriminator must be >= 0.0, got nan"),
     ({"betas": [0.5, 1.5]}, "betas must be two numbers in [0, 1), got [0.5, 1.5] (set by --config)"),
     ({"betas": [-0.1, 0.9]}, "betas must be two numbers in [0, 1), got [-0.1, 0.9]"),
+    # Patches larger than the views they are cut from would be compared misaligned.
+    ({"patch_size": 64, "render_resolution": 32}, "patch_size 64 is larger than render_resolution 32"),
 ])
 def test_a_config_of_the_wrong_shape_or_type_is_named(tmp_path, capsys, refuse_loading, options, expected):
     path = tmp_path / "options.json"

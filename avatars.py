@@ -34,8 +34,14 @@ class Avatar:
         except ValueError as error:
             raise UserError(str(error)) from error
 
-    def codebooks(self, body_model) -> tuple[np.ndarray, np.ndarray]:
-        """(geometry, texture) (M, F) stored on the body mesh."""
+    def codebooks(self, body_model, model) -> tuple[np.ndarray, np.ndarray]:
+        """(geometry, texture) (M, F) stored on the body mesh, refused unless they were made with
+        `model`'s decoders (another model's features decode to garbage)."""
+        made_with = self.body.editable_humans.model
+        if made_with and made_with != model.decoder_fingerprint:
+            raise UserError(f"'{self.armature.name}' was made with another model (decoders {made_with}) than the "
+                            f"one loaded ({model.decoder_fingerprint}): switch the Model checkpoint preference back "
+                            f"to it, or fit or sample both Geometry and Texture anew with this one")
         with out_of_edit_mode(self.body):  # also stores Edit Mode changes, which check_topology sees
             self.check_topology(body_model)
             geometry = blender_data.read_codebook(self.body, "geometry")
@@ -45,8 +51,10 @@ class Avatar:
                             f"first, or start from a dictionary entry or a random sample (New Avatar)")
         return geometry, texture
 
-    def write(self, geometry=None, texture=None) -> None:
-        """Store new codebooks (either may be None: unchanged), in Edit Mode too."""
+    def write(self, model, geometry=None, texture=None) -> None:
+        """Store new codebooks made with `model`'s decoders (either may be None: unchanged, read
+        through `codebooks` with the same model), in Edit Mode too."""
+        self.body.editable_humans.model = model.decoder_fingerprint
         with out_of_edit_mode(self.body):
             for kind, codebook in (("geometry", geometry), ("texture", texture)):
                 if codebook is not None:

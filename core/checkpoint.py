@@ -8,6 +8,8 @@ checked on load.
 """
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import os
 from dataclasses import asdict, dataclass, field
@@ -72,6 +74,17 @@ class Checkpoint:
             raise ValueError(f"the SDF and RGB decoders have different configs ({sdf.config} and {rgb.config}): "
                              f"a checkpoint stores one; build both from the same DecoderConfig")
         return cls(sdf.config, BodyIdentity.of(body), sdf.state_dict(), rgb.state_dict(), dictionary, **extra)
+
+    @functools.cached_property
+    def decoder_fingerprint(self) -> str:
+        """Identifies the decoders (config and weights): a codebook means something only to the
+        decoders it was made with. The same for a compact and a full save of one model."""
+        digest = hashlib.sha256(json.dumps(self.config.to_dict(), sort_keys=True).encode())
+        for state in (self.sdf_state, self.rgb_state):
+            for key in sorted(state):
+                digest.update(key.encode())
+                digest.update(state[key].detach().cpu().float().contiguous().numpy().tobytes())
+        return digest.hexdigest()[:16]
 
     def decoders(self) -> tuple[FieldDecoder, FieldDecoder]:
         """Fresh SDF and RGB decoders with the stored weights."""

@@ -43,7 +43,7 @@ class EDITABLE_HUMANS_OT_extract(LongJobOperator):
         avatar = avatars.active(context)
         body, model = engine.load(avatar)
         vertices = avatar.posed_body(context)
-        neural = engine.neural_avatar(model, body, vertices, *avatar.codebooks(body))
+        neural = engine.neural_avatar(model, body, vertices, *avatar.codebooks(body, model))
         transforms = blender_data.skinning_transforms(avatar.armature, body.bone_names)
         final = self.quality == "FINAL"
         options = ExtractOptions(voxel_size=self.voxel_size or (None if final else PREVIEW_VOXEL), atlas=final,

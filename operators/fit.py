@@ -97,7 +97,7 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
             else:
                 self.report({"WARNING"}, f"{path.name}: the registration has no {body.kind} pose parameters; the "
                                          f"avatar stands in the rest pose with the default shape")
-            avatar.write(geometry.numpy(), texture.numpy())
+            avatar.write(model, geometry.numpy(), texture.numpy())
             avatar.armature.editable_humans.scan_path = str(path)
             reference = bpy.data.objects.new(f"{path.stem} Scan", blender_data.new_mesh(
                 f"{path.stem} Scan", scan.vertices, scan.faces, scan.face_uvs,
@@ -131,7 +131,7 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
         if not path:
             raise UserError(f"'{avatar.armature.name}' has no scan: pick a registered scan file to fit")
         # Fitting one kind keeps the other: start from the avatar's; both start from the model's mean.
-        init = None if (self.geometry and self.texture) else avatar.codebooks(body)
+        init = None if (self.geometry and self.texture) else avatar.codebooks(body, model)
         path = Path(bpy.path.abspath(path))
         own_scan = avatar.armature.editable_humans.scan_path
         other_scan = not own_scan or Path(bpy.path.abspath(own_scan)).resolve() != path.resolve()
@@ -141,7 +141,7 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
         def apply(context, result):
             geometry, texture = result
             avatar = avatars.by_name(name)
-            avatar.write(geometry.numpy() if self.geometry else None, texture.numpy() if self.texture else None)
+            avatar.write(model, geometry.numpy() if self.geometry else None, texture.numpy() if self.texture else None)
             avatar.armature.editable_humans.scan_path = str(path)
             self.report({"INFO"}, f"Fitted '{avatar.armature.name}' to {path.name}")
             if other_scan:  # the features were fitted on that scan's registered body, not on this avatar's

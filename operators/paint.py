@@ -62,11 +62,11 @@ def pack_painted_views(*_) -> None:
 
 
 def engine_avatar(context, avatar):
-    """(body model, NeuralAvatar) of an avatar in its current pose."""
+    """(body model, checkpoint, NeuralAvatar) of an avatar in its current pose."""
     from .. import engine
 
     body, model = engine.load(avatar)
-    return body, engine.neural_avatar(model, body, avatar.posed_body(context), *avatar.codebooks(body))
+    return body, model, engine.neural_avatar(model, body, avatar.posed_body(context), *avatar.codebooks(body, model))
 
 
 class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
@@ -89,7 +89,7 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
         from ..core.workflow.refit import render_paint_views_steps
 
         avatar = avatars.active(context, changes=False)  # the views are new images
-        body, neural = engine_avatar(context, avatar)
+        body, _, neural = engine_avatar(context, avatar)
         cameras, names = None, RING_VIEW_NAMES
         if self.views == "CAMERA":
             camera = context.scene.camera
@@ -154,7 +154,7 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
         from ..core.workflow.refit import PaintViews, RefitOptions, avatar_fingerprint, refit_texture_steps
 
         avatar = avatars.active(context)
-        _, neural = engine_avatar(context, avatar)
+        _, model, neural = engine_avatar(context, avatar)
         fingerprint = avatar_fingerprint(neural)
         if self.image:
             chosen = bpy.data.images.get(self.image)
@@ -215,7 +215,7 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
 
         def apply(context, result):
             texture, error = result
-            avatars.by_name(name).write(texture=texture.cpu().numpy())
+            avatars.by_name(name).write(model, texture=texture.cpu().numpy())
             for image_name, pixels in used.items():  # the paint refitted: kept in the .blend, no longer new
                 image = bpy.data.images.get(image_name)
                 if image is not None and image.get(RENDERED) is not None:

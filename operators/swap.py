@@ -35,7 +35,7 @@ class EDITABLE_HUMANS_OT_swap(HardenedOperator):
             raise UserError(f"No source avatar '{self.source}': pick the avatar to copy from in Humans > Edit")
         if source.armature == target.armature:
             raise UserError("The source is the active avatar itself: pick another avatar to copy from")
-        body, _ = engine.load(target)
+        body, model = engine.load(target)
         if source.kind != target.kind or len(source.body.data.vertices) != len(target.body.data.vertices):
             raise UserError(f"'{source.armature.name}' ({source.kind}, {len(source.body.data.vertices)} vertices) "
                             f"and '{target.armature.name}' ({target.kind}, {len(target.body.data.vertices)} vertices) "
@@ -55,9 +55,10 @@ class EDITABLE_HUMANS_OT_swap(HardenedOperator):
         if not len(vertices):
             raise UserError(f"No vertices to swap: {where} of '{target.body.name}' is empty (select body "
                             f"vertices in Edit Mode, or choose a vertex group)")
-        geometry, texture = swap(*target.codebooks(body), *source.codebooks(body), vertices, geometry=self.geometry,
-                                 texture=self.texture, feather_rings=self.feather, faces=body.faces)
-        target.write(geometry if self.geometry else None, texture if self.texture else None)
+        geometry, texture = swap(*target.codebooks(body, model), *source.codebooks(body, model), vertices,
+                                 geometry=self.geometry, texture=self.texture, feather_rings=self.feather,
+                                 faces=body.faces)
+        target.write(model, geometry if self.geometry else None, texture if self.texture else None)
         self.report({"INFO"}, f"Copied {' and '.join(k for k in ('geometry', 'texture') if getattr(self, k))} of "
                               f"{len(vertices)} vertices from '{source.armature.name}'")
         return {"FINISHED"}

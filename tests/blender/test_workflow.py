@@ -231,6 +231,31 @@ def test_operators_keep_the_user_in_edit_mode(ops, installed, tmp_path):
     assert (tmp_path / "surface.glb").stat().st_size > 0
 
 
+def test_features_of_another_model_are_refused(ops, installed, checkpoint, monkeypatch, tmp_path):
+    """An avatar keeps which decoders its features were made with: after switching the model, its
+    features (garbage to other decoders) are refused until both kinds are made anew."""
+    import bpy
+    import torch
+
+    from core.checkpoint import load_checkpoint, save_checkpoint
+
+    first = new_avatar(ops, source="DICTIONARY", subject=0)
+    model = load_checkpoint(checkpoint)
+    model.sdf_state["lout.bias"] = model.sdf_state["lout.bias"] + torch.tensor(0.01)  # other decoders, same shapes
+    monkeypatch.setenv("EDITABLE_HUMANS_CHECKPOINT", str(save_checkpoint(tmp_path / "retrained.safetensors", model)))
+    second = new_avatar(ops, source="DICTIONARY", subject=1)
+    before = snapshot(installed)
+    bpy.context.view_layer.objects.active = second
+    user_error(monkeypatch, ops.swap, f"'{first.name}' was made with another model .* fit or sample both Geometry "
+                                      f"and Texture anew", source=first.name, vertex_group="region_head")
+    bpy.context.view_layer.objects.active = first
+    user_error(monkeypatch, ops.extract, "was made with another model", **COARSE)
+    user_error(monkeypatch, ops.sample, "was made with another model", geometry=True, texture=False)
+    assert_unchanged(installed, before)
+    assert ops.sample(geometry=True, texture=True) == {"FINISHED"}  # both anew: this model's from now on
+    assert ops.extract(**COARSE) == {"FINISHED"}
+
+
 def test_swap_refuses_bad_input(ops, installed, monkeypatch):
     import bpy
 

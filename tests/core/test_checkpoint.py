@@ -31,6 +31,19 @@ def anny_checkpoint():
     return body, Checkpoint.from_decoders(body, sdf_decoder(), rgb_decoder(), books, pca=pca)
 
 
+def test_decoder_fingerprint_follows_the_decoders_only(tmp_path, anny_checkpoint):
+    from dataclasses import replace
+
+    body, checkpoint = anny_checkpoint
+    full = load_checkpoint(save_checkpoint(tmp_path / "full.safetensors", checkpoint), body=body)
+    compact = load_checkpoint(save_checkpoint(tmp_path / "compact.safetensors", checkpoint, compact=True), body=body)
+    assert full.decoder_fingerprint == compact.decoder_fingerprint == checkpoint.decoder_fingerprint
+    other_books = replace(checkpoint, dictionary=Dictionary.random(2, body.vertex_count))
+    assert other_books.decoder_fingerprint == checkpoint.decoder_fingerprint  # codebooks stay compatible
+    state = dict(checkpoint.rgb_state, **{"lout.bias": checkpoint.rgb_state["lout.bias"] + 1e-6})
+    assert replace(checkpoint, rgb_state=state).decoder_fingerprint != checkpoint.decoder_fingerprint
+
+
 def test_round_trip(tmp_path, anny_checkpoint):
     body, checkpoint = anny_checkpoint
     path = save_checkpoint(tmp_path / "model.safetensors", checkpoint)

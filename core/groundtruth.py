@@ -173,19 +173,27 @@ def cached_ground_truth_steps(scan: Scan, body_vertices: np.ndarray | None = Non
         return cached
     start = time.perf_counter()
     truth = yield from ground_truth_steps(scan, count, body_vertices, body_faces, config)
-    meta["seconds"] = round(time.perf_counter() - start, 3)
+    seconds = round(time.perf_counter() - start, 3)
     root.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=root, prefix=".tmp-"))
     try:  # a failed or interrupted write (disk full, Ctrl-C) leaves no staging folder behind
         for name in ARRAYS:
             np.save(staging / f"{name}.npy", getattr(truth, name))
-        (staging / "meta.json").write_text(json.dumps(meta, indent=1))
+        (staging / "meta.json").write_text(json.dumps({**meta, "seconds": seconds}, indent=1))
         size = sum(f.stat().st_size for f in staging.iterdir())
         if size > budget_bytes:  # cannot happen with BYTES_PER_POINT right; refuse rather than overrun
             raise RuntimeError(f"ground-truth cache would take {size} bytes, over the {budget_bytes} budget")
         if folder.exists():
             shutil.rmtree(folder)
-        staging.rename(folder)
+        try:
+            staging.rename(folder)
+        except OSError:
+            # Another process sampling the same scan (a torchrun rank on a cold cache) renamed its
+            # entry into place since the check above: that entry is the same ground truth.
+            written = _read_entry(folder, meta)
+            if written is None:
+                raise
+            return written
     finally:
         shutil.rmtree(staging, ignore_errors=True)  # gone already once renamed
     return truth

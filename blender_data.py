@@ -265,7 +265,7 @@ def image_from_array(name: str, pixels: np.ndarray, float_buffer: bool = False,
     image = bpy.data.images.new(name, width, height, alpha=True, float_buffer=float_buffer)
     if float_buffer:
         image.colorspace_settings.is_data = True  # positions, not colours: no view transform
-    image.pixels.foreach_set(np.ascontiguousarray(pixels[::-1]).ravel())
+    set_image_pixels(image, pixels)
     image.use_fake_user = fake_user
     image[MADE_HERE] = True
     image.pack()
@@ -280,6 +280,11 @@ def image_to_array(image) -> np.ndarray:
     values = np.empty(width * height * 4, dtype=np.float32)
     image.pixels.foreach_get(values)
     return values.reshape(height, width, 4)[::-1].copy()
+
+
+def set_image_pixels(image, pixels: np.ndarray) -> None:
+    """Replace an image's pixels with (H, W, 4) values, row 0 at the top (image_to_array's inverse)."""
+    image.pixels.foreach_set(np.ascontiguousarray(np.asarray(pixels, np.float32)[::-1]).ravel())
 
 
 def camera_in_space(camera, space, render, resolution: int) -> tuple[np.ndarray, np.ndarray, float]:

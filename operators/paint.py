@@ -211,15 +211,15 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
                 error = progress.values.get("paint_error", error)
                 yield progress
 
-        used = {image.name: np.ascontiguousarray(view[::-1]).ravel() for image, view in zip(batch, read)}
+        used = {image.name: view for image, view in zip(batch, read)}
 
         def apply(context, result):
             texture, error = result
             avatars.by_name(name).write(model, texture=texture.cpu().numpy())
-            for image_name, pixels in used.items():  # the paint refitted: kept in the .blend, no longer new
+            for image_name, view in used.items():  # the paint refitted: kept in the .blend, no longer new
                 image = bpy.data.images.get(image_name)
                 if image is not None and image.get(RENDERED) is not None:
-                    image[RENDERED].pixels.foreach_set(pixels)  # as the refit read it (later strokes stay new)
+                    blender_data.set_image_pixels(image[RENDERED], view)  # as the refit read it (later strokes stay new)
                     image[RENDERED].pack()
                     image.pack()
             if error > REFIT_WARNING_ERROR:

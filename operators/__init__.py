@@ -6,7 +6,7 @@ from .add_body import EDITABLE_HUMANS_OT_add_body
 from .avatar import EDITABLE_HUMANS_OT_new_avatar, EDITABLE_HUMANS_OT_sample
 from .extract import EDITABLE_HUMANS_OT_export_surface, EDITABLE_HUMANS_OT_extract
 from .fit import EDITABLE_HUMANS_OT_fit, EDITABLE_HUMANS_OT_import_scan
-from .long_job import EDITABLE_HUMANS_OT_cancel_job
+from .long_job import EDITABLE_HUMANS_OT_cancel_job, stop_active_job
 from .paint import EDITABLE_HUMANS_OT_refit_texture, EDITABLE_HUMANS_OT_render_views, pack_painted_views
 from .swap import EDITABLE_HUMANS_OT_swap
 
@@ -32,6 +32,7 @@ def register() -> None:
 
 
 def unregister() -> None:
+    stop_active_job()
     if pack_painted_views in bpy.app.handlers.save_pre:
         bpy.app.handlers.save_pre.remove(pack_painted_views)
     unregister_classes(CLASSES)

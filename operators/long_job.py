@@ -17,6 +17,8 @@ from ..core.progress import Progress, Steps
 from .base import HardenedOperator, UserError
 
 ACTIVE_JOB: "Job | None" = None  # one long job at a time, drawn by the panels
+ACTIVE_TIMER: tuple | None = None  # (window manager, timer) polling it, for stop_active_job
+STOP_WAIT = 10.0  # s to let a cancelled job's current step end (a step is well under that)
 
 
 class Job:
@@ -69,6 +71,22 @@ class Job:
             self._done.set()
 
 
+def stop_active_job() -> None:
+    """Cancel the running job, wait for its step to end, and take its timer and progress bar
+    away: for the extension being disabled or updated, when Blender frees a modal operator
+    without calling its `cancel` (the worker ran on, the timer stayed, and a second job could
+    start beside it once the extension was back)."""
+    global ACTIVE_JOB, ACTIVE_TIMER
+    if ACTIVE_JOB is not None and not ACTIVE_JOB.done:
+        ACTIVE_JOB.cancel()
+        ACTIVE_JOB.wait(STOP_WAIT)
+    if ACTIVE_TIMER is not None:
+        window_manager, timer = ACTIVE_TIMER
+        window_manager.event_timer_remove(timer)
+        window_manager.progress_end()
+    ACTIVE_JOB = ACTIVE_TIMER = None
+
+
 def claim(label: str) -> None:
     """Refuse to start a second long job while one runs."""
     if ACTIVE_JOB is not None and not ACTIVE_JOB.done:
@@ -116,10 +134,11 @@ class LongJobOperator(HardenedOperator):
             steps, self._apply = self.prepare(context)
         except Exception as error:
             return self.fail(error)
-        global ACTIVE_JOB
+        global ACTIVE_JOB, ACTIVE_TIMER
         self._job = ACTIVE_JOB = Job(self.bl_label, steps).start()
         window_manager = context.window_manager
         self._timer = window_manager.event_timer_add(0.1, window=context.window)
+        ACTIVE_TIMER = (window_manager, self._timer)
         window_manager.modal_handler_add(self)
         window_manager.progress_begin(0.0, 1.0)
         return {"RUNNING_MODAL"}
@@ -128,6 +147,7 @@ class LongJobOperator(HardenedOperator):
         job = self._job
         if event.type == "ESC" and event.value == "PRESS":
             job.cancel()
+            return {"RUNNING_MODAL"}  # ours: it does not also stop playback or close a menu
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
         if job.progress is not None:
@@ -155,11 +175,14 @@ class LongJobOperator(HardenedOperator):
         if self._job is None:
             return
         self._job.cancel()
+        self._job.wait(STOP_WAIT)  # its step ends before Blender goes on (quitting tears Python down)
         self._finish_modal(context)
 
     def _finish_modal(self, context) -> None:
+        global ACTIVE_TIMER
         window_manager = context.window_manager
         window_manager.event_timer_remove(self._timer)
+        ACTIVE_TIMER = None
         window_manager.progress_end()
         if context.workspace is not None:
             context.workspace.status_text_set(None)

@@ -604,7 +604,7 @@ def test_cancel_leaves_everything_as_it_was(ops, installed, scan_path, monkeypat
         assert operator(**kwargs) == {"RUNNING_MODAL"}  # the modal handler now owns the operator
         job = long_job.ACTIVE_JOB
         assert job is started[-1]._job and not job.done
-        assert started[-1].modal(bpy.context, Event("ESC", "PRESS")) == {"PASS_THROUGH"}
+        assert started[-1].modal(bpy.context, Event("ESC", "PRESS")) == {"RUNNING_MODAL"}  # Esc is the job's
         esc_pressed.set()
         deadline = time.monotonic() + 120
         while (outcome := started[-1].modal(bpy.context, Event("TIMER"))) == {"RUNNING_MODAL"}:
@@ -618,9 +618,21 @@ def test_cancel_leaves_everything_as_it_was(ops, installed, scan_path, monkeypat
     esc_pressed.clear()
     assert ops.extract(**COARSE) == {"RUNNING_MODAL"}
     job = long_job.ACTIVE_JOB
-    started[-1].cancel(bpy.context)
-    esc_pressed.set()
-    assert job.wait(120) and job.cancelled and job.result is None and applied == []
+    threading.Timer(0.5, esc_pressed.set).start()
+    started[-1].cancel(bpy.context)  # returns once the job's step has ended
+    assert job.done and job.cancelled and job.result is None and applied == []
+    assert_unchanged(installed, before)
+    # The extension disabled mid-job (Blender then frees the operator without calling cancel):
+    # the job is stopped and its timer removed, so none runs on beside a new one.
+    esc_pressed.clear()
+    assert ops.extract(**COARSE) == {"RUNNING_MODAL"}
+    job = long_job.ACTIVE_JOB
+    assert long_job.ACTIVE_TIMER is not None
+    threading.Timer(0.5, esc_pressed.set).start()
+    long_job.stop_active_job()
+    assert job.done and job.cancelled and applied == []
+    assert long_job.ACTIVE_JOB is None and long_job.ACTIVE_TIMER is None
+    long_job.claim("Extract")  # free
     assert_unchanged(installed, before)
 
 

@@ -255,10 +255,12 @@ def read_codebook(body, kind: str) -> np.ndarray | None:
 # pixels bottom row first, RGBA.
 def image_from_array(name: str, pixels: np.ndarray, float_buffer: bool = False,
                      fake_user: bool = False) -> bpy.types.Image:
-    """A new packed image (saved inside the .blend) from (H, W, 3|4) values in [0, 1] (colour
-    images: sRGB values in a byte image) or any floats (float_buffer, linear, not colour).
-    `fake_user` keeps an image no material uses (paint views) in the saved file."""
-    pixels = np.asarray(pixels, np.float32)
+    """A new packed image (saved inside the .blend) from (H, W, 3|4) values in [0, 1] or uint8
+    0-255 (colour images: sRGB values in a byte image) or any floats (float_buffer, linear, not
+    colour). `fake_user` keeps an image no material uses (paint views) in the saved file."""
+    pixels = np.asarray(pixels)
+    # uint8 scaled in float32 (a float64 copy of an 8192^2 texture alone is 1.6 GB)
+    pixels = pixels.astype(np.float32) / 255 if pixels.dtype == np.uint8 else pixels.astype(np.float32, copy=False)
     height, width, channels = pixels.shape
     if channels == 3:
         pixels = np.concatenate([pixels, np.ones((height, width, 1), np.float32)], axis=2)

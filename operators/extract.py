@@ -62,7 +62,7 @@ class EDITABLE_HUMANS_OT_extract(LongJobOperator):
             avatar = avatars.by_name(name)
             data = blender_data.new_mesh(f"{name} Surface", skin.rest_vertices, mesh.faces, mesh.uv,
                                          None if mesh.has_texture else mesh.vertex_colors)
-            image = blender_data.image_from_array(f"{name} Texture", mesh.texture / 255.0) if mesh.has_texture else None
+            image = blender_data.image_from_array(f"{name} Texture", mesh.texture) if mesh.has_texture else None
             material = blender_data.surface_material(f"{name} Surface", image)
             surface = avatar.surface
             if surface is None:

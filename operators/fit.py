@@ -102,7 +102,7 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
             reference = bpy.data.objects.new(f"{path.stem} Scan", blender_data.new_mesh(
                 f"{path.stem} Scan", scan.vertices, scan.faces, scan.face_uvs,
                 None if scan.has_texture else scan.vertex_colors))
-            image = blender_data.image_from_array(f"{path.stem} Scan", scan.texture / 255.0) if scan.has_texture else None
+            image = blender_data.image_from_array(f"{path.stem} Scan", scan.texture) if scan.has_texture else None
             reference.data.materials.append(blender_data.surface_material(f"{path.stem} Scan", image))
             context.collection.objects.link(reference)
             reference.parent = avatar.armature

@@ -146,6 +146,22 @@ def test_updates_with_non_finite_gradients_are_skipped(scans, anny, tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(initial, weights(stuck)))
 
 
+def torchrun(*arguments: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """`torchrun --nproc_per_node 2 -m core train ARGUMENTS` on a free port (--standalone picks one:
+    a fixed port collides with runs beside it); stopped, and the test failed, past `timeout`."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    process = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                                "-m", "core", "train", *arguments], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        process.terminate()  # torchrun then stops its ranks (each in a session of its own), killing them after 30 s
+        out, err = process.communicate(timeout=90)
+        pytest.fail(f"torchrun did not end in {timeout} s:\n{out}{err}")
+    return subprocess.CompletedProcess(process.args, process.returncode, out, err)
+
+
 def test_torchrun_two_gloo_ranks_match_one_process(scans, anny, synth_dir, tmp_path):
     common = ["--data", str(synth_dir), "--steps", "3", "--batch-size", "2", "--points-per-scan", "1024",
               "--adversarial-from-epoch", "-1", "--budget-mb", "1"]
@@ -153,9 +169,7 @@ def test_torchrun_two_gloo_ranks_match_one_process(scans, anny, synth_dir, tmp_p
     single = subprocess.run([sys.executable, "-m", "core", "train", "--out", str(tmp_path / "one"), *common],
                             cwd=ROOT, env=env, capture_output=True, text=True)
     assert single.returncode == 0, single.stdout + single.stderr
-    ddp = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-                          "--master_port", "29517", "-m", "core", "train", "--out", str(tmp_path / "two"), *common],
-                         cwd=ROOT, env=env, capture_output=True, text=True)
+    ddp = torchrun("--out", str(tmp_path / "two"), *common)
     assert ddp.returncode == 0, ddp.stdout + ddp.stderr
     assert "all 2 replicas hold identical weights" in ddp.stdout
     assert "x 2" in ddp.stdout and "x 1" in single.stdout

@@ -82,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
         f"({trainer.steps_per_epoch}/epoch), preset '{config.preset}', on {device} x {distributed.world}")
     bar = _progress_bar(total, trainer.step) if distributed.is_main else None
     stop = StopRequest()
+    together = False  # the ranks leave together (finished or stopped), so they can meet at a barrier
     try:
         with stop:
             for progress in trainer.run(total):
@@ -91,9 +92,11 @@ def run(args: argparse.Namespace) -> int:
                 elif distributed.is_main and progress.step % config.log_every == 0:
                     say(str(progress), flush=True)
                 if trainer.on_any_rank(stop.requested):  # between steps, where the state is whole
+                    together = True
                     if distributed.is_main:
                         say(f"\nStopped at step {trainer.step}: saved {trainer.save()}; continue with --resume")
                     return 130
+        together = True
     except KeyboardInterrupt:  # a second Ctrl-C or SIGTERM: at once, mid-step, so nothing is saved
         if distributed.is_main:
             say(f"\nInterrupted during step {trainer.step + 1}: nothing saved; --resume continues from the "
@@ -108,10 +111,13 @@ def run(args: argparse.Namespace) -> int:
         if distributed.is_main:
             write_log(args.out / "log.csv", trainer.history)
         if distributed.world > 1:
-            # Leaving with a live gloo group can abort a rank at interpreter exit.
+            # Leaving with a live gloo group can abort a rank at interpreter exit. After an error
+            # on one rank the others may wait in a collective: a barrier would hang until the
+            # timeout, while closing the group makes their collective fail at once.
             import torch.distributed as dist
 
-            dist.barrier()
+            if together:
+                dist.barrier()
             dist.destroy_process_group()
     say(f"Done: {args.out / 'model.safetensors'}")
     return 0

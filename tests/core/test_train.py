@@ -191,6 +191,21 @@ def test_torchrun_two_gloo_ranks_match_one_process(scans, anny, synth_dir, tmp_p
         assert 0 < moved <= 3 * 3 * config.lr_decoder, (name, moved)
 
 
+def test_a_rank_that_fails_mid_run_ends_the_torchrun_job(synth_dir, tmp_path):
+    # Rank 0 cannot save its first checkpoint (a folder stands at the state's temporary name)
+    # while rank 1 goes on to the next step's collective: rank 0 must leave without a barrier
+    # that rank 1 never reaches (a hang until gloo's 30-minute timeout), ending the job at once.
+    run = tmp_path / "run"
+    (run / ".train_state.pt.partial").mkdir(parents=True)
+    options = tmp_path / "options.json"
+    options.write_text('{"checkpoint_every": 1}')
+    failed = torchrun("--data", str(synth_dir), "--out", str(run), "--config", str(options), "--steps", "3",
+                      "--batch-size", "2", "--points-per-scan", "512", "--adversarial-from-epoch", "-1",
+                      "--budget-mb", "1", timeout=120)
+    assert failed.returncode != 0
+    assert f"error: [Errno 21] Is a directory: '{run / '.train_state.pt.partial'}'" in failed.stderr, failed.stderr
+
+
 def test_sigterm_stops_after_a_whole_step_that_resumes(synth_dir, tmp_path):
     """SIGTERM (a cluster's time limit) mid-run: the step under way finishes, is saved, exit 130."""
     import signal

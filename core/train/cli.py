@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from ..body import load_body
     from ..progress import run_steps
     from .data import load_training_scans
-    from .trainer import STATE_FILE, Trainer, TrainingDiverged, init_distributed, resume_path
+    from .trainer import STATE_FILE, Trainer, TrainingDiverged, init_distributed, resume_path, resumed_config_changes
 
     # Every option is checked before the scans load (minutes) and training starts (hours).
     device = parse_device(args.device)
@@ -59,13 +59,18 @@ def run(args: argparse.Namespace) -> int:
                          "--steps of 1 or more")
     if args.budget_mb is not None and not args.budget_mb > 0:
         raise ValueError(f"--budget-mb must be > 0 (MiB of ground truth per scan), got {args.budget_mb}")
+    changes = []
     if args.resume:
         state = load_state(resume_path(args.out), device)
+        changes = resumed_config_changes(state.get("config", {}), config)
     elif (args.out / STATE_FILE).exists():
         raise ValueError(f"--out {args.out} already holds a run ({STATE_FILE}): pass --resume to continue it, "
                          f"or choose another --out")
     prepare_output(args.out, "--out", folder=True)
     say = print if distributed.is_main else (lambda *a, **k: None)
+    if changes:
+        say(f"warning: resuming with options changed since the run was saved: {', '.join(changes)}; it goes on "
+            f"with the new values", file=sys.stderr)
     body = load_body("anny")
     say(f"Loading scans from {args.data} ...", flush=True)
     budget = {"budget_mb": args.budget_mb} if args.budget_mb is not None else {}

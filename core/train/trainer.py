@@ -38,6 +38,9 @@ from .render import approximate_joints, finite_difference_normals, march, patch_
 STATE_FILE = "train_state.pt"
 MODEL_FILE = "model.safetensors"
 MAX_SKIPPED_IN_A_ROW = 10  # updates with a non-finite loss or gradients skipped before training stops
+# Options that set the shape of saved tensors (the discriminators' layers follow the patch size):
+# a run resumes only with the values it was saved with.
+SHAPE_OPTIONS = ("patch_size",)
 
 log = logging.getLogger(__name__)
 
@@ -423,6 +426,8 @@ class Trainer:
         }
 
     def load_state_dict(self, state: dict) -> None:
+        """Continue a saved run with this trainer's config (ValueError if it changes SHAPE_OPTIONS)."""
+        resumed_config_changes(state.get("config", {}), self.config)
         names = [s.name for s in self.scans]
         if state["scans"] != names:
             raise ValueError(
@@ -439,6 +444,9 @@ class Trainer:
         self.colour_discriminator.load_state_dict(state["discriminators"][0])
         self.normal_discriminator.load_state_dict(state["discriminators"][1])
         self.discriminator_optimizer.load_state_dict(state["discriminator_optimizer"])
+        for optimizer in (self.optimizer, self.discriminator_optimizer):
+            for group in optimizer.param_groups:  # Adam restored the saved run's betas (the rates follow the step)
+                group["betas"] = self.config.betas
         self.path_length.load_state_dict(state["path_length"])
         self.history = list(state["history"])
 
@@ -479,6 +487,20 @@ def _box_interval(origins, directions, low, high) -> tuple[torch.Tensor, torch.T
     near = torch.minimum(t0, t1).max(dim=1).values.clamp_min(0.0)
     far = torch.maximum(t0, t1).min(dim=1).values
     return near, torch.maximum(far, near)
+
+
+def resumed_config_changes(saved: dict, config: TrainConfig) -> list[str]:
+    """The options `config` changes from those a run was saved with ("batch_size 4 -> 2"); a
+    ValueError if one of them sets the shape of saved tensors."""
+    changed = {name: (saved[name], value) for name, value in config.to_dict().items()
+               if name in saved and saved[name] != value}
+    for name in SHAPE_OPTIONS:
+        if name in changed:
+            old, new = changed[name]
+            raise ValueError(f"--resume: the run was saved with {name} {old}, this one has {new}: {name} sets the "
+                             f"shape of saved weights, so resume with {name} {old} (--config) or start a new run "
+                             f"without --resume")
+    return [f"{name} {old} -> {new}" for name, (old, new) in changed.items()]
 
 
 def resume_path(out_dir: str | Path) -> Path:

@@ -12,7 +12,7 @@ import torch
 from core.progress import run_steps
 from core.train.config import load_config
 from core.train.data import load_training_scans
-from core.train.trainer import MAX_SKIPPED_IN_A_ROW, Trainer, TrainingDiverged
+from core.train.trainer import MAX_SKIPPED_IN_A_ROW, Trainer, TrainingDiverged, resumed_config_changes
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = dict(points_per_scan=2048, batch_size=2, checkpoint_every=10_000, adversarial_from_epoch=None)
@@ -121,6 +121,22 @@ def test_learning_rates_follow_the_decay_schedule_after_a_resume(scans, anny, tm
     assert [record["lr_decoder"] for record in resumed.history[-3:]] == [config.lr_decoder * config.lr_scale(s) for s in (4, 5, 6)]
     with pytest.raises(ValueError, match="lr_half_life_steps must be >= 1"):
         load_config(lr_decay_from_step=0, lr_half_life_steps=0)
+
+
+def test_a_resume_takes_the_new_betas_and_refuses_another_patch_size(scans, anny, tmp_path):
+    # Adam's load_state_dict restores the saved betas: a run resumed under other betas (the paper
+    # preset's) must use them; a patch size changes the discriminators' shapes.
+    run_steps(Trainer(scans, anny, load_config(**SMALL), tmp_path).run(1))
+    state = torch.load(tmp_path / "train_state.pt", weights_only=False)
+    resumed = Trainer(scans, anny, load_config(**SMALL, betas=(0.0, 0.99)), tmp_path)
+    resumed.load_state_dict(state)
+    for optimizer in (resumed.optimizer, resumed.discriminator_optimizer):
+        assert [group["betas"] for group in optimizer.param_groups] == [(0.0, 0.99)] * len(optimizer.param_groups)
+    assert resumed_config_changes(state["config"], resumed.config) == ["betas (0.5, 0.999) -> (0.0, 0.99)"]
+    other_patches = Trainer(scans, anny, load_config(**SMALL, patch_size=16), tmp_path)
+    with pytest.raises(ValueError, match="the run was saved with patch_size 32, this one has 16: patch_size sets the "
+                                         "shape of saved weights, so resume with patch_size 32"):
+        other_patches.load_state_dict(state)
 
 
 def test_updates_with_non_finite_gradients_are_skipped(scans, anny, tmp_path):

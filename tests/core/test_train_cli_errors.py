@@ -154,3 +154,36 @@ def test_a_state_copied_into_a_new_folder_resumes_there(synth_dir, tmp_path, cap
     assert torch.load(branch / "train_state.pt", weights_only=False)["step"] == 2
     assert main(["train", "--data", str(synth_dir), "--out", str(first), *SMALL]) == 2
     assert "pass --resume to continue it" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def saved_run(synth_dir, tmp_path_factory):
+    """The train_state.pt of a real one-step run with SMALL's options."""
+    out = tmp_path_factory.mktemp("saved") / "run"
+    assert main(["train", "--data", str(synth_dir), "--out", str(out), *SMALL]) == 0
+    return out / "train_state.pt"
+
+
+def resumable(saved_run, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(saved_run, run)
+    return run
+
+
+def test_a_resume_with_another_patch_size_is_refused_before_the_scans_load(saved_run, tmp_path, capsys,
+                                                                             refuse_loading):
+    resumable(saved_run, tmp_path)
+    path = tmp_path / "options.json"
+    path.write_text('{"patch_size": 16}')
+    message = train_error(capsys, tmp_path, "--resume", *SMALL, "--steps", "2", "--config", str(path))
+    assert "--resume: the run was saved with patch_size 32, this one has 16" in message
+
+
+def test_a_resume_with_changed_options_names_them(saved_run, synth_dir, tmp_path, capsys):
+    run = resumable(saved_run, tmp_path)
+    assert main(["train", "--data", str(synth_dir), "--out", str(run), "--resume", *SMALL, "--steps", "2",
+                 "--batch-size", "1", "--seed", "4"]) == 0
+    warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning:")]
+    assert warnings == ["warning: resuming with options changed since the run was saved: batch_size 2 -> 1, seed 0 -> 4; "
+                        "it goes on with the new values"]

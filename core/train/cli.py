@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 import signal
 import sys
 from pathlib import Path
@@ -63,6 +64,13 @@ def run(args: argparse.Namespace) -> int:
     if args.resume:
         state = load_state(resume_path(args.out), device)
         changes = resumed_config_changes(state.get("config", {}), config)
+        done, scan_count = int(state["step"]), len(state["scans"])
+        total = args.steps if args.steps is not None else config.epochs * math.ceil(scan_count / config.batch_size)
+        if total <= done:
+            given = f"--steps {args.steps}" if args.steps is not None else \
+                f"{config.epochs} epochs of {scan_count} scans ({total} steps)"
+            raise ValueError(f"--resume: the run in {args.out} is already at step {done}, so {given} trains nothing: "
+                             f"pass --steps {done + 1} or more (the total, resumed steps included)")
     elif (args.out / STATE_FILE).exists():
         raise ValueError(f"--out {args.out} already holds a run ({STATE_FILE}): pass --resume to continue it, "
                          f"or choose another --out")
@@ -151,7 +159,7 @@ def load_state(path: Path, device: torch.device) -> dict:
     except Exception as error:  # torch and pickle raise many types for a truncated or foreign file
         raise ValueError(f"--resume: {path} is not a readable training state ({str(error).split('. ')[0]}); it may "
                          f"be truncated: restore it, or start again without --resume into another --out") from error
-    if not isinstance(state, dict) or "step" not in state:
+    if not isinstance(state, dict) or not {"step", "scans"} <= state.keys():
         raise ValueError(f"--resume: {path} is not a training state saved by `python -m core train`; restore it, "
                          f"or start again without --resume into another --out")
     return state

@@ -171,6 +171,17 @@ def resumable(saved_run, tmp_path):
     return run
 
 
+def test_a_resume_that_would_train_nothing_is_refused(saved_run, tmp_path, capsys, refuse_loading):
+    run = resumable(saved_run, tmp_path)
+    saved = (run / "train_state.pt").read_bytes()
+    assert f"--resume: the run in {run} is already at step 1, so --steps 1 trains nothing: pass --steps 2 or more" \
+           in train_error(capsys, tmp_path, "--resume", *SMALL)
+    epochs = [*SMALL[2:], "--epochs", "1"]  # no --steps: 1 epoch of 2 scans in batches of 2
+    assert "already at step 1, so 1 epochs of 2 scans (1 steps) trains nothing" in train_error(
+        capsys, tmp_path, "--resume", *epochs)
+    assert (run / "train_state.pt").read_bytes() == saved and sorted(p.name for p in run.iterdir()) == ["train_state.pt"]
+
+
 def test_a_resume_with_another_patch_size_is_refused_before_the_scans_load(saved_run, tmp_path, capsys,
                                                                              refuse_loading):
     resumable(saved_run, tmp_path)

@@ -90,6 +90,9 @@ def run(args: argparse.Namespace) -> int:
     if args.resume:
         trainer.load_state_dict(state)
         say(f"Resumed at step {trainer.step}")
+    if config.adversarial_from_epoch is not None and len(trainer.geometry) < 2:
+        say(f"The 2D stage (adversarial_from_epoch {config.adversarial_from_epoch}) stays off: it renders avatars "
+            f"sampled from the dictionary's PCA, which needs scans of 2 or more subjects, and {args.data} has 1")
     total = args.steps if args.steps is not None else config.epochs * trainer.steps_per_epoch
     say(f"Training {len(scans)} scans of {len(trainer.geometry)} subjects, {total} steps "
         f"({trainer.steps_per_epoch}/epoch), preset '{config.preset}', on {device} x {distributed.world}")

@@ -198,3 +198,13 @@ def test_a_resume_with_changed_options_names_them(saved_run, synth_dir, tmp_path
     warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning:")]
     assert warnings == ["warning: resuming with options changed since the run was saved: batch_size 2 -> 1, seed 0 -> 4; "
                         "it goes on with the new values"]
+
+
+def test_a_one_subject_dataset_says_the_2d_stage_stays_off(synth_dir, tmp_path, capsys):
+    # The official preset turns the 2D stage on from epoch 10; it needs 2 or more subjects.
+    small = SMALL[:6] + SMALL[8:]  # no --adversarial-from-epoch
+    assert "--adversarial-from-epoch" not in small
+    assert main(["train", "--data", str(synth_dir), "--out", str(tmp_path / "run"), *small]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if "2D stage" in line]
+    assert lines == [f"The 2D stage (adversarial_from_epoch 10) stays off: it renders avatars sampled from the "
+                     f"dictionary's PCA, which needs scans of 2 or more subjects, and {synth_dir} has 1"]

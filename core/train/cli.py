@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import os
 import signal
 import sys
 from pathlib import Path
@@ -47,10 +48,7 @@ def run(args: argparse.Namespace) -> int:
     from .trainer import STATE_FILE, Trainer, TrainingDiverged, init_distributed, resume_path, resumed_config_changes
 
     # Every option is checked before the scans load (minutes) and training starts (hours).
-    device = parse_device(args.device)
-    distributed = init_distributed(device)
-    if device.type == "cuda" and distributed.world > 1:
-        device = torch.device("cuda", distributed.rank % torch.cuda.device_count())
+    device = process_device(parse_device(args.device))
     overrides = {name: getattr(args, name) for name in FLAG_OPTIONS if getattr(args, name) is not None}
     config = load_config(args.config, args.preset, **overrides)
     if args.steps is not None and args.steps < 1:
@@ -60,6 +58,11 @@ def run(args: argparse.Namespace) -> int:
                          "--steps of 1 or more")
     if args.budget_mb is not None and not args.budget_mb > 0:
         raise ValueError(f"--budget-mb must be > 0 (MiB of ground truth per scan), got {args.budget_mb}")
+    world = int(os.environ.get("WORLD_SIZE", "1"))  # torchrun's process count
+    if world > config.batch_size:
+        raise ValueError(f"batch_size {config.batch_size} is global, split over the {world} processes torchrun "
+                         f"starts: {world - config.batch_size} would have no scan and idle; pass --batch-size {world} "
+                         f"or more, or start at most {config.batch_size} processes (torchrun --nproc_per_node)")
     changes = []
     if args.resume:
         state = load_state(resume_path(args.out), device)
@@ -75,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {args.out} already holds a run ({STATE_FILE}): pass --resume to continue it, "
                          f"or choose another --out")
     prepare_output(args.out, "--out", folder=True)
+    distributed = init_distributed(device)
     say = print if distributed.is_main else (lambda *a, **k: None)
     if changes:
         say(f"warning: resuming with options changed since the run was saved: {', '.join(changes)}; it goes on "
@@ -153,6 +157,26 @@ def parse_device(text: str) -> torch.device:
         raise ValueError(f"--device {text}: this machine has {torch.cuda.device_count()} CUDA device(s), "
                          f"cuda:0 to cuda:{torch.cuda.device_count() - 1}; use one of them or --device auto")
     return torch.device(text)
+
+
+def process_device(device: torch.device) -> torch.device:
+    """This process's device, made current (NCCL and bare "cuda" tensors use the current one).
+    Under torchrun each of the LOCAL_WORLD_SIZE processes on a machine takes GPU LOCAL_RANK."""
+    if device.type != "cuda":
+        return device
+    local_world, count = int(os.environ.get("LOCAL_WORLD_SIZE", "1")), torch.cuda.device_count()
+    if local_world > 1:
+        if local_world > count:
+            raise ValueError(f"torchrun starts {local_world} processes on this machine, which has {count} CUDA "
+                             f"device(s): pass --nproc_per_node {count} or less (one process per GPU), or --device cpu")
+        if device.index is not None:
+            raise ValueError(f"--device {device}: under torchrun each process takes the GPU of its LOCAL_RANK; pass "
+                             f"--device cuda or auto (CUDA_VISIBLE_DEVICES picks the GPUs)")
+        device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))
+    elif device.index is None:
+        device = torch.device("cuda", torch.cuda.current_device())
+    torch.cuda.set_device(device)
+    return device
 
 
 def load_state(path: Path, device: torch.device) -> dict:

@@ -208,3 +208,22 @@ def test_a_one_subject_dataset_says_the_2d_stage_stays_off(synth_dir, tmp_path, 
     lines = [line for line in capsys.readouterr().out.splitlines() if "2D stage" in line]
     assert lines == [f"The 2D stage (adversarial_from_epoch 10) stays off: it renders avatars sampled from the "
                      f"dictionary's PCA, which needs scans of 2 or more subjects, and {synth_dir} has 1"]
+
+
+def test_more_processes_than_the_batch_are_refused_before_joining(tmp_path, capsys, monkeypatch, refuse_loading):
+    monkeypatch.setenv("WORLD_SIZE", "3")  # as torchrun --nproc_per_node 3 sets it
+    assert "batch_size 2 is global, split over the 3 processes torchrun starts: 1 would have no scan and idle; pass " \
+           "--batch-size 3 or more, or start at most 2 processes" in train_error(capsys, tmp_path, *SMALL)
+
+
+def test_each_torchrun_process_needs_its_own_gpu(tmp_path, capsys, monkeypatch, refuse_loading):
+    # No GPU here: the checks that come before any CUDA call, under torchrun's variables.
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    assert "torchrun starts 2 processes on this machine, which has 1 CUDA device(s): pass --nproc_per_node 1 or " \
+           "less" in train_error(capsys, tmp_path, "--device", "cuda")
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    assert "--device cuda:0: under torchrun each process takes the GPU of its LOCAL_RANK; pass --device cuda or " \
+           "auto" in train_error(capsys, tmp_path, "--device", "cuda:0")

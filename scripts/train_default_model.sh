@@ -17,25 +17,35 @@ mkdir -p "$WORK"
 # 2. Base stage: official preset (its 2D stage starts at epoch 10), 4096 points per scan and
 #    step to fit a CPU time budget.
 COMMON="--data $WORK/train --preset official --points-per-scan 4096 --batch-size 4 --seed 0"
-# A rerun (after a failure or Ctrl-C) continues each stage from its saved state.
-resume() { if [ -f "$1/train_state.pt" ]; then echo --resume; fi; }
-$PY -m core train $COMMON --out "$WORK/run_base" --steps "$STEPS_BASE" $(resume "$WORK/run_base")
+# A rerun (after a failure or Ctrl-C) continues each stage from its saved state and skips a
+# stage already at its step (train refuses a --resume that would train nothing).
+step_of() { $PY -c 'import sys, torch; print(torch.load(sys.argv[1], weights_only=False)["step"])' "$1/train_state.pt"; }
+train_to() {  # train_to STEPS RUN [options]: train RUN up to STEPS steps in all
+  steps=$1 run=$2
+  shift 2
+  if [ -f "$run/train_state.pt" ]; then
+    done_steps=$(step_of "$run")  # a state that cannot be read stops the script (set -e)
+    [ "$done_steps" -lt "$steps" ] || return 0
+    set -- --resume "$@"
+  fi
+  $PY -m core train $COMMON --out "$run" --steps "$steps" "$@"
+}
+train_to "$STEPS_BASE" "$WORK/run_base"
 # 3. Ablation: the same state continued with the 2D stage (every 4th step) and without it.
 TOTAL=$((STEPS_BASE + STEPS_MORE))
 for branch in adv no_adv; do
   mkdir -p "$WORK/run_$branch"
   [ -f "$WORK/run_$branch/train_state.pt" ] || cp "$WORK/run_base/train_state.pt" "$WORK/run_$branch/train_state.pt"
 done
-$PY -m core train $COMMON --out "$WORK/run_adv" --resume --steps "$TOTAL" --adversarial-from-epoch 0 &
+train_to "$TOTAL" "$WORK/run_adv" --adversarial-from-epoch 0 &
 adv=$!
-$PY -m core train $COMMON --out "$WORK/run_no_adv" --resume --steps "$TOTAL" --adversarial-from-epoch -1
+train_to "$TOTAL" "$WORK/run_no_adv" --adversarial-from-epoch -1
 wait "$adv"  # a failed branch stops the script (a bare wait returns 0)
 # 4. Long stage: the branch with the 2D stage continued (same preset and options), with a
 #    learning-rate decay at its end.
 mkdir -p "$WORK/run_long"
 [ -f "$WORK/run_long/train_state.pt" ] || cp "$WORK/run_adv/train_state.pt" "$WORK/run_adv/log.csv" "$WORK/run_long/"
-$PY -m core train $COMMON --out "$WORK/run_long" --resume --steps "$STEPS_LONG" \
-  --lr-decay-from-step "$DECAY_FROM" --lr-half-life-steps "$HALF_LIFE"
+train_to "$STEPS_LONG" "$WORK/run_long" --lr-decay-from-step "$DECAY_FROM" --lr-half-life-steps "$HALF_LIFE"
 # 5. The shipped file: 3 dictionary entries + PCA statistics, int8.
 $PY scripts/export_model.py "$WORK/run_long/model.safetensors" models/default.safetensors --entries 3
 # 6. Figures.

@@ -34,7 +34,7 @@ import torch
 
 from .body.base import BodyModel, RestPose
 from .progress import Progress, Steps, run_steps
-from .scan.io import UNIT_SCALE, detect_units, signed_volume
+from .scan.io import UNIT_SCALE, Scan, clean_scan, detect_units
 
 # The bones registration moves, per body kind; all other bones keep their initial local pose.
 MAJOR_BONES = {
@@ -315,10 +315,18 @@ def _prepare_scan(vertices: np.ndarray, faces: np.ndarray, notes: list[str],
     from scipy.sparse.csgraph import connected_components
 
     corners = vertices[faces]
-    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    area = 0.5 * np.linalg.norm(cross, axis=1)
+    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
     if area.sum() <= 0:
         raise RegistrationError("the scan's triangles have no area (all degenerate): re-export or repair the mesh")
+    # The rule of every scan loader: degenerate triangles dropped, and an inside-out scan (clearly
+    # negative volume about its centre: an open scan's volume about the origin says nothing) turned
+    # by its faces, so that the diagnostics' signs agree with the normals of the energy.
+    cleaned = clean_scan(Scan(vertices, faces))
+    vertices, faces = cleaned.vertices, cleaned.faces
+    notes.extend(cleaned.notes)
+    corners = vertices[faces]
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
     # Several person-sized pieces: several people (registering one would silently drop the others).
     graph = coo_matrix((np.ones(faces.size), (faces.ravel(), np.roll(faces, 1, axis=1).ravel())),
                        shape=(len(vertices), len(vertices)))
@@ -333,13 +341,9 @@ def _prepare_scan(vertices: np.ndarray, faces: np.ndarray, notes: list[str],
         raise RegistrationError(
             f"the scan holds {people} separate person-sized parts: it looks like several people; "
             "crop it to one person before registering")
-    # Outward normals: a closed scan with inward-facing triangles has negative volume.
     edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
     _, edge_count = np.unique(edges, axis=0, return_counts=True)
     closed = bool((edge_count == 2).all())
-    if signed_volume(vertices, faces) < 0:
-        cross = -cross
-        notes.append("the scan's triangles face inwards; their orientation was flipped for registration")
     if not closed:
         notes.append("the scan is not closed (holes or a partial scan): best effort, the body is only "
                      "kept inside where the scan has a surface nearby")

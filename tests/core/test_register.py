@@ -82,11 +82,65 @@ def test_refuses_a_sphere(body):
         register(sphere.vertices, sphere.faces, body)
 
 
+def _cut(vertices, faces, keep):
+    """The faces `keep` as a mesh of their own (only the vertices they use), like a partial scan file."""
+    used, inverse = np.unique(faces[keep], return_inverse=True)
+    return vertices[used], inverse.reshape(-1, 3)
+
+
+def _start(body, truth) -> Registration:
+    return Registration("anny", truth["shape"], truth["rotations"], np.zeros((len(body.bone_names), 3)),
+                        truth["vertices"], truth["joints"])
+
+
+def _refine(scan_vertices, scan_faces, body, truth, shift=(0.0, 0.0, 0.0)):
+    """A short pose-only fit from the true parameters (the body moved by `shift`): what a scan's
+    preparation does to the fit."""
+    start = _start(body, truth)
+    # The root's local translation that moves the whole body by `shift`.
+    start.translations[0] = body.rest(truth["shape"]).bone_matrices[0][:3, :3].T @ np.asarray(shift)
+    options = RegisterOptions(init_pose="params", init_params=start, fit_shape=False, iterations=(0, 0, 20))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = register(scan_vertices, scan_faces, body, options)
+    return result, " ".join(str(w.message) for w in caught)
+
+
 def test_refuses_two_people_side_by_side(body, walking):
     vertices, faces, _ = walking
     pair = np.concatenate([vertices, vertices + [0.9, 0.0, 0.0]])
     with pytest.raises(RegistrationError, match="several people"):
         register(pair, np.concatenate([faces, faces + len(vertices)]), body)
+
+
+@pytest.mark.parametrize("soles", [True, False], ids=["closed", "without_soles"])
+def test_an_inside_out_scan_is_turned_with_its_faces(body, walking, soles):
+    # Without soles (a scan standing on the floor) the scan is open: the diagnostics' signs then come
+    # from the faces' pseudonormals, which only turned faces get right.
+    vertices, faces, truth = walking
+    if not soles:
+        vertices, faces = _cut(vertices, faces, vertices[faces][:, :, 2].max(1) > vertices[:, 2].min() + 0.01)
+    result, messages = _refine(vertices, faces[:, ::-1], body, truth)
+    assert "inwards" in messages
+    # The diagnostics' winding numbers see the turned faces: the body is inside, no false warning.
+    assert result.diagnostics["inside_fraction"] > 0.9 and "pokes out" not in messages, messages
+    assert np.linalg.norm(result.vertices - truth["vertices"], axis=1).mean() < 0.02
+
+
+def test_a_front_only_scan_away_from_the_origin_keeps_its_orientation(body, walking):
+    # The front half of the scan (the body faces -Y), 0.5 m behind the origin: an open surface whose
+    # signed volume about the origin is negative though every triangle faces outwards.
+    vertices, faces, truth = walking
+    front, front_faces = _cut(vertices, faces, vertices[faces].mean(1)[:, 1] < vertices[:, 1].mean())
+    shift = np.array([0.0, 0.5, 0.0])
+    moved, messages = _refine(front + shift, front_faces, body, truth, shift)
+    assert "inwards" not in messages and "not closed" in messages
+    # The fit does not depend on where the origin is: the same as at the origin, moved.
+    at_origin, _ = _refine(front, front_faces, body, truth)
+    np.testing.assert_allclose(moved.vertices, at_origin.vertices + shift, atol=1e-6)
+    # A front-only scan leaves the depth loosely held (~6 cm off after this short fit from the truth).
+    error = np.linalg.norm(moved.vertices - (truth["vertices"] + shift), axis=1).mean()
+    assert error < 0.1, f"mean vertex error {100 * error:.2f} cm; {messages}"
 
 
 def test_refuses_a_scan_of_unknown_units(body, walking):

@@ -113,9 +113,16 @@ def z_up_to_y_up(points):
     return turned
 
 
+def robust_extents(vertices: np.ndarray) -> np.ndarray:
+    """(3,) extents of the middle 98% of the vertices along each axis: a few stray vertices
+    (floaters, scanner noise far away) do not count, a person's size barely changes."""
+    low, high = np.percentile(vertices, [1.0, 99.0], axis=0)
+    return high - low
+
+
 def detect_units(vertices: np.ndarray, name: str) -> str:
-    """Metres, centimetres or millimetres from the largest extent of a human-sized scan."""
-    extent = float(np.ptp(vertices, axis=0).max())
+    """Metres, centimetres or millimetres from the largest (robust) extent of a human-sized scan."""
+    extent = float(robust_extents(vertices).max())
     if 0.2 <= extent <= 3.0:
         return "m"
     if 30.0 <= extent < 300.0:
@@ -176,21 +183,23 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
     if not np.isfinite(vertices).all():
         bad = int((~np.isfinite(vertices).all(axis=1)).sum())
         raise ValueError(f"{path}: {bad} vertices are NaN or infinite; repair the file before use")
+    # Repairs first, in the file's units: vertices no triangle uses must not count for the units.
+    scan = clean_scan(Scan(vertices, faces, uvs, texture, colors, path, notes))
     if units == "auto":
-        units = detect_units(vertices, str(path))
+        units = detect_units(scan.vertices, str(path))
         if units != "m":
             _warn(notes, f"{path}: scan looks like it is in {units} (largest extent "
-                         f"{np.ptp(vertices, axis=0).max():g}); converted to metres")
+                         f"{robust_extents(scan.vertices).max():g}); converted to metres")
     if units not in UNIT_SCALE:
         raise ValueError(f"units must be 'auto', 'm', 'cm' or 'mm', not {units!r}")
-    vertices = to_engine_frame(vertices, up, UNIT_SCALE[units])
-    extent = np.ptp(vertices, axis=0)
+    scan.vertices = to_engine_frame(scan.vertices, up, UNIT_SCALE[units])
+    scan.file_units = units
+    extent = robust_extents(scan.vertices)
     if up == "y" and extent[2] < 0.5 * extent.max():  # a standing person read with the wrong up axis lies down
         _warn(notes, f"{path}: read Y up, the scan lies on its side (height {extent[2]:.2f} m of a "
                      f"{extent.max():.2f} m extent): if the file is Z up, read it with up='z' (--up z; "
                      f"for evaluate's --pred, --pred-up z)")
-    scan = Scan(vertices, faces, uvs, texture, colors, path, notes, units)
-    return clean_scan(scan)
+    return scan
 
 
 def _colours_as_visual(mesh) -> None:
@@ -319,8 +328,9 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
 
 
 def clean_scan(scan: Scan) -> Scan:
-    """Refuse empty meshes and bad indices; drop degenerate triangles and turn an inside-out scan
-    (inward triangles, as after a mirrored export) outwards, with a warning."""
+    """Refuse empty meshes and bad indices; drop degenerate triangles and the vertices no triangle
+    uses, and turn an inside-out scan (inward triangles, as after a mirrored export) outwards, with
+    a warning. Frame and units do not matter (the inside-out test is rotation- and scale-free)."""
     name = str(scan.source) if scan.source else "scan"
     if len(scan.faces) == 0 or len(scan.vertices) < 3:
         raise ValueError(f"{name}: the mesh is empty ({len(scan.vertices)} vertices, {len(scan.faces)} faces): "
@@ -339,6 +349,14 @@ def clean_scan(scan: Scan) -> Scan:
         scan.faces = scan.faces[~bad]
         if scan.face_uvs is not None:
             scan.face_uvs = scan.face_uvs[~bad]
+    used = np.zeros(len(scan.vertices), bool)
+    used[scan.faces.ravel()] = True
+    if not used.all():  # PLY and glTF keep them (OBJ loading drops them); colours go with them
+        _warn(scan.notes, f"{name}: dropped {int((~used).sum())} vertices that no triangle uses")
+        scan.faces = (np.cumsum(used) - 1)[scan.faces]
+        scan.vertices = scan.vertices[used]
+        if scan.vertex_colors is not None:
+            scan.vertex_colors = scan.vertex_colors[used]
     # Inward triangles would make every sign wrong (the winding number is -1 inside). Only a clearly
     # negative volume counts: an open or partial scan's volume says little about its orientation.
     box = float(np.prod(np.ptp(scan.vertices, axis=0)))

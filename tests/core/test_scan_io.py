@@ -361,3 +361,31 @@ def test_broken_files_in_a_dataset_are_named_by_their_full_path(synth_dir, tmp_p
     body.write_text(body.read_text()[:500])  # cut off in the middle of a vertex line
     with refused(body, "a vertex line of the registered body is broken"):
         load_body_mesh(body)
+
+
+def test_units_ignore_unreferenced_vertices_and_stray_floaters(tmp_path):
+    """A 1.8 m capsule stays in metres beside a vertex no triangle uses or a small floater 40
+    units away; the vertices dropped take their colours with them."""
+    import trimesh
+
+    capsule = trimesh.creation.capsule(height=1.5, radius=0.15, count=[24, 24])  # 1.8 m tall along Z
+    colour = lambda points: np.clip(np.abs(points) / [0.15, 0.15, 0.9], 0, 1)  # noqa: E731
+    stray = np.array([[40.0, 0.0, 0.0]])
+    floater = np.array([[40.0, 0.0, 0.0], [40.01, 0.0, 0.0], [40.0, 0.01, 0.0]])
+    for name, extra, extra_faces in (("unreferenced", stray, np.zeros((0, 3), int)),
+                                     ("floater", floater, np.array([[0, 1, 2]]))):
+        vertices = np.concatenate([extra, capsule.vertices])  # the stray ones first: indices shift
+        faces = np.concatenate([extra_faces, capsule.faces + len(extra)])
+        rgb = np.round(colour(vertices) * 255).astype(np.uint8)
+        trimesh.Trimesh(vertices, faces, vertex_colors=rgb, process=False).export(tmp_path / f"{name}.ply")
+        scan = load_scan(tmp_path / f"{name}.ply", up="z")
+        assert scan.file_units == "m" and not any("converted to metres" in n for n in scan.notes), name
+        body = scan.vertices[np.abs(scan.vertices[:, 0]) < 1]
+        np.testing.assert_allclose(np.ptp(body, axis=0), np.ptp(capsule.vertices, axis=0), atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(scan.vertex_colors, colour(scan.vertices), atol=0.51 / 255,
+                                   err_msg=name)
+    assert len(scan.vertices) == len(capsule.vertices) + 3  # the floater is a surface: it is kept
+    unused = load_scan(tmp_path / "unreferenced.ply", up="z")
+    assert len(unused.vertices) == len(capsule.vertices) and any("no triangle uses" in n for n in unused.notes)
+
+

@@ -327,16 +327,19 @@ def _prepare_scan(vertices: np.ndarray, faces: np.ndarray, notes: list[str],
     corners = vertices[faces]
     cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     area = 0.5 * np.linalg.norm(cross, axis=1)
-    # Several person-sized pieces: several people (registering one would silently drop the others).
+    # Person-sized pieces apart from each other: several people (registering one would silently
+    # drop the others); overlapping ones are one person's body and clothing (_people).
     graph = coo_matrix((np.ones(faces.size), (faces.ravel(), np.roll(faces, 1, axis=1).ravel())),
                        shape=(len(vertices), len(vertices)))
     _, labels = connected_components(graph, directed=False)
     face_label = labels[faces[:, 0]]
     component_area = np.bincount(face_label, weights=area)
-    people = 0
+    boxes = []
     for label in np.flatnonzero(component_area > 0.15 * area.sum()):
         piece = vertices[np.unique(faces[face_label == label])]
-        people += (piece.max(0) - piece.min(0)).max() > 0.6 * PERSON_SIZE[0]
+        if (piece.max(0) - piece.min(0)).max() > 0.6 * PERSON_SIZE[0]:
+            boxes.append((piece.min(0), piece.max(0)))
+    people = _people(boxes)
     if people > 1:
         raise RegistrationError(
             f"the scan holds {people} separate person-sized parts: it looks like several people; "
@@ -356,6 +359,22 @@ def _prepare_scan(vertices: np.ndarray, faces: np.ndarray, notes: list[str],
     tri = corners[picked]
     points = tri[:, 0] + r1[:, None] * (tri[:, 1] - tri[:, 0]) + r2[:, None] * (tri[:, 2] - tri[:, 0])
     return _Scan(vertices, faces, points, normals[picked], closed)
+
+
+def _people(boxes: list[tuple[np.ndarray, np.ndarray]]) -> int:
+    """How many people the person-sized pieces' bounding boxes (low, high) are. A piece whose box
+    holds another's centre is the same person: a garment, hair or a body part of its own (load_scan
+    merges a file's objects, e.g. body + dress) lies on the body, inside its box; a second person
+    stands beside or behind, their centre outside the first one's box."""
+    def holds(box, point) -> bool:
+        return bool(((box[0] <= point) & (point <= box[1])).all())
+
+    group = list(range(len(boxes)))
+    for i, a in enumerate(boxes):
+        for j, b in enumerate(boxes[:i]):
+            if holds(a, (b[0] + b[1]) / 2) or holds(b, (a[0] + a[1]) / 2):
+                group = [group[j] if g == group[i] else g for g in group]
+    return len(set(group))
 
 
 def _major_bones(body: BodyModel) -> list[int]:

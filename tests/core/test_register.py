@@ -106,11 +106,28 @@ def _refine(scan_vertices, scan_faces, body, truth, shift=(0.0, 0.0, 0.0)):
     return result, " ".join(str(w.message) for w in caught)
 
 
-def test_refuses_two_people_side_by_side(body, walking):
+@pytest.mark.parametrize("offset", [(0.9, 0.0, 0.0), (0.0, 0.6, 0.0)], ids=["side_by_side", "one_behind"])
+def test_refuses_two_people(body, walking, offset):
     vertices, faces, _ = walking
-    pair = np.concatenate([vertices, vertices + [0.9, 0.0, 0.0]])
+    pair = np.concatenate([vertices, vertices + offset])  # the bounding boxes overlap in both
     with pytest.raises(RegistrationError, match="several people"):
         register(pair, np.concatenate([faces, faces + len(vertices)]), body)
+
+
+def test_a_separate_garment_over_the_body_is_one_person(body, walking):
+    # A multi-object file (body + jacket) is merged by load_scan into separate connected pieces:
+    # here the scan's trunk and arms again, 2 cm outside, as a shell of its own (42% of the area).
+    import trimesh
+
+    vertices, faces, truth = walking
+    centres = vertices[faces].mean(1)
+    shell, shell_faces = _cut(vertices + 0.02 * trimesh.Trimesh(vertices, faces, process=False).vertex_normals,
+                              faces, (centres[:, 2] > -0.35) & (centres[:, 2] < 0.5))
+    result, messages = _refine(np.concatenate([vertices, shell]),
+                               np.concatenate([faces, shell_faces + len(vertices)]), body, truth)
+    error = np.linalg.norm(result.vertices - truth["vertices"], axis=1).mean()
+    assert error < 0.02, f"mean vertex error {100 * error:.2f} cm"
+    assert result.diagnostics["inside_fraction"] > 0.9, messages
 
 
 @pytest.mark.parametrize("soles", [True, False], ids=["closed", "without_soles"])

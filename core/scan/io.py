@@ -218,9 +218,14 @@ def _colours_as_visual(mesh) -> None:
 
 
 def _unit_colours(values) -> np.ndarray:
-    """(V, 3) float32 colours in [0, 1] from floats in [0, 1] or 0..255 values (files hold either)."""
-    colours = np.asarray(values, np.float32)[:, :3]
-    return colours / 255.0 if colours.max() > 1.0 else colours
+    """(V, 3) float32 colours in [0, 1], by type the way trimesh reads them: unsigned integers are
+    normalized by their type's maximum (glTF's uint8 and uint16 COLOR_0; a near-black uint8 colour
+    is no 0-1 white), floats are 0-1 (glTF's float COLOR_0, OBJ's "v x y z r g b")."""
+    values = np.asarray(values)[:, :3]
+    if values.dtype.kind in "ui":
+        top = np.iinfo(values.dtype).max if values.dtype.kind == "u" else 255  # signed: plain 0-255 numbers
+        return (values.astype(np.float32) / top).clip(0.0, 1.0)
+    return values.astype(np.float32).clip(0.0, 1.0)
 
 
 def _merge(meshes, path: Path, notes: list[str]):
@@ -235,7 +240,7 @@ def _merge(meshes, path: Path, notes: list[str]):
             image = getattr(material, "image", None) or getattr(material, "baseColorTexture", None)
         colors = None
         if visual.kind == "vertex":
-            colors = np.asarray(visual.vertex_colors)[:, :3].astype(np.float32) / 255.0
+            colors = _unit_colours(visual.vertex_colors)
         elif "color" in mesh.vertex_attributes:  # OBJ "v x y z r g b" beside UVs (the texture may be missing)
             colors = _unit_colours(mesh.vertex_attributes["color"])
         parts.append((np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64),

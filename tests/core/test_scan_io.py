@@ -389,3 +389,46 @@ def test_units_ignore_unreferenced_vertices_and_stray_floaters(tmp_path):
     assert len(unused.vertices) == len(capsule.vertices) and any("no triangle uses" in n for n in unused.notes)
 
 
+
+def _write_gltf(path, vertices, faces, colours, base_colour=None):
+    """A .gltf (buffer inline) with COLOR_0 in colours' own component type beside a material
+    without texture coordinates, the way Blender exports a vertex-coloured surface."""
+    import base64
+
+    types = {np.dtype(np.float32): 5126, np.dtype(np.uint8): 5121, np.dtype(np.uint16): 5123}
+    blobs = [np.asarray(vertices, "<f4"), np.asarray(faces, "<u4"), colours]
+    data, views = b"", []
+    for blob in blobs:
+        views.append({"buffer": 0, "byteOffset": len(data), "byteLength": blob.nbytes})
+        data += blob.tobytes() + b"\0" * (-blob.nbytes % 4)
+    accessors = [
+        {"bufferView": 0, "componentType": 5126, "count": len(vertices), "type": "VEC3",
+         "min": np.min(vertices, 0).tolist(), "max": np.max(vertices, 0).tolist()},
+        {"bufferView": 1, "componentType": 5125, "count": faces.size, "type": "SCALAR"},
+        {"bufferView": 2, "componentType": types[colours.dtype], "count": len(colours), "type": "VEC4",
+         "normalized": colours.dtype != np.float32}]
+    material = {"pbrMetallicRoughness": {} if base_colour is None else {"baseColorFactor": base_colour}}
+    document = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
+                "meshes": [{"primitives": [{"attributes": {"POSITION": 0, "COLOR_0": 2}, "indices": 1,
+                                            "material": 0}]}],
+                "materials": [material], "accessors": accessors, "bufferViews": views,
+                "buffers": [{"byteLength": len(data),
+                             "uri": "data:application/octet-stream;base64," + base64.b64encode(data).decode()}]}
+    Path(path).write_text(json.dumps(document))
+
+
+def test_gltf_vertex_colours_are_read_by_their_component_type(tmp_path):
+    """Normalized integers are divided by their type's maximum (a near-black uint8 colour is not
+    white, uint16 is not 0..255), floats are taken as 0-1."""
+    import trimesh
+
+    box = trimesh.creation.box(extents=[0.4, 1.8, 0.3])
+    count = len(box.vertices)
+    cases = (("dark_u8", np.tile(np.array([[1, 0, 1, 255]], np.uint8), (count, 1)), None, [1 / 255, 0, 1 / 255]),
+             ("u16", np.tile(np.array([[65535, 32768, 0, 65535]], np.uint16), (count, 1)), None, [1, 0.5, 0]),
+             ("f32", np.tile(np.array([[0.25, 0.5, 1.0, 1.0]], np.float32), (count, 1)), None, [0.25, 0.5, 1]))
+    for name, colours, base, expected in cases:
+        _write_gltf(tmp_path / f"{name}.gltf", box.vertices, box.faces, colours, base)
+        scan = load_scan(tmp_path / f"{name}.gltf", units="m")
+        np.testing.assert_allclose(vertex_colours(scan), [expected] * len(scan.vertices), atol=0.6 / 255,
+                                   err_msg=name)

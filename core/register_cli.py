@@ -73,6 +73,7 @@ def run(args) -> int:
         warnings.simplefilter("ignore", UserWarning)
         result = register(scan.vertices, scan.faces, body, options,
                           report=lambda p: print(p, file=sys.stderr, flush=True))
+    result.scan_scale = scale  # register was given metres; the file records metres per unit of the scan file
     vertices = result.vertices / scale
     vertices = z_up_to_y_up(vertices) if args.up == "y" else vertices
     lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices] + [f"f {a} {b} {c}" for a, b, c in body.faces + 1]

@@ -185,7 +185,7 @@ def test_register_command_params_imply_the_params_start(body, walking, tmp_path,
     from core.__main__ import main
 
     vertices, faces, truth = walking
-    trimesh.Trimesh(vertices, faces, process=False).export(tmp_path / "scan.obj")
+    trimesh.Trimesh(1000.0 * vertices, faces, process=False).export(tmp_path / "scan.obj")  # in millimetres
     start = Registration("anny", truth["shape"], truth["rotations"], np.zeros((len(body.bone_names), 3)),
                          truth["vertices"], truth["joints"])
     (tmp_path / "start.json").write_text(json.dumps(start.to_json(body.bone_names)))
@@ -209,6 +209,10 @@ def test_register_command_params_imply_the_params_start(body, walking, tmp_path,
     from core.scan.layouts import scan_record
 
     assert result["registration"]["up"] == "z"
+    # ... in the scan file's units, and say which: metres per scan unit.
+    assert result["registration"]["scan_scale"] == pytest.approx(0.001)
+    body_obj = trimesh.load(tmp_path / "body.obj", process=False).vertices
+    np.testing.assert_allclose(body_obj, 1000.0 * Registration.from_json(result, body).vertices, atol=1e-5)
     for suffix in (".obj", ".json"):
         (tmp_path / f"body{suffix}").rename(tmp_path / f"scan_smpl{suffix}")
     scan, registered = scan_record(tmp_path / "scan.obj").load()

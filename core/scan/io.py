@@ -9,6 +9,7 @@ logged as a warning and kept in `Scan.notes`, so nothing changes silently.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import logging
 import re
 from dataclasses import dataclass, field
@@ -174,8 +175,7 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
         raise ValueError(f"{path}: could not be read as a mesh ({error})") from error
     for geometry in loaded.geometry.values() if isinstance(loaded, trimesh.Scene) else [loaded]:
         _colours_as_visual(geometry)
-    meshes = list(loaded.dump()) if isinstance(loaded, trimesh.Scene) else [loaded]
-    meshes = [m for m in meshes if isinstance(m, trimesh.Trimesh) and len(m.faces)]
+    meshes = _placed_meshes(loaded)
     if not meshes:
         raise ValueError(f"{path}: the file holds no triangles (empty or point-cloud only): export a "
                          f"triangle mesh, or reconstruct a surface first")
@@ -228,10 +228,31 @@ def _unit_colours(values) -> np.ndarray:
     return values.astype(np.float32).clip(0.0, 1.0)
 
 
+def _placed_meshes(loaded) -> list[tuple[np.ndarray, np.ndarray, object]]:
+    """(vertices, faces, mesh) of every placed triangle mesh, in the file's frame. Scene.dump would
+    copy each mesh with its material and image (20 parts of one 4K texture: 20 decoded copies);
+    here the visuals stay the scene's own, so parts that share a texture share one image object."""
+    import trimesh
+
+    if isinstance(loaded, trimesh.Scene):
+        nodes = [loaded.graph[node] for node in loaded.graph.nodes_geometry]
+        nodes = [(transform, loaded.geometry[name]) for transform, name in nodes]
+    else:
+        nodes = [(np.eye(4), loaded)]
+    placed = []
+    for transform, mesh in nodes:
+        if isinstance(mesh, trimesh.Trimesh) and len(mesh.faces):  # not point clouds or lines
+            faces = np.asarray(mesh.faces, np.int64)
+            if np.linalg.det(transform[:3, :3]) < 0:  # a mirroring placement turns the winding
+                faces = faces[:, ::-1]
+            placed.append((trimesh.transform_points(np.asarray(mesh.vertices, np.float64), transform), faces, mesh))
+    return placed
+
+
 def _merge(meshes, path: Path, notes: list[str]):
-    """One welded mesh from trimesh's pieces; several textures are packed into one atlas."""
+    """One welded mesh from the placed pieces; their textures are packed into one atlas."""
     parts = []
-    for mesh in meshes:
+    for vertices, faces, mesh in meshes:
         visual = mesh.visual
         uv = getattr(visual, "uv", None) if visual.kind == "texture" else None
         image = None
@@ -243,8 +264,7 @@ def _merge(meshes, path: Path, notes: list[str]):
             colors = _unit_colours(visual.vertex_colors)
         elif "color" in mesh.vertex_attributes:  # OBJ "v x y z r g b" beside UVs (the texture may be missing)
             colors = _unit_colours(mesh.vertex_attributes["color"])
-        parts.append((np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64),
-                      None if uv is None else np.asarray(uv, dtype=np.float64), image, colors))
+        parts.append((vertices, faces, None if uv is None else np.asarray(uv, dtype=np.float64), image, colors))
     textured = [p for p in parts if p[3] is not None]
     if not textured and any(p[2] is not None for p in parts):
         missing = _referenced_textures(path)
@@ -253,35 +273,33 @@ def _merge(meshes, path: Path, notes: list[str]):
                      f"{'vertex colours' if any(p[4] is not None for p in parts) else 'grey'}")
     if textured and len(textured) < len(parts):
         _warn(notes, f"{path}: {len(parts) - len(textured)} untextured part(s) are painted grey")
-    try:  # PIL decodes lazily: a truncated or corrupt image fails here, not at loading
-        images = [np.asarray(p[3].convert("RGB")) for p in textured]
-    except (OSError, ValueError) as error:
-        raise ValueError(f"{path}: its texture {_referenced_textures(path) or '(embedded)'} cannot be decoded "
-                         f"({error}): replace it with an intact copy, or re-export the scan") from error
-    # Stack textures vertically into one atlas, remapping each part's v range.
-    width = max((im.shape[1] for im in images), default=0)
-    height = sum(im.shape[0] for im in images) + (8 if len(textured) < len(parts) else 0)
-    atlas = np.full((height, width, 3), int(GREY * 255), dtype=np.uint8) if images else None
-    offset = 0
+    # One atlas block per distinct image (parts often share one, keyed by identity) and one grey
+    # block for untextured parts beside textured ones.
+    blocks, block_of, part_blocks = [], {}, []
+    for *_, image, _ in parts:
+        key = id(image) if image is not None else "grey" if textured else None
+        if key is not None and key not in block_of:
+            block_of[key] = len(blocks)
+            blocks.append(_decoded(image, path) if image is not None else
+                          np.full((4, 4, 3), round(GREY * 255), np.uint8))
+        part_blocks.append(block_of.get(key))
+    atlas, corners = _atlas(blocks) if blocks else (None, [])
     all_v, all_f, all_uv, all_c = [], [], [], []
     count = 0
-    image_index = 0
-    for vertices, faces, uv, image, colors in parts:
+    for (vertices, faces, uv, image, colors), block in zip(parts, part_blocks):
         corner_uv = np.zeros((len(faces), 3, 2))
-        if image is not None:
-            im = images[image_index]
-            image_index += 1
-            atlas[offset: offset + im.shape[0], : im.shape[1]] = im
-            # Tiled UVs come back into [0, 1] a whole face at a time (a per-corner wrap would tear a
-            # face that touches u or v = 1 across the texture), then into this image's atlas strip.
-            corner = uv[faces]
-            corner = np.clip(corner - np.floor(corner.min(axis=1, keepdims=True)), 0.0, 1.0)
-            u = corner[..., 0] * im.shape[1] / width
-            v = 1.0 - (offset + (1.0 - corner[..., 1]) * im.shape[0]) / height
+        if block is not None:
+            if image is not None:
+                # Tiled UVs come back into [0, 1] a whole face at a time (a per-corner wrap would tear a
+                # face that touches u or v = 1 across the texture), then into this image's atlas block.
+                corner = uv[faces]
+                corner = np.clip(corner - np.floor(corner.min(axis=1, keepdims=True)), 0.0, 1.0)
+            else:
+                corner = np.full((len(faces), 3, 2), 0.5)  # the middle of its flat block
+            (row, column), (h, w) = corners[block], blocks[block].shape[:2]
+            u = (column + corner[..., 0] * w) / atlas.shape[1]
+            v = 1.0 - (row + (1.0 - corner[..., 1]) * h) / atlas.shape[0]
             corner_uv = np.stack([u, v], axis=-1)
-            offset += im.shape[0]
-        elif atlas is not None:
-            corner_uv[:] = [0.5 * 8 / width, 4.0 / height]  # the grey strip at the bottom
         all_v.append(vertices)
         all_f.append(faces + count)
         all_uv.append(corner_uv)
@@ -298,6 +316,45 @@ def _merge(meshes, path: Path, notes: list[str]):
     if atlas is None and not has_colors and not any("fall back" in n for n in notes):
         _warn(notes, f"{path}: no texture and no vertex colours; colours are grey")
     return welded, faces, (np.concatenate(all_uv).astype(np.float32) if atlas is not None else None), atlas, colors
+
+
+def _decoded(image, path: Path) -> np.ndarray:
+    try:  # PIL decodes lazily: a truncated or corrupt image fails here, not at loading
+        return np.array(image.convert("RGB"))  # writable (numpy's view of a PIL image is not)
+    except (OSError, ValueError) as error:
+        raise ValueError(f"{path}: its texture {_referenced_textures(path) or '(embedded)'} cannot be decoded "
+                         f"({error}): replace it with an intact copy, or re-export the scan") from error
+
+
+def _atlas(blocks: list[np.ndarray]) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """One image holding every block, and each block's top-left (row, column) in it. One block is
+    the atlas itself; several are shelf-packed (tallest first) at the shelf width that keeps the
+    longer side shortest, each with a one-texel border copied from its edge, so that bilinear
+    lookups inside a block never blend in its neighbours (as a lone image's clamped edge)."""
+    if len(blocks) == 1:
+        return blocks[0], [(0, 0)]
+    sizes = [(b.shape[0] + 2, b.shape[1] + 2) for b in blocks]
+    order = sorted(range(len(sizes)), key=lambda i: -sizes[i][0])
+    widest = max(w for _, w in sizes)
+    best = None
+    for limit in sorted({widest, *itertools.accumulate(sizes[i][1] for i in order)}):  # shelf widths
+        x = y = shelf = width = 0
+        corners = [(0, 0)] * len(sizes)
+        for i in order:
+            h, w = sizes[i]
+            if x + w > limit:  # the next shelf
+                x, y, shelf = 0, y + shelf, 0
+            corners[i] = (y, x)
+            x, shelf, width = x + w, max(shelf, h), max(width, x + w)
+        height = y + shelf
+        if best is None or (max(height, width), height * width) < best[0]:
+            best = ((max(height, width), height * width), height, width, corners)
+    _, height, width, corners = best
+    atlas = np.zeros((height, width, 3), np.uint8)
+    for block, (row, column) in zip(blocks, corners):
+        atlas[row: row + block.shape[0] + 2, column: column + block.shape[1] + 2] = np.pad(
+            block, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    return atlas, [(row + 1, column + 1) for row, column in corners]
 
 
 def _referenced_textures(path: Path) -> list[str]:

@@ -389,6 +389,79 @@ def test_units_ignore_unreferenced_vertices_and_stray_floaters(tmp_path):
     assert len(unused.vertices) == len(capsule.vertices) and any("no triangle uses" in n for n in unused.notes)
 
 
+def _textured_box(image, offset, material=None):
+    """A 1.8 m box at x = offset whose UVs are a linear function of its position (x, y in the file
+    frame, `_box_uv`)."""
+    import trimesh
+
+    box = trimesh.creation.box(extents=[0.4, 1.8, 0.3])
+    box = trimesh.Trimesh(box.vertices[box.faces].reshape(-1, 3), np.arange(36).reshape(-1, 3), process=False)
+    uv = _box_uv(box.vertices)
+    box.apply_translation([offset, 0.0, 0.0])
+    from PIL import Image
+
+    material = material or trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(image))
+    box.visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
+    return box
+
+
+def _box_uv(file_points):
+    """Within 0.5% of the image's edges (bilinear lookups there read the border texels), not on
+    them: a face lying on u = 1 would count as the next tile's u = 0."""
+    return 0.5 + 0.99 * np.stack([file_points[:, 0] / 0.4, file_points[:, 1] / 1.8], axis=1)
+
+
+def _expected_box_colours(scan, images, factors=None, rng_seed=0):
+    """(sampled, expected) colours at random surface points of each box i (file x near 2 i)."""
+    from core.scan.io import bilinear
+
+    rng = np.random.default_rng(rng_seed)
+    face = rng.integers(0, len(scan.faces), 4000)
+    bary = rng.dirichlet(np.ones(3), len(face))
+    points = z_up_to_y_up(np.einsum("nk,nkc->nc", bary, scan.vertices[scan.faces[face]]))
+    which = np.round(points[:, 0] / 2.0).astype(int)
+    expected = np.zeros((len(face), 3), np.float32)
+    for i, image in enumerate(images):
+        here = which == i
+        local = points[here] - [2.0 * i, 0.0, 0.0]
+        expected[here] = bilinear(image, _box_uv(local)) * (1.0 if factors is None else factors[i])
+    return scan.colors_at(face, bary), expected
+
+
+def test_parts_sharing_one_texture_share_one_atlas_strip(tmp_path):
+    import trimesh
+    from PIL import Image
+
+    rng = np.random.default_rng(1)
+    image = rng.integers(0, 256, (256, 256, 3), dtype=np.uint8)
+    material = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(image))
+    scene = trimesh.Scene([_textured_box(image, 2.0 * i, material) for i in range(4)])
+    scene.export(tmp_path / "shared.glb")
+    scan = load_scan(tmp_path / "shared.glb", units="m")
+    assert scan.texture.shape == (256, 256, 3)  # the one image, not four copies stacked
+    sampled, expected = _expected_box_colours(scan, [image] * 4)
+    np.testing.assert_allclose(sampled, expected, atol=5e-4)  # float32 UVs
+
+
+def test_distinct_textures_are_packed_compactly_and_keep_their_colours(tmp_path):
+    import trimesh
+
+    rng = np.random.default_rng(2)
+    sizes = [(64, 64), (64, 64), (32, 128), (128, 32), (64, 64), (16, 16)]
+    images = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for h, w in sizes]
+    plain = trimesh.creation.box(extents=[0.4, 1.8, 0.3])
+    plain.apply_translation([2.0 * len(images), 0.0, 0.0])  # no material: grey
+    scene = trimesh.Scene([_textured_box(im, 2.0 * i) for i, im in enumerate(images)] + [plain])
+    scene.export(tmp_path / "several.glb")
+    scan = load_scan(tmp_path / "several.glb", units="m")
+    height, width = scan.texture.shape[:2]
+    texels = sum(h * w for h, w in sizes)
+    assert max(height, width) <= 2 * np.sqrt(texels) and height * width <= 2.5 * texels, scan.texture.shape
+    sampled, expected = _expected_box_colours(scan, images + [np.full((1, 1, 3), 128, np.uint8)])
+    np.testing.assert_allclose(sampled, expected, atol=5e-4)  # float32 UVs
+    assert any("1 untextured part(s) are painted grey" in n for n in scan.notes)
+
+
 
 def _write_gltf(path, vertices, faces, colours, base_colour=None):
     """A .gltf (buffer inline) with COLOR_0 in colours' own component type beside a material

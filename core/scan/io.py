@@ -204,8 +204,8 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
 
 def _colours_as_visual(mesh) -> None:
     """glTF vertex colours beside a material without texture coordinates (Blender's export of a
-    vertex-coloured surface) sit in the visual's attributes, which a scene's dump drops: they
-    become the mesh's colour visual."""
+    vertex-coloured surface) sit in the visual's attributes, which `_merge` does not read: they
+    become the mesh's colour visual, multiplied by the material's base colour (glTF's rule)."""
     import trimesh
 
     visual = getattr(mesh, "visual", None)
@@ -214,7 +214,15 @@ def _colours_as_visual(mesh) -> None:
     colours = visual.vertex_attributes.get("color") if hasattr(visual, "vertex_attributes") else None
     if colours is None or len(colours) != len(mesh.vertices):
         return
-    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.round(_unit_colours(colours) * 255).astype(np.uint8))
+    colours = _unit_colours(colours) * _base_colour(visual.material, 1.0)
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.round(colours * 255).astype(np.uint8))
+
+
+def _base_colour(material, default=None):
+    """(3,) RGB in [0, 1] of a glTF material's baseColorFactor, default where it sets none (OBJ's
+    materials have none here: their Kd is mostly a placeholder such as 0.8 beside the texture)."""
+    factor = getattr(material, "baseColorFactor", None)
+    return default if factor is None else _unit_colours(np.asarray(factor)[None])[0]
 
 
 def _unit_colours(values) -> np.ndarray:
@@ -256,37 +264,51 @@ def _merge(meshes, path: Path, notes: list[str]):
         visual = mesh.visual
         uv = getattr(visual, "uv", None) if visual.kind == "texture" else None
         image = None
+        material = getattr(visual, "material", None) if visual.kind == "texture" else None
         if uv is not None:
-            material = visual.material
             image = getattr(material, "image", None) or getattr(material, "baseColorTexture", None)
         colors = None
         if visual.kind == "vertex":
             colors = _unit_colours(visual.vertex_colors)
         elif "color" in mesh.vertex_attributes:  # OBJ "v x y z r g b" beside UVs (the texture may be missing)
             colors = _unit_colours(mesh.vertex_attributes["color"])
-        parts.append((vertices, faces, None if uv is None else np.asarray(uv, dtype=np.float64), image, colors))
+        parts.append((vertices, faces, None if uv is None else np.asarray(uv, dtype=np.float64), image, colors,
+                      _base_colour(material)))
     textured = [p for p in parts if p[3] is not None]
     if not textured and any(p[2] is not None for p in parts):
         missing = _referenced_textures(path)
+        fallback = ("vertex colours" if any(p[4] is not None for p in parts) else
+                    "material colours" if any(p[5] is not None for p in parts) else "grey")
         _warn(notes, f"{path}: texture {missing or '(none named)'} not found or unreadable (put the image "
                      f"beside the file, with the name its material gives, forward slashes); colours fall back to "
-                     f"{'vertex colours' if any(p[4] is not None for p in parts) else 'grey'}")
-    if textured and len(textured) < len(parts):
-        _warn(notes, f"{path}: {len(parts) - len(textured)} untextured part(s) are painted grey")
-    # One atlas block per distinct image (parts often share one, keyed by identity) and one grey
-    # block for untextured parts beside textured ones.
+                     f"{fallback}")
+    tints = {tuple(p[5].astype(np.float64).round(3).tolist()) for p in textured if p[5] is not None}
+    tints = sorted(tints - {(1.0, 1.0, 1.0)})
+    if tints:  # as glTF asks; trimesh's default material writes 0.4 (this project's own exports did before)
+        _warn(notes, f"{path}: the material's base colour {', '.join(map(str, tints))} multiplies its texture")
+    grey = sum(p[3] is None and p[5] is None for p in parts)
+    if textured and grey:
+        _warn(notes, f"{path}: {grey} untextured part(s) are painted grey")
+    # One atlas block per distinct image (parts often share one, keyed by identity) and material
+    # colour, baked in, and one flat block per colour of the untextured parts beside textured ones.
     blocks, block_of, part_blocks = [], {}, []
-    for *_, image, _ in parts:
-        key = id(image) if image is not None else "grey" if textured else None
+    for *_, image, _, factor in parts:
+        colour = None if factor is None else tuple(factor.tolist())
+        key = (id(image), colour) if image is not None else ("flat", colour) if textured else None
         if key is not None and key not in block_of:
             block_of[key] = len(blocks)
-            blocks.append(_decoded(image, path) if image is not None else
-                          np.full((4, 4, 3), round(GREY * 255), np.uint8))
+            if image is None:
+                block = np.full((4, 4, 3), np.round(np.asarray(colour or (GREY,) * 3) * 255), np.uint8)
+            else:
+                block = _decoded(image, path)
+                if colour is not None and colour != (1.0, 1.0, 1.0):
+                    block = np.round(block * factor).astype(np.uint8)
+            blocks.append(block)
         part_blocks.append(block_of.get(key))
     atlas, corners = _atlas(blocks) if blocks else (None, [])
     all_v, all_f, all_uv, all_c = [], [], [], []
     count = 0
-    for (vertices, faces, uv, image, colors), block in zip(parts, part_blocks):
+    for (vertices, faces, uv, image, colors, factor), block in zip(parts, part_blocks):
         corner_uv = np.zeros((len(faces), 3, 2))
         if block is not None:
             if image is not None:
@@ -303,11 +325,15 @@ def _merge(meshes, path: Path, notes: list[str]):
         all_v.append(vertices)
         all_f.append(faces + count)
         all_uv.append(corner_uv)
-        all_c.append(colors if colors is not None else np.full((len(vertices), 3), GREY, np.float32))
+        if colors is None:  # untextured parts: the material's colour, else grey; COLOR_0 times it
+            colors = np.full((len(vertices), 3), GREY if factor is None else factor, np.float32)
+        elif factor is not None:
+            colors = colors * factor
+        all_c.append(colors.astype(np.float32))
         count += len(vertices)
     vertices = np.concatenate(all_v)
     faces = np.concatenate(all_f)
-    has_colors = any(p[4] is not None for p in parts)
+    has_colors = any(p[4] is not None or p[5] is not None for p in parts)
     welded, faces = _weld(vertices, faces)
     colors = None
     if atlas is None and has_colors:
@@ -455,8 +481,11 @@ def save_scan(scan: Scan, path: str | Path, up: str = "y") -> list[Path]:
 
         # glTF has per-vertex UVs: one vertex per face corner.
         corner_vertices = vertices[scan.faces].reshape(-1, 3)
-        visual = trimesh.visual.TextureVisuals(uv=scan.face_uvs.reshape(-1, 2),
-                                               image=Image.fromarray(scan.texture))
+        # White base colour: trimesh's default material writes baseColorFactor 0.4, which glTF
+        # readers (Blender, load_scan) multiply into the texture.
+        material = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(scan.texture),
+                                                       baseColorFactor=[255, 255, 255, 255])
+        visual = trimesh.visual.TextureVisuals(uv=scan.face_uvs.reshape(-1, 2), material=material)
         mesh = trimesh.Trimesh(corner_vertices, np.arange(len(corner_vertices)).reshape(-1, 3),
                                visual=visual, process=False)
         mesh.export(str(path))

@@ -45,7 +45,8 @@ def test_three_formats_same_geometry_and_colours(loaded, tmp_path):
     ply, glb = load_scan(tmp_path / "s.ply"), load_scan(tmp_path / "s.glb")
     assert ply.vertex_colors is not None and ply.texture is None
     assert glb.has_texture
-    np.testing.assert_array_equal(glb.texture, scan.texture)
+    np.testing.assert_array_equal(glb.texture, scan.texture)  # written with a white base colour
+    assert not any("base colour" in note for note in glb.notes)
     reference = vertex_colours(scan)
     for other in (ply, glb):
         vertex_map, face_map = _match(scan, other)  # same vertices, same triangles
@@ -462,6 +463,32 @@ def test_distinct_textures_are_packed_compactly_and_keep_their_colours(tmp_path)
     assert any("1 untextured part(s) are painted grey" in n for n in scan.notes)
 
 
+def test_gltf_material_colours_are_kept(tmp_path):
+    """glTF's baseColorFactor: a flat-coloured part (no UVs) takes it as its colour, a textured part's
+    texture is multiplied by it."""
+    import trimesh
+    from PIL import Image
+
+    red = trimesh.creation.box(extents=[0.4, 1.8, 0.3])
+    red.visual = trimesh.visual.TextureVisuals(material=trimesh.visual.material.PBRMaterial(
+        baseColorFactor=[255, 0, 0, 255]))
+    red.export(tmp_path / "red.glb")
+    scan = load_scan(tmp_path / "red.glb", units="m")
+    np.testing.assert_allclose(vertex_colours(scan), [[1, 0, 0]] * len(scan.vertices))
+    assert not any("no texture and no vertex colours" in n for n in scan.notes)
+    # Beside a textured part tinted by its factor, the red part stays red.
+    image = np.random.default_rng(3).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    tinted = _textured_box(image, 0.0, trimesh.visual.material.PBRMaterial(
+        baseColorTexture=Image.fromarray(image), baseColorFactor=[255, 128, 255, 255]))
+    red.apply_translation([2.0, 0.0, 0.0])
+    trimesh.Scene([tinted, red]).export(tmp_path / "mixed.glb")
+    scan = load_scan(tmp_path / "mixed.glb", units="m")
+    factors = [np.array([1.0, 128 / 255, 1.0]), np.ones(3)]
+    sampled, expected = _expected_box_colours(scan, [image, np.array([[[255, 0, 0]]], np.uint8)], factors)
+    np.testing.assert_allclose(sampled, expected, atol=1.5 / 255)
+    assert not any("painted grey" in n for n in scan.notes)
+    assert any("base colour (1.0, 0.502, 1.0) multiplies its texture" in n for n in scan.notes)
+
 
 def _write_gltf(path, vertices, faces, colours, base_colour=None):
     """A .gltf (buffer inline) with COLOR_0 in colours' own component type beside a material
@@ -492,14 +519,16 @@ def _write_gltf(path, vertices, faces, colours, base_colour=None):
 
 def test_gltf_vertex_colours_are_read_by_their_component_type(tmp_path):
     """Normalized integers are divided by their type's maximum (a near-black uint8 colour is not
-    white, uint16 is not 0..255), floats are taken as 0-1."""
+    white, uint16 is not 0..255), floats are taken as 0-1; the material's colour multiplies them."""
     import trimesh
 
     box = trimesh.creation.box(extents=[0.4, 1.8, 0.3])
     count = len(box.vertices)
     cases = (("dark_u8", np.tile(np.array([[1, 0, 1, 255]], np.uint8), (count, 1)), None, [1 / 255, 0, 1 / 255]),
              ("u16", np.tile(np.array([[65535, 32768, 0, 65535]], np.uint16), (count, 1)), None, [1, 0.5, 0]),
-             ("f32", np.tile(np.array([[0.25, 0.5, 1.0, 1.0]], np.float32), (count, 1)), None, [0.25, 0.5, 1]))
+             ("f32", np.tile(np.array([[0.25, 0.5, 1.0, 1.0]], np.float32), (count, 1)), None, [0.25, 0.5, 1]),
+             ("tinted", np.tile(np.array([[0.5, 1.0, 1.0, 1.0]], np.float32), (count, 1)), [1, 0.5, 0, 1],
+              [0.5, 0.5, 0]))
     for name, colours, base, expected in cases:
         _write_gltf(tmp_path / f"{name}.gltf", box.vertices, box.faces, colours, base)
         scan = load_scan(tmp_path / f"{name}.gltf", units="m")

@@ -528,7 +528,9 @@ def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y", frame_up: s
     if mesh.has_texture and suffix != ".ply":
         # Named after the file: OBJ's .mtl and .png beside it (trimesh's "material.*" by default,
         # which a second export to the same folder overwrote).
-        material = trimesh.visual.material.SimpleMaterial(image=Image.fromarray(mesh.texture), name=path.stem)
+        # White diffuse: trimesh's default (0.4) becomes glTF's baseColorFactor, which multiplies the texture.
+        material = trimesh.visual.material.SimpleMaterial(image=Image.fromarray(mesh.texture), name=path.stem,
+                                                          diffuse=[255, 255, 255, 255])
         visual = trimesh.visual.TextureVisuals(uv=mesh.uv, image=Image.fromarray(mesh.texture), material=material)
     else:
         visual = trimesh.visual.ColorVisuals(vertex_colors=colors)

@@ -134,6 +134,7 @@ def test_textured_mesh_and_export(avatar, tmp_path):
         # written Y up, so the scan loader (Y up by default) gives back the engine-frame surface
         back = load_scan(path, units="m")
         assert cKDTree(mesh.vertices).query(back.vertices)[0].max() < 1e-5
+        assert not any("base colour" in note for note in back.notes)  # the texture's colours as baked
     engine_frame = trimesh.load(export_mesh(mesh, tmp_path / "z_up.ply", up="z"), force="mesh", process=False)
     assert np.allclose(engine_frame.vertices, mesh.vertices, atol=1e-6)
     # a mesh in a Y-up body frame (SMPL-X) is written Y up as it is

@@ -54,11 +54,11 @@ class Avatar:
     def write(self, model, geometry=None, texture=None) -> None:
         """Store new codebooks made with `model`'s decoders (either may be None: unchanged, read
         through `codebooks` with the same model), in Edit Mode too."""
-        self.body.editable_humans.model = model.decoder_fingerprint
         with out_of_edit_mode(self.body):
             for kind, codebook in (("geometry", geometry), ("texture", texture)):
                 if codebook is not None:
                     blender_data.write_codebook(self.body, kind, np.asarray(codebook, np.float32))
+        self.body.editable_humans.model = model.decoder_fingerprint  # once written (a refused write changes nothing)
 
     def posed_body(self, context) -> np.ndarray:
         """The body's vertices in the armature's current pose, armature space (M, 3), as Blender

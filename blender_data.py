@@ -109,14 +109,19 @@ def set_region_groups(body, regions: dict[str, np.ndarray]) -> None:
         body.vertex_groups.new(name=REGION_PREFIX + region).add(vertices.tolist(), 1.0, "REPLACE")
 
 
+def _sync_edit_mesh(body) -> None:
+    """Selections and group assignments made in Edit Mode reach the mesh data only on sync."""
+    if body.mode == "EDIT":
+        body.update_from_editmode()
+
+
 def vertex_group_members(body, group_name: str) -> np.ndarray:
     """Indices of the vertices in a vertex group with a weight above zero."""
     group = body.vertex_groups.get(group_name)
     if group is None:
         raise KeyError(f"'{body.name}' has no vertex group '{group_name}'")
     index = group.index
-    if body.mode == "EDIT":
-        body.update_from_editmode()  # assignments made in Edit Mode reach mesh data only on sync
+    _sync_edit_mesh(body)
     return np.array(
         [v.index for v in body.data.vertices if any(g.group == index and g.weight > 0 for g in v.groups)],
         dtype=np.int64,
@@ -125,8 +130,7 @@ def vertex_group_members(body, group_name: str) -> np.ndarray:
 
 def selected_vertices(body) -> np.ndarray:
     """Indices of the body's selected vertices (Edit Mode selection included)."""
-    if body.mode == "EDIT":
-        body.update_from_editmode()  # the edit-mesh selection reaches mesh data only on sync
+    _sync_edit_mesh(body)
     selected = np.zeros(len(body.data.vertices), dtype=bool)
     body.data.vertices.foreach_get("select", selected)
     return np.flatnonzero(selected)

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import math
 import os
 import signal
 import sys
@@ -45,7 +44,8 @@ def run(args: argparse.Namespace) -> int:
     from ..body import load_body
     from ..progress import run_steps
     from .data import load_training_scans
-    from .trainer import STATE_FILE, Trainer, TrainingDiverged, init_distributed, resume_path, resumed_config_changes
+    from .trainer import (STATE_FILE, Trainer, TrainingDiverged, init_distributed, planned_steps, resume_path,
+                          resumed_config_changes)
 
     # Every option is checked before the scans load (minutes) and training starts (hours).
     device = process_device(parse_device(args.device))
@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         state = load_state(resume_path(args.out), device)
         changes = resumed_config_changes(state.get("config", {}), config)
         done, scan_count = int(state["step"]), len(state["scans"])
-        total = args.steps if args.steps is not None else config.epochs * math.ceil(scan_count / config.batch_size)
+        total = planned_steps(config, scan_count, args.steps)
         if total <= done:
             given = f"--steps {args.steps}" if args.steps is not None else \
                 f"{config.epochs} epochs of {scan_count} scans ({total} steps)"
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     if config.adversarial_from_epoch is not None and len(trainer.geometry) < 2:
         say(f"The 2D stage (adversarial_from_epoch {config.adversarial_from_epoch}) stays off: it renders avatars "
             f"sampled from the dictionary's PCA, which needs scans of 2 or more subjects, and {args.data} has 1")
-    total = args.steps if args.steps is not None else config.epochs * trainer.steps_per_epoch
+    total = planned_steps(config, len(scans), args.steps)
     say(f"Training {len(scans)} scans of {len(trainer.geometry)} subjects, {total} steps "
         f"({trainer.steps_per_epoch}/epoch), preset '{config.preset}', on {device} x {distributed.world}")
     bar = _progress_bar(total, trainer.step) if distributed.is_main else None

@@ -89,6 +89,16 @@ def init_distributed(device: torch.device) -> Distributed:
     return Distributed(dist.get_rank(), dist.get_world_size())
 
 
+def steps_per_epoch(scan_count: int, batch_size: int) -> int:
+    """Steps of one epoch: every scan once, `batch_size` scans a step (the last step may have fewer)."""
+    return math.ceil(scan_count / batch_size)
+
+
+def planned_steps(config: TrainConfig, scan_count: int, steps: int | None = None) -> int:
+    """The total steps of a run: `steps` when given, else the config's epochs over `scan_count` scans."""
+    return steps if steps is not None else config.epochs * steps_per_epoch(scan_count, config.batch_size)
+
+
 def _generator(*keys: int) -> torch.Generator:
     """A generator seeded by a tuple of integers (stable across runs and ranks)."""
     seed = 0
@@ -149,7 +159,7 @@ class Trainer:
     # -- data -------------------------------------------------------------------------------------
     @property
     def steps_per_epoch(self) -> int:
-        return math.ceil(len(self.scans) / self.config.batch_size)
+        return steps_per_epoch(len(self.scans), self.config.batch_size)
 
     def global_batch(self, step: int) -> list[int]:
         """The scans of step `step`: consecutive slices of a per-epoch permutation."""
@@ -366,7 +376,7 @@ class Trainer:
     # -- the loop ---------------------------------------------------------------------------------
     def run(self, total_steps: int | None = None) -> Steps[None]:
         """Train up to `total_steps` (default: the config's epochs); yields Progress per step."""
-        total = total_steps if total_steps is not None else self.config.epochs * self.steps_per_epoch
+        total = planned_steps(self.config, len(self.scans), total_steps)
         started = time.perf_counter()
         while self.step < total:
             losses = self.train_step()

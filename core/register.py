@@ -34,7 +34,7 @@ import torch
 
 from .body.base import BodyModel, RestPose
 from .progress import Progress, Steps, run_steps
-from .scan.io import UNIT_SCALE, Scan, clean_scan, detect_units
+from .scan.io import UNIT_SCALE, Scan, clean_scan, detect_units, robust_extents
 
 # The bones registration moves, per body kind; all other bones keep their initial local pose.
 MAJOR_BONES = {
@@ -297,7 +297,7 @@ def _check_scan(vertices: np.ndarray, faces: np.ndarray, units: str, notes: list
         except ValueError as error:
             raise RegistrationError(str(error)) from error
         if units != "m":
-            notes.append(f"the scan is {np.ptp(used, axis=0).max():.4g} units across: read as {units} and "
+            notes.append(f"the scan is {robust_extents(used).max():.4g} units across: read as {units} and "
                          "scaled to metres")
     if units not in UNIT_SCALE:
         raise ValueError(f"units must be 'auto' or one of {list(UNIT_SCALE)}, not {units!r}")
@@ -314,16 +314,16 @@ def _prepare_scan(vertices: np.ndarray, faces: np.ndarray, notes: list[str],
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    corners = vertices[faces]
-    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
-    if area.sum() <= 0:
-        raise RegistrationError("the scan's triangles have no area (all degenerate): re-export or repair the mesh")
     # The rule of every scan loader: degenerate triangles dropped, and an inside-out scan (clearly
     # negative volume about its centre: an open scan's volume about the origin says nothing) turned
-    # by its faces, so that the diagnostics' signs agree with the normals of the energy.
-    cleaned = clean_scan(Scan(vertices, faces))
+    # by its faces, so that the diagnostics' signs agree with the normals of the energy. _check_scan
+    # has refused empty meshes and bad indices: what clean_scan can still refuse is all-degenerate.
+    try:
+        cleaned = clean_scan(Scan(vertices, faces, notes=notes))
+    except ValueError as error:
+        raise RegistrationError("the scan's triangles have no area (all degenerate): re-export or repair the "
+                                "mesh") from error
     vertices, faces = cleaned.vertices, cleaned.faces
-    notes.extend(cleaned.notes)
     corners = vertices[faces]
     cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     area = 0.5 * np.linalg.norm(cross, axis=1)

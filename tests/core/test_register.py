@@ -10,6 +10,7 @@ from bench.synthetic_scans import clothed_scan
 from core.body import load_body
 from core.register import RegisterOptions, Registration, RegistrationError, register, register_iter
 from core.scan.registration import load_body_params
+from core.workflow.extract import without_unused_vertices
 
 # glTF-style Y-up: (x, y, z) Z-up -> (x, z, -y)
 Z_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
@@ -53,12 +54,16 @@ def test_recovers_a_clothed_walking_scan_given_in_millimetres_y_up(body, walking
     np.testing.assert_allclose(load_body_params(params).posed_vertices(body), result.vertices, atol=1e-6)
 
 
+def _start(body, truth) -> Registration:
+    return Registration("anny", truth["shape"], truth["rotations"], np.zeros((len(body.bone_names), 3)),
+                        truth["vertices"], truth["joints"])
+
+
 def test_landmarks_in_scan_units_pull_the_body(body, walking):
     vertices, faces, truth = walking
     # Start 10 cm off the truth; only the landmarks (given in mm, like the scan) and the priors
     # act, so the body can only come back through them, scaled to metres.
-    start = Registration("anny", truth["shape"], truth["rotations"], np.zeros((len(body.bone_names), 3)),
-                         truth["vertices"], truth["joints"])
+    start = _start(body, truth)
     start.translations[0] = [0.1, 0.0, 0.0]
     ids = np.random.default_rng(0).choice(np.unique(body.query_faces()), 40, replace=False)  # all over the body
     landmarks = {i: 1000.0 * truth["vertices"][i] for i in ids}
@@ -80,17 +85,6 @@ def test_refuses_a_sphere(body):
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.85)
     with pytest.raises(RegistrationError, match="does not look like a person"):
         register(sphere.vertices, sphere.faces, body)
-
-
-def _cut(vertices, faces, keep):
-    """The faces `keep` as a mesh of their own (only the vertices they use), like a partial scan file."""
-    used, inverse = np.unique(faces[keep], return_inverse=True)
-    return vertices[used], inverse.reshape(-1, 3)
-
-
-def _start(body, truth) -> Registration:
-    return Registration("anny", truth["shape"], truth["rotations"], np.zeros((len(body.bone_names), 3)),
-                        truth["vertices"], truth["joints"])
 
 
 def _refine(scan_vertices, scan_faces, body, truth, shift=(0.0, 0.0, 0.0)):
@@ -121,8 +115,8 @@ def test_a_separate_garment_over_the_body_is_one_person(body, walking):
 
     vertices, faces, truth = walking
     centres = vertices[faces].mean(1)
-    shell, shell_faces = _cut(vertices + 0.02 * trimesh.Trimesh(vertices, faces, process=False).vertex_normals,
-                              faces, (centres[:, 2] > -0.35) & (centres[:, 2] < 0.5))
+    outward = vertices + 0.02 * trimesh.Trimesh(vertices, faces, process=False).vertex_normals
+    shell, shell_faces = without_unused_vertices(outward, faces[(centres[:, 2] > -0.35) & (centres[:, 2] < 0.5)])
     result, messages = _refine(np.concatenate([vertices, shell]),
                                np.concatenate([faces, shell_faces + len(vertices)]), body, truth)
     error = np.linalg.norm(result.vertices - truth["vertices"], axis=1).mean()
@@ -136,7 +130,7 @@ def test_an_inside_out_scan_is_turned_with_its_faces(body, walking, soles):
     # from the faces' pseudonormals, which only turned faces get right.
     vertices, faces, truth = walking
     if not soles:
-        vertices, faces = _cut(vertices, faces, vertices[faces][:, :, 2].max(1) > vertices[:, 2].min() + 0.01)
+        vertices, faces = without_unused_vertices(vertices, faces[vertices[faces][:, :, 2].max(1) > vertices[:, 2].min() + 0.01])
     result, messages = _refine(vertices, faces[:, ::-1], body, truth)
     assert "inwards" in messages
     # The diagnostics' winding numbers see the turned faces: the body is inside, no false warning.
@@ -148,7 +142,7 @@ def test_a_front_only_scan_away_from_the_origin_keeps_its_orientation(body, walk
     # The front half of the scan (the body faces -Y), 0.5 m behind the origin: an open surface whose
     # signed volume about the origin is negative though every triangle faces outwards.
     vertices, faces, truth = walking
-    front, front_faces = _cut(vertices, faces, vertices[faces].mean(1)[:, 1] < vertices[:, 1].mean())
+    front, front_faces = without_unused_vertices(vertices, faces[vertices[faces].mean(1)[:, 1] < vertices[:, 1].mean()])
     shift = np.array([0.0, 0.5, 0.0])
     moved, messages = _refine(front + shift, front_faces, body, truth, shift)
     assert "inwards" not in messages and "not closed" in messages
@@ -186,8 +180,7 @@ def test_register_command_params_imply_the_params_start(body, walking, tmp_path,
 
     vertices, faces, truth = walking
     trimesh.Trimesh(1000.0 * vertices, faces, process=False).export(tmp_path / "scan.obj")  # in millimetres
-    start = Registration("anny", truth["shape"], truth["rotations"], np.zeros((len(body.bone_names), 3)),
-                         truth["vertices"], truth["joints"])
+    start = _start(body, truth)
     (tmp_path / "start.json").write_text(json.dumps(start.to_json(body.bone_names)))
     command = ["register", "--scan", str(tmp_path / "scan.obj"), "--up", "z", "--out", str(tmp_path / "body.obj"),
                "--params", str(tmp_path / "start.json")]

@@ -44,8 +44,8 @@ def run(args: argparse.Namespace) -> int:
     from ..body import load_body
     from ..progress import run_steps
     from .data import load_training_scans
-    from .trainer import (STATE_FILE, Trainer, TrainingDiverged, init_distributed, planned_steps, resume_path,
-                          resumed_config_changes)
+    from .trainer import (MIN_SUBJECTS_2D, STATE_FILE, Trainer, TrainingDiverged, init_distributed, planned_steps,
+                          resume_path, resumed_config_changes)
 
     # Every option is checked before the scans load (minutes) and training starts (hours).
     device = process_device(parse_device(args.device))
@@ -94,9 +94,10 @@ def run(args: argparse.Namespace) -> int:
     if args.resume:
         trainer.load_state_dict(state)
         say(f"Resumed at step {trainer.step}")
-    if config.adversarial_from_epoch is not None and len(trainer.geometry) < 2:
+    if config.adversarial_from_epoch is not None and len(trainer.geometry) < MIN_SUBJECTS_2D:
         say(f"The 2D stage (adversarial_from_epoch {config.adversarial_from_epoch}) stays off: it renders avatars "
-            f"sampled from the dictionary's PCA, which needs scans of 2 or more subjects, and {args.data} has 1")
+            f"sampled from the dictionary's PCA, which needs scans of {MIN_SUBJECTS_2D} or more subjects, and "
+            f"{args.data} has {len(trainer.geometry)}")
     total = planned_steps(config, len(scans), args.steps)
     say(f"Training {len(scans)} scans of {len(trainer.geometry)} subjects, {total} steps "
         f"({trainer.steps_per_epoch}/epoch), preset '{config.preset}', on {device} x {distributed.world}")

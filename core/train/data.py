@@ -12,7 +12,7 @@ from ..groundtruth import cached_ground_truth_steps
 from ..progress import Progress, Steps, relabelled
 from ..scan.layouts import open_dataset, unregistered_scan_error
 from .render import render_mesh_views, ring_cameras
-from .trainer import TrainingScan
+from .trainer import MIN_SUBJECTS_2D, TrainingScan
 
 
 def load_training_scans(data_dir: str | Path, body, cache_dir: str | Path | None = None,
@@ -20,13 +20,14 @@ def load_training_scans(data_dir: str | Path, body, cache_dir: str | Path | None
                         resolution: int = 256) -> Steps[list[TrainingScan]]:
     """All scans of `data_dir` (CustomHumans or THuman2.0 layout) as TrainingScans. Scans of the
     same subject folder share one dictionary entry. The real views are rendered only where the
-    2D stage can run, with 2 or more subjects (it samples avatars from the dictionary's PCA)."""
+    2D stage can run, with MIN_SUBJECTS_2D or more subjects (it samples avatars from the
+    dictionary's PCA)."""
     records = list(open_dataset(data_dir).records())
     if not records:
         raise ValueError(f"No scans found in {data_dir}: expected <subject>/mesh-fXXXXX.obj "
                          f"(CustomHumans) or <subject>/<subject>.obj (THuman2.0)")
     subjects = {name: i for i, name in enumerate(sorted({r.subject for r in records}))}
-    render_views = render_views and len(subjects) >= 2
+    render_views = render_views and len(subjects) >= MIN_SUBJECTS_2D
     scans = []
     for number, record in enumerate(records):
         scan, registered = record.load()

@@ -41,6 +41,8 @@ MAX_SKIPPED_IN_A_ROW = 10  # updates with a non-finite loss or gradients skipped
 # Options that set the shape of saved tensors (the discriminators' layers follow the patch size):
 # a run resumes only with the values it was saved with.
 SHAPE_OPTIONS = ("patch_size",)
+# The 2D stage renders avatars sampled from the dictionary's PCA, which needs this many subjects.
+MIN_SUBJECTS_2D = 2
 
 log = logging.getLogger(__name__)
 
@@ -253,7 +255,8 @@ class Trainer:
     @property
     def adversarial_active(self) -> bool:
         start = self.config.adversarial_from_epoch
-        return start is not None and self.step >= start * self.steps_per_epoch and len(self.geometry) >= 2
+        return start is not None and self.step >= start * self.steps_per_epoch \
+            and len(self.geometry) >= MIN_SUBJECTS_2D
 
     def patches(self, index: int, step: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Real and fake (patches, 6, S, S) colour+normal patches of one scan, and the PCA latent

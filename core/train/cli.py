@@ -44,8 +44,8 @@ def run(args: argparse.Namespace) -> int:
     from ..body import load_body
     from ..progress import run_steps
     from .data import load_training_scans
-    from .trainer import (MIN_SUBJECTS_2D, STATE_FILE, Trainer, TrainingDiverged, init_distributed, planned_steps,
-                          resume_path, resumed_config_changes)
+    from .trainer import (MIN_SUBJECTS_2D, STATE_FILE, Trainer, TrainingDiverged, init_distributed,
+                          launched_world_size, planned_steps, resume_path, resumed_config_changes)
 
     # Every option is checked before the scans load (minutes) and training starts (hours).
     device = process_device(parse_device(args.device))
@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
                          "--steps of 1 or more")
     if args.budget_mb is not None and not args.budget_mb > 0:
         raise ValueError(f"--budget-mb must be > 0 (MiB of ground truth per scan), got {args.budget_mb}")
-    world = int(os.environ.get("WORLD_SIZE", "1"))  # torchrun's process count
+    world = launched_world_size()
     if world > config.batch_size:
         raise ValueError(f"batch_size {config.batch_size} is global, split over the {world} processes torchrun "
                          f"starts: {world - config.batch_size} would have no scan and idle; pass --batch-size {world} "

@@ -79,9 +79,14 @@ class Distributed:
         return self.rank == 0
 
 
+def launched_world_size() -> int:
+    """How many processes torchrun started (its WORLD_SIZE; 1 outside torchrun)."""
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
 def init_distributed(device: torch.device) -> Distributed:
     """Join the process group torchrun describes (RANK, WORLD_SIZE, MASTER_ADDR...), if any."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
+    world = launched_world_size()
     if world <= 1:
         return Distributed()
     import torch.distributed as dist

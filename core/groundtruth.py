@@ -184,12 +184,17 @@ def cached_ground_truth_steps(scan: Scan, body_vertices: np.ndarray | None = Non
         if size > budget_bytes:  # cannot happen with BYTES_PER_POINT right; refuse rather than overrun
             raise RuntimeError(f"ground-truth cache would take {size} bytes, over the {budget_bytes} budget")
         if folder.exists():
+            # Another process sampling the same scan (a torchrun rank on a cold cache, or on a stale
+            # entry) may have renamed its entry into place since the check above: that entry is the
+            # same ground truth, kept rather than removed. Only an entry that is still stale goes.
+            written = _read_entry(folder, meta, report=False)
+            if written is not None:
+                return written
             shutil.rmtree(folder)
         try:
             staging.rename(folder)
         except OSError:
-            # Another process sampling the same scan (a torchrun rank on a cold cache) renamed its
-            # entry into place since the check above: that entry is the same ground truth.
+            # Another process renamed its entry into place between the removal above and this rename.
             written = _read_entry(folder, meta)
             if written is None:
                 raise
@@ -199,24 +204,27 @@ def cached_ground_truth_steps(scan: Scan, body_vertices: np.ndarray | None = Non
     return truth
 
 
-def _read_entry(folder: Path, meta: dict) -> GroundTruth | None:
+def _read_entry(folder: Path, meta: dict, report: bool = True) -> GroundTruth | None:
     """The cache entry in `folder` when it was written for `meta` and is whole, else None (the
     caller then recomputes it and replaces the folder). An entry that cannot be read (cut short
     by a crash or a full disk, a file missing) is recomputed like a stale one, with a warning,
-    instead of failing every later run."""
+    instead of failing every later run. `report=False`: no log (a second look at an entry
+    already reported)."""
     if not folder.exists():
         return None
     try:
         stored = json.loads((folder / "meta.json").read_text())
         if not isinstance(stored, dict) or {k: stored.get(k) for k in meta} != meta:
-            log.info("ground truth for %s is stale (scan, body or settings changed); recomputing", meta["source"])
+            if report:
+                log.info("ground truth for %s is stale (scan, body or settings changed); recomputing", meta["source"])
             return None
         arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in ARRAYS}
         if any(len(array) != meta["points"] for array in arrays.values()):
             raise ValueError(f"arrays of {sorted({len(a) for a in arrays.values()})} points, not {meta['points']}")
         return GroundTruth(**arrays, from_cache=True)
     except (OSError, ValueError, EOFError) as error:  # json's and numpy's errors on cut-short files are ValueErrors
-        log.warning("ground-truth cache entry %s is unreadable (%s): recomputing it", folder, error)
+        if report:
+            log.warning("ground-truth cache entry %s is unreadable (%s): recomputing it", folder, error)
         return None
 
 

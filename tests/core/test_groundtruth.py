@@ -183,3 +183,29 @@ def test_an_interrupted_cache_write_leaves_no_staging_folder(tmp_path, monkeypat
     monkeypatch.setattr(np, "save", real_save)
     assert not cached_ground_truth(scan, budget_bytes=2**20, cache_dir=tmp_path).from_cache
     assert cached_ground_truth(scan, budget_bytes=2**20, cache_dir=tmp_path).from_cache
+
+
+def test_a_stale_entry_replaced_by_another_process_meanwhile_is_kept(tmp_path, monkeypatch):
+    """Two processes (torchrun ranks) find the same stale entry and both sample the scan: the one
+    that finishes second finds the other's new entry in place of the stale one and keeps it,
+    instead of removing an entry that another process has just written (and may be reading)."""
+    box = trimesh.creation.box(extents=(0.4, 0.3, 1.6)).subdivide()
+    scan = Scan(np.asarray(box.vertices), np.asarray(box.faces))
+    first = cached_ground_truth(scan, budget_bytes=2**20, cache_dir=tmp_path)
+    (folder,) = tmp_path.iterdir()
+    (folder / "meta.json").write_text("{}")  # stale: written for other settings
+    real_save, others = np.save, []
+
+    def save_after_the_other_fill(*args, **kwargs):  # the first process has sampled, the other has not yet
+        if not others:
+            others.append(None)
+            others[0] = cached_ground_truth(scan, budget_bytes=2**20, cache_dir=tmp_path)
+        return real_save(*args, **kwargs)
+
+    monkeypatch.setattr(np, "save", save_after_the_other_fill)
+    second = cached_ground_truth(scan, budget_bytes=2**20, cache_dir=tmp_path)
+    monkeypatch.setattr(np, "save", real_save)
+    assert not others[0].from_cache and second.from_cache  # the other process's entry, read back
+    np.testing.assert_array_equal(second.sdf, first.sdf)
+    assert [p.name for p in tmp_path.iterdir()] == [folder.name]
+    assert cached_ground_truth(scan, budget_bytes=2**20, cache_dir=tmp_path).from_cache

@@ -34,39 +34,26 @@ def test_loading_reports_the_sampling_of_each_scan_then_reads_the_cache(synth_di
     assert [p.message for p in again] == [f"{scan.name} (cached)" for scan in loaded]
 
 
-def finish_with_a_rename_between(paused, other, report):
-    """Run the step generator `paused` to its end (its Progress to `report`), but run `other` to its end first at the moment
-    `paused` is about to rename its first ground-truth cache entry into place: where a torchrun
-    rank's entry lands when another rank has checked the cache folder and is renaming its own."""
-    import linecache
-    import core.groundtruth
-
-    others = []
-
-    def trace(frame, event, arg):  # tracing is off while it runs, so `other` runs untraced
-        if frame.f_code.co_filename != core.groundtruth.__file__:
-            return None
-        if event == "line" and not others and ".rename(folder)" in linecache.getline(frame.f_code.co_filename,
-                                                                                        frame.f_lineno):
-            others.append(run_steps(other))
-        return trace
-
-    previous = sys.gettrace()
-    sys.settrace(trace)
-    try:
-        result = run_steps(paused, report)
-    finally:
-        sys.settrace(previous)
-    assert others, "the paused fill never renamed a cache entry"
-    return others[0], result
-
-
-def test_ranks_filling_a_cold_cache_at_once_share_its_entries(synth_dir, anny, tmp_path):
+def test_ranks_filling_a_cold_cache_at_once_share_its_entries(synth_dir, anny, tmp_path, monkeypatch):
     # Two ranks load the same scans into an empty cache: the second finds its first scan's
-    # entry written by the first between its check of the folder and its rename.
+    # entry written by the first between its check of the folder and its rename. The first
+    # fill runs to its end at the moment the second is about to rename its first staging
+    # folder into the cache.
     fill = lambda: load_training_scans(synth_dir, anny, cache_dir=tmp_path, budget_mb=1)
+    real_rename, others = Path.rename, []
+
+    def rename_after_the_other_fill(self, target):
+        if not others and self.parent == tmp_path:
+            others.append(None)
+            others[0] = run_steps(fill())
+        return real_rename(self, target)
+
+    monkeypatch.setattr(Path, "rename", rename_after_the_other_fill)
     progress = []
-    first, second = finish_with_a_rename_between(fill(), fill(), progress.append)
+    second = run_steps(fill(), progress.append)
+    monkeypatch.setattr(Path, "rename", real_rename)
+    assert others, "the second fill never renamed a cache entry"
+    first = others[0]
     assert [s.name for s in first] == [s.name for s in second]
     for a, b in zip(first, second):
         assert torch.equal(a.points, b.points) and torch.equal(a.sdf, b.sdf)

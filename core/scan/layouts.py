@@ -14,7 +14,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterator
 
-
 from ..scan.io import Scan, UNIT_SCALE, check_scan_file, detect_units, load_scan, to_engine_frame
 from ..scan.registration import RegisteredBody, load_body_mesh, load_body_params
 

@@ -286,23 +286,27 @@ def _merge(meshes, path: Path, notes: list[str]):
     tints = sorted(tints - {(1.0, 1.0, 1.0)})
     if tints:  # as glTF asks; trimesh's default material writes 0.4 (this project's own exports did before)
         _warn(notes, f"{path}: the material's base colour {', '.join(map(str, tints))} multiplies its texture")
-    grey = sum(p[3] is None and p[5] is None for p in parts)
+    grey = sum(p[3] is None and p[4] is None and p[5] is None for p in parts)
     if textured and grey:
         _warn(notes, f"{path}: {grey} untextured part(s) are painted grey")
     # One atlas block per distinct image (parts often share one, keyed by identity) and material
-    # colour, baked in, and one flat block per colour of the untextured parts beside textured ones.
+    # colour, baked in; beside textured parts, a vertex-coloured part gets a block with one texel
+    # per face, and the other untextured parts one flat block per colour.
     blocks, block_of, part_blocks = [], {}, []
-    for *_, image, _, factor in parts:
+    for index, (_, faces, _, image, colors, factor) in enumerate(parts):
         colour = None if factor is None else tuple(factor.tolist())
-        key = (id(image), colour) if image is not None else ("flat", colour) if textured else None
+        key = ((id(image), colour) if image is not None else None if not textured else
+               ("faces", index) if colors is not None else ("flat", colour))
         if key is not None and key not in block_of:
             block_of[key] = len(blocks)
-            if image is None:
-                block = np.full((4, 4, 3), np.round(np.asarray(colour or (GREY,) * 3) * 255), np.uint8)
-            else:
+            if image is not None:
                 block = _decoded(image, path)
                 if colour is not None and colour != (1.0, 1.0, 1.0):
                     block = np.round(block * factor).astype(np.uint8)
+            elif colors is not None:
+                block = _face_colour_block(colors[faces].mean(axis=1) * (1.0 if factor is None else factor))
+            else:
+                block = np.full((4, 4, 3), np.round(np.asarray(colour or (GREY,) * 3) * 255), np.uint8)
             blocks.append(block)
         part_blocks.append(block_of.get(key))
     atlas, corners = _atlas(blocks) if blocks else (None, [])
@@ -312,10 +316,9 @@ def _merge(meshes, path: Path, notes: list[str]):
         corner_uv = np.zeros((len(faces), 3, 2))
         if block is not None:
             if image is not None:
-                # Tiled UVs come back into [0, 1] a whole face at a time (a per-corner wrap would tear a
-                # face that touches u or v = 1 across the texture), then into this image's atlas block.
-                corner = uv[faces]
-                corner = np.clip(corner - np.floor(corner.min(axis=1, keepdims=True)), 0.0, 1.0)
+                corner = _into_unit_tile(uv[faces])
+            elif colors is not None:
+                corner = np.repeat(_face_texel_centres(len(faces), blocks[block].shape[1])[:, None], 3, axis=1)
             else:
                 corner = np.full((len(faces), 3, 2), 0.5)  # the middle of its flat block
             (row, column), (h, w) = corners[block], blocks[block].shape[:2]
@@ -342,6 +345,30 @@ def _merge(meshes, path: Path, notes: list[str]):
     if atlas is None and not has_colors and not any("fall back" in n for n in notes):
         _warn(notes, f"{path}: no texture and no vertex colours; colours are grey")
     return welded, faces, (np.concatenate(all_uv).astype(np.float32) if atlas is not None else None), atlas, colors
+
+
+def _into_unit_tile(corner_uvs: np.ndarray) -> np.ndarray:
+    """Tiled UVs (F, 3, 2) brought into [0, 1] a whole face at a time: a per-corner wrap would tear
+    a face touching u or v = 1 across the texture. A face already inside [0, 1] stays (one lying
+    on u = 1 is on the right edge, not the left)."""
+    low = np.floor(corner_uvs.min(axis=1, keepdims=True))
+    inside = (corner_uvs.min(axis=1, keepdims=True) >= 0.0) & (corner_uvs.max(axis=1, keepdims=True) <= 1.0)
+    return np.clip(corner_uvs - np.where(inside, 0.0, low), 0.0, 1.0)
+
+
+def _face_colour_block(face_colours: np.ndarray) -> np.ndarray:
+    """A near-square uint8 image with one texel per face (row-major), colours in [0, 1]."""
+    width = int(np.ceil(np.sqrt(len(face_colours))))
+    block = np.zeros((int(np.ceil(len(face_colours) / width)) * width, 3), np.uint8)
+    block[: len(face_colours)] = np.round(np.clip(face_colours, 0.0, 1.0) * 255)
+    return block.reshape(-1, width, 3)
+
+
+def _face_texel_centres(count: int, width: int) -> np.ndarray:
+    """(count, 2) UVs in [0, 1] of the centres of _face_colour_block's texels (v up)."""
+    height = int(np.ceil(count / width))
+    row, column = np.divmod(np.arange(count), width)
+    return np.stack([(column + 0.5) / width, 1.0 - (row + 0.5) / height], axis=1)
 
 
 def _decoded(image, path: Path) -> np.ndarray:

@@ -311,7 +311,8 @@ def test_faces_at_the_texture_border_sample_their_own_side(tmp_path):
     vertices = np.array([[0.0, 0, 0], [1.0, 0, 0], [1.0, 1.7, 0], [0.0, 1.7, 0]])
     faces = np.array([[0, 1, 2], [0, 2, 3]])
     for name, uv in (("edge", [[0.8, 0.2], [1.0, 0.2], [1.0, 0.8], [0.8, 0.8]]),
-                     ("tiled", [[1.8, 0.2], [2.0, 0.2], [2.0, 0.8], [1.8, 0.8]])):
+                     ("tiled", [[1.8, 0.2], [2.0, 0.2], [2.0, 0.8], [1.8, 0.8]]),
+                     ("on_edge", [[1.0, 0.2], [1.0, 0.2], [1.0, 0.8], [1.0, 0.8]])):
         mesh = trimesh.Trimesh(vertices, faces, process=False,
                                visual=trimesh.visual.TextureVisuals(uv=np.array(uv), image=Image.fromarray(texture)))
         mesh.export(tmp_path / f"{name}.obj")
@@ -407,8 +408,8 @@ def _textured_box(image, offset, material=None):
 
 
 def _box_uv(file_points):
-    """Within 0.5% of the image's edges (bilinear lookups there read the border texels), not on
-    them: a face lying on u = 1 would count as the next tile's u = 0."""
+    """Within 0.5% of the image's edges, not on them (bilinear lookups there read the border
+    texels)."""
     return 0.5 + 0.99 * np.stack([file_points[:, 0] / 0.4, file_points[:, 1] / 1.8], axis=1)
 
 
@@ -488,6 +489,36 @@ def test_gltf_material_colours_are_kept(tmp_path):
     np.testing.assert_allclose(sampled, expected, atol=1.5 / 255)
     assert not any("painted grey" in n for n in scan.notes)
     assert any("base colour (1.0, 0.502, 1.0) multiplies its texture" in n for n in scan.notes)
+
+
+def test_a_vertex_coloured_part_beside_a_textured_one_keeps_its_colours(tmp_path):
+    """The vertex-coloured part's faces each get a texel of the atlas holding their mean vertex
+    colour (it used to be painted one flat colour)."""
+    import trimesh
+
+    image = np.random.default_rng(4).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    painted = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    rainbow = np.clip(0.5 + painted.vertices / 0.6, 0.0, 1.0)  # a colour that varies over the sphere
+    painted.visual = trimesh.visual.ColorVisuals(
+        painted, vertex_colors=np.c_[np.round(rainbow * 255), np.full(len(rainbow), 255)].astype(np.uint8))
+    painted.apply_translation([2.0, 0.0, 0.0])
+    trimesh.Scene([_textured_box(image, 0.0), painted]).export(tmp_path / "mixed.glb")
+    scan = load_scan(tmp_path / "mixed.glb", units="m")
+    assert not any("painted grey" in n for n in scan.notes)
+    file_points = z_up_to_y_up(scan.vertices)
+    sphere = np.flatnonzero(file_points[scan.faces].mean(axis=1)[:, 0] > 1.0)
+    assert len(sphere) == len(painted.faces)
+    centres = scan.colors_at(sphere, np.full((len(sphere), 3), 1 / 3))
+    corners = file_points[scan.faces[sphere]] - [2.0, 0.0, 0.0]
+    expected = np.round(np.clip(0.5 + corners / 0.6, 0.0, 1.0) * 255).mean(axis=1) / 255
+    np.testing.assert_allclose(centres, expected, atol=1 / 255)
+    assert np.ptp(centres, axis=0).min() > 0.5
+    from core.scan.io import bilinear  # the textured box's colours are unchanged beside the new block
+
+    box = np.setdiff1d(np.arange(len(scan.faces)), sphere)
+    bary = np.random.default_rng(5).dirichlet(np.ones(3), len(box))
+    points = np.einsum("nk,nkc->nc", bary, file_points[scan.faces[box]])
+    np.testing.assert_allclose(scan.colors_at(box, bary), bilinear(image, _box_uv(points)), atol=5e-4)
 
 
 def _write_gltf(path, vertices, faces, colours, base_colour=None):

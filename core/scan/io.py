@@ -436,6 +436,14 @@ def _weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return vertices[first[order]], rank[inverse.ravel()][faces]
 
 
+def used_vertices(faces: np.ndarray, vertex_count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ids of the vertices some face uses, in order, and the faces renumbered to index them."""
+    used = np.unique(faces)
+    remap = np.full(vertex_count, -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return used, remap[faces]
+
+
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     """The volume a closed triangle mesh encloses: > 0 when its triangles face outwards."""
     corners = vertices[faces]
@@ -453,8 +461,8 @@ def clean_scan(scan: Scan) -> Scan:
     if scan.faces.min() < 0 or scan.faces.max() >= len(scan.vertices):
         raise ValueError(f"{name}: face indices point outside the {len(scan.vertices)} vertices: "
                          f"re-export or repair the mesh")
-    areas = scan.face_areas()
-    bad = (areas <= 1e-14) | (scan.faces[:, 0] == scan.faces[:, 1]) | (scan.faces[:, 1] == scan.faces[:, 2]) \
+    areas = scan.face_areas()  # degenerate: below a trillionth of the squared extent, whatever the units
+    bad = (areas <= 1e-12 * float(np.ptp(scan.vertices[scan.faces.ravel()], axis=0).max()) ** 2) | (scan.faces[:, 0] == scan.faces[:, 1]) | (scan.faces[:, 1] == scan.faces[:, 2]) \
         | (scan.faces[:, 0] == scan.faces[:, 2])
     if bad.all():
         raise ValueError(f"{name}: all {len(bad)} triangles are degenerate (zero area): "
@@ -464,12 +472,10 @@ def clean_scan(scan: Scan) -> Scan:
         scan.faces = scan.faces[~bad]
         if scan.face_uvs is not None:
             scan.face_uvs = scan.face_uvs[~bad]
-    used = np.zeros(len(scan.vertices), bool)
-    used[scan.faces.ravel()] = True
-    if not used.all():  # PLY and glTF keep them (OBJ loading drops them); colours go with them
-        _warn(scan.notes, f"{name}: dropped {int((~used).sum())} vertices that no triangle uses")
-        scan.faces = (np.cumsum(used) - 1)[scan.faces]
-        scan.vertices = scan.vertices[used]
+    used, faces = used_vertices(scan.faces, len(scan.vertices))
+    if len(used) < len(scan.vertices):  # PLY and glTF keep them (OBJ loading drops them); colours go with them
+        _warn(scan.notes, f"{name}: dropped {len(scan.vertices) - len(used)} vertices that no triangle uses")
+        scan.faces, scan.vertices = faces, scan.vertices[used]
         if scan.vertex_colors is not None:
             scan.vertex_colors = scan.vertex_colors[used]
     # Inward triangles would make every sign wrong (the winding number is -1 inside). Only a clearly

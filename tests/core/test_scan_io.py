@@ -279,6 +279,24 @@ def test_registered_body_errors_say_how_to_register_again(tmp_path, anny):
         Registration.from_json({"body": {"model": "smplx"}}, anny)
 
 
+def test_degenerate_triangles_are_judged_by_the_scan_size_not_its_units():
+    """A sliver whose height is 1e-13 of the scan's size is dropped in metres and in millimetres."""
+    import trimesh
+
+    from core.scan.io import clean_scan
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.9)
+    a, b = sphere.vertices[sphere.faces[0, :2]]
+    across = np.cross(b - a, [0.0, 0.0, 1.0])
+    sliver = (a + b) / 2 + 1.8e-13 * across / np.linalg.norm(across)
+    for scale in (1.0, 1000.0):
+        vertices = np.vstack([sphere.vertices, sliver]) * scale
+        faces = np.vstack([sphere.faces, [sphere.faces[0, 0], sphere.faces[0, 1], len(sphere.vertices)]])
+        cleaned = clean_scan(Scan(vertices, faces))
+        assert len(cleaned.faces) == len(sphere.faces), scale
+        assert any("dropped 1 degenerate" in n for n in cleaned.notes), scale
+
+
 def test_an_inside_out_scan_is_turned_outwards(tmp_path):
     """A closed scan with inward triangles (a mirrored export) loads facing out, with a note,
     so that its ground truth is negative inside."""

@@ -1,4 +1,7 @@
 """The Anny body behind the BodyModel interface, on the real Anny model."""
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -91,3 +94,23 @@ def test_identity_pose_is_rest_and_bad_shape_is_refused(body):
     with pytest.raises(ValueError, match="Unknown"):
         body.rest({"hieght": 0.5})
     assert body.rest({"height": 1.0}).vertices[:, 2].ptp() > rest.vertices[:, 2].ptp() + 0.1
+
+
+def test_warp_init_drops_only_the_missing_driver_line(capfd):
+    """warp's native init writes to file descriptor 2; its missing-driver line is dropped (the
+    engine picks its device from torch), anything else it writes is passed on."""
+    import subprocess
+    import sys
+
+    from core.warp_runtime import _without_driver_warning
+
+    def init():
+        os.write(2, b"Warp CUDA warning: Could not find or load the NVIDIA CUDA driver. GPU execution will not be "
+                    b"available.\nWarp error: something else\n")
+
+    _without_driver_warning(init)
+    assert capfd.readouterr().err == "Warp error: something else\n"
+    # The whole CLI on this machine (no NVIDIA driver: warp printed the line once per process).
+    done = subprocess.run([sys.executable, "-m", "core", "info"], cwd=Path(__file__).resolve().parents[2],
+                          capture_output=True, text=True)
+    assert done.returncode == 0 and "CUDA driver" not in done.stderr, done.stderr

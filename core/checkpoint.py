@@ -4,7 +4,7 @@ Tensors: `sdf.<key>` / `rgb.<key>` (decoder state dicts), `dictionary.geometry` 
 `dictionary.texture` (N, M, F), optional `pca.<name>` and `subject_vertices` (N, M, 3).
 Metadata (strings): format, version, config (JSON DecoderConfig), body (JSON BodyIdentity).
 Codebooks only mean something on the topology they were trained on, so the body identity is
-checked on load.
+checked on load. The parts' shapes are checked on save and on load (Checkpoint.inconsistency).
 """
 from __future__ import annotations
 
@@ -75,6 +75,30 @@ class Checkpoint:
                              f"a checkpoint stores one; build both from the same DecoderConfig")
         return cls(sdf.config, BodyIdentity.of(body), sdf.state_dict(), rgb.state_dict(), dictionary, **extra)
 
+    def inconsistency(self) -> str | None:
+        """How the parts disagree (body identity, codebooks, config, subject bodies, PCA means),
+        else None. Save and load both ask, so no file is written that loading would refuse."""
+        identity = self.body
+        for name, expected in (("kind", str), ("vertex_count", int), ("face_count", int), ("topology_hash", str)):
+            value = getattr(identity, name)
+            if not isinstance(value, expected) or isinstance(value, bool):
+                return f"the body identity's {name} is {value!r} ({type(value).__name__}), not {expected.__name__}"
+        subjects, vertices = self.dictionary.subjects, identity.vertex_count
+        width = self.dictionary.geometry.shape[-1]
+        if self.dictionary.vertex_count != vertices:
+            return (f"the codebooks have {self.dictionary.vertex_count} rows (vertices) but the body identity says "
+                    f"{vertices} vertices")
+        if width != self.config.feature_dim:
+            return f"the codebooks are {width} features wide but the decoder config's feature_dim is {self.config.feature_dim}"
+        bodies = self.subject_vertices
+        if bodies is not None and tuple(bodies.shape) != (subjects, vertices, 3):
+            return f"subject_vertices has shape {tuple(bodies.shape)}, expected ({subjects}, {vertices}, 3)"
+        for kind in ("geometry", "texture"):
+            mean = self.pca.get(f"{kind}_mean")
+            if mean is not None and tuple(mean.shape) != (vertices, width):
+                return f"pca.{kind}_mean has shape {tuple(mean.shape)}, expected ({vertices}, {width})"
+        return None
+
     @functools.cached_property
     def decoder_fingerprint(self) -> str:
         """Identifies the decoders (config and weights): a codebook means something only to the
@@ -138,6 +162,10 @@ def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint, compact: bo
     if path.is_dir():
         raise IsADirectoryError(f"Cannot save the checkpoint: {path} is a folder; give a file name such as "
                                 f"{path / 'model.safetensors'}")
+    problem = checkpoint.inconsistency()
+    if problem:
+        raise CheckpointError(f"Cannot save the checkpoint {path}: {problem}; nothing was written: build it from "
+                              f"codebooks, config and subject bodies made for one body")
     tensors = {f"sdf.{k}": v for k, v in checkpoint.sdf_state.items()}
     tensors.update({f"rgb.{k}": v for k, v in checkpoint.rgb_state.items()})
     tensors["dictionary.geometry"] = checkpoint.dictionary.geometry
@@ -214,20 +242,10 @@ def load_checkpoint(path: str | os.PathLike, body=None) -> Checkpoint:
     )
     if tensors:
         raise CheckpointError(f"{path} has unexpected tensors {sorted(tensors)}")
-    if dictionary.vertex_count != identity.vertex_count:
-        raise CheckpointError(
-            f"{path}: codebooks have {dictionary.vertex_count} rows but the body identity says {identity.vertex_count} vertices"
-        )
-    subjects, vertices = dictionary.subjects, identity.vertex_count
-    bodies = checkpoint.subject_vertices
-    if bodies is not None and tuple(bodies.shape) != (subjects, vertices, 3):
-        raise CheckpointError(f"{path}: subject_vertices has shape {tuple(bodies.shape)}, expected "
-                              f"({subjects}, {vertices}, 3): save the checkpoint again")
-    for kind, width in (("geometry", dictionary.geometry.shape[-1]), ("texture", dictionary.texture.shape[-1])):
-        mean = checkpoint.pca.get(f"{kind}_mean")
-        if mean is not None and tuple(mean.shape) != (vertices, width):
-            raise CheckpointError(f"{path}: pca.{kind}_mean has shape {tuple(mean.shape)}, expected ({vertices}, "
-                                  f"{width}): save the checkpoint again")
+    problem = checkpoint.inconsistency()
+    if problem:
+        raise CheckpointError(f"{path} is inconsistent: {problem}; it was written by another tool or is damaged: "
+                              f"use a good copy, or write it again with this engine (train or import-official)")
     checkpoint.decoders()  # the weights fit the config
     if body is not None:
         identity.check(body, str(path))

@@ -58,13 +58,53 @@ def test_round_trip(tmp_path, anny_checkpoint):
     assert torch.equal(before.sdf(x), after.sdf(x)) and torch.equal(before.rgb(x), after.rgb(x))
     with pytest.raises(IndexError, match="3 subjects"):
         loaded.avatar(3, vertices, body.query_faces())
-    # statistics or subject bodies of another layout are refused at loading
-    bad = dataclasses.replace(checkpoint, pca={**checkpoint.pca, "geometry_mean": torch.zeros(5)})
-    with pytest.raises(CheckpointError, match=r"pca.geometry_mean has shape \(5,\)"):
-        load_checkpoint(save_checkpoint(tmp_path / "bad_pca.safetensors", bad))
-    bad = dataclasses.replace(checkpoint, subject_vertices=torch.zeros(5, 7))
-    with pytest.raises(CheckpointError, match=r"subject_vertices has shape \(5, 7\)"):
-        load_checkpoint(save_checkpoint(tmp_path / "bad_bodies.safetensors", bad))
+
+
+def torus_body():
+    """An 80-vertex mesh body: small enough for checkpoints built per test."""
+    from core.body.mesh_body import MeshBody
+    from tests.core.synthetic_smplx import torus
+
+    vertices, faces = torus(8, 10)
+    return MeshBody(vertices, faces, np.ones((len(vertices), 1)), ["root"], [-1], np.eye(4)[None])
+
+
+@pytest.mark.parametrize("parts, problem", [
+    ({"dictionary": Dictionary.random(2, 50)}, "the codebooks have 50 rows (vertices) but the body identity says 80 vertices"),
+    ({"dictionary": Dictionary(torch.zeros(2, 80, 16), torch.zeros(2, 80, 16))},
+     "the codebooks are 16 features wide but the decoder config's feature_dim is 32"),
+    ({"subject_vertices": torch.zeros(3, 80, 3)}, "subject_vertices has shape (3, 80, 3), expected (2, 80, 3)"),
+    ({"pca": {"geometry_mean": torch.zeros(5)}}, "pca.geometry_mean has shape (5,), expected (80, 32)"),
+])
+def test_parts_that_disagree_are_refused_before_saving_and_on_loading(tmp_path, monkeypatch, parts, problem):
+    good = Checkpoint.from_decoders(torus_body(), sdf_decoder(), rgb_decoder(), Dictionary.random(2, 80))
+    bad = dataclasses.replace(good, **parts)
+    path = tmp_path / "bad.safetensors"
+    with pytest.raises(CheckpointError) as error:
+        save_checkpoint(path, bad)
+    assert str(error.value).startswith(f"Cannot save the checkpoint {path}: {problem}; nothing was written")
+    assert not path.exists()
+    # The same file written by a tool that does not check: loading names the file and the problem.
+    monkeypatch.setattr(Checkpoint, "inconsistency", lambda self: None)
+    save_checkpoint(path, bad)
+    monkeypatch.undo()
+    with pytest.raises(CheckpointError) as error:
+        load_checkpoint(path)
+    assert str(error.value).startswith(f"{path} is inconsistent: {problem}; it was written by another tool or is damaged")
+
+
+def test_a_body_identity_with_a_string_count_is_refused_naming_the_field(tmp_path):
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    checkpoint = Checkpoint.from_decoders(torus_body(), sdf_decoder(), rgb_decoder(), Dictionary.random(2, 80))
+    path = save_checkpoint(tmp_path / "model.safetensors", checkpoint)
+    with safe_open(str(path), framework="pt") as handle:
+        metadata, tensors = handle.metadata(), {key: handle.get_tensor(key) for key in handle.keys()}
+    metadata["body"] = metadata["body"].replace('"vertex_count": 80', '"vertex_count": "80"')
+    save_file(tensors, str(path), metadata=metadata)
+    with pytest.raises(CheckpointError, match="is inconsistent: the body identity's vertex_count is '80' \\(str\\), not int"):
+        load_checkpoint(path)
 
 
 def test_other_topology_is_refused(tmp_path, anny_checkpoint):

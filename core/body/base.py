@@ -126,12 +126,15 @@ class BodyModel(ABC):
         rotations: torch.Tensor | np.ndarray | None = None,
         translations: torch.Tensor | np.ndarray | None = None,
     ) -> torch.Tensor:
-        """Posed vertices (B, M, 3) for bone rotations (B, J, 3, 3) and translations (B, J, 3),
-        both in each bone's rest frame like Blender's pose bones; None means rest."""
+        """Posed vertices (B, M, 3) for bone rotations (B, J, 3, 3) and translations (B, J, 3)
+        (or (J, 3, 3) and (J, 3) for one pose), both in each bone's rest frame like Blender's
+        pose bones; None means rest. The kinematics run on the CPU in float64, like the rest
+        pose: inputs of any device and dtype are moved there, and the vertices are a CPU
+        float64 tensor."""
         joints = len(self.bone_names)
         if rotations is None:
             rotations = torch.eye(3, dtype=torch.float64).expand(1, joints, 3, 3)
-        rotations = torch.as_tensor(rotations, dtype=torch.float64)
+        rotations = torch.as_tensor(rotations).to("cpu", torch.float64)
         if rotations.dim() == 3:
             rotations = rotations[None]
         if rotations.shape[1:] != (joints, 3, 3):
@@ -142,7 +145,11 @@ class BodyModel(ABC):
         local = torch.eye(4, dtype=rotations.dtype).repeat(batch, joints, 1, 1)
         local[..., :3, :3] = rotations
         if translations is not None:
-            local[..., :3, 3] = torch.as_tensor(translations, dtype=rotations.dtype).reshape(-1, joints, 3)
+            translations = torch.as_tensor(translations).to("cpu", torch.float64)
+            if translations.shape[-2:] != (joints, 3) or len(translations.reshape(-1, joints, 3)) not in (1, batch):
+                raise ValueError(f"translations must have shape ({batch}, {joints}, 3) for {self.kind}, "
+                                 f"got {tuple(translations.shape)}")
+            local[..., :3, 3] = translations.reshape(-1, joints, 3)
         posed = self.posed_bone_matrices(rest, local)
         rest_m = torch.as_tensor(rest.bone_matrices, dtype=rotations.dtype)
         transforms = posed @ torch.linalg.inv(rest_m)

@@ -99,3 +99,25 @@ def test_mesh_body_from_arrays(tmp_path):
         MeshBody(**{**arrays, "weights": arrays["weights"][:, :3]})
     with pytest.raises(ValueError, match="Unknown"):
         body.rest({"height": 0.5})
+
+
+def test_pose_runs_on_the_cpu_in_float64(model_dir):
+    body = SMPLXBody(model_dir)
+    rest = body.rest()
+    rotations = body.rotations(body_pose=0.3 * np.ones(63))
+    expected = body.pose(rest, rotations)
+    posed = body.pose(rest, rotations[0].float(), torch.zeros(55, 3, dtype=torch.float32))  # one unbatched pose
+    assert posed.device.type == "cpu" and posed.dtype == torch.float64
+    torch.testing.assert_close(posed, expected, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match=r"translations must have shape \(1, 55, 3\) for smplx, got \(3, 3\)"):
+        body.pose(rest, rotations, np.zeros((3, 3)))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_pose_of_cuda_rotations_comes_back_on_the_cpu(model_dir):
+    body = SMPLXBody(model_dir)
+    rest = body.rest()
+    rotations = body.rotations(body_pose=0.3 * np.ones(63))
+    posed = body.pose(rest, rotations.cuda(), torch.zeros(1, 55, 3, device="cuda"))
+    assert posed.device.type == "cpu"
+    torch.testing.assert_close(posed, body.pose(rest, rotations))

@@ -70,18 +70,23 @@ def import_official(path: str | os.PathLike, body, subject_vertices: torch.Tenso
             for key, value in raw[name].items()
             if key.startswith(("decoder.", "embedder."))
         }
-    dictionary = Dictionary(raw["sdf"]["dictionary.feature_codebooks"].float(), raw["rgb"]["dictionary.feature_codebooks"].float())
+    try:
+        dictionary = Dictionary(raw["sdf"]["dictionary.feature_codebooks"].float(),
+                                raw["rgb"]["dictionary.feature_codebooks"].float())
+    except ValueError as error:  # the sdf and rgb codebooks differ in subjects or vertices
+        raise CheckpointError(f"{path}: its ['sdf'] and ['rgb'] dictionary.feature_codebooks do not match ({error}); "
+                              f"the release stores one pair per subject: the file is damaged or not an official "
+                              f"checkpoint") from error
     if dictionary.vertex_count != body.vertex_count:
         raise CheckpointError(
             f"{path} has codebooks for {dictionary.vertex_count} vertices (SMPL-X topology) but the body is "
             f"{BodyIdentity.of(body).describe()}; import it with the SMPL-X body (load_body('smplx'))"
         )
-    if subject_vertices is not None and tuple(subject_vertices.shape) != (dictionary.subjects, body.vertex_count, 3):
-        raise CheckpointError(
-            f"subject_vertices must be ({dictionary.subjects}, {body.vertex_count}, 3), got {tuple(subject_vertices.shape)}"
-        )
     checkpoint = Checkpoint(config, BodyIdentity.of(body), states["sdf"], states["rgb"], dictionary,
                             subject_vertices=subject_vertices)
+    problem = checkpoint.inconsistency()  # the subject meshes given, which the file does not hold
+    if problem:
+        raise CheckpointError(f"Cannot import {path}: {problem}")
     checkpoint.decoders()  # the weights fit the derived config
     return checkpoint
 

@@ -263,6 +263,15 @@ def test_official_import_reproduces_the_official_forward_pass(tmp_path):
         import_official(tmp_path / "half.pth", body)
     with pytest.raises(CheckpointError, match="10475 vertices"):
         import_official(tmp_path / "official.pth", load_body("anny"))
+    torch.save({"sdf": raw["sdf"], "rgb": official_state(generator, 3, 10475, 10, 3)}, tmp_path / "uneven.pth")
+    with pytest.raises(CheckpointError) as error:
+        import_official(tmp_path / "uneven.pth", body)
+    assert str(error.value).startswith(f"{tmp_path / 'uneven.pth'}: its ['sdf'] and ['rgb'] dictionary.feature_codebooks "
+                                       f"do not match (geometry and texture codebooks must both be (N, M, F); got "
+                                       f"(2, 10475, 32) and (3, 10475, 32))")
+    with pytest.raises(CheckpointError, match=r"Cannot import .*official.pth: subject_vertices has shape \(3, 10475, 3\), "
+                                              r"expected \(2, 10475, 3\)"):
+        import_official(tmp_path / "official.pth", body, subject_vertices=torch.zeros(3, 10475, 3))
     (tmp_path / "cut.pth").write_bytes((tmp_path / "official.pth").read_bytes()[:5000])
     with pytest.raises(CheckpointError, match="truncated or corrupt"):
         import_official(tmp_path / "cut.pth", body)

@@ -26,6 +26,17 @@ class HardenedOperator(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
     needs_engine = True
 
+    @classmethod
+    def poll(cls, context):
+        # Nothing starts beside a long job: its result, applied when it ends, would overwrite what
+        # ran in between (the panels grey out; this covers F3 search and scripts).
+        from .long_job import busy_message
+
+        message = busy_message()
+        if message is not None:
+            cls.poll_message_set(message)
+        return message is None
+
     def run(self, context):
         raise NotImplementedError
 

@@ -14,7 +14,7 @@ from typing import Any, Callable
 import bpy
 
 from ..core.progress import Progress, Steps
-from .base import HardenedOperator, UserError
+from .base import HardenedOperator
 
 ACTIVE_JOB: "Job | None" = None  # one long job at a time, drawn by the panels
 ACTIVE_TIMER: tuple | None = None  # (window manager, timer) polling it, for stop_active_job
@@ -87,10 +87,11 @@ def stop_active_job() -> None:
     ACTIVE_JOB = ACTIVE_TIMER = None
 
 
-def claim(label: str) -> None:
-    """Refuse to start a second long job while one runs."""
+def busy_message() -> str | None:
+    """Why no operator may run now (a long job is running), or None."""
     if ACTIVE_JOB is not None and not ACTIVE_JOB.done:
-        raise UserError(f"'{ACTIVE_JOB.label}' is still running: wait for it or cancel it (Esc) first")
+        return f"'{ACTIVE_JOB.label}' is still running: wait for it or cancel it (Esc) first"
+    return None
 
 
 class LongJobOperator(HardenedOperator):
@@ -109,7 +110,6 @@ class LongJobOperator(HardenedOperator):
 
     def run(self, context):
         """Synchronous: scripts, `blender --background`, and the redo panel."""
-        claim(self.bl_label)
         steps, apply = self.prepare(context)
         while True:
             try:
@@ -129,7 +129,6 @@ class LongJobOperator(HardenedOperator):
     def start_modal(self, context):
         """Run the job in a worker thread, polled by a modal timer (the interactive path)."""
         try:
-            claim(self.bl_label)
             self.check_engine()
             steps, self._apply = self.prepare(context)
         except Exception as error:

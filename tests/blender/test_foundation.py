@@ -157,11 +157,32 @@ def test_every_engine_package_is_checked_and_pinned_as_in_requirements(scene, mo
     pinned = set((ROOT / "requirements.txt").read_text().split())
     assert set(dependencies.ENGINE_PACKAGES.values()) <= pinned
     assert {"skimage", "warp", "fast_simplification", "igl", "PIL", "trimesh", "xatlas"} <= dependencies.ENGINE_PACKAGES.keys()
+    dependencies.require()  # all import here (anny imports PIL: blocked first, anny would fail too)
     monkeypatch.setenv("EDITABLE_HUMANS_RAISE_ERRORS", "0")  # the user-facing path
     for name in ("skimage", "PIL"):  # import names that differ from the pip names
         monkeypatch.setitem(sys.modules, name, None)
     with pytest.raises(RuntimeError, match=r"scikit-image==0\.26\.0, pillow==13\.0\.0.*"
                                            r"pip install scikit-image==0\.26\.0 pillow==13\.0\.0"):
+        bpy.ops.editable_humans.add_body()
+
+
+def test_a_package_that_is_installed_but_fails_to_load_is_named(scene, monkeypatch):
+    """The usual failure of a wheel built for another glibc or CUDA: an OSError at import."""
+    import importlib.abc
+
+    import bpy
+
+    class BrokenLibrary(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path, target=None):
+            if name == "fcpw":
+                raise OSError("libfcpw_deps.so.1: cannot open shared object file")
+            return None
+
+    monkeypatch.delitem(sys.modules, "fcpw", raising=False)
+    monkeypatch.setattr(sys, "meta_path", [BrokenLibrary(), *sys.meta_path])
+    monkeypatch.setenv("EDITABLE_HUMANS_RAISE_ERRORS", "0")
+    with pytest.raises(RuntimeError, match=r"fcpw==1\.2\.0 is installed but fails to load \(OSError: libfcpw_deps"
+                                           r".*pip install --force-reinstall fcpw==1\.2\.0"):
         bpy.ops.editable_humans.add_body()
 
 

@@ -52,17 +52,26 @@ def test_job_error_is_kept_for_the_main_thread(long_job):
     assert job.wait(10) and isinstance(job.error, ValueError)
 
 
-def test_second_long_job_is_refused_while_one_runs(installed, long_job):
+def test_no_operator_but_cancel_runs_beside_a_long_job(installed, long_job):
+    """Short operators too (sample, swap...): a fit applied when it ends would overwrite them."""
+    import bpy
+
+    operators = [getattr(bpy.ops.editable_humans, name) for name in (
+        "add_body", "new_avatar", "sample", "swap", "extract", "export_surface", "import_scan", "fit",
+        "render_views", "refit_texture")]
     gate = threading.Event()
     long_job.ACTIVE_JOB = long_job.Job("Fit", counting_steps(3, gate)).start()
     try:
-        with pytest.raises(installed.operators.base.UserError, match="'Fit' is still running"):
-            long_job.claim("Extract")
+        assert not any(operator.poll() for operator in operators)
+        assert bpy.ops.editable_humans.cancel_job.poll()
+        with pytest.raises(RuntimeError, match="'Fit' is still running: wait for it or cancel it"):
+            bpy.ops.editable_humans.add_body()
     finally:
         gate.set()
         long_job.ACTIVE_JOB.wait(10)
-        long_job.ACTIVE_JOB = None
-    long_job.claim("Extract")  # free again
+    assert all(operator.poll() for operator in operators)  # free again once it is done
+    assert not bpy.ops.editable_humans.cancel_job.poll()
+    long_job.ACTIVE_JOB = None
 
 
 def test_codebook_round_trip_save_reload_and_duplicate(scene, installed, tmp_path):

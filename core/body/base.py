@@ -14,9 +14,12 @@ applies T_c = W_c @ inv(P_c) blended by the skin weights.
 from __future__ import annotations
 
 import hashlib
+import os
+import zipfile
+import zlib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 import torch
@@ -165,6 +168,35 @@ class BodyModel(ABC):
         """The rest vertices that LBS moves: (M, 3), or (B, M, 3) for bodies with pose
         correctives (SMPL-X's posedirs)."""
         return torch.as_tensor(rest.vertices, dtype=rotations.dtype)
+
+
+def read_npz(path: str | os.PathLike, keys: Sequence[str], optional: Sequence[str] = (),
+             what: str = "body") -> dict[str, np.ndarray]:
+    """The arrays `keys` (all required) and `optional` of an .npz body file. A file that is not
+    a readable .npz, lacks a key or holds an array that does not load raises ValueError."""
+    key = None
+    try:
+        data = np.load(path, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise ValueError("it is a single .npy array, not an .npz of named arrays")
+        with data:
+            missing = [k for k in keys if k not in data.files]
+            arrays = {}
+            for key in [k for k in (*keys, *optional) if k in data.files]:
+                arrays[key] = data[key]
+    except FileNotFoundError:
+        raise  # its message names the file
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
+        if key is None:
+            raise ValueError(f"{path} is not a readable {what} .npz ({error}); copy or export the file again") from error
+        # Object arrays (e.g. np.array(names, dtype=object)) are pickles, never loaded.
+        raise ValueError(
+            f"{path}: its array '{key}' does not load ({error}); export the file again, with names saved as "
+            f"a str array (np.array(names, dtype=str)), not as Python objects"
+        ) from error
+    if missing:
+        raise ValueError(f"{path} lacks the {what} key(s) {missing}; expected {list(keys)}")
+    return arrays
 
 
 def linear_blend_skinning(

@@ -7,7 +7,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .base import BodyModel, RestPose, bone_display_lengths, regions_from_weights, sparse_skin
+from .base import BodyModel, RestPose, bone_display_lengths, read_npz, regions_from_weights, sparse_skin
 
 NPZ_KEYS = ("vertices", "faces", "weights", "bone_names", "bone_parents", "bone_matrices")
 
@@ -59,12 +59,8 @@ class MeshBody(BodyModel):
     @classmethod
     def from_npz(cls, path: str | os.PathLike) -> "MeshBody":
         """A body saved with keys NPZ_KEYS (+ optional bone_parts)."""
-        with np.load(path, allow_pickle=False) as data:
-            missing = [key for key in NPZ_KEYS if key not in data.files]
-            if missing:
-                raise ValueError(f"{path} lacks the mesh-body key(s) {missing}; expected {list(NPZ_KEYS)}")
-            parts = data["bone_parts"] if "bone_parts" in data.files else None
-            return cls(*(data[key] for key in NPZ_KEYS), bone_parts=parts)
+        arrays = read_npz(path, NPZ_KEYS, optional=("bone_parts",), what="mesh-body")
+        return cls(*(arrays[key] for key in NPZ_KEYS), bone_parts=arrays.get("bone_parts"))
 
     def rest(self, shape: Mapping[str, float] | None = None) -> RestPose:
         self.check_shape(shape)

@@ -15,7 +15,7 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from .base import BodyModel, RestPose, bone_display_lengths, regions_from_weights, sparse_skin
+from .base import BodyModel, RestPose, bone_display_lengths, read_npz, regions_from_weights, sparse_skin
 
 SMPLX_DIR_ENV = "EDITABLE_HUMANS_SMPLX_DIR"
 GENDERS = ("neutral", "male", "female")
@@ -78,14 +78,7 @@ class SMPLXBody(BodyModel):
                 f"{', '.join(f'SMPLX_{g.upper()}.npz' for g in GENDERS)} in that folder (or set {SMPLX_DIR_ENV})"
             )
         self.path = path
-        try:
-            data = np.load(path, allow_pickle=False)
-            missing = [key for key in REQUIRED_KEYS if key not in data.files]
-            arrays = {key: data[key] for key in REQUIRED_KEYS if key in data.files}
-        except (OSError, ValueError) as error:
-            raise ValueError(f"{path} is not a readable SMPL-X .npz ({error}); copy the file again") from error
-        if missing:
-            raise ValueError(f"{path} lacks the SMPL-X key(s) {missing}; expected {list(REQUIRED_KEYS)}")
+        arrays = read_npz(path, REQUIRED_KEYS, what="SMPL-X")
         self._template = arrays["v_template"].astype(np.float64)
         count = len(self._template)
         self.faces = arrays["f"].astype(np.int64)

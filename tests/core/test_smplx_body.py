@@ -83,6 +83,18 @@ def test_missing_files_name_the_folder_and_files(tmp_path, monkeypatch):
         SMPLXBody(gender="male")
 
 
+def test_unreadable_files_are_refused_naming_the_file(tmp_path, model_dir):
+    whole = (model_dir / "SMPLX_NEUTRAL.npz").read_bytes()
+    (tmp_path / "SMPLX_NEUTRAL.npz").write_bytes(whole[:len(whole) // 2])  # an interrupted copy
+    with pytest.raises(ValueError, match=r"SMPLX_NEUTRAL.npz is not a readable SMPL-X .npz \(File is not a zip "
+                                         r"file\); copy or export the file again"):
+        SMPLXBody(tmp_path)
+    np.save(tmp_path / "SMPLX_MALE.npy", np.zeros(3))
+    (tmp_path / "SMPLX_MALE.npy").rename(tmp_path / "SMPLX_MALE.npz")
+    with pytest.raises(ValueError, match="SMPLX_MALE.npz is not a readable SMPL-X .npz .*single .npy array"):
+        SMPLXBody(tmp_path, gender="male")
+
+
 def test_mesh_body_from_arrays(tmp_path):
     anny = load_body("anny")
     rest = anny.rest()

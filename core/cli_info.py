@@ -1,21 +1,45 @@
-"""`python -m core info [--checkpoint P] [--body KIND]`: the body model, its vertex/face counts,
-the dictionary size and the decoder config (of the checkpoint, else the defaults)."""
+"""`python -m core info [--checkpoint P] [--body anny|smplx|mesh] [--mesh-npz F] [--smplx-dir D]
+[--gender G]`: the body model, its vertex/face counts, the dictionary size and the decoder config
+(of the checkpoint, else the defaults)."""
 from __future__ import annotations
 
 import argparse
 import json
 
+from .body import BODY_KINDS
+from .official import add_smplx_arguments
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", help="an Editable Humans .safetensors checkpoint")
-    parser.add_argument("--body", default=None, help="body kind to describe or check the checkpoint against "
-                        "(default: the checkpoint's own record, else anny)")
+    parser.add_argument("--body", default=None, choices=BODY_KINDS, help="body kind to describe or check the "
+                        "checkpoint against (default: the checkpoint's own record, else anny)")
+    parser.add_argument("--mesh-npz", metavar="FILE", help="with --body mesh: the mesh body's .npz file")
+    add_smplx_arguments(parser)
+
+
+def _body(args: argparse.Namespace):
+    """The body --body and its options name; None for a checkpoint alone (its record is shown)."""
+    from .body import load_body
+
+    if args.mesh_npz and args.body != "mesh":
+        raise ValueError(f"--mesh-npz {args.mesh_npz} is the mesh body's file: add --body mesh")
+    if args.smplx_dir and args.body != "smplx":
+        raise ValueError(f"--smplx-dir {args.smplx_dir} is for the SMPL-X body: add --body smplx")
+    if args.body == "mesh":
+        if not args.mesh_npz:
+            from .body.mesh_body import NPZ_KEYS
+
+            raise ValueError(f"--body mesh needs --mesh-npz FILE: the mesh body's .npz, with the arrays "
+                             f"{', '.join(NPZ_KEYS)}")
+        return load_body("mesh", path=args.mesh_npz)
+    if args.body == "smplx":
+        return load_body("smplx", folder=args.smplx_dir, gender=args.gender)
+    return load_body("anny") if args.body == "anny" or not args.checkpoint else None
 
 
 def run(args: argparse.Namespace) -> int:
-    from .body import load_body
-
-    body = load_body(args.body or "anny") if args.body or not args.checkpoint else None
+    body = _body(args)
     if args.checkpoint:
         from .checkpoint import load_checkpoint
 
@@ -24,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"checkpoint: {args.checkpoint}")
         print(f"body: {identity.describe()}" + (" (matches the given body)" if body is not None else ""))
         print(f"dictionary: {checkpoint.dictionary.subjects} subjects x {checkpoint.dictionary.vertex_count} "
-              f"vertices x {config.feature_dim} features (geometry + texture)")
+              f"vertices x {checkpoint.dictionary.geometry.shape[-1]} features (geometry + texture)")
         print(f"pca: {sorted(checkpoint.pca) or 'none'}; subject meshes: "
               f"{'yes' if checkpoint.subject_vertices is not None else 'no'}")
     else:

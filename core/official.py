@@ -91,14 +91,19 @@ def import_official(path: str | os.PathLike, body, subject_vertices: torch.Tenso
     return checkpoint
 
 
-def add_arguments(parser) -> None:
+def add_smplx_arguments(parser) -> None:
+    """--smplx-dir and --gender, the SMPL-X body's options (also `info --body smplx`'s)."""
     from .body.smplx_body import GENDERS
 
+    parser.add_argument("--smplx-dir", metavar="DIR", help="folder with your SMPLX_<GENDER>.npz (default "
+                                                           "$EDITABLE_HUMANS_SMPLX_DIR, else <cache>/smplx)")
+    parser.add_argument("--gender", default="neutral", choices=GENDERS, help="which SMPLX_<GENDER>.npz to load")
+
+
+def add_arguments(parser) -> None:
     parser.add_argument("pth", type=Path, help="the release's .pth checkpoint (['sdf'] and ['rgb'] state dicts)")
     parser.add_argument("--out", type=Path, required=True, help="Editable Humans checkpoint to write (.safetensors)")
-    parser.add_argument("--smplx-dir", help="folder with your SMPLX_<GENDER>.npz (default $EDITABLE_HUMANS_SMPLX_DIR, "
-                                            "else <cache>/smplx)")
-    parser.add_argument("--gender", default="neutral", choices=GENDERS, help="SMPL-X model file to bind to")
+    add_smplx_arguments(parser)
 
 
 def run(args) -> int:

@@ -290,6 +290,40 @@ def test_info_command(tmp_path, anny_checkpoint, capsys):
     assert "26692 faces in closest-point queries" in capsys.readouterr().out
 
 
+def test_info_offers_what_each_body_kind_needs(tmp_path, monkeypatch, capsys):
+    from core.__main__ import main
+
+    body = torus_body()
+    npz = tmp_path / "torus.npz"
+    np.savez(npz, vertices=body.rest().vertices, faces=body.faces, weights=np.ones((80, 1)), bone_names=np.array(["root"]),
+             bone_parents=np.array([-1]), bone_matrices=np.eye(4)[None])
+    config = DecoderConfig(feature_dim=16)
+    narrow = Checkpoint.from_decoders(body, sdf_decoder(config), rgb_decoder(config), Dictionary.random(2, 80, config))
+    path = save_checkpoint(tmp_path / "narrow.safetensors", narrow)
+    assert main(["info", "--checkpoint", str(path), "--body", "mesh", "--mesh-npz", str(npz)]) == 0
+    out = capsys.readouterr().out
+    assert "body: mesh (80 vertices, 160 faces" in out and "(matches the given body)" in out
+    assert "2 subjects x 80 vertices x 16 features" in out
+    folder = write_synthetic_smplx(tmp_path / "SMPLX_NEUTRAL.npz").parent
+    assert main(["info", "--body", "smplx", "--smplx-dir", str(folder), "--gender", "neutral"]) == 0
+    assert "body: smplx (360 vertices, 720 faces" in capsys.readouterr().out
+    # Codebooks narrower than the config's feature_dim: refused at load, naming the file and both widths.
+    monkeypatch.setattr(Checkpoint, "inconsistency", lambda self: None)
+    wide = save_checkpoint(tmp_path / "wide.safetensors", dataclasses.replace(narrow, config=DecoderConfig()))
+    monkeypatch.undo()
+    for argv, message in ((["--body", "mesh"], "error: --body mesh needs --mesh-npz FILE: the mesh body's .npz, with "
+                                                "the arrays vertices, faces, weights"),
+                          (["--mesh-npz", str(npz)], f"error: --mesh-npz {npz} is the mesh body's file: add --body mesh"),
+                          (["--checkpoint", str(wide)], f"error: {wide} is inconsistent: the codebooks are 16 features "
+                                                        f"wide but the decoder config's feature_dim is 32")):
+        assert main(["info", *argv]) == 2, argv
+        captured = capsys.readouterr()
+        assert captured.err.startswith(message) and not captured.out, (argv, captured)
+    with pytest.raises(SystemExit):
+        main(["info", "--body", "cube"])
+    assert "invalid choice: 'cube' (choose from 'anny', 'smplx', 'mesh')" in capsys.readouterr().err
+
+
 def test_import_official_command_writes_a_checkpoint_that_predicts_like_the_import(tmp_path, capsys):
     from core.__main__ import main
 

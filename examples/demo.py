@@ -23,6 +23,7 @@ import os
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -71,13 +72,17 @@ def use_engine_cache() -> None:
 def install_extension(extension_dir: Path):
     import bpy
 
-    zips = sorted(extension_dir.glob("editable_humans-*.zip"))
+    # This checkout's version (an older zip left in the folder would sort after it as text: 0.1.9 > 0.1.10).
+    version = tomllib.loads((ROOT / "blender_manifest.toml").read_text())["version"]
+    zips = [extension_dir / f"editable_humans-{version}.zip",
+            *sorted(extension_dir.glob(f"editable_humans-{version}-*.zip"))]  # --with-wheels: per platform
+    zips = [z for z in zips if z.is_file()]
     if not zips:
-        sys.exit(f"No editable_humans-*.zip in {extension_dir}: run scripts/build_extension.py first")
-    result = bpy.ops.extensions.package_install_files(filepath=str(zips[-1]), repo="user_default",
+        sys.exit(f"No editable_humans-{version}*.zip in {extension_dir}: run scripts/build_extension.py first")
+    result = bpy.ops.extensions.package_install_files(filepath=str(zips[0]), repo="user_default",
                                                       enable_on_install=True)
     if result != {"FINISHED"}:
-        sys.exit(f"Installing {zips[-1]} failed: {result}")
+        sys.exit(f"Installing {zips[0]} failed: {result}")
     import importlib
 
     return importlib.import_module("bl_ext.user_default.editable_humans")

@@ -1,17 +1,22 @@
 """Build the Blender extension zip with Blender's own packaging tool.
 
     python scripts/build_extension.py                      # dist/editable_humans-<v>.zip, no wheels
-    python scripts/build_extension.py --with-wheels        # + Python dependencies as wheels,
-        [--platform linux-x64 --platform windows-x64 ...]  #   one zip per platform
+    python scripts/build_extension.py --with-wheels        # + Python dependencies as wheels for
+                                                           #   this machine's platform
 
-The plain build is for a Python that already has the dependencies (the development venv, or a
-Blender whose Python has them installed). --with-wheels downloads unmodified PyPI wheels for
-Blender's Python 3.11 with pip into a staged copy of the sources, lists them in the staged
-manifest's `wheels`, and builds with --split-platforms. numpy is not bundled: Blender ships it.
+Both build from a staged copy of the files git shows (tracked, and untracked ones that are not
+ignored, as they are in the working tree), so a stray editor folder ignored by git stays out and
+both builds pack the same files. The plain build is for a Python that already has the
+dependencies (the development venv, or a Blender whose Python has them installed).
+--with-wheels downloads unmodified PyPI wheels for Blender's Python 3.11 with pip into the
+staged copy, lists them in its manifest's `wheels`, and builds with --split-platforms. numpy is
+not bundled: Blender ships it. pip resolves a package's dependencies for the machine it runs
+on (torch's are conditional on the OS), so each platform's zip is built on that platform.
 """
 from __future__ import annotations
 
 import argparse
+import platform
 import re
 import shutil
 import subprocess
@@ -28,6 +33,8 @@ PIP_PLATFORMS = {
     "windows-x64": ["win_amd64"],
     "macos-arm64": ["macosx_11_0_arm64"],
 }
+HOST_PLATFORM = {("linux", "x86_64"): "linux-x64", ("win32", "AMD64"): "windows-x64",
+                 ("darwin", "arm64"): "macos-arm64"}.get((sys.platform, platform.machine()))
 sys.path.insert(0, str(ROOT))
 from dependencies import ENGINE_PACKAGES  # noqa: E402  (plain module: no bpy, no package import)
 
@@ -49,30 +56,47 @@ def run_tool(*args: str) -> None:
     subprocess.run([sys.executable, str(blender_ext_tool()), *args], check=True)
 
 
-def stage_with_wheels(stage: Path, platforms: list[str]) -> None:
-    """Copy the tracked sources into `stage`, download wheels, and list them in its manifest."""
+def git_files(*options: str) -> list[str]:
+    """`git ls-files` of the checkout, NUL-separated (names with spaces stay whole)."""
+    try:
+        listing = subprocess.run(["git", "ls-files", "-z", *options], cwd=ROOT, check=True, capture_output=True,
+                                 text=True).stdout
+    except (OSError, subprocess.CalledProcessError) as error:
+        raise SystemExit(f"{ROOT} is not a git checkout ({error}): build from a clone of the repository") from error
+    return [name for name in listing.split("\0") if name]
+
+
+def stage_sources(stage: Path) -> None:
+    """Copy the files git shows (tracked, and untracked ones not ignored) into `stage`."""
     if stage.exists():
         shutil.rmtree(stage)
-    files = subprocess.run(["git", "ls-files"], cwd=ROOT, check=True, capture_output=True, text=True).stdout.split()
-    for name in files:
-        target = stage / name
-        target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(ROOT / name, target)
+    untracked = git_files("--others", "--exclude-standard")
+    if untracked:
+        print(f"packing untracked files too: {', '.join(untracked)}", file=sys.stderr)
+    for name in git_files("--cached") + untracked:
+        source = ROOT / name
+        if source.is_file():  # a tracked file deleted in the working tree stays out
+            target = stage / name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(source, target)
+
+
+def add_wheels(stage: Path, platform_name: str) -> None:
+    """Download the wheels into `stage` and list them in its manifest."""
     wheels_dir = stage / "wheels"
-    for platform in platforms:
-        subprocess.run(
-            [sys.executable, "-m", "pip", "download", "--only-binary=:all:", "--python-version", "3.11",
-             *(f"--platform={tag}" for tag in PIP_PLATFORMS[platform]), "--dest", str(wheels_dir),
-             *WHEEL_REQUIREMENTS],
-            check=True,
-        )
+    subprocess.run(
+        [sys.executable, "-m", "pip", "download", "--only-binary=:all:", "--python-version", "3.11",
+         *(f"--platform={tag}" for tag in PIP_PLATFORMS[platform_name]), "--dest", str(wheels_dir),
+         *WHEEL_REQUIREMENTS],
+        check=True,
+    )
     for bundled in wheels_dir.glob("numpy-*.whl"):  # Blender ships its own numpy
         bundled.unlink()
     wheels = sorted(f"./wheels/{w.name}" for w in wheels_dir.glob("*.whl"))
     manifest = stage / "blender_manifest.toml"
     text = manifest.read_text()
     listing = "wheels = [\n" + "".join(f'  "{w}",\n' for w in wheels) + "]\n"
-    platforms_line = "platforms = [" + ", ".join(f'"{p}"' for p in platforms) + "]\n"
+    platforms_line = f'platforms = ["{platform_name}"]\n'
     text = re.sub(r"(\[permissions\])", listing + platforms_line + r"\n\1", text, count=1)
     manifest.write_text(text)
 
@@ -82,21 +106,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "dist", help="output folder (default dist/)")
     parser.add_argument("--with-wheels", action="store_true", help="bundle the Python dependencies")
     parser.add_argument("--platform", action="append", choices=sorted(PIP_PLATFORMS),
-                        help="with --with-wheels: target platform(s), default linux-x64")
+                        help="with --with-wheels: the target platform, which must be this machine's (the default)")
     args = parser.parse_args(argv)
     if args.platform and not args.with_wheels:
         parser.error("--platform chooses the bundled wheels: add --with-wheels")
+    foreign = sorted(set(args.platform or []) - {HOST_PLATFORM})
+    if foreign:
+        parser.error(f"--platform {' '.join(foreign)}: build each platform's zip on that platform (this machine is "
+                     f"{HOST_PLATFORM or sys.platform + ' ' + platform.machine()}): pip resolves torch's "
+                     f"dependencies for the machine it runs on, so wheels they need would be missing")
+    if args.with_wheels and HOST_PLATFORM is None:
+        parser.error(f"--with-wheels: no Blender platform for this machine ({sys.platform} {platform.machine()}); "
+                     f"build on one of {', '.join(sorted(PIP_PLATFORMS))}")
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         parser.error(f"--out {args.out}: {error.strerror or error}")
+    stage = args.out / "stage"
+    stage_sources(stage)
     if args.with_wheels:
-        stage = args.out / "stage"
-        stage_with_wheels(stage, args.platform or ["linux-x64"])
+        add_wheels(stage, [HOST_PLATFORM])
         run_tool("build", "--source-dir", str(stage), "--output-dir", str(args.out), "--split-platforms")
     else:
-        run_tool("validate", str(ROOT))
-        run_tool("build", "--source-dir", str(ROOT), "--output-dir", str(args.out))
+        run_tool("validate", str(stage))
+        run_tool("build", "--source-dir", str(stage), "--output-dir", str(args.out))
+    shutil.rmtree(stage)
     for built in sorted(args.out.glob("editable_humans-*.zip")):
         print(built)
     return 0

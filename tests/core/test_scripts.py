@@ -1,5 +1,6 @@
 """The research scripts as run from a shell: a figure from real run logs, and bad arguments
 refused in one line before any work."""
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -34,8 +35,38 @@ def test_render_samples_and_build_extension_refuse_bad_arguments(tmp_path):
             ("render_samples.py", ["--checkpoint", f"a={tmp_path / 'none'}", "--out", tmp_path / "s.png"],
              "error: No checkpoint at"),
             ("build_extension.py", ["--platform", "linux-x64", "--out", tmp_path / "dist"], "add --with-wheels"),
+            ("build_extension.py", ["--with-wheels", "--platform", "windows-x64", "--out", tmp_path / "dist"],
+             "--platform windows-x64: build each platform's zip on that platform"),
             ("export_model.py", ["models/default.safetensors", tmp_path / "e.safetensors", "--entries", "0"],
              "--entries: 0 is below 1")):
         failed = script(name, *args)
         assert failed.returncode != 0 and message in failed.stderr and "Traceback" not in failed.stderr, failed.stderr
     assert not list(tmp_path.iterdir())
+
+
+def test_the_extension_zip_packs_the_files_git_shows(tmp_path):
+    """Tracked files as they are in the working tree and untracked ones (a new model), not what git
+    ignores (a user's scratch folder) nor a tracked file deleted; names with spaces stay whole."""
+    import zipfile
+
+    clone = tmp_path / "clone"
+    subprocess.run(["git", "clone", "--quiet", str(ROOT), str(clone)], check=True)
+    shutil.copy2(ROOT / "scripts" / "build_extension.py", clone / "scripts")  # this checkout's script
+    (clone / "models" / "finetuned.safetensors").write_bytes(b"not a real model")
+    (clone / "core" / "a note.txt").write_text("kept")
+    (clone / "scratch").mkdir()
+    (clone / "scratch" / "notes.env").write_text("secret")
+    (clone / ".git" / "info" / "exclude").write_text("scratch/\n")
+    (clone / "core" / "defaults.py").write_text((clone / "core" / "defaults.py").read_text() + "# edited\n")
+    (clone / "LICENSE").unlink(missing_ok=True)
+    built = subprocess.run([sys.executable, str(clone / "scripts" / "build_extension.py"), "--out", str(tmp_path / "d")],
+                           cwd=clone, capture_output=True, text=True, timeout=300)
+    assert built.returncode == 0, built.stderr
+    assert "packing untracked files too: core/a note.txt, models/finetuned.safetensors" in built.stderr
+    (archive,) = (tmp_path / "d").glob("editable_humans-*.zip")
+    with zipfile.ZipFile(archive) as packed:
+        names = set(packed.namelist())
+        assert packed.read("core/defaults.py").decode().endswith("# edited\n")
+    assert {"models/finetuned.safetensors", "core/a note.txt", "models/default.safetensors", "__init__.py"} <= names
+    assert not any(name.startswith(("scratch/", "tests/", "stage/")) for name in names) and "LICENSE" not in names
+    assert [p.name for p in (tmp_path / "d").iterdir()] == [archive.name]  # the staged copy is gone

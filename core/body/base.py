@@ -199,6 +199,38 @@ def read_npz(path: str | os.PathLike, keys: Sequence[str], optional: Sequence[st
     return arrays
 
 
+def checked_array(name: str, array, shape: tuple[int | str, ...], dtype=np.float64) -> np.ndarray:
+    """`array` as `dtype`, refused unless it has `shape` (a str entry: any size, that name in
+    the message), holds numbers (integers for an integer dtype) and only finite ones."""
+    array = np.asarray(array)
+    if array.ndim != len(shape) or any(isinstance(n, int) and n != m for n, m in zip(shape, array.shape)):
+        raise ValueError(f"{name} must have shape ({', '.join(map(str, shape))}), got {array.shape}")
+    integer = np.issubdtype(dtype, np.integer)
+    if not np.issubdtype(array.dtype, np.integer if integer else np.number):
+        raise ValueError(f"{name} must hold {'integers' if integer else 'numbers'}, got dtype {array.dtype}")
+    array = array.astype(dtype)
+    if not np.isfinite(array).all():
+        raise ValueError(f"{name} has NaN or infinite values")
+    return array
+
+
+def checked_faces(name: str, faces, vertex_count: int) -> np.ndarray:
+    """(F, 3) int64 triangles, refused unless there is at least one and all index 0..vertex_count-1."""
+    faces = checked_array(name, faces, ("F", 3), np.int64)
+    if not len(faces) or faces.min() < 0 or faces.max() >= vertex_count:
+        found = f"indices {faces.min()}..{faces.max()}" if len(faces) else "none"
+        raise ValueError(f"{name} must be triangles indexing vertices 0..{vertex_count - 1}, got {found}")
+    return faces
+
+
+def checked_parents(name: str, parents, joints: int) -> np.ndarray:
+    """(J,) int64 parent ids, refused unless each is -1 (a root) or an earlier bone, as FK needs."""
+    parents = checked_array(name, parents, (joints,), np.int64)
+    if any(not -1 <= p < j for j, p in enumerate(parents)):
+        raise ValueError(f"{name} must give, for each bone, -1 or the index of an earlier bone")
+    return parents
+
+
 def linear_blend_skinning(
     vertices: torch.Tensor, indices: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor
 ) -> torch.Tensor:

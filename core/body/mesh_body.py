@@ -7,9 +7,17 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .base import BodyModel, RestPose, bone_display_lengths, read_npz, regions_from_weights, sparse_skin
+from .base import (FINE_PARTS, BodyModel, RestPose, bone_display_lengths, checked_array, checked_faces, checked_parents,
+                   read_npz, regions_from_weights, sparse_skin)
 
 NPZ_KEYS = ("vertices", "faces", "weights", "bone_names", "bone_parents", "bone_matrices")
+
+
+def _names(name: str, values) -> list[str]:
+    """One str per entry of a 1-D sequence; a plain string is refused, not split into characters."""
+    if np.ndim(values) != 1:
+        raise ValueError(f"{name} must be a sequence of names, one per bone, got {values!r}")
+    return [str(value) for value in values]
 
 
 class MeshBody(BodyModel):
@@ -25,33 +33,35 @@ class MeshBody(BodyModel):
         bone_matrices: np.ndarray,
         bone_parts: Sequence[str] | None = None,
     ):
-        """vertices (M, 3); faces (F, 3); weights (M, J) dense skin weights; bone_parents (J,)
-        with -1 for roots, parents before children; bone_matrices (J, 4, 4) world-from-bone rest
-        matrices. bone_parts (J,) names each bone's base.FINE_PARTS part for the standard regions;
-        without it each bone's dominant vertices form a region named after the bone."""
-        self._vertices = np.asarray(vertices, dtype=np.float64)
+        """vertices (M, 3); faces (F, 3) integer triangles; weights (M, J) dense skin weights;
+        bone_names (J,) distinct; bone_parents (J,) with -1 for roots, parents before children;
+        bone_matrices (J, 4, 4) invertible world-from-bone rest matrices. bone_parts (J,) names
+        each bone's base.FINE_PARTS part for the standard regions; without it each bone's
+        dominant vertices form a region named after the bone. Anything else is a ValueError."""
+        self._vertices = checked_array("vertices", vertices, ("M", 3))
         count = len(self._vertices)
-        if self._vertices.ndim != 2 or self._vertices.shape[1] != 3:
-            raise ValueError(f"vertices must be (M, 3), got {self._vertices.shape}")
-        self.faces = np.asarray(faces, dtype=np.int64)
-        if self.faces.ndim != 2 or self.faces.shape[1] != 3 or self.faces.min() < 0 or self.faces.max() >= count:
-            raise ValueError(f"faces must be (F, 3) triangles indexing 0..{count - 1}")
-        self.bone_names = [str(name) for name in bone_names]
+        self.faces = checked_faces("faces", faces, count)
+        self.bone_names = _names("bone_names", bone_names)
         joints = len(self.bone_names)
-        self.bone_parents = np.asarray(bone_parents, dtype=np.int64)
-        if self.bone_parents.shape != (joints,) or any(
-            not -1 <= p < j for j, p in enumerate(self.bone_parents)
-        ):
-            raise ValueError("bone_parents must give, for each bone, -1 or the index of an earlier bone")
-        self._matrices = np.asarray(bone_matrices, dtype=np.float64)
-        if self._matrices.shape != (joints, 4, 4):
-            raise ValueError(f"bone_matrices must be ({joints}, 4, 4), got {self._matrices.shape}")
-        weights = np.asarray(weights, dtype=np.float64)
-        if weights.shape != (count, joints):
-            raise ValueError(f"weights must be ({count}, {joints}) (vertices x bones), got {weights.shape}")
-        self.skin_indices, self.skin_weights = sparse_skin(weights)
+        repeated = sorted({name for name in self.bone_names if self.bone_names.count(name) > 1})
+        if repeated:
+            raise ValueError(f"bone_names must be distinct; {repeated} appear more than once")
+        self.bone_parents = checked_parents("bone_parents", bone_parents, joints)
+        self._matrices = checked_array("bone_matrices", bone_matrices, (joints, 4, 4))
+        # pose() inverts them: a singular or non-affine one would fail there, far from the cause.
+        linear = np.linalg.svd(self._matrices[:, :3, :3], compute_uv=False)
+        bad = ~(linear[:, -1] > 1e-9 * linear[:, 0]) | (np.abs(self._matrices[:, 3] - [0, 0, 0, 1]).max(axis=1) > 1e-6)
+        if bad.any():
+            raise ValueError(f"bone_matrices must be invertible affine matrices (last row 0 0 0 1); those of bone(s) "
+                             f"{[self.bone_names[j] for j in np.flatnonzero(bad)]} are not")
+        self.skin_indices, self.skin_weights = sparse_skin(checked_array("weights", weights, (count, joints)))
         if bone_parts is not None:
-            self.regions = regions_from_weights(self.skin_indices, self.skin_weights, list(bone_parts))
+            parts = _names("bone_parts", bone_parts)
+            unknown = sorted(set(parts) - set(FINE_PARTS))
+            if len(parts) != joints or unknown:  # else the regions would not partition the vertices
+                raise ValueError(f"bone_parts must give each of the {joints} bones one of {list(FINE_PARTS)}; "
+                                 f"got {len(parts)} entries" + (f", unknown {unknown}" if unknown else ""))
+            self.regions = regions_from_weights(self.skin_indices, self.skin_weights, parts)
         else:
             dominant = self.skin_indices[:, 0]
             self.regions = {name: np.flatnonzero(dominant == j) for j, name in enumerate(self.bone_names)}
@@ -60,7 +70,10 @@ class MeshBody(BodyModel):
     def from_npz(cls, path: str | os.PathLike) -> "MeshBody":
         """A body saved with keys NPZ_KEYS (+ optional bone_parts)."""
         arrays = read_npz(path, NPZ_KEYS, optional=("bone_parts",), what="mesh-body")
-        return cls(*(arrays[key] for key in NPZ_KEYS), bone_parts=arrays.get("bone_parts"))
+        try:
+            return cls(*(arrays[key] for key in NPZ_KEYS), bone_parts=arrays.get("bone_parts"))
+        except ValueError as error:
+            raise ValueError(f"{path}: {error}") from error
 
     def rest(self, shape: Mapping[str, float] | None = None) -> RestPose:
         self.check_shape(shape)

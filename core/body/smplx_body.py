@@ -15,7 +15,8 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from .base import BodyModel, RestPose, bone_display_lengths, read_npz, regions_from_weights, sparse_skin
+from .base import (BodyModel, RestPose, bone_display_lengths, checked_array, checked_faces, checked_parents, read_npz,
+                   regions_from_weights, sparse_skin)
 
 SMPLX_DIR_ENV = "EDITABLE_HUMANS_SMPLX_DIR"
 GENDERS = ("neutral", "male", "female")
@@ -79,33 +80,36 @@ class SMPLXBody(BodyModel):
             )
         self.path = path
         arrays = read_npz(path, REQUIRED_KEYS, what="SMPL-X")
-        self._template = arrays["v_template"].astype(np.float64)
-        count = len(self._template)
-        self.faces = arrays["f"].astype(np.int64)
-        parents = arrays["kintree_table"][0].astype(np.int64)
-        parents[0] = -1  # stored as uint32 max
-        joints = len(parents)
-        if joints != len(JOINT_NAMES):
-            raise ValueError(f"{path} has {joints} joints; SMPL-X has {len(JOINT_NAMES)}")
-        self.bone_parents = parents
+        joints = len(JOINT_NAMES)
+        try:  # the official layout; checked here so that a damaged file fails now, not in pose()
+            self._template = checked_array("v_template", arrays["v_template"], ("M", 3))
+            count = len(self._template)
+            self.faces = checked_faces("f", arrays["f"], count)
+            kintree = checked_array("kintree_table", arrays["kintree_table"], (2, joints), np.int64)
+            kintree[0, 0] = -1  # stored as uint32 max
+            self.bone_parents = checked_parents("kintree_table[0]", kintree[0], joints)
+            self._regressor = checked_array("J_regressor", arrays["J_regressor"], (joints, count))
+            # shapedirs: 300 shape + 100 expression components (v1.1), or 10 + 10 (v1.0).
+            shapedirs = checked_array("shapedirs", arrays["shapedirs"], (count, 3, "C"))
+            split = {400: 300, 20: 10}.get(shapedirs.shape[-1])
+            if split is None:
+                raise ValueError(f"shapedirs has {shapedirs.shape[-1]} components; SMPL-X files have 400 or 20")
+            posedirs = checked_array("posedirs", arrays["posedirs"], (count, 3, 9 * (joints - 1)))
+            self.skin_indices, self.skin_weights = sparse_skin(checked_array("weights", arrays["weights"], (count, joints)))
+        except ValueError as error:
+            raise ValueError(f"{path}: {error}; is it an official SMPL-X model file? Copy it again") from error
         self.bone_names = list(JOINT_NAMES)
-        self._regressor = np.asarray(arrays["J_regressor"], dtype=np.float64)
-        # shapedirs: 300 shape + 100 expression components (v1.1), or 10 + 10 (v1.0).
-        shapedirs = arrays["shapedirs"].astype(np.float64)
-        split = {400: 300, 20: 10}.get(shapedirs.shape[-1])
-        if split is None:
-            raise ValueError(f"{path}: shapedirs has {shapedirs.shape[-1]} components; SMPL-X files have 400 or 20")
-        num_betas, num_expressions = min(num_betas, split), min(num_expressions, shapedirs.shape[-1] - split)
+        for option, value, available, what in (("num_betas", num_betas, split, "shape"),
+                                               ("num_expressions", num_expressions, shapedirs.shape[-1] - split, "expression")):
+            if not isinstance(value, (int, np.integer)) or not 0 <= value <= available:
+                raise ValueError(f"{option}={value!r}: {path} has {available} {what} components; use 0 to {available}")
         self._shapedirs = np.concatenate(
             [shapedirs[..., :num_betas], shapedirs[..., split:split + num_expressions]], axis=-1
         )
         self.shape_names = tuple(f"beta{i}" for i in range(num_betas)) + tuple(
             f"expression{i}" for i in range(num_expressions)
         )
-        self._posedirs = torch.as_tensor(arrays["posedirs"].reshape(count * 3, -1).T.copy())  # (9(J-1), 3M)
-        if self._posedirs.shape[0] != 9 * (joints - 1):
-            raise ValueError(f"{path}: posedirs has {self._posedirs.shape[0]} pose features, expected {9 * (joints - 1)}")
-        self.skin_indices, self.skin_weights = sparse_skin(arrays["weights"])
+        self._posedirs = torch.as_tensor(posedirs.reshape(count * 3, -1).T.copy())  # (9(J-1), 3M)
         self.regions = regions_from_weights(self.skin_indices, self.skin_weights, [_fine_part(j) for j in JOINT_NAMES])
         dominant = self.skin_indices[:, 0]
         self.regions["eyes"] = np.flatnonzero(np.isin(dominant, [JOINT_NAMES.index(j) for j in JOINT_NAMES if "eye" in j]))

@@ -25,3 +25,29 @@ def test_unreadable_files_are_refused_naming_the_file(tmp_path):
     with pytest.raises(ValueError, match=r"cut.npz is not a readable mesh-body .npz \(.*\); copy or export"):
         MeshBody.from_npz(tmp_path / "cut.npz")
     assert MeshBody.from_npz(tmp_path / "body.npz").bone_names == ["root", "arm"]
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(faces=np.zeros((0, 3), int)), r"faces must be triangles indexing vertices 0..3, got none"),
+    (dict(faces=ARRAYS["faces"] + 0.7), r"faces must hold integers, got dtype float64"),
+    (dict(vertices=np.where(np.eye(4, 3) == 1, np.nan, ARRAYS["vertices"])), r"vertices has NaN or infinite values"),
+    (dict(bone_matrices=np.stack([np.eye(4), np.diag([1.0, 0, 1, 1])])),
+     r"bone_matrices must be invertible affine matrices \(last row 0 0 0 1\); those of bone\(s\) \['arm'\] are not"),
+    (dict(bone_matrices=np.zeros((2, 4, 4))), r"those of bone\(s\) \['root', 'arm'\] are not"),
+    (dict(bone_names=["root", "root"]), r"bone_names must be distinct; \['root'\] appear more than once"),
+    (dict(bone_names="ra"), r"bone_names must be a sequence of names, one per bone, got 'ra'"),
+    (dict(bone_parts=["torso"]), r"bone_parts must give each of the 2 bones one of \['head', .*\]; got 1 entries$"),
+    (dict(bone_parts=["torso", "arm"]), r"got 2 entries, unknown \['arm'\]"),
+])
+def test_bad_arrays_are_refused(change, message):
+    with pytest.raises(ValueError, match=message):
+        MeshBody(**{**ARRAYS, **change})
+
+
+def test_bad_arrays_in_a_file_name_it(tmp_path):
+    np.savez(tmp_path / "body.npz", **{**ARRAYS, "bone_parts": np.array(["torso", "arm"])})
+    with pytest.raises(ValueError, match=r"body.npz: bone_parts must give each of the 2 bones"):
+        MeshBody.from_npz(tmp_path / "body.npz")
+    np.savez(tmp_path / "body.npz", **{**ARRAYS, "bone_parts": np.array(["torso", "arms"])})
+    regions = MeshBody.from_npz(tmp_path / "body.npz").regions
+    assert regions["torso"].tolist() == [0, 1, 3] and regions["arms"].tolist() == [2]

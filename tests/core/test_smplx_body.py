@@ -107,10 +107,40 @@ def test_mesh_body_from_arrays(tmp_path):
     rotations[0, 5] = torch.as_tensor(Rotation.from_rotvec([0.3, 0.2, 0.1]).as_matrix())
     np.testing.assert_allclose(body.pose(body.rest(), rotations).numpy(), anny.pose(rest, rotations).numpy(), atol=1e-9)
     assert set(body.regions) == set(anny.bone_names)
-    with pytest.raises(ValueError, match="weights must be"):
+    with pytest.raises(ValueError, match=r"weights must have shape \(13718, 104\), got \(13718, 3\)"):
         MeshBody(**{**arrays, "weights": arrays["weights"][:, :3]})
     with pytest.raises(ValueError, match="Unknown"):
         body.rest({"height": 0.5})
+
+
+@pytest.mark.parametrize("key, change, message", [
+    ("weights", lambda a: a[:-5], r"weights must have shape \(360, 55\), got \(355, 55\)"),
+    ("f", lambda a: a + 10, r"f must be triangles indexing vertices 0..359, got indices 10..369"),
+    ("f", lambda a: a + 0.5, r"f must hold integers, got dtype float64"),
+    ("J_regressor", lambda a: a[:, :-5], r"J_regressor must have shape \(55, 360\), got \(55, 355\)"),
+    ("shapedirs", lambda a: a[:-1], r"shapedirs must have shape \(360, 3, C\), got \(359, 3, 400\)"),
+    ("posedirs", lambda a: a[..., :-9], r"posedirs must have shape \(360, 3, 486\), got \(360, 3, 477\)"),
+    ("v_template", lambda a: a[:, :2], r"v_template must have shape \(M, 3\), got \(360, 2\)"),
+    ("v_template", lambda a: a * np.nan, r"v_template has NaN or infinite values"),
+    ("kintree_table", lambda a: a[:, :52], r"kintree_table must have shape \(2, 55\), got \(2, 52\)"),
+])
+def test_arrays_of_the_wrong_layout_are_refused_at_load(tmp_path, model_dir, key, change, message):
+    arrays = dict(np.load(model_dir / "SMPLX_NEUTRAL.npz"))
+    np.savez(tmp_path / "SMPLX_NEUTRAL.npz", **{**arrays, key: change(arrays[key])})
+    with pytest.raises(ValueError, match=f"SMPLX_NEUTRAL.npz: {message}; is it an official SMPL-X model file"):
+        SMPLXBody(tmp_path)
+
+
+@pytest.mark.parametrize("options, message", [
+    (dict(num_betas=-1), r"num_betas=-1: .*SMPLX_NEUTRAL.npz has 300 shape components; use 0 to 300"),
+    (dict(num_betas=301), r"num_betas=301: .* has 300 shape components"),
+    (dict(num_expressions=101), r"num_expressions=101: .* has 100 expression components; use 0 to 100"),
+    (dict(num_betas=2.5), r"num_betas=2.5: "),
+])
+def test_component_counts_outside_the_file_are_refused(model_dir, options, message):
+    with pytest.raises(ValueError, match=message):
+        SMPLXBody(model_dir, **options)
+    assert len(SMPLXBody(model_dir, num_betas=300, num_expressions=0).shape_names) == 300
 
 
 def test_pose_runs_on_the_cpu_in_float64(model_dir):

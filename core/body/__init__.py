@@ -22,9 +22,11 @@ def load_body(kind: str = "anny", **options):
 
         return SMPLXBody(**options)
     if kind == "mesh":
+        from .mesh_body import NPZ_KEYS, MeshBody
+
         if "path" not in options:
-            raise ValueError("load_body('mesh') needs path= an .npz body file (see core.body.mesh_body)")
-        from .mesh_body import MeshBody
+            raise ValueError(f"load_body('mesh') needs path=, the .npz body file: arrays {', '.join(NPZ_KEYS)} "
+                             f"(+ optional bone_parts), as MeshBody takes them")
 
         return MeshBody.from_npz(options["path"])
     raise ValueError(f"Unknown body model '{kind}'; available: {list(BODY_KINDS)}")

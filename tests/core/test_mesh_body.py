@@ -3,6 +3,7 @@ bad files are refused with a ValueError naming the problem."""
 import numpy as np
 import pytest
 
+from core.body import load_body
 from core.body.mesh_body import MeshBody
 
 ARRAYS = dict(
@@ -51,3 +52,9 @@ def test_bad_arrays_in_a_file_name_it(tmp_path):
     np.savez(tmp_path / "body.npz", **{**ARRAYS, "bone_parts": np.array(["torso", "arms"])})
     regions = MeshBody.from_npz(tmp_path / "body.npz").regions
     assert regions["torso"].tolist() == [0, 1, 3] and regions["arms"].tolist() == [2]
+
+
+def test_load_body_without_a_path_names_what_to_pass():
+    with pytest.raises(ValueError, match=r"load_body\('mesh'\) needs path=, the .npz body file: arrays vertices, faces, "
+                                         r"weights, bone_names, bone_parents, bone_matrices \(\+ optional bone_parts\)"):
+        load_body("mesh")

@@ -54,10 +54,15 @@ class LocalCoords:
 
 def blend(codebook: torch.Tensor, local: LocalCoords) -> torch.Tensor:
     """Barycentric blend of the codebook rows (M, C) of each point's face vertices -> (N, C)."""
+    return blend_rows(codebook, local.vertex_ids, local.bary)
+
+
+def blend_rows(codebook: torch.Tensor, vertex_ids: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
+    """`blend` from the points' (N, 3) vertex ids and barycentrics."""
     # embedding rather than indexing: its backward is deterministic on CPU (indexing's scatter-add
-    # is not), which bit-exact training resumes rely on.
-    rows = F.embedding(local.vertex_ids, codebook)  # (N, 3, C)
-    return (rows * local.bary.to(codebook.dtype)[..., None]).sum(dim=1)
+    # is not), which bit-exact training resumes and repeatable fits rely on.
+    rows = F.embedding(vertex_ids, codebook)  # (N, 3, C)
+    return (rows * bary.to(codebook.dtype)[..., None]).sum(dim=1)
 
 
 class BodyQuery:

@@ -20,7 +20,7 @@ import torch
 from ..defaults import FIT_POINTS_PER_STEP, FIT_STEPS
 from ..model import FieldDecoder
 from ..progress import Progress, Steps, relabelled
-from ..query import BodyQuery
+from ..query import BodyQuery, blend_rows
 from ..train.losses import reconstruction_losses, weighted_loss
 
 
@@ -136,7 +136,7 @@ class FixedLocal:
         return len(self.bary)
 
     def blend(self, codebook: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-        return (codebook[self.vertex_ids[rows]] * self.bary[rows, :, None]).sum(dim=1)
+        return blend_rows(codebook, self.vertex_ids[rows], self.bary[rows])
 
     def sdf_and_grad(self, sdf_net: FieldDecoder, geometry: torch.Tensor, rows: torch.Tensor,
                      with_grad: bool) -> tuple[torch.Tensor, torch.Tensor | None]:

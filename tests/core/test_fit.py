@@ -51,6 +51,9 @@ def test_fit_held_out_scan(workflow_model, held_out, anny):
     start = mean_codebooks(checkpoint)
     progress = []
     geometry, texture = run_steps(fit_scan_steps(checkpoint, anny, scan, body_vertices, options=FAST), progress.append)
+    # The same seed gives the same avatar, bit for bit, on any number of threads.
+    again = run_steps(fit_scan_steps(checkpoint, anny, scan, body_vertices, options=FAST))
+    assert torch.equal(again[0], geometry) and torch.equal(again[1], texture)
     losses = [p.values["sdf"] for p in progress if "sdf" in p.values]
     assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5])
     fitted = _extract_metrics(checkpoint, anny, body_vertices, geometry, texture, scan)

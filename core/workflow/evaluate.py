@@ -10,7 +10,8 @@ closest point), averaged over both directions. F-score at tau = 1 cm (fraction, 
 Baselines on the same scans: the bare registered body, and SMPL+D (Alldieck et al. 2019 style):
 the body subdivided once, one free 3D offset per vertex fitted to the scan with a two-way loss
 (each vertex to its closest point on the scan, each scan sample to its nearest vertex) and a
-Laplacian smoothness term, coloured per vertex from the scan.
+Laplacian smoothness term on the offsets (a smooth displacement of the body, whose own curvature
+is not penalised), coloured per vertex from the scan.
 """
 from __future__ import annotations
 
@@ -112,7 +113,7 @@ def smpl_d_fit(body_vertices, body_faces, scan, steps: int = 150, points: int = 
         nearest = torch.as_tensor(cKDTree(current).query(scan_points.numpy(), workers=-1)[1])  # scan -> mesh
         moved = base + offsets
         loss = (moved - to_scan).norm(dim=1).mean() + (moved[nearest] - scan_points).norm(dim=1).mean() \
-            + smooth * torch.sparse.mm(laplacian, moved).norm(dim=1).mean()
+            + smooth * torch.sparse.mm(laplacian, offsets).norm(dim=1).mean()  # smooth offsets, the body's curvature kept
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

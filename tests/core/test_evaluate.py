@@ -34,6 +34,16 @@ def test_smpl_d_beats_the_bare_body(synth_records, anny):
     fitted = surface_metrics(vertices, faces, scan.vertices, scan.faces, points=20_000)
     assert fitted["chamfer_gt_to_pred_mm"] < 0.8 * bare["chamfer_gt_to_pred_mm"], (fitted, bare)
     assert colors.shape == (len(vertices), 3) and 0 <= colors.min() and colors.max() <= 1
+    # Fitted to the subdivided body itself, the offsets stay near 0: the smoothness term acts on
+    # them, not on the positions (which flattened the body's own curvature: 0.30 mm each way).
+    from core.scan.io import Scan
+    from core.workflow.evaluate import subdivide_body
+    from core.workflow.extract import without_unused_vertices
+
+    own = Scan(*without_unused_vertices(*subdivide_body(body, anny.query_faces())))
+    vertices, faces, _ = smpl_d_fit(body, anny.query_faces(), own, steps=40, points=20_000)
+    itself = surface_metrics(vertices, faces, own.vertices, own.faces, points=20_000)
+    assert max(itself["chamfer_pred_to_gt_mm"], itself["chamfer_gt_to_pred_mm"]) < 0.23, itself
 
 
 

@@ -632,7 +632,7 @@ def test_cancel_leaves_everything_as_it_was(ops, installed, scan_path, monkeypat
     long_job.stop_active_job()
     assert job.done and job.cancelled and applied == []
     assert long_job.ACTIVE_JOB is None and long_job.ACTIVE_TIMER is None
-    long_job.claim("Extract")  # free
+    assert long_job.busy_message() is None  # free
     assert_unchanged(installed, before)
 
 

@@ -343,6 +343,9 @@ def run(args) -> int:
 def _evaluate_files(pred: Path, gt: Path, points: int, pred_units: str, pred_up: str) -> list[ScanResult]:
     from ..scan.io import SCAN_SUFFIXES, load_scan
 
+    for option, path in (("--pred", pred), ("--gt", gt)):  # before the kinds compare: a missing path is neither
+        if not path.exists():
+            raise ValueError(f"{option} {path} does not exist: pass an existing mesh file or folder of meshes")
     if pred.is_dir() != gt.is_dir():
         raise ValueError("--pred and --gt must both be files or both be folders")
     if pred.is_dir():

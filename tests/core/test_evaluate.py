@@ -114,6 +114,18 @@ def test_pred_and_gt_of_different_kinds_are_refused(tmp_path, capsys):
     assert "must both be files or both be folders" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("pred, gt, missing", [("folder", "missing", "--gt"), ("missing.ply", "folder", "--pred"),
+                                                ("missing.ply", "pred.ply", "--pred")])
+def test_a_missing_pred_or_gt_is_named(pred, gt, missing, tmp_path, capsys):
+    from core.__main__ import main
+
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "pred.ply").write_text("")
+    assert main(["evaluate", "--pred", str(tmp_path / pred), "--gt", str(tmp_path / gt)]) == 2
+    path = tmp_path / (pred if missing == "--pred" else gt)
+    assert capsys.readouterr().err == f"error: {missing} {path} does not exist: pass an existing mesh file or folder of meshes\n"
+
+
 def test_pred_up_and_units_read_a_blender_export_like_the_engine_frame_original(synth_records, tmp_path):
     """A prediction exported Y-up in millimetres scores the same as its Z-up metre original; read
     in the wrong frame, it does not."""

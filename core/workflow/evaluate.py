@@ -263,18 +263,21 @@ def markdown_table(results: list[ScanResult], command: str) -> str:
     return "\n".join(lines) + f"\n\nCommand: `{command}`\n"
 
 
+DEFAULT_CHECKPOINT = Path("models/default.safetensors")
+
+
 def add_arguments(parser) -> None:
     parser.add_argument("--pred", type=Path, help="predicted mesh (OBJ/PLY/GLB) or folder of them")
-    parser.add_argument("--pred-up", default="y", choices=("y", "z"),
+    # --pred-up, --pred-units and --checkpoint default to None so that _check_options can tell them given
+    parser.add_argument("--pred-up", choices=("y", "z"),
                         help="--pred files' up axis (default y, as Blender's glTF/OBJ exporters and "
                              "core.workflow.export_mesh write; z: Z-up files)")
-    parser.add_argument("--pred-units", default="m", choices=("auto", "m", "cm", "mm"),
+    parser.add_argument("--pred-units", choices=("auto", "m", "cm", "mm"),
                         help="--pred files' units (default m, as Blender exports)")
     parser.add_argument("--gt", type=Path, help="ground-truth scan or folder (same file stems as --pred, any format; Y up, "
                                                 "units detected, like every scan)")
     parser.add_argument("--data", type=Path, help="held-out dataset folder: fit + baselines + table")
-    parser.add_argument("--checkpoint", type=Path, default=Path("models/default.safetensors"),
-                        help="model for --data (default models/default.safetensors)")
+    parser.add_argument("--checkpoint", type=Path, help=f"model for --data (default {DEFAULT_CHECKPOINT})")
     parser.add_argument("--scans", type=int, help="--data: evaluate the first N subjects")
     parser.add_argument("--voxel", type=float, help="--data: marching-cubes voxel size in m (default 300^3-equivalent)")
     parser.add_argument("--fit-steps", type=int, help="--data: fit step budget")
@@ -287,8 +290,10 @@ def add_arguments(parser) -> None:
 
 def _check_options(args) -> None:
     """Refuse, before any loading or fitting, options that would be ignored or misread."""
-    data_only = [f"--{name.replace('_', '-')}" for name in ("scans", "voxel", "fit_steps", "table")
-                 if getattr(args, name) is not None]
+    def given(*names):
+        return [f"--{name.replace('_', '-')}" for name in names if getattr(args, name) is not None]
+
+    data_only, files_only = given("checkpoint", "scans", "voxel", "fit_steps", "table"), given("pred_up", "pred_units")
     if args.data is not None and (args.pred is not None or args.gt is not None):
         raise ValueError("--data evaluates a held-out dataset, --pred/--gt compare meshes: give one or the other")
     if args.data is None and (args.pred is None or args.gt is None):
@@ -296,6 +301,9 @@ def _check_options(args) -> None:
     if args.data is None and data_only:
         raise ValueError(f"{', '.join(data_only)}: only for --data (a held-out dataset), ignored by --pred/--gt; "
                          f"drop {'it' if len(data_only) == 1 else 'them'}, or pass --data")
+    if args.data is not None and files_only:
+        raise ValueError(f"{', '.join(files_only)}: only for --pred (the predicted meshes' frame), ignored by --data; "
+                         f"drop {'it' if len(files_only) == 1 else 'them'}, or pass --pred and --gt")
     for option, value in (("--scans", args.scans), ("--fit-steps", args.fit_steps), ("--points", args.points)):
         if value is not None and value < 1:
             raise ValueError(f"{option} must be at least 1, not {value}")
@@ -310,6 +318,7 @@ def run(args) -> int:
     from ..paths import prepare_output
 
     _check_options(args)
+    args.checkpoint = args.checkpoint or DEFAULT_CHECKPOINT  # after the check, which refuses it given with --pred
     if args.data is not None:
         if not args.checkpoint.is_file():
             raise ValueError(f"No model at {args.checkpoint}: train one (python -m core train ...) or pass --checkpoint")
@@ -330,7 +339,7 @@ def run(args) -> int:
         if args.table:
             write_generated(args.table, _document(table, args))
     else:
-        results = _evaluate_files(args.pred, args.gt, args.points, args.pred_units, args.pred_up)
+        results = _evaluate_files(args.pred, args.gt, args.points, args.pred_units or "m", args.pred_up or "y")
         for r in results:
             print(f"{r.name}: {_short(r.metrics)}")
         if len(results) > 1:

@@ -114,6 +114,23 @@ def test_pred_and_gt_of_different_kinds_are_refused(tmp_path, capsys):
     assert "must both be files or both be folders" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("options, message", [
+    (["--checkpoint", "m.safetensors"], "--checkpoint: only for --data (a held-out dataset), ignored by --pred/--gt; "
+                                        "drop it, or pass --data"),
+    (["--data", "d", "--pred-up", "z"], "--pred-up: only for --pred (the predicted meshes' frame), ignored by --data; "
+                                        "drop it, or pass --pred and --gt"),
+    (["--data", "d", "--pred-units", "mm", "--pred-up", "y"], "--pred-up, --pred-units: only for --pred"),
+])
+def test_options_of_the_other_mode_are_refused(options, message, tmp_path, capsys):
+    """Each option is refused where it would be ignored, even at its default value."""
+    from core.__main__ import main
+
+    files = ["--pred", str(tmp_path / "p.ply"), "--gt", str(tmp_path / "g.ply")] if "--data" not in options else []
+    assert main(["evaluate", *files, *options]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith(f"error: {message}") and error.count("\n") == 1, error
+
+
 @pytest.mark.parametrize("pred, gt, missing", [("folder", "missing", "--gt"), ("missing.ply", "folder", "--pred"),
                                                 ("missing.ply", "pred.ply", "--pred")])
 def test_a_missing_pred_or_gt_is_named(pred, gt, missing, tmp_path, capsys):

@@ -118,6 +118,12 @@ def main() -> None:
     bad = [case for case in args.cases if not re.fullmatch(r"\d+:\w+", case)]
     if bad or not args.cases:
         parser.error(f"--cases takes SEED:POSE items such as 1:a_pose, got {bad or 'none'}")
+    from bench.synthetic_scans import POSE_NAMES
+
+    # here, not in the case that meets it: the cases before it would run (minutes) and be lost
+    unknown = [case for case in args.cases if case.split(":")[1] not in POSE_NAMES]
+    if unknown:
+        parser.error(f"--cases: unknown pose in {', '.join(unknown)}; poses: {', '.join(POSE_NAMES)}")
     print(json.dumps(run(args), indent=1, allow_nan=False))
 
 

@@ -9,11 +9,15 @@ import torch
 
 from core.body.base import BodyModel
 from core.register import tpose_rotations
+from core.synth.poses import POSES
+
+TPOSE = "tpose"  # not among the generator's named poses
+POSE_NAMES = (TPOSE, *POSES)
 
 
 def clothed_scan(body: BodyModel, seed: int, pose: str, spacing: float = 0.006, jitter: float = 1.0):
     """(vertices, faces, truth) in the engine frame for generator subject `seed` in `pose`
-    ("tpose" or a core.synth.poses name, jittered like the generator does); truth holds the shape,
+    (one of POSE_NAMES: TPOSE or a core.synth.poses name, jittered like the generator does); truth holds the shape,
     rotations (J, 3, 3), posed body vertices, bone heads and garment names."""
     from core.synth.field import pose_subject, sample_grid
     from core.synth.generate import mesh_field
@@ -22,7 +26,7 @@ def clothed_scan(body: BodyModel, seed: int, pose: str, spacing: float = 0.006, 
 
     subject = sample_subject(seed, body)
     rest = body.rest(subject.shape)
-    if pose == "tpose":
+    if pose == TPOSE:
         rotations = tpose_rotations(body, rest)
     else:
         rotations = pose_rotations(body, rest, pose, jitter=0.0 if pose == "a_pose" else jitter,

@@ -1,0 +1,17 @@
+"""The benches' own command-line checks (the benches themselves are run by hand, not timed here)."""
+import sys
+
+import pytest
+
+
+def test_bench_register_refuses_an_unknown_pose_before_any_case_runs(monkeypatch, capsys):
+    from bench import bench_register
+
+    # 1:a_pose alone takes a minute or more: refused at once, the run never starts
+    monkeypatch.setattr(bench_register, "run", lambda args: pytest.fail("the cases started"))
+    monkeypatch.setattr(sys, "argv", ["bench_register.py", "--cases", "1:a_pose", "3:wlak"])
+    with pytest.raises(SystemExit) as stopped:
+        bench_register.main()
+    assert stopped.value.code == 2
+    error = capsys.readouterr().err.splitlines()[-1]
+    assert error.startswith("bench_register.py: error: --cases: unknown pose in 3:wlak; poses: tpose, a_pose, "), error

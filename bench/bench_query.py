@@ -88,7 +88,7 @@ def main() -> None:
                 row = {"points": size, "backend": backend}
                 row["faces_per_s"] = size / timed(lambda: query.closest_faces(x), args.repeats)
                 row["local_per_s"] = size / timed(lambda: query.local_coords(x), args.repeats)
-                row["sdf_rgb_per_s"] = size / timed(lambda: avatar.sdf_and_rgb(x), 1)
+                row["sdf_rgb_per_s"] = size / timed(lambda: avatar.sdf_and_rgb(x), args.repeats)
             results.append({k: round(v) if isinstance(v, float) else v for k, v in row.items()})
     report = {}
     if args.libraries:

@@ -15,3 +15,19 @@ def test_bench_register_refuses_an_unknown_pose_before_any_case_runs(monkeypatch
     assert stopped.value.code == 2
     error = capsys.readouterr().err.splitlines()[-1]
     assert error.startswith("bench_register.py: error: --cases: unknown pose in 3:wlak; poses: tpose, a_pose, "), error
+
+
+def test_bench_query_takes_the_best_of_the_repeats_for_sdf_rgb_too(monkeypatch, capsys):
+    """sdf_rgb_per_s was one cold call whatever --repeats said, unlike the other columns."""
+    import json
+
+    from bench import bench_query
+    from core.model import NeuralAvatar
+
+    calls = []
+    original = NeuralAvatar.sdf_and_rgb
+    monkeypatch.setattr(NeuralAvatar, "sdf_and_rgb", lambda self, x: calls.append(len(x)) or original(self, x))
+    monkeypatch.setattr(sys, "argv", ["bench_query.py", "--sizes", "200", "--backends", "warp", "--repeats", "3"])
+    bench_query.main()
+    row, = json.loads(capsys.readouterr().out)["results"]
+    assert calls == [200] * 3 and row["sdf_rgb_per_s"] > 0, (calls, row)

@@ -32,7 +32,7 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from .body.base import BodyModel, RestPose
+from .body.base import BodyModel, RestPose, axis_angle_to_matrix
 from .progress import Progress, Steps, run_steps
 from .scan.io import UNIT_SCALE, Scan, clean_scan, detect_units, robust_extents
 
@@ -428,14 +428,6 @@ class _ShapeModel:
         return self.v0 + torch.einsum("s,smc->mc", delta, self.dv), self.m0 + torch.einsum("s,sjab->jab", delta, self.dm)
 
 
-def _rotvec_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
-    """(N, 3) axis-angle -> (N, 3, 3); matrix_exp is smooth through zero angle."""
-    zero = torch.zeros_like(rotvec[:, 0])
-    x, y, z = rotvec.unbind(1)
-    skew = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=1).reshape(-1, 3, 3)
-    return torch.linalg.matrix_exp(skew)
-
-
 class _Rig:
     """Differentiable FK + dense LBS for the registration's free bones (others keep `fixed`)."""
 
@@ -461,7 +453,7 @@ class _Rig:
              rotation: torch.Tensor, translation: torch.Tensor, scale: torch.Tensor | float = 1.0):
         """Posed vertices (M, 3) and bone heads (J, 3) after the global similarity."""
         local = self.fixed.clone()
-        local[self.bones] = _rotvec_to_matrix(rotvecs) @ self.fixed[self.bones]
+        local[self.bones] = axis_angle_to_matrix(rotvecs) @ self.fixed[self.bones]
         inverse = torch.linalg.inv(rest_m)
         # K_c = inv(P_p) P_c (P_c for roots), then W_c = W_p K_c D_c with D_c = [local | 0].
         offsets = torch.where(self.has_parent[:, None, None], inverse[self.parent_index] @ rest_m, rest_m)
@@ -556,7 +548,7 @@ def tpose_rotations(body: BodyModel, rest: RestPose) -> np.ndarray:
             direction = frame[:, 1]  # bones point along their local Y
             axis = np.cross(direction, [np.sign(direction[0]), 0.0, 0.0])
             angle = math.asin(min(1.0, float(np.linalg.norm(axis))))
-            world = _rotvec_to_matrix(torch.from_numpy(axis / np.linalg.norm(axis) * angle)[None])[0].numpy()
+            world = axis_angle_to_matrix(torch.from_numpy(axis / np.linalg.norm(axis) * angle)[None])[0].numpy()
             rotations[bone] = frame.T @ world @ frame  # the same turn in the bone's rest frame
     return rotations
 
@@ -676,7 +668,7 @@ class _Fit:
 
         with torch.no_grad():
             rest_v, rest_m = shape_model(state.u)
-            rotation = _rotvec_to_matrix(state.root[None])[0]
+            rotation = axis_angle_to_matrix(state.root[None])[0]
             vertices, _ = self.rig.pose(rest_v, rest_m, state.rotvecs, rotation, state.translation, state.log_scale.exp())
         distance, _ = cKDTree(vertices[self.skin].numpy()).query(self.scan.points[::10], distance_upper_bound=0.05)
         return float(np.isfinite(distance).mean())
@@ -690,7 +682,7 @@ class _Fit:
         if trunk_only:  # limbs stay at their start while the trunk and global transform settle
             mask = torch.tensor([not _is_limb(self.rig.body.bone_names[b]) for b in self.rig.bones.tolist()])
             rotvecs = torch.where(mask[:, None], rotvecs, rotvecs.detach())
-        rotation = _rotvec_to_matrix(state.root[None])[0]
+        rotation = axis_angle_to_matrix(state.root[None])[0]
         vertices, _ = self.rig.pose(rest_v, rest_m, rotvecs, rotation, state.translation, state.log_scale.exp())
         ids = self.coarse_skin if coarse else self.skin
         skin = vertices[ids]
@@ -753,10 +745,10 @@ def _result(body: BodyModel, rig: _Rig, shape_model: _ShapeModel, state: _State,
     shape = {name: float(v) for name, v in zip(body.shape_names, u)}
     rest = body.rest(shape)
     rotations = rig.fixed.numpy().copy()
-    rotations[rig.bones.numpy()] = (_rotvec_to_matrix(state.rotvecs.detach()) @ rig.fixed[rig.bones]).numpy()
+    rotations[rig.bones.numpy()] = (axis_angle_to_matrix(state.rotvecs.detach()) @ rig.fixed[rig.bones]).numpy()
     # The global similarity (scale folded into the shape) as the root's local pose.
     glob = np.eye(4)
-    glob[:3, :3] = _rotvec_to_matrix(state.root.detach()[None])[0].numpy()
+    glob[:3, :3] = axis_angle_to_matrix(state.root.detach()[None])[0].numpy()
     glob[:3, 3] = state.translation.detach().numpy()
     root_local = np.linalg.inv(rest.bone_matrices[0]) @ glob @ rest.bone_matrices[0]
     rotations[0] = root_local[:3, :3]

@@ -293,3 +293,12 @@ def sparse_skin(dense: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     indices = np.argsort(-dense, axis=1, kind="stable")[:, :k]
     weights = np.take_along_axis(dense, indices, axis=1) / totals[:, None]
     return indices.astype(np.int64), weights
+
+
+def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: (..., 3) axis-angle -> (..., 3, 3) rotation matrices (matrix_exp: smooth
+    through zero angle, for gradients)."""
+    zero = torch.zeros_like(axis_angle[..., 0])
+    x, y, z = axis_angle.unbind(-1)
+    skew = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(*axis_angle.shape[:-1], 3, 3)
+    return torch.linalg.matrix_exp(skew)

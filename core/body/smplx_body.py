@@ -15,8 +15,8 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from .base import (BodyModel, RestPose, bone_display_lengths, checked_array, checked_faces, checked_parents, read_npz,
-                   regions_from_weights, sparse_skin)
+from .base import (BodyModel, RestPose, axis_angle_to_matrix, bone_display_lengths, checked_array, checked_faces,
+                   checked_parents, read_npz, regions_from_weights, sparse_skin)
 
 SMPLX_DIR_ENV = "EDITABLE_HUMANS_SMPLX_DIR"
 GENDERS = ("neutral", "male", "female")
@@ -141,11 +141,3 @@ class SMPLXBody(BodyModel):
                 raise ValueError(f"{name} needs {batch} x {(hi - lo) * 3} values, got shape {tuple(value.shape)}")
             axis_angle[:, lo:hi] = value.reshape(batch, hi - lo, 3)
         return axis_angle_to_matrix(axis_angle)
-
-
-def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
-    """Rodrigues: (..., 3) axis-angle -> (..., 3, 3) rotation matrices."""
-    zero = torch.zeros_like(axis_angle[..., 0])
-    x, y, z = axis_angle.unbind(-1)
-    skew = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(*axis_angle.shape[:-1], 3, 3)
-    return torch.linalg.matrix_exp(skew)

@@ -2,7 +2,8 @@
 
 Per subject (one seed): a phenotype, skin tone and outfit (core.synth.outfit); per pose: the posed
 body, the clothed implicit surface (core.synth.field) meshed by marching cubes at 6 mm, decimated
-to ~40k faces (quadric; retried until the result is closed, else kept undecimated), a per-face UV
+to ~40k faces (quadric; retried until the result is closed; where it glues sheets that nearly touch,
+the faces around them stay undecimated; failing that, with a warning, all of them), a per-face UV
 atlas and a painted texture (core.synth.texture). Everything is a function of the seed.
 """
 from __future__ import annotations
@@ -76,8 +77,6 @@ def generate_subject(seed: int, poses: int | list[str] = 3, spacing: float = 0.0
 
 def mesh_field(values: np.ndarray, origin: np.ndarray, spacing: float, target_faces: int, name: str):
     """Closed triangle mesh of the zero level set, ~target_faces faces, outward-facing."""
-    import fast_simplification
-    import trimesh
     from skimage.measure import marching_cubes
 
     vertices, faces, _, _ = marching_cubes(values, 0.0, spacing=(spacing,) * 3)
@@ -85,17 +84,84 @@ def mesh_field(values: np.ndarray, origin: np.ndarray, spacing: float, target_fa
     if len(faces) <= target_faces * 1.1:
         return vertices, faces
     # Quadric decimation occasionally leaves a folded pair of triangles; retry with other settings.
+    folds = []
     for aggressiveness in (7, 5, 3, 6, 4):
-        reduced_v, reduced_f = fast_simplification.simplify(
-            vertices.astype(np.float32), faces.astype(np.int32),
-            target_reduction=1.0 - target_faces / len(faces), agg=aggressiveness)
-        reduced_v, reduced_f = _drop_duplicate_faces(reduced_v.astype(np.float64), reduced_f.astype(np.int64))
-        mesh = trimesh.Trimesh(reduced_v, reduced_f, process=False)
-        if mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0:
-            return reduced_v, reduced_f
+        reduced = _decimate(vertices, faces, 1.0 - target_faces / len(faces), aggressiveness)
+        if _closed(*reduced):
+            return reduced
+        folds.append(_folded_points(*reduced))
+    # Where two sheets nearly touch (hands on a skirt) every setting glues them along edges of 4
+    # faces: keep the marching-cubes faces around those edges and decimate only the rest.
+    folds = np.concatenate(folds)
+    for _ in range(4):  # new folds can appear next to the kept faces: keep those too
+        reduced = _decimate_around(vertices, faces, folds, 2 * spacing, target_faces) if len(folds) else None
+        if reduced is None:
+            break
+        if _closed(*reduced):
+            return reduced
+        folds = np.concatenate([folds, _folded_points(*reduced)])
     log.warning("%s: decimation could not keep the mesh closed; keeping all %d marching-cubes faces",
                 name, len(faces))
     return vertices, faces
+
+
+def _decimate(vertices: np.ndarray, faces: np.ndarray, reduction: float, aggressiveness: float):
+    import fast_simplification
+
+    reduced_v, reduced_f = fast_simplification.simplify(
+        vertices.astype(np.float32), faces.astype(np.int32), target_reduction=reduction, agg=aggressiveness)
+    return _drop_duplicate_faces(reduced_v.astype(np.float64), reduced_f.astype(np.int64))
+
+
+def _closed(vertices: np.ndarray, faces: np.ndarray) -> bool:
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    return bool(mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0)
+
+
+def _folded_points(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """The vertices of edges that do not have exactly two faces."""
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    unique, counts = np.unique(edges, axis=0, return_counts=True)
+    return vertices[np.unique(unique[counts != 2])]
+
+
+def _decimate_around(vertices: np.ndarray, faces: np.ndarray, folds: np.ndarray, radius: float,
+                     target_faces: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """~target_faces faces: the faces within `radius` of `folds` as they are, the rest decimated with
+    its border fixed and joined back on. None when that would keep more than half the target."""
+    import fast_simplification
+    from scipy.spatial import cKDTree
+
+    kept = (cKDTree(folds).query(vertices, distance_upper_bound=radius)[0] < np.inf)[faces].any(axis=1)
+    if kept.sum() > target_faces / 2:
+        return None
+    rest_v, rest_f = _compact(vertices, faces[~kept])
+    reduced_v, reduced_f = fast_simplification.simplify(
+        rest_v.astype(np.float32), rest_f.astype(np.int32), target_count=target_faces - int(kept.sum()),
+        preserve_border=True)
+    # Border vertices never move: find the kept faces' outer vertices in the result by position.
+    position = {p.tobytes(): i for i, p in enumerate(reduced_v)}
+    exact = vertices.astype(np.float32).astype(np.float64)
+    kept_ids = np.unique(faces[kept])
+    border = np.isin(kept_ids, faces[~kept])
+    index = np.full(len(vertices), -1)
+    index[kept_ids[border]] = [position.get(p.tobytes(), -1) for p in exact[kept_ids[border]]]
+    if (index[kept_ids[border]] < 0).any():
+        return None
+    inner = kept_ids[~border]
+    index[inner] = len(reduced_v) + np.arange(len(inner))
+    return _drop_duplicate_faces(np.concatenate([reduced_v, exact[inner]]),
+                                 np.concatenate([reduced_f.astype(np.int64), index[faces[kept]]]))
+
+
+def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Only the vertices `faces` use, renumbered in order."""
+    used = np.unique(faces)
+    remap = np.full(len(vertices), -1)
+    remap[used] = np.arange(len(used))
+    return vertices[used], remap[faces]
 
 
 def _largest_piece(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -103,11 +169,7 @@ def _largest_piece(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
     import trimesh
 
     labels = trimesh.graph.connected_component_labels(trimesh.graph.face_adjacency(faces), node_count=len(faces))
-    faces = faces[labels == np.bincount(labels).argmax()]
-    used = np.unique(faces)
-    remap = np.full(len(vertices), -1)
-    remap[used] = np.arange(len(used))
-    return vertices[used], remap[faces]
+    return _compact(vertices, faces[labels == np.bincount(labels).argmax()])
 
 
 def _drop_duplicate_faces(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -75,12 +75,33 @@ def test_same_subject_across_poses(synth_records):
     assert metas[1]["body"]["pose"]["bones"]  # a real pose, not the rest pose
 
 
-def test_a_scan_that_keeps_every_face_gets_a_texture_big_enough(anny):
-    """Subject 1000's A-pose cannot be decimated closed (two sheets touch): the generator keeps all
-    marching-cubes faces and grows the texture to hold them, instead of failing."""
+def test_sheets_that_touch_are_still_decimated_to_the_target(anny):
+    """Subject 1000's hands touch its skirt in the A-pose: every decimation setting glues the two
+    sheets there along edges of 4 faces (the old generator kept all ~160k marching-cubes faces).
+    The faces around those edges are kept as they are and the rest is decimated."""
+    from core.synth.generate import generate_subject
+
+    # 5000 faces are ~7 mm from the surface: fingers and ears poke out more.
+    for target, texture, inside in ((40_000, 1024, 0.99), (5_000, 512, 0.95)):
+        (item,) = generate_subject(1000, ["a_pose"], target_faces=target, texture_size=texture, body=anny)
+        scan = item.scan
+        assert 0.95 * target <= len(scan.faces) <= target
+        mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+        assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
+        assert scan.texture.shape[0] == texture  # not grown: the faces fit
+        skin = item.body_vertices[np.unique(anny.query_faces())]
+        assert (MeshQuery(scan.vertices, scan.faces).winding_sign(skin) < 0).mean() > inside
+
+
+def test_a_scan_that_keeps_every_face_warns_and_gets_a_texture_big_enough(anny, monkeypatch, caplog):
+    """When decimation cannot keep a scan closed at all, the generator says so, keeps every
+    marching-cubes face and grows the texture to hold them, instead of failing."""
     from core.synth.generate import generate_subject
     from core.synth.texture import texture_size_for
 
-    (item,) = generate_subject(1000, ["a_pose"], texture_size=1024, body=anny)
-    assert len(item.scan.faces) > 100_000  # decimation's target is 40k
-    assert item.scan.texture.shape[0] == texture_size_for(len(item.scan.faces)) > 1024
+    monkeypatch.setattr("core.synth.generate._closed", lambda vertices, faces: False)
+    with caplog.at_level("WARNING", logger="core.synth.generate"):
+        (item,) = generate_subject(3000, ["a_pose"], spacing=0.01, target_faces=5000, texture_size=512, body=anny)
+    assert "subject 3000 pose a_pose: decimation could not keep the mesh closed" in caplog.text
+    assert len(item.scan.faces) > 20_000
+    assert item.scan.texture.shape[0] == texture_size_for(len(item.scan.faces)) > 512

@@ -14,7 +14,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, help="output folder (created; must be new or empty)")
     parser.add_argument("--subjects", type=int, default=2, help="number of subjects (outfits)")
     parser.add_argument("--poses", type=int, default=3, help="poses per subject (the first is the A-pose)")
-    parser.add_argument("--seed", type=int, default=0, help="same seed, same files")
+    parser.add_argument("--seed", type=int, default=0, help="same seed, same files; 0 or more")
     parser.add_argument("--faces", type=int, default=40_000, help="target triangle count per scan (at least 1000)")
     parser.add_argument("--texture", type=int, default=2048,
                         help="texture size in pixels (grown, with a warning, for a scan whose decimation kept every face)")
@@ -27,6 +27,8 @@ def run(args) -> int:
 
     if args.subjects < 1 or args.poses < 1:
         raise ValueError("--subjects and --poses must be at least 1")
+    if args.seed < 0:  # numpy's own refusal did not say which option
+        raise ValueError(f"--seed must be 0 or more, not {args.seed}")
     if args.faces < MIN_FACES:
         raise ValueError(f"--faces must be at least {MIN_FACES} triangles per scan, not {args.faces} (default 40000)")
     if args.texture < 1:

@@ -3,6 +3,7 @@ with the body inside, and the CustomHumans layout it writes."""
 import json
 
 import numpy as np
+import pytest
 import trimesh
 
 from core.scan.distance import MeshQuery
@@ -105,3 +106,16 @@ def test_a_scan_that_keeps_every_face_warns_and_gets_a_texture_big_enough(anny, 
     assert "subject 3000 pose a_pose: decimation could not keep the mesh closed" in caplog.text
     assert len(item.scan.faces) > 20_000
     assert item.scan.texture.shape[0] == texture_size_for(len(item.scan.faces)) > 512
+
+
+@pytest.mark.parametrize("option, value, message", [
+    ("--seed", "-1", "--seed must be 0 or more, not -1"),
+])
+def test_options_the_generator_cannot_use_are_refused(option, value, message, tmp_path, monkeypatch, capsys):
+    """Refused before any work, naming the option (write_dataset stands in for the generator)."""
+    from core.__main__ import main
+
+    monkeypatch.setattr("core.synth.write_dataset", lambda *args, **kwargs: [])
+    assert main(["synth", "--out", str(tmp_path / "out"), option, value]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -7,14 +7,18 @@ import shutil
 import time
 from pathlib import Path
 
+from .generate import SUBJECTS_PER_SEED
+
 MIN_FACES = 1000  # fewer cannot hold a person's shape (decimating to a handful fails outright)
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, help="output folder (created; must be new or empty)")
-    parser.add_argument("--subjects", type=int, default=2, help="number of subjects (outfits)")
+    parser.add_argument("--subjects", type=int, default=2,
+                        help=f"number of subjects (outfits), at most {SUBJECTS_PER_SEED}")
     parser.add_argument("--poses", type=int, default=3, help="poses per subject (the first is the A-pose)")
-    parser.add_argument("--seed", type=int, default=0, help="same seed, same files; 0 or more")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="same seed, same files; 0 or more (datasets of different seeds share no subject)")
     parser.add_argument("--faces", type=int, default=40_000, help="target triangle count per scan (at least 1000)")
     parser.add_argument("--texture", type=int, default=2048,
                         help="texture size in pixels (grown, with a warning, for a scan whose decimation kept every face)")
@@ -27,6 +31,10 @@ def run(args) -> int:
 
     if args.subjects < 1 or args.poses < 1:
         raise ValueError("--subjects and --poses must be at least 1")
+    if args.subjects > SUBJECTS_PER_SEED:  # subject 1000 of seed S would be subject 0 of seed S + 1
+        raise ValueError(f"--subjects must be at most {SUBJECTS_PER_SEED}, not {args.subjects}: more would repeat "
+                         f"the subjects of --seed {args.seed + 1} (a held-out set made with it would leak into "
+                         f"this one); make several datasets with different seeds instead")
     if args.seed < 0:  # numpy's own refusal did not say which option
         raise ValueError(f"--seed must be 0 or more, not {args.seed}")
     if args.faces < MIN_FACES:

@@ -26,6 +26,7 @@ from ..synth.texture import atlas, paint, texture_size_for
 
 log = logging.getLogger(__name__)
 GENERATOR_VERSION = 1
+SUBJECTS_PER_SEED = 1000  # subject s of dataset seed S has seed S * 1000 + s
 
 
 @dataclass
@@ -190,7 +191,7 @@ def write_dataset(out: str | Path, subjects: int, poses: int, seed: int, **optio
     written: list[Path] = []
     scans = []
     for s in range(subjects):
-        subject_seed = seed * 1000 + s
+        subject_seed = seed * SUBJECTS_PER_SEED + s
         folder = out / f"{s:04d}"
         for frame, item in enumerate(generate_subject(subject_seed, poses, body=body, **options)):
             stem = folder / f"mesh-f{frame:05d}"

@@ -3,8 +3,9 @@
     python bench/bench_workflow.py --data HELDOUT [--checkpoint models/default.safetensors] [--scans 5]
 
 Per held-out subject: fit its first scan (geometry + texture, timed), extract at the default
-300^3-equivalent grid and score against the scan (Chamfer both ways, NC, F-score) next to the
-SMPL+D and bare-body baselines, repose the fit to the subject's second scan and score there.
+300^3-equivalent grid and score against the scan (Chamfer both ways, NC, F-score, colour L1) next
+to the SMPL+D and bare-body baselines, repose the fit to the subject's second scan and score there,
+with the helpers of `python -m core evaluate --data` (core.workflow.evaluate).
 Once: texture refit from one 1024^2 painted view, and 300^3-equivalent textured extraction
 against dense evaluation of the same grid. Each timed stage runs in its own process, so its
 peak memory (max RSS) is its own.
@@ -17,6 +18,7 @@ import multiprocessing
 import os
 import resource
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -60,45 +62,34 @@ def _avatar(checkpoint, body, vertices, geometry, texture):
     return NeuralAvatar(torch.as_tensor(vertices, dtype=torch.float32), body.query_faces(), geometry, texture, sdf, rgb)
 
 
-def fit_stage(checkpoint_path, data, index, fit_steps):
-    """Fit (timed inside, ground truth from the cache) and write the codebooks for later stages."""
+def fit_stage(checkpoint_path, data, index, fit_steps, out):
+    """Fit (timed inside, ground truth from the cache) and write the codebooks to `out` for later stages."""
     import torch
 
-    from core.groundtruth import cached_ground_truth
-    from core.progress import run_steps
-    from core.workflow import FitOptions, FitSamples, fit_steps as fit
+    from core.workflow import FitOptions
+    from core.workflow.evaluate import timed_fit
 
     body, checkpoint, scan, vertices = _setup(checkpoint_path, index, data)
-    truth = cached_ground_truth(scan, vertices, body.faces)  # the engine's default budget, as fits use
-    started = time.perf_counter()
-    geometry, texture = run_steps(fit(checkpoint, vertices, body.query_faces(), FitSamples.from_ground_truth(truth),
-                                      options=FitOptions(steps=fit_steps)))
-    seconds = time.perf_counter() - started
-    out = Path(os.environ.get("TMPDIR", "/tmp")) / f"bench_fit_{index}.pt"
+    geometry, texture, seconds = timed_fit(checkpoint, body, scan, vertices, FitOptions(steps=fit_steps))
     torch.save({"geometry": geometry, "texture": texture}, out)
-    return {"fit_seconds": seconds, "codebooks": str(out)}
+    return {"fit_seconds": seconds}
 
 
 def score_stage(checkpoint_path, data, index, codebooks, target_index, smpl_d):
+    """The scoring of `python -m core evaluate --data` (core.workflow.evaluate), on the saved fit."""
     import torch
 
-    from core.progress import run_steps
-    from core.workflow import extract_steps, repose
-    from core.workflow.evaluate import smpl_d_fit, surface_metrics
+    from core.workflow import ExtractOptions
+    from core.workflow.evaluate import score_fit, score_reposed
 
     body, checkpoint, scan, vertices = _setup(checkpoint_path, index, data)
     books = torch.load(codebooks)
     avatar = _avatar(checkpoint, body, vertices, books["geometry"], books["texture"])
-    mesh = run_steps(extract_steps(avatar, atlas=False))
-    out = {"ours": surface_metrics(mesh.vertices, mesh.faces, scan.vertices, scan.faces)}
-    out["bare body"] = surface_metrics(vertices, body.query_faces(), scan.vertices, scan.faces)
-    if smpl_d:
-        d_v, d_f, _ = smpl_d_fit(vertices, body.query_faces(), scan)
-        out["SMPL+D"] = surface_metrics(d_v, d_f, scan.vertices, scan.faces)
+    extract = ExtractOptions(atlas=False)
+    out = score_fit(avatar, body, scan, vertices, extract, smpl_d_steps=150 if smpl_d else None)
     if target_index is not None:
         _, _, target_scan, target_vertices = _setup(checkpoint_path, target_index, data)
-        moved = run_steps(extract_steps(repose(avatar, torch.as_tensor(target_vertices, dtype=torch.float32)), atlas=False))
-        out["reposed"] = surface_metrics(moved.vertices, moved.faces, target_scan.vertices, target_scan.faces)
+        out["reposed"] = score_reposed(avatar, target_scan, target_vertices, extract)
     return out
 
 
@@ -164,24 +155,25 @@ def main() -> int:
         frames.setdefault(record.subject, []).append(i)
     report = {"checkpoint": str(args.checkpoint), "machine": {"cpus": os.cpu_count(), "load_1min": os.getloadavg()[0]},
               "scans": []}
-    codebooks = None  # the first fit's, reused for the refit and extraction timings
-    for subject in sorted(frames)[:args.scans]:
-        first, *rest = frames[subject]
-        fit, fit_wall, fit_peak = _isolated(fit_stage, args.checkpoint, args.data, first, args.fit_steps)
-        scores, _, _ = _isolated(score_stage, args.checkpoint, args.data, first, fit["codebooks"],
-                                 rest[0] if rest else None, not args.no_smpl_d)
-        report["scans"].append({"scan": records[first].scan_path.parent.name + "/" + records[first].frame,
-                                "fit_seconds": fit["fit_seconds"], "fit_peak_gb": fit_peak, **scores})
-        print(json.dumps(report["scans"][-1]), file=sys.stderr, flush=True)
-        codebooks = codebooks or fit["codebooks"]
-    refit, _, refit_peak = _isolated(refit_stage, args.checkpoint, args.data, codebooks)
-    report["refit"] = {**refit, "peak_gb": refit_peak}
-    band, _, band_peak = _isolated(extract_stage, args.checkpoint, args.data, codebooks, False)
-    report["extract"] = {**band, "peak_gb": band_peak}
-    if not args.no_dense:
-        dense, _, dense_peak = _isolated(extract_stage, args.checkpoint, args.data, codebooks, True)
-        report["extract_dense"] = {**dense, "peak_gb": dense_peak}
-        report["extract_speedup_sdf"] = dense["sdf"] / band["sdf"]
+    with tempfile.TemporaryDirectory(prefix="bench_workflow_") as scratch:  # the fits' codebooks, removed at the end
+        for n, subject in enumerate(sorted(frames)[:args.scans]):
+            first, *rest = frames[subject]
+            codebooks = Path(scratch) / f"fit_{n}.pt"
+            fit, _, fit_peak = _isolated(fit_stage, args.checkpoint, args.data, first, args.fit_steps, codebooks)
+            scores, _, _ = _isolated(score_stage, args.checkpoint, args.data, first, codebooks,
+                                     rest[0] if rest else None, not args.no_smpl_d)
+            report["scans"].append({"scan": records[first].scan_path.parent.name + "/" + records[first].frame,
+                                    "fit_seconds": fit["fit_seconds"], "fit_peak_gb": fit_peak, **scores})
+            print(json.dumps(report["scans"][-1]), file=sys.stderr, flush=True)
+        first_fit = Path(scratch) / "fit_0.pt"  # reused for the refit and extraction timings
+        refit, _, refit_peak = _isolated(refit_stage, args.checkpoint, args.data, first_fit)
+        report["refit"] = {**refit, "peak_gb": refit_peak}
+        band, _, band_peak = _isolated(extract_stage, args.checkpoint, args.data, first_fit, False)
+        report["extract"] = {**band, "peak_gb": band_peak}
+        if not args.no_dense:
+            dense, _, dense_peak = _isolated(extract_stage, args.checkpoint, args.data, first_fit, True)
+            report["extract_dense"] = {**dense, "peak_gb": dense_peak}
+            report["extract_speedup_sdf"] = dense["sdf"] / band["sdf"]
     report["report_load_1min_end"] = os.getloadavg()[0]
     means = {}
     for method in ("ours", "SMPL+D", "bare body", "reposed"):

@@ -158,6 +158,59 @@ def _stage_reporter(report: Callable[[str], None], name: str, stage: str) -> Cal
     return show
 
 
+def timed_fit(checkpoint, body, scan, body_vertices, options, show: Callable = lambda progress: None):
+    """fit_scan_steps run to the end, `show` getting its progress: (geometry, texture, seconds of
+    the fit itself, from its first progress after the ground-truth sampling, cached or not)."""
+    from ..progress import run_steps
+    from .fit import fit_scan_steps
+
+    started = None
+
+    def time_the_fit(progress):
+        nonlocal started
+        if started is None and "sampled" not in progress.values:
+            started = time.perf_counter()
+        show(progress)
+
+    geometry, texture = run_steps(fit_scan_steps(checkpoint, body, scan, body_vertices, options=options), time_the_fit)
+    return geometry, texture, time.perf_counter() - started
+
+
+def score_fit(avatar, body, scan, body_vertices, extract, points: int = 200_000, smpl_d_steps: int | None = 150,
+              report: Callable[[str], None] = lambda line: None, name: str = "") -> dict[str, dict[str, float]]:
+    """Metrics against `scan` of the avatar fitted to it, extracted with `extract` ("ours", with
+    colour L1), of its bare body ("bare body") and of the SMPL+D baseline on that body ("SMPL+D",
+    with colour L1 and its fit_seconds; left out with smpl_d_steps None)."""
+    from ..progress import run_steps
+    from .extract import extract_steps
+
+    mesh = run_steps(extract_steps(avatar, extract), _stage_reporter(report, name, "extraction"))
+    ours = surface_metrics(mesh.vertices, mesh.faces, scan.vertices, scan.faces, points)
+    ours.update(rgb_l1=surface_color_error(mesh.vertices, mesh.faces, mesh.vertex_colors, scan))
+    scores = {"ours": ours, "bare body": surface_metrics(body_vertices, body.query_faces(), scan.vertices, scan.faces,
+                                                         points)}
+    if smpl_d_steps is not None:
+        report(f"{name}: SMPL+D baseline ({smpl_d_steps} steps)")
+        started = time.perf_counter()
+        d_v, d_f, d_c = smpl_d_fit(body_vertices, body.query_faces(), scan, steps=smpl_d_steps)
+        smpl_d = surface_metrics(d_v, d_f, scan.vertices, scan.faces, points)
+        smpl_d.update(rgb_l1=surface_color_error(d_v, d_f, d_c, scan), fit_seconds=time.perf_counter() - started)
+        scores["SMPL+D"] = smpl_d
+    return scores
+
+
+def score_reposed(avatar, target_scan, target_body_vertices, extract, points: int = 200_000,
+                  show: Callable = lambda progress: None) -> dict[str, float]:
+    """Metrics of the avatar reposed to another scan's body, extracted with `extract`, against that scan."""
+    from ..progress import run_steps
+    from .edit import repose
+    from .extract import extract_steps
+
+    moved = repose(avatar, torch.as_tensor(target_body_vertices, dtype=torch.float32))
+    mesh = run_steps(extract_steps(moved, extract), show)
+    return surface_metrics(mesh.vertices, mesh.faces, target_scan.vertices, target_scan.faces, points)
+
+
 def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolution_voxel: float | None = None,
                      fit_options=None, smpl_d_steps: int = 150, points: int = 200_000,
                      repose: bool = True, log=print, report: Callable[[str], None] = lambda line: None
@@ -167,11 +220,9 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
     each subject's metrics, `report` the progress of each subject's stages (minutes each)."""
     from ..body import load_body
     from ..checkpoint import load_checkpoint
-    from ..progress import run_steps
     from ..scan.layouts import open_dataset, unregistered_scan_error
-    from .edit import repose as repose_avatar
-    from .extract import ExtractOptions, extract_steps
-    from .fit import FitOptions, fit_scan_steps
+    from .extract import ExtractOptions
+    from .fit import FitOptions
     from ..model import NeuralAvatar
 
     records = list(open_dataset(data_dir).records())
@@ -196,39 +247,19 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
         scan, registered = frames[0].load()
         body_vertices = registered.posed_vertices(body)
         name = f"{subject}/{frames[0].frame}"
-        fit = fit_scan_steps(checkpoint, body, scan, body_vertices, options=fit_options or FitOptions())
-        started = None  # the fit's time: from its first progress after the ground-truth sampling
-        show_fit = _stage_reporter(report, name, "fit")
-
-        def time_the_fit(progress):
-            nonlocal started
-            if started is None and "sampled" not in progress.values:
-                started = time.perf_counter()
-            show_fit(progress)
-
-        geometry, texture = run_steps(fit, time_the_fit)
-        fit_seconds = time.perf_counter() - started
+        geometry, texture, fit_seconds = timed_fit(checkpoint, body, scan, body_vertices, fit_options or FitOptions(),
+                                                   _stage_reporter(report, name, "fit"))
         avatar = NeuralAvatar(torch.as_tensor(body_vertices, dtype=torch.float32), body.query_faces(), geometry, texture,
                               sdf_net, rgb_net)
-        mesh = run_steps(extract_steps(avatar, extract), _stage_reporter(report, name, "extraction"))
-        ours = surface_metrics(mesh.vertices, mesh.faces, scan.vertices, scan.faces, points)
-        ours.update(rgb_l1=surface_color_error(mesh.vertices, mesh.faces, mesh.vertex_colors, scan), fit_seconds=fit_seconds)
-        results.append(ScanResult(name, "ours", ours))
-        bare = surface_metrics(body_vertices, body.query_faces(), scan.vertices, scan.faces, points)
-        results.append(ScanResult(name, "bare body", bare))
-        report(f"{name}: SMPL+D baseline ({smpl_d_steps} steps)")
-        started = time.perf_counter()
-        d_v, d_f, d_c = smpl_d_fit(body_vertices, body.query_faces(), scan, steps=smpl_d_steps)
-        smpl_d = surface_metrics(d_v, d_f, scan.vertices, scan.faces, points)
-        smpl_d.update(rgb_l1=surface_color_error(d_v, d_f, d_c, scan), fit_seconds=time.perf_counter() - started)
-        results.append(ScanResult(name, "SMPL+D", smpl_d))
-        log(f"{name}: ours {_short(ours)} | bare {_short(bare)} | SMPL+D {_short(smpl_d)}")
+        scores = score_fit(avatar, body, scan, body_vertices, extract, points, smpl_d_steps, report, name)
+        scores["ours"]["fit_seconds"] = fit_seconds
+        results += [ScanResult(name, method, metrics) for method, metrics in scores.items()]
+        log(f"{name}: ours {_short(scores['ours'])} | bare {_short(scores['bare body'])} | "
+            f"SMPL+D {_short(scores['SMPL+D'])}")
         if repose and len(frames) > 1:
             target_scan, target_registered = frames[1].load()
-            moved = repose_avatar(avatar, torch.as_tensor(target_registered.posed_vertices(body), dtype=torch.float32))
-            moved_mesh = run_steps(extract_steps(moved, extract),
-                                   _stage_reporter(report, name, f"extraction reposed to {frames[1].frame}"))
-            reposed = surface_metrics(moved_mesh.vertices, moved_mesh.faces, target_scan.vertices, target_scan.faces, points)
+            reposed = score_reposed(avatar, target_scan, target_registered.posed_vertices(body), extract, points,
+                                    _stage_reporter(report, name, f"extraction reposed to {frames[1].frame}"))
             results.append(ScanResult(f"{subject}/{frames[1].frame}", "ours, reposed", reposed))
             log(f"  reposed to {frames[1].frame}: {_short(reposed)}")
     return results

@@ -31,3 +31,24 @@ def test_bench_query_takes_the_best_of_the_repeats_for_sdf_rgb_too(monkeypatch, 
     bench_query.main()
     row, = json.loads(capsys.readouterr().out)["results"]
     assert calls == [200] * 3 and row["sdf_rgb_per_s"] > 0, (calls, row)
+
+
+def test_bench_workflow_scores_as_evaluate_does_and_leaves_no_files(synth_dir, tmp_path):
+    """The bench scores with core.workflow.evaluate's helpers (colour L1 included, which its own
+    copy had dropped) and keeps its codebooks in a folder it removes: $TMPDIR stays empty."""
+    import json
+    import os
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    done = subprocess.run([sys.executable, str(root / "bench" / "bench_workflow.py"), "--data", str(synth_dir),
+                           "--scans", "1", "--fit-steps", "2", "--no-smpl-d", "--no-dense"],
+                          cwd=root, capture_output=True, text=True, env={**os.environ, "TMPDIR": str(scratch)})
+    assert done.returncode == 0, done.stderr
+    scan, = json.loads(done.stdout)["scans"]
+    assert {"fit_seconds", "fit_peak_gb", "ours", "bare body", "reposed"} <= set(scan), scan
+    assert 0 < scan["ours"]["rgb_l1"] < 1 and "SMPL+D" not in scan, scan
+    assert list(scratch.iterdir()) == []

@@ -4,6 +4,8 @@
     python bench/bench_train.py [--data DIR] [--steps 10] [--device cpu|cuda]
 
 Without --data it generates 4 small scans (2 subjects x 2 poses) into a temporary folder first.
+With fewer than trainer.MIN_SUBJECTS_2D subjects the 2D stage cannot run: only 3d_only is
+measured, the adversarial rows say why not.
 """
 from __future__ import annotations
 
@@ -42,7 +44,7 @@ def measure(args) -> dict:
     from core.progress import run_steps
     from core.train.config import load_config
     from core.train.data import load_training_scans
-    from core.train.trainer import Trainer
+    from core.train.trainer import MIN_SUBJECTS_2D, Trainer
 
     body = load_body("anny")
     with tempfile.TemporaryDirectory() as scratch:
@@ -52,11 +54,18 @@ def measure(args) -> dict:
             core_main(["synth", "--out", str(data), "--subjects", "2", "--poses", "2", "--seed", "5",
                        "--faces", "20000", "--texture", "1024", "--spacing", "0.008"])
         scans = run_steps(load_training_scans(data, body, budget_mb=4, render_views=True))
+        subjects = len({scan.subject for scan in scans})
         results = {"device": args.device, "torch_threads": torch.get_num_threads(), "cpu": platform.processor(),
-                   "scans": len(scans), "steps": args.steps}
+                   "scans": len(scans), "subjects": subjects, "steps": args.steps}
         for name, options in (("3d_only", {"adversarial_from_epoch": None}),
                               ("with_adversarial_default", {"adversarial_from_epoch": 0}),
                               ("adversarial_every_step", {"adversarial_from_epoch": 0, "adversarial_every": 1})):
+            if options["adversarial_from_epoch"] is not None and subjects < MIN_SUBJECTS_2D:
+                # the trainer would quietly stay 3D-only: such a row would be 3d_only again under another name
+                results[name] = {"status": "not measured",
+                                 "why": f"the 2D stage needs scans of {MIN_SUBJECTS_2D} or more subjects, {data} has "
+                                        f"{subjects}"}
+                continue
             config = load_config(checkpoint_every=10**9, **options)
             trainer = Trainer(scans, body, config, Path(scratch) / name, device=args.device)
             run_steps(trainer.run(1))  # warm-up: face ids, kernels

@@ -33,6 +33,22 @@ def test_bench_query_takes_the_best_of_the_repeats_for_sdf_rgb_too(monkeypatch, 
     assert calls == [200] * 3 and row["sdf_rgb_per_s"] > 0, (calls, row)
 
 
+def test_bench_train_on_one_subject_does_not_report_3d_steps_as_adversarial(synth_dir, monkeypatch, capsys):
+    """One subject: the trainer keeps the 2D stage off, so its rows would time 3D-only steps."""
+    import json
+
+    from bench import bench_train
+    from core.train.trainer import MIN_SUBJECTS_2D
+
+    monkeypatch.setattr(sys, "argv", ["bench_train.py", "--data", str(synth_dir), "--steps", "1"])
+    assert bench_train.main() == 0
+    results = json.loads(capsys.readouterr().out)
+    for row in ("with_adversarial_default", "adversarial_every_step"):
+        assert results[row] == {"status": "not measured", "why": f"the 2D stage needs scans of {MIN_SUBJECTS_2D} or "
+                                                                 f"more subjects, {synth_dir} has 1"}, results[row]
+    assert results["subjects"] == 1 and results["3d_only"]["iterations_per_second"] > 0
+
+
 def test_bench_workflow_scores_as_evaluate_does_and_leaves_no_files(synth_dir, tmp_path):
     """The bench scores with core.workflow.evaluate's helpers (colour L1 included, which its own
     copy had dropped) and keeps its codebooks in a folder it removes: $TMPDIR stays empty."""

@@ -23,6 +23,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator):
@@ -112,7 +113,8 @@ def smpl_d_fit(body_vertices, body_faces, scan, steps: int = 150, points: int = 
         to_scan = torch.as_tensor(scan_query.closest(current).point, dtype=torch.float32)  # mesh -> scan
         nearest = torch.as_tensor(cKDTree(current).query(scan_points.numpy(), workers=-1)[1])  # scan -> mesh
         moved = base + offsets
-        loss = (moved - to_scan).norm(dim=1).mean() + (moved[nearest] - scan_points).norm(dim=1).mean() \
+        # embedding, not indexing: its backward is deterministic on several threads (query.blend_rows)
+        loss = (moved - to_scan).norm(dim=1).mean() + (F.embedding(nearest, moved) - scan_points).norm(dim=1).mean() \
             + smooth * torch.sparse.mm(laplacian, offsets).norm(dim=1).mean()  # smooth offsets, the body's curvature kept
         optimizer.zero_grad()
         loss.backward()

@@ -44,6 +44,8 @@ def test_smpl_d_beats_the_bare_body(synth_records, anny):
     vertices, faces, _ = smpl_d_fit(body, anny.query_faces(), own, steps=40, points=20_000)
     itself = surface_metrics(vertices, faces, own.vertices, own.faces, points=20_000)
     assert max(itself["chamfer_pred_to_gt_mm"], itself["chamfer_gt_to_pred_mm"]) < 0.23, itself
+    # The same seed, the same baseline, bit for bit, on any number of threads.
+    np.testing.assert_array_equal(smpl_d_fit(body, anny.query_faces(), own, steps=40, points=20_000)[0], vertices)
 
 
 

@@ -444,6 +444,12 @@ def used_vertices(faces: np.ndarray, vertex_count: int) -> tuple[np.ndarray, np.
     return used, remap[faces]
 
 
+def without_unused_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices some face uses, renumbered in order."""
+    used, faces = used_vertices(faces, len(vertices))
+    return vertices[used], faces
+
+
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     """The volume a closed triangle mesh encloses: > 0 when its triangles face outwards."""
     corners = vertices[faces]

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..body import load_body
 from ..body.base import BodyModel
-from ..scan.io import Scan, save_scan, z_up_to_y_up
+from ..scan.io import Scan, save_scan, without_unused_vertices, z_up_to_y_up
 from ..synth.field import pose_subject, sample_grid
 from ..synth.outfit import Subject, body_attributes, sample_subject
 from ..synth.poses import POSES, pose_rotations, rotations_to_axis_angle
@@ -138,7 +138,7 @@ def _decimate_around(vertices: np.ndarray, faces: np.ndarray, folds: np.ndarray,
     kept = (cKDTree(folds).query(vertices, distance_upper_bound=radius)[0] < np.inf)[faces].any(axis=1)
     if kept.sum() > target_faces / 2:
         return None
-    rest_v, rest_f = _compact(vertices, faces[~kept])
+    rest_v, rest_f = without_unused_vertices(vertices, faces[~kept])
     reduced_v, reduced_f = fast_simplification.simplify(
         rest_v.astype(np.float32), rest_f.astype(np.int32), target_count=target_faces - int(kept.sum()),
         preserve_border=True)
@@ -157,20 +157,12 @@ def _decimate_around(vertices: np.ndarray, faces: np.ndarray, folds: np.ndarray,
                                  np.concatenate([reduced_f.astype(np.int64), index[faces[kept]]]))
 
 
-def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Only the vertices `faces` use, renumbered in order."""
-    used = np.unique(faces)
-    remap = np.full(len(vertices), -1)
-    remap[used] = np.arange(len(used))
-    return vertices[used], remap[faces]
-
-
 def _largest_piece(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Keep the biggest connected surface (drops air pockets under loose cloth and specks)."""
     import trimesh
 
     labels = trimesh.graph.connected_component_labels(trimesh.graph.face_adjacency(faces), node_count=len(faces))
-    return _compact(vertices, faces[labels == np.bincount(labels).argmax()])
+    return without_unused_vertices(vertices, faces[labels == np.bincount(labels).argmax()])
 
 
 def _drop_duplicate_faces(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -97,7 +97,7 @@ def smpl_d_fit(body_vertices, body_faces, scan, steps: int = 150, points: int = 
 
     from ..scan.distance import MeshQuery
 
-    from .extract import without_unused_vertices
+    from ..scan.io import without_unused_vertices
 
     # without the vertices no query face uses (Anny's eyes, tongue)
     vertices, faces = without_unused_vertices(*subdivide_body(body_vertices, body_faces))

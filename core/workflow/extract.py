@@ -23,6 +23,7 @@ import torch
 
 from ..defaults import EXTRACT_PADDING
 from ..progress import Progress, Steps, relabelled
+from ..scan.io import without_unused_vertices
 
 DENSE_EQUIVALENT = 300  # default grid: as many points as 300^3, isotropic, over the padded body
 
@@ -263,14 +264,6 @@ def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     _, labels = connected_components(graph, directed=False)
     face_labels = labels[faces[:, 0]]
     return without_unused_vertices(vertices, faces[face_labels == np.bincount(face_labels).argmax()])
-
-
-def without_unused_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The vertices some face uses, renumbered in order."""
-    from ..scan.io import used_vertices
-
-    used, faces = used_vertices(faces, len(vertices))
-    return vertices[used], faces
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -38,7 +38,7 @@ def test_smpl_d_beats_the_bare_body(synth_records, anny):
     # them, not on the positions (which flattened the body's own curvature: 0.30 mm each way).
     from core.scan.io import Scan
     from core.workflow.evaluate import subdivide_body
-    from core.workflow.extract import without_unused_vertices
+    from core.scan.io import without_unused_vertices
 
     own = Scan(*without_unused_vertices(*subdivide_body(body, anny.query_faces())))
     vertices, faces, _ = smpl_d_fit(body, anny.query_faces(), own, steps=40, points=20_000)

@@ -10,7 +10,7 @@ from bench.synthetic_scans import clothed_scan
 from core.body import load_body
 from core.register import RegisterOptions, Registration, RegistrationError, register, register_iter
 from core.scan.registration import load_body_params
-from core.workflow.extract import without_unused_vertices
+from core.scan.io import without_unused_vertices
 
 # glTF-style Y-up: (x, y, z) Z-up -> (x, z, -y)
 Z_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])

@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     stage = args.out / "stage"
     stage_sources(stage)
     if args.with_wheels:
-        add_wheels(stage, [HOST_PLATFORM])
+        add_wheels(stage, HOST_PLATFORM)
         run_tool("build", "--source-dir", str(stage), "--output-dir", str(args.out), "--split-platforms")
     else:
         run_tool("validate", str(stage))

@@ -30,21 +30,19 @@ class MissingDependency(RuntimeError):
 
 def require(packages=ENGINE_PACKAGES) -> None:
     """Raise MissingDependency naming every package this Blender cannot import, and how to fix it."""
-    missing, broken = [], []
+    missing, broken = [], {}  # requirement -> its import error
     for name, requirement in packages.items():
         try:
             importlib.import_module(name)
         except ImportError:
             missing.append(requirement)
         except Exception as error:  # installed but failing to load (a wheel for another glibc or CUDA)
-            broken.append(f"{requirement} is installed but fails to load ({type(error).__name__}: {error})")
+            broken[requirement] = f"{type(error).__name__}: {error}"
     if missing or broken:
-        reinstall = [r.split(" ", 1)[0] for r in broken]
+        problems = [f"needs the Python package(s) {', '.join(missing)}, which this Blender cannot import"] if missing else []
+        problems += [f"{requirement} is installed but fails to load ({error})" for requirement, error in broken.items()]
         raise MissingDependency(
-            "Editable Humans " + "; ".join(
-                ([f"needs the Python package(s) {', '.join(missing)}, which this Blender cannot import"]
-                 if missing else []) + broken)
-            + f". Install the extension zip that bundles its wheels (README: 'Build the extension'), or run: "
-            f"\"{sys.executable}\" -m pip install {'--force-reinstall ' if broken else ''}"
-            f"{' '.join(missing + reinstall)}"
+            f"Editable Humans {'; '.join(problems)}. Install the extension zip that bundles its wheels (README: "
+            f"'Build the extension'), or run: \"{sys.executable}\" -m pip install "
+            f"{'--force-reinstall ' if broken else ''}{' '.join(missing + list(broken))}"
         )

@@ -467,9 +467,10 @@ def clean_scan(scan: Scan) -> Scan:
     if scan.faces.min() < 0 or scan.faces.max() >= len(scan.vertices):
         raise ValueError(f"{name}: face indices point outside the {len(scan.vertices)} vertices: "
                          f"re-export or repair the mesh")
-    areas = scan.face_areas()  # degenerate: below a trillionth of the squared extent, whatever the units
-    bad = (areas <= 1e-12 * float(np.ptp(scan.vertices[scan.faces.ravel()], axis=0).max()) ** 2) | (scan.faces[:, 0] == scan.faces[:, 1]) | (scan.faces[:, 1] == scan.faces[:, 2]) \
-        | (scan.faces[:, 0] == scan.faces[:, 2])
+    # Degenerate: below a trillionth of the squared extent of the used vertices, whatever the units.
+    extent = float(np.ptp(scan.vertices[np.unique(scan.faces)], axis=0).max())
+    bad = (scan.face_areas() <= 1e-12 * extent ** 2) | (scan.faces[:, 0] == scan.faces[:, 1]) \
+        | (scan.faces[:, 1] == scan.faces[:, 2]) | (scan.faces[:, 0] == scan.faces[:, 2])
     if bad.all():
         raise ValueError(f"{name}: all {len(bad)} triangles are degenerate (zero area): "
                          f"re-export or repair the mesh")

@@ -148,11 +148,12 @@ class BodyModel(ABC):
         local = torch.eye(4, dtype=rotations.dtype).repeat(batch, joints, 1, 1)
         local[..., :3, :3] = rotations
         if translations is not None:
-            translations = torch.as_tensor(translations).to("cpu", torch.float64)
-            if translations.shape[-2:] != (joints, 3) or len(translations.reshape(-1, joints, 3)) not in (1, batch):
+            given = torch.as_tensor(translations).to("cpu", torch.float64)
+            translations = given.reshape(-1, joints, 3) if given.shape[-2:] == (joints, 3) else None
+            if translations is None or len(translations) not in (1, batch):
                 raise ValueError(f"translations must have shape ({batch}, {joints}, 3) for {self.kind}, "
-                                 f"got {tuple(translations.shape)}")
-            local[..., :3, 3] = translations.reshape(-1, joints, 3)
+                                 f"got {tuple(given.shape)}")
+            local[..., :3, 3] = translations
         posed = self.posed_bone_matrices(rest, local)
         rest_m = torch.as_tensor(rest.bone_matrices, dtype=rotations.dtype)
         transforms = posed @ torch.linalg.inv(rest_m)
@@ -208,7 +209,7 @@ def checked_array(name: str, array, shape: tuple[int | str, ...], dtype=np.float
     integer = np.issubdtype(dtype, np.integer)
     if not np.issubdtype(array.dtype, np.integer if integer else np.number):
         raise ValueError(f"{name} must hold {'integers' if integer else 'numbers'}, got dtype {array.dtype}")
-    array = array.astype(dtype)
+    array = array.astype(dtype, copy=False)
     if not np.isfinite(array).all():
         raise ValueError(f"{name} has NaN or infinite values")
     return array
@@ -280,12 +281,12 @@ def bone_display_lengths(matrices: np.ndarray, parents: np.ndarray) -> np.ndarra
     return np.maximum(lengths, 0.01)
 
 
-def sparse_skin(dense: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(M, J) skin weights -> (M, K) bone ids and weights (rows sum to 1), K the most bones
-    any vertex has, so nothing is dropped."""
-    dense = np.asarray(dense, dtype=np.float64)
-    if dense.ndim != 2 or (dense < 0).any() or not np.isfinite(dense).all():
-        raise ValueError(f"skin weights must be a finite, non-negative (M, J) array, got shape {dense.shape}")
+def sparse_skin(dense, shape: tuple[int | str, int | str] = ("M", "J")) -> tuple[np.ndarray, np.ndarray]:
+    """(M, J) skin weights (checked against `shape`, as `checked_array` does) -> (M, K) bone ids
+    and weights (rows sum to 1), K the most bones any vertex has, so nothing is dropped."""
+    dense = checked_array("weights", dense, shape)
+    if (dense < 0).any():
+        raise ValueError("weights must not be negative")
     totals = dense.sum(axis=1)
     if (totals <= 0).any():
         raise ValueError(f"{int((totals <= 0).sum())} vertices have no skin weight; every vertex needs a bone")

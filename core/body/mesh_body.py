@@ -54,7 +54,7 @@ class MeshBody(BodyModel):
         if bad.any():
             raise ValueError(f"bone_matrices must be invertible affine matrices (last row 0 0 0 1); those of bone(s) "
                              f"{[self.bone_names[j] for j in np.flatnonzero(bad)]} are not")
-        self.skin_indices, self.skin_weights = sparse_skin(checked_array("weights", weights, (count, joints)))
+        self.skin_indices, self.skin_weights = sparse_skin(weights, (count, joints))
         if bone_parts is not None:
             parts = _names("bone_parts", bone_parts)
             unknown = sorted(set(parts) - set(FINE_PARTS))

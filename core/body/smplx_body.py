@@ -95,7 +95,7 @@ class SMPLXBody(BodyModel):
             if split is None:
                 raise ValueError(f"shapedirs has {shapedirs.shape[-1]} components; SMPL-X files have 400 or 20")
             posedirs = checked_array("posedirs", arrays["posedirs"], (count, 3, 9 * (joints - 1)))
-            self.skin_indices, self.skin_weights = sparse_skin(checked_array("weights", arrays["weights"], (count, joints)))
+            self.skin_indices, self.skin_weights = sparse_skin(arrays["weights"], (count, joints))
         except ValueError as error:
             raise ValueError(f"{path}: {error}; is it an official SMPL-X model file? Copy it again") from error
         self.bone_names = list(JOINT_NAMES)

@@ -80,13 +80,13 @@ def score_stage(checkpoint_path, data, index, codebooks, target_index, smpl_d):
     import torch
 
     from core.workflow import ExtractOptions
-    from core.workflow.evaluate import score_fit, score_reposed
+    from core.workflow.evaluate import SMPL_D_STEPS, score_fit, score_reposed
 
     body, checkpoint, scan, vertices = _setup(checkpoint_path, index, data)
     books = torch.load(codebooks)
     avatar = _avatar(checkpoint, body, vertices, books["geometry"], books["texture"])
     extract = ExtractOptions(atlas=False)
-    out = score_fit(avatar, body, scan, vertices, extract, smpl_d_steps=150 if smpl_d else None)
+    out = score_fit(avatar, body, scan, vertices, extract, smpl_d_steps=SMPL_D_STEPS if smpl_d else None)
     if target_index is not None:
         _, _, target_scan, target_vertices = _setup(checkpoint_path, target_index, data)
         out["reposed"] = score_reposed(avatar, target_scan, target_vertices, extract)
@@ -156,16 +156,17 @@ def main() -> int:
     report = {"checkpoint": str(args.checkpoint), "machine": {"cpus": os.cpu_count(), "load_1min": os.getloadavg()[0]},
               "scans": []}
     with tempfile.TemporaryDirectory(prefix="bench_workflow_") as scratch:  # the fits' codebooks, removed at the end
-        for n, subject in enumerate(sorted(frames)[:args.scans]):
+        subjects = sorted(frames)[:args.scans]
+        fits = [Path(scratch) / f"fit_{n}.pt" for n in range(len(subjects))]
+        for subject, codebooks in zip(subjects, fits):
             first, *rest = frames[subject]
-            codebooks = Path(scratch) / f"fit_{n}.pt"
             fit, _, fit_peak = _isolated(fit_stage, args.checkpoint, args.data, first, args.fit_steps, codebooks)
             scores, _, _ = _isolated(score_stage, args.checkpoint, args.data, first, codebooks,
                                      rest[0] if rest else None, not args.no_smpl_d)
             report["scans"].append({"scan": records[first].scan_path.parent.name + "/" + records[first].frame,
                                     "fit_seconds": fit["fit_seconds"], "fit_peak_gb": fit_peak, **scores})
             print(json.dumps(report["scans"][-1]), file=sys.stderr, flush=True)
-        first_fit = Path(scratch) / "fit_0.pt"  # reused for the refit and extraction timings
+        first_fit = fits[0]  # reused for the refit and extraction timings
         refit, _, refit_peak = _isolated(refit_stage, args.checkpoint, args.data, first_fit)
         report["refit"] = {**refit, "peak_gb": refit_peak}
         band, _, band_peak = _isolated(extract_stage, args.checkpoint, args.data, first_fit, False)

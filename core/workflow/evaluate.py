@@ -25,6 +25,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+SMPL_D_STEPS = 150  # Adam steps of the SMPL+D baseline, for the evaluation and the bench alike
+
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator):
     """`count` points uniform by area: (points (N, 3), face ids (N,), barycentrics (N, 3))."""
@@ -89,7 +91,7 @@ def _laplacian(faces: np.ndarray, count: int):
                                    check_invariants=True).coalesce()
 
 
-def smpl_d_fit(body_vertices, body_faces, scan, steps: int = 150, points: int = 50_000, smooth: float = 10.0,
+def smpl_d_fit(body_vertices, body_faces, scan, steps: int = SMPL_D_STEPS, points: int = 50_000, smooth: float = 10.0,
                lr: float = 2e-3, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """SMPL+D-style baseline: (vertices, faces, vertex colours in [0, 1]) of the once-subdivided
     body with per-vertex offsets fitted to the scan (module doc)."""
@@ -178,7 +180,8 @@ def timed_fit(checkpoint, body, scan, body_vertices, options, show: Callable = l
     return geometry, texture, time.perf_counter() - started
 
 
-def score_fit(avatar, body, scan, body_vertices, extract, points: int = 200_000, smpl_d_steps: int | None = 150,
+def score_fit(avatar, body, scan, body_vertices, extract, points: int = 200_000,
+              smpl_d_steps: int | None = SMPL_D_STEPS,
               report: Callable[[str], None] = lambda line: None, name: str = "") -> dict[str, dict[str, float]]:
     """Metrics against `scan` of the avatar fitted to it, extracted with `extract` ("ours", with
     colour L1), of its bare body ("bare body") and of the SMPL+D baseline on that body ("SMPL+D",
@@ -214,7 +217,7 @@ def score_reposed(avatar, target_scan, target_body_vertices, extract, points: in
 
 
 def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolution_voxel: float | None = None,
-                     fit_options=None, smpl_d_steps: int = 150, points: int = 200_000,
+                     fit_options=None, smpl_d_steps: int = SMPL_D_STEPS, points: int = 200_000,
                      repose: bool = True, log=print, report: Callable[[str], None] = lambda line: None
                      ) -> list[ScanResult]:
     """Fit each scan's first frame with the model, compare with the baselines; with `repose`,
@@ -357,7 +360,13 @@ def run(args) -> int:
             raise ValueError(f"No model at {args.checkpoint}: train one (python -m core train ...) or pass --checkpoint")
         if args.table and args.table.exists():  # refuse a page without a generated block before the fits
             generated_span(args.table.read_text(), args.table)
-    for option, path in (("--table", args.table), ("--json", args.json)):  # before the fits too
+    else:  # existence first: a missing path is neither a file nor a folder
+        for option, path in (("--pred", args.pred), ("--gt", args.gt)):
+            if not path.exists():
+                raise ValueError(f"{option} {path} does not exist: pass an existing mesh file or folder of meshes")
+        if args.pred.is_dir() != args.gt.is_dir():
+            raise ValueError("--pred and --gt must both be files or both be folders")
+    for option, path in (("--table", args.table), ("--json", args.json)):  # before the work, after every check
         if path is not None:
             prepare_output(path, option)
     if args.data is not None:
@@ -385,12 +394,7 @@ def run(args) -> int:
 def _evaluate_files(pred: Path, gt: Path, points: int, pred_units: str, pred_up: str) -> list[ScanResult]:
     from ..scan.io import SCAN_SUFFIXES, load_scan
 
-    for option, path in (("--pred", pred), ("--gt", gt)):  # before the kinds compare: a missing path is neither
-        if not path.exists():
-            raise ValueError(f"{option} {path} does not exist: pass an existing mesh file or folder of meshes")
-    if pred.is_dir() != gt.is_dir():
-        raise ValueError("--pred and --gt must both be files or both be folders")
-    if pred.is_dir():
+    if pred.is_dir():  # run() checked that both exist and are of one kind
         # paired by file stem, so a .glb prediction finds its .obj scan
         truth = {g.stem: g for g in sorted(gt.iterdir()) if g.suffix.lower() in SCAN_SUFFIXES}
         meshes = [p for p in sorted(pred.iterdir()) if p.suffix.lower() in SCAN_SUFFIXES]

@@ -140,9 +140,11 @@ def test_a_missing_pred_or_gt_is_named(pred, gt, missing, tmp_path, capsys):
 
     (tmp_path / "folder").mkdir()
     (tmp_path / "pred.ply").write_text("")
-    assert main(["evaluate", "--pred", str(tmp_path / pred), "--gt", str(tmp_path / gt)]) == 2
+    report = tmp_path / "out" / "scores.json"
+    assert main(["evaluate", "--pred", str(tmp_path / pred), "--gt", str(tmp_path / gt), "--json", str(report)]) == 2
     path = tmp_path / (pred if missing == "--pred" else gt)
     assert capsys.readouterr().err == f"error: {missing} {path} does not exist: pass an existing mesh file or folder of meshes\n"
+    assert not report.parent.exists()  # refused before the output folder is made
 
 
 def test_pred_up_and_units_read_a_blender_export_like_the_engine_frame_original(synth_records, tmp_path):

@@ -444,6 +444,13 @@ def used_vertices(faces: np.ndarray, vertex_count: int) -> tuple[np.ndarray, np.
     return used, remap[faces]
 
 
+def without_fins(faces: np.ndarray) -> np.ndarray:
+    """The faces without those that occur twice (the same corners, either way round): decimation
+    leaves such fins, which bound nothing and whose vertex normals cancel, so both copies go."""
+    _, inverse, counts = np.unique(np.sort(faces, axis=1), axis=0, return_inverse=True, return_counts=True)
+    return faces[counts[inverse.ravel()] == 1]
+
+
 def without_unused_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The vertices some face uses, renumbered in order."""
     used, faces = used_vertices(faces, len(vertices))

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..body import load_body
 from ..body.base import BodyModel
-from ..scan.io import Scan, save_scan, without_unused_vertices, z_up_to_y_up
+from ..scan.io import Scan, save_scan, without_fins, without_unused_vertices, z_up_to_y_up
 from ..synth.field import pose_subject, sample_grid
 from ..synth.outfit import Subject, body_attributes, sample_subject
 from ..synth.poses import POSES, pose_rotations, rotations_to_axis_angle
@@ -166,8 +166,7 @@ def _largest_piece(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
 
 
 def _drop_duplicate_faces(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    _, inverse, counts = np.unique(np.sort(faces, axis=1), axis=0, return_inverse=True, return_counts=True)
-    return _largest_piece(vertices, faces[counts[inverse.ravel()] == 1])
+    return _largest_piece(vertices, without_fins(faces))
 
 
 def write_dataset(out: str | Path, subjects: int, poses: int, seed: int, **options) -> list[Path]:

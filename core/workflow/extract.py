@@ -23,7 +23,7 @@ import torch
 
 from ..defaults import EXTRACT_PADDING
 from ..progress import Progress, Steps, relabelled
-from ..scan.io import without_unused_vertices
+from ..scan.io import without_fins, without_unused_vertices
 
 DENSE_EQUIVALENT = 300  # default grid: as many points as 300^3, isotropic, over the padded body
 
@@ -303,11 +303,7 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tupl
         return vertices, faces
     reduced_v, reduced_f = fast_simplification.simplify(
         vertices.astype(np.float32), faces.astype(np.int32), target_reduction=1.0 - target_faces / len(faces))
-    # Collapses can leave a fin: one triangle twice, once each way round. It bounds nothing, and
-    # its vertices' normals cancel, so both copies go.
-    _, inverse, counts = np.unique(np.sort(reduced_f, axis=1), axis=0, return_inverse=True, return_counts=True)
-    kept = reduced_f[counts[inverse.ravel()] == 1]
-    return without_unused_vertices(reduced_v.astype(np.float64), kept.astype(np.int64))
+    return without_unused_vertices(reduced_v.astype(np.float64), without_fins(reduced_f).astype(np.int64))
 
 
 def atlas(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: int = 2):

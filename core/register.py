@@ -34,7 +34,7 @@ import torch
 
 from .body.base import BodyModel, RestPose, axis_angle_to_matrix
 from .progress import Progress, Steps, run_steps
-from .scan.io import UNIT_SCALE, Scan, clean_scan, detect_units, robust_extents
+from .scan.io import UNIT_SCALE, Scan, clean_scan, detect_units, edge_face_counts, robust_extents
 
 # The bones registration moves, per body kind; all other bones keep their initial local pose.
 MAJOR_BONES = {
@@ -344,9 +344,7 @@ def _prepare_scan(vertices: np.ndarray, faces: np.ndarray, notes: list[str],
         raise RegistrationError(
             f"the scan holds {people} separate person-sized parts: it looks like several people; "
             "crop it to one person before registering")
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    _, edge_count = np.unique(edges, axis=0, return_counts=True)
-    closed = bool((edge_count == 2).all())
+    closed = bool((edge_face_counts(faces)[1] == 2).all())
     if not closed:
         notes.append("the scan is not closed (holes or a partial scan): best effort, the body is only "
                      "kept inside where the scan has a surface nearby")

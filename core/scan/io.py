@@ -444,6 +444,13 @@ def used_vertices(faces: np.ndarray, vertex_count: int) -> tuple[np.ndarray, np.
     return used, remap[faces]
 
 
+def edge_face_counts(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh's distinct edges (E, 2), each as (low, high) vertex ids, and how many faces share
+    each: 2 everywhere on a closed manifold surface."""
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    return np.unique(edges, axis=0, return_counts=True)
+
+
 def without_fins(faces: np.ndarray) -> np.ndarray:
     """The faces without those that occur twice (the same corners, either way round): decimation
     leaves such fins, which bound nothing and whose vertex normals cancel, so both copies go."""

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..body import load_body
 from ..body.base import BodyModel
-from ..scan.io import Scan, save_scan, without_fins, without_unused_vertices, z_up_to_y_up
+from ..scan.io import Scan, edge_face_counts, save_scan, without_fins, without_unused_vertices, z_up_to_y_up
 from ..synth.field import pose_subject, sample_grid
 from ..synth.outfit import Subject, body_attributes, sample_subject
 from ..synth.poses import POSES, pose_rotations, rotations_to_axis_angle
@@ -123,9 +123,8 @@ def _closed(vertices: np.ndarray, faces: np.ndarray) -> bool:
 
 def _folded_points(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """The vertices of edges that do not have exactly two faces."""
-    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    unique, counts = np.unique(edges, axis=0, return_counts=True)
-    return vertices[np.unique(unique[counts != 2])]
+    edges, counts = edge_face_counts(faces)
+    return vertices[np.unique(edges[counts != 2])]
 
 
 def _decimate_around(vertices: np.ndarray, faces: np.ndarray, folds: np.ndarray, radius: float,

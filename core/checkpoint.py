@@ -46,6 +46,14 @@ class BodyIdentity:
     def describe(self) -> str:
         return f"{self.kind} ({self.vertex_count} vertices, {self.face_count} faces, topology {self.topology_hash})"
 
+    def problem(self) -> str | None:
+        """A field of another type than declared above (a file written by another tool), else None."""
+        for name, expected in (("kind", str), ("vertex_count", int), ("face_count", int), ("topology_hash", str)):
+            value = getattr(self, name)
+            if not isinstance(value, expected) or isinstance(value, bool):
+                return f"the body identity's {name} is {value!r} ({type(value).__name__}), not {expected.__name__}"
+        return None
+
     def check(self, body, source: str) -> None:
         theirs = BodyIdentity.of(body)
         if (theirs.vertex_count, theirs.face_count, theirs.topology_hash) != (
@@ -79,10 +87,8 @@ class Checkpoint:
         """How the parts disagree (body identity, codebooks, config, subject bodies, PCA means),
         else None. Save and load both ask, so no file is written that loading would refuse."""
         identity = self.body
-        for name, expected in (("kind", str), ("vertex_count", int), ("face_count", int), ("topology_hash", str)):
-            value = getattr(identity, name)
-            if not isinstance(value, expected) or isinstance(value, bool):
-                return f"the body identity's {name} is {value!r} ({type(value).__name__}), not {expected.__name__}"
+        if (problem := identity.problem()) is not None:
+            return problem
         subjects, vertices = self.dictionary.subjects, identity.vertex_count
         width = self.dictionary.geometry.shape[-1]
         if self.dictionary.vertex_count != vertices:

@@ -7,7 +7,7 @@ import argparse
 import json
 
 from .body import BODY_KINDS
-from .official import add_smplx_arguments
+from .body.smplx_body import add_smplx_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

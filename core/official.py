@@ -15,6 +15,7 @@ from pathlib import Path
 
 import torch
 
+from .body.smplx_body import add_smplx_arguments
 from .checkpoint import BodyIdentity, Checkpoint, CheckpointError
 from .model import DecoderConfig, Dictionary
 
@@ -89,15 +90,6 @@ def import_official(path: str | os.PathLike, body, subject_vertices: torch.Tenso
         raise CheckpointError(f"Cannot import {path}: {problem}")
     checkpoint.decoders()  # the weights fit the derived config
     return checkpoint
-
-
-def add_smplx_arguments(parser) -> None:
-    """--smplx-dir and --gender, the SMPL-X body's options (also `info --body smplx`'s)."""
-    from .body.smplx_body import GENDERS
-
-    parser.add_argument("--smplx-dir", metavar="DIR", help="folder with your SMPLX_<GENDER>.npz (default "
-                                                           "$EDITABLE_HUMANS_SMPLX_DIR, else <cache>/smplx)")
-    parser.add_argument("--gender", default="neutral", choices=GENDERS, help="which SMPLX_<GENDER>.npz to load")
 
 
 def add_arguments(parser) -> None:

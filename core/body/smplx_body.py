@@ -141,3 +141,10 @@ class SMPLXBody(BodyModel):
                 raise ValueError(f"{name} needs {batch} x {(hi - lo) * 3} values, got shape {tuple(value.shape)}")
             axis_angle[:, lo:hi] = value.reshape(batch, hi - lo, 3)
         return axis_angle_to_matrix(axis_angle)
+
+
+def add_smplx_arguments(parser) -> None:
+    """--smplx-dir and --gender, the SMPL-X body's command-line options (import-official, info)."""
+    parser.add_argument("--smplx-dir", metavar="DIR", help=f"folder with your SMPLX_<GENDER>.npz (default "
+                                                           f"${SMPLX_DIR_ENV}, else <cache>/smplx)")
+    parser.add_argument("--gender", default="neutral", choices=GENDERS, help="which SMPLX_<GENDER>.npz to load")

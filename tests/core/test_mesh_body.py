@@ -1,7 +1,10 @@
-"""The generic mesh body (core.body.mesh_body) on a four-vertex, two-bone mesh: bad arrays and
-bad files are refused with a ValueError naming the problem."""
+"""The generic mesh body (core.body.mesh_body): built from Anny's own arrays it poses as Anny; on
+a four-vertex, two-bone mesh, bad arrays and bad files are refused with a ValueError naming the
+problem."""
 import numpy as np
 import pytest
+import torch
+from scipy.spatial.transform import Rotation
 
 from core.body import load_body
 from core.body.mesh_body import MeshBody
@@ -58,3 +61,21 @@ def test_load_body_without_a_path_names_what_to_pass():
     with pytest.raises(ValueError, match=r"load_body\('mesh'\) needs path=, the .npz body file: arrays vertices, faces, "
                                          r"weights, bone_names, bone_parents, bone_matrices \(\+ optional bone_parts\)"):
         load_body("mesh")
+
+
+def test_a_mesh_body_from_anny_s_arrays_poses_as_anny(tmp_path):
+    anny = load_body("anny")
+    rest = anny.rest()
+    arrays = dict(vertices=rest.vertices, faces=anny.faces, weights=anny.dense_skin_weights(),
+                  bone_names=np.array(anny.bone_names), bone_parents=anny.bone_parents, bone_matrices=rest.bone_matrices)
+    np.savez(tmp_path / "body.npz", **arrays)
+    body = load_body("mesh", path=str(tmp_path / "body.npz"))
+    assert body.topology_hash() == anny.topology_hash()
+    rotations = torch.eye(3, dtype=torch.float64).repeat(1, len(anny.bone_names), 1, 1)
+    rotations[0, 5] = torch.as_tensor(Rotation.from_rotvec([0.3, 0.2, 0.1]).as_matrix())
+    np.testing.assert_allclose(body.pose(body.rest(), rotations).numpy(), anny.pose(rest, rotations).numpy(), atol=1e-9)
+    assert set(body.regions) == set(anny.bone_names)
+    with pytest.raises(ValueError, match=r"weights must have shape \(13718, 104\), got \(13718, 3\)"):
+        MeshBody(**{**arrays, "weights": arrays["weights"][:, :3]})
+    with pytest.raises(ValueError, match="Unknown"):
+        body.rest({"height": 0.5})

@@ -6,7 +6,6 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from core.body import FINE_PARTS, load_body
-from core.body.mesh_body import MeshBody
 from core.body.smplx_body import SMPLXBody
 from tests.core.synthetic_smplx import PARENTS, write_synthetic_smplx
 
@@ -93,24 +92,6 @@ def test_unreadable_files_are_refused_naming_the_file(tmp_path, model_dir):
     (tmp_path / "SMPLX_MALE.npy").rename(tmp_path / "SMPLX_MALE.npz")
     with pytest.raises(ValueError, match="SMPLX_MALE.npz is not a readable SMPL-X .npz .*single .npy array"):
         SMPLXBody(tmp_path, gender="male")
-
-
-def test_mesh_body_from_arrays(tmp_path):
-    anny = load_body("anny")
-    rest = anny.rest()
-    arrays = dict(vertices=rest.vertices, faces=anny.faces, weights=anny.dense_skin_weights(),
-                  bone_names=np.array(anny.bone_names), bone_parents=anny.bone_parents, bone_matrices=rest.bone_matrices)
-    np.savez(tmp_path / "body.npz", **arrays)
-    body = load_body("mesh", path=str(tmp_path / "body.npz"))
-    assert body.topology_hash() == anny.topology_hash()
-    rotations = torch.eye(3, dtype=torch.float64).repeat(1, len(anny.bone_names), 1, 1)
-    rotations[0, 5] = torch.as_tensor(Rotation.from_rotvec([0.3, 0.2, 0.1]).as_matrix())
-    np.testing.assert_allclose(body.pose(body.rest(), rotations).numpy(), anny.pose(rest, rotations).numpy(), atol=1e-9)
-    assert set(body.regions) == set(anny.bone_names)
-    with pytest.raises(ValueError, match=r"weights must have shape \(13718, 104\), got \(13718, 3\)"):
-        MeshBody(**{**arrays, "weights": arrays["weights"][:, :3]})
-    with pytest.raises(ValueError, match="Unknown"):
-        body.rest({"height": 0.5})
 
 
 @pytest.mark.parametrize("key, change, message", [

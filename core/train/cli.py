@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     if args.resume:
         trainer.load_state_dict(state)
         say(f"Resumed at step {trainer.step}")
-    if config.adversarial_from_epoch is not None and len(trainer.geometry) < MIN_SUBJECTS_2D:
+    if config.adversarial_from_epoch is not None and not trainer.enough_subjects_for_2d:
         say(f"The 2D stage (adversarial_from_epoch {config.adversarial_from_epoch}) stays off: it renders avatars "
             f"sampled from the dictionary's PCA, which needs scans of {MIN_SUBJECTS_2D} or more subjects, and "
             f"{args.data} has {len(trainer.geometry)}")

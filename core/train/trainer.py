@@ -258,10 +258,14 @@ class Trainer:
 
     # -- the 2D adversarial stage -------------------------------------------------------------
     @property
+    def enough_subjects_for_2d(self) -> bool:
+        """The 2D stage renders avatars sampled from the dictionary's PCA: MIN_SUBJECTS_2D or more."""
+        return len(self.geometry) >= MIN_SUBJECTS_2D
+
+    @property
     def adversarial_active(self) -> bool:
         start = self.config.adversarial_from_epoch
-        return start is not None and self.step >= start * self.steps_per_epoch \
-            and len(self.geometry) >= MIN_SUBJECTS_2D
+        return start is not None and self.step >= start * self.steps_per_epoch and self.enough_subjects_for_2d
 
     def patches(self, index: int, step: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Real and fake (patches, 6, S, S) colour+normal patches of one scan, and the PCA latent

@@ -27,11 +27,17 @@ sys.path.insert(0, str(ROOT))
 from core.cli_types import at_least  # noqa: E402
 
 
-def _isolated(function, *args):
-    """Run function(*args) in a fresh process: (result, seconds, peak RSS in GB)."""
+def _isolated(scratch, function, *args):
+    """Run function(*args) in a fresh process: (result, seconds, peak RSS in GB). The worker is
+    terminated, not exited, so its atexit cleanups (warp's precompiled-header folder) never run:
+    its temporary files go into scratch, which the bench removes."""
     context = multiprocessing.get_context("spawn")
-    with context.Pool(1) as pool:
+    with context.Pool(1, initializer=_temporary_files_in, initargs=(scratch,)) as pool:
         return pool.apply(_measured, (function, *args))
+
+
+def _temporary_files_in(folder):
+    tempfile.tempdir = folder
 
 
 def _measured(function, *args):
@@ -155,24 +161,25 @@ def main() -> int:
         frames.setdefault(record.subject, []).append(i)
     report = {"checkpoint": str(args.checkpoint), "machine": {"cpus": os.cpu_count(), "load_1min": os.getloadavg()[0]},
               "scans": []}
-    with tempfile.TemporaryDirectory(prefix="bench_workflow_") as scratch:  # the fits' codebooks, removed at the end
+    with tempfile.TemporaryDirectory(prefix="bench_workflow_") as scratch:  # fits and workers' temporary files
         subjects = sorted(frames)[:args.scans]
         fits = [Path(scratch) / f"fit_{n}.pt" for n in range(len(subjects))]
         for subject, codebooks in zip(subjects, fits):
             first, *rest = frames[subject]
-            fit, _, fit_peak = _isolated(fit_stage, args.checkpoint, args.data, first, args.fit_steps, codebooks)
-            scores, _, _ = _isolated(score_stage, args.checkpoint, args.data, first, codebooks,
+            fit, _, fit_peak = _isolated(scratch, fit_stage, args.checkpoint, args.data, first, args.fit_steps,
+                                         codebooks)
+            scores, _, _ = _isolated(scratch, score_stage, args.checkpoint, args.data, first, codebooks,
                                      rest[0] if rest else None, not args.no_smpl_d)
             report["scans"].append({"scan": records[first].scan_path.parent.name + "/" + records[first].frame,
                                     "fit_seconds": fit["fit_seconds"], "fit_peak_gb": fit_peak, **scores})
             print(json.dumps(report["scans"][-1]), file=sys.stderr, flush=True)
         first_fit = fits[0]  # reused for the refit and extraction timings
-        refit, _, refit_peak = _isolated(refit_stage, args.checkpoint, args.data, first_fit)
+        refit, _, refit_peak = _isolated(scratch, refit_stage, args.checkpoint, args.data, first_fit)
         report["refit"] = {**refit, "peak_gb": refit_peak}
-        band, _, band_peak = _isolated(extract_stage, args.checkpoint, args.data, first_fit, False)
+        band, _, band_peak = _isolated(scratch, extract_stage, args.checkpoint, args.data, first_fit, False)
         report["extract"] = {**band, "peak_gb": band_peak}
         if not args.no_dense:
-            dense, _, dense_peak = _isolated(extract_stage, args.checkpoint, args.data, first_fit, True)
+            dense, _, dense_peak = _isolated(scratch, extract_stage, args.checkpoint, args.data, first_fit, True)
             report["extract_dense"] = {**dense, "peak_gb": dense_peak}
             report["extract_speedup_sdf"] = dense["sdf"] / band["sdf"]
     report["report_load_1min_end"] = os.getloadavg()[0]

@@ -7,7 +7,7 @@ import argparse
 import json
 
 from .body import BODY_KINDS
-from .body.smplx_body import add_smplx_arguments
+from .body.smplx_body import add_smplx_arguments, smplx_from_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,8 +24,9 @@ def _body(args: argparse.Namespace):
 
     if args.mesh_npz and args.body != "mesh":
         raise ValueError(f"--mesh-npz {args.mesh_npz} is the mesh body's file: add --body mesh")
-    if args.smplx_dir and args.body != "smplx":
-        raise ValueError(f"--smplx-dir {args.smplx_dir} is for the SMPL-X body: add --body smplx")
+    for option, value in (("--smplx-dir", args.smplx_dir), ("--gender", args.gender)):
+        if value and args.body != "smplx":
+            raise ValueError(f"{option} {value} is for the SMPL-X body: add --body smplx")
     if args.body == "mesh":
         if not args.mesh_npz:
             from .body.mesh_body import NPZ_KEYS
@@ -34,7 +35,7 @@ def _body(args: argparse.Namespace):
                              f"{', '.join(NPZ_KEYS)}")
         return load_body("mesh", path=args.mesh_npz)
     if args.body == "smplx":
-        return load_body("smplx", folder=args.smplx_dir, gender=args.gender)
+        return smplx_from_arguments(args)
     return load_body("anny") if args.body == "anny" or not args.checkpoint else None
 
 

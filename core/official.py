@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from .body.smplx_body import add_smplx_arguments
+from .body.smplx_body import add_smplx_arguments, smplx_from_arguments
 from .checkpoint import BodyIdentity, Checkpoint, CheckpointError
 from .model import DecoderConfig, Dictionary
 
@@ -99,12 +99,11 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from .body import load_body
     from .checkpoint import save_checkpoint
 
     if args.out.suffix != ".safetensors":
         raise ValueError(f"--out {args.out}: an Editable Humans checkpoint is a .safetensors file")
-    body = load_body("smplx", folder=args.smplx_dir, gender=args.gender)
+    body = smplx_from_arguments(args)
     checkpoint = import_official(args.pth, body)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     path = save_checkpoint(args.out, checkpoint)

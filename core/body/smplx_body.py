@@ -147,4 +147,12 @@ def add_smplx_arguments(parser) -> None:
     """--smplx-dir and --gender, the SMPL-X body's command-line options (import-official, info)."""
     parser.add_argument("--smplx-dir", metavar="DIR", help=f"folder with your SMPLX_<GENDER>.npz (default "
                                                            f"${SMPLX_DIR_ENV}, else <cache>/smplx)")
-    parser.add_argument("--gender", default="neutral", choices=GENDERS, help="which SMPLX_<GENDER>.npz to load")
+    parser.add_argument("--gender", choices=GENDERS, help="which SMPLX_<GENDER>.npz to load (default neutral)")
+
+
+def smplx_from_arguments(args) -> "SMPLXBody":
+    """The SMPL-X body that add_smplx_arguments' options name (--gender defaults to None there, so
+    that a command can tell a given --gender from none)."""
+    from . import load_body
+
+    return load_body("smplx", folder=args.smplx_dir, gender=args.gender or "neutral")

@@ -314,6 +314,8 @@ def test_info_offers_what_each_body_kind_needs(tmp_path, monkeypatch, capsys):
     for argv, message in ((["--body", "mesh"], "error: --body mesh needs --mesh-npz FILE: the mesh body's .npz, with "
                                                 "the arrays vertices, faces, weights"),
                           (["--mesh-npz", str(npz)], f"error: --mesh-npz {npz} is the mesh body's file: add --body mesh"),
+                          (["--body", "mesh", "--mesh-npz", str(npz), "--gender", "female"],
+                           "error: --gender female is for the SMPL-X body: add --body smplx"),
                           (["--checkpoint", str(wide)], f"error: {wide} is inconsistent: the codebooks are 16 features "
                                                         f"wide but the decoder config's feature_dim is 32")):
         assert main(["info", *argv]) == 2, argv

@@ -14,10 +14,11 @@ NPZ_KEYS = ("vertices", "faces", "weights", "bone_names", "bone_parents", "bone_
 
 
 def _names(name: str, values) -> list[str]:
-    """One str per entry of a 1-D sequence; a plain string is refused, not split into characters."""
+    """One str per entry of a 1-D sequence; a plain string is refused, not split into characters.
+    Bytes (an .npz written with dtype S, as Python 2 era tools do) are read as UTF-8."""
     if np.ndim(values) != 1:
         raise ValueError(f"{name} must be a sequence of names, one per bone, got {values!r}")
-    return [str(value) for value in values]
+    return [value.decode() if isinstance(value, bytes) else str(value) for value in values]
 
 
 class MeshBody(BodyModel):

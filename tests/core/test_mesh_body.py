@@ -29,6 +29,8 @@ def test_unreadable_files_are_refused_naming_the_file(tmp_path):
     with pytest.raises(ValueError, match=r"cut.npz is not a readable mesh-body .npz \(.*\); copy or export"):
         MeshBody.from_npz(tmp_path / "cut.npz")
     assert MeshBody.from_npz(tmp_path / "body.npz").bone_names == ["root", "arm"]
+    np.savez(tmp_path / "bytes.npz", **{**ARRAYS, "bone_names": np.array([b"root", b"arm"])})
+    assert MeshBody.from_npz(tmp_path / "bytes.npz").bone_names == ["root", "arm"]
 
 
 @pytest.mark.parametrize("change, message", [

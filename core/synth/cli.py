@@ -10,6 +10,9 @@ from pathlib import Path
 from .generate import SUBJECTS_PER_SEED
 
 MIN_FACES = 1000  # fewer cannot hold a person's shape (decimating to a handful fails outright)
+# Coarser grids lose the hands and leave the body outside the scan: of subject 3000's skin 1 % is
+# outside at 0.01 m, 17 % (31 % of the hands) at 0.02 m; at 0.3 m the "person" is 24 faces.
+MAX_SPACING = 0.01
 
 
 def add_arguments(parser) -> None:
@@ -22,7 +25,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--faces", type=int, default=40_000, help="target triangle count per scan (at least 1000)")
     parser.add_argument("--texture", type=int, default=2048,
                         help="texture size in pixels (grown, with a warning, for a scan whose decimation kept every face)")
-    parser.add_argument("--spacing", type=float, default=0.006, help="marching-cubes grid spacing (m)")
+    parser.add_argument("--spacing", type=float, default=0.006,
+                        help=f"marching-cubes grid spacing (m), at most {MAX_SPACING}: a coarser grid loses the "
+                             f"hands and leaves parts of the body outside the scan")
 
 
 def run(args) -> int:
@@ -43,6 +48,9 @@ def run(args) -> int:
         raise ValueError(f"--texture must be a size of at least 1 pixel, not {args.texture} (default 2048)")
     if not args.spacing > 0:  # also refuses nan
         raise ValueError(f"--spacing must be a positive grid spacing in metres, not {args.spacing:g} (default 0.006)")
+    if args.spacing > MAX_SPACING:
+        raise ValueError(f"--spacing must be at most {MAX_SPACING} m, not {args.spacing:g}: a coarser grid loses the "
+                         f"hands and leaves parts of the body outside the scan (default 0.006)")
     out = Path(args.out)
     prepare_output(out, "--out", folder=True)
     if any(out.iterdir()):  # old subject folders would stay, unlisted in synth.json, and be trained on too

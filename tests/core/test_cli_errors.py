@@ -11,7 +11,7 @@ from core.__main__ import main
 
 MODEL = Path(__file__).resolve().parents[2] / "models" / "default.safetensors"
 # Small enough that the old code, which accepted some of the refused values, still ended quickly.
-SYNTH = ["synth", "--subjects", "1", "--poses", "1", "--faces", "2000", "--texture", "64", "--spacing", "0.03"]
+SYNTH = ["synth", "--subjects", "1", "--poses", "1", "--faces", "2000", "--texture", "64", "--spacing", "0.01"]
 
 
 def _error_line(capsys) -> str:

@@ -111,6 +111,7 @@ def test_a_scan_that_keeps_every_face_warns_and_gets_a_texture_big_enough(anny, 
 @pytest.mark.parametrize("option, value, message", [
     ("--seed", "-1", "--seed must be 0 or more, not -1"),
     ("--subjects", "1001", "--subjects must be at most 1000, not 1001: more would repeat the subjects of --seed 1"),
+    ("--spacing", "0.3", "--spacing must be at most 0.01 m, not 0.3"),
 ])
 def test_options_the_generator_cannot_use_are_refused(option, value, message, tmp_path, monkeypatch, capsys):
     """Refused before any work, naming the option (write_dataset stands in for the generator)."""

@@ -15,19 +15,15 @@ from .long_job import LongJobOperator
 SCAN_FILTER = "*.obj;*.ply;*.glb;*.gltf"
 
 
-def load_registered(path: Path, body):
-    """(scan, registered body, posed body vertices), refusing a body that does not sit in the scan."""
+def scan_record(path: Path):
+    """The scan's record (its registered body found beside it): quick, so a wrong pick is refused
+    at once; the files are read in the job (a scan of a million faces takes seconds)."""
     from ..core.scan.layouts import scan_record
-    from ..core.scan.registration import check_registration
 
     try:
-        record = scan_record(path)
+        return scan_record(path)
     except FileNotFoundError as error:  # the user's pick, not a bug: reported without a traceback
         raise UserError(str(error)) from error
-    scan, registered = record.load()
-    vertices = registered.posed_vertices(body)
-    check_registration(scan, vertices, path.name)
-    return scan, registered, vertices
 
 
 class FitOperator(LongJobOperator):
@@ -43,17 +39,31 @@ class FitOperator(LongJobOperator):
     points_per_step: bpy.props.IntProperty(name="Points per step", default=FIT_POINTS_PER_STEP, min=256)
     use_modal: bpy.props.BoolProperty(options={"HIDDEN", "SKIP_SAVE"})  # set by invoke: go modal after the browser
 
-    def fit_job(self, model, body, scan_path: Path, init):
-        """Load and check on the main thread (bad input fails at once), fit in the job."""
+    def fit_job(self, model, body, scan_path: Path, init, placement=None):
+        """The job: read the scan and its registered body, refuse a body that does not sit in the
+        scan (and what `placement(registered)` refuses), then fit. Returns (codebooks, scan,
+        placement's answer)."""
+        from ..core.progress import Progress
+        from ..core.scan.registration import check_registration
         from ..core.workflow.fit import FitOptions, fit_scan_steps
 
         if not (self.geometry or self.texture):
             raise UserError("Nothing to fit: turn on Geometry and/or Texture")
-        scan, registered, vertices = load_registered(scan_path, body)
+        record = scan_record(scan_path)
         options = FitOptions(steps=self.steps, points_per_step=self.points_per_step, geometry=self.geometry,
                              texture=self.texture)
-        steps = fit_scan_steps(model, body, scan, vertices, init, options, budget_bytes=int(self.samples_mb * 2**20))
-        return steps, scan, registered
+        budget = int(self.samples_mb * 2**20)
+
+        def steps():
+            yield Progress(0, options.steps, f"Reading {scan_path.name}")
+            scan, registered = record.load()
+            vertices = registered.posed_vertices(body)
+            check_registration(scan, vertices, scan_path.name)
+            placed = placement(registered) if placement is not None else None  # refused before the fit
+            codebooks = yield from fit_scan_steps(model, body, scan, vertices, init, options, budget_bytes=budget)
+            return codebooks, scan, placed
+
+        return steps()
 
     def execute(self, context):
         if self.use_modal and not bpy.app.background:
@@ -79,21 +89,25 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
 
         body, model = engine.load()
         path = Path(bpy.path.abspath(self.filepath))
-        steps, scan, registered = self.fit_job(model, body, path, None)
-        # The avatar's shape and pose, checked now: a bad registration file is refused before the fit.
-        params = registered.params if registered.kind == body.kind else {}
-        shape = body.check_shape(params.get("shape", {}))
-        pose = params.get("pose")
-        if pose is not None:
+
+        def placement(registered):
+            """The avatar's shape and pose (None: no pose) from the registration, checked."""
+            params = registered.params if registered.kind == body.kind else {}
+            shape = body.check_shape(params.get("shape", {}))
+            pose = params.get("pose")
+            if pose is None:
+                return shape, None
             # Registrations write a root translation; the generator's bodies stand at the origin.
-            rotations = axis_angle_to_rotations(body, pose.get("bones", {}))
-            root_translation = pose.get("root_translation", (0.0, 0.0, 0.0))
+            return shape, (axis_angle_to_rotations(body, pose.get("bones", {})),
+                           pose.get("root_translation", (0.0, 0.0, 0.0)))
+
+        steps = self.fit_job(model, body, path, None, placement)
 
         def apply(context, result):
-            geometry, texture = result
+            (geometry, texture), scan, (shape, pose) = result
             avatar = avatars.create(context, body, shape, path.stem)
             if pose is not None:
-                blender_data.set_bone_poses(avatar.armature, body.bone_names, rotations, root_translation)
+                blender_data.set_bone_poses(avatar.armature, body.bone_names, *pose)
             else:
                 self.report({"WARNING"}, f"{path.name}: the registration has no {body.kind} pose parameters; the "
                                          f"avatar stands in the rest pose with the default shape")
@@ -135,11 +149,11 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
         path = Path(bpy.path.abspath(path))
         own_scan = avatar.armature.editable_humans.scan_path
         other_scan = not own_scan or Path(bpy.path.abspath(own_scan)).resolve() != path.resolve()
-        steps, _, _ = self.fit_job(model, body, path, init)
+        steps = self.fit_job(model, body, path, init)
         name = avatar.armature.name
 
         def apply(context, result):
-            geometry, texture = result
+            (geometry, texture), _, _ = result
             avatar = avatars.by_name(name)
             avatar.write(model, geometry.numpy() if self.geometry else None, texture.numpy() if self.texture else None)
             avatar.armature.editable_humans.scan_path = str(path)

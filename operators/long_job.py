@@ -1,8 +1,8 @@
 """Long engine work off Blender's main thread (the dream-textures pattern).
 
-An operator gathers its inputs as arrays on the main thread, hands the engine a step generator
-(core.progress) to run in a worker thread, polls it from a modal timer (progress bar, Esc
-cancels, the UI stays live) and applies the result on the main thread, which makes it one undo
+An operator gathers its inputs (arrays, file paths) on the main thread, hands the engine a step
+generator (core.progress) to run in a worker thread, polls it from a modal timer (progress bar,
+Esc cancels, the UI stays live) and applies the result on the main thread, which makes it one undo
 step. With `bpy.app.background` (no event loop, no timers) the same steps run synchronously and
 print their progress. The worker never touches bpy.
 """

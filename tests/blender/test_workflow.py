@@ -116,6 +116,37 @@ def test_import_scan_fits_a_new_avatar_in_the_registered_shape(ops, installed, s
     assert np.abs(avatar.posed_body(bpy.context) - registered).max() < 1e-3
 
 
+def test_interactive_import_reads_the_scan_in_the_job(ops, installed, scan_path, monkeypatch):
+    """Started from the UI, Import Scan returns to Blender before the scan is read: the files
+    (seconds for a big scan) are read by the job's worker thread, not on the main thread."""
+    import threading
+    import time
+
+    import bpy
+
+    ScanRecord = sub(installed, "core.scan.layouts").ScanRecord
+    long_job = installed.operators.long_job
+    started, readers = [], []
+    read = ScanRecord.load
+
+    def recorded_read(self):
+        readers.append(threading.current_thread())
+        return read(self)
+
+    def start_interactively(self, context):
+        started.append(self)
+        return self.start_modal(context)
+
+    monkeypatch.setattr(ScanRecord, "load", recorded_read)
+    monkeypatch.setattr(long_job.LongJobOperator, "run", start_interactively)
+    assert ops.import_scan(filepath=str(scan_path), **FAST_FIT) == {"RUNNING_MODAL"}
+    while (outcome := started[-1].modal(bpy.context, Event("TIMER"))) == {"RUNNING_MODAL"}:
+        time.sleep(0.05)
+    assert outcome == {"FINISHED"}
+    assert [t.name for t in readers] == ["editable_humans:Import Scan and Fit"]
+    assert bpy.context.view_layer.objects.active.editable_humans.scan_path == str(scan_path)
+
+
 def test_fit_is_one_undo_step(ops, installed, scan_path, capfd):
     import bpy
 

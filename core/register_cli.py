@@ -1,18 +1,11 @@
-"""`python -m core register --scan S --out BODY.obj`: register the body model to a raw scan.
-
-The scan is read like every scan (core/scan/io.py: file up axis, units detected), registered in
-the engine frame (Z up, metres), and the posed body is written back in the scan file's own
-convention and units, so that it overlays the scan like CustomHumans' `*_smpl.obj`; the
-parameters go beside it (`BODY.json`, schema in docs/ARCHITECTURE.md, "Registration")."""
+"""`python -m core register --scan S --out BODY.obj`: register the body model to a raw scan and
+write it beside the scan (core/register_files.py)."""
 from __future__ import annotations
 
 import json
 import sys
 import warnings
-from contextlib import ExitStack
 from pathlib import Path
-
-from .paths import replaced_when_written
 
 
 def add_arguments(parser) -> None:
@@ -29,12 +22,11 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    import numpy as np
-
     from .body import load_body
-    from .register import RegisterOptions, Registration, register
-    from .paths import prepare_output
-    from .scan.io import UNIT_SCALE, load_scan, to_engine_frame, z_up_to_y_up
+    from .progress import run_steps
+    from .register import RegisterOptions, Registration
+    from .register_files import register_file_steps
+    from .scan.io import check_scan_file
 
     # Bad input raises ValueError / OSError: `python -m core` prints it as `error: ...` (exit 2).
     init_pose = "params" if args.params and args.init_pose == "auto" else args.init_pose
@@ -43,11 +35,9 @@ def run(args) -> int:
     if args.params and init_pose != "params":
         raise ValueError(f"--params starts from that file's pose, but --init-pose {init_pose} asks for another "
                          f"start: drop one of the two")
-    out = Path(args.out).with_suffix(".obj")
-    _refuse_overwriting_the_scan(Path(args.scan), out)
+    scan_path, out = Path(args.scan), Path(args.out).with_suffix(".obj")
+    check_scan_file(scan_path)
     body = load_body(args.body)
-    scan = load_scan(args.scan, units=args.units, up=args.up)  # refuses a missing or broken file first
-    scale = UNIT_SCALE[scan.file_units]  # the body is written back in the scan's units
     init = None
     if args.params:
         try:
@@ -60,49 +50,20 @@ def run(args) -> int:
             raw = json.loads(Path(args.landmarks).read_text())
             if not isinstance(raw, dict):
                 raise ValueError(f"the file holds a json {type(raw).__name__}, not an object")
-            points = to_engine_frame(np.array(list(raw.values()), dtype=float).reshape(-1, 3), args.up, scale)
-            landmarks = dict(zip((int(k) for k in raw), points))
-        except ValueError as error:  # not json, not an object, or not vertex id -> 3 numbers
+            landmarks = {int(k): tuple(float(c) for c in v) for k, v in raw.items()}
+            if any(len(point) != 3 for point in landmarks.values()):
+                raise ValueError("a point is not 3 numbers")
+        except (TypeError, ValueError) as error:  # not json, not an object, or not vertex id -> 3 numbers
             raise ValueError(f'--landmarks {args.landmarks}: {error}; expected json {{"body vertex id": [x, y, z]}}') \
                 from error
-    for path in (out, out.with_suffix(".json")):  # before the registration's minutes
-        prepare_output(path, "--out")
-    options = RegisterOptions(init_pose=init_pose, init_params=init, landmarks=landmarks,
-                              units="m", fit_shape=not args.no_shape)
-    with warnings.catch_warnings():  # printed once below, from result.warnings
+    options = RegisterOptions(init_pose=init_pose, init_params=init, fit_shape=not args.no_shape)
+    with warnings.catch_warnings():  # printed once below, from the notes
         warnings.simplefilter("ignore", UserWarning)
-        result = register(scan.vertices, scan.faces, body, options,
-                          report=lambda p: print(p, file=sys.stderr, flush=True))
-    result.scan_scale = scale  # register was given metres; the file records metres per unit of the scan file
-    vertices = result.vertices / scale
-    vertices = z_up_to_y_up(vertices) if args.up == "y" else vertices
-    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices] + [f"f {a} {b} {c}" for a, b, c in body.faces + 1]
-    # The parameters (last) are renamed into place first: alone, they still pose the same body.
-    _write_together({out: "\n".join(lines) + "\n",
-                     out.with_suffix(".json"): json.dumps(result.to_json(body.bone_names, args.up), indent=1)})
-    for note in scan.notes + result.warnings:
+        result, notes = run_steps(register_file_steps(scan_path, out, body, options, args.units, args.up, landmarks),
+                                  lambda p: print(p, file=sys.stderr, flush=True))
+    for note in notes:
         print(f"warning: {note}", file=sys.stderr)
     d = result.diagnostics
     print(f"registered {args.scan} -> {out} in {d['seconds']:.1f} s: mean scan-to-body "
           f"{100 * d['mean_scan_to_body_m']:.2f} cm, {100 * d['inside_fraction']:.1f}% of the body inside")
     return 0
-
-
-def _refuse_overwriting_the_scan(scan: Path, out: Path) -> None:
-    """The body OBJ and its .json must not replace the scan or the scan's own .json (the generator's
-    and CustomHumans' parameter file): `--out` named like the scan would destroy both."""
-    inputs = {scan.resolve(), scan.with_suffix(".json").resolve()}
-    if {out.resolve(), out.with_suffix(".json").resolve()} & inputs:
-        raise ValueError(f"--out {out} would overwrite the scan {scan} or its parameter file "
-                         f"{scan.with_suffix('.json')}: write the body beside them, e.g. --out "
-                         f"{scan.with_name(scan.stem + '_smpl.obj')}")
-
-
-def _write_together(files: dict[Path, str]) -> None:
-    """Write each file under a temporary name beside it, then rename them all into place: a failed
-    or interrupted write (disk full, Ctrl-C) leaves none of them new, never a body OBJ without its
-    parameters."""
-    with ExitStack() as stack:  # renamed in the reverse order: the last file given first
-        temporaries = [stack.enter_context(replaced_when_written(path)) for path in files]
-        for temporary, text in zip(temporaries, files.values()):
-            temporary.write_text(text)

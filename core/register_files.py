@@ -17,11 +17,7 @@ from .body.base import BodyModel
 from .paths import prepare_output, replaced_when_written
 from .progress import Steps
 from .register import RegisterOptions, Registration, register_iter
-
-
-def registered_body_path(scan: Path) -> Path:
-    """Where a scan's registered body goes: `<stem>_smpl.obj` beside it, which core.scan.layouts finds."""
-    return scan.with_name(scan.stem + "_smpl.obj")
+from .scan.layouts import registered_body_path
 
 
 def _check_outputs(scan: Path, out: Path, option: str) -> None:

@@ -15,15 +15,20 @@ from .long_job import LongJobOperator
 SCAN_FILTER = "*.obj;*.ply;*.glb;*.gltf"
 
 
-def scan_record(path: Path):
-    """The scan's record (its registered body found beside it): quick, so a wrong pick is refused
-    at once; the files are read in the job (a scan of a million faces takes seconds)."""
-    from ..core.scan.layouts import scan_record
+def scan_record(path: Path, unregistered_ok: bool = False):
+    """The scan's record (its registered body found beside it), None for a scan without one when
+    `unregistered_ok`: quick, so a wrong pick is refused at once; the files are read in the job
+    (a scan of a million faces takes seconds)."""
+    from ..core.scan.layouts import UnregisteredScanError, scan_record
 
     try:
         return scan_record(path)
     except FileNotFoundError as error:  # the user's pick, not a bug: reported without a traceback
         raise UserError(str(error)) from error
+    except UnregisteredScanError as error:
+        if unregistered_ok:
+            return None
+        raise UserError(f"{error}; or turn on 'Register if needed'") from error
 
 
 class FitOperator(LongJobOperator):
@@ -37,33 +42,76 @@ class FitOperator(LongJobOperator):
                                                     "size): less is quicker and coarser; the default, training's, "
                                                     "already holds more points than a fit uses")
     points_per_step: bpy.props.IntProperty(name="Points per step", default=FIT_POINTS_PER_STEP, min=256)
+    register_scan: bpy.props.BoolProperty(
+        name="Register if needed", default=True,
+        description="A scan with no registered body beside it gets one first (under a minute), written beside "
+                    "the scan as <name>_smpl.obj and .json, as `python -m core register` writes them (kept when the "
+                    "fit is cancelled after it, so the next import starts fitting at once)")
+    up_axis: bpy.props.EnumProperty(name="Scan up axis", default="Y", description="The scan file's up axis, for "
+                                    "registering it (a registered scan's files record theirs)", items=[
+                                        ("Y", "Y", "Y up: research scans, glTF, most OBJ exports"),
+                                        ("Z", "Z", "Z up: files written in Blender's convention")])
+    register_start: bpy.props.EnumProperty(name="Start pose", default="AUTO", description="The pose registering "
+                                           "starts from", items=[
+                                               ("AUTO", "Auto", "Try the A- and the T-pose (slower)"),
+                                               ("APOSE", "A-pose", "Arms down at an angle"),
+                                               ("TPOSE", "T-pose", "Arms stretched out sideways")])
     use_modal: bpy.props.BoolProperty(options={"HIDDEN", "SKIP_SAVE"})  # set by invoke: go modal after the browser
 
     def fit_job(self, model, body, scan_path: Path, init, placement=None):
-        """The job: read the scan and its registered body, refuse a body that does not sit in the
-        scan (and what `placement(registered)` refuses), then fit. Returns (codebooks, scan,
-        placement's answer)."""
-        from ..core.progress import Progress
+        """The job: register the scan if it has no registered body (and `register_scan` is on),
+        read it and its registered body, refuse a body that does not sit in the scan (and what
+        `placement(registered)` refuses), then fit. Returns (codebooks, scan, placement's answer,
+        the registration's messages: (info, warnings), or None when the scan had one)."""
+        from ..core.progress import Progress, relabelled
+        from ..core.register import MAJOR_BONES, RegisterOptions
+        from ..core.register_files import register_file_steps
+        from ..core.scan.layouts import registered_body_path
         from ..core.scan.registration import check_registration
         from ..core.workflow.fit import FitOptions, fit_scan_steps
 
         if not (self.geometry or self.texture):
             raise UserError("Nothing to fit: turn on Geometry and/or Texture")
-        record = scan_record(scan_path)
+        record = scan_record(scan_path, unregistered_ok=self.register_scan)
+        if record is None and body.kind not in MAJOR_BONES:
+            raise UserError(f"{scan_path.name} has no registered body, and registering one works for the "
+                            f"{', '.join(MAJOR_BONES)} body only, not {body.kind}: register it with your own tool "
+                            f"into {registered_body_path(scan_path).name} beside the scan")
         options = FitOptions(steps=self.steps, points_per_step=self.points_per_step, geometry=self.geometry,
                              texture=self.texture)
         budget = int(self.samples_mb * 2**20)
+        # Read here: the worker never touches bpy, this operator's properties included.
+        registering_options, up = RegisterOptions(init_pose=self.register_start.lower()), self.up_axis.lower()
 
         def steps():
+            found, registering = record, None
+            if found is None:  # counted as step 0 of the fit, like the ground-truth sampling
+                out = registered_body_path(scan_path)
+                registration, warnings = yield from relabelled(
+                    register_file_steps(scan_path, out, body, registering_options, up=up,
+                                        out_option="registered body"),
+                    lambda p: Progress(0, options.steps, f"Registering {scan_path.name}: {p.message}",
+                                       {"registered": p.fraction}))
+                d = registration.diagnostics
+                registering = (f"Registered {scan_path.name} (mean scan-to-body {100 * d['mean_scan_to_body_m']:.2f} "
+                               f"cm): wrote {out.name} and {out.with_suffix('.json').name} beside it", warnings)
+                found = scan_record(scan_path)
             yield Progress(0, options.steps, f"Reading {scan_path.name}")
-            scan, registered = record.load()
+            scan, registered = found.load()
             vertices = registered.posed_vertices(body)
             check_registration(scan, vertices, scan_path.name)
             placed = placement(registered) if placement is not None else None  # refused before the fit
             codebooks = yield from fit_scan_steps(model, body, scan, vertices, init, options, budget_bytes=budget)
-            return codebooks, scan, placed
+            return codebooks, scan, placed, registering
 
         return steps()
+
+    def report_registration(self, registering) -> None:
+        if registering is not None:
+            info, warnings = registering
+            self.report({"INFO"}, info)
+            for warning in warnings:
+                self.report({"WARNING"}, warning)
 
     def execute(self, context):
         if self.use_modal and not bpy.app.background:
@@ -104,7 +152,8 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
         steps = self.fit_job(model, body, path, None, placement)
 
         def apply(context, result):
-            (geometry, texture), scan, (shape, pose) = result
+            (geometry, texture), scan, (shape, pose), registering = result
+            self.report_registration(registering)
             avatar = avatars.create(context, body, shape, path.stem)
             if pose is not None:
                 blender_data.set_bone_poses(avatar.armature, body.bone_names, *pose)
@@ -153,7 +202,8 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
         name = avatar.armature.name
 
         def apply(context, result):
-            (geometry, texture), _, _ = result
+            (geometry, texture), _, _, registering = result
+            self.report_registration(registering)
             avatar = avatars.by_name(name)
             avatar.write(model, geometry.numpy() if self.geometry else None, texture.numpy() if self.texture else None)
             avatar.armature.editable_humans.scan_path = str(path)

@@ -53,12 +53,17 @@ class ScanRecord:
         return scan, body
 
 
+def registered_body_path(scan_path: Path) -> Path:
+    """Where a scan's registered body goes and is looked for first: `<stem>_smpl.obj` beside it."""
+    return scan_path.with_name(scan_path.stem + "_smpl.obj")
+
+
 def custom_humans_body_files(scan_path: Path, split_root: Path) -> tuple[Path | None, Path | None]:
     """(body mesh, body parameters) of a scan in the CustomHumans layout, None where missing:
     <stem>_smpl.obj beside the scan or in <split_root>/smplx/<subject>/; the parameters written
     with that mesh (<stem>_smpl.json, by `python -m core register`), else <stem>.json (the generator)."""
     stem, subject = scan_path.stem, scan_path.parent.name
-    meshes = [scan_path.parent / f"{stem}_smpl.obj", split_root / "smplx" / subject / f"{stem}_smpl.obj"]
+    meshes = [registered_body_path(scan_path), split_root / "smplx" / subject / f"{stem}_smpl.obj"]
     body = next((m for m in meshes if m.is_file()), None)
     params = ([body.with_suffix(".json")] if body else []) + [scan_path.with_suffix(".json")]
     return body, next((p for p in params if p.is_file()), None)
@@ -143,8 +148,12 @@ def scan_record(path: str | Path) -> ScanRecord:
     return ScanRecord(folder.name, path.stem, path, body, params)
 
 
-def unregistered_scan_error(scan_path: Path, detail: str = "") -> ValueError:
+class UnregisteredScanError(ValueError):
+    """A scan with no registered body found beside it (Import Scan can register it then)."""
+
+
+def unregistered_scan_error(scan_path: Path, detail: str = "") -> UnregisteredScanError:
     """The error for a scan without a registered body, with the command that makes one."""
-    out = scan_path.with_name(scan_path.stem + "_smpl.obj")
-    return ValueError(f"{scan_path} has no registered body: register it first (python -m core register --scan "
-                      f"{scan_path} --out {out})" + (f"; {detail}" if detail else ""))
+    return UnregisteredScanError(f"{scan_path} has no registered body: register it first (python -m core register "
+                                 f"--scan {scan_path} --out {registered_body_path(scan_path)})"
+                                 + (f"; {detail}" if detail else ""))

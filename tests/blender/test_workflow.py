@@ -147,6 +147,28 @@ def test_interactive_import_reads_the_scan_in_the_job(ops, installed, scan_path,
     assert bpy.context.view_layer.objects.active.editable_humans.scan_path == str(scan_path)
 
 
+def test_import_scan_registers_a_scan_that_has_no_registered_body(ops, installed, scan_path, tmp_path):
+    """Import Scan on a bare scan registers it first, writes the body beside it as the register
+    command does (so the next import finds it), and poses the avatar as the generator did."""
+    import bpy
+
+    from core.scan.registration import load_body_mesh
+
+    bare = tmp_path / "bare" / "0000"
+    bare.mkdir(parents=True)
+    for suffix in (".obj", ".mtl", ".png"):
+        shutil.copy(scan_path.with_suffix(suffix), bare)
+    scan = bare / scan_path.name
+    assert ops.import_scan(filepath=str(scan), register_start="APOSE", **FAST_FIT) == {"FINISHED"}
+    assert sorted(p.name for p in bare.iterdir()) == sorted(
+        [scan.name, "mesh-f00000.mtl", "mesh-f00000.png", "mesh-f00000_smpl.obj", "mesh-f00000_smpl.json"])
+    armature = bpy.context.view_layer.objects.active
+    assert armature.editable_humans.scan_path == str(scan)
+    truth = load_body_mesh(scan_path.with_name("mesh-f00000_smpl.obj"), up="y").vertices
+    posed = parts(installed, armature).posed_body(bpy.context)
+    assert np.linalg.norm(posed - truth, axis=1).mean() < 0.02  # the registration's cm, not the rest pose's
+
+
 def test_fit_is_one_undo_step(ops, installed, scan_path, capfd):
     import bpy
 
@@ -777,8 +799,8 @@ def test_bad_scans_and_checkpoints_are_refused(ops, installed, scan_path, checkp
     alone.mkdir(parents=True)
     for suffix in (".obj", ".mtl", ".png"):
         shutil.copy(scan_path.with_suffix(suffix), alone)
-    user_error(monkeypatch, ops.import_scan, "has no registered body.*python -m core register",
-               filepath=str(alone / scan_path.name))
+    user_error(monkeypatch, ops.import_scan, "has no registered body.*python -m core register.*or turn on "
+               "'Register if needed'", filepath=str(alone / scan_path.name), register_scan=False)
     # Far away: the registered body moved 30 cm sideways.
     far = tmp_path / "far" / "0000"
     shutil.copytree(scan_path.parent, far)

@@ -25,7 +25,7 @@ def run(args) -> int:
     from .body import load_body
     from .progress import run_steps
     from .register import RegisterOptions, Registration
-    from .register_files import register_file_steps
+    from .register_files import check_outputs, register_scan_steps, write_registration
     from .scan.io import check_scan_file
 
     # Bad input raises ValueError / OSError: `python -m core` prints it as `error: ...` (exit 2).
@@ -50,17 +50,19 @@ def run(args) -> int:
             raw = json.loads(Path(args.landmarks).read_text())
             if not isinstance(raw, dict):
                 raise ValueError(f"the file holds a json {type(raw).__name__}, not an object")
+            if any(not isinstance(point, list) or len(point) != 3 for point in raw.values()):
+                raise ValueError("a point is not a list of 3 numbers")
             landmarks = {int(k): tuple(float(c) for c in v) for k, v in raw.items()}
-            if any(len(point) != 3 for point in landmarks.values()):
-                raise ValueError("a point is not 3 numbers")
         except (TypeError, ValueError) as error:  # not json, not an object, or not vertex id -> 3 numbers
             raise ValueError(f'--landmarks {args.landmarks}: {error}; expected json {{"body vertex id": [x, y, z]}}') \
                 from error
+    check_outputs(scan_path, out, "--out")  # before the registration's minutes
     options = RegisterOptions(init_pose=init_pose, init_params=init, fit_shape=not args.no_shape)
     with warnings.catch_warnings():  # printed once below, from the notes
         warnings.simplefilter("ignore", UserWarning)
-        result, notes = run_steps(register_file_steps(scan_path, out, body, options, args.units, args.up, landmarks),
-                                  lambda p: print(p, file=sys.stderr, flush=True))
+        _, result, notes = run_steps(register_scan_steps(scan_path, body, options, args.units, args.up, landmarks),
+                                     lambda p: print(p, file=sys.stderr, flush=True))
+    write_registration(out, result, body, args.up)
     for note in notes:
         print(f"warning: {note}", file=sys.stderr)
     d = result.diagnostics

@@ -15,14 +15,16 @@ import numpy as np
 
 from .body.base import BodyModel
 from .paths import prepare_output, replaced_when_written
-from .progress import Steps
+from .progress import Progress, Steps
 from .register import RegisterOptions, Registration, register_iter
+from .scan.io import Scan
 from .scan.layouts import registered_body_path
+from .scan.registration import RegisteredBody
 
 
-def _check_outputs(scan: Path, out: Path, option: str) -> None:
-    """The body OBJ and its .json must be writable and must not replace the scan or the scan's own
-    .json (the generator's and CustomHumans' parameter file)."""
+def check_outputs(scan: Path, out: Path, option: str) -> None:
+    """Before the registration's seconds: the body OBJ and its .json must be writable and must not
+    replace the scan or the scan's own .json (the generator's and CustomHumans' parameter file)."""
     inputs = {scan.resolve(), scan.with_suffix(".json").resolve()}
     if {out.resolve(), out.with_suffix(".json").resolve()} & inputs:
         raise ValueError(f"{option} {out} would overwrite the scan {scan} or its parameter file "
@@ -32,32 +34,42 @@ def _check_outputs(scan: Path, out: Path, option: str) -> None:
         prepare_output(path, option)
 
 
-def register_file_steps(scan_path: Path, out: Path, body: BodyModel, options: RegisterOptions = RegisterOptions(),
+def register_scan_steps(scan_path: Path, body: BodyModel, options: RegisterOptions = RegisterOptions(),
                         units: str = "auto", up: str = "y",
-                        landmarks: Mapping[int, tuple[float, float, float]] | None = None,
-                        out_option: str = "--out") -> Steps[tuple[Registration, list[str]]]:
-    """Read, register and write `out` (+ its .json) as a step generator: returns the Registration
-    and the notes on the scan and the result (warnings). `landmarks` are scan points in the file's
-    frame and units; `out_option` names `out` in errors. A scan that does not load is refused
-    before anything is made; the outputs are checked before the registration's seconds, and both
-    are written at once when it ends."""
-    from .scan.io import UNIT_SCALE, load_scan, to_engine_frame, z_up_to_y_up
+                        landmarks: Mapping[int, tuple[float, float, float]] | None = None
+                        ) -> Steps[tuple[Scan, Registration, list[str]]]:
+    """Read and register a scan file as a step generator: returns the scan (engine frame), the
+    Registration (engine frame; `scan_scale` the file's metres per unit) and the notes on both
+    (warnings). `landmarks` are scan points in the file's frame and units."""
+    from .scan.io import UNIT_SCALE, load_scan, to_engine_frame
 
     scan = load_scan(scan_path, units=units, up=up)
-    _check_outputs(scan_path, out, out_option)
-    scale = UNIT_SCALE[scan.file_units]  # the body is written back in the scan's units
+    yield Progress(0, 1, f"read {scan_path.name}")  # a big scan takes seconds: a place to cancel
+    scale = UNIT_SCALE[scan.file_units]
     if landmarks:
         points = to_engine_frame(np.array(list(landmarks.values()), dtype=float).reshape(-1, 3), up, scale)
         options = replace(options, landmarks=dict(zip((int(k) for k in landmarks), points)))
     result = yield from register_iter(scan.vertices, scan.faces, body, replace(options, units="m"))
     result.scan_scale = scale  # register was given metres; the file records metres per unit of the scan file
-    vertices = result.vertices / scale
+    return scan, result, scan.notes + result.warnings
+
+
+def registered_body(registration: Registration, body: BodyModel, up: str) -> RegisteredBody:
+    """The registration as the scan layouts read it back from the files write_registration writes."""
+    return RegisteredBody(body.kind, registration.vertices, registration.to_json(body.bone_names, up)["body"])
+
+
+def write_registration(out: Path, registration: Registration, body: BodyModel, up: str) -> None:
+    """`out` (the posed body in the scan file's frame and units) and `out`.json (the parameters),
+    both at once: a failed or interrupted write leaves neither new."""
+    from .scan.io import z_up_to_y_up
+
+    vertices = registration.vertices / registration.scan_scale
     vertices = z_up_to_y_up(vertices) if up == "y" else vertices
     lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices] + [f"f {a} {b} {c}" for a, b, c in body.faces + 1]
     # The parameters (last) are renamed into place first: alone, they still pose the same body.
     _write_together({out: "\n".join(lines) + "\n",
-                     out.with_suffix(".json"): json.dumps(result.to_json(body.bone_names, up), indent=1)})
-    return result, scan.notes + result.warnings
+                     out.with_suffix(".json"): json.dumps(registration.to_json(body.bone_names, up), indent=1)})
 
 
 def _write_together(files: dict[Path, str]) -> None:

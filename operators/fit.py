@@ -15,20 +15,18 @@ from .long_job import LongJobOperator
 SCAN_FILTER = "*.obj;*.ply;*.glb;*.gltf"
 
 
-def scan_record(path: Path, unregistered_ok: bool = False):
-    """The scan's record (its registered body found beside it), None for a scan without one when
-    `unregistered_ok`: quick, so a wrong pick is refused at once; the files are read in the job
-    (a scan of a million faces takes seconds)."""
+def scan_record(path: Path):
+    """(the scan's record, None) with its registered body found beside it, or (None, the error)
+    for a scan without one: quick, so a wrong pick is refused at once; the files are read in the
+    job (a scan of a million faces takes seconds)."""
     from ..core.scan.layouts import UnregisteredScanError, scan_record
 
     try:
-        return scan_record(path)
+        return scan_record(path), None
     except FileNotFoundError as error:  # the user's pick, not a bug: reported without a traceback
         raise UserError(str(error)) from error
     except UnregisteredScanError as error:
-        if unregistered_ok:
-            return None
-        raise UserError(f"{error}; or turn on 'Register if needed'") from error
+        return None, error
 
 
 class FitOperator(LongJobOperator):
@@ -44,9 +42,9 @@ class FitOperator(LongJobOperator):
     points_per_step: bpy.props.IntProperty(name="Points per step", default=FIT_POINTS_PER_STEP, min=256)
     register_scan: bpy.props.BoolProperty(
         name="Register if needed", default=True,
-        description="A scan with no registered body beside it gets one first (under a minute), written beside "
-                    "the scan as <name>_smpl.obj and .json, as `python -m core register` writes them (kept when the "
-                    "fit is cancelled after it, so the next import starts fitting at once)")
+        description="A scan with no registered body beside it is registered first (under a minute); when the "
+                    "fit ends the body is saved beside the scan as <name>_smpl.obj and .json, as `python -m core "
+                    "register` writes them, and the next fit of the scan reads it")
     up_axis: bpy.props.EnumProperty(name="Scan up axis", default="Y", description="The scan file's up axis, for "
                                     "registering it (a registered scan's files record theirs)", items=[
                                         ("Y", "Y", "Y up: research scans, glTF, most OBJ exports"),
@@ -59,59 +57,73 @@ class FitOperator(LongJobOperator):
     use_modal: bpy.props.BoolProperty(options={"HIDDEN", "SKIP_SAVE"})  # set by invoke: go modal after the browser
 
     def fit_job(self, model, body, scan_path: Path, init, placement=None):
-        """The job: register the scan if it has no registered body (and `register_scan` is on),
-        read it and its registered body, refuse a body that does not sit in the scan (and what
+        """The job: read the scan and its registered body, or register it when it has none (and
+        `register_scan` is on); refuse a body that does not sit in the scan (and what
         `placement(registered)` refuses), then fit. Returns (codebooks, scan, placement's answer,
-        the registration's messages: (info, warnings), or None when the scan had one)."""
+        the new registration for `save_registration`, or None when the scan had one)."""
         from ..core.progress import Progress, relabelled
         from ..core.register import MAJOR_BONES, RegisterOptions
-        from ..core.register_files import register_file_steps
+        from ..core.register_files import check_outputs, register_scan_steps, registered_body
         from ..core.scan.layouts import registered_body_path
         from ..core.scan.registration import check_registration
         from ..core.workflow.fit import FitOptions, fit_scan_steps
 
         if not (self.geometry or self.texture):
             raise UserError("Nothing to fit: turn on Geometry and/or Texture")
-        record = scan_record(scan_path, unregistered_ok=self.register_scan)
-        if record is None and body.kind not in MAJOR_BONES:
-            raise UserError(f"{scan_path.name} has no registered body, and registering one works for the "
-                            f"{', '.join(MAJOR_BONES)} body only, not {body.kind}: register it with your own tool "
-                            f"into {registered_body_path(scan_path).name} beside the scan")
+        record, unregistered = scan_record(scan_path)
+        if unregistered is not None:
+            out = registered_body_path(scan_path.resolve())  # where scan_record looks: beside the real file
+            if not self.register_scan:
+                raise UserError(f"{unregistered}" + ("; or turn on 'Register if needed'"
+                                                     if body.kind in MAJOR_BONES else ""))
+            if body.kind not in MAJOR_BONES:
+                raise UserError(f"{unregistered}; registering in Blender works for the {', '.join(MAJOR_BONES)} "
+                                f"body only, not {body.kind}")
+            try:
+                check_outputs(scan_path, out, "the registered body")
+            except OSError as error:
+                raise UserError(f"{error}: {scan_path.name} is registered into its own folder; copy the scan "
+                                f"(with its texture) into a writable one") from error
         options = FitOptions(steps=self.steps, points_per_step=self.points_per_step, geometry=self.geometry,
                              texture=self.texture)
         budget = int(self.samples_mb * 2**20)
         # Read here: the worker never touches bpy, this operator's properties included.
-        registering_options, up = RegisterOptions(init_pose=self.register_start.lower()), self.up_axis.lower()
+        registering, up = RegisterOptions(init_pose=self.register_start.lower()), self.up_axis.lower()
 
         def steps():
-            found, registering = record, None
-            if found is None:  # counted as step 0 of the fit, like the ground-truth sampling
-                out = registered_body_path(scan_path)
-                registration, warnings = yield from relabelled(
-                    register_file_steps(scan_path, out, body, registering_options, up=up,
-                                        out_option="registered body"),
+            new = None
+            if record is None:  # counted as step 0 of the fit, like the ground-truth sampling
+                scan, registration, warnings = yield from relabelled(
+                    register_scan_steps(scan_path, body, registering, up=up),
                     lambda p: Progress(0, options.steps, f"Registering {scan_path.name}: {p.message}",
                                        {"registered": p.fraction}))
-                d = registration.diagnostics
-                registering = (f"Registered {scan_path.name} (mean scan-to-body {100 * d['mean_scan_to_body_m']:.2f} "
-                               f"cm): wrote {out.name} and {out.with_suffix('.json').name} beside it", warnings)
-                found = scan_record(scan_path)
-            yield Progress(0, options.steps, f"Reading {scan_path.name}")
-            scan, registered = found.load()
+                registered = registered_body(registration, body, up)
+                new = (out, registration, up, warnings)
+            else:
+                yield Progress(0, options.steps, f"Reading {scan_path.name}")
+                scan, registered = record.load()
             vertices = registered.posed_vertices(body)
             check_registration(scan, vertices, scan_path.name)
             placed = placement(registered) if placement is not None else None  # refused before the fit
             codebooks = yield from fit_scan_steps(model, body, scan, vertices, init, options, budget_bytes=budget)
-            return codebooks, scan, placed, registering
+            return codebooks, scan, placed, new
 
         return steps()
 
-    def report_registration(self, registering) -> None:
-        if registering is not None:
-            info, warnings = registering
-            self.report({"INFO"}, info)
-            for warning in warnings:
-                self.report({"WARNING"}, warning)
+    def save_registration(self, body, new) -> None:
+        """Write a registration made by the job beside its scan (first in `apply`: a failed write
+        changes nothing), so the next fit of the scan reads it instead of registering again."""
+        from ..core.register_files import write_registration
+
+        if new is None:
+            return
+        out, registration, up, warnings = new
+        write_registration(out, registration, body, up)
+        self.report({"INFO"}, f"Registered the scan (mean scan-to-body "
+                              f"{100 * registration.diagnostics['mean_scan_to_body_m']:.2f} cm): wrote {out.name} and "
+                              f"{out.with_suffix('.json').name} beside it (delete them to register it again)")
+        for warning in warnings:
+            self.report({"WARNING"}, warning)
 
     def execute(self, context):
         if self.use_modal and not bpy.app.background:
@@ -152,8 +164,8 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
         steps = self.fit_job(model, body, path, None, placement)
 
         def apply(context, result):
-            (geometry, texture), scan, (shape, pose), registering = result
-            self.report_registration(registering)
+            (geometry, texture), scan, (shape, pose), new = result
+            self.save_registration(body, new)
             avatar = avatars.create(context, body, shape, path.stem)
             if pose is not None:
                 blender_data.set_bone_poses(avatar.armature, body.bone_names, *pose)
@@ -177,13 +189,13 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
 
 
 class EDITABLE_HUMANS_OT_fit(FitOperator):
-    """Fit the active avatar's features to a registered scan (its own scan when no file is given)"""
+    """Fit the active avatar's features to a scan (its own scan when no file is given)"""
 
     bl_idname = "editable_humans.fit"
     bl_label = "Fit to Scan"
 
     filepath: bpy.props.StringProperty(name="Scan", subtype="FILE_PATH",
-                                       description="Registered scan; empty: the avatar's scan")
+                                       description="Scan to fit; empty: the avatar's scan")
 
     def prepare(self, context):
         from .. import avatars, engine
@@ -192,7 +204,7 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
         body, model = engine.load(avatar)
         path = self.filepath or avatar.armature.editable_humans.scan_path
         if not path:
-            raise UserError(f"'{avatar.armature.name}' has no scan: pick a registered scan file to fit")
+            raise UserError(f"'{avatar.armature.name}' has no scan: pick a scan file to fit")
         # Fitting one kind keeps the other: start from the avatar's; both start from the model's mean.
         init = None if (self.geometry and self.texture) else avatar.codebooks(body, model)
         path = Path(bpy.path.abspath(path))
@@ -202,13 +214,13 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
         name = avatar.armature.name
 
         def apply(context, result):
-            (geometry, texture), _, _, registering = result
-            self.report_registration(registering)
+            (geometry, texture), _, _, new = result
+            self.save_registration(body, new)
             avatar = avatars.by_name(name)
             avatar.write(model, geometry.numpy() if self.geometry else None, texture.numpy() if self.texture else None)
             avatar.armature.editable_humans.scan_path = str(path)
             self.report({"INFO"}, f"Fitted '{avatar.armature.name}' to {path.name}")
-            if other_scan:  # the features were fitted on that scan's registered body, not on this avatar's
+            if other_scan or new is not None:  # fitted on that scan's registered body, not on this avatar's
                 self.report({"WARNING"}, f"'{avatar.armature.name}' keeps its own shape and pose, so it now wears "
                                          f"what {path.name} wears on its own body; Import Scan and Fit makes an "
                                          f"avatar in the scan's shape and pose")

@@ -147,9 +147,12 @@ def test_interactive_import_reads_the_scan_in_the_job(ops, installed, scan_path,
     assert bpy.context.view_layer.objects.active.editable_humans.scan_path == str(scan_path)
 
 
-def test_import_scan_registers_a_scan_that_has_no_registered_body(ops, installed, scan_path, tmp_path):
-    """Import Scan on a bare scan registers it first, writes the body beside it as the register
-    command does (so the next import finds it), and poses the avatar as the generator did."""
+def test_import_scan_registers_a_scan_that_has_no_registered_body(ops, installed, scan_path, tmp_path, monkeypatch):
+    """Import Scan on a bare scan registers it first and poses the avatar as the generator did;
+    the body is written beside the scan (as the register command writes it, so the next import
+    finds it) when the fit ends, not when Esc cancels the fit after the registration."""
+    import time
+
     import bpy
 
     from core.scan.registration import load_body_mesh
@@ -159,9 +162,29 @@ def test_import_scan_registers_a_scan_that_has_no_registered_body(ops, installed
     for suffix in (".obj", ".mtl", ".png"):
         shutil.copy(scan_path.with_suffix(suffix), bare)
     scan = bare / scan_path.name
+    files = sorted(p.name for p in bare.iterdir())
+    long_job = installed.operators.long_job
+    started = []
+
+    def start_interactively(self, context):
+        started.append(self)
+        return self.start_modal(context)
+
+    before = snapshot(installed)
+    with monkeypatch.context() as patch:
+        patch.setattr(long_job.LongJobOperator, "run", start_interactively)
+        assert ops.import_scan(filepath=str(scan), register_start="APOSE", steps=1000) == {"RUNNING_MODAL"}
+        job = long_job.ACTIVE_JOB
+        while job.progress is None or "loss" not in job.progress.values:  # registered, now fitting
+            assert not job.done, job.error
+            time.sleep(0.1)
+        job.cancel()
+        while (outcome := started[-1].modal(bpy.context, Event("TIMER"))) == {"RUNNING_MODAL"}:
+            time.sleep(0.05)
+    assert outcome == {"CANCELLED"} and sorted(p.name for p in bare.iterdir()) == files
+    assert_unchanged(installed, before)
     assert ops.import_scan(filepath=str(scan), register_start="APOSE", **FAST_FIT) == {"FINISHED"}
-    assert sorted(p.name for p in bare.iterdir()) == sorted(
-        [scan.name, "mesh-f00000.mtl", "mesh-f00000.png", "mesh-f00000_smpl.obj", "mesh-f00000_smpl.json"])
+    assert sorted(p.name for p in bare.iterdir()) == sorted(files + ["mesh-f00000_smpl.obj", "mesh-f00000_smpl.json"])
     armature = bpy.context.view_layer.objects.active
     assert armature.editable_humans.scan_path == str(scan)
     truth = load_body_mesh(scan_path.with_name("mesh-f00000_smpl.obj"), up="y").vertices

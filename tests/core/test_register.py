@@ -190,6 +190,9 @@ def test_register_command_params_imply_the_params_start(body, walking, tmp_path,
     (tmp_path / "landmarks.json").write_text("[1, 2, 3]")
     assert main([*command, "--landmarks", str(tmp_path / "landmarks.json")]) == 2
     assert f"error: --landmarks {tmp_path / 'landmarks.json'}: the file holds a json list" in capsys.readouterr().err
+    (tmp_path / "landmarks.json").write_text('{"12": "123"}')  # three characters, not three numbers
+    assert main([*command, "--landmarks", str(tmp_path / "landmarks.json")]) == 2
+    assert "a point is not a list of 3 numbers" in capsys.readouterr().err
     assert not (tmp_path / "body.obj").exists()
 
     assert main(command) == 0  # --init-pose left at auto

@@ -9,6 +9,12 @@ from .core.defaults import FIT_STEPS, REFIT_STEPS
 from .registration import register_classes, unregister_classes
 
 
+SCAN_UP_AXES = [("Y", "Y", "Y up: research scans, glTF, most OBJ exports"),
+                ("Z", "Z", "Z up: files written in Blender's convention")]
+SCAN_UP_AXIS_HELP = "The scan file's up axis, for registering a scan that has no registered body (a registered " \
+                    "scan's files record theirs)"
+
+
 def phenotype_properties() -> dict:
     """One 0..1 slider per Anny phenotype (hard limits clamp out-of-range values)."""
     return {
@@ -57,6 +63,8 @@ class EDITABLE_HUMANS_PG_object(AvatarStart, bpy.types.PropertyGroup):
     # Panel settings of the avatar (on its armature): saved with it, one set per avatar.
     scan_path: bpy.props.StringProperty(name="Scan", subtype="FILE_PATH",
                                         description="The scan this avatar was fitted to")
+    scan_up_axis: bpy.props.EnumProperty(name="Scan up axis", items=SCAN_UP_AXES, default="Y",
+                                         description=SCAN_UP_AXIS_HELP)
     fit_steps: bpy.props.IntProperty(name="Steps", default=FIT_STEPS, min=1, max=5000, description="Fit optimisation budget")
     fit_geometry: bpy.props.BoolProperty(name="Geometry", default=True, description="Fit the geometry features")
     fit_texture: bpy.props.BoolProperty(name="Texture", default=True, description="Fit the texture features")

@@ -26,7 +26,7 @@ def run(args) -> int:
     from .progress import run_steps
     from .register import RegisterOptions, Registration
     from .register_files import check_outputs, register_scan_steps, write_registration
-    from .scan.io import check_scan_file
+    from .scan.io import check_scan_file, load_scan
 
     # Bad input raises ValueError / OSError: `python -m core` prints it as `error: ...` (exit 2).
     init_pose = "params" if args.params and args.init_pose == "auto" else args.init_pose
@@ -56,12 +56,13 @@ def run(args) -> int:
         except (TypeError, ValueError) as error:  # not json, not an object, or not vertex id -> 3 numbers
             raise ValueError(f'--landmarks {args.landmarks}: {error}; expected json {{"body vertex id": [x, y, z]}}') \
                 from error
-    check_outputs(scan_path, out, "--out")  # before the registration's minutes
+    scan = load_scan(scan_path, units=args.units, up=args.up)
+    check_outputs(scan_path, out, "--out")  # before the registration's minute, after a scan that loads
     options = RegisterOptions(init_pose=init_pose, init_params=init, fit_shape=not args.no_shape)
     with warnings.catch_warnings():  # printed once below, from the notes
         warnings.simplefilter("ignore", UserWarning)
-        _, result, notes = run_steps(register_scan_steps(scan_path, body, options, args.units, args.up, landmarks),
-                                     lambda p: print(p, file=sys.stderr, flush=True))
+        result, notes = run_steps(register_scan_steps(scan, body, options, args.up, landmarks),
+                                  lambda p: print(p, file=sys.stderr, flush=True))
     write_registration(out, result, body, args.up)
     for note in notes:
         print(f"warning: {note}", file=sys.stderr)

@@ -1,6 +1,6 @@
-"""Registering a scan file, for `python -m core register` and Blender's Import Scan: the scan is
-read like every scan (core/scan/io.py: file up axis, units detected), registered in the engine
-frame (Z up, metres), and the posed body is written back in the scan file's own convention and
+"""Registering a scan file, for `python -m core register` and Blender's Import Scan and Fit: the
+scan, read like every scan (core/scan/io.py: file up axis, units detected), is registered in the
+engine frame (Z up, metres), and the posed body is written back in the scan file's own convention and
 units, so that it overlays the scan like CustomHumans' `*_smpl.obj`; the parameters go beside it
 (`BODY.json`, schema in docs/ARCHITECTURE.md, "Registration")."""
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numpy as np
 
 from .body.base import BodyModel
 from .paths import prepare_output, replaced_when_written
-from .progress import Progress, Steps
+from .progress import Steps
 from .register import RegisterOptions, Registration, register_iter
 from .scan.io import Scan
 from .scan.layouts import registered_body_path
@@ -34,29 +34,28 @@ def check_outputs(scan: Path, out: Path, option: str) -> None:
         prepare_output(path, option)
 
 
-def register_scan_steps(scan_path: Path, body: BodyModel, options: RegisterOptions = RegisterOptions(),
-                        units: str = "auto", up: str = "y",
+def register_scan_steps(scan: Scan, body: BodyModel, options: RegisterOptions = RegisterOptions(), up: str = "y",
                         landmarks: Mapping[int, tuple[float, float, float]] | None = None
-                        ) -> Steps[tuple[Scan, Registration, list[str]]]:
-    """Read and register a scan file as a step generator: returns the scan (engine frame), the
-    Registration (engine frame; `scan_scale` the file's metres per unit) and the notes on both
-    (warnings). `landmarks` are scan points in the file's frame and units."""
-    from .scan.io import UNIT_SCALE, load_scan, to_engine_frame
+                        ) -> Steps[tuple[Registration, list[str]]]:
+    """Register a scan read by load_scan (engine frame) as a step generator: returns the
+    Registration (engine frame; `scan_scale` the file's metres per unit) and the notes on the scan
+    and the result (warnings). `landmarks` are scan points in the file's frame (`up`) and units."""
+    from .scan.io import UNIT_SCALE, to_engine_frame
 
-    scan = load_scan(scan_path, units=units, up=up)
-    yield Progress(0, 1, f"read {scan_path.name}")  # a big scan takes seconds: a place to cancel
     scale = UNIT_SCALE[scan.file_units]
     if landmarks:
         points = to_engine_frame(np.array(list(landmarks.values()), dtype=float).reshape(-1, 3), up, scale)
         options = replace(options, landmarks=dict(zip((int(k) for k in landmarks), points)))
     result = yield from register_iter(scan.vertices, scan.faces, body, replace(options, units="m"))
     result.scan_scale = scale  # register was given metres; the file records metres per unit of the scan file
-    return scan, result, scan.notes + result.warnings
+    return result, scan.notes + result.warnings
 
 
-def registered_body(registration: Registration, body: BodyModel, up: str) -> RegisteredBody:
-    """The registration as the scan layouts read it back from the files write_registration writes."""
-    return RegisteredBody(body.kind, registration.vertices, registration.to_json(body.bone_names, up)["body"])
+def registered_body(registration: Registration, body: BodyModel, up: str, out: Path) -> RegisteredBody:
+    """The registration as the scan layouts read it back from the files write_registration(out, ...)
+    writes."""
+    return RegisteredBody(body.kind, registration.vertices, registration.to_json(body.bone_names, up)["body"],
+                          source=out, file_up=up)
 
 
 def write_registration(out: Path, registration: Registration, body: BodyModel, up: str) -> None:

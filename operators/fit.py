@@ -3,12 +3,14 @@ inverted from the scan. Import creates a new avatar in the registered shape and 
 the active avatar."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import bpy
 from bpy_extras.io_utils import ImportHelper
 
 from ..core.defaults import FIT_POINTS_PER_STEP, FIT_STEPS, GROUND_TRUTH_MB
+from ..properties import SCAN_UP_AXES, SCAN_UP_AXIS_HELP
 from .base import UserError
 from .long_job import LongJobOperator
 
@@ -45,10 +47,8 @@ class FitOperator(LongJobOperator):
         description="A scan with no registered body beside it is registered first (under a minute); when the "
                     "fit ends the body is saved beside the scan as <name>_smpl.obj and .json, as `python -m core "
                     "register` writes them, and the next fit of the scan reads it")
-    up_axis: bpy.props.EnumProperty(name="Scan up axis", default="Y", description="The scan file's up axis, for "
-                                    "registering it (a registered scan's files record theirs)", items=[
-                                        ("Y", "Y", "Y up: research scans, glTF, most OBJ exports"),
-                                        ("Z", "Z", "Z up: files written in Blender's convention")])
+    up_axis: bpy.props.EnumProperty(name="Scan up axis", default="Y", items=SCAN_UP_AXES,
+                                    description=SCAN_UP_AXIS_HELP)
     register_start: bpy.props.EnumProperty(name="Start pose", default="AUTO", description="The pose registering "
                                            "starts from", items=[
                                                ("AUTO", "Auto", "Try the A- and the T-pose (slower)"),
@@ -63,7 +63,8 @@ class FitOperator(LongJobOperator):
         the new registration for `save_registration`, or None when the scan had one)."""
         from ..core.progress import Progress, relabelled
         from ..core.register import MAJOR_BONES, RegisterOptions
-        from ..core.register_files import check_outputs, register_scan_steps, registered_body
+        from ..core.register_files import register_scan_steps, registered_body
+        from ..core.scan.io import load_scan
         from ..core.scan.layouts import registered_body_path
         from ..core.scan.registration import check_registration
         from ..core.workflow.fit import FitOptions, fit_scan_steps
@@ -73,17 +74,16 @@ class FitOperator(LongJobOperator):
         record, unregistered = scan_record(scan_path)
         if unregistered is not None:
             out = registered_body_path(scan_path.resolve())  # where scan_record looks: beside the real file
-            if not self.register_scan:
-                raise UserError(f"{unregistered}" + ("; or turn on 'Register if needed'"
-                                                     if body.kind in MAJOR_BONES else ""))
             if body.kind not in MAJOR_BONES:
-                raise UserError(f"{unregistered}; registering in Blender works for the {', '.join(MAJOR_BONES)} "
-                                f"body only, not {body.kind}")
-            try:
-                check_outputs(scan_path, out, "the registered body")
-            except OSError as error:
-                raise UserError(f"{error}: {scan_path.name} is registered into its own folder; copy the scan "
-                                f"(with its texture) into a writable one") from error
+                raise UserError(f"{scan_path} has no registered body: registering (in Blender or with `python -m "
+                                f"core register`) works for the {', '.join(MAJOR_BONES)} body only, not "
+                                f"{body.kind}; register it with your own tool into {out.name} beside the scan")
+            if not self.register_scan:
+                raise UserError(f"{unregistered}; or turn on 'Register if needed'")
+            if not os.access(out.parent, os.W_OK | os.X_OK):  # found now, not after the registration's minute
+                raise UserError(f"{scan_path.name} has no registered body, and registering saves it beside the scan, "
+                                f"in {out.parent}, which is not writable: copy the scan (with its texture) into a "
+                                f"writable folder")
         options = FitOptions(steps=self.steps, points_per_step=self.points_per_step, geometry=self.geometry,
                              texture=self.texture)
         budget = int(self.samples_mb * 2**20)
@@ -92,18 +92,22 @@ class FitOperator(LongJobOperator):
 
         def steps():
             new = None
+            yield Progress(0, options.steps, f"Reading {scan_path.name}")
             if record is None:  # counted as step 0 of the fit, like the ground-truth sampling
-                scan, registration, warnings = yield from relabelled(
-                    register_scan_steps(scan_path, body, registering, up=up),
+                scan = load_scan(scan_path, up=up)
+                registration, warnings = yield from relabelled(
+                    register_scan_steps(scan, body, registering, up),
                     lambda p: Progress(0, options.steps, f"Registering {scan_path.name}: {p.message}",
                                        {"registered": p.fraction}))
-                registered = registered_body(registration, body, up)
+                registered = registered_body(registration, body, up, out)
                 new = (out, registration, up, warnings)
+                advice = (f"registering it did not place the body in the scan: try the other Scan up axis or "
+                          f"another Start pose (nothing was written){''.join(f'; {w}' for w in warnings)}")
             else:
-                yield Progress(0, options.steps, f"Reading {scan_path.name}")
                 scan, registered = record.load()
+                advice = None
             vertices = registered.posed_vertices(body)
-            check_registration(scan, vertices, scan_path.name)
+            check_registration(scan, vertices, scan_path.name, advice)
             placed = placement(registered) if placement is not None else None  # refused before the fit
             codebooks = yield from fit_scan_steps(model, body, scan, vertices, init, options, budget_bytes=budget)
             return codebooks, scan, placed, new
@@ -111,8 +115,9 @@ class FitOperator(LongJobOperator):
         return steps()
 
     def save_registration(self, body, new) -> None:
-        """Write a registration made by the job beside its scan (first in `apply`: a failed write
-        changes nothing), so the next fit of the scan reads it instead of registering again."""
+        """Write a registration made by the job beside its scan, in `apply` before any Blender data
+        changes (a failed write changes nothing), so the next fit of the scan reads it instead of
+        registering again."""
         from ..core.register_files import write_registration
 
         if new is None:
@@ -215,8 +220,8 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
 
         def apply(context, result):
             (geometry, texture), _, _, new = result
+            avatar = avatars.by_name(name)  # refused before the registration is saved
             self.save_registration(body, new)
-            avatar = avatars.by_name(name)
             avatar.write(model, geometry.numpy() if self.geometry else None, texture.numpy() if self.texture else None)
             avatar.armature.editable_humans.scan_path = str(path)
             self.report({"INFO"}, f"Fitted '{avatar.armature.name}' to {path.name}")

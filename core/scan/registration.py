@@ -125,9 +125,10 @@ def load_body_params(path: str | Path) -> RegisteredBody:
                      f"{REREGISTER_HINT}")
 
 
-def check_registration(scan: Scan, body_vertices: np.ndarray, name: str = "scan") -> float:
-    """Refuse a body that does not sit in the scan (wrong units, wrong up axis, misregistration).
-    Returns the mean body-to-scan distance in metres."""
+def check_registration(scan: Scan, body_vertices: np.ndarray, name: str = "scan", advice: str | None = None) -> float:
+    """Refuse a body that does not sit in the scan (wrong units, wrong up axis, misregistration),
+    ending the message with `advice` when given (else with what to check in the files). Returns
+    the mean body-to-scan distance in metres."""
     from ..scan.distance import MeshQuery
 
     scan_size = np.ptp(scan.vertices, axis=0).max()
@@ -136,13 +137,14 @@ def check_registration(scan: Scan, body_vertices: np.ndarray, name: str = "scan"
     if not 0.6 < ratio < 1.6:
         raise ValueError(
             f"{name}: the registered body is {ratio:.3g}x the scan's size ({body_size:.3g} vs {scan_size:.3g}); "
-            f"their units differ - give both in the same units"
+            + (advice or "their units differ - give both in the same units")
         )
     sample = body_vertices[:: max(1, len(body_vertices) // 2000)]
     mean = float(np.abs(MeshQuery(scan.vertices, scan.faces).closest(sample).distance).mean())
     if mean > 0.08:
         raise ValueError(
-            f"{name}: the registered body is on average {mean * 100:.1f} cm from the scan; it is not registered "
-            f"to it (wrong up axis, offset or a different scan). Check the files belong together."
+            f"{name}: the registered body is on average {mean * 100:.1f} cm from the scan; "
+            + (advice or "it is not registered to it (wrong up axis, offset or a different scan). Check the files "
+                         "belong together.")
         )
     return mean

@@ -147,10 +147,11 @@ def test_interactive_import_reads_the_scan_in_the_job(ops, installed, scan_path,
     assert bpy.context.view_layer.objects.active.editable_humans.scan_path == str(scan_path)
 
 
-def test_import_scan_registers_a_scan_that_has_no_registered_body(ops, installed, scan_path, tmp_path, monkeypatch):
-    """Import Scan on a bare scan registers it first and poses the avatar as the generator did;
-    the body is written beside the scan (as the register command writes it, so the next import
-    finds it) when the fit ends, not when Esc cancels the fit after the registration."""
+def test_import_scan_and_fit_register_a_scan_that_has_no_registered_body(ops, installed, scan_path, tmp_path,
+                                                                         monkeypatch, capfd):
+    """Import Scan and Fit register a bare scan first; the body is written beside the scan (as the
+    register command writes it) when the fit ends, not when Esc cancels the fit after the
+    registration; the next import reads it and poses the avatar as the generator did."""
     import time
 
     import bpy
@@ -183,8 +184,15 @@ def test_import_scan_registers_a_scan_that_has_no_registered_body(ops, installed
             time.sleep(0.05)
     assert outcome == {"CANCELLED"} and sorted(p.name for p in bare.iterdir()) == files
     assert_unchanged(installed, before)
-    assert ops.import_scan(filepath=str(scan), register_start="APOSE", **FAST_FIT) == {"FINISHED"}
+    new_avatar(ops, source="DICTIONARY", subject=1)
+    capfd.readouterr()
+    assert ops.fit(filepath=str(scan), register_start="APOSE", geometry=False, **FAST_FIT) == {"FINISHED"}
     assert sorted(p.name for p in bare.iterdir()) == sorted(files + ["mesh-f00000_smpl.obj", "mesh-f00000_smpl.json"])
+    reports = capfd.readouterr().out
+    assert re.search(r"Info: Registered the scan .*wrote mesh-f00000_smpl.obj", reports), reports
+    assert "keeps its own shape and pose" in reports  # fitted on the scan's registered body, not this avatar's
+    assert ops.import_scan(filepath=str(scan), **FAST_FIT) == {"FINISHED"}
+    assert "Registered the scan" not in capfd.readouterr().out  # read from the files Fit wrote
     armature = bpy.context.view_layer.objects.active
     assert armature.editable_humans.scan_path == str(scan)
     truth = load_body_mesh(scan_path.with_name("mesh-f00000_smpl.obj"), up="y").vertices

@@ -59,6 +59,7 @@ EARLY_COVERAGE = 0.3  # fraction of the scan within 5 cm of the best rigid start
 # it; a forearm in a loose jacket settled inside the jacket's torso at (2, 0.3)) and a body of the
 # wrong size is not squeezed into the torso by the inside term; then tight and strict.
 STAGE_ANNEALING = {"start": (3.0, 0.1), "trunk": (3.0, 0.1), "limbs": (3.0, 0.1), "all": (1.0, 1.0)}
+SETTLE = 0.3  # the last stage's final share of steps, over which its rates decay
 FAR = 0.4  # metres: scan points farther from the body than this only count as outliers
 PERSON_SIZE = (0.8, 2.6)  # metres: the largest extent of one person, arms spread included
 INIT_POSES = ("auto", "apose", "tpose", "params")
@@ -246,7 +247,7 @@ def _register_steps(scan_vertices, scan_faces, body: BodyModel, options: Registe
             # shape space while it moves.
             if done == 0 or ("shape" in groups and done % 30 == 0):
                 shape_model.linearise(state.u.detach().numpy())
-            loss = fit.run(state, shape_model, chunk, groups)
+            loss = fit.run(state, shape_model, chunk, groups, stage_steps=count if name == "all" else None)
             done += chunk
             step += chunk
             yield Progress(step, total, f"fitting {name}", {"loss": loss})
@@ -630,9 +631,10 @@ class _Fit:
         self.w_inside = self.options.w_inside * factors[1]
 
     def run(self, state: _State, shape_model: _ShapeModel, steps: int, groups: tuple[str, ...],
-            coarse: bool = False) -> float:
+            coarse: bool = False, stage_steps: int | None = None) -> float:
         """`steps` Adam steps on the groups' parameters; consecutive calls with the same state
-        and groups continue one stage (same optimiser moments)."""
+        and groups continue one stage (same optimiser moments). With `stage_steps`, the stage's
+        length, its rates settle over its last SETTLE share."""
         key = (id(state), id(state.log_scale), groups, coarse)
         if key != self._stage:
             params = {"global": [state.root, state.translation], "scale": [state.log_scale],
@@ -646,7 +648,14 @@ class _Fit:
             # Warm-up: Adam's first steps move every parameter by ~lr whatever its gradient (the
             # candidates' few global parameters need no such care).
             warm = 1 if coarse else 10
-            self._schedule = torch.optim.lr_scheduler.LambdaLR(self._optimiser, lambda k: min(1.0, (k + 1) / warm))
+            settle_from = (1 - SETTLE) * stage_steps if stage_steps else math.inf
+
+            def rate_factor(k: int) -> float:
+                # A cosine decay to 5 %: at constant rates the last stage's random samples kept
+                # it moving, and where the last step left it depended on the host's float rounding.
+                settled = min(1.0, max(0.0, (k - settle_from) / (SETTLE * stage_steps))) if stage_steps else 0.0
+                return min(1.0, (k + 1) / warm) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * settled)))
+            self._schedule = torch.optim.lr_scheduler.LambdaLR(self._optimiser, rate_factor)
             self._stage = key
         loss_value = 0.0
         for _ in range(steps):

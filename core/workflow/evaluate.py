@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 
 SMPL_D_STEPS = 150  # Adam steps of the SMPL+D baseline, for the evaluation and the bench alike
+SURFACE_POINTS = 200_000  # samples per mesh and direction of the surface metrics
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator):
@@ -46,7 +47,7 @@ def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-20)
 
 
-def surface_metrics(pred_vertices, pred_faces, gt_vertices, gt_faces, points: int = 200_000, tau: float = 0.01,
+def surface_metrics(pred_vertices, pred_faces, gt_vertices, gt_faces, points: int = SURFACE_POINTS, tau: float = 0.01,
                     seed: int = 0) -> dict[str, float]:
     """{"chamfer_pred_to_gt_mm", "chamfer_gt_to_pred_mm", "normal_consistency", "fscore", ...}."""
     from ..scan.distance import MeshQuery
@@ -180,7 +181,7 @@ def timed_fit(checkpoint, body, scan, body_vertices, options, show: Callable = l
     return geometry, texture, time.perf_counter() - started
 
 
-def score_fit(avatar, body, scan, body_vertices, extract, points: int = 200_000,
+def score_fit(avatar, body, scan, body_vertices, extract, points: int = SURFACE_POINTS,
               smpl_d_steps: int | None = SMPL_D_STEPS,
               report: Callable[[str], None] = lambda line: None, name: str = "") -> dict[str, dict[str, float]]:
     """Metrics against `scan` of the avatar fitted to it, extracted with `extract` ("ours", with
@@ -204,7 +205,7 @@ def score_fit(avatar, body, scan, body_vertices, extract, points: int = 200_000,
     return scores
 
 
-def score_reposed(avatar, target_scan, target_body_vertices, extract, points: int = 200_000,
+def score_reposed(avatar, target_scan, target_body_vertices, extract, points: int = SURFACE_POINTS,
                   show: Callable = lambda progress: None) -> dict[str, float]:
     """Metrics of the avatar reposed to another scan's body, extracted with `extract`, against that scan."""
     from ..progress import run_steps
@@ -217,7 +218,7 @@ def score_reposed(avatar, target_scan, target_body_vertices, extract, points: in
 
 
 def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolution_voxel: float | None = None,
-                     fit_options=None, smpl_d_steps: int = SMPL_D_STEPS, points: int = 200_000,
+                     fit_options=None, smpl_d_steps: int = SMPL_D_STEPS, points: int = SURFACE_POINTS,
                      repose: bool = True, log=print, report: Callable[[str], None] = lambda line: None
                      ) -> list[ScanResult]:
     """Fit each scan's first frame with the model, compare with the baselines; with `repose`,
@@ -317,7 +318,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--scans", type=int, help="--data: evaluate the first N subjects")
     parser.add_argument("--voxel", type=float, help="--data: marching-cubes voxel size in m (default 300^3-equivalent)")
     parser.add_argument("--fit-steps", type=int, help="--data: fit step budget")
-    parser.add_argument("--points", type=int, default=200_000, help="surface samples per mesh and direction")
+    parser.add_argument("--points", type=int, default=SURFACE_POINTS, help="surface samples per mesh and direction")
     parser.add_argument("--table", type=Path,
                         help="--data: write the markdown table here (a new file, or the generated block of an "
                              "existing one: the text around the block is kept)")

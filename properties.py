@@ -13,6 +13,10 @@ SCAN_UP_AXES = [("Y", "Y", "Y up: research scans, glTF, most OBJ exports"),
                 ("Z", "Z", "Z up: files written in Blender's convention")]
 SCAN_UP_AXIS_HELP = "The scan file's up axis, for registering a scan that has no registered body (a registered " \
                     "scan's files record theirs)"
+REGISTER_STARTS = [("AUTO", "Auto", "Try the A- and the T-pose (slower)"),
+                   ("APOSE", "A-pose", "Arms down at an angle"),
+                   ("TPOSE", "T-pose", "Arms stretched out sideways")]
+REGISTER_START_HELP = "The pose registering a scan that has no registered body starts from"
 
 
 def phenotype_properties() -> dict:
@@ -65,6 +69,8 @@ class EDITABLE_HUMANS_PG_object(AvatarStart, bpy.types.PropertyGroup):
                                         description="The scan this avatar was fitted to")
     scan_up_axis: bpy.props.EnumProperty(name="Scan up axis", items=SCAN_UP_AXES, default="Y",
                                          description=SCAN_UP_AXIS_HELP)
+    scan_start_pose: bpy.props.EnumProperty(name="Start pose", items=REGISTER_STARTS, default="AUTO",
+                                            description=REGISTER_START_HELP)
     fit_steps: bpy.props.IntProperty(name="Steps", default=FIT_STEPS, min=1, max=5000, description="Fit optimisation budget")
     fit_geometry: bpy.props.BoolProperty(name="Geometry", default=True, description="Fit the geometry features")
     fit_texture: bpy.props.BoolProperty(name="Texture", default=True, description="Fit the texture features")

@@ -10,7 +10,7 @@ import bpy
 from bpy_extras.io_utils import ImportHelper
 
 from ..core.defaults import FIT_POINTS_PER_STEP, FIT_STEPS, GROUND_TRUTH_MB
-from ..properties import SCAN_UP_AXES, SCAN_UP_AXIS_HELP
+from ..properties import REGISTER_START_HELP, REGISTER_STARTS, SCAN_UP_AXES, SCAN_UP_AXIS_HELP
 from .base import UserError
 from .long_job import LongJobOperator
 
@@ -49,11 +49,8 @@ class FitOperator(LongJobOperator):
                     "register` writes them, and the next fit of the scan reads it")
     up_axis: bpy.props.EnumProperty(name="Scan up axis", default="Y", items=SCAN_UP_AXES,
                                     description=SCAN_UP_AXIS_HELP)
-    register_start: bpy.props.EnumProperty(name="Start pose", default="AUTO", description="The pose registering "
-                                           "starts from", items=[
-                                               ("AUTO", "Auto", "Try the A- and the T-pose (slower)"),
-                                               ("APOSE", "A-pose", "Arms down at an angle"),
-                                               ("TPOSE", "T-pose", "Arms stretched out sideways")])
+    register_start: bpy.props.EnumProperty(name="Start pose", default="AUTO", items=REGISTER_STARTS,
+                                           description=REGISTER_START_HELP)
     use_modal: bpy.props.BoolProperty(options={"HIDDEN", "SKIP_SAVE"})  # set by invoke: go modal after the browser
 
     def fit_job(self, model, body, scan_path: Path, init, placement=None):

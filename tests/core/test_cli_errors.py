@@ -96,14 +96,10 @@ def test_output_locations_are_checked_before_the_work(scan_copy, synth_dir, tmp_
         assert "trying start" not in err  # refused before registering
 
 
-def test_register_leaves_neither_file_when_the_second_write_fails(scan_copy, synth_dir, anny, monkeypatch, capsys):
+def test_register_leaves_neither_file_when_the_second_write_fails(scan_copy, monkeypatch, capsys):
     """A disk that fills up between the two files: no body OBJ without its parameters, no
-    temporary files. The registration itself is stubbed (it takes tens of seconds)."""
-    from core.register import Registration
-
-    registered = Registration.from_json(json.loads((synth_dir / "0000" / "mesh-f00000.json").read_text()), anny)
-    registered.diagnostics = {"seconds": 0.0, "mean_scan_to_body_m": 0.0, "inside_fraction": 1.0}
-    monkeypatch.setattr("core.register.register", lambda *args, **kwargs: registered)
+    temporary files. The registration starts from the generator's parameters (no search of
+    starts: 26 s instead of 60 s here)."""
     real_open, writes = io.open, []
 
     def full_disk_on_second_write(file, mode="r", *args, **kwargs):
@@ -114,13 +110,14 @@ def test_register_leaves_neither_file_when_the_second_write_fails(scan_copy, syn
         return real_open(file, mode, *args, **kwargs)
 
     out = scan_copy.with_name("mesh-f00000_smpl.obj")
+    command = ["register", "--scan", str(scan_copy), "--out", str(out), "--params", str(scan_copy.with_suffix(".json"))]
     before = sorted(p.name for p in scan_copy.parent.iterdir())
     monkeypatch.setattr(io, "open", full_disk_on_second_write)
-    assert main(["register", "--scan", str(scan_copy), "--out", str(out)]) == 2
+    assert main(command) == 2
     assert "No space left on device" in _error_line(capsys)
     assert sorted(p.name for p in scan_copy.parent.iterdir()) == before
     monkeypatch.setattr(io, "open", real_open)
-    assert main(["register", "--scan", str(scan_copy), "--out", str(out)]) == 0
+    assert main(command) == 0
     assert sorted(p.name for p in scan_copy.parent.iterdir()) == sorted(before + [out.name, "mesh-f00000_smpl.json"])
     assert json.loads(out.with_suffix(".json").read_text())["body"]["model"] == "anny"
 

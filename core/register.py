@@ -773,6 +773,7 @@ def _result(body: BodyModel, rig: _Rig, shape_model: _ShapeModel, state: _State,
         "coverage_5cm": float((to_body < 0.05).mean()),
         "inside_fraction": float((signed <= 0.003).mean()),
         "max_outside_m": float(max(signed.max(), 0.0)),
+        "body_near_scan_5cm": float((np.abs(signed) < 0.05).mean()),
     }
     up = glob[:3, 2]
     axis = int(np.abs(up).argmax())
@@ -807,3 +808,8 @@ def _judge(result: Registration, notes: list[str]) -> None:
     if d["inside_fraction"] < 0.9:
         notes.append(f"{100 * (1 - d['inside_fraction']):.0f}% of the body pokes out of the scan: "
                      "check the result or give landmarks")
+    # Bench scans (skirts, jackets): 97-100 % of the registered body; their front halves: 79-89 %.
+    if d["body_near_scan_5cm"] < 0.9:
+        notes.append(f"{100 * (1 - d['body_near_scan_5cm']):.0f}% of the body is over 5 cm from the scan "
+                     "(a partial scan, or garments far from the body): there its pose and shape come from "
+                     "the body model's priors and may be several cm off")

@@ -35,6 +35,7 @@ def test_recovers_a_clothed_walking_scan_given_in_millimetres_y_up(body, walking
         result = register(scan, faces, body)
     messages = " ".join(str(w.message) for w in caught)
     assert "mm" in messages and "+Y" in messages  # detected, handled, and said so
+    assert "over 5 cm from the scan" not in messages  # a full scan, a skirt and a jacket included
     assert result.scan_scale == pytest.approx(0.001)
     np.testing.assert_array_equal(scan, original)
     # The body is registered in the scan's own (Y-up) frame, in metres.
@@ -146,6 +147,7 @@ def test_a_front_only_scan_away_from_the_origin_keeps_its_orientation(body, walk
     shift = np.array([0.0, 0.5, 0.0])
     moved, messages = _refine(front + shift, front_faces, body, truth, shift)
     assert "inwards" not in messages and "not closed" in messages
+    assert "of the body is over 5 cm from the scan (a partial scan" in messages
     # The fit does not depend on where the origin is: the same as at the origin, moved.
     at_origin, _ = _refine(front, front_faces, body, truth)
     np.testing.assert_allclose(moved.vertices, at_origin.vertices + shift, atol=1e-6)

@@ -648,13 +648,15 @@ class _Fit:
             # Warm-up: Adam's first steps move every parameter by ~lr whatever its gradient (the
             # candidates' few global parameters need no such care).
             warm = 1 if coarse else 10
-            settle_from = (1 - SETTLE) * stage_steps if stage_steps else math.inf
 
             def rate_factor(k: int) -> float:
+                warm_up = min(1.0, (k + 1) / warm)
+                if not stage_steps:
+                    return warm_up
                 # A cosine decay to 5 %: at constant rates the last stage's random samples kept
                 # it moving, and where the last step left it depended on the host's float rounding.
-                settled = min(1.0, max(0.0, (k - settle_from) / (SETTLE * stage_steps))) if stage_steps else 0.0
-                return min(1.0, (k + 1) / warm) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * settled)))
+                settled = min(1.0, max(0.0, (k - (1 - SETTLE) * stage_steps) / (SETTLE * stage_steps)))
+                return warm_up * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * settled)))
             self._schedule = torch.optim.lr_scheduler.LambdaLR(self._optimiser, rate_factor)
             self._stage = key
         loss_value = 0.0

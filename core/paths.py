@@ -16,7 +16,7 @@ def cache_root() -> Path:
 
 
 def anny_cache_dir() -> Path:
-    """Anny builds ~1 min of model data on first use; it goes here (ANNY_CACHE_DIR wins if set)."""
+    """Anny builds ~800 MB of model data on first use (~20 s); it goes here (ANNY_CACHE_DIR wins if set)."""
     env = os.environ.get("ANNY_CACHE_DIR")
     path = Path(env) if env else cache_root() / "anny"
     path.mkdir(parents=True, exist_ok=True)

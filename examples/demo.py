@@ -62,7 +62,7 @@ def core_command(*args: str) -> None:
 
 def use_engine_cache() -> None:
     """Anny's model data from the engine's user cache for the generator's subprocesses and the
-    installed extension alike (else the extension builds it, ~1 min and ~800 MB, again in its
+    installed extension alike (else the extension builds it, ~20 s and ~800 MB, again in its
     user folder)."""
     from core.paths import cache_root
 

@@ -1,4 +1,4 @@
-"""Shared pytest set-up: the engine's caches (Anny's ~1 min first build included) go to the
+"""Shared pytest set-up: the engine's caches (Anny's ~20 s first build included) go to the
 user cache unless EDITABLE_HUMANS_CACHE says otherwise, so a second test run is fast."""
 import atexit
 import os
@@ -13,7 +13,7 @@ if str(ROOT) not in sys.path:
 from core.paths import cache_root  # noqa: E402  (after the path; imports no torch)
 
 os.environ.setdefault("EDITABLE_HUMANS_RAISE_ERRORS", "1")  # operators re-raise under tests
-# Anny's model data (~800 MB, ~1 min to build) from the user cache for the engine and the
+# Anny's model data (~800 MB, ~20 s to build) from the user cache for the engine and the
 # installed extension alike, kept between runs; other caches stay per test (tests/core/conftest.py)
 # or in the throw-away Blender folder.
 os.environ.setdefault("ANNY_CACHE_DIR", str(cache_root() / "anny"))

@@ -18,7 +18,7 @@ from ..paths import anny_cache_dir
 
 @functools.lru_cache(maxsize=1)
 def _anny_model():
-    """The anny torch module, built once per process (its first build ever takes ~1 min and is
+    """The anny torch module, built once per process (its first build ever takes ~20 s and is
     cached under `core.paths.anny_cache_dir()`)."""
     try:  # initialised quietly before anny initialises it (anny's skinning, which we do not use)
         from ..warp_runtime import load_warp
@@ -33,8 +33,39 @@ def _anny_model():
         raise ImportError(
             "The Anny body model needs the 'anny' package: pip install anny==0.6.2"
         ) from error
+    import anny.models.full_model as anny_build
+
     anny.paths.set_anny_cache_path(anny_cache_dir())
-    return anny.Anny().eval()
+    anny_reader = anny_build.load_blend_shape
+    anny_build.load_blend_shape = read_target  # for its first build (151 s -> 20 s on 2 cores) only
+    try:
+        return anny.Anny().eval()
+    finally:
+        anny_build.load_blend_shape = anny_reader
+
+
+def read_target(filename, vertices_count: int, world_transformation, dtype):
+    """anny 0.6.2's reader of one MakeHuman target (`anny.models.full_model.load_blend_shape`:
+    gzipped lines "vertex dx dy dz" in decimetres, as a (vertices_count, 3) tensor in metres),
+    giving the same tensor bit for bit (tests/core/test_body.py compares them). anny parses each
+    of the ~7 million lines of its ~1,100 targets into its own small tensor, which took most of
+    the ~150 s of its first build; numpy's parser reads a file in one call."""
+    import gzip
+
+    import torch
+
+    with gzip.open(filename, "rt") as file:
+        lines = file.read().splitlines()
+    offsets = np.zeros((vertices_count, 3))
+    if any(line.strip() for line in lines):  # some targets are empty (no offsets)
+        rows = np.loadtxt(lines, dtype=np.float64, ndmin=2)
+        ids = rows[:, 0].astype(np.int64)
+        if rows.shape[1] != 4 or (ids != rows[:, 0]).any() or ids.min() < 0 or ids.max() >= vertices_count:
+            raise ValueError(f"{filename}: not lines of a vertex id below {vertices_count} and three offsets; "
+                             f"reinstall the pinned anny==0.6.2")
+        last = len(ids) - 1 - np.unique(ids[::-1], return_index=True)[1]  # a vertex listed twice: its last line
+        offsets[ids[last]] = rows[last, 1:]
+    return world_transformation.apply(torch.from_numpy(offsets).to(dtype))
 
 
 def _fine_part(bone: str) -> str:

@@ -46,6 +46,39 @@ def test_anny_triangles_do_not_depend_on_rounding(body):
     assert body.topology_hash() == "0bfa78859612afc2"  # the shipped model's (models/default.safetensors)
 
 
+def test_targets_are_read_as_anny_reads_them(tmp_path):
+    """read_target, which stands in for anny's reader during its first build (~150 s -> ~20 s),
+    gives anny's tensors bit for bit: a full target, an empty one, one listing a vertex twice."""
+    import gzip
+
+    import anny.models.full_model as anny_build
+    import roma
+    from anny.paths import get_anny_root_dir
+
+    from core.body.anny_body import _anny_model, read_target
+
+    _anny_model()
+    assert anny_build.load_blend_shape is not read_target  # anny's own again after the build
+    to_metres = roma.Linear(0.1 * roma.euler_to_rotmat("X", [90], degrees=True, dtype=torch.float32))[None]
+    macro = Path(get_anny_root_dir()) / "data/mpfb2/targets/macrodetails"
+    twice = tmp_path / "twice.target.gz"
+    with gzip.open(twice, "wt") as file:
+        file.write("3 .5 -1.25 2\n7 1e-3 0 -.75\n3 -2 4.5 .125\n")
+    count = 20_000  # above the ids of MakeHuman's base mesh (19,158 vertices, helpers included)
+    for target in (macro / "african-female-baby.target.gz",
+                   macro / "universal-female-baby-averagemuscle-averageweight.target.gz", twice):
+        theirs = anny_build.load_blend_shape(target, count, to_metres, torch.float32)
+        ours = read_target(target, count, to_metres, torch.float32)
+        assert ours.dtype == theirs.dtype and torch.equal(ours, theirs), target
+    last_line = to_metres.apply(torch.tensor([[-2, 4.5, .125]]))[0]
+    assert torch.equal(read_target(twice, 10, to_metres, torch.float32)[3], last_line)
+    bad = tmp_path / "bad.target.gz"
+    with gzip.open(bad, "wt") as file:
+        file.write("3 .5 -1.25\n")
+    with pytest.raises(ValueError, match="bad.target.gz: not lines of a vertex id below 10 and three offsets"):
+        read_target(bad, 10, to_metres, torch.float32)
+
+
 def test_regions_partition_and_cover(body):
     fine = [body.regions[p] for p in FINE_PARTS]
     assert all(len(r) > 0 for r in fine)

@@ -334,11 +334,11 @@ def _cpu_threads() -> int:
 @functools.lru_cache(maxsize=1)
 def _warp_kernels():
     """warp and its kernels, compiled once per process (cached on disk by warp)."""
-    from .warp_runtime import load_warp
+    from .warp_runtime import KERNEL_MODULE, load_warp
 
     wp = load_warp()
 
-    @wp.kernel
+    @wp.kernel(module=KERNEL_MODULE)
     def closest_face(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.int32),
                      border: wp.array(dtype=wp.uint8)):
         i = wp.tid()
@@ -408,7 +408,7 @@ def _warp_kernels():
                 feature = 4
         return bary, feature
 
-    @wp.kernel
+    @wp.kernel(module=KERNEL_MODULE)
     def local_coords(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), vertices: wp.array(dtype=wp.vec3),
                      triangles: wp.array(dtype=wp.vec3i), across: wp.array(dtype=wp.vec3i),
                      edge_faces: wp.array(dtype=wp.vec3i), vertex_faces: wp.array(dtype=wp.int32),

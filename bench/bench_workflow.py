@@ -2,6 +2,8 @@
 
     python bench/bench_workflow.py --data HELDOUT [--checkpoint models/default.safetensors] [--scans 5]
 
+The targets are for the defaults; --voxel, --points and --view-resolution make a quick check run.
+
 Per held-out subject: fit its first scan (geometry + texture, timed), extract at the default
 300^3-equivalent grid and score against the scan (Chamfer both ways, NC, F-score, colour L1) next
 to the SMPL+D and bare-body baselines, repose the fit to the subject's second scan and score there,
@@ -24,7 +26,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from core.cli_types import at_least  # noqa: E402
+from core.cli_types import above_zero, at_least  # noqa: E402
+from core.workflow.evaluate import SURFACE_POINTS  # noqa: E402
 
 
 def _isolated(scratch, function, *args):
@@ -81,7 +84,7 @@ def fit_stage(checkpoint_path, data, index, fit_steps, out):
     return {"fit_seconds": seconds}
 
 
-def score_stage(checkpoint_path, data, index, codebooks, target_index, smpl_d):
+def score_stage(checkpoint_path, data, index, codebooks, target_index, smpl_d, voxel, points):
     """The scoring of `python -m core evaluate --data` (core.workflow.evaluate), on the saved fit."""
     import torch
 
@@ -91,15 +94,15 @@ def score_stage(checkpoint_path, data, index, codebooks, target_index, smpl_d):
     body, checkpoint, scan, vertices = _setup(checkpoint_path, index, data)
     books = torch.load(codebooks)
     avatar = _avatar(checkpoint, body, vertices, books["geometry"], books["texture"])
-    extract = ExtractOptions(atlas=False)
-    out = score_fit(avatar, body, scan, vertices, extract, smpl_d_steps=SMPL_D_STEPS if smpl_d else None)
+    extract = ExtractOptions(voxel_size=voxel, atlas=False)
+    out = score_fit(avatar, body, scan, vertices, extract, points, smpl_d_steps=SMPL_D_STEPS if smpl_d else None)
     if target_index is not None:
         _, _, target_scan, target_vertices = _setup(checkpoint_path, target_index, data)
-        out["reposed"] = score_reposed(avatar, target_scan, target_vertices, extract)
+        out["reposed"] = score_reposed(avatar, target_scan, target_vertices, extract, points)
     return out
 
 
-def refit_stage(checkpoint_path, data, codebooks):
+def refit_stage(checkpoint_path, data, codebooks, resolution):
     import numpy as np
 
     from core.progress import run_steps
@@ -111,20 +114,21 @@ def refit_stage(checkpoint_path, data, codebooks):
     books = torch.load(codebooks)
     avatar = _avatar(checkpoint, body, vertices, books["geometry"], books["texture"])
     started = time.perf_counter()
-    camera = ring_cameras(avatar.body_vertices.mean(0), resolution=1024)[:1]
+    camera = ring_cameras(avatar.body_vertices.mean(0), resolution=resolution)[:1]
     views = render_paint_views(avatar, camera)
     render_seconds = time.perf_counter() - started
     edited = views.images.copy()
     rows, cols = np.nonzero(views.mask[0])
-    r, c = int(np.median(rows)), int(np.median(cols))
-    edited[0, r - 60:r + 60, c - 60:c + 60] = [0.9, 0.1, 0.1]  # a painted square on the chest
+    r, c, half = int(np.median(rows)), int(np.median(cols)), resolution * 60 // 1024
+    edited[0, r - half:r + half, c - half:c + half] = [0.9, 0.1, 0.1]  # a painted square on the chest
     started = time.perf_counter()
     run_steps(refit_texture_steps(avatar, views, edited))
-    return {"render_1024_seconds": render_seconds, "refit_seconds": time.perf_counter() - started,
+    return {"view_resolution": resolution, "render_seconds": render_seconds,
+            "refit_seconds": time.perf_counter() - started,
             "pixels_on_body": int(views.mask.sum())}
 
 
-def extract_stage(checkpoint_path, data, codebooks, dense):
+def extract_stage(checkpoint_path, data, codebooks, dense, voxel):
     from core.progress import run_steps
     from core.workflow import extract_steps
     import torch
@@ -134,7 +138,7 @@ def extract_stage(checkpoint_path, data, codebooks, dense):
     avatar = _avatar(checkpoint, body, vertices, books["geometry"], books["texture"])
     progress = []
     started = time.perf_counter()
-    mesh = run_steps(extract_steps(avatar, dense=dense, atlas=not dense), progress.append)
+    mesh = run_steps(extract_steps(avatar, voxel_size=voxel, dense=dense, atlas=not dense), progress.append)
     return {"seconds": time.perf_counter() - started, "faces": int(len(mesh.faces)), **progress[-1].values}
 
 
@@ -146,6 +150,11 @@ def main() -> int:
     parser.add_argument("--fit-steps", type=at_least(1), default=300)
     parser.add_argument("--no-smpl-d", action="store_true")
     parser.add_argument("--no-dense", action="store_true", help="skip the (slow) dense reference extraction")
+    parser.add_argument("--voxel", type=above_zero, help="marching-cubes voxel size in m of every extraction "
+                                                             "(default 300^3-equivalent)")
+    parser.add_argument("--points", type=at_least(1000), default=SURFACE_POINTS,
+                        help="surface samples per mesh and direction of the scores")
+    parser.add_argument("--view-resolution", type=at_least(64), default=1024, help="pixels a side of the painted view")
     args = parser.parse_args()
     if not args.data.is_dir():
         parser.error(f"--data {args.data} is not a folder (make one: python -m core synth --out FOLDER)")
@@ -169,17 +178,19 @@ def main() -> int:
             fit, _, fit_peak = _isolated(scratch, fit_stage, args.checkpoint, args.data, first, args.fit_steps,
                                          codebooks)
             scores, _, _ = _isolated(scratch, score_stage, args.checkpoint, args.data, first, codebooks,
-                                     rest[0] if rest else None, not args.no_smpl_d)
+                                     rest[0] if rest else None, not args.no_smpl_d, args.voxel, args.points)
             report["scans"].append({"scan": records[first].scan_path.parent.name + "/" + records[first].frame,
                                     "fit_seconds": fit["fit_seconds"], "fit_peak_gb": fit_peak, **scores})
             print(json.dumps(report["scans"][-1]), file=sys.stderr, flush=True)
         first_fit = fits[0]  # reused for the refit and extraction timings
-        refit, _, refit_peak = _isolated(scratch, refit_stage, args.checkpoint, args.data, first_fit)
+        refit, _, refit_peak = _isolated(scratch, refit_stage, args.checkpoint, args.data, first_fit,
+                                         args.view_resolution)
         report["refit"] = {**refit, "peak_gb": refit_peak}
-        band, _, band_peak = _isolated(scratch, extract_stage, args.checkpoint, args.data, first_fit, False)
+        band, _, band_peak = _isolated(scratch, extract_stage, args.checkpoint, args.data, first_fit, False, args.voxel)
         report["extract"] = {**band, "peak_gb": band_peak}
         if not args.no_dense:
-            dense, _, dense_peak = _isolated(scratch, extract_stage, args.checkpoint, args.data, first_fit, True)
+            dense, _, dense_peak = _isolated(scratch, extract_stage, args.checkpoint, args.data, first_fit, True,
+                                             args.voxel)
             report["extract_dense"] = {**dense, "peak_gb": dense_peak}
             report["extract_speedup_sdf"] = dense["sdf"] / band["sdf"]
     report["report_load_1min_end"] = os.getloadavg()[0]

@@ -61,10 +61,16 @@ def test_bench_workflow_scores_as_evaluate_does_and_leaves_no_files(synth_dir, t
     scratch = tmp_path / "tmp"
     scratch.mkdir()
     done = subprocess.run([sys.executable, str(root / "bench" / "bench_workflow.py"), "--data", str(synth_dir),
-                           "--scans", "1", "--fit-steps", "2", "--no-smpl-d", "--no-dense"],
+                           "--scans", "1", "--fit-steps", "2", "--no-smpl-d", "--no-dense", "--voxel", "0.02",
+                           "--points", "5000", "--view-resolution", "256"],
                           cwd=root, capture_output=True, text=True, env={**os.environ, "TMPDIR": str(scratch)})
     assert done.returncode == 0, done.stderr
-    scan, = json.loads(done.stdout)["scans"]
+    report = json.loads(done.stdout)
+    scan, = report["scans"]
     assert {"fit_seconds", "fit_peak_gb", "ours", "bare body", "reposed"} <= set(scan), scan
     assert 0 < scan["ours"]["rgb_l1"] < 1 and "SMPL+D" not in scan, scan
+    assert report["refit"]["view_resolution"] == 256 and 0 < report["extract"]["faces"], report
     assert list(scratch.iterdir()) == []
+    refused = subprocess.run([sys.executable, str(root / "bench" / "bench_workflow.py"), "--data", str(synth_dir),
+                              "--voxel", "0"], cwd=root, capture_output=True, text=True)
+    assert refused.returncode == 2 and "--voxel: 0 is not above 0" in refused.stderr, refused.stderr

@@ -15,6 +15,10 @@ from .base import UserError
 from .long_job import LongJobOperator
 
 SCAN_FILTER = "*.obj;*.ply;*.glb;*.gltf"
+# The registration of the last fit that registered a scan and did not save it (the fit was
+# cancelled or failed after the registration), for the next fit of the same scan file with the
+# same settings in this session: registering takes ~30-60 s. Dropped once a fit saves one.
+_unsaved_registration: dict[tuple, tuple] = {}
 
 
 def scan_record(path: Path):
@@ -92,10 +96,19 @@ class FitOperator(LongJobOperator):
             yield Progress(0, options.steps, f"Reading {scan_path.name}")
             if record is None:  # counted as step 0 of the fit, like the ground-truth sampling
                 scan = load_scan(scan_path, up=up)
-                registration, warnings = yield from relabelled(
-                    register_scan_steps(scan, body, registering, up),
-                    lambda p: Progress(0, options.steps, f"Registering {scan_path.name}: {p.message}",
-                                       {"registered": p.fraction}))
+                file = scan_path.resolve().stat()
+                key = (str(scan_path.resolve()), file.st_mtime_ns, file.st_size, up, registering.init_pose, body.kind)
+                if key in _unsaved_registration:
+                    yield Progress(0, options.steps, f"Registering {scan_path.name}: taken from the unsaved "
+                                                     f"registration of its last fit")
+                    registration, warnings = _unsaved_registration[key]
+                else:
+                    registration, warnings = yield from relabelled(
+                        register_scan_steps(scan, body, registering, up),
+                        lambda p: Progress(0, options.steps, f"Registering {scan_path.name}: {p.message}",
+                                           {"registered": p.fraction}))
+                    _unsaved_registration.clear()
+                    _unsaved_registration[key] = registration, warnings
                 registered = registered_body(registration, body, up, out)
                 new = (out, registration, up, warnings)
                 advice = (f"registering it did not place the body in the scan: try the other Scan up axis or "
@@ -121,6 +134,7 @@ class FitOperator(LongJobOperator):
             return
         out, registration, up, warnings = new
         write_registration(out, registration, body, up)
+        _unsaved_registration.clear()  # the next fit reads the files
         self.report({"INFO"}, f"Registered the scan (mean scan-to-body "
                               f"{100 * registration.diagnostics['mean_scan_to_body_m']:.2f} cm): wrote {out.name} and "
                               f"{out.with_suffix('.json').name} beside it (delete them to register it again)")

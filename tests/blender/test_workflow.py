@@ -151,7 +151,8 @@ def test_import_scan_and_fit_register_a_scan_that_has_no_registered_body(ops, in
                                                                          monkeypatch, capfd):
     """Import Scan and Fit register a bare scan first; the body is written beside the scan (as the
     register command writes it) when the fit ends, not when Esc cancels the fit after the
-    registration; the next import reads it and poses the avatar as the generator did."""
+    registration; the next fit of the scan takes that registration from memory instead of
+    registering again; the next import reads the files and poses the avatar as the generator did."""
     import time
 
     import bpy
@@ -189,6 +190,7 @@ def test_import_scan_and_fit_register_a_scan_that_has_no_registered_body(ops, in
     assert ops.fit(filepath=str(scan), register_start="APOSE", geometry=False, **FAST_FIT) == {"FINISHED"}
     assert sorted(p.name for p in bare.iterdir()) == sorted(files + ["mesh-f00000_smpl.obj", "mesh-f00000_smpl.json"])
     reports = capfd.readouterr().out
+    assert "taken from the unsaved registration of its last fit" in reports and "fitting trunk" not in reports, reports
     assert re.search(r"Info: Registered the scan .*wrote mesh-f00000_smpl.obj", reports), reports
     assert "keeps its own shape and pose" in reports  # fitted on the scan's registered body, not this avatar's
     assert ops.import_scan(filepath=str(scan), **FAST_FIT) == {"FINISHED"}

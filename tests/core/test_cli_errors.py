@@ -1,7 +1,6 @@
 """Bad command lines are refused at once, as one `error: ...` line (exit 2), before any long work
 and without touching the inputs or leaving half-written outputs."""
 import io
-import json
 import shutil
 from pathlib import Path
 
@@ -99,7 +98,8 @@ def test_output_locations_are_checked_before_the_work(scan_copy, synth_dir, tmp_
 def test_register_leaves_neither_file_when_the_second_write_fails(scan_copy, monkeypatch, capsys):
     """A disk that fills up between the two files: no body OBJ without its parameters, no
     temporary files. The registration starts from the generator's parameters (no search of
-    starts: 26 s instead of 60 s here)."""
+    starts: 13 s instead of 30 s here); a successful register command writing both files is
+    test_register.py's test_register_command_params_imply_the_params_start."""
     real_open, writes = io.open, []
 
     def full_disk_on_second_write(file, mode="r", *args, **kwargs):
@@ -116,10 +116,6 @@ def test_register_leaves_neither_file_when_the_second_write_fails(scan_copy, mon
     assert main(command) == 2
     assert "No space left on device" in _error_line(capsys)
     assert sorted(p.name for p in scan_copy.parent.iterdir()) == before
-    monkeypatch.setattr(io, "open", real_open)
-    assert main(command) == 0
-    assert sorted(p.name for p in scan_copy.parent.iterdir()) == sorted(before + [out.name, "mesh-f00000_smpl.json"])
-    assert json.loads(out.with_suffix(".json").read_text())["body"]["model"] == "anny"
 
 
 def test_synth_refuses_a_folder_that_is_not_empty(tmp_path, capsys):

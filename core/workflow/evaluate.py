@@ -318,6 +318,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--scans", type=int, help="--data: evaluate the first N subjects")
     parser.add_argument("--voxel", type=float, help="--data: marching-cubes voxel size in m (default 300^3-equivalent)")
     parser.add_argument("--fit-steps", type=int, help="--data: fit step budget")
+    parser.add_argument("--smpl-d-steps", type=int, help=f"--data: SMPL+D baseline steps (default {SMPL_D_STEPS})")
     parser.add_argument("--points", type=int, default=SURFACE_POINTS, help="surface samples per mesh and direction")
     parser.add_argument("--table", type=Path,
                         help="--data: write the markdown table here (a new file, or the generated block of an "
@@ -330,7 +331,8 @@ def _check_options(args) -> None:
     def given(*names):
         return [f"--{name.replace('_', '-')}" for name in names if getattr(args, name) is not None]
 
-    data_only, files_only = given("checkpoint", "scans", "voxel", "fit_steps", "table"), given("pred_up", "pred_units")
+    data_only = given("checkpoint", "scans", "voxel", "fit_steps", "smpl_d_steps", "table")
+    files_only = given("pred_up", "pred_units")
     if args.data is not None and (args.pred is not None or args.gt is not None):
         raise ValueError("--data evaluates a held-out dataset, --pred/--gt compare meshes: give one or the other")
     if args.data is None and (args.pred is None or args.gt is None):
@@ -341,7 +343,8 @@ def _check_options(args) -> None:
     if args.data is not None and files_only:
         raise ValueError(f"{', '.join(files_only)}: only for --pred (the predicted meshes' frame), ignored by --data; "
                          f"drop {'it' if len(files_only) == 1 else 'them'}, or pass --pred and --gt")
-    for option, value in (("--scans", args.scans), ("--fit-steps", args.fit_steps), ("--points", args.points)):
+    for option, value in (("--scans", args.scans), ("--fit-steps", args.fit_steps),
+                          ("--smpl-d-steps", args.smpl_d_steps), ("--points", args.points)):
         if value is not None and value < 1:
             raise ValueError(f"{option} must be at least 1, not {value}")
     if args.voxel is not None and not args.voxel > 0:
@@ -375,7 +378,8 @@ def run(args) -> int:
         from .fit import FitOptions
 
         options = FitOptions(**({"steps": args.fit_steps} if args.fit_steps is not None else {}))
-        results = evaluate_dataset(args.data, args.checkpoint, args.scans, args.voxel, options, points=args.points,
+        results = evaluate_dataset(args.data, args.checkpoint, args.scans, args.voxel, options,
+                                   args.smpl_d_steps or SMPL_D_STEPS, args.points,
                                    report=lambda line: print(line, file=sys.stderr, flush=True))
         table = markdown_table(results, command)
         print(table)
@@ -443,10 +447,11 @@ def write_generated(path: Path, document: str) -> None:
 def _document(table: str, args) -> str:
     grid = f"{args.voxel * 1000:g} mm voxels" if args.voxel else "the default 300^3-equivalent grid"
     steps = f" ({args.fit_steps} fit steps)" if args.fit_steps else ""
+    baseline_steps = f" (SMPL+D: {args.smpl_d_steps} steps)" if args.smpl_d_steps else ""
     return (
         "# Evaluation\n\nFitting accuracy on a held-out generated set (metrics in "
         f"core/workflow/evaluate.py): each subject's first scan is fitted{steps} (decoders frozen) and extracted at "
-        f"{grid}; baselines on the same scans. 'ours, reposed' is the fitted avatar "
+        f"{grid}; baselines on the same scans{baseline_steps}. 'ours, reposed' is the fitted avatar "
         "reposed to the subject's second scan's body and scored against that scan.\n\n"
         f"Model: `{args.checkpoint}`. Paper (SIZER, Table 1): ours 1.364/1.423 mm, NC 0.949, F 0.997; "
         "SMPL+D 5.192/2.854 mm, 0.911, 0.962.\n\n" + table

@@ -42,6 +42,8 @@ def scan_copy(synth_dir, tmp_path) -> Path:
     (["evaluate", "--data", "missing", "--checkpoint", str(MODEL), "--scans", "-2"], "--scans must be at least 1"),
     (["evaluate", "--data", "missing", "--checkpoint", str(MODEL), "--fit-steps", "0"], "--fit-steps must be at least 1"),
     (["evaluate", "--data", "missing", "--checkpoint", str(MODEL), "--points", "0"], "--points must be at least 1"),
+    (["evaluate", "--data", "missing", "--smpl-d-steps", "0"], "--smpl-d-steps must be at least 1, not 0"),
+    (["evaluate", "--pred", "a.ply", "--gt", "b.ply", "--smpl-d-steps", "5"], "--smpl-d-steps: only for --data"),
     (["evaluate", "--pred", "a.ply", "--gt", "b.ply", "--points", "-5"], "--points must be at least 1, not -5"),
     (["evaluate", "--data", "missing", "--pred", "a.ply", "--gt", "b.ply"], "give one or the other"),
     (["evaluate", "--pred", "a.ply", "--gt", "b.ply", "--table", "t.md"], "--table: only for --data"),

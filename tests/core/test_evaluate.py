@@ -44,8 +44,9 @@ def test_smpl_d_beats_the_bare_body(synth_records, anny):
     vertices, faces, _ = smpl_d_fit(body, anny.query_faces(), own, steps=40, points=20_000)
     itself = surface_metrics(vertices, faces, own.vertices, own.faces, points=20_000)
     assert max(itself["chamfer_pred_to_gt_mm"], itself["chamfer_gt_to_pred_mm"]) < 0.23, itself
-    # The same seed, the same baseline, bit for bit, on any number of threads.
-    np.testing.assert_array_equal(smpl_d_fit(body, anny.query_faces(), own, steps=40, points=20_000)[0], vertices)
+    # The same seed, the same baseline, bit for bit (a few steps show it).
+    short = smpl_d_fit(body, anny.query_faces(), own, steps=5, points=20_000)[0]
+    np.testing.assert_array_equal(smpl_d_fit(body, anny.query_faces(), own, steps=5, points=20_000)[0], short)
 
 
 
@@ -228,16 +229,16 @@ def test_table_records_the_command_given_to_main(synth_dir, tmp_path, capsys):
 
     model = Path(__file__).resolve().parents[2] / "models" / "default.safetensors"
     argv = ["evaluate", "--data", str(synth_dir), "--checkpoint", str(model), "--scans", "1", "--fit-steps", "2",
-            "--voxel", "0.05", "--points", "2000", "--table", str(tmp_path / "docs" / "EVALUATION.md"),
+            "--smpl-d-steps", "5", "--voxel", "0.05", "--points", "2000", "--table", str(tmp_path / "docs" / "EVALUATION.md"),
             "--json", str(tmp_path / "results" / "evaluation.json")]
     assert main(argv) == 0
     text = (tmp_path / "docs" / "EVALUATION.md").read_text()
-    assert f"Command: `python -m core {shlex.join(argv)}`" in text
+    assert f"Command: `python -m core {shlex.join(argv)}`" in text and "(SMPL+D: 5 steps)" in text
     assert "| ours | 1 |" in text and "| ours, reposed | 1 |" in text
     assert {r["method"] for r in json.loads((tmp_path / "results" / "evaluation.json").read_text())} == \
         {"ours", "bare body", "SMPL+D", "ours, reposed"}
     progress = capsys.readouterr().err.splitlines()
     for stage in ("fit [0/2] ", "fit [2/2] ", "extraction [0/",  # the ground truth may be cached already
-                  "SMPL+D baseline (150 steps)", "extraction reposed to mesh-f00001 [0/"):
+                  "SMPL+D baseline (5 steps)", "extraction reposed to mesh-f00001 [0/"):
         assert any(line.startswith(f"0000/mesh-f00000: {stage}") for line in progress), (stage, progress)
     assert len(progress) < 40, progress

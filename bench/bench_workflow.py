@@ -150,8 +150,8 @@ def main() -> int:
     parser.add_argument("--fit-steps", type=at_least(1), default=300)
     parser.add_argument("--no-smpl-d", action="store_true")
     parser.add_argument("--no-dense", action="store_true", help="skip the (slow) dense reference extraction")
-    parser.add_argument("--voxel", type=above_zero, help="marching-cubes voxel size in m of every extraction "
-                                                             "(default 300^3-equivalent)")
+    parser.add_argument("--voxel", type=above_zero,
+                        help="marching-cubes voxel size in m of every extraction (default 300^3-equivalent)")
     parser.add_argument("--points", type=at_least(1000), default=SURFACE_POINTS,
                         help="surface samples per mesh and direction of the scores")
     parser.add_argument("--view-resolution", type=at_least(64), default=1024, help="pixels a side of the painted view")

@@ -27,9 +27,11 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = argparse.ArgumentParser(prog="python -m core", description="Editable Humans engine")
     sub = parser.add_subparsers(dest="command", required=True)
+    chosen = argv[0] if argv else None
     for name, (module_name, help_text) in COMMANDS.items():
-        module = importlib.import_module(module_name, __package__)
-        module.add_arguments(sub.add_parser(name, help=help_text, description=help_text))
+        command_parser = sub.add_parser(name, help=help_text, description=help_text)
+        if name == chosen:  # its module only: most import torch (~2 s), which a refusal need not wait for
+            importlib.import_module(module_name, __package__).add_arguments(command_parser)
     args = parser.parse_args(argv)
     args.argv = argv  # the command line as given, e.g. for evaluate's recorded command
     module = importlib.import_module(COMMANDS[args.command][0], __package__)

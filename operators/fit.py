@@ -96,8 +96,9 @@ class FitOperator(LongJobOperator):
             yield Progress(0, options.steps, f"Reading {scan_path.name}")
             if record is None:  # counted as step 0 of the fit, like the ground-truth sampling
                 scan = load_scan(scan_path, up=up)
-                file = scan_path.resolve().stat()
-                key = (str(scan_path.resolve()), file.st_mtime_ns, file.st_size, up, registering.init_pose, body.kind)
+                real_path = scan_path.resolve()
+                file = real_path.stat()
+                key = (str(real_path), file.st_mtime_ns, file.st_size, up, registering.init_pose, body.kind)
                 if key in _unsaved_registration:
                     yield Progress(0, options.steps, f"Registering {scan_path.name}: taken from the unsaved "
                                                      f"registration of its last fit")

@@ -74,7 +74,8 @@ class FitOperator(LongJobOperator):
             raise UserError("Nothing to fit: turn on Geometry and/or Texture")
         record, unregistered = scan_record(scan_path)
         if unregistered is not None:
-            out = registered_body_path(scan_path.resolve())  # where scan_record looks: beside the real file
+            real_path = scan_path.resolve()
+            out = registered_body_path(real_path)  # where scan_record looks: beside the real file
             if body.kind not in MAJOR_BONES:
                 raise UserError(f"{scan_path} has no registered body: registering (in Blender or with `python -m "
                                 f"core register`) works for the {', '.join(MAJOR_BONES)} body only, not "
@@ -96,7 +97,6 @@ class FitOperator(LongJobOperator):
             yield Progress(0, options.steps, f"Reading {scan_path.name}")
             if record is None:  # counted as step 0 of the fit, like the ground-truth sampling
                 scan = load_scan(scan_path, up=up)
-                real_path = scan_path.resolve()
                 file = real_path.stat()
                 key = (str(real_path), file.st_mtime_ns, file.st_size, up, registering.init_pose, body.kind)
                 if key in _unsaved_registration:

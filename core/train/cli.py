@@ -43,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..body import load_body
     from ..progress import run_steps
-    from .data import load_training_scans
+    from .data import load_training_scans, training_records
     from .trainer import (MIN_SUBJECTS_2D, STATE_FILE, Trainer, TrainingDiverged, init_distributed,
                           launched_world_size, planned_steps, resume_path, resumed_config_changes)
 
@@ -77,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
     elif (args.out / STATE_FILE).exists():
         raise ValueError(f"--out {args.out} already holds a run ({STATE_FILE}): pass --resume to continue it, "
                          f"or choose another --out")
+    training_records(args.data)  # a missing or scan-less --data is refused before --out is created
     prepare_output(args.out, "--out", folder=True)
     distributed = init_distributed(device)
     say = print if distributed.is_main else (lambda *a, **k: None)

@@ -15,6 +15,15 @@ from .render import render_mesh_views, ring_cameras
 from .trainer import MIN_SUBJECTS_2D, TrainingScan
 
 
+def training_records(data_dir: str | Path) -> list:
+    """The scan records of `data_dir`; a missing folder or one without scans is refused."""
+    records = list(open_dataset(data_dir).records())
+    if not records:
+        raise ValueError(f"No scans found in {data_dir}: expected <subject>/mesh-fXXXXX.obj "
+                         f"(CustomHumans) or <subject>/<subject>.obj (THuman2.0)")
+    return records
+
+
 def load_training_scans(data_dir: str | Path, body, cache_dir: str | Path | None = None,
                         budget_mb: float = GROUND_TRUTH_MB, render_views: bool = False,
                         resolution: int = 256) -> Steps[list[TrainingScan]]:
@@ -22,10 +31,7 @@ def load_training_scans(data_dir: str | Path, body, cache_dir: str | Path | None
     same subject folder share one dictionary entry. The real views are rendered only where the
     2D stage can run, with MIN_SUBJECTS_2D or more subjects (it samples avatars from the
     dictionary's PCA)."""
-    records = list(open_dataset(data_dir).records())
-    if not records:
-        raise ValueError(f"No scans found in {data_dir}: expected <subject>/mesh-fXXXXX.obj "
-                         f"(CustomHumans) or <subject>/<subject>.obj (THuman2.0)")
+    records = training_records(data_dir)
     subjects = {name: i for i, name in enumerate(sorted({r.subject for r in records}))}
     render_views = render_views and len(subjects) >= MIN_SUBJECTS_2D
     scans = []

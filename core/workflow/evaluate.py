@@ -356,6 +356,7 @@ def run(args) -> int:
     import sys
 
     from ..paths import prepare_output
+    from ..scan.layouts import open_dataset
 
     _check_options(args)
     args.checkpoint = args.checkpoint or DEFAULT_CHECKPOINT  # after the check, which refuses it given with --pred
@@ -364,6 +365,7 @@ def run(args) -> int:
             raise ValueError(f"No model at {args.checkpoint}: train one (python -m core train ...) or pass --checkpoint")
         if args.table and args.table.exists():  # refuse a page without a generated block before the fits
             generated_span(args.table.read_text(), args.table)
+        open_dataset(args.data)  # a missing or scan-less folder, before --table/--json folders are made
     else:  # existence first: a missing path is neither a file nor a folder
         for option, path in (("--pred", args.pred), ("--gt", args.gt)):
             if not path.exists():

@@ -96,6 +96,15 @@ def test_table_replaces_only_its_block_and_refuses_a_file_without_one(tmp_path, 
     assert notes.read_text() == "A page with no generated block.\n"
 
 
+def test_a_missing_data_folder_is_refused_before_outputs_are_made(tmp_path, capsys):
+    from core.__main__ import main
+
+    argv = ["evaluate", "--data", str(tmp_path / "missing"), "--json", str(tmp_path / "new" / "results.json")]
+    assert main(argv) == 2
+    assert capsys.readouterr().err == f"error: Dataset folder not found: {tmp_path / 'missing'}\n"
+    assert not (tmp_path / "new").exists()
+
+
 @pytest.mark.parametrize("argv, message", [
     (["evaluate"], "give --pred and --gt"),
     (["evaluate", "--checkpoint", "missing.safetensors", "--data", "."], "No model at missing.safetensors"),

@@ -23,10 +23,10 @@ def refuse_loading(monkeypatch):
     monkeypatch.setattr("core.train.data.load_training_scans", load)
 
 
-def train_error(capsys, tmp_path, *options: str, out=None) -> str:
-    """The one error line of a refused `train` run on an empty data folder."""
+def train_error(capsys, tmp_path, *options: str, out=None, data=None) -> str:
+    """The one error line of a refused `train` run (on an empty data folder unless `data` is given)."""
     out = tmp_path / "run" if out is None else out
-    code = main(["train", "--data", str(tmp_path), "--out", str(out), *options])
+    code = main(["train", "--data", str(tmp_path if data is None else data), "--out", str(out), *options])
     printed, errors = capsys.readouterr()
     assert code == 2, printed + errors
     lines = errors.strip().splitlines()
@@ -131,12 +131,23 @@ def test_an_existing_run_is_not_overwritten_without_resume(tmp_path, capsys, ref
     assert (run / "train_state.pt").read_bytes() == b"a run's state"
 
 
-def test_an_unwritable_out_is_refused_before_the_scans_load(tmp_path, capsys, refuse_loading):
+def test_an_unwritable_out_is_refused_before_the_scans_load(synth_dir, tmp_path, capsys, refuse_loading):
     taken = tmp_path / "a_file"
     taken.write_text("not a folder")
-    assert f"--out {taken}: cannot create the folder {taken}" in train_error(capsys, tmp_path, out=taken)
-    assert f"--out {taken / 'run'}: cannot create the folder" in train_error(capsys, tmp_path, out=taken / "run")
+    assert f"--out {taken}: cannot create the folder {taken}" in train_error(capsys, tmp_path, out=taken,
+                                                                               data=synth_dir)
+    assert f"--out {taken / 'run'}: cannot create the folder" in train_error(capsys, tmp_path, out=taken / "run",
+                                                                              data=synth_dir)
     assert taken.read_text() == "not a folder"
+
+
+def test_data_without_scans_is_refused_before_out_is_created(tmp_path, capsys, refuse_loading):
+    missing = tmp_path / "no_such_folder"
+    assert train_error(capsys, tmp_path, data=missing) == f"error: Dataset folder not found: {missing}"
+    (tmp_path / "subject").mkdir()  # a folder, but no scan in any layout
+    assert "no CustomHumans (<subject>/mesh-fXXXXX.obj) or THuman2.0 (<id>/<id>.obj) scans found" in train_error(
+        capsys, tmp_path)
+    assert not (tmp_path / "run").exists()
 
 
 def test_a_state_copied_into_a_new_folder_resumes_there(synth_dir, tmp_path, capsys):

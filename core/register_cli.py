@@ -22,10 +22,6 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from .body import load_body
-    from .progress import run_steps
-    from .register import RegisterOptions, Registration
-    from .register_files import check_outputs, register_scan_steps, write_registration
     from .scan.io import check_scan_file, load_scan
 
     # Bad input raises ValueError / OSError: `python -m core` prints it as `error: ...` (exit 2).
@@ -37,6 +33,12 @@ def run(args) -> int:
                          f"start: drop one of the two")
     scan_path, out = Path(args.scan), Path(args.out).with_suffix(".obj")
     check_scan_file(scan_path)
+    # After the checks above, which need no torch (~2 s to import): a mistyped path is refused at once.
+    from .body import load_body
+    from .progress import run_steps
+    from .register import RegisterOptions, Registration
+    from .register_files import check_outputs, register_scan_steps, write_registration
+
     body = load_body(args.body)
     init = None
     if args.params:

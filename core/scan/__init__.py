@@ -1,7 +1,3 @@
-"""Scans in: file formats, dataset layouts, the registered body, distance queries."""
-from .io import Scan, load_scan, save_scan
-from .layouts import CustomHumans, THuman2, open_dataset
-from .registration import RegisteredBody, check_registration, load_body_mesh, load_body_params
-
-__all__ = ["Scan", "load_scan", "save_scan", "CustomHumans", "THuman2", "open_dataset", "RegisteredBody",
-           "check_registration", "load_body_mesh", "load_body_params"]
+"""Scans in: file formats (io), dataset layouts (layouts), the registered body (registration),
+distance queries (distance). Import the submodules: only io and layouts' readers are light,
+registration and distance pull in torch."""

@@ -500,8 +500,9 @@ class _WarpFinder:
         order = _spatial_order(x) if self._device == "cpu" and len(x) >= 65536 else None
         points = (x if order is None else x[order]).contiguous()
         n = len(points)
-        outs = [torch.empty(n, dtype=torch.int32, device=x.device), torch.empty(n, 3, device=x.device),
-                torch.empty(n, device=x.device), torch.empty(n, 3, device=x.device), torch.empty(n, 3, device=x.device)]
+        f32 = {"dtype": torch.float32, "device": x.device}  # not the default dtype, which a caller may have changed
+        outs = [torch.empty(n, dtype=torch.int32, device=x.device), torch.empty(n, 3, **f32), torch.empty(n, **f32),
+                torch.empty(n, 3, **f32), torch.empty(n, 3, **f32)]
         shared = [wp.from_torch(body.vertices.contiguous(), dtype=wp.vec3),
                   wp.from_torch(body._faces32, dtype=wp.vec3i), wp.from_torch(body._across32, dtype=wp.vec3i),
                   wp.from_torch(body._edge_face32, dtype=wp.vec3i), wp.from_torch(body._vertex_face32),
@@ -532,11 +533,21 @@ class _WarpFinder:
         if threads == 1:
             launch(0, len(points))
         else:
-            workers = [threading.Thread(target=launch, args=(lo, hi)) for lo, hi in zip(bounds[:-1], bounds[1:])]
+            errors = []
+
+            def launch_part(lo: int, hi: int) -> None:
+                try:
+                    launch(lo, hi)
+                except Exception as error:  # re-raised below: a thread's error would otherwise leave its rows unset
+                    errors.append(error)
+
+            workers = [threading.Thread(target=launch_part, args=(lo, hi)) for lo, hi in zip(bounds[:-1], bounds[1:])]
             for worker in workers:
                 worker.start()
             for worker in workers:
                 worker.join()
+            if errors:
+                raise errors[0]
         wp.synchronize_device(self._device)
 
 

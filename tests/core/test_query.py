@@ -200,6 +200,21 @@ def test_compiled_path_matches_the_torch_path(posed):
         assert query.local_coords(grad_x).d.requires_grad
 
 
+def test_the_compiled_path_ignores_the_default_dtype(posed):
+    """Scripts may set torch's default dtype to float64; the float32 kernel's outputs must not follow it."""
+    _, vertices, faces = posed
+    query = BodyQuery(vertices.float(), faces)
+    x = near_surface(vertices, 20_000, seed=5).float()  # over 4096 per thread: both threads launch
+    expected = query.local_coords(x)
+    saved = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        got = query.local_coords(x)
+    finally:
+        torch.set_default_dtype(saved)
+    assert got.d.dtype == torch.float32 and torch.equal(got.face, expected.face) and torch.equal(got.d, expected.d)
+
+
 def test_bad_input_is_refused(posed):
     _, vertices, faces = posed
     query = BodyQuery(vertices, faces)

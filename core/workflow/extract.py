@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from ..defaults import EXTRACT_PADDING
+from ..paths import replaced_when_written
 from ..progress import Progress, Steps, relabelled
 from ..scan.io import without_fins, without_unused_vertices
 
@@ -528,6 +529,15 @@ def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y", frame_up: s
     turn = (lambda v: v) if up == frame_up else z_up_to_y_up if up == "y" else y_up_to_z_up
     vertices, normals = turn(mesh.vertices), turn(mesh.normals)
     out = trimesh.Trimesh(vertices, mesh.faces, vertex_normals=normals, visual=visual, process=False)
+    if suffix == ".obj":
+        text, files = trimesh.exchange.obj.export_obj(out, return_texture=True, mtl_name=f"{path.stem}.mtl")
+        files[path.name] = text.encode()  # last: the .obj names its .mtl and .png
+    elif suffix == ".gltf":  # buffers inside the file: trimesh's gltf_buffer_0.bin was shared by every export
+        files = {path.name: out.export(file_type="gltf", embed_buffers=True)["model.gltf"]}
+    else:
+        files = {path.name: out.export(file_type=suffix[1:])}
     path.parent.mkdir(parents=True, exist_ok=True)
-    out.export(path, **({"mtl_name": f"{path.stem}.mtl"} if suffix == ".obj" else {}))
+    for name, data in files.items():
+        with replaced_when_written(path.with_name(name)) as temporary:  # a failed write leaves the old file
+            temporary.write_bytes(data)
     return path

@@ -127,7 +127,7 @@ def test_textured_mesh_and_export(avatar, tmp_path):
     error = np.abs(mesh.texture[rows, cols] / 255.0 - field).max(axis=1)
     # most texels exactly (up to 8-bit rounding); chart borders, where texels straddle triangles, less
     assert np.median(error) < 1.5 / 255 and error.mean() < 0.01
-    for suffix in (".obj", ".ply", ".glb"):
+    for suffix in (".obj", ".ply", ".glb", ".gltf"):
         path = export_mesh(mesh, tmp_path / f"avatar{suffix}")
         loaded = trimesh.load(path, force="mesh")
         assert len(loaded.faces) == len(mesh.faces)
@@ -147,6 +147,10 @@ def test_textured_mesh_and_export(avatar, tmp_path):
     assert (tmp_path / "avatar.mtl").is_file() and (tmp_path / "second.mtl").is_file()
     assert "map_Kd second.png" in (tmp_path / "second.mtl").read_text()
     assert "mtllib avatar.mtl" in (tmp_path / "avatar.obj").read_text()
+    # A .gltf holds its buffers and texture: a second one in the folder leaves the first whole.
+    export_mesh(mesh, tmp_path / "second.gltf")
+    assert len(load_scan(tmp_path / "avatar.gltf", units="m").faces) == len(mesh.faces)
+    assert not list(tmp_path.glob("*.bin")) and not list(tmp_path.glob(".*.partial"))
 
 
 def test_progress_fractions_never_go_back(avatar):

@@ -355,7 +355,7 @@ def run(args) -> int:
     import shlex
     import sys
 
-    from ..paths import prepare_output
+    from ..paths import prepare_output, replaced_when_written
     from ..scan.layouts import open_dataset
 
     _check_options(args)
@@ -394,7 +394,8 @@ def run(args) -> int:
         if len(results) > 1:
             print(f"mean: {_short(summary(results)['ours'])}")
     if args.json:
-        args.json.write_text(json.dumps([r.__dict__ for r in results], indent=1))
+        with replaced_when_written(args.json) as temporary:
+            temporary.write_text(json.dumps([r.__dict__ for r in results], indent=1))
     return 0
 
 
@@ -436,14 +437,18 @@ def generated_span(text: str, path: Path) -> tuple[int, int]:
 def write_generated(path: Path, document: str) -> None:
     """Write `document` as the generated block of `path`: the whole file when it is new, else in
     place of the old block, keeping the text around it (analysis written by hand)."""
+    from ..paths import replaced_when_written
+
     block = f"{GENERATED_BEGIN}\n{document}{GENERATED_END}"
-    if not path.exists():
+    if path.exists():
+        text = path.read_text()
+        start, stop = generated_span(text, path)
+        text = text[:start] + block + text[stop:]
+    else:
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(block + "\n")
-        return
-    text = path.read_text()
-    start, stop = generated_span(text, path)
-    path.write_text(text[:start] + block + text[stop:])
+        text = block + "\n"
+    with replaced_when_written(path) as temporary:  # a failed write keeps the page and its hand-written text
+        temporary.write_text(text)
 
 
 def _document(table: str, args) -> str:

@@ -96,6 +96,25 @@ def test_table_replaces_only_its_block_and_refuses_a_file_without_one(tmp_path, 
     assert notes.read_text() == "A page with no generated block.\n"
 
 
+def test_a_table_write_that_fails_keeps_the_page(tmp_path):
+    import resource
+
+    from core.workflow.evaluate import write_generated
+
+    page = tmp_path / "EVALUATION.md"
+    write_generated(page, "| old table |\n")
+    page.write_text("Analysis by hand.\n" * 500 + page.read_text())  # 9 KB
+    before = page.read_text()
+    limits = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (4096, limits[1]))  # a full disk after 4 KiB (Python ignores SIGXFSZ)
+    try:
+        with pytest.raises(OSError):
+            write_generated(page, "| new table |\n")
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, limits)
+    assert page.read_text() == before and [p.name for p in tmp_path.iterdir()] == ["EVALUATION.md"]
+
+
 def test_a_missing_data_folder_is_refused_before_outputs_are_made(tmp_path, capsys):
     from core.__main__ import main
 

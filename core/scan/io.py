@@ -175,7 +175,7 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
         raise ValueError(f"{path}: could not be read as a mesh ({error})") from error
     for geometry in loaded.geometry.values() if isinstance(loaded, trimesh.Scene) else [loaded]:
         _colours_as_visual(geometry)
-    meshes = _placed_meshes(loaded)
+    meshes = _placed_meshes(loaded, path)
     if not meshes:
         raise ValueError(f"{path}: the file holds no triangles (empty or point-cloud only): export a "
                          f"triangle mesh, or reconstruct a surface first")
@@ -236,7 +236,7 @@ def _unit_colours(values) -> np.ndarray:
     return values.astype(np.float32).clip(0.0, 1.0)
 
 
-def _placed_meshes(loaded) -> list[tuple[np.ndarray, np.ndarray, object]]:
+def _placed_meshes(loaded, path: Path) -> list[tuple[np.ndarray, np.ndarray, object]]:
     """(vertices, faces, mesh) of every placed triangle mesh, in the file's frame. Scene.dump would
     copy each mesh with its material and image (20 parts of one 4K texture: 20 decoded copies);
     here the visuals stay the scene's own, so parts that share a texture share one image object."""
@@ -251,6 +251,7 @@ def _placed_meshes(loaded) -> list[tuple[np.ndarray, np.ndarray, object]]:
     for transform, mesh in nodes:
         if isinstance(mesh, trimesh.Trimesh) and len(mesh.faces):  # not point clouds or lines
             faces = np.asarray(mesh.faces, np.int64)
+            _check_indices(faces, len(mesh.vertices), str(path))  # before the pieces are welded by index
             if np.linalg.det(transform[:3, :3]) < 0:  # a mirroring placement turns the winding
                 faces = faces[:, ::-1]
             placed.append((trimesh.transform_points(np.asarray(mesh.vertices, np.float64), transform), faces, mesh))
@@ -470,6 +471,12 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])).sum() / 6.0)
 
 
+def _check_indices(faces: np.ndarray, vertex_count: int, name: str) -> None:
+    if faces.min() < 0 or faces.max() >= vertex_count:
+        raise ValueError(f"{name}: face indices point outside the {vertex_count} vertices: "
+                         f"re-export or repair the mesh")
+
+
 def clean_scan(scan: Scan) -> Scan:
     """Refuse empty meshes and bad indices; drop degenerate triangles and the vertices no triangle
     uses, and turn an inside-out scan (inward triangles, as after a mirrored export) outwards, with
@@ -478,9 +485,7 @@ def clean_scan(scan: Scan) -> Scan:
     if len(scan.faces) == 0 or len(scan.vertices) < 3:
         raise ValueError(f"{name}: the mesh is empty ({len(scan.vertices)} vertices, {len(scan.faces)} faces): "
                          f"re-export or repair the mesh")
-    if scan.faces.min() < 0 or scan.faces.max() >= len(scan.vertices):
-        raise ValueError(f"{name}: face indices point outside the {len(scan.vertices)} vertices: "
-                         f"re-export or repair the mesh")
+    _check_indices(scan.faces, len(scan.vertices), name)
     # Degenerate: below a trillionth of the squared extent of the used vertices, whatever the units.
     extent = float(np.ptp(scan.vertices[np.unique(scan.faces)], axis=0).max())
     bad = (scan.face_areas() <= 1e-12 * extent ** 2) | (scan.faces[:, 0] == scan.faces[:, 1]) \

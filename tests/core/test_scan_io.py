@@ -237,6 +237,13 @@ def test_bad_mesh_errors_say_how_to_repair(loaded, tmp_path, anny):
                                      (np.eye(3), np.array([[0, 0, 1]]), "all 1 triangles are degenerate")):
         with pytest.raises(ValueError, match=f"{problem}.*{repair}"):
             clean_scan(Scan(vertices, faces))
+    # The same from a file: a PLY's faces are checked before its pieces are welded by index.
+    (tmp_path / "bad_index.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+        "element face 2\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n0 0 1.7\n"
+        "3 0 1 3\n3 0 2 9\n")
+    with pytest.raises(ValueError, match=f"bad_index.ply: face indices point outside the 4 vertices{repair}"):
+        load_scan(tmp_path / "bad_index.ply")
     with pytest.raises(ValueError, match="needs a textured scan: save this one as .ply .* or .obj"):
         save_scan(Scan(scan.vertices, scan.faces), tmp_path / "plain.glb")
     assert not (tmp_path / "plain.glb").exists()

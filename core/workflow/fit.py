@@ -24,6 +24,14 @@ from ..query import BodyQuery, blend_rows
 from ..train.losses import reconstruction_losses, weighted_loss
 
 
+def refuse_out_of_range(options, checks: dict[str, bool], rule: str) -> None:
+    """A ValueError naming the options' fields whose check failed, and the rule. Patience 0 never
+    stopped a fit: the plateau test's mean of no steps is NaN."""
+    bad = [f"{name}={getattr(options, name)!r}" for name, ok in checks.items() if not ok]
+    if bad:
+        raise ValueError(f"{type(options).__name__} out of range: {', '.join(bad)} ({rule})")
+
+
 @dataclass(frozen=True)
 class FitOptions:
     """Defaults follow the official fitting (Adam 5e-3 geometry / 1e-2 texture, betas (0.9,
@@ -48,13 +56,10 @@ class FitOptions:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        checks = {"steps": self.steps >= 1, "points_per_step": self.points_per_step >= 1, "patience": self.patience >= 1,
-                  "min_steps": self.min_steps >= 0, "max_points": self.max_points >= 1,
-                  "tolerance": self.tolerance >= 0}  # patience 0 never stopped: the mean of no steps is NaN
-        bad = [f"{name}={getattr(self, name)!r}" for name, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"FitOptions out of range: {', '.join(bad)} (steps, points_per_step, patience and "
-                             f"max_points >= 1, min_steps >= 0, tolerance >= 0)")
+        refuse_out_of_range(self, {"steps": self.steps >= 1, "points_per_step": self.points_per_step >= 1,
+                                   "patience": self.patience >= 1, "min_steps": self.min_steps >= 0,
+                                   "max_points": self.max_points >= 1, "tolerance": self.tolerance >= 0},
+                            "steps, points_per_step, patience and max_points >= 1, min_steps >= 0, tolerance >= 0")
         if not (self.geometry or self.texture):
             raise ValueError("FitOptions: nothing to fit (geometry and texture both off)")
 
@@ -170,6 +175,13 @@ def _plateau(history: list[float], patience: int, tolerance: float) -> bool:
     return before - recent < tolerance * abs(before)
 
 
+def refuse_inference_mode(what: str) -> None:
+    """Fits optimise with autograd, which torch.inference_mode() turns off for good (torch.no_grad()
+    they override for their own steps)."""
+    if torch.is_inference_mode_enabled():
+        raise RuntimeError(f"{what} optimises with autograd: call it outside torch.inference_mode()")
+
+
 def fit_steps(model, body_vertices, faces, samples: FitSamples, init: tuple | None = None,
               options: FitOptions = FitOptions()) -> Steps[tuple[torch.Tensor, torch.Tensor]]:
     """Invert a scan into codebooks. model: a Checkpoint (whose dictionary mean is the default
@@ -186,6 +198,7 @@ def fit_steps(model, body_vertices, faces, samples: FitSamples, init: tuple | No
             raise ValueError("fit_steps: give init codebooks, or a Checkpoint whose dictionary mean is the start")
         init = mean_codebooks(model)
     geometry, texture = _check_codebooks(*init, len(body_vertices), sdf_net.config.feature_dim)
+    refuse_inference_mode("fit_steps")
 
     yield Progress(0, options.steps, "finding local coordinates")
     generator = torch.Generator().manual_seed(options.seed)
@@ -210,16 +223,17 @@ def fit_steps(model, body_vertices, faces, samples: FitSamples, init: tuple | No
         rows = torch.randperm(len(local), generator=generator)[:count]
         optimizer.zero_grad(set_to_none=True)
         terms = {}
-        if options.geometry:
-            s, grad = local.sdf_and_grad(sdf_net, geometry, rows, use_normal)
-            terms.update(reconstruction_losses(s, samples.sdf[rows], grad, samples.normals[rows]))
-        if options.texture:
-            c = rgb_net(local.blend(texture, rows), local.uvd[rows], local.n[rows])
-            terms.update(reconstruction_losses(rgb=c, target_rgb=samples.rgb[rows]))
-        if options.w_reg > 0:
-            terms.update(reconstruction_losses(codebooks=tuple(p["params"][0] for p in params)))
-        loss = weighted_loss(terms, weights)
-        loss.backward()
+        with torch.enable_grad():  # each step, whatever the caller's torch.no_grad() around next()
+            if options.geometry:
+                s, grad = local.sdf_and_grad(sdf_net, geometry, rows, use_normal)
+                terms.update(reconstruction_losses(s, samples.sdf[rows], grad, samples.normals[rows]))
+            if options.texture:
+                c = rgb_net(local.blend(texture, rows), local.uvd[rows], local.n[rows])
+                terms.update(reconstruction_losses(rgb=c, target_rgb=samples.rgb[rows]))
+            if options.w_reg > 0:
+                terms.update(reconstruction_losses(codebooks=tuple(p["params"][0] for p in params)))
+            loss = weighted_loss(terms, weights)
+            loss.backward()
         optimizer.step()
         history.append(loss.item())
         values = {"loss": history[-1], **{k: v.item() for k, v in terms.items()}}

@@ -25,7 +25,7 @@ from ..progress import Progress, Steps, run_steps
 from ..query import BodyQuery
 from ..train.render import Camera, raycast, ring_cameras
 from .extract import avatar_sdf, largest_component, make_grid, marching_cubes, narrow_band_sdf
-from .fit import FixedLocal, _plateau, frozen_decoders
+from .fit import FixedLocal, _plateau, frozen_decoders, refuse_inference_mode, refuse_out_of_range
 
 
 def avatar_fingerprint(avatar) -> str:
@@ -89,6 +89,8 @@ def render_paint_views_steps(avatar, cameras: list[Camera] | None = None, resolu
     if len(resolutions) != 1:
         raise ValueError(f"all paint cameras must have the same resolution, got {resolutions}: "
                          f"give every camera one resolution")
+    if resolutions[0] < 1:
+        raise ValueError(f"render_paint_views: the resolution must be at least 1 pixel, got {resolutions[0]}")
     total = len(cameras) + 1
     yield Progress(0, total, "proxy surface for the paint views")
     sdf_np = avatar_sdf(avatar)
@@ -141,8 +143,10 @@ class RefitOptions:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.steps < 1 or self.pixels_per_step < 1:
-            raise ValueError(f"RefitOptions.steps and pixels_per_step must be >= 1: {self}")
+        refuse_out_of_range(self, {"steps": self.steps >= 1, "pixels_per_step": self.pixels_per_step >= 1,
+                                   "patience": self.patience >= 1, "min_steps": self.min_steps >= 0,
+                                   "tolerance": self.tolerance >= 0},
+                            "steps, pixels_per_step and patience >= 1, min_steps >= 0, tolerance >= 0")
 
 
 def _edited(views: PaintViews, edited_images) -> np.ndarray:
@@ -169,6 +173,10 @@ def refit_texture_steps(avatar, views: PaintViews, edited_images, only_changed: 
     if views.fingerprint != avatar_fingerprint(avatar):
         raise ValueError("these views were rendered from a different avatar, pose or geometry: render the "
                          "views again (Render Paint Views; render_paint_views in scripts) and paint on those")
+    refuse_inference_mode("refit_texture_steps")
+    if not views.mask.any():
+        raise ValueError("the views see none of the avatar (no pixel hits its surface): aim the cameras at it and "
+                         "render the views again")
     edited = _edited(views, edited_images)
     changed = views.mask & (np.abs(edited - views.images).max(-1) > options.change_threshold)
     if only_changed and not changed.any():
@@ -194,11 +202,12 @@ def refit_texture_steps(avatar, views: PaintViews, edited_images, only_changed: 
     history: list[float] = []
     for step in range(1, options.steps + 1):
         rows = rows_in_use[torch.randperm(len(rows_in_use), generator=generator)[:count].to(device)]
-        codebook = texture.index_put((free,), variable)  # only the free rows carry gradients
-        colour = rgb_net(local.blend(codebook, rows), local.uvd[rows], local.n[rows])
-        loss = (colour - targets[rows]).abs().mean()
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        with torch.enable_grad():  # each step, whatever the caller's torch.no_grad() around next()
+            codebook = texture.index_put((free,), variable)  # only the free rows carry gradients
+            colour = rgb_net(local.blend(codebook, rows), local.uvd[rows], local.n[rows])
+            loss = (colour - targets[rows]).abs().mean()
+            loss.backward()
         optimizer.step()
         history.append(loss.item())
         done = step >= options.min_steps and _plateau(history, options.patience, options.tolerance)

@@ -102,6 +102,32 @@ def test_cancelled_fit_leaves_init_unchanged(workflow_model, held_out, anny, ada
     assert torch.equal(mean_codebooks(checkpoint)[0], kept[0])  # the checkpoint is untouched too
 
 
+def test_fit_and_refit_compute_their_own_gradients(workflow_model, held_out, anny, avatar, views):
+    """Under the caller's torch.no_grad() they give what they give outside it; inference_mode is refused."""
+    checkpoint, _ = workflow_model
+    _, body_vertices = held_out
+    rng = np.random.default_rng(1)
+    points = torch.as_tensor(body_vertices[rng.integers(0, len(body_vertices), 3000)] + rng.normal(0, 0.02, (3000, 3)),
+                             dtype=torch.float32)
+    samples = FitSamples(points, torch.zeros(3000), torch.full((3000, 3), 0.5),
+                         torch.nn.functional.normalize(torch.randn(3000, 3), dim=1))
+    fit = lambda: run_steps(fit_steps(checkpoint, body_vertices, anny.query_faces(), samples,
+                                      options=FitOptions(steps=3, points_per_step=512)))
+    edited = views.images.copy()
+    edited[views.mask] = 1.0 - edited[views.mask]
+    refit = lambda: run_steps(refit_texture_steps(avatar, views, edited, only_changed=False,
+                                                  options=RefitOptions(steps=3, min_steps=3)))
+    expected_fit, expected_refit = fit(), refit()
+    with torch.no_grad():
+        assert all(torch.equal(a, b) for a, b in zip(fit(), expected_fit))
+        assert torch.equal(refit(), expected_refit)
+    with torch.inference_mode():
+        with pytest.raises(RuntimeError, match=r"fit_steps optimises with autograd: call it outside torch.inference_mode"):
+            fit()
+        with pytest.raises(RuntimeError, match="refit_texture_steps optimises with autograd"):
+            refit()
+
+
 def test_fit_reports_ground_truth_sampling_and_cancels_before_writing(workflow_model, held_out, anny, tmp_path,
                                                                       monkeypatch):
     from core.groundtruth import cached_ground_truth
@@ -198,8 +224,11 @@ def test_refit_cancel_and_refusals(avatar, views, adam_updates):
         next(refit_texture_steps(avatar, views, views.images))
     with pytest.raises(ValueError, match="render_paint_views made"):
         next(refit_texture_steps(avatar, views, views.images[:, :50]))
-    with pytest.raises(ValueError, match="pixels_per_step must be >= 1"):
+    with pytest.raises(ValueError, match="RefitOptions out of range: pixels_per_step=0"):
         RefitOptions(pixels_per_step=0)  # an empty batch would refit nothing with a NaN loss
+    for bad in ({"patience": 0}, {"tolerance": -1.0}, {"min_steps": -1}, {"steps": 0}):
+        with pytest.raises(ValueError, match=f"RefitOptions out of range: {next(iter(bad))}="):
+            RefitOptions(**bad)
     from core.workflow import repose
 
     moved = repose(avatar, avatar.body_vertices + 0.01)

@@ -30,6 +30,20 @@ def test_paint_views_refuse_mixed_resolutions_before_rendering(avatar):
         next(steps)  # the first step: nothing was rendered yet
 
 
+def test_paint_views_refuse_a_resolution_below_one_pixel(avatar):
+    camera = ring_cameras(avatar.body_vertices.mean(0), resolution=0)[0]
+    with pytest.raises(ValueError, match="the resolution must be at least 1 pixel, got 0"):
+        next(render_paint_views_steps(avatar, [camera]))
+
+
+def test_views_that_miss_the_avatar_are_refused(avatar):
+    away = ring_cameras(avatar.body_vertices.mean(0) + torch.tensor([0.0, 50.0, 0.0]), resolution=16)[:1]
+    views = run_steps(render_paint_views_steps(avatar, away))
+    assert not views.mask.any()
+    with pytest.raises(ValueError, match="the views see none of the avatar"):
+        next(refit_texture_steps(avatar, views, views.images, only_changed=False))
+
+
 def painted_front(views):
     """Views with a red patch on the middle of the front view, and that patch's index."""
     edited = views.images.copy()

@@ -227,7 +227,7 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
     from ..body import load_body
     from ..checkpoint import load_checkpoint
     from ..scan.layouts import open_dataset, unregistered_scan_error
-    from .extract import ExtractOptions
+    from .extract import ExtractOptions, make_grid
     from .fit import FitOptions
     from ..model import NeuralAvatar
 
@@ -244,6 +244,8 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
         more = f"{len(unregistered) - 1} more scan(s) lack one too" if len(unregistered) > 1 else ""
         raise unregistered_scan_error(unregistered[0], more)
     body = load_body("anny")
+    if resolution_voxel is not None:  # a voxel far too fine (mm for m) is refused before the first fit
+        make_grid(body.rest().vertices, voxel_size=resolution_voxel)
     checkpoint = load_checkpoint(checkpoint_path, body)
     extract = ExtractOptions(voxel_size=resolution_voxel, atlas=False)
     sdf_net, rgb_net = checkpoint.decoders()

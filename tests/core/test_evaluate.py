@@ -115,6 +115,14 @@ def test_a_table_write_that_fails_keeps_the_page(tmp_path):
     assert page.read_text() == before and [p.name for p in tmp_path.iterdir()] == ["EVALUATION.md"]
 
 
+def test_a_voxel_far_too_fine_is_refused_before_the_fits(synth_dir, capsys):
+    from core.__main__ import main
+
+    assert main(["evaluate", "--data", str(synth_dir), "--voxel", "0.0002"]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("error: a grid of ") and "use a voxel size of" in error and error.count("\n") == 1, error
+
+
 def test_a_missing_data_folder_is_refused_before_outputs_are_made(tmp_path, capsys):
     from core.__main__ import main
 

@@ -21,6 +21,7 @@ from typing import Iterator
 import numpy as np
 import torch
 
+from ..checks import refuse_out_of_range
 from ..defaults import EXTRACT_PADDING
 from ..paths import replaced_when_written
 from ..progress import Progress, Steps, relabelled
@@ -68,6 +69,7 @@ class Grid:
         return self.low + index * self.spacing
 
 
+MAX_TEXTURE_SIZE = 8192  # the Blender operator's maximum too
 MAX_GRID_POINTS = 2.5e8  # ~1 GB per float32 volume, 9x the default 300^3 (a ~2 mm voxel over a body)
 
 
@@ -412,13 +414,12 @@ class ExtractOptions:
     seam_padding: int = 4  # texels grown around each chart
 
     def __post_init__(self):
-        checks = {"levels": self.levels >= 0, "padding": self.padding >= 0, "band": self.band > 0,
-                  "texture_size": self.texture_size >= 16, "atlas_faces": self.atlas_faces >= 100,
-                  "seam_padding": self.seam_padding >= 0}
-        bad = [f"{name}={getattr(self, name)!r}" for name, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"extraction options out of range: {', '.join(bad)} (levels >= 0, padding >= 0 m, "
-                             f"band > 0, texture_size >= 16 px, atlas_faces >= 100, seam_padding >= 0 texels)")
+        # texture_size: the bake holds float RGB arrays of texture_size^2 texels, 0.8 GB each at 8192
+        refuse_out_of_range(self, {"levels": self.levels >= 0, "padding": self.padding >= 0, "band": self.band > 0,
+                                   "texture_size": 16 <= self.texture_size <= MAX_TEXTURE_SIZE,
+                                   "atlas_faces": self.atlas_faces >= 100, "seam_padding": self.seam_padding >= 0},
+                            f"levels >= 0, padding >= 0 m, band > 0, texture_size 16 to {MAX_TEXTURE_SIZE} px, "
+                            f"atlas_faces >= 100, seam_padding >= 0 texels")
         if self.subdivide and self.atlas:
             raise ValueError("subdivide=True has no effect with atlas=True (the mesh is decimated to atlas_faces "
                              "before the UV atlas; the baked texture holds the detail): use atlas=False for a "

@@ -17,19 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..checks import refuse_out_of_range
 from ..defaults import FIT_POINTS_PER_STEP, FIT_STEPS
 from ..model import FieldDecoder
 from ..progress import Progress, Steps, relabelled
 from ..query import BodyQuery, blend_rows
 from ..train.losses import reconstruction_losses, weighted_loss
-
-
-def refuse_out_of_range(options, checks: dict[str, bool], rule: str) -> None:
-    """A ValueError naming the options' fields whose check failed, and the rule. Patience 0 never
-    stopped a fit: the plateau test's mean of no steps is NaN."""
-    bad = [f"{name}={getattr(options, name)!r}" for name, ok in checks.items() if not ok]
-    if bad:
-        raise ValueError(f"{type(options).__name__} out of range: {', '.join(bad)} ({rule})")
 
 
 @dataclass(frozen=True)
@@ -56,6 +49,7 @@ class FitOptions:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        # patience 0 never stopped a fit: the plateau test's mean of no steps is NaN
         refuse_out_of_range(self, {"steps": self.steps >= 1, "points_per_step": self.points_per_step >= 1,
                                    "patience": self.patience >= 1, "min_steps": self.min_steps >= 0,
                                    "max_points": self.max_points >= 1, "tolerance": self.tolerance >= 0},

@@ -20,12 +20,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..checks import refuse_out_of_range
 from ..defaults import REFIT_STEPS
 from ..progress import Progress, Steps, run_steps
 from ..query import BodyQuery
 from ..train.render import Camera, raycast, ring_cameras
 from .extract import avatar_sdf, largest_component, make_grid, marching_cubes, narrow_band_sdf
-from .fit import FixedLocal, _plateau, frozen_decoders, refuse_inference_mode, refuse_out_of_range
+from .fit import FixedLocal, _plateau, frozen_decoders, refuse_inference_mode
 
 
 def avatar_fingerprint(avatar) -> str:

@@ -248,6 +248,7 @@ def test_grid_options_and_refusals(avatar):
             make_grid(vertices, voxel_size=bad)
     with pytest.raises(ValueError, match=r"more than this machine should hold \(2\.5e\+08 points\).* at least \d\.\d mm"):
         make_grid(vertices, voxel_size=0.001)  # 1 mm: 5 GB of volume alone, refused before any work
-    for options in ({"texture_size": 0}, {"atlas_faces": 3}, {"levels": -1}, {"padding": -0.5}):
-        with pytest.raises(ValueError, match="extraction options out of range: " + next(iter(options))):
+    for options in ({"texture_size": 0}, {"texture_size": 16384}, {"atlas_faces": 3}, {"levels": -1},
+                    {"padding": -0.5}):
+        with pytest.raises(ValueError, match="ExtractOptions out of range: " + next(iter(options))):
             ExtractOptions(**options)

@@ -136,9 +136,13 @@ def detect_units(vertices: np.ndarray, name: str) -> str:
     )
 
 
-def to_engine_frame(points: np.ndarray, up: str, scale: float) -> np.ndarray:
+def check_up(up: str) -> None:
     if up not in ("y", "z"):
         raise ValueError(f"up must be 'y' (research data, glTF) or 'z' (Blender, Anny), not {up!r}")
+
+
+def to_engine_frame(points: np.ndarray, up: str, scale: float) -> np.ndarray:
+    check_up(up)
     points = np.asarray(points, dtype=np.float64) * scale
     return y_up_to_z_up(points) if up == "y" else points
 
@@ -520,6 +524,7 @@ def clean_scan(scan: Scan) -> Scan:
 
 def save_scan(scan: Scan, path: str | Path, up: str = "y") -> list[Path]:
     """Write .obj (+ .mtl + .png beside it), .ply (vertex colours) or .glb; returns the files."""
+    check_up(up)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     suffix = path.suffix.lower()

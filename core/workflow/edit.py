@@ -54,7 +54,11 @@ def feather_weights(vertex_ids, vertex_count: int, rings: int = 0, faces=None) -
         return weights
     if faces is None:
         raise ValueError("feathering needs the body's faces (faces=...) to find neighbour rings")
-    distance = ring_distances(vertex_ids, np.asarray(faces, np.int64), vertex_count, rings)
+    faces = np.asarray(faces, np.int64)
+    if faces.ndim != 2 or faces.shape[1] != 3 or not len(faces) or faces.min() < 0 or faces.max() >= vertex_count:
+        raise ValueError(f"feathering: faces must be a non-empty (F, 3) array of ids of the codebooks' {vertex_count} "
+                         f"vertices (the body's query faces), got shape {faces.shape}")
+    distance = ring_distances(vertex_ids, faces, vertex_count, rings)
     ring = distance > 0
     weights[ring] = 0.5 * (1 + np.cos(np.pi * distance[ring] / (rings + 1)))
     return weights
@@ -63,7 +67,10 @@ def feather_weights(vertex_ids, vertex_count: int, rings: int = 0, faces=None) -
 def _vertex_set(vertex_ids, vertex_count: int) -> np.ndarray:
     if np.asarray(vertex_ids).dtype == bool:  # as int64 a mask would be the ids 0 and 1
         raise ValueError("vertex_ids are ids, not a mask: pass np.flatnonzero(mask)")
-    ids = np.unique(np.asarray(vertex_ids, dtype=np.int64).reshape(-1))
+    given = np.asarray(vertex_ids)
+    if given.size and not np.issubdtype(given.dtype, np.integer):  # as int64, 1.7 would be vertex 1
+        raise ValueError(f"vertex ids must be integers, got {given.dtype} values")
+    ids = np.unique(given.astype(np.int64).reshape(-1))
     if len(ids) == 0:
         raise ValueError("the vertex set is empty: select some body vertices (or a vertex group) first")
     if ids[0] < 0 or ids[-1] >= vertex_count:
@@ -118,6 +125,8 @@ def sample_codebooks(checkpoint, seed_geometry: int, seed_texture: int, scale: f
     from the checkpoint's PCA Gaussians (paper Sec. 3.2), each from its own seed; scale < 1
     stays closer to the mean. Each kind draws from its own stream (2 seed, 2 seed + 1), so equal
     seeds do not give the two the same whitened coordinates."""
+    if not 0 <= scale < float("inf"):  # NaN fails too
+        raise ValueError(f"sample scale must be a finite number >= 0 (1: the PCA spread), got {scale}")
     out = []
     for stream, (kind, seed) in enumerate((("geometry", seed_geometry), ("texture", seed_texture))):
         generator = torch.Generator().manual_seed(2 * int(seed) + stream)

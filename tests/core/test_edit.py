@@ -61,6 +61,10 @@ def test_swap_refusals(anny):
         swap(a, a, torch.zeros(10, 32), a, [1])
     with pytest.raises(ValueError, match="needs the body's faces"):
         swap(a, a, a, a, [1], feather_rings=2)
+    with pytest.raises(ValueError, match=f"faces must be a non-empty .* the codebooks' {anny.vertex_count} vertices"):
+        swap(a, a, a, a, [1], feather_rings=2, faces=anny.faces + anny.vertex_count)  # another body's faces
+    with pytest.raises(ValueError, match="vertex ids must be integers, got float64"):
+        swap(a, a, a, a, [1.7])  # not vertex 1
     g, t = swap(a.numpy(), a.numpy(), a.numpy() + 1, a.numpy(), [3], texture=False)
     assert isinstance(g, np.ndarray) and g[3].min() == 1 and g.sum() == 32 and t.sum() == 0
     # codebooks off the CPU (meta: a device without data) stay there, feathered or not
@@ -99,6 +103,9 @@ def test_sample_codebooks_seeded_and_independent(workflow_model, anny):
         assert not torch.allclose(whitened[0], whitened[1], atol=1e-3)
     with pytest.raises(ValueError, match="not a mask"):
         swap(g1, t1, g2, t2, np.zeros(anny.vertex_count, bool))
+    for scale in (float("nan"), -1.0, float("inf")):
+        with pytest.raises(ValueError, match="sample scale must be a finite number >= 0"):
+            sample_codebooks(many, 1, 2, scale=scale)
     with pytest.raises(ValueError, match="no PCA statistics"):
         sample_codebooks(Checkpoint(checkpoint.config, checkpoint.body, checkpoint.sdf_state, checkpoint.rgb_state,
                                     checkpoint.dictionary), 0, 0)

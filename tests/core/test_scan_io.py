@@ -246,6 +246,9 @@ def test_bad_mesh_errors_say_how_to_repair(loaded, tmp_path, anny):
         load_scan(tmp_path / "bad_index.ply")
     with pytest.raises(ValueError, match="needs a textured scan: save this one as .ply .* or .obj"):
         save_scan(Scan(scan.vertices, scan.faces), tmp_path / "plain.glb")
+    with pytest.raises(ValueError, match="up must be 'y' .* or 'z' .*, not 'Y'"):
+        save_scan(scan, tmp_path / "upper.ply", up="Y")  # was written Z up
+    assert not (tmp_path / "upper.ply").exists()
     assert not (tmp_path / "plain.glb").exists()
 
     person = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.7], [0.4, 0.0, 0.0], [0.0, 0.3, 0.0]])

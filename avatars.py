@@ -64,11 +64,14 @@ class Avatar:
         """The body's vertices in the armature's current pose, armature space (M, 3), as Blender
         evaluates them: refused when that is not the posed body itself."""
         skinning = [m for m in self.body.modifiers if m.type == "ARMATURE" and m.object == self.armature]
-        if self.body.hide_viewport or not skinning or not skinning[0].show_viewport:
-            raise UserError(f"'{self.body.name}' is not posed in the viewport (the object is disabled in viewports, "
-                            f"or its Armature modifier is off or gone), so the engine would see the rest pose: "
-                            f"enable the object (Outliner, monitor icon) and its Armature modifier on "
-                            f"'{self.armature.name}', then run this again")
+        depsgraph = context.evaluated_depsgraph_get()
+        # Hidden (H) objects are still evaluated; ones disabled in viewports, or in a collection that is, are not.
+        evaluated = any(obj.original == self.body for obj in depsgraph.objects)
+        if not evaluated or not skinning or not skinning[0].show_viewport:
+            raise UserError(f"'{self.body.name}' is not posed in the viewport (the object or a collection it is in "
+                            f"is disabled in viewports, or its Armature modifier is off or gone), so the engine "
+                            f"would see the rest pose: enable the object and its collections (Outliner, monitor "
+                            f"icon) and its Armature modifier on '{self.armature.name}', then run this again")
         others = [m.name for m in self.body.modifiers if m.show_viewport and m not in skinning]
         if others:
             raise UserError(f"'{self.body.name}' has other modifiers on ({', '.join(others)}): the engine needs the "
@@ -143,6 +146,11 @@ def active(context, changes: bool = True) -> Avatar:
             raise UserError(f"'{avatar.armature.name}' has {len(same)} {role.lower()} meshes ({', '.join(same)}): a "
                             f"copy (Shift+D) is still parented to it. Delete the copy or clear its parent "
                             f"(Alt+P > Clear Parent), then run this again")
+    sharing = avatar.body.data.users - 1  # the features live on the mesh: a shared one edits every user's avatar
+    if changes and sharing > 0:
+        raise UserError(f"'{avatar.body.name}' shares its mesh with {sharing} other object(s) (a linked duplicate, "
+                        f"Alt+D), so a change here would change those avatars too: select the body and use Object > "
+                        f"Relations > Make Single User > Object & Data, then run this again")
     linked = [obj for obj in (avatar.armature, avatar.body, avatar.body.data) if obj.library is not None]
     if changes and linked:
         raise UserError(f"'{avatar.armature.name}' is linked from {linked[0].library.filepath}, so it cannot change "

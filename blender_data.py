@@ -300,6 +300,9 @@ def camera_in_space(camera, space, render, resolution: int) -> tuple[np.ndarray,
     `render` settings (the frame centred in it). The frame follows data.sensor_fit as Blender
     does: HORIZONTAL fits the sensor width to the frame's width, VERTICAL the sensor height to its
     height, AUTO the sensor width to the longer side."""
+    if camera.type != "CAMERA":  # any object can be the scene camera (Ctrl+Numpad0)
+        raise ValueError(f"the scene camera '{camera.name}' is not a camera (its type is {camera.type.title()}): make "
+                         f"a camera the active one (select it, Ctrl+Numpad0) for paint views")
     matrix = np.array(space.matrix_world.inverted() @ camera.matrix_world)
     axes = matrix[:3, :3] / np.linalg.norm(matrix[:3, :3], axis=0)
     rotation = np.stack([axes[:, 0], axes[:, 1], -axes[:, 2]])  # Blender cameras look down -Z

@@ -189,7 +189,9 @@ def export_obj(surface, path: Path) -> None:
             finally:
                 bpy.data.images.remove(copy)
             image.filepath_raw = str(beside)
-        bpy.ops.wm.obj_export(filepath=str(path), export_selected_objects=True, path_mode="STRIP")
+        # A Preview surface's colour is its vertex colours alone (OBJ's "v x y z r g b" lines).
+        bpy.ops.wm.obj_export(filepath=str(path), export_selected_objects=True, path_mode="STRIP",
+                              export_colors=not images)
     finally:
         for image, filepath in kept:
             image.filepath_raw = filepath

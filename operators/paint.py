@@ -102,10 +102,15 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
             names = (camera.name,)
         name = avatar.armature.name
         # A render replaces the views of the same names; paint not refitted yet is not thrown away.
-        painted = [i.name for i in view_images(avatar.body) if i.get(LABEL, names[0]) in names and has_paint(i)]
+        painted = [i for i in view_images(avatar.body) if i.get(LABEL, names[0]) in names and has_paint(i)]
         if painted:
-            raise UserError(f"{', '.join(painted)} hold paint not refitted yet: Refit Texture first, or delete those "
-                            f"images (Outliner > Blender File > Images) to drop the paint, then render again")
+            from ..core.workflow.refit import avatar_fingerprint
+
+            other_pose = any(i[FINGERPRINT] != avatar_fingerprint(neural) for i in painted)
+            refit = ("put the avatar back in the pose and geometry they were rendered in and Refit Texture"
+                     if other_pose else "Refit Texture first")
+            raise UserError(f"{', '.join(i.name for i in painted)} hold paint not refitted yet: {refit}, or delete "
+                            f"those images (Outliner > Blender File > Images) to drop the paint, then render again")
 
         def apply(context, views):
             avatar = avatars.by_name(name)
@@ -164,13 +169,22 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
             if chosen[BODY] != avatar.body:
                 raise UserError(f"Image '{self.image}' shows another avatar: make '{avatar.armature.name}' active or "
                                 f"paint on its own views")
-            batch = [chosen]  # the engine refuses it if the avatar changed since it was rendered
-            fingerprint = chosen[FINGERPRINT]
+            batch = [chosen] if chosen[FINGERPRINT] == fingerprint else []
         else:
             batch = [i for i in view_images(avatar.body) if i[FINGERPRINT] == fingerprint]
         if not batch:
-            raise UserError(f"'{avatar.armature.name}' has no paint views of its current pose and geometry: "
-                            f"Render Paint Views (again), paint, then refit")
+            older = [i.name for i in ([chosen] if self.image else view_images(avatar.body))]
+            if older:
+                raise UserError(f"{', '.join(older)} show '{avatar.armature.name}' in another pose or geometry: put "
+                                f"the avatar back as it was when they were rendered (undo the pose or geometry change) "
+                                f"to refit their paint, or render new views (Render Paint Views; delete views that "
+                                f"hold paint first, Outliner > Blender File > Images)")
+            raise UserError(f"'{avatar.armature.name}' has no paint views: Render Paint Views, paint, then refit")
+        sizes = {image.name: image.size[0] for image in batch}
+        if len(set(sizes.values())) > 1:  # one refit compares every view pixel for pixel: one image size
+            listed = ", ".join(f"{n} {size}px" for n, size in sizes.items())
+            raise UserError(f"The paint views of '{avatar.armature.name}' have different resolutions ({listed}): refit "
+                            f"them one at a time (Refit Texture (This View)), or render them at one Resolution")
         read, edited, points, painted = [], [], [], []
         for image in batch:
             if image.get(POINTS) is None or image.get(RENDERED) is None:

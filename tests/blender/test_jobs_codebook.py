@@ -149,6 +149,9 @@ def test_camera_in_space_projects_like_blender(scene, installed, width, height, 
     data.shift_x = 0.1  # an off-centre frame the engine's camera cannot look through: refused
     with pytest.raises(ValueError, match="lens shift"):
         blender_data.camera_in_space(camera, space, scene.render, resolution)
+    # Any object can be the scene camera (Ctrl+Numpad0): one that is not a camera is named.
+    with pytest.raises(ValueError, match=r"the scene camera 'Space' is not a camera \(its type is Empty\)"):
+        blender_data.camera_in_space(space, space, scene.render, resolution)
 
 
 def test_refit_this_view_refits_from_that_view_only(scene, checkpoint, installed):

@@ -417,9 +417,35 @@ def test_paint_views_and_refit_change_the_texture_only(ops, installed, monkeypat
     snap = snapshot(installed)
     user_error(monkeypatch, ops.refit_texture, "'plain' was not made by Render Paint Views", image="plain")
     armature.pose.bones["upperarm01.L"].rotation_quaternion = (0.9, 0.0, 0.0, 0.44)
-    user_error(monkeypatch, ops.refit_texture, "no paint views of its current pose")
+    paint_block(installed, views[1], colour=(0.0, 0.0, 1.0))  # paint on a view of the old pose
+    snap = snapshot(installed)
+    back = "put the avatar back as it was when they were rendered"
+    user_error(monkeypatch, ops.refit_texture, rf"show '{armature.name}' in another pose or geometry: {back}")
+    user_error(monkeypatch, ops.refit_texture, f"{views[1].name} show .* in another pose", image=views[1].name)
+    user_error(monkeypatch, ops.render_views, "hold paint not refitted yet: put the avatar back in the pose and "
+                                              "geometry they were rendered in and Refit Texture", resolution=64)
     assert_unchanged(installed, snap)
     bpy.data.images.remove(other)
+
+
+def test_views_of_two_resolutions_are_refitted_one_at_a_time(ops, installed, monkeypatch):
+    import bpy
+
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    camera = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    bpy.context.collection.objects.link(camera)
+    camera.location, camera.rotation_euler = (0.0, -4.0, 1.0), (1.5708, 0.0, 0.0)
+    bpy.context.scene.camera = camera
+    bpy.context.view_layer.objects.active = armature
+    assert ops.render_views(views="RING", resolution=64) == {"FINISHED"}
+    assert ops.render_views(views="CAMERA", resolution=96) == {"FINISHED"}
+    front = bpy.data.images[f"{armature.name} Front"]
+    paint_block(installed, front)
+    snap = snapshot(installed)
+    user_error(monkeypatch, ops.refit_texture, rf"have different resolutions \(.*Camera 96px.*Front 64px.*\): refit "
+                                               rf"them one at a time")
+    assert_unchanged(installed, snap)
+    assert ops.refit_texture(image=front.name, steps=2) == {"FINISHED"}
 
 
 def distance_to(points, vertices):
@@ -539,9 +565,10 @@ def test_extraction_follows_the_pose_and_the_surface_follows_the_armature(ops, i
     # A vertex-coloured (preview) export reads back with its colours, as evaluate and Import read it.
     from core.scan.io import load_scan
 
-    assert ops.export_surface(filepath=str(tmp_path / "preview.glb"), file_format="GLB") == {"FINISHED"}
-    preview = load_scan(tmp_path / "preview.glb", units="m")
-    assert preview.vertex_colors is not None and not any("grey" in note for note in preview.notes)
+    for name, file_format in (("preview.glb", "GLB"), ("preview.obj", "OBJ")):
+        assert ops.export_surface(filepath=str(tmp_path / name), file_format=file_format) == {"FINISHED"}
+        preview = load_scan(tmp_path / name, units="m")
+        assert preview.vertex_colors is not None and not any("grey" in note for note in preview.notes), name
     assert ops.extract(quality="FINAL", voxel_size=0.03, texture_size=128) == {"FINISHED"}  # textured, coarse
     surface = parts(installed, armature).surface
     follows = surface_vertices(installed, surface)
@@ -577,6 +604,19 @@ def test_a_body_blender_does_not_pose_is_refused(ops, installed, monkeypatch):
     body.modifiers[0].show_viewport = False
     user_error(monkeypatch, ops.extract, "is not posed in the viewport", **COARSE)
     body.modifiers[0].show_viewport = True
+    # A collection disabled in viewports (its monitor icon): Blender does not evaluate the body in it.
+    import bpy
+
+    hidden = bpy.data.collections.new("Disabled")
+    bpy.context.scene.collection.children.link(hidden)
+    for collection in body.users_collection:
+        collection.objects.unlink(body)
+    hidden.objects.link(body)
+    hidden.hide_viewport = True
+    user_error(monkeypatch, ops.extract, "a collection it is in is disabled in viewports", **COARSE)
+    hidden.hide_viewport = False
+    assert ops.extract(**COARSE) == {"FINISHED"}
+    before = snapshot(installed)
     body.modifiers.new("Smooth", "SUBSURF")
     user_error(monkeypatch, ops.extract, r"other modifiers on \(Smooth\)", **COARSE)
     body.modifiers.remove(body.modifiers["Smooth"])
@@ -771,6 +811,18 @@ def test_copies_reordered_bodies_and_linked_avatars_are_refused(ops, installed, 
     assert copy.parent == armature
     user_error(monkeypatch, ops.sample, "has 2 body meshes", texture=True)
     bpy.data.objects.remove(copy)
+    # Alt+D on the whole avatar: a second avatar whose body shares the mesh, so its features.
+    for obj in bpy.context.view_layer.objects:
+        obj.select_set(obj in (armature, body))
+    bpy.ops.object.duplicate_move_linked()
+    twin = parts(installed, bpy.context.view_layer.objects.active)
+    assert twin.armature != armature and twin.body.data == body.data
+    before = snapshot(installed)
+    user_error(monkeypatch, ops.sample, r"shares its mesh with 1 other object\(s\) \(a linked duplicate, Alt\+D\)",
+               texture=True)
+    assert_unchanged(installed, before)
+    for obj in (twin.body, twin.armature):
+        bpy.data.objects.remove(obj)
     # Sort Elements (vertex count kept, order not): the rows would pair with other vertices.
     bpy.context.view_layer.objects.active = body
     bpy.ops.object.mode_set(mode="EDIT")

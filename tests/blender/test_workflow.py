@@ -442,8 +442,8 @@ def test_views_of_two_resolutions_are_refitted_one_at_a_time(ops, installed, mon
     front = bpy.data.images[f"{armature.name} Front"]
     paint_block(installed, front)
     snap = snapshot(installed)
-    user_error(monkeypatch, ops.refit_texture, rf"have different resolutions \(.*Camera 96px.*Front 64px.*\): refit "
-                                               rf"them one at a time")
+    user_error(monkeypatch, ops.refit_texture, r"have different resolutions \(.*Camera 96px.*Front 64px.*\): refit "
+                                               r"them one at a time")
     assert_unchanged(installed, snap)
     assert ops.refit_texture(image=front.name, steps=2) == {"FINISHED"}
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import bpy
 
 from .core.body.anny_phenotypes import ANNY_PHENOTYPES
-from .core.defaults import FIT_STEPS, REFIT_STEPS
+from .core.defaults import EXTRACT_PADDING, FIT_STEPS, REFIT_STEPS
 from .registration import register_classes, unregister_classes
 
 
@@ -42,11 +42,34 @@ class AvatarStart:
     seed_texture: bpy.props.IntProperty(name="Texture seed", min=0, description="Seed of the texture sample")
 
 
+class ExtractSettings:
+    """Extraction settings (a mixin: each avatar's, shown in the Output panel, and the Extract
+    operator's, which the panel's button passes on by name, EXTRACT_SETTINGS)."""
+
+    quality: bpy.props.EnumProperty(name="Quality", items=[
+        ("PREVIEW", "Preview", "1 cm voxels and vertex colours: quick"),
+        ("FINAL", "Final", "The engine's default grid (300^3-equivalent), UV atlas and baked texture"),
+    ])
+    voxel_size: bpy.props.FloatProperty(name="Voxel size", default=0.0, min=0.0, max=0.2, unit="LENGTH",
+                                        description="Overrides the quality's grid; 0: the quality's")
+    padding: bpy.props.FloatProperty(name="Padding", default=EXTRACT_PADDING, min=0.0, max=1.0, unit="LENGTH",
+                                     description="Room around the body's bounds for clothing and hair; a surface "
+                                                 "that reaches the grid's border is closed flat there")
+    texture_size: bpy.props.IntProperty(name="Texture size", default=1024, min=64, max=8192,
+                                        description="Final: side of the baked texture in pixels")
+    atlas_faces: bpy.props.IntProperty(name="Atlas faces", default=0, min=0,
+                                       description="Final: decimate to about this many faces before UV atlasing "
+                                                   "(atlasing time grows with it); 0: the engine's default")
+
+
+EXTRACT_SETTINGS = ("quality", "voxel_size", "padding", "texture_size", "atlas_faces")
+
+
 class EDITABLE_HUMANS_PG_new_avatar(AvatarStart, bpy.types.PropertyGroup):
     """Where the next New Avatar starts (the scene's, like its phenotype sliders)."""
 
 
-class EDITABLE_HUMANS_PG_object(AvatarStart, bpy.types.PropertyGroup):
+class EDITABLE_HUMANS_PG_object(AvatarStart, ExtractSettings, bpy.types.PropertyGroup):
     """What an object is to Editable Humans."""
 
     role: bpy.props.EnumProperty(
@@ -93,10 +116,6 @@ class EDITABLE_HUMANS_PG_object(AvatarStart, bpy.types.PropertyGroup):
     refit_only_changed: bpy.props.BoolProperty(name="Only painted areas", default=True,
                                                description="Free only the features under painted pixels; off: "
                                                            "refit to the whole views as they are")
-    quality: bpy.props.EnumProperty(name="Quality", items=[
-        ("PREVIEW", "Preview", "1 cm voxels, vertex colours: quick"),
-        ("FINAL", "Final", "The engine's default grid (300^3-equivalent), UV atlas and baked texture"),
-    ])
 
 
 CLASSES = (EDITABLE_HUMANS_PG_phenotypes, EDITABLE_HUMANS_PG_new_avatar, EDITABLE_HUMANS_PG_object)

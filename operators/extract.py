@@ -8,32 +8,18 @@ from pathlib import Path
 import bpy
 from bpy_extras.io_utils import ExportHelper
 
-from ..core.defaults import EXTRACT_PADDING
+from ..properties import ExtractSettings
 from .base import HardenedOperator, UserError
 from .long_job import LongJobOperator
 
 PREVIEW_VOXEL = 0.01  # metres
 
 
-class EDITABLE_HUMANS_OT_extract(LongJobOperator):
+class EDITABLE_HUMANS_OT_extract(ExtractSettings, LongJobOperator):
     """Extract (or update) the active avatar's textured surface from the body's current pose"""
 
     bl_idname = "editable_humans.extract"
     bl_label = "Extract Surface"
-
-    quality: bpy.props.EnumProperty(name="Quality", items=[
-        ("PREVIEW", "Preview", "1 cm voxels and vertex colours: quick"),
-        ("FINAL", "Final", "The engine's default grid (300^3-equivalent), UV atlas and baked texture"),
-    ])
-    voxel_size: bpy.props.FloatProperty(name="Voxel size", default=0.0, min=0.0, max=0.2, unit="LENGTH",
-                                        description="Overrides the quality's grid; 0: the quality's")
-    padding: bpy.props.FloatProperty(name="Padding", default=EXTRACT_PADDING, min=0.0, max=1.0, unit="LENGTH",
-                                     description="Room around the body's bounds for clothing and hair; a surface "
-                                                 "that reaches the grid's border is closed flat there")
-    texture_size: bpy.props.IntProperty(name="Texture size", default=1024, min=64, max=8192)
-    atlas_faces: bpy.props.IntProperty(name="Atlas faces", default=0, min=0,
-                                       description="Final: decimate to about this many faces before UV atlasing "
-                                                   "(atlasing time grows with it); 0: the engine's default")
 
     def prepare(self, context):
         from .. import avatars, blender_data, engine
@@ -92,7 +78,7 @@ class EDITABLE_HUMANS_OT_extract(LongJobOperator):
             self.report({"INFO"}, f"Extracted '{surface.name}': {len(mesh.vertices)} vertices, {len(mesh.faces)} faces")
             if mesh.capped_at_border:
                 self.report({"WARNING"}, f"'{surface.name}' reaches the edge of the extraction grid and is cut flat "
-                                         f"there: extract again with more Padding (now {self.padding:.2f} m)")
+                                         f"there: extract again with more Padding (Output > Options, now {self.padding:.2f} m)")
 
         return steps(), apply
 

@@ -3,6 +3,7 @@ sections for the active avatar (state lives on its objects; the panel only shows
 import bpy
 
 from ..core.body.anny_phenotypes import ANNY_PHENOTYPES
+from ..properties import EXTRACT_SETTINGS
 
 
 def _draw_job(layout) -> bool:
@@ -144,9 +145,15 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
         header.label(text="Output", icon="OUTPUT")
         if body:
             body.prop(settings, "quality", expand=True)
+            options_header, options = body.panel("editable_humans_output_options", default_closed=True)
+            options_header.label(text="Options")
+            if options:
+                for name in EXTRACT_SETTINGS[1:]:
+                    options.prop(settings, name)
             operator = body.operator("editable_humans.extract", icon="MESH_MONKEY",
                                      text="Update Surface" if avatar.surface else "Extract Surface")
-            operator.quality = settings.quality
+            for name in EXTRACT_SETTINGS:
+                setattr(operator, name, getattr(settings, name))
             row = body.row(align=True)
             row.enabled = avatar.surface is not None
             row.operator("editable_humans.export_surface", text="glTF").file_format = "GLB"

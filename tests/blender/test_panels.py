@@ -88,6 +88,14 @@ def test_main_panel_without_and_with_an_avatar(scene, checkpoint, installed):
                    "editable_humans.import_scan", "object.posemode_toggle", "editable_humans.export_surface"):
         assert idname in drawn["operators"]
     assert {"swap_source", "swap_group", "vertex_groups", "quality", "scan_path"} <= set(drawn["props"])
+    # The Output panel's Options reach Extract (the grid-edge warning sends the user to Padding there).
+    settings = bpy.context.view_layer.objects.active.editable_humans
+    settings.quality, settings.padding, settings.voxel_size, settings.texture_size = "FINAL", 0.25, 0.02, 512
+    drawn = draw(bpy.types.EDITABLE_HUMANS_PT_main)
+    assert {"voxel_size", "padding", "texture_size", "atlas_faces"} <= set(drawn["props"])
+    (extract,) = [values for idname, _, values in drawn["buttons"] if idname == "editable_humans.extract"]
+    assert extract == {"quality": "FINAL", "voxel_size": pytest.approx(0.02), "padding": pytest.approx(0.25),
+                       "texture_size": 512, "atlas_faces": 0}
     assert any("features stored" in label for label in drawn["labels"])
 
 

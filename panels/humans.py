@@ -72,19 +72,25 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
         from .. import blender_data
 
         has_features = blender_data.has_codebook(avatar.body, "geometry")
+        complete = has_features and blender_data.has_codebook(avatar.body, "texture")
         header, body = column.panel("editable_humans_avatar")
         header.label(text=f"Avatar: {avatar.armature.name}", icon="OUTLINER_OB_ARMATURE")
         if body:
             body.label(text=f"{avatar.kind} body, {len(avatar.body.data.vertices)} vertices, "
                             f"{'features stored' if has_features else 'no features yet'}")
-            row = body.row(align=True)
-            row.prop(settings, "seed_geometry", text="Geometry")
-            operator = row.operator("editable_humans.sample", text="", icon="FILE_REFRESH")
-            operator.geometry, operator.texture, operator.seed_geometry = True, False, settings.seed_geometry
-            row = body.row(align=True)
-            row.prop(settings, "seed_texture", text="Texture")
-            operator = row.operator("editable_humans.sample", text="", icon="FILE_REFRESH")
-            operator.geometry, operator.texture, operator.seed_texture = False, True, settings.seed_texture
+            # One kind alone can be sampled once both exist (Body Only has neither): until then, both at once.
+            for kind, seed in (("geometry", "seed_geometry"), ("texture", "seed_texture")):
+                row = body.row(align=True)
+                row.prop(settings, seed, text=kind.capitalize())
+                if complete:
+                    operator = row.operator("editable_humans.sample", text="", icon="FILE_REFRESH")
+                    operator.geometry, operator.texture = kind == "geometry", kind == "texture"
+                    setattr(operator, seed, getattr(settings, seed))
+            if not complete:
+                operator = body.operator("editable_humans.sample", text="Sample Geometry and Texture",
+                                         icon="FILE_REFRESH")
+                operator.geometry, operator.texture = True, True
+                operator.seed_geometry, operator.seed_texture = settings.seed_geometry, settings.seed_texture
 
         header, body = column.panel("editable_humans_fit", default_closed=True)
         header.label(text="Fit", icon="MOD_SHRINKWRAP")

@@ -99,6 +99,22 @@ def test_main_panel_without_and_with_an_avatar(scene, checkpoint, installed):
     assert any("features stored" in label for label in drawn["labels"])
 
 
+def test_a_body_only_avatar_samples_both_kinds_first(scene, checkpoint, installed):
+    """Sampling one kind keeps the other, which a Body Only avatar does not have yet: its panel
+    offers both at once, then one at a time."""
+    assert bpy.ops.editable_humans.add_body() == {"FINISHED"}
+    drawn = draw(bpy.types.EDITABLE_HUMANS_PT_main)
+    samples = {text: values for idname, text, values in drawn["buttons"] if idname == "editable_humans.sample"}
+    assert samples == {"Sample Geometry and Texture": {"geometry": True, "texture": True, "seed_geometry": 0,
+                                                       "seed_texture": 0}}
+    assert bpy.ops.editable_humans.sample(**samples["Sample Geometry and Texture"]) == {"FINISHED"}
+    drawn = draw(bpy.types.EDITABLE_HUMANS_PT_main)
+    samples = [values for idname, _, values in drawn["buttons"] if idname == "editable_humans.sample"]
+    assert samples == [{"geometry": True, "texture": False, "seed_geometry": 0},
+                       {"geometry": False, "texture": True, "seed_texture": 0}]
+    assert bpy.ops.editable_humans.sample(**samples[1]) == {"FINISHED"}
+
+
 def test_body_in_edit_mode_panel_and_a_job_result(avatar, installed):
     """Edit Mode on the body (where swaps are selected): the panel draws in full, and a long
     job ending then still stores its features and leaves the user editing."""

@@ -26,6 +26,11 @@ class ScanRecord:
     body_mesh: Path | None
     body_params: Path | None
 
+    @property
+    def name(self) -> str:
+        """subject/frame, as training and evaluation name the scan."""
+        return f"{self.subject}/{self.frame}"
+
     def load(self, units: str = "auto") -> tuple[Scan, RegisteredBody | None]:
         """The scan (engine frame) and its registered body, converted the same way. The files are
         Y up unless the registration says otherwise (`python -m core register --up z`). With an

@@ -40,12 +40,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget-mb", type=float, help=f"ground-truth cache size per scan in MiB (default {GROUND_TRUTH_MB})")
 
 
+MAX_BUDGET_MB = 4096
+
+
 def run(args: argparse.Namespace) -> int:
     from ..body import load_body
     from ..progress import run_steps
     from .data import load_training_scans, training_records
-    from .trainer import (MIN_SUBJECTS_2D, STATE_FILE, Trainer, TrainingDiverged, init_distributed,
-                          launched_world_size, planned_steps, resume_path, resumed_config_changes)
+    from .trainer import (MIN_SUBJECTS_2D, MODEL_FILE, STATE_FILE, Trainer, TrainingDiverged, check_resumed_scans,
+                          init_distributed, launched_world_size, planned_steps, resume_path, resumed_config_changes)
 
     # Every option is checked before the scans load (minutes) and training starts (hours).
     device = process_device(parse_device(args.device))
@@ -56,8 +59,9 @@ def run(args: argparse.Namespace) -> int:
     if args.steps is None and config.epochs < 1:
         raise ValueError("epochs is 0 (set by --epochs or --config): nothing would be trained; give --epochs or "
                          "--steps of 1 or more")
-    if args.budget_mb is not None and not args.budget_mb > 0:
-        raise ValueError(f"--budget-mb must be > 0 (MiB of ground truth per scan), got {args.budget_mb}")
+    if args.budget_mb is not None and not 0 < args.budget_mb <= MAX_BUDGET_MB:
+        raise ValueError(f"--budget-mb must be above 0 and at most {MAX_BUDGET_MB} (MiB of ground truth per scan, all "
+                         f"held in memory), got {args.budget_mb}")
     world = launched_world_size()
     if world > config.batch_size:
         raise ValueError(f"batch_size {config.batch_size} is global, split over the {world} processes torchrun "
@@ -77,7 +81,12 @@ def run(args: argparse.Namespace) -> int:
     elif (args.out / STATE_FILE).exists():
         raise ValueError(f"--out {args.out} already holds a run ({STATE_FILE}): pass --resume to continue it, "
                          f"or choose another --out")
-    training_records(args.data)  # a missing or scan-less --data is refused before --out is created
+    elif (args.out / MODEL_FILE).exists():  # a model kept without its run state: a new run would replace it
+        raise ValueError(f"--out {args.out} already holds a model ({MODEL_FILE}) but no {STATE_FILE} to resume: "
+                         f"choose another --out, or move the model away first")
+    records = training_records(args.data)  # a missing or scan-less --data is refused before --out is created
+    if args.resume:  # before the scans load and sample (minutes)
+        check_resumed_scans(state["scans"], [record.name for record in records])
     prepare_output(args.out, "--out", folder=True)
     distributed = init_distributed(device)
     say = print if distributed.is_main else (lambda *a, **k: None)

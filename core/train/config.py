@@ -75,6 +75,8 @@ class TrainConfig:
             value = getattr(self, name)
             if value is not None and not value >= low:
                 raise ValueError(f"{name} must be >= {low}, got {value} {_source(name)}")
+            if value == float("inf"):  # JSON's Infinity: an infinite rate or weight trains NaN weights
+                raise ValueError(f"{name} must be finite, got {value} {_source(name)}")
         if self.patch_size < 8 or self.patch_size & (self.patch_size - 1):
             raise ValueError(f"patch_size must be a power of two >= 8, got {self.patch_size} {_source('patch_size')}")
         if self.patch_size > self.render_resolution:

@@ -40,7 +40,7 @@ def load_training_scans(data_dir: str | Path, body, cache_dir: str | Path | None
         if registered is None:
             raise unregistered_scan_error(record.scan_path)
         vertices = registered.posed_vertices(body)
-        name = f"{record.subject}/{record.frame}"
+        name = record.name
         sampling = cached_ground_truth_steps(scan, vertices, body.faces, budget_bytes=int(budget_mb * 2**20),
                                              cache_dir=cache_dir)  # yields nothing on a cache hit
         truth = yield from relabelled(sampling, lambda p: Progress(number, len(records), f"{name}: {p.message}",

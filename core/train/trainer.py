@@ -13,6 +13,8 @@ all); the running mean of the path lengths is the ranks' mean, the same on every
 """
 from __future__ import annotations
 
+import functools
+import hashlib
 import logging
 import math
 import os
@@ -242,9 +244,8 @@ class Trainer:
         if self.skipped_in_a_row >= MAX_SKIPPED_IN_A_ROW:
             raise TrainingDiverged(
                 f"Training diverged: {self.skipped_in_a_row} updates in a row had a non-finite loss or gradients "
-                f"(steps {self.step - self.skipped_in_a_row + 1}-{self.step}). The last saved state is "
-                f"{self.out_dir / STATE_FILE}; resume from it with lower learning rates (lr_decoder, "
-                "lr_codebook in a --config file) or check the data")
+                f"(steps {self.step - self.skipped_in_a_row + 1}-{self.step}). {self._diverged_restart()} "
+                "with lower learning rates (lr_decoder, lr_codebook in a --config file) or check the data")
         totals["loss"] = totals["sdf"] * self.config.w_sdf + totals["normal"] * self.config.w_normal \
             + totals["rgb"] * self.config.w_rgb + totals["reg"] * self.config.w_reg
         return totals
@@ -445,17 +446,28 @@ class Trainer:
             "path_length": self.path_length.state_dict(),
             "history": self.history,
             "scans": [s.name for s in self.scans],
+            "scan_digests": self.scan_digests,
         }
 
+    @functools.cached_property
+    def scan_digests(self) -> list[str]:
+        """A hash of each scan's training samples and body: what a resumed run must train on again."""
+        return [hashlib.sha256(b"".join(t.detach().cpu().numpy().tobytes() for t in
+                                        (s.points, s.sdf, s.rgb, s.normal, s.body_vertices))).hexdigest()[:16]
+                for s in self.scans]
+
     def load_state_dict(self, state: dict) -> None:
-        """Continue a saved run with this trainer's config (ValueError if it changes SHAPE_OPTIONS)."""
+        """Continue a saved run with this trainer's config (ValueError if it changes SHAPE_OPTIONS)
+        on the same scans and samples (ValueError otherwise)."""
         resumed_config_changes(state.get("config", {}), self.config)
-        names = [s.name for s in self.scans]
-        if state["scans"] != names:
-            raise ValueError(
-                f"The run was trained on scans {state['scans'][:3]}... but --data gives {names[:3]}...: "
-                f"resume with the same data folder"
-            )
+        check_resumed_scans(state["scans"], [s.name for s in self.scans])
+        saved = state.get("scan_digests")  # states saved before 2026-12-21 have none
+        changed = [s.name for s, a, b in zip(self.scans, saved or self.scan_digests, self.scan_digests) if a != b]
+        if changed:
+            more = f" and {len(changed) - 1} more" if len(changed) > 1 else ""
+            raise ValueError(f"--resume: the training samples of {changed[0]}{more} differ from the saved run's (another "
+                             f"scan or registered body under the same name, or another --budget-mb): resume with the "
+                             f"data folder and --budget-mb the run was started with, or start a new run")
         self.step = int(state["step"])
         self.sdf_decoder.load_state_dict(state["sdf"])
         self.rgb_decoder.load_state_dict(state["rgb"])
@@ -471,6 +483,12 @@ class Trainer:
                 group["betas"] = self.config.betas
         self.path_length.load_state_dict(state["path_length"])
         self.history = list(state["history"])
+
+    def _diverged_restart(self) -> str:
+        state = self.out_dir / STATE_FILE
+        if state.exists():
+            return f"The last saved state is {state}; resume from it"
+        return f"No state was saved yet (every {self.config.checkpoint_every} steps): start again"
 
     def save(self) -> Path:
         """The training state (for --resume) and the model checkpoint, both written atomically."""
@@ -509,6 +527,13 @@ def _box_interval(origins, directions, low, high) -> tuple[torch.Tensor, torch.T
     near = torch.minimum(t0, t1).max(dim=1).values.clamp_min(0.0)
     far = torch.maximum(t0, t1).min(dim=1).values
     return near, torch.maximum(far, near)
+
+
+def check_resumed_scans(saved: list[str], names: list[str]) -> None:
+    """A ValueError unless --data gives the scans (by name, in order) a resumed run was saved with."""
+    if saved != names:
+        raise ValueError(f"--resume: the run was trained on scans {saved[:3]}... but --data gives {names[:3]}...: "
+                         f"resume with the same data folder")
 
 
 def resumed_config_changes(saved: dict, config: TrainConfig) -> list[str]:

@@ -254,7 +254,7 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
         frames = by_subject[subject]
         scan, registered = frames[0].load()
         body_vertices = registered.posed_vertices(body)
-        name = f"{subject}/{frames[0].frame}"
+        name = frames[0].name
         geometry, texture, fit_seconds = timed_fit(checkpoint, body, scan, body_vertices, fit_options or FitOptions(),
                                                    _stage_reporter(report, name, "fit"))
         avatar = NeuralAvatar(torch.as_tensor(body_vertices, dtype=torch.float32), body.query_faces(), geometry, texture,
@@ -268,7 +268,7 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
             target_scan, target_registered = frames[1].load()
             reposed = score_reposed(avatar, target_scan, target_registered.posed_vertices(body), extract, points,
                                     _stage_reporter(report, name, f"extraction reposed to {frames[1].frame}"))
-            results.append(ScanResult(f"{subject}/{frames[1].frame}", "ours, reposed", reposed))
+            results.append(ScanResult(frames[1].name, "ours, reposed", reposed))
             log(f"  reposed to {frames[1].frame}: {_short(reposed)}")
     return results
 

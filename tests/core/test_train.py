@@ -143,8 +143,9 @@ def test_updates_with_non_finite_gradients_are_skipped(scans, anny, tmp_path):
     assert all(torch.isfinite(w).all() for w in weights(trainer))
     stuck = Trainer([broken], anny, config, tmp_path / "stuck")
     initial = weights(stuck)
-    with pytest.raises(TrainingDiverged, match=f"{MAX_SKIPPED_IN_A_ROW} updates in a row"):
-        run_steps(stuck.run(50))
+    with pytest.raises(TrainingDiverged, match=f"{MAX_SKIPPED_IN_A_ROW} updates in a row.* No state was saved yet "
+                                               r"\(every \d+ steps\): start again with lower learning rates"):
+        run_steps(stuck.run(50))  # before the first save: there is no state to resume from
     assert stuck.step == MAX_SKIPPED_IN_A_ROW
     assert all(torch.equal(a, b) for a, b in zip(initial, weights(stuck)))
 

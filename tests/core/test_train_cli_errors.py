@@ -81,6 +81,7 @@ def test_the_resume_file_is_checked_before_the_scans_load(tmp_path, capsys, refu
     ({"w_sdf": -1}, "w_sdf must be >= 0.0, got -1 (set by --config)"),
     ({"render_resolution": 8}, "render_resolution must be >= 32, got 8"),
     ({"w_rgb": float("nan")}, "w_rgb must be >= 0.0, got nan"),
+    ({"lr_decoder": float("inf")}, "lr_decoder must be finite, got inf (set by --config)"),  # JSON's Infinity
     # Adam would refuse these only after the scans load, naming no option.
     ({"lr_decoder": -1}, "lr_decoder must be >= 0.0, got -1 (set by --config)"),
     ({"lr_discriminator": float("nan")}, "lr_discriminator must be >= 0.0, got nan"),
@@ -114,8 +115,8 @@ def test_steps_epochs_and_budget_must_be_positive(tmp_path, capsys, refuse_loadi
         assert f"--steps must be >= 1 (the total, resumed steps included), got {steps}" in train_error(
             capsys, tmp_path, "--steps", steps)
     assert "nothing would be trained" in train_error(capsys, tmp_path, "--epochs", "0")
-    for budget in ("0", "-1", "nan"):
-        assert "--budget-mb must be > 0" in train_error(capsys, tmp_path, "--budget-mb", budget)
+    for budget in ("0", "-1", "nan", "inf", "1e9"):
+        assert "--budget-mb must be above 0 and at most 4096" in train_error(capsys, tmp_path, "--budget-mb", budget)
     assert not (tmp_path / "run").exists()
 
 
@@ -129,6 +130,15 @@ def test_an_existing_run_is_not_overwritten_without_resume(tmp_path, capsys, ref
            f"--out" in message
     assert sorted(p.name for p in run.iterdir()) == ["log.csv", "train_state.pt"]
     assert (run / "train_state.pt").read_bytes() == b"a run's state"
+
+
+def test_a_kept_model_is_not_overwritten_by_a_new_run(synth_dir, tmp_path, capsys, refuse_loading):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "model.safetensors").write_bytes(b"a model worth keeping")
+    assert f"--out {run} already holds a model (model.safetensors) but no train_state.pt to resume" in train_error(
+        capsys, tmp_path, data=synth_dir)
+    assert (run / "model.safetensors").read_bytes() == b"a model worth keeping"
 
 
 def test_an_unwritable_out_is_refused_before_the_scans_load(synth_dir, tmp_path, capsys, refuse_loading):
@@ -200,6 +210,28 @@ def test_a_resume_with_another_patch_size_is_refused_before_the_scans_load(saved
     path.write_text('{"patch_size": 16}')
     message = train_error(capsys, tmp_path, "--resume", *SMALL, "--steps", "2", "--config", str(path))
     assert "--resume: the run was saved with patch_size 32, this one has 16" in message
+
+
+def test_a_resume_on_other_data_is_refused(saved_run, synth_dir, tmp_path, capsys, refuse_loading):
+    """Other scan names: before the scans load. The same names with other samples (another
+    --budget-mb, or another dataset of the same layout): once they are loaded."""
+    resumable(saved_run, tmp_path)
+    other = tmp_path / "other"
+    shutil.copytree(synth_dir / "0000", other / "0007")
+    assert "--resume: the run was trained on scans ['0000/mesh-f00000', '0000/mesh-f00001']... but --data gives " \
+           "['0007/mesh-f00000', '0007/mesh-f00001']...: resume with the same data folder" in train_error(
+               capsys, tmp_path, "--resume", *SMALL, "--steps", "2", data=other)
+
+
+def test_a_resume_with_another_budget_is_refused(saved_run, synth_dir, tmp_path, capsys):
+    run = resumable(saved_run, tmp_path)
+    saved = (run / "train_state.pt").read_bytes()
+    assert main(["train", "--data", str(synth_dir), "--out", str(run), "--resume", *SMALL[:-1], "2", "--steps", "2"]) == 2
+    error = capsys.readouterr().err.strip().splitlines()[-1]
+    assert error == ("error: --resume: the training samples of 0000/mesh-f00000 and 1 more differ from the saved "
+                     "run's (another scan or registered body under the same name, or another --budget-mb): resume "
+                     "with the data folder and --budget-mb the run was started with, or start a new run")
+    assert (run / "train_state.pt").read_bytes() == saved
 
 
 def test_a_resume_with_changed_options_names_them(saved_run, synth_dir, tmp_path, capsys):

@@ -237,7 +237,7 @@ def load_checkpoint(path: str | os.PathLike, body=None) -> Checkpoint:
         config = DecoderConfig.from_dict(json.loads(metadata["config"]))
         identity = BodyIdentity(**json.loads(metadata["body"]))
         dictionary = Dictionary(tensors.pop("dictionary.geometry"), tensors.pop("dictionary.texture"))
-    except (KeyError, TypeError, ValueError) as error:
+    except (KeyError, TypeError, ValueError, RuntimeError) as error:  # RuntimeError: a scale of the wrong shape
         raise CheckpointError(f"{path} has incomplete or invalid metadata or tensors: {error!r}") from error
 
     def take(prefix: str) -> dict[str, torch.Tensor]:

@@ -51,6 +51,12 @@ class DecoderConfig:
     codebook_std: float = 0.1  # codebooks start as N(0, std^2)
 
     def __post_init__(self) -> None:
+        for field in fields(self):  # a checkpoint's json may hold 128.0 or "128", which torch fails on later
+            value = getattr(self, field.name)
+            kinds = (int, float) if field.type in ("float", float) else (int,)
+            if isinstance(value, bool) or not isinstance(value, kinds):
+                raise ValueError(f"DecoderConfig.{field.name} must be {'a number' if float in kinds else 'an integer'}, "
+                                 f"got {value!r}")
         for name in ("feature_dim", "hidden_dim", "num_layers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DecoderConfig.{name} must be >= 1, got {getattr(self, name)}")

@@ -26,6 +26,10 @@ def _decoder_shape(state: dict, name: str, source: Path) -> dict:
     missing = [key for key in required if key not in state]
     if missing:
         raise CheckpointError(f"{source}['{name}'] lacks {missing}; is this an official editable-humans checkpoint?")
+    tensors = [key for key in required if not isinstance(state[key], torch.Tensor)]
+    if tensors:
+        raise CheckpointError(f"{source}['{name}']: {tensors} are not tensors; is this an official editable-humans "
+                              f"checkpoint?")
     bands = state["embedder.bands"].double()
     expected = 2.0 ** torch.linspace(0.0, len(bands) - 1, len(bands), dtype=torch.float64)
     if not torch.allclose(bands, expected):

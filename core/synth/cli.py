@@ -13,6 +13,7 @@ MIN_FACES = 1000  # fewer cannot hold a person's shape (decimating to a handful 
 # Coarser grids lose the hands and leave the body outside the scan: of subject 3000's skin 1 % is
 # outside at 0.01 m, 17 % (31 % of the hands) at 0.02 m; at 0.3 m the "person" is 24 faces.
 MAX_SPACING = 0.01
+MAX_TEXTURE = 8192  # a 3-byte texel image of 8192^2 is 200 MB; 4x that per doubling
 
 
 def add_arguments(parser) -> None:
@@ -44,8 +45,8 @@ def run(args) -> int:
         raise ValueError(f"--seed must be 0 or more, not {args.seed}")
     if args.faces < MIN_FACES:
         raise ValueError(f"--faces must be at least {MIN_FACES} triangles per scan, not {args.faces} (default 40000)")
-    if args.texture < 1:
-        raise ValueError(f"--texture must be a size of at least 1 pixel, not {args.texture} (default 2048)")
+    if not 1 <= args.texture <= MAX_TEXTURE:  # 1,000,000 ran out of memory after the first scan's meshing
+        raise ValueError(f"--texture must be a size of 1 to {MAX_TEXTURE} pixels, not {args.texture} (default 2048)")
     if not args.spacing > 0:  # also refuses nan
         raise ValueError(f"--spacing must be a positive grid spacing in metres, not {args.spacing:g} (default 0.006)")
     if args.spacing > MAX_SPACING:

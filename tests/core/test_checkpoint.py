@@ -1,6 +1,7 @@
 """Checkpoint round trip, refusals, corrupt files, and the official `.pth` import against the
 official forward pass written out from the paper/config facts."""
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -105,6 +106,13 @@ def test_a_body_identity_with_a_string_count_is_refused_naming_the_field(tmp_pat
     save_file(tensors, str(path), metadata=metadata)
     with pytest.raises(CheckpointError, match="is inconsistent: the body identity's vertex_count is '80' \\(str\\), not int"):
         load_checkpoint(path)
+    # A config of another tool's types: refused on loading, not in torch when the decoders are built.
+    for field, value, message in (("hidden_dim", 128.0, "DecoderConfig.hidden_dim must be an integer, got 128.0"),
+                                  ("codebook_std", "0.1", "DecoderConfig.codebook_std must be a number, got '0.1'")):
+        config = json.loads(metadata["config"])
+        save_file(tensors, str(path), metadata={**metadata, "config": json.dumps({**config, field: value})})
+        with pytest.raises(CheckpointError, match=message):
+            load_checkpoint(path)
 
 
 def test_other_topology_is_refused(tmp_path, anny_checkpoint):
@@ -356,6 +364,11 @@ def test_import_official_command_writes_a_checkpoint_that_predicts_like_the_impo
         error = capsys.readouterr().err
         assert error.startswith("error: ") and message in error, (argv, error)
     assert not (tmp_path / "x.safetensors").exists() and not (tmp_path / "x.pth").exists()
+    state = torch.load(tmp_path / "official.pth")
+    state["sdf"]["embedder.bands"] = "2, 4, 8"  # a hand-made file
+    torch.save(state, tmp_path / "strings.pth")
+    with pytest.raises(CheckpointError, match=r"\['sdf'\]: \['embedder.bands'\] are not tensors"):
+        import_official(tmp_path / "strings.pth", body)
 
 
 def test_an_official_pth_given_as_a_checkpoint_points_at_import_official(tmp_path):

@@ -1,7 +1,10 @@
 """The compact (int8) checkpoint the shipped model uses: 4x smaller, values within 0.5% of each row's range."""
+import pytest
 import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
 
-from core.checkpoint import load_checkpoint, save_checkpoint, Checkpoint
+from core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, Checkpoint
 from core.model import Dictionary, rgb_decoder, sdf_decoder
 from core.train.pca import fit_pca
 
@@ -26,6 +29,14 @@ def test_compact_round_trip(anny, tmp_path):
     assert torch.equal(loaded.subject_vertices, bodies)  # bodies stay float32 (int8 moved vertices by mm)
     for key, value in checkpoint.sdf_state.items():
         assert torch.equal(loaded.sdf_state[key], value)  # decoders stay exact
+    # A compact file whose scale does not fit its values (another tool's or a damaged one) is refused.
+    with safe_open(str(small), framework="pt") as handle:
+        metadata, tensors = handle.metadata(), {key: handle.get_tensor(key) for key in handle.keys()}
+    scale = next(key for key in tensors if key.endswith("dictionary.geometry") and key != "dictionary.geometry")
+    tensors[scale] = tensors[scale][:, :2].contiguous()
+    save_file(tensors, str(small), metadata=metadata)
+    with pytest.raises(CheckpointError, match="has incomplete or invalid metadata or tensors: RuntimeError"):
+        load_checkpoint(small, anny)
 
 
 def test_compact_keeps_the_sign_of_tiny_rows_and_refuses_what_it_cannot_hold():

@@ -157,6 +157,12 @@ class UnregisteredScanError(ValueError):
     """A scan with no registered body found beside it (Import Scan can register it then)."""
 
 
+def unregistered_scans_error(scan_paths: list[Path]) -> UnregisteredScanError:
+    """unregistered_scan_error for the first of several scans, counting the others."""
+    more = f"{len(scan_paths) - 1} more scan(s) lack one too" if len(scan_paths) > 1 else ""
+    return unregistered_scan_error(scan_paths[0], more)
+
+
 def unregistered_scan_error(scan_path: Path, detail: str = "") -> UnregisteredScanError:
     """The error for a scan without a registered body, with the command that makes one."""
     return UnregisteredScanError(f"{scan_path} has no registered body: register it first (python -m core register "

@@ -10,17 +10,21 @@ import torch
 from ..defaults import GROUND_TRUTH_MB
 from ..groundtruth import cached_ground_truth_steps
 from ..progress import Progress, Steps, relabelled
-from ..scan.layouts import open_dataset, unregistered_scan_error
+from ..scan.layouts import open_dataset, unregistered_scan_error, unregistered_scans_error
 from .render import render_mesh_views, ring_cameras
 from .trainer import MIN_SUBJECTS_2D, TrainingScan
 
 
 def training_records(data_dir: str | Path) -> list:
-    """The scan records of `data_dir`; a missing folder or one without scans is refused."""
+    """The scan records of `data_dir`; a missing folder, one without scans or with a scan that has
+    no registered body is refused (before any scan loads and samples)."""
     records = list(open_dataset(data_dir).records())
     if not records:
         raise ValueError(f"No scans found in {data_dir}: expected <subject>/mesh-fXXXXX.obj "
                          f"(CustomHumans) or <subject>/<subject>.obj (THuman2.0)")
+    unregistered = [r.scan_path for r in records if r.body_mesh is None and r.body_params is None]
+    if unregistered:
+        raise unregistered_scans_error(unregistered)
     return records
 
 

@@ -226,7 +226,7 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
     each subject's metrics, `report` the progress of each subject's stages (minutes each)."""
     from ..body import load_body
     from ..checkpoint import load_checkpoint
-    from ..scan.layouts import open_dataset, unregistered_scan_error
+    from ..scan.layouts import open_dataset, unregistered_scans_error
     from .extract import ExtractOptions, make_grid
     from .fit import FitOptions
     from ..model import NeuralAvatar
@@ -241,8 +241,7 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
     unregistered = [r.scan_path for subject in subjects for r in by_subject[subject][:2]
                     if r.body_mesh is None and r.body_params is None]
     if unregistered:
-        more = f"{len(unregistered) - 1} more scan(s) lack one too" if len(unregistered) > 1 else ""
-        raise unregistered_scan_error(unregistered[0], more)
+        raise unregistered_scans_error(unregistered)
     body = load_body("anny")
     if resolution_voxel is not None:  # a voxel far too fine (mm for m) is refused before the first fit
         make_grid(body.rest().vertices, voxel_size=resolution_voxel)

@@ -132,6 +132,17 @@ def test_an_existing_run_is_not_overwritten_without_resume(tmp_path, capsys, ref
     assert (run / "train_state.pt").read_bytes() == b"a run's state"
 
 
+def test_an_unregistered_scan_is_refused_before_any_scan_loads(synth_dir, tmp_path, capsys, refuse_loading):
+    data = tmp_path / "data"
+    shutil.copytree(synth_dir, data)
+    for suffix in (".json", "_smpl.obj", "_smpl.json"):
+        (data / "0000" / f"mesh-f00001{suffix}").unlink(missing_ok=True)
+    message = train_error(capsys, tmp_path, data=data)
+    assert f"{data / '0000' / 'mesh-f00001.obj'} has no registered body: register it first (python -m core " \
+           f"register --scan" in message
+    assert not (tmp_path / "run").exists()
+
+
 def test_a_kept_model_is_not_overwritten_by_a_new_run(synth_dir, tmp_path, capsys, refuse_loading):
     run = tmp_path / "run"
     run.mkdir()

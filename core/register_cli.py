@@ -1,5 +1,5 @@
 """`python -m core register --scan S --out BODY.obj`: register the body model to a raw scan and
-write it beside the scan (core/register_files.py)."""
+write the posed body to --out, its parameters beside it (core/register_files.py)."""
 from __future__ import annotations
 
 import json

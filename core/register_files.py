@@ -2,7 +2,7 @@
 scan, read like every scan (core/scan/io.py: file up axis, units detected), is registered in the
 engine frame (Z up, metres), and the posed body is written back in the scan file's own convention and
 units, so that it overlays the scan like CustomHumans' `*_smpl.obj`; the parameters go beside it
-(`BODY.json`, schema in docs/ARCHITECTURE.md, "Registration")."""
+(`BODY.json`, schema in docs/ARCHITECTURE.md, "Registering the body to a raw scan")."""
 from __future__ import annotations
 
 import json

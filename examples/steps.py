@@ -46,7 +46,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--everywhere", action="store_true", help="refit: to the whole views, not only painted areas")
     args = parser.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else None)
     if args.step == "fit" and args.scan is None:
-        parser.error("fit needs --scan SCAN (a scan with its registered body beside it)")
+        parser.error("fit needs --scan SCAN (a scan, registered first when it has no registered body beside it)")
     if args.step == "swap" and args.source is None:
         parser.error("swap needs --source S (the armature name of the avatar to copy from)")
     if not args.save.resolve().parent.is_dir():

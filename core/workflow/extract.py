@@ -4,7 +4,7 @@ the SDF around the posed body, coloured by the RGB decoder, UV-atlased and baked
 Narrow band, coarse to fine: the grid has (n - 1) divisible by 2^levels on each axis. The
 coarsest lattice (every 2^levels-th point) is evaluated in full. Each finer level predicts its
 points by trilinear interpolation of the level above and evaluates only those whose prediction
-is within `band` cell sizes of zero; then, until nothing changes, every cell whose corners change
+is within 2 `band` cell sizes of zero; then, until nothing changes, every cell whose corners change
 sign but are not all evaluated gets its corners evaluated (the surface moved off the prediction):
 one pass over the level's grid finds them, after it only cells touching the points just evaluated
 are looked at.

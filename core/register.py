@@ -302,7 +302,7 @@ def _check_scan(vertices: np.ndarray, faces: np.ndarray, units: str, notes: list
                          "scaled to metres")
     if units not in UNIT_SCALE:
         raise ValueError(f"units must be 'auto' or one of {list(UNIT_SCALE)}, not {units!r}")
-    extent = float(np.ptp(used, axis=0).max()) * UNIT_SCALE[units]
+    extent = float(robust_extents(used).max()) * UNIT_SCALE[units]  # a floater far off does not count, as in the loader
     if not PERSON_SIZE[0] <= extent <= PERSON_SIZE[1]:
         raise RegistrationError(
             f"the scan is {extent:.3g} m across in {units}: not the size of one standing person "

@@ -109,6 +109,18 @@ def test_refuses_two_people(body, walking, offset):
         register(pair, np.concatenate([faces, faces + len(vertices)]), body)
 
 
+def test_a_floater_does_not_make_the_scan_too_large(walking):
+    # Raw scans often hold a stray triangle far off: the size check ignores it, as the loader's units check does.
+    from core.register import _check_scan
+
+    vertices, faces, _ = walking
+    top = vertices[:, 2].max() + 1.0
+    floater = np.array([[0.0, 0.0, top], [0.01, 0.0, top], [0.0, 0.01, top]])
+    assert np.ptp(np.concatenate([vertices, floater]), axis=0).max() > 2.6  # over PERSON_SIZE's upper end
+    with_floater = np.concatenate([faces, [[len(vertices), len(vertices) + 1, len(vertices) + 2]]])
+    assert _check_scan(np.concatenate([vertices, floater]), with_floater, "auto", []) == 1.0
+
+
 def test_a_separate_garment_over_the_body_is_one_person(body, walking):
     # A multi-object file (body + jacket) is merged by load_scan into separate connected pieces:
     # here the scan's trunk and arms again, 2 cm outside, as a shell of its own (42% of the area).

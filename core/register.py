@@ -70,6 +70,18 @@ class RegistrationError(ValueError):
     """The scan cannot be registered (not a person, several people, unknown units, ...)."""
 
 
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def finite_point(value, what: str) -> np.ndarray:
+    """(3,) float64 from a json list of 3 finite numbers; a ValueError naming `what` otherwise."""
+    if not isinstance(value, (list, tuple)) or len(value) != 3 or not all(_is_number(c) for c in value) \
+            or not np.isfinite(value).all():
+        raise ValueError(f"{what} must be a list of 3 finite numbers, got {value!r}")
+    return np.asarray(value, np.float64)
+
+
 @dataclass
 class RegisterOptions:
     init_pose: str = "auto"  # "auto" (tries A- and T-pose), "apose", "tpose", "params"
@@ -132,15 +144,21 @@ class Registration:
         if params["model"] != body.kind:
             raise ValueError(f"the parameters are for a '{params['model']}' body, not {body.kind}: pass "
                              f"--body {params['model']}, or start from {body.kind} parameters")
-        pose = params.get("pose", {})
+        pose, shape = params.get("pose", {}), params.get("shape", {})
+        if not isinstance(pose, Mapping) or not isinstance(pose.get("bones", {}), Mapping):
+            raise ValueError('"pose" must be {"bones": {"bone name": [x, y, z] rotation vector}, '
+                             '"root_translation": [x, y, z]}')
+        if not isinstance(shape, Mapping) or not all(_is_number(v) for v in shape.values()):
+            raise ValueError('"shape" must be {"phenotype": number}')
         rotations = np.repeat(np.eye(3)[None], len(body.bone_names), axis=0)
         for bone, rotvec in pose.get("bones", {}).items():
             if bone not in body.bone_names:
                 raise ValueError(f"the parameters pose bone '{bone}', which the {body.kind} body lacks")
-            rotations[body.bone_names.index(bone)] = Rotation.from_rotvec(rotvec).as_matrix()
+            rotations[body.bone_names.index(bone)] = Rotation.from_rotvec(
+                finite_point(rotvec, f"the rotation of bone '{bone}'")).as_matrix()
         translations = np.zeros((len(body.bone_names), 3))
-        translations[0] = pose.get("root_translation", (0.0, 0.0, 0.0))
-        shape = body.check_shape(params.get("shape", {}))
+        translations[0] = finite_point(pose.get("root_translation", (0.0, 0.0, 0.0)), "root_translation")
+        shape = body.check_shape(shape)
         vertices, joints = _posed(body, body.rest(shape), rotations, translations)
         info = data.get("registration", {})
         return cls(body.kind, shape, rotations, translations, vertices, joints, float(info.get("scan_scale", 1.0)),

@@ -31,12 +31,15 @@ def run(args) -> int:
     if args.params and init_pose != "params":
         raise ValueError(f"--params starts from that file's pose, but --init-pose {init_pose} asks for another "
                          f"start: drop one of the two")
-    scan_path, out = Path(args.scan), Path(args.out).with_suffix(".obj")
+    scan_path, out = Path(args.scan), Path(args.out)
+    if out.suffix.lower() != ".obj":  # renaming it would write over whatever has that name
+        raise ValueError(f"--out {out} must be an .obj path (the body mesh; its .json goes beside it), e.g. "
+                         f"--out {out.with_suffix('.obj')}")
     check_scan_file(scan_path)
     # After the checks above, which need no torch (~2 s to import): a mistyped path is refused at once.
     from .body import load_body
     from .progress import run_steps
-    from .register import RegisterOptions, Registration
+    from .register import RegisterOptions, Registration, finite_point
     from .register_files import check_outputs, register_scan_steps, write_registration
 
     body = load_body(args.body)
@@ -52,9 +55,7 @@ def run(args) -> int:
             raw = json.loads(Path(args.landmarks).read_text())
             if not isinstance(raw, dict):
                 raise ValueError(f"the file holds a json {type(raw).__name__}, not an object")
-            if any(not isinstance(point, list) or len(point) != 3 for point in raw.values()):
-                raise ValueError("a point is not a list of 3 numbers")
-            landmarks = {int(k): tuple(float(c) for c in v) for k, v in raw.items()}
+            landmarks = {int(k): tuple(finite_point(v, f"the point of vertex {k}")) for k, v in raw.items()}
         except (TypeError, ValueError) as error:  # not json, not an object, or not vertex id -> 3 numbers
             raise ValueError(f'--landmarks {args.landmarks}: {error}; expected json {{"body vertex id": [x, y, z]}}') \
                 from error

@@ -61,10 +61,13 @@ def test_bad_values_are_refused_first(argv, message, tmp_path, capsys):
 def test_register_refuses_to_overwrite_the_scan_or_its_parameters(scan_copy, capsys):
     before = {p.name: p.read_bytes() for p in scan_copy.parent.iterdir()}
     same_file = scan_copy.parent / ".." / "0000" / "mesh-f00000.obj"
-    for out in (scan_copy, scan_copy.with_suffix(".ply"), same_file):  # --out X.ply writes X.obj and X.json
+    for out in (scan_copy, same_file):
         assert main(["register", "--scan", str(scan_copy), "--out", str(out)]) == 2
         line = _error_line(capsys)
         assert "would overwrite the scan" in line and f"--out {scan_copy.with_name('mesh-f00000_smpl.obj')}" in line
+    ply = scan_copy.with_suffix(".ply")  # was renamed to X.obj, over the scan: not an OBJ path, refused
+    assert main(["register", "--scan", str(scan_copy), "--out", str(ply)]) == 2
+    assert f"--out {ply} must be an .obj path" in _error_line(capsys)
     assert {p.name: p.read_bytes() for p in scan_copy.parent.iterdir()} == before
 
 

@@ -204,9 +204,23 @@ def test_register_command_params_imply_the_params_start(body, walking, tmp_path,
     (tmp_path / "landmarks.json").write_text("[1, 2, 3]")
     assert main([*command, "--landmarks", str(tmp_path / "landmarks.json")]) == 2
     assert f"error: --landmarks {tmp_path / 'landmarks.json'}: the file holds a json list" in capsys.readouterr().err
-    (tmp_path / "landmarks.json").write_text('{"12": "123"}')  # three characters, not three numbers
-    assert main([*command, "--landmarks", str(tmp_path / "landmarks.json")]) == 2
-    assert "a point is not a list of 3 numbers" in capsys.readouterr().err
+    for point in ('"123"', "[NaN, 0, 0]"):  # three characters, not three numbers; NaN, which json reads
+        (tmp_path / "landmarks.json").write_text(f'{{"12": {point}}}')
+        assert main([*command, "--landmarks", str(tmp_path / "landmarks.json")]) == 2
+        assert "the point of vertex 12 must be a list of 3 finite numbers" in capsys.readouterr().err
+    # A parameter file of the right layout with values of the wrong kinds: one error line naming the file.
+    for bad, message in (({"pose": []}, '"pose" must be {"bones"'), ({"shape": {"height": "tall"}}, '"shape" must be'),
+                         ({"pose": {"bones": {body.bone_names[3]: ["a", 0, 0]}}}, "rotation of bone"),
+                         ({"pose": {"bones": {body.bone_names[3]: [float("nan"), 0, 0]}}}, "3 finite numbers")):
+        params = start.to_json(body.bone_names)
+        params["body"].update(bad)
+        (tmp_path / "bad.json").write_text(json.dumps(params))
+        assert main([*command[:-1], str(tmp_path / "bad.json")]) == 2
+        error = capsys.readouterr().err
+        assert error.startswith(f"error: --params {tmp_path / 'bad.json'}: ") and message in error, error
+    # --out names the OBJ: another name is refused, not renamed over whatever has the .obj name.
+    assert main([*command[:6], str(tmp_path / "body.v1"), *command[7:]]) == 2
+    assert f"error: --out {tmp_path / 'body.v1'} must be an .obj path" in capsys.readouterr().err
     assert not (tmp_path / "body.obj").exists()
 
     assert main(command) == 0  # --init-pose left at auto

@@ -19,6 +19,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from core.cli_types import at_least  # noqa: E402
+from core.query import BVH_BACKENDS  # noqa: E402
 
 
 def timed(fn, repeats: int) -> float:
@@ -61,7 +62,7 @@ def library_rates(vertices: torch.Tensor, faces: np.ndarray, rng) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=at_least(1), nargs="+", default=[100_000, 1_000_000])
-    parser.add_argument("--backends", nargs="+", default=["warp", "fcpw"])
+    parser.add_argument("--backends", nargs="+", default=list(BVH_BACKENDS), choices=BVH_BACKENDS)
     parser.add_argument("--repeats", type=at_least(1), default=2)
     parser.add_argument("--libraries", action="store_true",
                         help="also time the bare closest-face query of each candidate library (200k points)")

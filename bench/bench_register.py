@@ -34,6 +34,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from core.cli_types import above_zero, at_least  # noqa: E402
 
 # Subjects of the generator (seeds) with their outfits: loose tops, skirts, jackets, long hair.
 DEFAULT_CASES = ("1:a_pose", "2:tpose", "3:walk", "4:knees_bent", "5:wave", "6:arms_raised", "7:elbows_bent")
@@ -110,9 +111,9 @@ def main() -> None:
     parser.add_argument("--cases", nargs="*", default=list(DEFAULT_CASES), help="seed:pose (pose: tpose or a core.synth.poses name)")
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help=f"model for the codebook criterion (default {DEFAULT_CHECKPOINT.relative_to(ROOT)} when present)")
-    parser.add_argument("--fit-steps", type=int, default=60, help="codebook fitting steps (criterion)")
-    parser.add_argument("--fit-points", type=int, default=4096, help="samples per fitting step (criterion)")
-    parser.add_argument("--voxel", type=float, default=0.01, help="extraction voxel size in metres (criterion)")
+    parser.add_argument("--fit-steps", type=at_least(1), default=60, help="codebook fitting steps (criterion)")
+    parser.add_argument("--fit-points", type=at_least(1), default=4096, help="samples per fitting step (criterion)")
+    parser.add_argument("--voxel", type=above_zero, default=0.01, help="extraction voxel size in metres (criterion)")
     parser.add_argument("--no-codebook", action="store_true", help="skip the codebook criterion")
     args = parser.parse_args()
     bad = [case for case in args.cases if not re.fullmatch(r"\d+:\w+", case)]

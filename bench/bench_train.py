@@ -29,6 +29,12 @@ def main() -> int:
     parser.add_argument("--steps", type=at_least(1), default=10)
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
+    from core.train.cli import parse_device
+
+    try:  # before the scans are generated and loaded (minutes)
+        parse_device(args.device)
+    except ValueError as error:
+        parser.error(str(error))
     # The scan generator prints its summary line on stdout: keep it off the JSON.
     with contextlib.redirect_stdout(sys.stderr):
         results = measure(args)

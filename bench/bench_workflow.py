@@ -162,9 +162,12 @@ def main() -> int:
         print(json.dumps({"error": f"no model at {args.checkpoint}: the shipped model is not trained yet; "
                                    f"pass --checkpoint RUN/model.safetensors"}))
         return 1
-    from core.scan.layouts import open_dataset
+    from core.train.data import training_records
 
-    records = list(open_dataset(args.data).records())
+    try:  # a folder without scans, or with one that has no registered body, before any work
+        records = training_records(args.data)
+    except ValueError as error:
+        parser.error(str(error))
     frames: dict[str, list[int]] = {}
     for i, record in enumerate(records):
         frames.setdefault(record.subject, []).append(i)

@@ -68,7 +68,8 @@ def run(args) -> int:
                                   lambda p: print(p, file=sys.stderr, flush=True))
     write_registration(out, result, body, args.up)
     for note in notes:
-        print(f"warning: {note}", file=sys.stderr)
+        if note not in scan.notes:  # the scan loader's notes were logged as it read the file
+            print(f"warning: {note}", file=sys.stderr)
     d = result.diagnostics
     print(f"registered {args.scan} -> {out} in {d['seconds']:.1f} s: mean scan-to-body "
           f"{100 * d['mean_scan_to_body_m']:.2f} cm, {100 * d['inside_fraction']:.1f}% of the body inside")

@@ -187,7 +187,7 @@ def test_cancel_midway_leaves_inputs_and_torch_untouched(body, walking):
     assert torch.get_num_threads() == threads
 
 
-def test_register_command_params_imply_the_params_start(body, walking, tmp_path, capsys):
+def test_register_command_params_imply_the_params_start(body, walking, tmp_path, capsys, caplog):
     import trimesh
 
     from core.__main__ import main
@@ -226,6 +226,9 @@ def test_register_command_params_imply_the_params_start(body, walking, tmp_path,
     assert main(command) == 0  # --init-pose left at auto
     progress = capsys.readouterr().err
     assert "starting from the given parameters" in progress and "trying start" not in progress
+    # The loader's note is logged as it reads the file (stderr on the command line), not repeated.
+    assert any("looks like it is in mm" in r.getMessage() for r in caplog.records)
+    assert "looks like it is in mm" not in progress, progress
     result = json.loads((tmp_path / "body.json").read_text())
     error = np.linalg.norm(Registration.from_json(result, body).vertices - truth["vertices"], axis=1).mean()
     assert error < 0.02, f"mean vertex error {100 * error:.2f} cm"

@@ -60,7 +60,7 @@ def registered_body(registration: Registration, body: BodyModel, up: str, out: P
 
 def write_registration(out: Path, registration: Registration, body: BodyModel, up: str) -> None:
     """`out` (the posed body in the scan file's frame and units) and `out`.json (the parameters),
-    both at once: a failed or interrupted write leaves neither new."""
+    together (_write_together)."""
     from .scan.io import z_up_to_y_up
 
     vertices = registration.vertices / registration.scan_scale
@@ -73,8 +73,9 @@ def write_registration(out: Path, registration: Registration, body: BodyModel, u
 
 def _write_together(files: dict[Path, str]) -> None:
     """Write each file under a temporary name beside it, then rename them all into place: a failed
-    or interrupted write (disk full, Ctrl-C) leaves none of them new, never a body OBJ without its
-    parameters."""
+    or interrupted write (disk full, Ctrl-C while writing) leaves none of them new. The renames
+    follow one another at once, the last file first; only a failure between two of them (not a
+    full disk: a rename writes no data) would leave the earlier ones new."""
     with ExitStack() as stack:  # renamed in the reverse order: the last file given first
         temporaries = [stack.enter_context(replaced_when_written(path)) for path in files]
         for temporary, text in zip(temporaries, files.values()):

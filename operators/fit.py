@@ -233,6 +233,8 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
         def apply(context, result):
             (geometry, texture), _, _, new = result
             avatar = avatars.by_name(name)  # refused before the registration is saved
+            with avatars.out_of_edit_mode(avatar.body):  # vertices deleted while the job ran: refused here too
+                avatar.check_topology(body)
             self.save_registration(body, new)
             avatar.write(model, geometry.numpy() if self.geometry else None, texture.numpy() if self.texture else None)
             avatar.armature.editable_humans.scan_path = str(path)

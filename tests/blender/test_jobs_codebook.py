@@ -7,6 +7,8 @@ import pytest
 
 from core.progress import Progress
 
+from .mesh_edits import delete_first_vertex
+
 
 def counting_steps(total, gate=None, touched=None):
     """A step generator like the engine's: yields progress, returns a result, keeps state local."""
@@ -75,7 +77,6 @@ def test_no_operator_but_cancel_runs_beside_a_long_job(installed, long_job):
 
 
 def test_codebook_round_trip_save_reload_and_duplicate(scene, installed, tmp_path):
-    import bmesh
     import bpy
 
     bpy.ops.editable_humans.add_body()
@@ -103,12 +104,7 @@ def test_codebook_round_trip_save_reload_and_duplicate(scene, installed, tmp_pat
     # A codebook for another body (SMPL-X's 10475 vertices), then the right one on an edited mesh.
     with pytest.raises(ValueError, match="geometry codebook has 10475 rows but 'Human Body' has 13718 vertices"):
         data.write_codebook(reloaded, "geometry", np.zeros((10475, 32), np.float32))
-    edited = bmesh.new()
-    edited.from_mesh(reloaded.data)
-    edited.verts.ensure_lookup_table()
-    bmesh.ops.delete(edited, geom=[edited.verts[0]], context="VERTS")
-    edited.to_mesh(reloaded.data)
-    edited.free()
+    delete_first_vertex(reloaded.data)
     with pytest.raises(ValueError, match="has 13718 rows but 'Human Body' has 13717 vertices: undo any edit"):
         data.write_codebook(reloaded, "texture", texture)
 

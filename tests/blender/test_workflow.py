@@ -9,6 +9,8 @@ import shutil
 import numpy as np
 import pytest
 
+from .mesh_edits import delete_first_vertex
+
 FAST_FIT = dict(steps=3, samples_mb=1.0, points_per_step=2048)
 COARSE = dict(quality="PREVIEW", voxel_size=0.03)
 
@@ -186,19 +188,12 @@ def test_import_scan_and_fit_register_a_scan_that_has_no_registered_body(ops, in
     assert outcome == {"CANCELLED"} and sorted(p.name for p in bare.iterdir()) == files
     assert_unchanged(installed, before)
     # A fit whose avatar loses a vertex while it runs fails and writes no registration either.
-    import bmesh
-
     damaged = parts(installed, new_avatar(ops, source="DICTIONARY", subject=1)).body
     with monkeypatch.context() as patch:
         patch.setattr(long_job.LongJobOperator, "run", start_interactively)
         patch.setenv("EDITABLE_HUMANS_RAISE_ERRORS", "0")
         assert ops.fit(filepath=str(scan), register_start="APOSE", geometry=False, **FAST_FIT) == {"RUNNING_MODAL"}
-        mesh = bmesh.new()
-        mesh.from_mesh(damaged.data)
-        mesh.verts.ensure_lookup_table()
-        bmesh.ops.delete(mesh, geom=[mesh.verts[0]], context="VERTS")
-        mesh.to_mesh(damaged.data)
-        mesh.free()
+        delete_first_vertex(damaged.data)
         while (outcome := started[-1].modal(bpy.context, Event("TIMER"))) == {"RUNNING_MODAL"}:
             time.sleep(0.05)
     assert outcome == {"CANCELLED"} and sorted(p.name for p in bare.iterdir()) == files

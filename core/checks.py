@@ -1,5 +1,9 @@
-"""Range checks of option dataclasses (FitOptions, RefitOptions, ExtractOptions)."""
+"""Checks of option values: their range (FitOptions, RefitOptions, ExtractOptions) and their
+type as read from json (TrainConfig, DecoderConfig, registration parameters)."""
 from __future__ import annotations
+
+from types import NoneType, UnionType
+from typing import get_args, get_origin
 
 
 def refuse_out_of_range(options, checks: dict[str, bool], rule: str) -> None:
@@ -7,3 +11,24 @@ def refuse_out_of_range(options, checks: dict[str, bool], rule: str) -> None:
     bad = [f"{name}={getattr(options, name)!r}" for name, ok in checks.items() if not ok]
     if bad:
         raise ValueError(f"{type(options).__name__} out of range: {', '.join(bad)} ({rule})")
+
+
+def fits_type(value, kind) -> bool:
+    """Whether `value` is of the annotated type `kind`; JSON's integers count as floats, its
+    booleans as neither (True would pass as an int)."""
+    if get_origin(kind) is UnionType:
+        return any(fits_type(value, option) for option in get_args(kind))
+    if get_origin(kind) is tuple:
+        options = get_args(kind)
+        return isinstance(value, tuple) and len(value) == len(options) and all(map(fits_type, value, options))
+    if isinstance(value, bool):
+        return kind is bool
+    return isinstance(value, (int, float)) if kind is float else isinstance(value, kind)
+
+
+def describe_type(kind) -> str:
+    if get_origin(kind) is UnionType:
+        return " or ".join(describe_type(option) for option in get_args(kind))
+    if get_origin(kind) is tuple:
+        return f"a list of {len(get_args(kind))} numbers"
+    return {int: "an integer", float: "a number", str: "a string", NoneType: "null"}[kind]

@@ -9,11 +9,13 @@ bands 2^0..2^(K-1), laid out band by band.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
+from typing import get_type_hints
 
 import numpy as np
 import torch
 from torch import nn
 
+from .checks import describe_type, fits_type
 from .query import BodyQuery, LocalCoords, blend
 
 DEFAULT_MEMORY_BUDGET = 512 * 2**20  # bytes of activations per chunk during inference
@@ -51,12 +53,9 @@ class DecoderConfig:
     codebook_std: float = 0.1  # codebooks start as N(0, std^2)
 
     def __post_init__(self) -> None:
-        for field in fields(self):  # a checkpoint's json may hold 128.0 or "128", which torch fails on later
-            value = getattr(self, field.name)
-            kinds = (int, float) if field.type in ("float", float) else (int,)
-            if isinstance(value, bool) or not isinstance(value, kinds):
-                raise ValueError(f"DecoderConfig.{field.name} must be {'a number' if float in kinds else 'an integer'}, "
-                                 f"got {value!r}")
+        for name, kind in get_type_hints(type(self)).items():  # a checkpoint's json may hold 128.0 or "128"
+            if not fits_type(getattr(self, name), kind):
+                raise ValueError(f"DecoderConfig.{name} must be {describe_type(kind)}, got {getattr(self, name)!r}")
         for name in ("feature_dim", "hidden_dim", "num_layers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DecoderConfig.{name} must be >= 1, got {getattr(self, name)}")

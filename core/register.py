@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from .body.base import BodyModel, RestPose, axis_angle_to_matrix
+from .checks import fits_type
 from .progress import Progress, Steps, run_steps
 from .scan.io import UNIT_SCALE, Scan, clean_scan, detect_units, edge_face_counts, robust_extents
 
@@ -70,13 +71,9 @@ class RegistrationError(ValueError):
     """The scan cannot be registered (not a person, several people, unknown units, ...)."""
 
 
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
 def finite_point(value, what: str) -> np.ndarray:
     """(3,) float64 from a json list of 3 finite numbers; a ValueError naming `what` otherwise."""
-    if not isinstance(value, (list, tuple)) or len(value) != 3 or not all(_is_number(c) for c in value) \
+    if not isinstance(value, (list, tuple)) or len(value) != 3 or not all(fits_type(c, float) for c in value) \
             or not np.isfinite(value).all():
         raise ValueError(f"{what} must be a list of 3 finite numbers, got {value!r}")
     return np.asarray(value, np.float64)
@@ -148,7 +145,7 @@ class Registration:
         if not isinstance(pose, Mapping) or not isinstance(pose.get("bones", {}), Mapping):
             raise ValueError('"pose" must be {"bones": {"bone name": [x, y, z] rotation vector}, '
                              '"root_translation": [x, y, z]}')
-        if not isinstance(shape, Mapping) or not all(_is_number(v) for v in shape.values()):
+        if not isinstance(shape, Mapping) or not all(fits_type(v, float) for v in shape.values()):
             raise ValueError('"shape" must be {"phenotype": number}')
         rotations = np.repeat(np.eye(3)[None], len(body.bone_names), axis=0)
         for bone, rotvec in pose.get("bones", {}).items():

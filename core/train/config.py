@@ -9,8 +9,9 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from types import NoneType, UnionType
-from typing import get_args, get_origin, get_type_hints
+from typing import get_type_hints
+
+from ..checks import describe_type, fits_type
 
 # The options `python -m core train` also takes as flags (batch_size: --batch-size); the others
 # come from --config only. Error messages say which to fix.
@@ -67,8 +68,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name, kind in get_type_hints(type(self)).items():
             value = getattr(self, name)
-            if not _fits(value, kind):
-                raise ValueError(f"{name} must be {_describe(kind)}, got {value!r} {_source(name)}")
+            if not fits_type(value, kind):
+                raise ValueError(f"{name} must be {describe_type(kind)}, got {value!r} {_source(name)}")
         if self.adversarial_from_epoch is not None and self.adversarial_from_epoch < 0:
             object.__setattr__(self, "adversarial_from_epoch", None)  # as --help says of -1
         for name, low in _MINIMUM.items():
@@ -104,27 +105,6 @@ class TrainConfig:
         if isinstance(data.get("betas"), list):  # JSON has no tuples
             data = {**data, "betas": tuple(data["betas"])}
         return cls(**data)
-
-
-def _fits(value, kind) -> bool:
-    """Whether `value` is of the annotated type `kind`; JSON's integers count as floats, its
-    booleans as neither (True would pass as an int)."""
-    if get_origin(kind) is UnionType:
-        return any(_fits(value, option) for option in get_args(kind))
-    if get_origin(kind) is tuple:
-        options = get_args(kind)
-        return isinstance(value, tuple) and len(value) == len(options) and all(map(_fits, value, options))
-    if isinstance(value, bool):
-        return kind is bool
-    return isinstance(value, (int, float)) if kind is float else isinstance(value, kind)
-
-
-def _describe(kind) -> str:
-    if get_origin(kind) is UnionType:
-        return " or ".join(_describe(option) for option in get_args(kind))
-    if get_origin(kind) is tuple:
-        return f"a list of {len(get_args(kind))} numbers"
-    return {int: "an integer", float: "a number", str: "a string", NoneType: "null"}[kind]
 
 
 def _source(name: str) -> str:

@@ -106,7 +106,8 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
         if painted:
             from ..core.workflow.refit import avatar_fingerprint
 
-            other_pose = any(i[FINGERPRINT] != avatar_fingerprint(neural) for i in painted)
+            now = avatar_fingerprint(neural)
+            other_pose = any(i[FINGERPRINT] != now for i in painted)
             refit = ("put the avatar back in the pose and geometry they were rendered in and Refit Texture"
                      if other_pose else "Refit Texture first")
             raise UserError(f"{', '.join(i.name for i in painted)} hold paint not refitted yet: {refit}, or delete "

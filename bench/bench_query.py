@@ -2,9 +2,11 @@
 
     EDITABLE_HUMANS_CACHE=/tmp/ac .venv/bin/python bench/bench_query.py [--sizes 100000 1000000]
 
-Points: random skin vertices + N(0, 3 cm) noise, float32, CPU. "faces" is the BVH query plus the
-float32 near-tie refinement (BodyQuery.closest_faces); "local" adds the differentiable torch
-recomputation (BodyQuery.local_coords); "sdf_rgb" is NeuralAvatar.sdf_and_rgb (one query, both decoders).
+Points: random skin vertices + N(0, 3 cm) noise, float32, CPU. "query_build_s" builds a
+BodyQuery for the body (face tree or fcpw scene, normals, adjacency); "faces" is
+BodyQuery.closest_faces and "local" BodyQuery.local_coords (with warp both run the compiled path;
+fcpw's faces go through the torch recomputation); "sdf_rgb" is NeuralAvatar.sdf_and_rgb (one
+query, both decoders).
 """
 import argparse
 import json
@@ -31,6 +33,29 @@ def timed(fn, repeats: int) -> float:
     return best
 
 
+def warp_mesh_query(vertices: torch.Tensor, faces: np.ndarray, x: torch.Tensor):
+    """A call that finds the closest faces with warp's own wp.Mesh BVH in one launch (one thread
+    on the CPU): the tree the engine used before core/face_tree.py."""
+    from core.warp_runtime import KERNEL_MODULE, load_warp
+
+    wp = load_warp()
+
+    @wp.kernel(module=KERNEL_MODULE)
+    def closest(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.int32)):
+        i = wp.tid()
+        out[i] = wp.mesh_query_point_no_sign(mesh, points[i], 1.0e30).face
+
+    mesh = wp.Mesh(points=wp.from_torch(vertices.contiguous(), dtype=wp.vec3),
+                   indices=wp.array(np.ascontiguousarray(faces, np.int32).reshape(-1), dtype=wp.int32))
+    points, out = wp.from_torch(x.contiguous(), dtype=wp.vec3), wp.empty(len(x), dtype=wp.int32)
+
+    def run():
+        wp.launch(closest, dim=len(x), inputs=[mesh.id, points, out])
+        wp.synchronize()
+
+    return run
+
+
 def library_rates(vertices: torch.Tensor, faces: np.ndarray, rng) -> dict:
     """Closest face only, straight from each library (no refinement), near-surface points."""
     import igl
@@ -48,6 +73,7 @@ def library_rates(vertices: torch.Tensor, faces: np.ndarray, rng) -> dict:
     torch.set_num_threads(1)
     rates["warp_1_thread"] = size / timed(lambda: warp.find(x), 2)
     torch.set_num_threads(threads)
+    rates["warp_mesh_bvh_1_thread"] = size / timed(warp_mesh_query(vertices, faces, x), 2)
     fcpw = _FcpwFinder(vertices, faces_t)
     rates["fcpw"] = size / timed(lambda: fcpw.find(x), 2)
     v64, p64 = vertices.double().numpy(), x.double().numpy()
@@ -82,15 +108,16 @@ def main() -> None:
         x = torch.as_tensor(vertices.numpy()[rng.integers(0, len(vertices), size)] + rng.normal(0, 0.03, (size, 3)),
                             dtype=torch.float32)
         for backend in args.backends:
+            row_build_s = timed(lambda: BodyQuery(vertices, faces, backend=backend), args.repeats)
             query = BodyQuery(vertices, faces, backend=backend)
             avatar = NeuralAvatar(vertices, faces, books.geometry[0], books.texture[0], sdf_decoder(), rgb_decoder(),
                                   backend=backend)
             with torch.no_grad():
-                row = {"points": size, "backend": backend}
+                row = {"points": size, "backend": backend, "query_build_s": round(row_build_s, 4)}
                 row["faces_per_s"] = size / timed(lambda: query.closest_faces(x), args.repeats)
                 row["local_per_s"] = size / timed(lambda: query.local_coords(x), args.repeats)
                 row["sdf_rgb_per_s"] = size / timed(lambda: avatar.sdf_and_rgb(x), args.repeats)
-            results.append({k: round(v) if isinstance(v, float) else v for k, v in row.items()})
+            results.append({k: round(v) if k.endswith("_per_s") else v for k, v in row.items()})
     report = {}
     if args.libraries:
         report["library_faces_per_s"] = library_rates(vertices, faces, rng)

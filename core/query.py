@@ -13,7 +13,6 @@ those of the exact closest point, so a vertex not on the shared feature gets wei
 uses the angle-weighted pseudo-normal of the closest feature (face, edge or vertex), which is
 correct on closed meshes and continuous across edges.
 """
-from __future__ import annotations
 
 import functools
 import os
@@ -23,6 +22,8 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from .face_tree import FLAT, build_face_tree, warp_types
 
 BVH_BACKENDS = ("warp", "fcpw")
 
@@ -224,12 +225,14 @@ def _closest_on_triangles(
     closest point of the nearest edge segment (which covers the vertices)."""
     ab, ac, ap = b - a, c - a, x - a
     d00, d01, d11, d20, d21 = _dot(ab, ab), _dot(ab, ac), _dot(ac, ac), _dot(ap, ab), _dot(ap, ac)
-    den = d00 * d11 - d01 * d01
-    den = torch.where(den > 0, den, torch.ones_like(den))  # degenerate face: edges decide
+    den = d00 * d11 - d01 * d01  # |ab x ac|^2
+    # A (nearly) degenerate face (FLAT): its plane weights would be rounding noise, its edges decide.
+    flat = den <= FLAT * d00 * d11
+    den = torch.where(flat, torch.ones_like(den), den)
     w1 = (d11 * d20 - d01 * d21) / den
     w2 = (d00 * d21 - d01 * d20) / den
     w0 = 1 - w1 - w2
-    inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0) & (den > 0)
+    inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0) & ~flat
 
     best_bary = best_dist = best_feature = None
     zero = torch.zeros_like(w0)
@@ -337,19 +340,7 @@ def _warp_kernels():
     from .warp_runtime import KERNEL_MODULE, load_warp
 
     wp = load_warp()
-
-    @wp.kernel(module=KERNEL_MODULE)
-    def closest_face(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.int32),
-                     border: wp.array(dtype=wp.uint8)):
-        i = wp.tid()
-        hit = wp.mesh_query_point_no_sign(mesh, points[i], 1.0e30)
-        faces[i] = -1
-        if hit.result:
-            faces[i] = hit.face
-        # Closest point on (or within float32 noise of) the face's border: refine this one.
-        border[i] = wp.uint8(0)
-        if wp.min(wp.min(hit.u, hit.v), 1.0 - hit.u - hit.v) < 1.0e-5:
-            border[i] = wp.uint8(1)
+    child_boxes_type, tree_closest_face, triangle_distance2 = warp_types()
 
     # The float32 no-gradient path of BodyQuery.local_coords in one pass per point. It follows
     # _closest_on_triangles, BodyQuery._refine and the sign/direction of local_coords step by step
@@ -373,7 +364,7 @@ def _warp_kernels():
         d20 = wp.dot(ap, ab)
         d21 = wp.dot(ap, ac)
         den = d00 * d11 - d01 * d01
-        flat = den <= 0.0
+        flat = den <= FLAT * d00 * d11
         if flat:
             den = 1.0
         w1 = (d11 * d20 - d01 * d21) / den
@@ -409,7 +400,8 @@ def _warp_kernels():
         return bary, feature
 
     @wp.kernel(module=KERNEL_MODULE)
-    def local_coords(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), vertices: wp.array(dtype=wp.vec3),
+    def local_coords(child_boxes: wp.array(dtype=child_boxes_type), first_leaf: int, slot_faces: wp.array(dtype=wp.int32),
+                     slot_triangles: wp.array(dtype=wp.mat33), points: wp.array(dtype=wp.vec3), vertices: wp.array(dtype=wp.vec3),
                      triangles: wp.array(dtype=wp.vec3i), across: wp.array(dtype=wp.vec3i),
                      edge_faces: wp.array(dtype=wp.vec3i), vertex_faces: wp.array(dtype=wp.int32),
                      face_normals: wp.array(dtype=wp.vec3), edge_normals: wp.array2d(dtype=wp.vec3),
@@ -418,31 +410,31 @@ def _warp_kernels():
                      directions: wp.array(dtype=wp.vec3), closests: wp.array(dtype=wp.vec3)):
         i = wp.tid()
         x = points[i]
-        hit = wp.mesh_query_point_no_sign(mesh, x, 1.0e30)
-        if not hit.result:
+        face, best = tree_closest_face(x, child_boxes, first_leaf, slot_faces, slot_triangles)
+        if face < 0:
             faces[i] = -1
             return
-        face = hit.face
         tri = triangles[face]
         bary, feature = closest_on_triangle(x, vertices[tri[0]], vertices[tri[1]], vertices[tri[2]])
-        if wp.min(wp.min(hit.u, hit.v), 1.0 - hit.u - hit.v) < 1.0e-5:
-            gap = x - (bary[0] * vertices[tri[0]] + bary[1] * vertices[tri[1]] + bary[2] * vertices[tri[2]])
-            best = wp.dot(gap, gap)
+        # Closest point on (or within float32 noise of) the face's border: check the neighbours,
+        # by the tree's own squared distance (best is the found face's).
+        if wp.min(wp.min(bary[0], bary[1]), bary[2]) < 1.0e-5:
+            winner = face
             neighbours = across[face]
             for k in range(3):
                 other = neighbours[k]
                 t = triangles[other]
-                b, f = closest_on_triangle(x, vertices[t[0]], vertices[t[1]], vertices[t[2]])
-                gap = x - (b[0] * vertices[t[0]] + b[1] * vertices[t[1]] + b[2] * vertices[t[2]])
-                squared = wp.dot(gap, gap)
+                corner = vertices[t[0]]
+                squared = triangle_distance2(x, corner, vertices[t[1]] - corner, vertices[t[2]] - corner)
                 # ties (within _tie_tolerance) go to the lowest face id, as in BodyQuery._refine
                 tie = squared <= best * (1.0 + 1.9073486e-6) + 1.0e-20 and best <= squared * (1.0 + 1.9073486e-6) + 1.0e-20
-                if (tie and other < face) or (not tie and squared < best):
-                    face = other
-                    bary = b
-                    feature = f
+                if (tie and other < winner) or (not tie and squared < best):
+                    winner = other
                 best = wp.min(best, squared)
-            tri = triangles[face]
+            if winner != face:
+                face = winner
+                tri = triangles[face]
+                bary, feature = closest_on_triangle(x, vertices[tri[0]], vertices[tri[1]], vertices[tri[2]])
         # The face for a closest point on an edge or a vertex, as BodyQuery._canonical_faces.
         if feature >= 1:
             other = face
@@ -470,28 +462,50 @@ def _warp_kernels():
         directions[i] = -offset / wp.max(wp.length(offset), 1.0e-6)
         closests[i] = closest
 
+    @wp.kernel(module=KERNEL_MODULE)
+    def closest_face(child_boxes: wp.array(dtype=child_boxes_type), first_leaf: int, slot_faces: wp.array(dtype=wp.int32),
+                     slot_triangles: wp.array(dtype=wp.mat33), points: wp.array(dtype=wp.vec3),
+                     vertices: wp.array(dtype=wp.vec3), triangles: wp.array(dtype=wp.vec3i),
+                     faces: wp.array(dtype=wp.int32), border: wp.array(dtype=wp.uint8)):
+        i = wp.tid()
+        x = points[i]
+        face, best = tree_closest_face(x, child_boxes, first_leaf, slot_faces, slot_triangles)
+        faces[i] = face
+        # Closest point on (or within float32 noise of) the face's border: refine this one.
+        border[i] = wp.uint8(0)
+        if face >= 0:
+            tri = triangles[face]
+            bary, feature = closest_on_triangle(x, vertices[tri[0]], vertices[tri[1]], vertices[tri[2]])
+            if wp.min(wp.min(bary[0], bary[1]), bary[2]) < 1.0e-5:
+                border[i] = wp.uint8(1)
+
     return wp, closest_face, local_coords
 
 
 class _WarpFinder:
-    """warp-lang BVH. On CPU warp runs one launch on one thread, so the points are split over
-    threads (warp releases the GIL); on CUDA one launch on the device."""
+    """warp-lang kernels over the project's face tree (core/face_tree.py). On CPU warp runs one
+    launch on one thread, so the points are split over threads (warp releases the GIL); on CUDA
+    one launch on the device."""
 
     def __init__(self, vertices: torch.Tensor, faces: torch.Tensor):
         wp, self._closest_face, self._local_coords = _warp_kernels()
         self._wp = wp
         self._device = "cpu" if vertices.device.type == "cpu" else f"cuda:{vertices.device.index or 0}"
-        points = wp.from_torch(vertices.float().contiguous(), dtype=wp.vec3)
-        indices = wp.from_torch(faces.to(torch.int32).reshape(-1).contiguous())
-        self._mesh = wp.Mesh(points=points, indices=indices)
-        self._keep = (points, indices)  # the mesh references these buffers
+        tree = build_face_tree(vertices, faces)
+        child_boxes_type = warp_types()[0]
+        self._tree = [wp.from_torch(tree.child_boxes, dtype=child_boxes_type), tree.first_leaf,
+                      wp.from_torch(tree.slot_faces), wp.from_torch(tree.slot_triangles, dtype=wp.mat33)]
+        self._vertices = vertices.float().contiguous()
+        self._faces32 = faces.to(torch.int32).contiguous()
 
     def find(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Face ids and border flags (see BodyQuery._refine)."""
         points = x.float().contiguous()
         out = torch.empty(len(points), dtype=torch.int32, device=x.device)
         border = torch.empty(len(points), dtype=torch.uint8, device=x.device)
-        self._launch(self._closest_face, points, [], [out, border])
+        wp = self._wp
+        shared = [wp.from_torch(self._vertices, dtype=wp.vec3), wp.from_torch(self._faces32, dtype=wp.vec3i)]
+        self._launch(self._closest_face, points, shared, [out, border])
         return _checked_faces(out.long(), points), border.bool()
 
     def local(self, x: torch.Tensor, body: "BodyQuery") -> tuple[torch.Tensor, ...]:
@@ -516,7 +530,7 @@ class _WarpFinder:
         return tuple(outs)
 
     def _launch(self, kernel, points: torch.Tensor, shared: list, outs: list[torch.Tensor]) -> None:
-        """kernel(mesh, points, *shared, *outs) over the points, split over CPU threads."""
+        """kernel(*tree, points, *shared, *outs) over the points, split over CPU threads."""
         wp = self._wp
         threads = 1 if self._device != "cpu" else min(_cpu_threads(), max(1, len(points) // 4096))
         bounds = np.linspace(0, len(points), threads + 1).astype(int)
@@ -527,7 +541,7 @@ class _WarpFinder:
             return wp.from_torch(value)
 
         def launch(lo: int, hi: int) -> None:
-            inputs = [self._mesh.id, wrap(points[lo:hi]), *shared, *(wrap(out[lo:hi]) for out in outs)]
+            inputs = [*self._tree, wrap(points[lo:hi]), *shared, *(wrap(out[lo:hi]) for out in outs)]
             wp.launch(kernel, dim=hi - lo, inputs=inputs, device=self._device)
 
         if threads == 1:

@@ -1,0 +1,55 @@
+"""The face tree behind the warp kernels: closest distances against libigl's exact ones on
+meshes of every size class (one face, fewer faces than a leaf holds, counts that leave leaves
+part-filled, thousands) and on the real Anny body."""
+import numpy as np
+import pytest
+import torch
+
+from core.body import load_body
+from core.face_tree import LEAF_SIZE, build_face_tree
+from core.query import BodyQuery
+
+
+def triangle_soup(face_count: int, seed: int):
+    """Random triangles of 1-20 cm in a 1 m box, one of them degenerate (collinear corners)
+    when there are several: their own corners, not shared, so every face stands alone."""
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(-0.5, 0.5, (face_count, 1, 3))
+    vertices = centres + rng.normal(0, 1, (face_count, 3, 3)) * rng.uniform(0.01, 0.2, (face_count, 1, 1))
+    if face_count > 1:
+        vertices[1, 2] = (vertices[1, 0] + vertices[1, 1]) / 2
+    return torch.tensor(vertices.reshape(-1, 3)), np.arange(3 * face_count).reshape(-1, 3)
+
+
+@pytest.mark.parametrize("face_count", [1, LEAF_SIZE - 1, LEAF_SIZE, LEAF_SIZE + 1, 37, 2000])
+def test_closest_distances_are_exact(face_count):
+    import igl
+
+    vertices, faces = triangle_soup(face_count, seed=face_count)
+    rng = np.random.default_rng(1)
+    x = torch.tensor(rng.uniform(-0.8, 0.8, (5000, 3)))
+    exact = np.sqrt(igl.point_mesh_squared_distance(x.numpy(), vertices.numpy(), faces)[0])
+    # float32 and no gradient: the kernel's own path; float64: the kernel finds, torch refines
+    for dtype in (torch.float32, torch.float64):
+        local = BodyQuery(vertices.to(dtype), faces).local_coords(x.to(dtype))
+        np.testing.assert_allclose(local.d.abs().double().numpy(), exact, rtol=1e-5, atol=1e-6)
+
+
+def test_every_face_sits_in_one_leaf_slot_inside_its_boxes():
+    body = load_body("anny")
+    vertices = torch.as_tensor(body.rest().vertices, dtype=torch.float32)
+    faces = torch.as_tensor(body.query_faces())
+    tree = build_face_tree(vertices, faces)
+    slot_faces = tree.slot_faces.long()
+    assert sorted(slot_faces[slot_faces >= 0].tolist()) == list(range(len(faces)))
+    # each leaf's box (stored with its parent) holds the corners of its faces
+    boxes = torch.cat([tree.child_boxes[:, :6], tree.child_boxes[:, 6:]], dim=1).reshape(-1, 6)  # nodes 1, 2, ...
+    leaf = torch.arange(len(slot_faces)) // LEAF_SIZE
+    box = boxes[tree.first_leaf + leaf - 1][slot_faces >= 0]
+    corners = vertices[faces[slot_faces[slot_faces >= 0]]]
+    assert (corners >= box[:, None, :3]).all() and (corners <= box[:, None, 3:]).all()
+    # the stored corners are the face's (a, b - a, c - a)
+    stored = tree.slot_triangles[slot_faces >= 0]
+    np.testing.assert_allclose(stored[:, 0], corners[:, 0])
+    np.testing.assert_allclose(stored[:, 1], corners[:, 1] - corners[:, 0], atol=1e-7)
+    assert len(slot_faces) == LEAF_SIZE * (tree.first_leaf + 1)

@@ -10,8 +10,8 @@ for the query instead (docs/ARCHITECTURE.md, "BVH library", has the measurements
 * the two children's boxes are stored together with their parent (one 48-byte load per visit);
 * leaves hold up to LEAF_SIZE faces as (a, b - a, c - a), ready for the closest-point test.
 
-It is built in torch on the mesh's device, once per posed mesh (~20-40 ms for the 26,692-face
-Anny body on the CPU).
+It is built in numpy, once per posed mesh (0.07-0.1 s for the 26,692-face Anny body on the
+2-core CPU), and handed to the kernels as tensors on the mesh's device.
 """
 
 import functools
@@ -33,7 +33,8 @@ STACK_SIZE = 64  # a depth-first walk needs at most depth + 1 entries; depth is 
 class FaceTree:
     """child_boxes (I, 12): for internal node i, the (lower, upper) corners of children 2i+1 and
     2i+2; leaf j is node first_leaf + j and owns slots j*LEAF_SIZE .. +LEAF_SIZE, whose faces are
-    slot_faces (-1: empty) with corners slot_triangles (S, 3, 3) = (a, b - a, c - a)."""
+    slot_faces (-1: empty) with corners slot_triangles (S, 3, 3) = (a, b - a, c - a) (an empty
+    slot's at 3e38, never the closest)."""
 
     child_boxes: torch.Tensor
     first_leaf: int

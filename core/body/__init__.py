@@ -3,16 +3,41 @@
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 
 BODY_KINDS = ("anny", "smplx", "mesh")
 _BASE_NAMES = ("BodyModel", "RestPose", "FINE_PARTS", "COARSE_REGIONS")
 
 
-@functools.lru_cache(maxsize=None)
 def load_body(kind: str = "anny", **options):
-    """The body model (a base.BodyModel) of this kind, built once per process and options.
+    """The body model (a base.BodyModel) of this kind, built once per process, options and model
+    file: another $EDITABLE_HUMANS_SMPLX_DIR, or a file rewritten since, loads anew.
     smplx: folder=None (else $EDITABLE_HUMANS_SMPLX_DIR, else <cache>/smplx), gender="neutral", num_betas,
     num_expressions. mesh: path= an .npz with mesh_body.NPZ_KEYS."""
+    return _load_body(kind, _model_file_version(kind, options), **options)
+
+
+def _model_file_version(kind: str, options: dict) -> tuple | None:
+    """(resolved path, modification time, size) of the file the body loads from; None for Anny
+    (its assets are inside the installed package) and for a file that is not there (the load
+    then says what is missing)."""
+    if kind == "smplx":
+        from .smplx_body import smplx_file
+
+        path = smplx_file(options.get("folder"), options.get("gender", "neutral"))
+    elif kind == "mesh" and "path" in options:
+        path = Path(options["path"])
+    else:
+        return None
+    try:
+        stat = path.stat()
+    except OSError:
+        return None
+    return str(path.resolve()), stat.st_mtime_ns, stat.st_size
+
+
+@functools.lru_cache(maxsize=None)
+def _load_body(kind: str, file_version: tuple | None, **options):
     if kind == "anny":
         from .anny_body import AnnyBody
 

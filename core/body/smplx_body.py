@@ -49,6 +49,11 @@ def smplx_dir(folder: str | os.PathLike | None = None) -> Path:
     return cache_root() / "smplx"
 
 
+def smplx_file(folder: str | os.PathLike | None, gender: str) -> Path:
+    """The model file of a gender in the folder smplx_dir(folder) picks."""
+    return smplx_dir(folder) / f"SMPLX_{str(gender).upper()}.npz"
+
+
 def _fine_part(joint: str) -> str:
     for names, part in (
         (("pelvis",), "hips"), (("hip", "knee"), "legs"), (("ankle", "foot"), "feet"),
@@ -70,8 +75,8 @@ class SMPLXBody(BodyModel):
         if gender not in GENDERS:
             raise ValueError(f"Unknown SMPL-X gender '{gender}'; use one of {list(GENDERS)}")
         self.gender = gender
-        directory = smplx_dir(folder)
-        path = directory / f"SMPLX_{gender.upper()}.npz"
+        path = smplx_file(folder, gender)
+        directory = path.parent
         if not path.is_file():
             raise FileNotFoundError(
                 f"SMPL-X model file not found: looked for {path.name} in {directory}. SMPL-X is licence-gated and "

@@ -59,6 +59,15 @@ def test_bad_arrays_in_a_file_name_it(tmp_path):
     assert regions["torso"].tolist() == [0, 1, 3] and regions["arms"].tolist() == [2]
 
 
+def test_a_rewritten_body_file_loads_anew(tmp_path):
+    np.savez(tmp_path / "body.npz", **ARRAYS)
+    first = load_body("mesh", path=str(tmp_path / "body.npz"))
+    assert load_body("mesh", path=str(tmp_path / "body.npz")) is first
+    np.savez(tmp_path / "body.npz", **{**ARRAYS, "vertices": ARRAYS["vertices"] * 2})
+    np.testing.assert_allclose(load_body("mesh", path=str(tmp_path / "body.npz")).rest().vertices,
+                               ARRAYS["vertices"] * 2)
+
+
 def test_load_body_without_a_path_names_what_to_pass():
     with pytest.raises(ValueError, match=r"load_body\('mesh'\) needs path=, the .npz body file: arrays vertices, faces, "
                                          r"weights, bone_names, bone_parents, bone_matrices \(\+ optional bone_parts\)"):

@@ -71,6 +71,22 @@ def test_interface_facts(model_dir):
         body.rotations(body_pose=np.zeros(10))
 
 
+def test_another_folder_or_a_rewritten_file_loads_anew(tmp_path, monkeypatch):
+    """load_body keeps one body per model file: a changed $EDITABLE_HUMANS_SMPLX_DIR or a file
+    copied over the old one gives the new body, not the one loaded first."""
+    for name, rings in (("a", 12), ("b", 8)):
+        (tmp_path / name).mkdir()
+        write_synthetic_smplx(tmp_path / name / "SMPLX_NEUTRAL.npz", rings=rings)
+    monkeypatch.setenv("EDITABLE_HUMANS_SMPLX_DIR", str(tmp_path / "a"))
+    first = load_body("smplx")
+    assert first.vertex_count == 360 and load_body("smplx") is first
+    monkeypatch.setenv("EDITABLE_HUMANS_SMPLX_DIR", str(tmp_path / "b"))
+    assert load_body("smplx").vertex_count == 240
+    (tmp_path / "b" / "SMPLX_NEUTRAL.npz").replace(tmp_path / "a" / "SMPLX_NEUTRAL.npz")
+    monkeypatch.setenv("EDITABLE_HUMANS_SMPLX_DIR", str(tmp_path / "a"))
+    assert load_body("smplx").vertex_count == 240
+
+
 def test_missing_files_name_the_folder_and_files(tmp_path, monkeypatch):
     monkeypatch.setenv("EDITABLE_HUMANS_SMPLX_DIR", str(tmp_path))
     with pytest.raises(FileNotFoundError) as error:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import pickle
 import signal
 import sys
 from pathlib import Path
@@ -193,8 +194,12 @@ def process_device(device: torch.device) -> torch.device:
 def load_state(path: Path, device: torch.device) -> dict:
     """The training state to resume, onto this run's device wherever it was saved."""
     try:
-        state = torch.load(path, map_location=device, weights_only=False)
+        state = torch.load(path, map_location=device, weights_only=True)  # tensors and plain values only: no code runs
     except Exception as error:  # torch and pickle raise many types for a truncated or foreign file
+        if isinstance(error, pickle.UnpicklingError) and "Weights only load failed" in str(error):
+            raise ValueError(f"--resume: {path} is not a readable training state: it holds Python objects besides "
+                             f"tensors and plain values, which `python -m core train` never saves and which could "
+                             f"run code when loaded; start again without --resume into another --out") from error
         raise ValueError(f"--resume: {path} is not a readable training state ({str(error).split('. ')[0]}); it may "
                          f"be truncated: restore it, or start again without --resume into another --out") from error
     if not isinstance(state, dict) or not {"step", "scans"} <= state.keys():

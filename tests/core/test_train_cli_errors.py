@@ -62,6 +62,20 @@ def test_the_resume_file_is_checked_before_the_scans_load(tmp_path, capsys, refu
     assert f"--resume: {state} is not a readable training state" in train_error(capsys, tmp_path, "--resume")
     torch.save([1, 2], state)
     assert f"--resume: {state} is not a training state saved by" in train_error(capsys, tmp_path, "--resume")
+    torch.save({"step": 3, "scans": [], "extra": RunsCode(tmp_path / "ran")}, state)  # a pickle that runs code
+    refused = train_error(capsys, tmp_path, "--resume")
+    assert f"--resume: {state} is not a readable training state: it holds Python objects" in refused, refused
+    assert not (tmp_path / "ran").exists()
+
+
+class RunsCode:
+    """Unpickling this makes a folder: what a training state from elsewhere could do on load."""
+
+    def __init__(self, folder):
+        self.folder = str(folder)
+
+    def __reduce__(self):
+        return os.mkdir, (self.folder,)
 
 
 @pytest.mark.parametrize("options, expected", [

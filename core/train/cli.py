@@ -24,8 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", type=Path, required=True, help="dataset folder (CustomHumans or THuman2.0 layout)")
     parser.add_argument("--out", type=Path, required=True, help="run folder: train_state.pt, model.safetensors, log.csv")
     parser.add_argument("--config", type=Path, help="JSON file of training options (see core/train/config.py)")
-    parser.add_argument("--preset", choices=sorted(PRESETS), default=DEFAULT_PRESET,
-                        help=f"hyper-parameter preset (default {DEFAULT_PRESET})")
+    parser.add_argument("--preset", choices=sorted(PRESETS),
+                        help=f"hyper-parameter preset (default: the --config file's \"preset\", else {DEFAULT_PRESET})")
     parser.add_argument("--epochs", type=int, help="override the number of epochs")
     parser.add_argument("--steps", type=int, help="stop after this many steps in all (default: epochs)")
     parser.add_argument("--adversarial-from-epoch", type=int, help="start of the 2D stage (-1: off)")

@@ -127,9 +127,16 @@ PRESETS = {
 DEFAULT_PRESET = "official"
 
 
-def load_config(path: str | Path | None = None, preset: str = DEFAULT_PRESET, **overrides) -> TrainConfig:
-    """A preset, updated by a JSON file of options (which may name its own "preset"), then
-    overrides (every one given is applied, None included: adversarial_from_epoch=None is off)."""
+def _check_preset(preset) -> None:
+    if preset is not None and (not isinstance(preset, str) or preset not in PRESETS):
+        raise ValueError(f"Unknown training preset '{preset}'; available: {sorted(PRESETS)}")
+
+
+def load_config(path: str | Path | None = None, preset: str | None = None, **overrides) -> TrainConfig:
+    """A preset, updated by a JSON file of options, then overrides (every one given is applied,
+    None included: adversarial_from_epoch=None is off). The preset: `preset` if given (as
+    --preset beats the file, like every option on the command line), else the file's "preset",
+    else DEFAULT_PRESET."""
     data: dict = {}
     if path is not None:
         try:
@@ -139,9 +146,11 @@ def load_config(path: str | Path | None = None, preset: str = DEFAULT_PRESET, **
         if not isinstance(data, dict):
             raise ValueError(f'Training config {path} must hold a JSON object of options such as {{"batch_size": 4}}, '
                              f"not {json.dumps(data)[:40]}")
-        preset = data.pop("preset", preset)
-    if not isinstance(preset, str) or preset not in PRESETS:
-        raise ValueError(f"Unknown training preset '{preset}'; available: {sorted(PRESETS)}")
+        file_preset = data.pop("preset", None)
+        _check_preset(file_preset)
+        preset = file_preset if preset is None else preset
+    preset = DEFAULT_PRESET if preset is None else preset
+    _check_preset(preset)
     base = PRESETS[preset].to_dict()
     base.update(data)
     base.update(overrides)

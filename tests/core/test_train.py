@@ -247,6 +247,12 @@ def test_config_presets_and_overrides(tmp_path):
     options.write_text('{"preset": "paper", "epochs": 3}')
     from_file = load_config(options, points_per_scan=512)
     assert (from_file.preset, from_file.epochs, from_file.points_per_scan, from_file.w_sdf) == ("paper", 3, 512, 1e3)
+    # a preset given (--preset) beats the file's, like every option on the command line
+    chosen = load_config(options, "official")
+    assert (chosen.preset, chosen.epochs, chosen.w_sdf, chosen.batch_size) == ("official", 3, 100.0, 4)
+    options.write_text('{"preset": "fast"}')
+    with pytest.raises(ValueError, match="Unknown training preset 'fast'"):
+        load_config(options, "official")
     with pytest.raises(ValueError, match="Unknown training option"):
         load_config(learning_rate=1.0)
     with pytest.raises(ValueError, match="checkpoint_every must be >= 1"):

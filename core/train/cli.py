@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from ..defaults import GROUND_TRUTH_MB
-from ..paths import prepare_output
+from ..paths import prepare_output, replaced_when_written
 from .config import DEFAULT_PRESET, FLAG_OPTIONS, PRESETS, load_config
 
 
@@ -247,7 +247,7 @@ def write_log(path: Path, history: list[dict]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     first = ["step", "epoch", "seconds", "loss"]
     columns = first + sorted({key for record in history for key in record} - set(first))
-    with path.open("w", newline="") as handle:
+    with replaced_when_written(path) as partial, partial.open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=columns)
         writer.writeheader()
         writer.writerows(history)

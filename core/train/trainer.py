@@ -390,7 +390,8 @@ class Trainer:
     def run(self, total_steps: int | None = None) -> Steps[None]:
         """Train up to `total_steps` (default: the config's epochs); yields Progress per step."""
         total = planned_steps(self.config, len(self.scans), total_steps)
-        started = time.perf_counter()
+        # seconds of training so far: a resumed run goes on from its last record
+        started = time.perf_counter() - (self.history[-1]["seconds"] if self.history else 0.0)
         while self.step < total:
             losses = self.train_step()
             record = {"step": self.step, "epoch": self.step / self.steps_per_epoch,

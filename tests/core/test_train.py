@@ -85,11 +85,15 @@ def test_resume_repeats_an_uninterrupted_run_bit_for_bit(scans, anny, tmp_path):
     first = Trainer(scans, anny, load_config(**SMALL), tmp_path / "resumed")
     run_steps(first.run(3))
     resumed = Trainer(scans, anny, load_config(**SMALL), tmp_path / "resumed")
-    resumed.load_state_dict(torch.load(tmp_path / "resumed" / "train_state.pt", weights_only=False))
+    resumed.load_state_dict(torch.load(tmp_path / "resumed" / "train_state.pt", weights_only=True))
     assert resumed.step == 3
     run_steps(resumed.run(6))
     for a, b in zip(weights(straight), weights(resumed)):
         assert torch.equal(a, b)
+    # log.csv's seconds go on counting the training time after the resume, not from 0 again
+    seconds = [record["seconds"] for record in resumed.history]
+    assert [record["step"] for record in resumed.history] == [1, 2, 3, 4, 5, 6]
+    assert all(later > earlier for earlier, later in zip(seconds, seconds[1:])), seconds
 
 
 def test_learning_rates_follow_the_decay_schedule_after_a_resume(scans, anny, tmp_path):
@@ -228,9 +232,12 @@ def test_sigterm_stops_after_a_whole_step_that_resumes(synth_dir, tmp_path):
     output = "".join(lines) + process.communicate(timeout=120)[0]
     assert process.returncode == 130, output
     assert "SIGTERM: stopping after this step" in output and "continue with --resume" in output
-    state = torch.load(tmp_path / "run" / "train_state.pt", weights_only=False)
+    state = torch.load(tmp_path / "run" / "train_state.pt", weights_only=True)
     stopped = int(output.split("Stopped at step ")[1].split(":")[0])
     assert state["step"] == stopped > 0
+    # the log is written whole beside the state (no .partial left), one row a step
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["log.csv", "model.safetensors", "train_state.pt"]
+    assert len((tmp_path / "run" / "log.csv").read_text().splitlines()) == stopped + 1
 
 
 def test_config_presets_and_overrides(tmp_path):

@@ -12,7 +12,10 @@ def test_ctrl_c_during_register_is_one_line(synth_dir, tmp_path):
     scan = synth_dir / "0000" / "mesh-f00000.obj"
     command = [sys.executable, "-m", "core", "register", "--scan", str(scan), "--out", str(tmp_path / "body.obj")]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # Ctrl-C's default handling in the child even where this run inherited SIGINT ignored (a
+    # shell starts background jobs so): Python then installs no KeyboardInterrupt handler.
+    process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     first = process.stdout.readline()  # the registration's first progress line: it is working
     process.send_signal(signal.SIGINT)
     output = first + process.communicate(timeout=120)[0]

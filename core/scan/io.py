@@ -9,6 +9,7 @@ logged as a warning and kept in `Scan.notes`, so nothing changes silently.
 from __future__ import annotations
 
 import hashlib
+import io
 import itertools
 import logging
 import re
@@ -162,6 +163,36 @@ def check_scan_file(path: Path) -> None:
         raise ValueError(f"{path}: unsupported scan format; use one of {list(SCAN_SUFFIXES)}")
 
 
+_RELATIVE_INDEX = re.compile(rb"^f[ \t][^\n]*?(?<![^\s/])-\d", re.MULTILINE)
+
+
+def _obj_with_absolute_indices(path: Path) -> bytes | None:
+    """The OBJ's text with its relative face indices (negative: counted back from the latest
+    v / vt / vn line, which OBJ allows) made absolute; None if it has none. trimesh reads a
+    negative index as one into the last vertices of the whole file, scrambling such faces."""
+    data = path.read_bytes()
+    if not _RELATIVE_INDEX.search(data):
+        return None
+    counts = {b"v": 0, b"vt": 0, b"vn": 0}
+    lines = data.split(b"\n")
+    for number, line in enumerate(lines):
+        words = line.split()
+        if not words:
+            continue
+        if words[0] in counts:
+            counts[words[0]] += 1
+        elif words[0] == b"f":
+            corners = []
+            for corner in words[1:]:
+                parts = corner.split(b"/")
+                for k, (part, kind) in enumerate(zip(parts, (b"v", b"vt", b"vn"))):
+                    if part.startswith(b"-"):
+                        parts[k] = str(counts[kind] + 1 + int(part)).encode()
+                corners.append(b"/".join(parts))
+            lines[number] = b"f " + b" ".join(corners)
+    return b"\n".join(lines)
+
+
 def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
     """A textured scan from OBJ(+MTL+image), PLY (vertex colours) or GLB/glTF.
 
@@ -174,7 +205,12 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
     notes: list[str] = []
     try:
         # maintain_order would keep one UV per position and break UV seams; _weld restores sharing.
-        loaded = trimesh.load(str(path), process=False)
+        absolute = _obj_with_absolute_indices(path) if path.suffix.lower() == ".obj" else None
+        if absolute is None:
+            loaded = trimesh.load(str(path), process=False)
+        else:
+            loaded = trimesh.load(io.BytesIO(absolute), file_type="obj", process=False,
+                                  resolver=trimesh.resolvers.FilePathResolver(str(path)))
     except Exception as error:  # trimesh raises many types on broken files
         raise ValueError(f"{path}: could not be read as a mesh ({error})") from error
     for geometry in loaded.geometry.values() if isinstance(loaded, trimesh.Scene) else [loaded]:

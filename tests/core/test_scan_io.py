@@ -64,6 +64,28 @@ def test_three_formats_same_geometry_and_colours(loaded, tmp_path):
     np.testing.assert_allclose(scan.colors_at(hit.face, hit.barycentric), glb.colors_at(points_faces, bary), atol=0.01)
 
 
+def test_relative_obj_indices_read_as_the_absolute_ones(synth_records, loaded, tmp_path):
+    """OBJ allows negative face indices, counted back from the latest v / vt line: here every face
+    follows its own corners. trimesh alone reads them as indices into the file's last vertices
+    (every face on the last triangle)."""
+    scan, _ = loaded
+    source = synth_records[0].scan_path
+    lines = source.read_text().splitlines()
+    rows = {kind: [line for line in lines if line.startswith(kind + " ")] for kind in ("v", "vt", "f")}
+    relative = [line for line in lines if line.split(" ", 1)[0] not in rows]  # mtllib, usemtl
+    for face in rows["f"]:
+        corners = [corner.split("/") for corner in face.split()[1:]]
+        relative += [rows["v"][int(v) - 1] for v, _ in corners] + [rows["vt"][int(t) - 1] for _, t in corners]
+        relative.append("f -3/-3 -2/-2 -1/-1")
+    for suffix in (".mtl", ".png"):
+        shutil.copy(source.with_suffix(suffix), tmp_path / f"{source.stem}{suffix}")
+    (tmp_path / source.name).write_text("\n".join(relative) + "\n")
+    other = load_scan(tmp_path / source.name)
+    vertex_map, _ = _match(scan, other)  # same vertices, same triangles
+    np.testing.assert_array_equal(other.texture, scan.texture)
+    np.testing.assert_allclose(vertex_colours(other), vertex_colours(scan)[vertex_map], atol=1.5 / 255)
+
+
 def test_units_detected_and_converted(loaded, tmp_path, caplog):
     scan, _ = loaded
     millimetres = Scan(scan.vertices * 1000.0, scan.faces, scan.face_uvs, scan.texture)

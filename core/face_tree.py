@@ -11,7 +11,8 @@ for the query instead (docs/ARCHITECTURE.md, "BVH library", has the measurements
 * leaves hold up to LEAF_SIZE faces as (a, b - a, c - a), ready for the closest-point test.
 
 It is built in numpy, once per posed mesh (0.07-0.1 s for the 26,692-face Anny body on the
-2-core CPU), and handed to the kernels as tensors on the mesh's device.
+2-core CPU, 1.9 s for it subdivided twice, 427k faces), and handed to the kernels as tensors on
+the mesh's device.
 """
 
 import functools

@@ -505,6 +505,51 @@ def without_unused_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np
     return vertices[used], faces
 
 
+def _faces_against_their_neighbours(faces: np.ndarray, areas: np.ndarray) -> np.ndarray:
+    """(F,) True for the triangles to turn so that every edge two triangles share runs opposite
+    ways in them (consistent winding): in each connected patch, the side with less area turns.
+    Edges of three or more triangles do not count; where the winding cannot be made consistent
+    (a Moebius-like patch), some edges stay mismatched."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order, connected_components
+
+    corners = np.stack([faces, np.roll(faces, -1, axis=1)], axis=2).reshape(-1, 2)  # (3F, 2) directed edges
+    low, high = corners.min(axis=1), corners.max(axis=1)
+    forward = corners[:, 0] < corners[:, 1]
+    order = np.lexsort((high, low))
+    key = low[order] * (int(faces.max()) + 1) + high[order]
+    start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    size = np.diff(np.r_[start, len(key)])
+    pair = start[size == 2]  # manifold edges: the two directed copies at order[pair], order[pair + 1]
+    first, second = order[pair], order[pair + 1]
+    same_way = forward[first] == forward[second]  # consistent winding runs a shared edge both ways
+    if not same_way.any():
+        return np.zeros(len(faces), bool)
+    f, g = first // 3, second // 3
+    count = len(faces)
+    once = np.unique(np.minimum(f, g) * count + np.maximum(f, g), return_index=True)[1]  # a duplicate triangle shares 3
+    f, g, same_way = f[once], g[once], same_way[once]
+    # Face graph with 1 + (whether the two must differ) on each shared edge, and a root node that
+    # joins every patch, so that one breadth-first walk reaches all of them.
+    patches = connected_components(coo_matrix((np.ones(len(f)), (f, g)), shape=(count, count)), directed=False)[1]
+    first_of_patch = np.unique(patches, return_index=True)[1]
+    rows = np.r_[f, g, np.full(len(first_of_patch), count)]
+    cols = np.r_[g, f, first_of_patch]
+    data = np.r_[same_way, same_way, np.zeros(len(first_of_patch), bool)] + 1.0
+    graph = coo_matrix((data, (rows, cols)), shape=(count + 1, count + 1)).tocsr()
+    _, parent = breadth_first_order(graph, count, directed=False, return_predecessors=True)
+    parent = parent[:count]
+    differs = (np.asarray(graph[np.arange(count), parent]).ravel() == 2)  # from its parent in the walk
+    # Turned relative to the patch's first face: the parity of the path to the root, by pointer doubling.
+    while (parent != count).any():
+        up = parent != count
+        differs[up] ^= differs[parent[up]]
+        parent[up] = parent[parent[up]]
+    side_area = np.bincount(patches * 2 + differs, weights=areas, minlength=2 * (patches.max() + 1)).reshape(-1, 2)
+    minority = side_area[:, 1] > side_area[:, 0]  # per patch: True if the first face's side is the smaller
+    return differs != minority[patches]
+
+
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     """The volume a closed triangle mesh encloses: > 0 when its triangles face outwards."""
     corners = vertices[faces]
@@ -544,6 +589,13 @@ def clean_scan(scan: Scan) -> Scan:
         scan.faces, scan.vertices = faces, scan.vertices[used]
         if scan.vertex_colors is not None:
             scan.vertex_colors = scan.vertex_colors[used]
+    flipped = _faces_against_their_neighbours(scan.faces, scan.face_areas())
+    if flipped.any():
+        _warn(scan.notes, f"{name}: {int(flipped.sum())} triangles faced the other way from their neighbours "
+                          f"(mixed winding); turned to match them")
+        scan.faces[flipped] = scan.faces[flipped, ::-1]
+        if scan.face_uvs is not None:
+            scan.face_uvs[flipped] = scan.face_uvs[flipped, ::-1]
     # Inward triangles would make every sign wrong (the winding number is -1 inside). Only a clearly
     # negative volume counts: an open or partial scan's volume says little about its orientation.
     box = float(np.prod(np.ptp(scan.vertices, axis=0)))

@@ -349,6 +349,27 @@ def test_an_inside_out_scan_is_turned_outwards(tmp_path):
     assert not any("inside out" in note for note in load_scan(tmp_path / "outward.ply", units="m").notes)
 
 
+def test_mixed_winding_is_made_consistent_and_the_signs_come_out_right(loaded, tmp_path):
+    """A textured scan with 30 % of its triangles turned the other way (and their texture
+    corners with them) loads as the original: same triangles in the same orientation, same
+    colours, and its ground truth is negative inside; a note says how many were turned."""
+    from core.groundtruth import sample_ground_truth
+
+    scan, _ = loaded
+    turned = np.random.default_rng(0).random(len(scan.faces)) < 0.3
+    mixed = Scan(scan.vertices.copy(), scan.faces.copy(), scan.face_uvs.copy(), scan.texture)
+    mixed.faces[turned] = mixed.faces[turned, ::-1]
+    mixed.face_uvs[turned] = mixed.face_uvs[turned, ::-1]
+    save_scan(mixed, tmp_path / "mixed.obj", up="z")
+    other = load_scan(tmp_path / "mixed.obj", units="m", up="z")
+    assert any(f"{turned.sum()} triangles faced the other way" in note for note in other.notes), other.notes
+    vertex_map, face_map = _match(scan, other)  # checks the orientation of every triangle
+    np.testing.assert_allclose(vertex_colours(other), vertex_colours(scan)[vertex_map], atol=1.5 / 255)
+    truth, reference = sample_ground_truth(other, 20_000), sample_ground_truth(scan, 20_000)
+    assert ((truth.sdf < -1e-3).mean() - (reference.sdf < -1e-3).mean()) ** 2 < 1e-4
+    assert not any("other way" in note for note in scan.notes)
+
+
 def test_faces_at_the_texture_border_sample_their_own_side(tmp_path):
     """A face whose corners touch u = 1 (or lie in the next UV tile) samples the texels beside
     it, not the opposite edge of the image."""

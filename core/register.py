@@ -35,7 +35,7 @@ import torch
 from .body.base import BodyModel, RestPose, axis_angle_to_matrix
 from .checks import fits_type
 from .progress import Progress, Steps, run_steps
-from .scan.io import UNIT_SCALE, Scan, clean_scan, detect_units, edge_face_counts, robust_extents
+from .scan.io import UNIT_SCALE, Scan, clean_scan, detect_units, edge_face_counts, large_pieces, robust_extents
 
 # The bones registration moves, per body kind; all other bones keep their initial local pose.
 MAJOR_BONES = {
@@ -309,7 +309,7 @@ def _check_scan(vertices: np.ndarray, faces: np.ndarray, units: str, notes: list
     used = vertices[np.unique(faces)]
     if units == "auto":
         try:  # the same rule as every scan loader (core/scan/io.py)
-            units = detect_units(used, "the scan")
+            units = detect_units(vertices, "the scan", faces)
         except ValueError as error:
             raise RegistrationError(str(error)) from error
         if units != "m":
@@ -327,9 +327,6 @@ def _check_scan(vertices: np.ndarray, faces: np.ndarray, units: str, notes: list
 
 def _prepare_scan(vertices: np.ndarray, faces: np.ndarray, notes: list[str],
                   rng: np.random.Generator) -> _Scan:
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     # The rule of every scan loader: degenerate triangles dropped, and an inside-out scan (clearly
     # negative volume about its centre: an open scan's volume about the origin says nothing) turned
     # by its faces, so that the diagnostics' signs agree with the normals of the energy. _check_scan
@@ -345,16 +342,8 @@ def _prepare_scan(vertices: np.ndarray, faces: np.ndarray, notes: list[str],
     area = 0.5 * np.linalg.norm(cross, axis=1)
     # Person-sized pieces apart from each other: several people (registering one would silently
     # drop the others); overlapping ones are one person's body and clothing (_people).
-    graph = coo_matrix((np.ones(faces.size), (faces.ravel(), np.roll(faces, 1, axis=1).ravel())),
-                       shape=(len(vertices), len(vertices)))
-    _, labels = connected_components(graph, directed=False)
-    face_label = labels[faces[:, 0]]
-    component_area = np.bincount(face_label, weights=area)
-    boxes = []
-    for label in np.flatnonzero(component_area > 0.15 * area.sum()):
-        piece = vertices[np.unique(faces[face_label == label])]
-        if (piece.max(0) - piece.min(0)).max() > 0.6 * PERSON_SIZE[0]:
-            boxes.append((piece.min(0), piece.max(0)))
+    boxes = [(piece.min(0), piece.max(0)) for piece in large_pieces(vertices, faces)
+             if (piece.max(0) - piece.min(0)).max() > 0.6 * PERSON_SIZE[0]]
     people = _people(boxes)
     if people > 1:
         raise RegistrationError(

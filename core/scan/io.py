@@ -122,19 +122,48 @@ def robust_extents(vertices: np.ndarray) -> np.ndarray:
     return high - low
 
 
-def detect_units(vertices: np.ndarray, name: str) -> str:
-    """Metres, centimetres or millimetres from the largest (robust) extent of a human-sized scan."""
-    extent = float(robust_extents(vertices).max())
-    if 0.2 <= extent <= 3.0:
-        return "m"
-    if 30.0 <= extent < 300.0:
-        return "cm"
-    if 300.0 <= extent <= 3000.0:
-        return "mm"
+def _units_of_size(extent: float) -> str | None:
+    """The units in which a person is this large (largest extent), if any."""
+    for units, low, high in (("m", 0.2, 3.0), ("cm", 30.0, 300.0), ("mm", 300.0, 3000.0)):
+        if low <= extent <= high:
+            return units
+    return None
+
+
+def detect_units(vertices: np.ndarray, name: str, faces: np.ndarray | None = None) -> str:
+    """Metres, centimetres or millimetres from the largest (robust) extent of a human-sized scan.
+    With the faces, a scan too large for one person but made of several person-sized pieces is
+    refused as several people, not as unknown units (and vertices no face uses do not count)."""
+    extent = float(robust_extents(vertices if faces is None else vertices[np.unique(faces)]).max())
+    units = _units_of_size(extent)
+    if units is not None:
+        return units
+    if faces is not None:
+        sizes = [float(np.ptp(piece, axis=0).max()) for piece in large_pieces(vertices, faces)]
+        piece_units = {_units_of_size(size) for size in sizes}
+        if len(sizes) >= 2 and len(piece_units) == 1 and None not in piece_units:
+            raise ValueError(f"{name}: {len(sizes)} separate pieces, each the size of a person "
+                             f"({', '.join(f'{size:.3g}' for size in sizes)} {piece_units.pop()}), "
+                             f"{extent:g} across together: it looks like several people; crop the scan to one "
+                             f"person (or pass units='m', 'cm' or 'mm' if it is one)")
     raise ValueError(
         f"{name}: cannot tell the units of a scan whose largest extent is {extent:g}; "
         f"a person is 0.2-3 m (or 30-300 cm, 300-3000 mm). Pass units='m', 'cm' or 'mm'."
     )
+
+
+def large_pieces(vertices: np.ndarray, faces: np.ndarray, share: float = 0.15) -> list[np.ndarray]:
+    """The vertices of each connected piece of the mesh that holds more than `share` of its area."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    graph = coo_matrix((np.ones(faces.size), (faces.ravel(), np.roll(faces, 1, axis=1).ravel())),
+                       shape=(len(vertices), len(vertices)))
+    face_label = connected_components(graph, directed=False)[1][faces[:, 0]]
+    corners = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    piece_area = np.bincount(face_label, weights=area)
+    return [vertices[np.unique(faces[face_label == label])] for label in np.flatnonzero(piece_area > share * area.sum())]
 
 
 def check_up(up: str) -> None:
@@ -226,7 +255,7 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
     # Repairs first, in the file's units: vertices no triangle uses must not count for the units.
     scan = clean_scan(Scan(vertices, faces, uvs, texture, colors, path, notes))
     if units == "auto":
-        units = detect_units(scan.vertices, str(path))
+        units = detect_units(scan.vertices, str(path), scan.faces)
         if units != "m":
             _warn(notes, f"{path}: scan looks like it is in {units} (largest extent "
                          f"{robust_extents(scan.vertices).max():g}); converted to metres")

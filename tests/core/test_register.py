@@ -101,7 +101,8 @@ def _refine(scan_vertices, scan_faces, body, truth, shift=(0.0, 0.0, 0.0)):
     return result, " ".join(str(w.message) for w in caught)
 
 
-@pytest.mark.parametrize("offset", [(0.9, 0.0, 0.0), (0.0, 0.6, 0.0)], ids=["side_by_side", "one_behind"])
+@pytest.mark.parametrize("offset", [(0.9, 0.0, 0.0), (0.0, 0.6, 0.0), (3.0, 0.0, 0.0)],
+                         ids=["side_by_side", "one_behind", "far_apart"])
 def test_refuses_two_people(body, walking, offset):
     vertices, faces, _ = walking
     pair = np.concatenate([vertices, vertices + offset])  # the bounding boxes overlap in both

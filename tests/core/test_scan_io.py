@@ -349,6 +349,19 @@ def test_an_inside_out_scan_is_turned_outwards(tmp_path):
     assert not any("inside out" in note for note in load_scan(tmp_path / "outward.ply", units="m").notes)
 
 
+def test_two_people_far_apart_are_named_as_such_not_as_unknown_units(loaded, tmp_path):
+    """3 m apart, two people are 4 m across: too large for one in metres, too small in cm or mm."""
+    scan, _ = loaded
+    vertices = np.concatenate([scan.vertices, scan.vertices + [3.0, 0, 0]])
+    save_scan(Scan(vertices, np.concatenate([scan.faces, scan.faces + len(scan.vertices)])), tmp_path / "two.ply")
+    with pytest.raises(ValueError, match=r"2 separate pieces, each the size of a person \(.* m\), .* "
+                                         r"it looks like several people; crop the scan to one person"):
+        load_scan(tmp_path / "two.ply")
+    save_scan(Scan(scan.vertices * 3, scan.faces), tmp_path / "giant.ply")  # one piece: the units message
+    with pytest.raises(ValueError, match="cannot tell the units"):
+        load_scan(tmp_path / "giant.ply")
+
+
 def test_mixed_winding_is_made_consistent_and_the_signs_come_out_right(loaded, tmp_path):
     """A textured scan with 30 % of its triangles turned the other way (and their texture
     corners with them) loads as the original: same triangles in the same orientation, same

@@ -77,6 +77,11 @@ class BodyQuery:
         if vertices.dtype not in (torch.float32, torch.float64):  # e.g. an avatar moved with .half()
             raise ValueError(f"vertices must be float32 or float64, got {vertices.dtype}: in half precision "
                              f"closest points lose whole triangles (use .float())")
+        if not torch.isfinite(vertices).all():
+            bad = int((~torch.isfinite(vertices).all(dim=1)).sum())
+            raise ValueError(f"{bad} body vertices are NaN or infinite (NaN pose or shape parameters, or an "
+                             f"optimisation that diverged): closest points on them are undefined; check what posed "
+                             f"the body")
         faces = torch.as_tensor(faces, dtype=torch.int64, device=vertices.device)
         if faces.dim() != 2 or faces.shape[1] != 3 or len(faces) == 0:
             raise ValueError(f"faces must be a non-empty (F, 3) integer array, got {tuple(faces.shape)}")

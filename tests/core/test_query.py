@@ -226,6 +226,10 @@ def test_bad_input_is_refused(posed):
         BodyQuery(vertices, faces, backend="open3d")
     with pytest.raises(ValueError, match="outside"):
         BodyQuery(vertices, faces + len(vertices))
+    broken = vertices.clone()
+    broken[[5, 9], 0] = float("nan")  # the faces around them would silently drop out of the tree
+    with pytest.raises(ValueError, match="2 body vertices are NaN or infinite"):
+        BodyQuery(broken, faces)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")

@@ -622,8 +622,10 @@ def clean_scan(scan: Scan) -> Scan:
     if flipped.any():
         _warn(scan.notes, f"{name}: {int(flipped.sum())} triangles faced the other way from their neighbours "
                           f"(mixed winding); turned to match them")
+        scan.faces = scan.faces.copy()  # the caller's arrays stay as they were
         scan.faces[flipped] = scan.faces[flipped, ::-1]
         if scan.face_uvs is not None:
+            scan.face_uvs = scan.face_uvs.copy()
             scan.face_uvs[flipped] = scan.face_uvs[flipped, ::-1]
     # Inward triangles would make every sign wrong (the winding number is -1 inside). Only a clearly
     # negative volume counts: an open or partial scan's volume says little about its orientation.

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.scan.io import Scan, load_scan, save_scan, vertex_colours, z_up_to_y_up
+from core.scan.io import Scan, clean_scan, load_scan, save_scan, vertex_colours, z_up_to_y_up
 from core.scan.layouts import THuman2, open_dataset, scan_record
 from core.scan.registration import check_registration, load_body_mesh, load_body_params
 
@@ -381,6 +381,12 @@ def test_mixed_winding_is_made_consistent_and_the_signs_come_out_right(loaded, t
     truth, reference = sample_ground_truth(other, 20_000), sample_ground_truth(scan, 20_000)
     assert ((truth.sdf < -1e-3).mean() - (reference.sdf < -1e-3).mean()) ** 2 < 1e-4
     assert not any("other way" in note for note in scan.notes)
+    # clean_scan turns copies: the arrays it was given (a caller's, as register's) stay as they were
+    given_faces, given_uvs = mixed.faces, mixed.face_uvs
+    before = given_faces.copy(), given_uvs.copy()
+    assert any("other way" in note for note in clean_scan(mixed).notes)
+    np.testing.assert_array_equal(given_faces, before[0])
+    np.testing.assert_array_equal(given_uvs, before[1])
 
 
 def test_faces_at_the_texture_border_sample_their_own_side(tmp_path):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import bpy
 
 from .core.body.anny_phenotypes import ANNY_PHENOTYPES
-from .core.defaults import EXTRACT_PADDING, FIT_STEPS, REFIT_STEPS
+from .core.defaults import EXTRACT_PADDING, FIT_POINTS_PER_STEP, FIT_STEPS, GROUND_TRUTH_MB, REFIT_STEPS
 from .registration import register_classes, unregister_classes
 
 
@@ -65,11 +65,27 @@ class ExtractSettings:
 EXTRACT_SETTINGS = ("quality", "voxel_size", "padding", "texture_size", "atlas_faces")
 
 
+class FitSampling:
+    """How a fit samples its scan (a mixin: each avatar's, shown in the Fit panel's Options, and
+    the fit operators', which the panel's button passes on by name, FIT_SAMPLING)."""
+
+    samples_mb: bpy.props.FloatProperty(name="Samples (MiB)", default=GROUND_TRUTH_MB, min=0.5, max=GROUND_TRUTH_MB,
+                                        description="Ground-truth samples around the scan (cached per scan and "
+                                                    "size): less is quicker and coarser; the default, training's, "
+                                                    "already holds more points than a fit uses")
+    points_per_step: bpy.props.IntProperty(name="Points per step", default=FIT_POINTS_PER_STEP, min=256,
+                                           description="Samples each optimisation step fits: more is steadier "
+                                                       "and slower")
+
+
+FIT_SAMPLING = ("samples_mb", "points_per_step")
+
+
 class EDITABLE_HUMANS_PG_new_avatar(AvatarStart, bpy.types.PropertyGroup):
     """Where the next New Avatar starts (the scene's, like its phenotype sliders)."""
 
 
-class EDITABLE_HUMANS_PG_object(AvatarStart, ExtractSettings, bpy.types.PropertyGroup):
+class EDITABLE_HUMANS_PG_object(AvatarStart, ExtractSettings, FitSampling, bpy.types.PropertyGroup):
     """What an object is to Editable Humans."""
 
     role: bpy.props.EnumProperty(

@@ -9,8 +9,8 @@ from pathlib import Path
 import bpy
 from bpy_extras.io_utils import ImportHelper
 
-from ..core.defaults import FIT_POINTS_PER_STEP, FIT_STEPS, GROUND_TRUTH_MB
-from ..properties import REGISTER_START_HELP, REGISTER_STARTS, SCAN_UP_AXES, SCAN_UP_AXIS_HELP
+from ..core.defaults import FIT_STEPS
+from ..properties import REGISTER_START_HELP, REGISTER_STARTS, SCAN_UP_AXES, SCAN_UP_AXIS_HELP, FitSampling
 from .base import UserError
 from .long_job import LongJobOperator
 
@@ -35,17 +35,12 @@ def scan_record(path: Path):
         return None, error
 
 
-class FitOperator(LongJobOperator):
+class FitOperator(FitSampling, LongJobOperator):
     """Shared by Import Scan and Fit: options, the job, and applying the codebooks."""
 
     steps: bpy.props.IntProperty(name="Steps", default=FIT_STEPS, min=1, max=5000, description="Optimisation budget")
     geometry: bpy.props.BoolProperty(name="Geometry", default=True, description="Fit the geometry features")
     texture: bpy.props.BoolProperty(name="Texture", default=True, description="Fit the texture features")
-    samples_mb: bpy.props.FloatProperty(name="Samples (MiB)", default=GROUND_TRUTH_MB, min=0.5, max=GROUND_TRUTH_MB,
-                                        description="Ground-truth samples around the scan (cached per scan and "
-                                                    "size): less is quicker and coarser; the default, training's, "
-                                                    "already holds more points than a fit uses")
-    points_per_step: bpy.props.IntProperty(name="Points per step", default=FIT_POINTS_PER_STEP, min=256)
     register_scan: bpy.props.BoolProperty(
         name="Register if needed", default=True,
         description="A scan with no registered body beside it is registered first (under a minute); when the "

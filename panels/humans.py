@@ -3,7 +3,7 @@ sections for the active avatar (state lives on its objects; the panel only shows
 import bpy
 
 from ..core.body.anny_phenotypes import ANNY_PHENOTYPES
-from ..properties import EXTRACT_SETTINGS
+from ..properties import EXTRACT_SETTINGS, FIT_SAMPLING
 
 
 def _draw_job(layout) -> bool:
@@ -102,11 +102,18 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
             row = body.row(align=True)
             row.prop(settings, "fit_geometry", toggle=True)
             row.prop(settings, "fit_texture", toggle=True)
+            options_header, options = body.panel("editable_humans_fit_options", default_closed=True)
+            options_header.label(text="Options")
+            if options:
+                for name in FIT_SAMPLING:
+                    options.prop(settings, name)
             operator = body.operator("editable_humans.fit", icon="PLAY")
             operator.filepath, operator.up_axis = settings.scan_path, settings.scan_up_axis
             operator.register_start = settings.scan_start_pose
             operator.steps, operator.geometry, operator.texture = (settings.fit_steps, settings.fit_geometry,
                                                                    settings.fit_texture)
+            for name in FIT_SAMPLING:
+                setattr(operator, name, getattr(settings, name))
 
         header, body = column.panel("editable_humans_edit")
         header.label(text="Edit", icon="MOD_DATA_TRANSFER")

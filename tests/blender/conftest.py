@@ -28,6 +28,9 @@ def installed(extension_zip):
         filepath=str(extension_zip), repo="user_default", enable_on_install=True
     )
     assert result == {"FINISHED"}
+    # the modules tests reach through the package (the extension imports some only when used)
+    for module in ("avatars", "blender_data", "operators.long_job", "operators.paint"):
+        importlib.import_module(f"{PACKAGE}.{module}")
     return importlib.import_module(PACKAGE)
 
 

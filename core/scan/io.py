@@ -195,13 +195,12 @@ def check_scan_file(path: Path) -> None:
 _RELATIVE_INDEX = re.compile(rb"^f[ \t][^\n]*?(?<![^\s/])-\d", re.MULTILINE)
 
 
-def _obj_with_absolute_indices(path: Path) -> bytes | None:
-    """The OBJ's text with its relative face indices (negative: counted back from the latest
-    v / vt / vn line, which OBJ allows) made absolute; None if it has none. trimesh reads a
-    negative index as one into the last vertices of the whole file, scrambling such faces."""
-    data = path.read_bytes()
+def _obj_with_absolute_indices(data: bytes) -> bytes:
+    """The OBJ text with its relative face indices (negative: counted back from the latest
+    v / vt / vn line, which OBJ allows) made absolute; the text itself if it has none. trimesh
+    reads a negative index as one into the last vertices of the whole file, scrambling such faces."""
     if not _RELATIVE_INDEX.search(data):
-        return None
+        return data
     counts = {b"v": 0, b"vt": 0, b"vn": 0}
     lines = data.split(b"\n")
     for number, line in enumerate(lines):
@@ -234,12 +233,11 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
     notes: list[str] = []
     try:
         # maintain_order would keep one UV per position and break UV seams; _weld restores sharing.
-        absolute = _obj_with_absolute_indices(path) if path.suffix.lower() == ".obj" else None
-        if absolute is None:
-            loaded = trimesh.load(str(path), process=False)
+        if path.suffix.lower() == ".obj":  # read once: its text is checked for relative indices first
+            loaded = trimesh.load(io.BytesIO(_obj_with_absolute_indices(path.read_bytes())), file_type="obj",
+                                  process=False, resolver=trimesh.resolvers.FilePathResolver(str(path)))
         else:
-            loaded = trimesh.load(io.BytesIO(absolute), file_type="obj", process=False,
-                                  resolver=trimesh.resolvers.FilePathResolver(str(path)))
+            loaded = trimesh.load(str(path), process=False)
     except Exception as error:  # trimesh raises many types on broken files
         raise ValueError(f"{path}: could not be read as a mesh ({error})") from error
     for geometry in loaded.geometry.values() if isinstance(loaded, trimesh.Scene) else [loaded]:

@@ -6,7 +6,6 @@ units, so that it overlays the scan like CustomHumans' `*_smpl.obj`; the paramet
 from __future__ import annotations
 
 import json
-from contextlib import ExitStack
 from dataclasses import replace
 from pathlib import Path
 from typing import Mapping
@@ -14,7 +13,7 @@ from typing import Mapping
 import numpy as np
 
 from .body.base import BodyModel
-from .paths import prepare_output, replaced_when_written
+from .paths import prepare_output, write_together
 from .progress import Steps
 from .register import RegisterOptions, Registration, register_iter
 from .scan.io import Scan
@@ -60,23 +59,12 @@ def registered_body(registration: Registration, body: BodyModel, up: str, out: P
 
 def write_registration(out: Path, registration: Registration, body: BodyModel, up: str) -> None:
     """`out` (the posed body in the scan file's frame and units) and `out`.json (the parameters),
-    together (_write_together)."""
+    together (paths.write_together)."""
     from .scan.io import z_up_to_y_up
 
     vertices = registration.vertices / registration.scan_scale
     vertices = z_up_to_y_up(vertices) if up == "y" else vertices
     lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices] + [f"f {a} {b} {c}" for a, b, c in body.faces + 1]
     # The parameters (last) are renamed into place first: alone, they still pose the same body.
-    _write_together({out: "\n".join(lines) + "\n",
-                     out.with_suffix(".json"): json.dumps(registration.to_json(body.bone_names, up), indent=1)})
-
-
-def _write_together(files: dict[Path, str]) -> None:
-    """Write each file under a temporary name beside it, then rename them all into place: a failed
-    or interrupted write (disk full, Ctrl-C while writing) leaves none of them new. The renames
-    follow one another at once, the last file first; only a failure between two of them (not a
-    full disk: a rename writes no data) would leave the earlier ones new."""
-    with ExitStack() as stack:  # renamed in the reverse order: the last file given first
-        temporaries = [stack.enter_context(replaced_when_written(path)) for path in files]
-        for temporary, text in zip(temporaries, files.values()):
-            temporary.write_text(text)
+    write_together({out: "\n".join(lines) + "\n",
+                    out.with_suffix(".json"): json.dumps(registration.to_json(body.bone_names, up), indent=1)})

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..paths import write_together
+
 log = logging.getLogger(__name__)
 
 SCAN_SUFFIXES = (".obj", ".ply", ".glb", ".gltf")
@@ -640,38 +642,41 @@ def clean_scan(scan: Scan) -> Scan:
 # ----------------------------------------------------------------------------- writing
 
 def save_scan(scan: Scan, path: str | Path, up: str = "y") -> list[Path]:
-    """Write .obj (+ .mtl + .png beside it), .ply (vertex colours) or .glb; returns the files."""
+    """Write .obj (+ .mtl + .png beside it), .ply (vertex colours) or .glb; returns the files.
+    All of them are written together (paths.write_together): a failed write leaves the old ones."""
     check_up(up)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     suffix = path.suffix.lower()
+    if suffix not in (".obj", ".ply", ".glb"):
+        raise ValueError(f"Cannot write '{suffix}'; use .obj, .ply or .glb")
+    if suffix == ".glb" and not scan.has_texture:
+        raise ValueError("GLB export needs a textured scan: save this one as .ply (vertex colours) or .obj")
     vertices = z_up_to_y_up(scan.vertices) if up == "y" else scan.vertices
-    if suffix == ".obj":
-        return _write_obj(scan, vertices, path)
+    files = _obj_files(scan, vertices, path) if suffix == ".obj" else {path: _trimesh_bytes(scan, vertices, suffix)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_together(files)
+    return list(files)
+
+
+def _trimesh_bytes(scan: Scan, vertices: np.ndarray, suffix: str) -> bytes:
     import trimesh
 
     if suffix == ".ply":
         mesh = trimesh.Trimesh(vertices, scan.faces, process=False,
                                vertex_colors=np.round(vertex_colours(scan) * 255).astype(np.uint8))
-        mesh.export(str(path))
-        return [path]
-    if suffix == ".glb":
-        if not scan.has_texture:
-            raise ValueError("GLB export needs a textured scan: save this one as .ply (vertex colours) or .obj")
-        from PIL import Image
+        return mesh.export(file_type="ply")
+    from PIL import Image
 
-        # glTF has per-vertex UVs: one vertex per face corner.
-        corner_vertices = vertices[scan.faces].reshape(-1, 3)
-        # White base colour: trimesh's default material writes baseColorFactor 0.4, which glTF
-        # readers (Blender, load_scan) multiply into the texture.
-        material = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(scan.texture),
-                                                       baseColorFactor=[255, 255, 255, 255])
-        visual = trimesh.visual.TextureVisuals(uv=scan.face_uvs.reshape(-1, 2), material=material)
-        mesh = trimesh.Trimesh(corner_vertices, np.arange(len(corner_vertices)).reshape(-1, 3),
-                               visual=visual, process=False)
-        mesh.export(str(path))
-        return [path]
-    raise ValueError(f"Cannot write '{suffix}'; use .obj, .ply or .glb")
+    # glTF has per-vertex UVs: one vertex per face corner.
+    corner_vertices = vertices[scan.faces].reshape(-1, 3)
+    # White base colour: trimesh's default material writes baseColorFactor 0.4, which glTF
+    # readers (Blender, load_scan) multiply into the texture.
+    material = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(scan.texture),
+                                                   baseColorFactor=[255, 255, 255, 255])
+    visual = trimesh.visual.TextureVisuals(uv=scan.face_uvs.reshape(-1, 2), material=material)
+    mesh = trimesh.Trimesh(corner_vertices, np.arange(len(corner_vertices)).reshape(-1, 3),
+                           visual=visual, process=False)
+    return mesh.export(file_type="glb")
 
 
 def vertex_colours(scan: Scan) -> np.ndarray:
@@ -685,10 +690,11 @@ def vertex_colours(scan: Scan) -> np.ndarray:
     return bilinear(scan.texture, uv)
 
 
-def _write_obj(scan: Scan, vertices: np.ndarray, path: Path) -> list[Path]:
+def _obj_files(scan: Scan, vertices: np.ndarray, path: Path) -> dict[Path, str | bytes]:
+    """The .obj's text and, for a textured scan, its .mtl and .png (listed first: the .obj names them)."""
     from PIL import Image
 
-    written = [path]
+    files: dict[Path, str | bytes] = {}
     lines = []
     stem = path.stem
     if scan.has_texture:
@@ -699,12 +705,11 @@ def _write_obj(scan: Scan, vertices: np.ndarray, path: Path) -> list[Path]:
         lines.append("\n".join(f"vt {u:.6f} {v:.6f}" for u, v in scan.face_uvs.reshape(-1, 2)))
         t = np.arange(1, 3 * len(f) + 1).reshape(-1, 3)
         lines.append("\n".join(f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip(f, t)))
-        mtl = path.with_suffix(".mtl")
-        mtl.write_text(f"newmtl material0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {stem}.png\n")
-        png = path.with_suffix(".png")
-        Image.fromarray(scan.texture).save(png, compress_level=1)  # 6x faster than the default, ~1.4x bigger
-        written += [mtl, png]
+        files[path.with_suffix(".mtl")] = f"newmtl material0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {stem}.png\n"
+        png = io.BytesIO()
+        Image.fromarray(scan.texture).save(png, format="PNG", compress_level=1)  # 6x faster than the default, ~1.4x bigger
+        files[path.with_suffix(".png")] = png.getvalue()
     else:
         lines.append("\n".join(f"f {a} {b} {c}" for a, b, c in f))
-    path.write_text("\n".join(lines) + "\n")
-    return written
+    files[path] = "\n".join(lines) + "\n"
+    return files

@@ -23,7 +23,7 @@ import torch
 
 from ..checks import refuse_out_of_range
 from ..defaults import EXTRACT_PADDING
-from ..paths import replaced_when_written
+from ..paths import write_together
 from ..progress import Progress, Steps, relabelled
 from ..scan.io import without_fins, without_unused_vertices
 
@@ -538,7 +538,5 @@ def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y", frame_up: s
     else:
         files = {path.name: out.export(file_type=suffix[1:])}
     path.parent.mkdir(parents=True, exist_ok=True)
-    for name, data in files.items():
-        with replaced_when_written(path.with_name(name)) as temporary:  # a failed write leaves the old file
-            temporary.write_bytes(data)
+    write_together({path.with_name(name): data for name, data in files.items()})  # a failed write leaves the old files
     return path

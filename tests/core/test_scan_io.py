@@ -64,6 +64,29 @@ def test_three_formats_same_geometry_and_colours(loaded, tmp_path):
     np.testing.assert_allclose(scan.colors_at(hit.face, hit.barycentric), glb.colors_at(points_faces, bary), atol=0.01)
 
 
+def test_a_save_that_fails_leaves_the_files_it_would_replace(loaded, tmp_path):
+    import resource
+
+    scan, _ = loaded
+    path = tmp_path / "scan.obj"
+    save_scan(scan, path)
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    assert sorted(before) == ["scan.mtl", "scan.obj", "scan.png"]
+    # A full disk after the .mtl and .png: the .obj (the largest) cannot be written whole.
+    changed = Scan(scan.vertices + 0.01, scan.faces, scan.face_uvs, np.ascontiguousarray(scan.texture[::-1]))
+    limit = int(1.1 * len(before["scan.png"])) + 4096  # the flipped image compresses to about the same size
+    assert len(before["scan.obj"]) > limit
+    limits = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limits[1]))  # Python ignores SIGXFSZ: the write raises
+    try:
+        with pytest.raises(OSError):
+            save_scan(changed, path)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, limits)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # no new .png beside the old .obj
+    assert save_scan(changed, path) and load_scan(path).texture.tolist() == changed.texture.tolist()
+
+
 def test_relative_obj_indices_read_as_the_absolute_ones(synth_records, loaded, tmp_path):
     """OBJ allows negative face indices, counted back from the latest v / vt line: here every face
     follows its own corners. trimesh alone reads them as indices into the file's last vertices

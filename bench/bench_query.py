@@ -61,21 +61,20 @@ def library_rates(vertices: torch.Tensor, faces: np.ndarray, rng) -> dict:
     import igl
     import trimesh
 
-    from core.query import _FcpwFinder, _WarpFinder
+    from core.query import BodyQuery
 
     size = 200_000
     x = torch.as_tensor(vertices.numpy()[rng.integers(0, len(vertices), size)] + rng.normal(0, 0.03, (size, 3)),
                         dtype=torch.float32)
-    faces_t = torch.as_tensor(faces)
-    warp = _WarpFinder(vertices, faces_t)
-    rates = {"warp_all_threads": size / timed(lambda: warp.find(x), 2)}
+    warp = BodyQuery(vertices, faces, backend="warp")
+    rates = {"warp_all_threads": size / timed(lambda: warp._finder.find(x, warp), 2)}
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    rates["warp_1_thread"] = size / timed(lambda: warp.find(x), 2)
+    rates["warp_1_thread"] = size / timed(lambda: warp._finder.find(x, warp), 2)
     torch.set_num_threads(threads)
     rates["warp_mesh_bvh_1_thread"] = size / timed(warp_mesh_query(vertices, faces, x), 2)
-    fcpw = _FcpwFinder(vertices, faces_t)
-    rates["fcpw"] = size / timed(lambda: fcpw.find(x), 2)
+    fcpw = BodyQuery(vertices, faces, backend="fcpw")
+    rates["fcpw"] = size / timed(lambda: fcpw._finder.find(x, fcpw), 2)
     v64, p64 = vertices.double().numpy(), x.double().numpy()
     tree = igl.AABB()
     tree.init(v64, faces)

@@ -121,7 +121,7 @@ class BodyQuery:
         with torch.no_grad():
             if self._compiled_path(x.detach()):
                 return self._finder.local(x.detach(), self)[0]
-            return self._refine(x.detach(), *self._finder.find(x.detach()))
+            return self._refine(x.detach(), *self._finder.find(x.detach(), self))
 
     def _refine(self, x: torch.Tensor, faces: torch.Tensor, border: torch.Tensor | None) -> torch.Tensor:
         """The BVH compares distances in float32, so where two faces are within ~1e-7 m of each
@@ -500,16 +500,15 @@ class _WarpFinder:
         child_boxes_type = warp_types()[0]
         self._tree = [wp.from_torch(tree.child_boxes, dtype=child_boxes_type), tree.first_leaf,
                       wp.from_torch(tree.slot_faces), wp.from_torch(tree.slot_triangles, dtype=wp.mat33)]
-        self._vertices = vertices.float().contiguous()
-        self._faces32 = faces.to(torch.int32).contiguous()
 
-    def find(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Face ids and border flags (see BodyQuery._refine)."""
+    def find(self, x: torch.Tensor, body: "BodyQuery") -> tuple[torch.Tensor, torch.Tensor]:
+        """Face ids and border flags (see BodyQuery._refine) of x against body (the one built on)."""
         points = x.float().contiguous()
         out = torch.empty(len(points), dtype=torch.int32, device=x.device)
         border = torch.empty(len(points), dtype=torch.uint8, device=x.device)
         wp = self._wp
-        shared = [wp.from_torch(self._vertices, dtype=wp.vec3), wp.from_torch(self._faces32, dtype=wp.vec3i)]
+        vertices = body.vertices.detach().float().contiguous()  # no copy for a float32 body
+        shared = [wp.from_torch(vertices, dtype=wp.vec3), wp.from_torch(body._faces32, dtype=wp.vec3i)]
         self._launch(self._closest_face, points, shared, [out, border])
         return _checked_faces(out.long(), points), border.bool()
 
@@ -591,8 +590,8 @@ class _FcpwFinder:
         self._scene.set_object_triangles(np.asfortranarray(faces.cpu().numpy(), dtype=np.int32), 0)
         self._scene.build(fcpw.aggregate_type.bvh_overlap_surface_area, True)
 
-    def find(self, x: torch.Tensor) -> tuple[torch.Tensor, None]:
-        """Face ids; the border flags are left to BodyQuery._refine."""
+    def find(self, x: torch.Tensor, body: "BodyQuery") -> tuple[torch.Tensor, None]:
+        """Face ids (of the body built on); the border flags are left to BodyQuery._refine."""
         points = np.asfortranarray(x.cpu().numpy(), dtype=np.float32)
         hits = self._fcpw.interaction_3D_list()
         self._scene.find_closest_points(points, np.full(len(points), np.inf, dtype=np.float32), hits)

@@ -12,7 +12,7 @@ from ..train.pca import PCAStats
 def _as_torch(array, name: str) -> torch.Tensor:
     if array is None:
         raise ValueError(f"{name} codebook is missing")
-    tensor = torch.as_tensor(array)
+    tensor = torch.as_tensor(array).detach()  # an avatar's codebook Parameters: the results carry no graph
     if tensor.dim() != 2 or not tensor.is_floating_point():
         raise ValueError(f"{name} codebook must be a float (M, F) array, got {tuple(tensor.shape)} {tensor.dtype}")
     return tensor
@@ -142,6 +142,11 @@ def repose(avatar, body_vertices=None, *, body=None, shape=None, rotations=None,
         if body is None:
             raise ValueError("repose: give body_vertices, or body= with shape/rotations")
         rest = body.rest(shape)
+        # One pose: (J, 3, 3) and (J, 3), made a batch of one for body.pose
+        for name, value, shape_text in (("rotations", rotations, "(J, 3, 3)"), ("translations", translations, "(J, 3)")):
+            if value is not None and np.ndim(value) != shape_text.count(",") + 1:
+                raise ValueError(f"repose: {name} are one pose, {shape_text}, got shape {tuple(np.shape(value))}; "
+                                 f"repose each pose of a batch on its own")
         if rotations is not None:
             rotations = torch.as_tensor(rotations, dtype=torch.float64)[None]
         if translations is not None:

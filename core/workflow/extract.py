@@ -4,15 +4,16 @@ the SDF around the posed body, coloured by the RGB decoder, UV-atlased and baked
 Narrow band, coarse to fine: the grid has (n - 1) divisible by 2^levels on each axis. The
 coarsest lattice (every 2^levels-th point) is evaluated in full. Each finer level predicts its
 points by trilinear interpolation of the level above and evaluates only those whose prediction
-is within 2 `band` cell sizes of zero; then, until nothing changes, every cell whose corners change
-sign but are not all evaluated gets its corners evaluated (the surface moved off the prediction):
-one pass over the level's grid finds them, after it only cells touching the points just evaluated
-are looked at.
+is within 2 `band` cell sizes of zero; then, until nothing changes (at most `max_closure` passes
+a level), every cell whose corners change sign but are not all evaluated gets its corners
+evaluated (the surface moved off the prediction): one pass over the level's grid finds them,
+after it only cells touching the points just evaluated are looked at.
 Far points keep their interpolated value, which has the sign of the evaluated points around them.
 Marching cubes then runs on the full volume. About 1-3% of the dense grid reaches the MLP.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -99,15 +100,28 @@ def make_grid(body_vertices, resolution=None, voxel_size: float | None = None, p
         if not 0 < voxel_size < np.inf:
             raise ValueError(f"voxel_size must be a positive length in metres, got {voxel_size}")
         spacing = np.full(3, float(voxel_size))
-        counts = np.ceil(extent / spacing).astype(np.int64) + 1
-        counts = (np.ceil((counts - 1) / step).astype(np.int64) * step) + 1
+        counts = _voxel_counts(extent, float(voxel_size), step)
     if np.prod(counts.astype(np.float64)) > MAX_GRID_POINTS:  # before any work: the volume alone is 4 bytes a point
-        finest = float(np.cbrt(np.prod(extent) / MAX_GRID_POINTS))
         raise ValueError(f"a grid of {counts[0]}x{counts[1]}x{counts[2]} points ({np.prod(counts.astype(np.float64)):.2g}) "
                          f"is more than this machine should hold ({MAX_GRID_POINTS:.2g} points): use a voxel size of "
-                         f"at least {finest * 1000:.1f} mm, or fewer points per axis")
+                         f"at least {_finest_voxel(extent, step) * 1000:.1f} mm, or fewer points per axis")
     centre = (low + high) / 2
     return Grid(centre - (counts - 1) * spacing / 2, spacing, tuple(int(c) for c in counts))
+
+
+def _voxel_counts(extent: np.ndarray, voxel_size: float, step: int) -> np.ndarray:
+    """Points per axis for a cubic voxel: the bounds covered, then 1 + a multiple of step."""
+    counts = np.ceil(extent / voxel_size).astype(np.int64) + 1
+    return (np.ceil((counts - 1) / step).astype(np.int64) * step) + 1
+
+
+def _finest_voxel(extent: np.ndarray, step: int) -> float:
+    """The finest voxel, in whole tenths of a millimetre, whose grid (rounded as _voxel_counts
+    rounds) stays within MAX_GRID_POINTS: the size the refusal suggests is then accepted."""
+    tenths = math.ceil(np.cbrt(np.prod(extent) / MAX_GRID_POINTS) * 1e4)  # without the rounding: a lower bound
+    while np.prod(_voxel_counts(extent, tenths / 1e4, step).astype(np.float64)) > MAX_GRID_POINTS:
+        tenths += 1
+    return tenths / 1e4  # as the typed size: 15 / 1e4 is the float 0.0015
 
 
 def _upsample(values: np.ndarray) -> np.ndarray:
@@ -206,7 +220,8 @@ def narrow_band_sdf(sdf, grid: Grid, levels: int = 4, band: float = 1.0, coarse_
         cell = float(grid.spacing.max() * stride)
         width = band if level == 0 else coarse_band
         run(values, known, np.flatnonzero((np.abs(values) < width * 2 * cell) & ~known), stride)
-        # Cells crossing zero with predicted corners: evaluate those corners, until none is left.
+        # Cells crossing zero with predicted corners: evaluate those corners, until none is left
+        # or max_closure passes have run.
         # One pass over the grid; after it, new such cells can only touch the points just evaluated.
         candidates = _cell_corners(_crossing_cells(values), values.shape)
         for _ in range(max_closure):

@@ -72,7 +72,7 @@ class FitSamples:
         n = len(self.points)
         shapes = {"points": (n, 3), "sdf": (n,), "rgb": (n, 3), "normals": (n, 3)}
         for name, shape in shapes.items():
-            value = torch.as_tensor(getattr(self, name)).float()
+            value = torch.as_tensor(getattr(self, name)).float().cpu()  # where the fit runs (frozen_decoders)
             if tuple(value.shape) != shape:
                 raise ValueError(f"FitSamples.{name} must have shape {shape}, got {tuple(value.shape)}")
             setattr(self, name, value)
@@ -156,7 +156,7 @@ def _check_codebooks(geometry, texture, vertex_count: int, feature_dim: int) -> 
         codebook = torch.as_tensor(codebook)
         if tuple(codebook.shape) != (vertex_count, feature_dim):
             raise ValueError(f"initial {name} codebook must be ({vertex_count}, {feature_dim}), got {tuple(codebook.shape)}")
-        out.append(codebook.detach().float().clone())  # never the caller's tensor
+        out.append(codebook.detach().float().cpu().clone())  # never the caller's tensor
     return out[0], out[1]
 
 
@@ -181,12 +181,12 @@ def fit_steps(model, body_vertices, faces, samples: FitSamples, init: tuple | No
     """Invert a scan into codebooks. model: a Checkpoint (whose dictionary mean is the default
     start), NeuralAvatar or (sdf, rgb) decoders; body_vertices (M, 3) the registered posed body;
     faces its query faces; samples the scan's ground truth; init (geometry, texture) (M, F) or
-    None. Yields Progress per step; returns new (geometry, texture) float32 (M, F) tensors
-    (a codebook that is not optimised comes back as its initial value)."""
+    None, on any device. Yields Progress per step; returns new (geometry, texture) float32 (M, F)
+    CPU tensors (a codebook that is not optimised comes back as its initial value)."""
     if isinstance(samples, dict) or not isinstance(samples, FitSamples):
         samples = FitSamples.from_ground_truth(samples) if hasattr(samples, "normals") else FitSamples(**samples)
     sdf_net, rgb_net = frozen_decoders(model)
-    body_vertices = torch.as_tensor(body_vertices).float()
+    body_vertices = torch.as_tensor(body_vertices).detach().float().cpu()  # an avatar's on CUDA too
     if init is None:
         if not hasattr(model, "dictionary"):
             raise ValueError("fit_steps: give init codebooks, or a Checkpoint whose dictionary mean is the start")

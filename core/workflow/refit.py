@@ -219,7 +219,7 @@ def refit_texture_steps(avatar, views: PaintViews, edited_images, only_changed: 
     result = texture.clone()
     result[free] = variable.detach()
     # How close the paint comes back (the decoder cannot reach every colour: saturated hues come
-    # back duller), over the painted pixels, or every pixel when refitting everywhere.
+    # back duller), over the painted pixels, or every pixel when none was painted.
     checked = torch.nonzero(torch.from_numpy(changed[views.mask]).to(device))[:, 0] if changed.any() \
         else torch.arange(len(local), device=device)
     with torch.no_grad():

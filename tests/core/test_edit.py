@@ -67,6 +67,12 @@ def test_swap_refusals(anny):
         swap(a, a, a, a, [1.7])  # not vertex 1
     g, t = swap(a.numpy(), a.numpy(), a.numpy() + 1, a.numpy(), [3], texture=False)
     assert isinstance(g, np.ndarray) and g[3].min() == 1 and g.sum() == 32 and t.sum() == 0
+    # an avatar's codebooks (Parameters) as the source or the destination: plain arrays back, no graph
+    parameter = torch.nn.Parameter(a + 1)
+    g, t = swap(a.numpy(), a.numpy(), parameter, parameter, [3])
+    assert isinstance(g, np.ndarray) and g[3].min() == 1 and g.sum() == t.sum() == 32
+    g, t = swap(parameter, parameter, a, a, [3])
+    assert not g.requires_grad and not t.requires_grad and g[3].max() == 0 and g.sum() == t.sum() == (len(a) - 1) * 32
     # codebooks off the CPU (meta: a device without data) stay there, feathered or not
     on_device = torch.zeros(anny.vertex_count, 32, device="meta")
     for rings in (0, 2):
@@ -131,3 +137,5 @@ def test_repose_moves_the_surface_with_the_body(avatar, anny):
     assert torch.allclose(avatar.sdf(probe(avatar, rotated)), moved.sdf(probe(moved, rotated)), atol=0.02)
     with pytest.raises(ValueError, match="same body topology"):
         repose(avatar, torch.zeros(10, 3))
+    with pytest.raises(ValueError, match=r"rotations are one pose, \(J, 3, 3\), got shape \(1, \d+, 3, 3\)"):
+        repose(avatar, body=anny, rotations=rotations[None])

@@ -1,4 +1,6 @@
 """Extraction: narrow band equals dense, textured output, export, cancel."""
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -248,6 +250,18 @@ def test_grid_options_and_refusals(avatar):
             make_grid(vertices, voxel_size=bad)
     with pytest.raises(ValueError, match=r"more than this machine should hold \(2\.5e\+08 points\).* at least \d\.\d mm"):
         make_grid(vertices, voxel_size=0.001)  # 1 mm: 5 GB of volume alone, refused before any work
+    # The size the refusal suggests is accepted, and a tenth of a millimetre less is not, for
+    # person-sized boxes and coarse-to-fine steps (the grid's rounding counts)
+    rng = np.random.default_rng(0)
+    for corner in [np.array([0.6, 0.35, 1.75]), *rng.uniform([0.3, 0.2, 1.2], [1.2, 0.8, 2.2], (30, 3))]:
+        box = np.stack([np.zeros(3), corner])
+        for levels in (0, 4):
+            with pytest.raises(ValueError, match="at least") as refused:
+                make_grid(box, voxel_size=0.0005, padding=0.05, levels=levels)
+            suggested = float(re.search(r"at least (\d+\.\d) mm", str(refused.value)).group(1)) / 1000
+            make_grid(box, voxel_size=suggested, padding=0.05, levels=levels)
+            with pytest.raises(ValueError, match="at least"):
+                make_grid(box, voxel_size=suggested - 1e-4, padding=0.05, levels=levels)
     for options in ({"texture_size": 0}, {"texture_size": 16384}, {"atlas_faces": 3}, {"levels": -1},
                     {"padding": -0.5}):
         with pytest.raises(ValueError, match="ExtractOptions out of range: " + next(iter(options))):

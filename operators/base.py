@@ -48,6 +48,14 @@ class HardenedOperator(bpy.types.Operator):
             return self.fail(error)
 
     def check_engine(self) -> None:
+        """Refuse to start beside a long job (poll covers the buttons, but Blender runs an
+        operator confirmed in a file browser without polling it again), then check the engine's
+        packages."""
+        from .long_job import busy_message
+
+        message = busy_message()
+        if message is not None:
+            raise UserError(message)
         if self.needs_engine:
             dependencies.require()
 

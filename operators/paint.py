@@ -101,20 +101,27 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
                               focal, self.resolution)]
             names = (camera.name,)
         name = avatar.armature.name
-        # A render replaces the views of the same names; paint not refitted yet is not thrown away.
-        painted = [i for i in view_images(avatar.body) if i.get(LABEL, names[0]) in names and has_paint(i)]
-        if painted:
-            from ..core.workflow.refit import avatar_fingerprint
 
-            now = avatar_fingerprint(neural)
-            other_pose = any(i[FINGERPRINT] != now for i in painted)
-            refit = ("put the avatar back in the pose and geometry they were rendered in and Refit Texture"
-                     if other_pose else "Refit Texture first")
-            raise UserError(f"{', '.join(i.name for i in painted)} hold paint not refitted yet: {refit}, or delete "
-                            f"those images (Outliner > Blender File > Images) to drop the paint, then render again")
+        def refuse_unrefitted_paint(avatar) -> None:
+            """A render replaces the views of the same names; paint not refitted yet is not thrown
+            away (checked again when the render ends: the user may paint while it runs)."""
+            painted = [i for i in view_images(avatar.body) if i.get(LABEL, names[0]) in names and has_paint(i)]
+            if painted:
+                from ..core.workflow.refit import avatar_fingerprint
+
+                now = avatar_fingerprint(neural)
+                other_pose = any(i[FINGERPRINT] != now for i in painted)
+                refit = ("put the avatar back in the pose and geometry they were rendered in and Refit Texture"
+                         if other_pose else "Refit Texture first")
+                raise UserError(f"{', '.join(i.name for i in painted)} hold paint not refitted yet: {refit}, or "
+                                f"delete those images (Outliner > Blender File > Images) to drop the paint, then "
+                                f"render again")
+
+        refuse_unrefitted_paint(avatar)
 
         def apply(context, views):
             avatar = avatars.by_name(name)
+            refuse_unrefitted_paint(avatar)
             empty = [label for label, mask in zip(names, views.mask) if not mask.any()]
             if empty:
                 raise UserError(f"The {', '.join(empty)} view shows nothing of '{name}': aim the camera at the avatar")

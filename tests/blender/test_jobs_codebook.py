@@ -54,7 +54,7 @@ def test_job_error_is_kept_for_the_main_thread(long_job):
     assert job.wait(10) and isinstance(job.error, ValueError)
 
 
-def test_no_operator_but_cancel_runs_beside_a_long_job(installed, long_job):
+def test_no_operator_but_cancel_runs_beside_a_long_job(scene, installed, long_job, synth_dir, monkeypatch):
     """Short operators too (sample, swap...): a fit applied when it ends would overwrite them."""
     import bpy
 
@@ -68,6 +68,17 @@ def test_no_operator_but_cancel_runs_beside_a_long_job(installed, long_job):
         assert bpy.ops.editable_humans.cancel_job.poll()
         with pytest.raises(RuntimeError, match="'Fit' is still running: wait for it or cancel it"):
             bpy.ops.editable_humans.add_body()
+        # Blender runs an operator confirmed in a file browser without polling it again: its
+        # execute refuses too, for the long jobs' interactive start and the short operators.
+        base = installed.operators.base.HardenedOperator
+        monkeypatch.setattr(base, "poll", classmethod(lambda cls, context: True))
+        monkeypatch.setattr(long_job.LongJobOperator, "run", lambda self, context: self.start_modal(context))
+        running = long_job.ACTIVE_JOB
+        scan = synth_dir / "0000" / "mesh-f00000.obj"  # one it would fit
+        for call in (lambda: bpy.ops.editable_humans.import_scan(filepath=str(scan)), bpy.ops.editable_humans.add_body):
+            with pytest.raises(RuntimeError, match="'Fit' is still running: wait for it or cancel it"):
+                call()
+        assert long_job.ACTIVE_JOB is running and not bpy.data.objects
     finally:
         gate.set()
         long_job.ACTIVE_JOB.wait(10)

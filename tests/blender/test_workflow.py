@@ -540,6 +540,38 @@ def test_paint_is_kept_through_texture_changes_renders_and_saves(ops, installed,
     user_error(monkeypatch, ops.refit_texture, "companion images .* were deleted: render the views again")
 
 
+def test_paint_made_while_views_render_is_not_thrown_away(ops, installed, monkeypatch):
+    """The UI stays live while Render Paint Views runs: paint put on a view meanwhile stops the
+    render from replacing that view when it ends."""
+    import time
+
+    import bpy
+
+    paint, long_job = sub(installed, "operators.paint"), installed.operators.long_job
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    body = parts(installed, armature).body
+    assert ops.render_views(resolution=64) == {"FINISHED"}
+    started = []
+
+    def start_interactively(self, context):
+        started.append(self)
+        return self.start_modal(context)
+
+    monkeypatch.setattr(long_job.LongJobOperator, "run", start_interactively)
+    assert ops.render_views(resolution=64) == {"RUNNING_MODAL"}  # nothing painted yet: it starts
+    front = paint.view_images(body)[0]
+    block = paint_block(installed, front)
+    deadline = time.monotonic() + 120
+    with pytest.raises(Exception, match="hold paint not refitted yet"):
+        while started[-1].modal(bpy.context, Event("TIMER")) == {"RUNNING_MODAL"}:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+    views = paint.view_images(body)
+    assert len(views) == len(paint.RING_VIEW_NAMES) and views[0] == front
+    np.testing.assert_allclose(sub(installed, "blender_data").image_to_array(front)[block, :3],
+                               [(1.0, 0.0, 0.0)] * int(block.sum()), atol=1e-6)
+
+
 def test_extraction_follows_the_pose_and_the_surface_follows_the_armature(ops, installed, tmp_path):
     import bpy
 

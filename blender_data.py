@@ -69,16 +69,21 @@ def new_mesh(name: str, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray 
 def add_armature_modifier(obj, armature) -> None:
     """Parent `obj` to `armature` (identity, so armature space is the object's space) and deform
     it by its vertex groups: one Armature modifier. Run again on an object moved or re-rigged
-    since, it puts it back the same way."""
+    since, it puts it back the same way, keeping the first Armature modifier's place among the
+    user's other modifiers (a smooth after the pose stays after it)."""
     obj.parent = armature
     obj.matrix_parent_inverse.identity()
     obj.matrix_basis.identity()
-    for old in [m for m in obj.modifiers if m.type == "ARMATURE"]:
-        obj.modifiers.remove(old)
-    modifier = obj.modifiers.new("Armature", "ARMATURE")
+    skinning = [m for m in obj.modifiers if m.type == "ARMATURE"]
+    for extra in skinning[1:]:
+        obj.modifiers.remove(extra)
+    modifier = skinning[0] if skinning else obj.modifiers.new("Armature", "ARMATURE")
     modifier.object = armature
+    modifier.show_viewport = modifier.show_render = True
     modifier.use_vertex_groups = True
     modifier.use_bone_envelopes = False
+    modifier.vertex_group = ""
+    modifier.use_deform_preserve_volume = modifier.use_multi_modifier = False
 
 
 def new_body_mesh(context, name: str, vertices: np.ndarray, faces: np.ndarray, armature) -> bpy.types.Object:

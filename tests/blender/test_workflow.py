@@ -821,6 +821,8 @@ def test_surface_update_keeps_the_users_material_and_their_edit_mode(ops, instal
     assert not baked.use_fake_user  # its material keeps it; a deleted surface does not leave it behind
     mine = bpy.data.materials.new("Mine")
     surface.data.materials[0] = mine
+    smooth = surface.modifiers.new("Smooth", "CORRECTIVE_SMOOTH")  # after the pose, as the user wants it
+    surface.modifiers["Armature"].show_viewport = False  # a setting the update puts back
     started = []
 
     def start_interactively(self, context):
@@ -838,7 +840,9 @@ def test_surface_update_keeps_the_users_material_and_their_edit_mode(ops, instal
     materials = list(surface.data.materials)
     assert materials[0] == mine and len(materials) == 2  # the new baked colours one slot away
     assert {g.name for g in surface.vertex_groups} >= {"root", "upperarm01.L"}
-    assert [m.type for m in surface.modifiers] == ["ARMATURE"]
+    assert [m.type for m in surface.modifiers] == ["ARMATURE", "CORRECTIVE_SMOOTH"] and surface.modifiers[1] == smooth
+    surface.modifiers.remove(smooth)
+    assert surface.modifiers["Armature"].show_viewport
     vertices = surface_vertices(installed, surface)
     assert np.percentile(distance_to(vertices, parts(installed, armature).posed_body(bpy.context)), 95) < 0.08
 

@@ -691,7 +691,7 @@ def vertex_colours(scan: Scan) -> np.ndarray:
 
 
 def _obj_files(scan: Scan, vertices: np.ndarray, path: Path) -> dict[Path, str | bytes]:
-    """The .obj's text and, for a textured scan, its .mtl and .png (listed first: the .obj names them)."""
+    """The .obj's text and, for a textured scan, its .mtl and .png."""
     from PIL import Image
 
     files: dict[Path, str | bytes] = {}

@@ -143,8 +143,9 @@ def repose(avatar, body_vertices=None, *, body=None, shape=None, rotations=None,
             raise ValueError("repose: give body_vertices, or body= with shape/rotations")
         rest = body.rest(shape)
         # One pose: (J, 3, 3) and (J, 3), made a batch of one for body.pose
-        for name, value, shape_text in (("rotations", rotations, "(J, 3, 3)"), ("translations", translations, "(J, 3)")):
-            if value is not None and np.ndim(value) != shape_text.count(",") + 1:
+        for name, value, ndim, shape_text in (("rotations", rotations, 3, "(J, 3, 3)"),
+                                              ("translations", translations, 2, "(J, 3)")):
+            if value is not None and np.ndim(value) != ndim:
                 raise ValueError(f"repose: {name} are one pose, {shape_text}, got shape {tuple(np.shape(value))}; "
                                  f"repose each pose of a batch on its own")
         if rotations is not None:

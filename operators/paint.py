@@ -13,11 +13,13 @@ from .long_job import LongJobOperator
 RING_VIEW_NAMES = ("Front", "Left", "Back", "Right")  # core's ring cameras at 0/90/180/270 degrees
 REFIT_WARNING_ERROR = 0.08  # mean colour error (0-1) on the painted pixels above which a refit warns
 # Custom properties of a paint-view image: its avatar's body, companion images (the surface
-# point and mask of each pixel; the view as rendered, which painting leaves alone), the
-# fingerprint of the surface it shows, its camera (origin 3, rotation 9, focal), view number and
-# label (Front, ..., or the camera's name).
-BODY, POINTS, RENDERED, FINGERPRINT, CAMERA, VIEW, LABEL = (
-    f"editable_humans_{k}" for k in ("body", "points", "rendered", "fingerprint", "camera", "view", "label"))
+# point and mask of each pixel; the view as rendered, which painting and refits leave alone), the
+# fingerprint of the surface it shows, its camera (origin 3, rotation 9, focal), view number,
+# label (Front, ..., or the camera's name) and, once a refit used it, the digests of the texture
+# that refit wrote and of the view's pixels it read (refitted_digest).
+BODY, POINTS, RENDERED, FINGERPRINT, CAMERA, VIEW, LABEL, REFITTED = (
+    f"editable_humans_{k}" for k in ("body", "points", "rendered", "fingerprint", "camera", "view", "label",
+                                     "refitted"))
 
 
 def view_images(body) -> list:
@@ -33,23 +35,35 @@ def remove_view(image) -> None:
 
 
 def new_paint(pixels: np.ndarray, rendered: np.ndarray) -> np.ndarray:
-    """(H, W) the pixels of a view that differ from its Rendered companion: paint no refit has
-    used yet (a refit copies the view it used there)."""
+    """(H, W) the pixels of a view that differ from its Rendered companion: the paint."""
     from ..core.workflow.refit import RefitOptions
 
     return np.abs(pixels[..., :3] - rendered[..., :3]).max(-1) > RefitOptions().change_threshold
 
 
-def has_paint(image) -> bool:
-    """Whether a view holds new paint on the body."""
+def refitted_digest(texture: np.ndarray, pixels: np.ndarray) -> str:
+    """What a refit records on a view it used: the texture codebook it wrote and the view's
+    pixels it read. Both are Blender data that undo restores (the image's pixel buffer is not),
+    so an undone refit, a texture changed since, or strokes added since all leave the paint new."""
+    import hashlib
+
+    return ":".join(hashlib.sha1(np.ascontiguousarray(a, np.float32).tobytes()).hexdigest()[:16]
+                    for a in (texture, pixels))
+
+
+def has_paint(image, texture: np.ndarray) -> bool:
+    """Whether a view holds paint on the body that is not in the avatar's `texture` codebook
+    (M, F) yet: no refit used these pixels to write this texture."""
     from .. import blender_data
 
     rendered, points = image.get(RENDERED), image.get(POINTS)
     if rendered is None or points is None or tuple(rendered.size) != tuple(image.size):
         return False  # refit refuses such a view with its own message
     on_body = blender_data.image_to_array(points)[..., 3] > 0.5
-    paint = new_paint(blender_data.image_to_array(image), blender_data.image_to_array(rendered))
-    return bool(paint[on_body].any())
+    pixels = blender_data.image_to_array(image)
+    if not new_paint(pixels, blender_data.image_to_array(rendered))[on_body].any():
+        return False
+    return image.get(REFITTED) != refitted_digest(texture, pixels)
 
 
 @bpy.app.handlers.persistent
@@ -105,7 +119,7 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
         def refuse_unrefitted_paint(avatar) -> None:
             """A render replaces the views of the same names; paint not refitted yet is not thrown
             away (checked again when the render ends: the user may paint while it runs)."""
-            painted = [i for i in view_images(avatar.body) if i.get(LABEL, names[0]) in names and has_paint(i)]
+            painted = [i for i in view_images(avatar.body) if i.get(LABEL, names[0]) in names and has_paint(i, texture)]
             if painted:
                 from ..core.workflow.refit import avatar_fingerprint
 
@@ -117,6 +131,7 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
                                 f"delete those images (Outliner > Blender File > Images) to drop the paint, then "
                                 f"render again")
 
+        texture = neural.texture_codebook.detach().cpu().numpy()  # as stored on the body (float32)
         refuse_unrefitted_paint(avatar)
 
         def apply(context, views):
@@ -204,8 +219,8 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
             view, where = blender_data.image_to_array(image), blender_data.image_to_array(image[POINTS])
             if not view.shape == where.shape == (*tuple(image[RENDERED].size)[::-1], 4):
                 raise UserError(f"Image '{image.name}' was resized after rendering: render the views again")
-            # The paint: what differs from the view as rendered (or last refitted). Elsewhere the
-            # refit keeps the colours the avatar has now (a texture sampled or swapped meanwhile stays).
+            # The paint: what differs from the view as rendered. Elsewhere the refit keeps the
+            # colours the avatar has now (a texture sampled or swapped meanwhile stays).
             painted.append(new_paint(view, blender_data.image_to_array(image[RENDERED])))
             read.append(view)
             edited.append(view[..., :3])
@@ -237,12 +252,12 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
 
         def apply(context, result):
             texture, error = result
-            avatars.by_name(name).write(model, texture=texture.cpu().numpy())
+            texture = texture.cpu().numpy()
+            avatars.by_name(name).write(model, texture=texture)
             for image_name, view in used.items():  # the paint refitted: kept in the .blend, no longer new
                 image = bpy.data.images.get(image_name)
-                if image is not None and image.get(RENDERED) is not None:
-                    blender_data.set_image_pixels(image[RENDERED], view)  # as the refit read it (later strokes stay new)
-                    image[RENDERED].pack()
+                if image is not None:
+                    image[REFITTED] = refitted_digest(texture, view)  # the pixels as read: later strokes stay new
                     image.pack()
             if error > REFIT_WARNING_ERROR:
                 self.report({"WARNING"}, f"Refitted the texture of '{name}', but the paint comes back {error:.2f} off on "

@@ -518,8 +518,12 @@ def test_paint_is_kept_through_texture_changes_renders_and_saves(ops, installed,
     refitted = data.read_codebook(body, "texture")
     moved = np.flatnonzero((refitted != sampled).any(1))
     assert 0 < len(moved) < 600  # the rows under the block (a texture-wide undo moved thousands)
-    assert not paint.view_images(body)[0].is_dirty  # refitted: packed, a new render may replace it
-    user_error(monkeypatch, ops.refit_texture, "do not differ")  # that paint is used: nothing new to refit
+    front = paint.view_images(body)[0]
+    assert not front.is_dirty and not paint.has_paint(front, refitted)  # packed, in the texture: a render may replace it
+    # The warning's advice, more Steps, refits the same paint again, from the texture it made.
+    assert ops.refit_texture(steps=40) == {"FINISHED"}
+    again = data.read_codebook(body, "texture")
+    assert 0 < len(np.flatnonzero((again != refitted).any(1))) < 600
     assert ops.render_views(resolution=64) == {"FINISHED"}
     # A camera view keeps the ring views; one that sees nothing of the avatar is refused.
     camera = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
@@ -538,6 +542,31 @@ def test_paint_is_kept_through_texture_changes_renders_and_saves(ops, installed,
     front.colorspace_settings.name = "sRGB"
     bpy.data.images.remove(front[paint.POINTS])
     user_error(monkeypatch, ops.refit_texture, "companion images .* were deleted: render the views again")
+
+
+def test_an_undone_refit_leaves_the_paint_not_refitted(ops, installed, monkeypatch):
+    """Undo brings the texture back but not an image's pixel buffer: the paint still on the view
+    is then paint the texture lacks, which a new render must not throw away."""
+    import bpy
+
+    data, paint = sub(installed, "blender_data"), sub(installed, "operators.paint")
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    name, body = armature.name, parts(installed, armature).body
+    assert ops.render_views(resolution=64) == {"FINISHED"}
+    block = paint_block(installed, paint.view_images(body)[0])
+    before = data.read_codebook(body, "texture")
+    bpy.ops.ed.undo_push(message="painted")  # the bpy module starts its undo system on the first push
+    assert ops.refit_texture("EXEC_DEFAULT", True, steps=5) == {"FINISHED"}
+    assert not paint.has_paint(paint.view_images(body)[0], data.read_codebook(body, "texture"))
+    assert bpy.ops.ed.undo() == {"FINISHED"}
+    body = parts(installed, bpy.data.objects[name]).body
+    np.testing.assert_array_equal(data.read_codebook(body, "texture"), before)
+    front = paint.view_images(body)[0]
+    np.testing.assert_allclose(data.image_to_array(front)[block, :3], [(1.0, 0.0, 0.0)] * int(block.sum()), atol=1e-6)
+    assert paint.has_paint(front, before)
+    bpy.context.view_layer.objects.active = bpy.data.objects[name]
+    user_error(monkeypatch, ops.render_views, "hold paint not refitted yet", resolution=64)
+    assert ops.refit_texture(steps=5) == {"FINISHED"}  # and it refits as before the undo
 
 
 def test_paint_made_while_views_render_is_not_thrown_away(ops, installed, monkeypatch):

@@ -32,7 +32,7 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from .body.base import BodyModel, RestPose, axis_angle_to_matrix
+from .body.base import BodyModel, RestPose, axis_angle_to_matrix, bone_turn
 from .checks import fits_type
 from .progress import Progress, Steps, run_steps
 from .scan.io import UNIT_SCALE, Scan, clean_scan, detect_units, edge_face_counts, large_pieces, robust_extents
@@ -140,8 +140,8 @@ class Registration:
         if not isinstance(params, Mapping) or "model" not in params:
             raise ValueError('not an Anny parameter file: expected {"body": {"model", "shape", "pose"}}')
         if params["model"] != body.kind:
-            raise ValueError(f"the parameters are for a '{params['model']}' body, not {body.kind}: pass "
-                             f"--body {params['model']}, or start from {body.kind} parameters")
+            raise ValueError(f"the parameters are for a '{params['model']}' body, not {body.kind}: registration "
+                             f"starts from {body.kind} parameters only")
         pose, shape = params.get("pose", {}), params.get("shape", {})
         if not isinstance(pose, Mapping) or not isinstance(pose.get("bones", {}), Mapping):
             raise ValueError('"pose" must be {"bones": {"bone name": [x, y, z] rotation vector}, '
@@ -555,11 +555,7 @@ def tpose_rotations(body: BodyModel, rest: RestPose) -> np.ndarray:
     for bone, name in enumerate(body.bone_names):
         if name.startswith("upperarm01"):
             frame = rest.bone_matrices[bone, :3, :3]
-            direction = frame[:, 1]  # bones point along their local Y
-            axis = np.cross(direction, [np.sign(direction[0]), 0.0, 0.0])
-            angle = math.asin(min(1.0, float(np.linalg.norm(axis))))
-            world = axis_angle_to_matrix(torch.from_numpy(axis / np.linalg.norm(axis) * angle)[None])[0].numpy()
-            rotations[bone] = frame.T @ world @ frame  # the same turn in the bone's rest frame
+            rotations[bone] = bone_turn(frame, [np.sign(frame[0, 1]), 0.0, 0.0])  # out to its own side
     return rotations
 
 

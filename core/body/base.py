@@ -14,6 +14,7 @@ applies T_c = W_c @ inv(P_c) blended by the skin weights.
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import zipfile
 import zlib
@@ -294,6 +295,29 @@ def sparse_skin(dense, shape: tuple[int | str, int | str] = ("M", "J")) -> tuple
     indices = np.argsort(-dense, axis=1, kind="stable")[:, :k]
     weights = np.take_along_axis(dense, indices, axis=1) / totals[:, None]
     return indices.astype(np.int64), weights
+
+
+def rotation_matrix(axis: np.ndarray, radians: float) -> np.ndarray:
+    """Rodrigues in numpy: the (3, 3) turn by `radians` about `axis` (any length but zero)."""
+    axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(radians) * k + (1 - np.cos(radians)) * k @ k
+
+
+def bone_turn(rest_frame: np.ndarray, target, radians: float | None = None) -> np.ndarray:
+    """A bone's local rotation (Blender's matrix_basis) that turns it about the axis carrying its
+    rest direction (local Y of `rest_frame`, its world-from-bone rest rotation) towards the world
+    direction `target`: by `radians`, or all the way when None. Identity when the bone already
+    lies along `target` (or against it), where that axis is undefined."""
+    direction = rest_frame[:, 1]
+    target = np.asarray(target, dtype=float) / np.linalg.norm(target)
+    axis = np.cross(direction, target)
+    sine = float(np.linalg.norm(axis))
+    if sine < 1e-6:
+        return np.eye(3)
+    if radians is None:
+        radians = math.atan2(sine, float(direction @ target))
+    return rest_frame.T @ rotation_matrix(axis, radians) @ rest_frame  # the world turn in the bone's rest frame
 
 
 def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:

@@ -30,9 +30,9 @@ class RegisteredBody:
             check_vertex_count(self.vertices, body, self.source)
             return self.vertices
         if self.kind != body.kind:
+            again = f", or {REREGISTER_HINT} (it registers to Anny)" if body.kind == "anny" else ""
             raise ValueError(f"{self.source}: parameters are for a '{self.kind}' body, not '{body.kind}': put the "
-                             f"registered mesh beside them (<stem>_smpl.obj, or mesh_smplx.obj for THuman2.0), or "
-                             f"{REREGISTER_HINT} --body {body.kind}")
+                             f"registered mesh beside them (<stem>_smpl.obj, or mesh_smplx.obj for THuman2.0){again}")
         if self.kind == "anny":
             import torch
 
@@ -56,8 +56,9 @@ def check_vertex_count(vertices: np.ndarray, body: BodyModel, source) -> None:
     if len(vertices) != body.vertex_count:
         raise ValueError(
             f"{source}: registered body has {len(vertices)} vertices but the {body.kind} body model has "
-            f"{body.vertex_count}; register the scan to the {body.kind} body (python -m core register), or pick "
-            f"the body model it was registered to where the command offers one (--body)"
+            f"{body.vertex_count}; register the scan to the {body.kind} body"
+            f"{' (python -m core register)' if body.kind == 'anny' else ''}, or use a model made for the body it was "
+            f"registered to"
         )
 
 

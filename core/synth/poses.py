@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..body.base import BodyModel, RestPose
+from ..body.base import BodyModel, RestPose, bone_turn, rotation_matrix
 
 FRONT, BACK, UP, DOWN = (0, -1, 0), (0, 1, 0), (0, 0, 1), (0, 0, -1)
 
@@ -32,12 +32,6 @@ POSES: dict[str, list[tuple[str, tuple, float]]] = {
 }
 
 
-def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    axis = axis / np.linalg.norm(axis)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
-
-
 def pose_rotations(body: BodyModel, rest: RestPose, name: str, jitter: float = 0.0,
                    rng: np.random.Generator | None = None) -> np.ndarray:
     """(J, 3, 3) local rotations for a named pose; `jitter` scales random angle changes (0..1)."""
@@ -45,31 +39,20 @@ def pose_rotations(body: BodyModel, rest: RestPose, name: str, jitter: float = 0
         raise ValueError(f"Unknown pose '{name}'; available: {list(POSES)}")
     rotations = np.repeat(np.eye(3)[None], len(body.bone_names), axis=0)
     for bone, target, degrees in POSES[name]:
-        index = body.bone_names.index(bone)
-        frame = rest.bone_matrices[index, :3, :3]  # world-from-bone rest rotation
-        direction = frame[:, 1]  # bones point along their local Y
-        axis = np.cross(direction, np.asarray(target, dtype=float))
-        if np.linalg.norm(axis) < 1e-6:
-            continue
         if jitter and rng is not None:
             degrees = degrees * (1.0 + jitter * rng.uniform(-0.3, 0.3))
-        world = _rotation(axis, np.radians(degrees))
-        # The same turn expressed in the bone's rest frame (Blender's matrix_basis).
-        rotations[index] = frame.T @ world @ frame
+        index = body.bone_names.index(bone)
+        rotations[index] = bone_turn(rest.bone_matrices[index, :3, :3], target, np.radians(degrees))
     return rotations
 
 
 def rotations_to_axis_angle(body: BodyModel, rotations: np.ndarray) -> dict[str, list[float]]:
     """Non-identity rotations as {bone: axis * angle (radians)}, for the scan's json."""
-    out = {}
-    for index, matrix in enumerate(rotations):
-        if np.allclose(matrix, np.eye(3)):
-            continue
-        angle = np.arccos(np.clip((np.trace(matrix) - 1) / 2, -1, 1))
-        axis = np.array([matrix[2, 1] - matrix[1, 2], matrix[0, 2] - matrix[2, 0], matrix[1, 0] - matrix[0, 1]])
-        axis = axis / max(np.linalg.norm(axis), 1e-12)
-        out[body.bone_names[index]] = [float(v) for v in axis * angle]
-    return out
+    from scipy.spatial.transform import Rotation
+
+    # scipy's conversion, not the skew part over sin(angle): that part vanishes at a half turn
+    return {body.bone_names[index]: [float(v) for v in Rotation.from_matrix(matrix).as_rotvec()]
+            for index, matrix in enumerate(rotations) if not np.allclose(matrix, np.eye(3))}
 
 
 def axis_angle_to_rotations(body: BodyModel, bones: dict[str, list[float]]) -> np.ndarray:
@@ -84,5 +67,5 @@ def axis_angle_to_rotations(body: BodyModel, bones: dict[str, list[float]]) -> n
             raise ValueError(f"Pose of bone '{bone}' is {vector!r}: an axis-angle rotation is 3 numbers") from error
         angle = np.linalg.norm(vector)
         if angle > 1e-12:
-            rotations[body.bone_names.index(bone)] = _rotation(vector / angle, angle)
+            rotations[body.bone_names.index(bone)] = rotation_matrix(vector, angle)
     return rotations

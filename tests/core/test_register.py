@@ -283,3 +283,20 @@ def test_register_command_params_imply_the_params_start(body, walking, tmp_path,
     scan, registered = scan_record(tmp_path / "scan.obj").load()
     np.testing.assert_allclose(scan.vertices, vertices, atol=1e-5)
     assert np.linalg.norm(registered.posed_vertices(body) - truth["vertices"], axis=1).mean() < 0.02
+
+
+def test_the_t_pose_start_turns_the_upper_arms_level_and_leaves_level_ones_alone(body):
+    """Registration's T-pose start turns each upper arm out to its side, and an arm already level
+    not at all."""
+    from core.body.base import RestPose
+    from core.register import tpose_rotations
+
+    rest = body.rest({})
+    arms = [i for i, name in enumerate(body.bone_names) if name.startswith("upperarm01")]
+    turns = tpose_rotations(body, rest)
+    level = rest.bone_matrices.copy()
+    for i in arms:
+        level[i, :3, :3] = rest.bone_matrices[i, :3, :3] @ turns[i]  # the world frame after the turn
+        assert abs(level[i, 2, 1]) < 1e-9 and abs(abs(level[i, 0, 1]) - 1.0) < 1e-9  # along +-x
+    again = tpose_rotations(body, RestPose(rest.vertices, level, rest.bone_lengths))
+    np.testing.assert_allclose(again, np.repeat(np.eye(3)[None], len(body.bone_names), axis=0), atol=1e-12)

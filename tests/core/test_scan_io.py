@@ -339,9 +339,9 @@ def test_registered_body_errors_say_how_to_register_again(tmp_path, anny):
     assert load_body_params(tmp_path / "fit.json").params["betas"].tolist() == [0.5] * 10
     smplx = RegisteredBody("smplx", params={"betas": np.zeros(10)}, source=tmp_path / "fit.json")
     with pytest.raises(ValueError, match=f"for a 'smplx' body, not 'anny': put the registered mesh beside them "
-                                         rf"\(<stem>_smpl.obj, or mesh_smplx.obj for THuman2.0\), or {again} --body anny"):
+                                         rf"\(<stem>_smpl.obj, or mesh_smplx.obj for THuman2.0\), or {again} \(it registers to Anny\)"):
         smplx.posed_vertices(anny)
-    with pytest.raises(ValueError, match="for a 'smplx' body, not anny: pass --body smplx, or start from anny"):
+    with pytest.raises(ValueError, match="for a 'smplx' body, not anny: registration starts from anny parameters only"):
         Registration.from_json({"body": {"model": "smplx"}}, anny)
 
 

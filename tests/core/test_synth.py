@@ -121,3 +121,17 @@ def test_options_the_generator_cannot_use_are_refused(option, value, message, tm
     assert main(["synth", "--out", str(tmp_path / "out"), option, value]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_pose_rotations_round_trip_through_the_json_form_up_to_a_half_turn(anny):
+    """The scan's json keeps each bone's rotation as a rotation vector; a half turn, where the
+    rotation's skew part vanishes, must come back as the same turn, not as no turn."""
+    from core.body.base import rotation_matrix
+    from core.synth.poses import axis_angle_to_rotations, rotations_to_axis_angle
+
+    rotations = np.repeat(np.eye(3)[None], len(anny.bone_names), axis=0)
+    rotations[3] = rotation_matrix([0.0, 0.0, 1.0], np.pi)
+    rotations[7] = rotation_matrix([1.0, 2.0, -0.5], np.radians(100.0))
+    stored = json.loads(json.dumps(rotations_to_axis_angle(anny, rotations)))
+    assert set(stored) == {anny.bone_names[3], anny.bone_names[7]}
+    np.testing.assert_allclose(axis_angle_to_rotations(anny, stored), rotations, atol=1e-12)

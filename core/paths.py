@@ -40,6 +40,21 @@ def prepare_output(path: Path, option: str, folder: bool = False) -> None:
 
 
 @contextmanager
+def output_folder(path: Path, option: str):
+    """prepare_output(path, option, folder=True) for the work of the block; a folder it had to make
+    is taken away again when the block fails and left it empty (the user's own folders stay)."""
+    path = Path(path)
+    made = not path.exists()
+    prepare_output(path, option, folder=True)
+    try:
+        yield
+    except BaseException:
+        if made and not any(path.iterdir()):
+            path.rmdir()
+        raise
+
+
+@contextmanager
 def replaced_when_written(path: Path):
     """A temporary name beside `path` to write to: it replaces `path` when the block ends without
     an error and is removed otherwise (a full disk, Ctrl-C), so `path` is never half written."""

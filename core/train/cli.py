@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from ..defaults import GROUND_TRUTH_MB
-from ..paths import prepare_output, replaced_when_written
+from ..paths import output_folder, replaced_when_written
 from .config import DEFAULT_PRESET, FLAG_OPTIONS, PRESETS, load_config
 
 
@@ -89,27 +89,27 @@ def run(args: argparse.Namespace) -> int:
     records = training_records(args.data)  # a missing or scan-less --data is refused before --out is created
     if args.resume:  # before the scans load and sample (minutes)
         check_resumed_scans(state["scans"], [record.name for record in records])
-    prepare_output(args.out, "--out", folder=True)
-    distributed = init_distributed(device)
-    say = print if distributed.is_main else (lambda *a, **k: None)
-    if changes:
-        say(f"warning: resuming with options changed since the run was saved: {', '.join(changes)}; it goes on "
-            f"with the new values", file=sys.stderr)
-    body = load_body("anny")
-    say(f"Loading scans from {args.data} ...", flush=True)
-    budget = {"budget_mb": args.budget_mb} if args.budget_mb is not None else {}
-    # The real views (ray-cast per scan, minutes) only for a 2D stage this run reaches.
-    start_2d = config.adversarial_from_epoch
-    renders_2d = start_2d is not None and \
-        planned_steps(config, len(records), args.steps) > start_2d * steps_per_epoch(len(records), config.batch_size)
-    scans = run_steps(load_training_scans(args.data, body, cache_dir=args.cache, **budget, render_views=renders_2d,
-                                          resolution=config.render_resolution),
-                      lambda p: say(f"  {p}", flush=True))
-    trainer = Trainer(scans, body, config, args.out, device=device, distributed=distributed)
-    if args.resume:
-        trainer.load_state_dict(state)
-        del state  # its tensors, on the device, are copies of the trainer's now
-        say(f"Resumed at step {trainer.step}")
+    with output_folder(args.out, "--out"):  # taken away again if the scans fail to load
+        distributed = init_distributed(device)
+        say = print if distributed.is_main else (lambda *a, **k: None)
+        if changes:
+            say(f"warning: resuming with options changed since the run was saved: {', '.join(changes)}; it goes on "
+                f"with the new values", file=sys.stderr)
+        body = load_body("anny")
+        say(f"Loading scans from {args.data} ...", flush=True)
+        budget = {"budget_mb": args.budget_mb} if args.budget_mb is not None else {}
+        # The real views (ray-cast per scan, minutes) only for a 2D stage this run reaches.
+        start_2d = config.adversarial_from_epoch
+        first_2d_step = None if start_2d is None else start_2d * steps_per_epoch(len(records), config.batch_size)
+        renders_2d = first_2d_step is not None and planned_steps(config, len(records), args.steps) > first_2d_step
+        scans = run_steps(load_training_scans(args.data, body, cache_dir=args.cache, **budget, render_views=renders_2d,
+                                              resolution=config.render_resolution),
+                          lambda p: say(f"  {p}", flush=True))
+        trainer = Trainer(scans, body, config, args.out, device=device, distributed=distributed)
+        if args.resume:
+            trainer.load_state_dict(state)
+            del state  # its tensors, on the device, are copies of the trainer's now
+            say(f"Resumed at step {trainer.step}")
     if config.adversarial_from_epoch is not None and not trainer.enough_subjects_for_2d:
         say(f"The 2D stage (adversarial_from_epoch {config.adversarial_from_epoch}) stays off: it renders avatars "
             f"sampled from the dictionary's PCA, which needs scans of {MIN_SUBJECTS_2D} or more subjects, and "

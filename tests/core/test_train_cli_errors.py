@@ -185,6 +185,21 @@ def test_data_without_scans_is_refused_before_out_is_created(tmp_path, capsys, r
     assert not (tmp_path / "run").exists()
 
 
+def test_a_scan_that_fails_to_load_leaves_no_run_folder(synth_dir, tmp_path, capsys):
+    """--out is made before the scans load (an unwritable one fails at once); a run that then fails
+    while loading them takes away the empty folder it made, and only that."""
+    data = tmp_path / "data"
+    shutil.copytree(synth_dir, data)
+    (data / "0000" / "mesh-f00001.obj").write_text("v 0 0 0\nv 1 0 0\n")  # cut short: no faces
+    message = train_error(capsys, tmp_path, *SMALL, data=data)
+    assert str(data / "0000" / "mesh-f00001.obj") in message
+    assert not (tmp_path / "run").exists()
+    kept = tmp_path / "kept"
+    kept.mkdir()  # the user's own empty folder stays
+    train_error(capsys, tmp_path, *SMALL, data=data, out=kept)
+    assert kept.is_dir()
+
+
 def test_a_state_copied_into_a_new_folder_resumes_there(synth_dir, tmp_path, capsys):
     # As scripts/train_default_model.sh branches a run: copy its train_state.pt, then --resume.
     first, branch = tmp_path / "first", tmp_path / "branch"

@@ -36,6 +36,7 @@ class Job:
         self._cancel = threading.Event()
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._work, name=f"editable_humans:{label}", daemon=True)
+        self._thread.editable_humans_job = self  # for busy_message, which finds jobs by their threads
 
     def start(self) -> "Job":
         self._thread.start()
@@ -43,6 +44,10 @@ class Job:
 
     def cancel(self) -> None:
         self._cancel.set()
+
+    @property
+    def cancelled_but_running(self) -> bool:
+        return self._cancel.is_set() and not self.done
 
     @property
     def done(self) -> bool:
@@ -90,12 +95,28 @@ def stop_active_job() -> None:
     ACTIVE_JOB = ACTIVE_TIMER = None
 
 
+def unfinished_job() -> "Job | None":
+    """The job whose worker still runs, found by its thread: one cancelled when Blender ended its
+    operator (a file opened) or by a disable (which reloads this module) is no longer ACTIVE_JOB
+    once its step outlasts STOP_WAIT (a UV atlas can take a minute), and runs on to its step's end."""
+    for thread in threading.enumerate():
+        job = getattr(thread, "editable_humans_job", None)
+        if job is not None and not job.done:
+            return job
+    return None
+
+
 def busy_message() -> str | None:
     """Why no operator may run now (a long job is running), or None."""
-    # Until its result is applied: what ran in between would be overwritten by it.
-    if ACTIVE_JOB is not None and (not ACTIVE_JOB.done or ACTIVE_JOB.awaiting_apply):
-        return f"'{ACTIVE_JOB.label}' is still running: wait for it or cancel it (Esc) first"
-    return None
+    job = unfinished_job()
+    if job is None and ACTIVE_JOB is not None and ACTIVE_JOB.awaiting_apply:
+        job = ACTIVE_JOB  # done, but what ran before its apply would be overwritten by it
+    if job is None:
+        return None
+    if job.cancelled_but_running:
+        return f"'{job.label}' was cancelled and is ending its current step, which changes nothing: try again in " \
+               f"a moment"
+    return f"'{job.label}' is still running: wait for it or cancel it (Esc) first"
 
 
 class LongJobOperator(HardenedOperator):
@@ -224,8 +245,9 @@ class EDITABLE_HUMANS_OT_cancel_job(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return ACTIVE_JOB is not None and not ACTIVE_JOB.done
+        job = unfinished_job()
+        return job is not None and not job.cancelled_but_running
 
     def execute(self, context):
-        ACTIVE_JOB.cancel()
+        unfinished_job().cancel()
         return {"FINISHED"}

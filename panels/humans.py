@@ -10,12 +10,14 @@ def _draw_job(layout) -> bool:
     """Progress bar and Cancel for the running long job; True while one runs."""
     from ..operators import long_job
 
-    job = long_job.ACTIVE_JOB
-    if job is None or job.done:
+    job = long_job.unfinished_job()
+    if job is None:
         return False
     row = layout.row(align=True)
     fraction = job.progress.fraction if job.progress is not None else 0.0
     text = f"{job.label}: {job.progress}" if job.progress is not None else f"{job.label}: starting"
+    if job.cancelled_but_running:
+        text = f"{job.label}: cancelled, ending its current step"
     row.progress(factor=fraction, type="BAR", text=text)
     row.operator("editable_humans.cancel_job", text="", icon="CANCEL")
     return True

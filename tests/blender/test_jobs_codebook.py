@@ -87,6 +87,28 @@ def test_no_operator_but_cancel_runs_beside_a_long_job(scene, installed, long_jo
     long_job.ACTIVE_JOB = None
 
 
+def test_a_cancelled_job_whose_step_outlasts_the_stop_wait_keeps_operators_out(scene, long_job, monkeypatch):
+    """A disable (or a file opened) cancels the job and waits STOP_WAIT for its step; a step that
+    takes longer (a UV atlas) runs on with no ACTIVE_JOB pointing at it, and until it ends no
+    operator may start beside it, and the message says it is ending, not to press Esc."""
+    import bpy
+
+    gate = threading.Event()
+    long_job.ACTIVE_JOB = job = long_job.Job("Extract Surface", counting_steps(3, gate)).start()
+    monkeypatch.setattr(long_job, "STOP_WAIT", 0.05)
+    try:
+        long_job.stop_active_job()
+        assert long_job.ACTIVE_JOB is None and not job.done
+        assert not bpy.ops.editable_humans.add_body.poll() and not bpy.ops.editable_humans.cancel_job.poll()
+        with pytest.raises(RuntimeError, match="'Extract Surface' was cancelled and is ending its current step, "
+                                               "which changes nothing: try again in a moment"):
+            bpy.ops.editable_humans.add_body()
+    finally:
+        gate.set()
+    assert job.wait(10) and job.cancelled and job.result is None
+    assert long_job.busy_message() is None and bpy.ops.editable_humans.add_body() == {"FINISHED"}
+
+
 def test_codebook_round_trip_save_reload_and_duplicate(scene, installed, tmp_path):
     import bpy
 

@@ -175,10 +175,16 @@ def test_panels_show_the_running_job_with_cancel(avatar, installed):
         assert drawn["progress"] == [(0.75, "Fit to Scan: [3/4] fitting")]
         assert "editable_humans.cancel_job" in drawn["operators"]
         assert bpy.types.EDITABLE_HUMANS_OT_cancel_job.poll(bpy.context)
+        assert bpy.ops.editable_humans.cancel_job() == {"FINISHED"}
+        # Its step runs on to its end: shown so, with no second Cancel.
+        drawn = draw(bpy.types.EDITABLE_HUMANS_PT_main)
+        assert drawn["progress"] == [(0.75, "Fit to Scan: cancelled, ending its current step")]
+        assert not bpy.types.EDITABLE_HUMANS_OT_cancel_job.poll(bpy.context)
     finally:
         gate.set()
         job.wait(10)
-    assert not bpy.types.EDITABLE_HUMANS_OT_cancel_job.poll(bpy.context)
+    assert job.cancelled and draw(bpy.types.EDITABLE_HUMANS_PT_main)["progress"] == []
+    long_job.ACTIVE_JOB = None
 
 
 def test_image_editor_panel_on_a_paint_view(avatar, installed):

@@ -120,7 +120,8 @@ class Checkpoint:
         """Fresh SDF and RGB decoders with the stored weights."""
         decoders = []
         for name, make, state in (("sdf", sdf_decoder, self.sdf_state), ("rgb", rgb_decoder, self.rgb_state)):
-            decoder = make(self.config)
+            # in the weights' dtype (float32 in files), not torch's default, which a script may have changed
+            decoder = make(self.config).to(next(iter(state.values())).dtype)
             try:
                 decoder.load_state_dict(state)
             except RuntimeError as error:
@@ -181,6 +182,11 @@ def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint, compact: bo
         tensors["subject_vertices"] = checkpoint.subject_vertices
     tensors = {k: v.detach().cpu().float().contiguous() if v.is_floating_point() else v.detach().cpu().contiguous()
                for k, v in tensors.items()}
+    storages = set()
+    for key, value in tensors.items():  # safetensors refuses tensors that share memory (Dictionary(g, g))
+        if value.untyped_storage().data_ptr() in storages:
+            tensors[key] = value.clone()
+        storages.add(value.untyped_storage().data_ptr())
     quantized = []
     if compact:
         for key in [k for k in tensors if k.startswith(_COMPACT_PREFIXES) and tensors[k].dim() >= 2]:

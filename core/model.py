@@ -126,6 +126,10 @@ def _linear_of_concat(layer: nn.Linear, parts: list[torch.Tensor]) -> torch.Tens
     """layer(torch.cat(parts, -1)) as one matmul per part into one output: the concatenation
     (the input encoding with the features, the hidden state with n) is never copied. About
     1.45x faster decoding on this CPU."""
+    widths = [part.shape[1] for part in parts]
+    if sum(widths) != layer.in_features:  # a narrower input would meet a slice of the weights without an error
+        raise ValueError(f"decoder layer takes {layer.in_features} inputs, got parts of {widths}: features must be "
+                         f"(N, feature_dim) of the decoder's config")
     out, start = None, 0
     for part in parts:
         weight = layer.weight[:, start:start + part.shape[1]].t()

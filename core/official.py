@@ -23,13 +23,24 @@ from .model import DecoderConfig, Dictionary
 def _decoder_shape(state: dict, name: str, source: Path) -> dict:
     """Config facts read from one official state dict."""
     required = ("dictionary.feature_codebooks", "embedder.bands", "decoder.lout.weight", "decoder.layers.0.weight")
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{source}['{name}'] is a {type(state).__name__}, not a state dict; is this an official "
+                              f"editable-humans checkpoint?")
     missing = [key for key in required if key not in state]
     if missing:
         raise CheckpointError(f"{source}['{name}'] lacks {missing}; is this an official editable-humans checkpoint?")
-    tensors = [key for key in required if not isinstance(state[key], torch.Tensor)]
+    read = [key for key in state if key.startswith(("dictionary.", "embedder.", "decoder."))]
+    tensors = [key for key in read if not isinstance(state[key], torch.Tensor)]
     if tensors:
         raise CheckpointError(f"{source}['{name}']: {tensors} are not tensors; is this an official editable-humans "
                               f"checkpoint?")
+    # Dimensions the shape reading below relies on: codebooks (N, M, F), bands (K,), weights (out, in).
+    dims = {key: 2 if key.endswith(".weight") else 1 for key in read if key.startswith("decoder.")}
+    dims.update({"dictionary.feature_codebooks": 3, "embedder.bands": 1})
+    wrong = [f"{key} {tuple(state[key].shape)}" for key, dim in dims.items() if state[key].dim() != dim]
+    if wrong:
+        raise CheckpointError(f"{source}['{name}']: {wrong} have the wrong number of dimensions (codebooks 3, bands "
+                              f"1, weights 2, biases 1); is this an official editable-humans checkpoint?")
     bands = state["embedder.bands"].double()
     expected = 2.0 ** torch.linspace(0.0, len(bands) - 1, len(bands), dtype=torch.float64)
     if not torch.allclose(bands, expected):

@@ -173,6 +173,10 @@ class BodyQuery:
         face_ids = torch.as_tensor(face_ids, dtype=torch.int64, device=self.device)
         if face_ids.shape != (len(x),):
             raise ValueError(f"face_ids must have shape ({len(x)},), got {tuple(face_ids.shape)}")
+        outside = (face_ids < 0) | (face_ids >= len(self.faces))
+        if outside.any():  # a negative id would index from the end without a word
+            raise ValueError(f"{int(outside.sum())} face_ids are not faces of this body (0 to {len(self.faces) - 1}), "
+                             f"e.g. {int(face_ids[outside][0])}")
         vertex_ids = self.faces[face_ids]
         tri = self.vertices.to(x.dtype)[vertex_ids]  # (N, 3, 3)
         bary, feature = _closest_on_triangles(x, tri[:, 0], tri[:, 1], tri[:, 2])
@@ -521,7 +525,8 @@ class _WarpFinder:
         f32 = {"dtype": torch.float32, "device": x.device}  # not the default dtype, which a caller may have changed
         outs = [torch.empty(n, dtype=torch.int32, device=x.device), torch.empty(n, 3, **f32), torch.empty(n, **f32),
                 torch.empty(n, 3, **f32), torch.empty(n, 3, **f32)]
-        shared = [wp.from_torch(body.vertices.contiguous(), dtype=wp.vec3),
+        # detached: warp gives a tensor that requires grad a zero .grad, which an optimiser would then step
+        shared = [wp.from_torch(body.vertices.detach().contiguous(), dtype=wp.vec3),
                   wp.from_torch(body._faces32, dtype=wp.vec3i), wp.from_torch(body._across32, dtype=wp.vec3i),
                   wp.from_torch(body._edge_face32, dtype=wp.vec3i), wp.from_torch(body._vertex_face32),
                   *(wp.from_torch(normals.float().contiguous(), dtype=wp.vec3)

@@ -115,6 +115,25 @@ def test_a_body_identity_with_a_string_count_is_refused_naming_the_field(tmp_pat
             load_checkpoint(path)
 
 
+def test_a_loaded_model_decodes_in_float32_whatever_the_default_dtype(tmp_path, anny_checkpoint):
+    """A script may set torch's default dtype to float64: the decoders still match the stored
+    float32 codebooks, and one tensor used for both codebooks saves."""
+    body, checkpoint = anny_checkpoint
+    shared = dataclasses.replace(checkpoint, dictionary=Dictionary(checkpoint.dictionary.geometry,
+                                                                   checkpoint.dictionary.geometry), pca={})
+    loaded = load_checkpoint(save_checkpoint(tmp_path / "shared.safetensors", shared), body=body)
+    assert torch.equal(loaded.dictionary.texture, checkpoint.dictionary.geometry)
+    vertices = torch.as_tensor(body.rest().vertices, dtype=torch.float32)
+    expected = loaded.avatar(1, vertices, body.query_faces()).sdf(vertices[::50] + 0.01)
+    saved = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        sdf = loaded.avatar(1, vertices, body.query_faces()).sdf(vertices[::50] + 0.01)
+    finally:
+        torch.set_default_dtype(saved)
+    assert sdf.dtype == torch.float32 and torch.equal(sdf, expected)
+
+
 def test_other_topology_is_refused(tmp_path, anny_checkpoint):
     _, checkpoint = anny_checkpoint
     path = save_checkpoint(tmp_path / "model.safetensors", checkpoint)
@@ -369,6 +388,19 @@ def test_import_official_command_writes_a_checkpoint_that_predicts_like_the_impo
     torch.save(state, tmp_path / "strings.pth")
     with pytest.raises(CheckpointError, match=r"\['sdf'\]: \['embedder.bands'\] are not tensors"):
         import_official(tmp_path / "strings.pth", body)
+    # Any layer, not only the ones the config is read from; and shapes without their dimensions.
+    for key, value, message in (("decoder.layers.1.weight", "x", r"\['decoder.layers.1.weight'\] are not tensors"),
+                                ("embedder.bands", torch.tensor(2.0), r"\['embedder.bands \(\)'\] have the wrong number"),
+                                ("decoder.layers.0.weight", torch.zeros(128), r"\['decoder.layers.0.weight \(128,\)'\] "
+                                                                              r"have the wrong number of dimensions")):
+        state = torch.load(tmp_path / "official.pth")
+        state["rgb"][key] = value
+        torch.save(state, tmp_path / "odd.pth")
+        with pytest.raises(CheckpointError, match=r"odd.pth\['rgb'\]: " + message):
+            import_official(tmp_path / "odd.pth", body)
+        assert main(["import-official", str(tmp_path / "odd.pth"), "--out", str(tmp_path / "x.safetensors"),
+                     "--smplx-dir", str(folder)]) == 2
+        assert capsys.readouterr().err.startswith("error: ")
 
 
 def test_an_official_pth_given_as_a_checkpoint_points_at_import_official(tmp_path):

@@ -120,6 +120,16 @@ def test_bad_codebook_shape_is_refused(avatar):
                      model.sdf_decoder, model.rgb_decoder)
 
 
+def test_features_of_another_width_are_refused_by_the_decoder():
+    """Narrower features would meet a slice of the first layer's weights without an error."""
+    decoder = sdf_decoder()
+    x_l, n = torch.zeros(4, 3), torch.zeros(4, 3)
+    assert decoder(torch.zeros(4, 32), x_l, n).shape == (4, 1)
+    for width in (16, 40):
+        with pytest.raises(ValueError, match=rf"decoder layer takes 65 inputs, got parts of \[33, {width}\]"):
+            decoder(torch.zeros(4, width), x_l, n)
+
+
 def test_codebooks_of_another_dtype_are_refused(avatar):
     _, model = avatar
     with pytest.raises(ValueError, match=r"one dtype, got \['torch.float32', 'torch.float64'\]"):

@@ -215,6 +215,17 @@ def test_the_compiled_path_ignores_the_default_dtype(posed):
     assert got.d.dtype == torch.float32 and torch.equal(got.face, expected.face) and torch.equal(got.d, expected.d)
 
 
+def test_an_inference_query_leaves_the_gradients_of_body_vertices_alone(posed):
+    """The kernel path under no_grad on vertices that are being optimised: their .grad stays
+    None, or an optimiser would step them with its momentum."""
+    _, vertices, faces = posed
+    body = vertices.float().clone().requires_grad_(True)
+    query = BodyQuery(body, faces)
+    with torch.no_grad():
+        query.local_coords(near_surface(vertices, 10_000).float())
+    assert body.grad is None
+
+
 def test_bad_input_is_refused(posed):
     _, vertices, faces = posed
     query = BodyQuery(vertices, faces)
@@ -226,6 +237,11 @@ def test_bad_input_is_refused(posed):
         BodyQuery(vertices, faces, backend="open3d")
     with pytest.raises(ValueError, match="outside"):
         BodyQuery(vertices, faces + len(vertices))
+    x = near_surface(vertices, 3)
+    for ids in ([0, -1, 2], [0, len(faces), 2]):  # -1 would otherwise pick the last face unnoticed
+        with pytest.raises(ValueError, match=rf"1 face_ids are not faces of this body \(0 to {len(faces) - 1}\), "
+                                             rf"e.g. {ids[1]}"):
+            query.local_coords(x, torch.tensor(ids))
     broken = vertices.clone()
     broken[[5, 9], 0] = float("nan")  # the faces around them would silently drop out of the tree
     with pytest.raises(ValueError, match="2 body vertices are NaN or infinite"):

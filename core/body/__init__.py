@@ -49,9 +49,9 @@ def _load_body(kind: str, file_version: tuple | None, **options):
     if kind == "mesh":
         from .mesh_body import NPZ_KEYS, MeshBody
 
-        if "path" not in options:
-            raise ValueError(f"load_body('mesh') needs path=, the .npz body file: arrays {', '.join(NPZ_KEYS)} "
-                             f"(+ optional bone_parts), as MeshBody takes them")
+        if set(options) != {"path"}:
+            raise ValueError(f"load_body('mesh') takes path= only, the .npz body file: arrays {', '.join(NPZ_KEYS)} "
+                             f"(+ optional bone_parts), as MeshBody takes them; got {sorted(options)}")
 
         return MeshBody.from_npz(options["path"])
     raise ValueError(f"Unknown body model '{kind}'; available: {list(BODY_KINDS)}")

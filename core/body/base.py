@@ -89,7 +89,12 @@ class BodyModel(ABC):
             )
         low, high = self.shape_range
         for name, value in shape.items():
-            if not np.isfinite(value) or not low <= value <= high:
+            try:
+                value = shape[name] = float(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"{self.kind} shape parameter '{name}'={value!r} is not a number; use a value in "
+                                 f"[{low}, {high}]") from None
+            if not low <= value <= high:  # NaN too
                 raise ValueError(
                     f"{self.kind} shape parameter '{name}'={value} is outside [{low}, {high}]; "
                     f"use a value in that range"
@@ -191,11 +196,12 @@ def read_npz(path: str | os.PathLike, keys: Sequence[str], optional: Sequence[st
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
         if key is None:
             raise ValueError(f"{path} is not a readable {what} .npz ({error}); copy or export the file again") from error
-        # Object arrays (e.g. np.array(names, dtype=object)) are pickles, never loaded.
-        raise ValueError(
-            f"{path}: its array '{key}' does not load ({error}); export the file again, with names saved as "
-            f"a str array (np.array(names, dtype=str)), not as Python objects"
-        ) from error
+        if "allow_pickle" in str(error):  # object arrays (np.array(names, dtype=object)) are pickles, never loaded
+            raise ValueError(f"{path}: its array '{key}' holds Python objects, which are not loaded; export the file "
+                             f"again with plain arrays (names as np.array(names, dtype=str); for SMPL-X the official "
+                             f".npz, not one converted from the .pkl)") from error
+        raise ValueError(f"{path}: its array '{key}' does not load ({error}); the file is damaged: copy or export "
+                         f"it again") from error
     if missing:
         raise ValueError(f"{path} lacks the {what} key(s) {missing}; expected {list(keys)}")
     return arrays

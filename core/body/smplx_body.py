@@ -81,7 +81,8 @@ class SMPLXBody(BodyModel):
             raise FileNotFoundError(
                 f"SMPL-X model file not found: looked for {path.name} in {directory}. SMPL-X is licence-gated and "
                 f"never downloaded: register at smpl-x.is.tue.mpg.de, then put "
-                f"{', '.join(f'SMPLX_{g.upper()}.npz' for g in GENDERS)} in that folder (or set {SMPLX_DIR_ENV})"
+                f"{', '.join(f'SMPLX_{g.upper()}.npz' for g in GENDERS)} in that folder"
+                + ("" if folder is not None else f" (or set {SMPLX_DIR_ENV})")  # a given folder overrides it
             )
         self.path = path
         arrays = read_npz(path, REQUIRED_KEYS, what="SMPL-X")

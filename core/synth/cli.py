@@ -25,7 +25,8 @@ def add_arguments(parser) -> None:
                         help="same seed, same files; 0 or more (datasets of different seeds share no subject)")
     parser.add_argument("--faces", type=int, default=40_000, help="target triangle count per scan (at least 1000)")
     parser.add_argument("--texture", type=int, default=2048,
-                        help="texture size in pixels (grown, with a warning, for a scan whose decimation kept every face)")
+                        help="texture size in pixels; grown, with a warning, to the 4 px a face the atlas needs "
+                             "(4 * ceil(sqrt(faces)): 800 for 40,000 faces)")
     parser.add_argument("--spacing", type=float, default=0.006,
                         help=f"marching-cubes grid spacing (m), at most {MAX_SPACING}: a coarser grid loses the "
                              f"hands and leaves parts of the body outside the scan")

@@ -2,7 +2,7 @@
 
 f(x) = min( d_body(x) - max_layers(offset_layer(x)),  volume_layers(x) )
 
-d_body is the signed distance to the posed body (libigl, winding-number sign); each offset layer
+d_body is the signed distance to the posed body (warp BVH, pseudo-normal sign: the skin is closed); each offset layer
 pushes the surface out by its thickness where its mask covers the closest body point; volumes
 (skirts, hair) are analytic shapes in a bone's rest frame. The field is negative on the body
 (every layer is at least SKIN_OFFSET out); the meshed scan holds the body up to the meshing

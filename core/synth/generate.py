@@ -53,6 +53,8 @@ def generate_subject(seed: int, poses: int | list[str] = 3, spacing: float = 0.0
                      body: BodyModel | None = None) -> list[SynthScan]:
     """One subject and outfit in several poses (the same seed gives the same scans)."""
     body = body or load_body("anny")
+    if body.kind != "anny":  # the outfits and poses name Anny's bones
+        raise ValueError(f"the synthetic generator dresses and poses Anny bodies only, not {body.kind}")
     subject = sample_subject(seed, body)
     rest = body.rest(subject.shape)
     attrs, marks = body_attributes(body, rest)
@@ -67,7 +69,7 @@ def generate_subject(seed: int, poses: int | list[str] = 3, spacing: float = 0.0
         vertices, faces = mesh_field(values, origin, spacing, target_faces, f"subject {seed} pose {name}")
         _, layer, coords = posed.evaluate(vertices)
         size = texture_size
-        if size < texture_size_for(len(faces)):  # decimation kept all faces (mesh_field): the atlas grows
+        if size < texture_size_for(len(faces)):  # too small for a cell per face (many faces kept): the atlas grows
             size = texture_size_for(len(faces))
             log.warning("subject %d pose %s: %d faces need a %d px texture instead of %d px", seed, name,
                         len(faces), size, texture_size)

@@ -124,6 +124,12 @@ def test_identity_pose_is_rest_and_bad_shape_is_refused(body):
     np.testing.assert_allclose(body.pose(rest)[0].numpy(), rest.vertices, atol=1e-12)
     with pytest.raises(ValueError, match="outside"):
         body.rest({"height": 1.5})
+    with pytest.raises(ValueError, match=r"'height'=nan is outside \[0.0, 1.0\]"):
+        body.rest({"height": float("nan")})
+    with pytest.raises(ValueError, match=r"anny shape parameter 'height'='tall' is not a number; use a value in "
+                                         r"\[0.0, 1.0\]"):
+        body.check_shape({"height": "tall"})
+    assert body.check_shape({"height": np.float32(0.25), "weight": 1}) == {"height": 0.25, "weight": 1.0}
     with pytest.raises(ValueError, match="Unknown"):
         body.rest({"hieght": 0.5})
     assert body.rest({"height": 1.0}).vertices[:, 2].ptp() > rest.vertices[:, 2].ptp() + 0.1

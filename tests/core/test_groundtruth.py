@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.groundtruth import BYTES_PER_POINT, KINDS, SamplingConfig, cached_ground_truth, points_for_budget, \
+from core.groundtruth import KINDS, SamplingConfig, cached_ground_truth, points_for_budget, \
     sample_ground_truth
 from core.scan.io import Scan, load_scan, save_scan
 from core.synth.texture import _cell_barycentrics, atlas
@@ -107,7 +107,8 @@ def test_cache_hit_budget_and_invalidation(synth_records, anny, tmp_path):
     assert len([p for p in tmp_path.iterdir() if not p.name.startswith(".")]) == 1
     smaller = cached_ground_truth(scan, vertices, anny.faces, budget_bytes=budget // 2, cache_dir=tmp_path)
     assert not smaller.from_cache and len(smaller) == points_for_budget(budget // 2)
-    assert BYTES_PER_POINT * len(smaller) <= budget // 2
+    (entry,) = [p for p in tmp_path.iterdir() if not p.name.startswith(".") and p != folder]  # its own entry
+    assert sum(f.stat().st_size for f in entry.iterdir()) <= budget // 2
     batch = smaller.batch(512, np.random.default_rng(0))
     assert batch["points"].shape == (512, 3) and batch["rgb"].max() <= 1.0
     # Body samples sit around the body: body-surface points moved by N(0, 5 cm) per axis, so at

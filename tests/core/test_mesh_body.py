@@ -21,10 +21,24 @@ ARRAYS = dict(
 
 def test_unreadable_files_are_refused_naming_the_file(tmp_path):
     np.savez(tmp_path / "body.npz", **{**ARRAYS, "bone_names": np.array(["root", "arm"], dtype=object)})
-    with pytest.raises(ValueError, match=r"body.npz: its array 'bone_names' does not load .*names saved as a str "
-                                         r"array \(np.array\(names, dtype=str\)\)"):
+    with pytest.raises(ValueError, match=r"body.npz: its array 'bone_names' holds Python objects, which are not "
+                                         r"loaded; export the file again with plain arrays \(names as "
+                                         r"np.array\(names, dtype=str\)"):
         MeshBody.from_npz(tmp_path / "body.npz")
     np.savez(tmp_path / "body.npz", **ARRAYS)
+    # One array's bytes damaged, the file list intact: that array fails its checksum.
+    import struct
+    import zipfile
+
+    data = bytearray((tmp_path / "body.npz").read_bytes())
+    with zipfile.ZipFile(tmp_path / "body.npz") as archive:
+        member = archive.getinfo("weights.npy")
+    name_length, extra_length = struct.unpack("<HH", data[member.header_offset + 26:member.header_offset + 30])
+    data[member.header_offset + 30 + name_length + extra_length + member.file_size - 1] ^= 0xFF
+    (tmp_path / "damaged.npz").write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"damaged.npz: its array 'weights' does not load \(Bad CRC-32.*\); the "
+                                         r"file is damaged: copy or export it again"):
+        MeshBody.from_npz(tmp_path / "damaged.npz")
     (tmp_path / "cut.npz").write_bytes((tmp_path / "body.npz").read_bytes()[:100])
     with pytest.raises(ValueError, match=r"cut.npz is not a readable mesh-body .npz \(.*\); copy or export"):
         MeshBody.from_npz(tmp_path / "cut.npz")
@@ -68,10 +82,13 @@ def test_a_rewritten_body_file_loads_anew(tmp_path):
                                ARRAYS["vertices"] * 2)
 
 
-def test_load_body_without_a_path_names_what_to_pass():
-    with pytest.raises(ValueError, match=r"load_body\('mesh'\) needs path=, the .npz body file: arrays vertices, faces, "
-                                         r"weights, bone_names, bone_parents, bone_matrices \(\+ optional bone_parts\)"):
+def test_load_body_without_a_path_names_what_to_pass(tmp_path):
+    with pytest.raises(ValueError, match=r"load_body\('mesh'\) takes path= only, the .npz body file: arrays vertices, "
+                                         r"faces, weights, bone_names, bone_parents, bone_matrices \(\+ optional "
+                                         r"bone_parts\), as MeshBody takes them; got \[\]"):
         load_body("mesh")
+    with pytest.raises(ValueError, match=r"takes path= only.*got \['gender', 'path'\]"):  # not silently ignored
+        load_body("mesh", path=tmp_path / "body.npz", gender="female")
 
 
 def test_a_mesh_body_from_anny_s_arrays_poses_as_anny(tmp_path):

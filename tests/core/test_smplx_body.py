@@ -93,6 +93,10 @@ def test_missing_files_name_the_folder_and_files(tmp_path, monkeypatch):
         SMPLXBody(gender="female")
     message = str(error.value)
     assert str(tmp_path) in message and "SMPLX_FEMALE.npz" in message and "SMPLX_NEUTRAL.npz" in message
+    assert message.endswith("in that folder (or set EDITABLE_HUMANS_SMPLX_DIR)")
+    with pytest.raises(FileNotFoundError) as error:  # a folder given overrides the variable: no point naming it
+        SMPLXBody(tmp_path / "given", gender="female")
+    assert str(tmp_path / "given") in str(error.value) and str(error.value).endswith("in that folder")
     np.savez(tmp_path / "SMPLX_MALE.npz", v_template=np.zeros((3, 3)))
     with pytest.raises(ValueError, match="lacks the SMPL-X key"):
         SMPLXBody(gender="male")

@@ -135,3 +135,14 @@ def test_pose_rotations_round_trip_through_the_json_form_up_to_a_half_turn(anny)
     stored = json.loads(json.dumps(rotations_to_axis_angle(anny, rotations)))
     assert set(stored) == {anny.bone_names[3], anny.bone_names[7]}
     np.testing.assert_allclose(axis_angle_to_rotations(anny, stored), rotations, atol=1e-12)
+
+
+def test_the_generator_refuses_a_body_other_than_anny(tmp_path):
+    """Its outfits and poses name Anny's bones: another body fails at once, saying so."""
+    from core.body import load_body
+    from core.synth.generate import generate_subject
+    from tests.core.synthetic_smplx import write_synthetic_smplx
+
+    smplx = load_body("smplx", folder=str(write_synthetic_smplx(tmp_path / "SMPLX_NEUTRAL.npz").parent))
+    with pytest.raises(ValueError, match="the synthetic generator dresses and poses Anny bodies only, not smplx"):
+        generate_subject(0, ["a_pose"], body=smplx)

@@ -24,6 +24,8 @@ from core.query import BVH_BACKENDS  # noqa: E402
 
 
 def timed(fn, repeats: int) -> float:
+    """Best of `repeats` timed calls after an untimed one (kernel compiles, first allocations)."""
+    fn()
     best = float("inf")
     for _ in range(repeats):
         start = time.perf_counter()

@@ -78,7 +78,8 @@ def measure(args) -> dict:
             seconds = end - start
             results[name] = {"iterations_per_second": round(args.steps / seconds, 4),
                              "seconds_per_iteration": round(seconds / args.steps, 3),
-                             "batch": config.batch_size, "points_per_scan": config.points_per_scan}
+                             # scans a step trains: the config's batch, or every scan when fewer
+                             "batch": min(config.batch_size, len(scans)), "points_per_scan": config.points_per_scan}
     return results
 
 

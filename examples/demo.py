@@ -151,8 +151,9 @@ def paint_logo(package, image) -> None:
 def main() -> int:
     args = parse_args()
     out = args.out.resolve()
-    # Keep Blender's user folders inside out/ so the demo never touches a real Blender set-up.
-    os.environ.setdefault("BLENDER_USER_RESOURCES", str(out / "blender_user"))
+    # Blender's user folders inside out/ (even when the variable is set), so the demo never
+    # touches a real Blender set-up.
+    os.environ["BLENDER_USER_RESOURCES"] = str(out / "blender_user")
     use_engine_cache()
     import bpy
 

@@ -31,7 +31,8 @@ PIP_PLATFORMS = {
     "linux-x64": ["manylinux_2_28_x86_64", "manylinux_2_27_x86_64", "manylinux_2_24_x86_64",
                   "manylinux_2_17_x86_64", "manylinux2014_x86_64"],
     "windows-x64": ["win_amd64"],
-    "macos-arm64": ["macosx_11_0_arm64"],
+    # torch 2.13.0's only macOS wheel is macosx_14_0 (scipy 1.17.1's oldest macosx_12_0): macOS 14 or later
+    "macos-arm64": ["macosx_14_0_arm64", "macosx_13_0_arm64", "macosx_12_0_arm64", "macosx_11_0_arm64"],
 }
 HOST_PLATFORM = {("linux", "x86_64"): "linux-x64", ("win32", "AMD64"): "windows-x64",
                  ("darwin", "arm64"): "macos-arm64"}.get((sys.platform, platform.machine()))
@@ -66,11 +67,14 @@ def git_files(*options: str) -> list[str]:
     return [name for name in listing.split("\0") if name]
 
 
-def stage_sources(stage: Path) -> None:
-    """Copy the files git shows (tracked, and untracked ones not ignored) into `stage`."""
+def stage_sources(stage: Path, out: Path) -> None:
+    """Copy the files git shows (tracked, and untracked ones not ignored) into `stage`, leaving
+    out the output folder `out` (an unignored one in the checkout would pack the last zip)."""
     if stage.exists():
         shutil.rmtree(stage)
-    untracked = git_files("--others", "--exclude-standard")
+    out = out.resolve()
+    untracked = [name for name in git_files("--others", "--exclude-standard")
+                 if not (ROOT / name).resolve().is_relative_to(out)]
     if untracked:
         print(f"packing untracked files too: {', '.join(untracked)}", file=sys.stderr)
     for name in git_files("--cached") + untracked:
@@ -92,13 +96,18 @@ def add_wheels(stage: Path, platform_name: str) -> None:
     )
     for bundled in wheels_dir.glob("numpy-*.whl"):  # Blender ships its own numpy
         bundled.unlink()
-    wheels = sorted(f"./wheels/{w.name}" for w in wheels_dir.glob("*.whl"))
     manifest = stage / "blender_manifest.toml"
-    text = manifest.read_text()
+    wheels = sorted(f"./wheels/{w.name}" for w in wheels_dir.glob("*.whl"))
+    manifest.write_text(manifest_with_wheels(manifest.read_text(), wheels, platform_name))
+
+
+def manifest_with_wheels(text: str, wheels: list[str], platform_name: str) -> str:
+    """The manifest `text` listing `wheels` (paths in the zip) for one platform."""
     listing = "wheels = [\n" + "".join(f'  "{w}",\n' for w in wheels) + "]\n"
     platforms_line = f'platforms = ["{platform_name}"]\n'
     text = re.sub(r"(\[permissions\])", listing + platforms_line + r"\n\1", text, count=1)
-    manifest.write_text(text)
+    # The wheels are for Python 3.11 (Blender 4.2 to 5.0); Blender 5.1 runs 3.13 and would skip them.
+    return re.sub(r'(blender_version_min = "[^"]*"\n)', r'\1blender_version_max = "5.1.0"\n', text, count=1)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -123,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as error:
         parser.error(f"--out {args.out}: {error.strerror or error}")
     stage = args.out / "stage"
-    stage_sources(stage)
+    stage_sources(stage, args.out)
     if args.with_wheels:
         add_wheels(stage, HOST_PLATFORM)
         run_tool("build", "--source-dir", str(stage), "--output-dir", str(args.out), "--split-platforms")

@@ -42,16 +42,21 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", type=Path, help="run folders holding log.csv")
     parser.add_argument("--out", type=Path, required=True, help="PNG to write")
-    parser.add_argument("--window", type=int, default=25, help="moving-average window in steps")
+    parser.add_argument("--window", type=int, default=25,
+                        help="moving-average window in logged values (the adversarial terms are logged every 4th step)")
     args = parser.parse_args()
     if args.window < 1:
         parser.error(f"--window must be >= 1, got {args.window}")
     if args.out.suffix.lower() != ".png":
         parser.error(f"--out {args.out}: the figure is a PNG, name it *.png")
+    names = [run.name for run in args.runs]
+    labels = names if len(set(names)) == len(names) else [str(run) for run in args.runs]  # a/run and b/run
+    if len(set(labels)) < len(labels):
+        parser.error(f"a run folder is given twice: {', '.join(labels)}")
     logs = {}
-    for run in args.runs:
+    for run, label in zip(args.runs, labels):
         try:
-            logs[run.name] = read_log(run / "log.csv")
+            logs[label] = read_log(run / "log.csv")
         except (OSError, ValueError) as error:
             parser.error(f"{run / 'log.csv'}: {error} (a run folder of `python -m core train` holds it)")
     terms = [t for t in TERMS if any(t in log for log in logs.values())]
@@ -77,7 +82,7 @@ def main() -> int:
     figure.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(args.out, dpi=110)
-    print(args.out)
+    print(f"{args.out}: {', '.join(logs)}")
     return 0
 
 

@@ -31,7 +31,7 @@ def test_bench_query_takes_the_best_of_the_repeats_for_sdf_rgb_too(monkeypatch, 
     bench_query.main()
     report = json.loads(capsys.readouterr().out)
     row, = report["results"]
-    assert calls == [200] * 3 and row["sdf_rgb_per_s"] > 0, (calls, row)
+    assert calls == [200] * 4 and row["sdf_rgb_per_s"] > 0, (calls, row)  # one untimed warm-up, then 3
     # The host is named (platform.processor() alone is empty on Linux): figures vary by host.
     assert report["machine"]["cpu"] and report["machine"]["cores"] >= 1 and report["machine"]["torch_threads"] >= 1
 
@@ -50,6 +50,7 @@ def test_bench_train_on_one_subject_does_not_report_3d_steps_as_adversarial(synt
         assert results[row] == {"status": "not measured", "why": f"the 2D stage needs scans of {MIN_SUBJECTS_2D} or "
                                                                  f"more subjects, {synth_dir} has 1"}, results[row]
     assert results["subjects"] == 1 and results["3d_only"]["iterations_per_second"] > 0
+    assert results["3d_only"]["batch"] == results["scans"] == 2  # the preset's 4 cannot be filled from 2 scans
 
 
 def test_bench_workflow_scores_as_evaluate_does_and_leaves_no_files(synth_dir, tmp_path):

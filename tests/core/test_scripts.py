@@ -21,6 +21,13 @@ def test_plot_training_draws_run_logs_and_refuses_folders_without_one(tmp_path):
     done = script("plot_training.py", run, "--out", tmp_path / "curves.png", "--window", 5)
     assert done.returncode == 0, done.stderr
     assert (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # Two runs of one folder name (branches in a/run and b/run): both drawn, labelled by path.
+    (tmp_path / "b").mkdir()
+    shutil.copytree(run, tmp_path / "b" / "run")
+    both = script("plot_training.py", run, tmp_path / "b" / "run", "--out", tmp_path / "both.png")
+    assert both.returncode == 0, both.stderr
+    assert both.stdout.strip() == f"{tmp_path / 'both.png'}: {run}, {tmp_path / 'b' / 'run'}"
+    assert done.stdout.strip() == f"{tmp_path / 'curves.png'}: run"
     for args, message in (([tmp_path, "--out", tmp_path / "x.png"], "log.csv: [Errno 2]"),
                           ([run, "--out", tmp_path / "x.png", "--window", 0], "--window must be >= 1"),
                           ([run, "--out", tmp_path / "x.txt"], "name it *.png")):
@@ -70,3 +77,28 @@ def test_the_extension_zip_packs_the_files_git_shows(tmp_path):
     assert {"models/finetuned.safetensors", "core/a note.txt", "models/default.safetensors", "__init__.py"} <= names
     assert not any(name.startswith(("scratch/", "tests/", "stage/")) for name in names) and "LICENSE" not in names
     assert [p.name for p in (tmp_path / "d").iterdir()] == [archive.name]  # the staged copy is gone
+    # An output folder inside the checkout that git does not ignore: the last zip is not packed.
+    for _ in range(2):
+        again = subprocess.run([sys.executable, str(clone / "scripts" / "build_extension.py"), "--out", "mydist"],
+                               cwd=clone, capture_output=True, text=True, timeout=300)
+        assert again.returncode == 0, again.stderr
+    (rebuilt,) = (clone / "mydist").glob("editable_humans-*.zip")
+    with zipfile.ZipFile(rebuilt) as packed:
+        assert not any(name.startswith("mydist/") for name in packed.namelist())
+
+
+def test_the_wheel_manifest_lists_the_wheels_and_caps_blender_at_python_3_11():
+    """What --with-wheels writes into the staged manifest (the download itself needs the network)."""
+    import tomllib
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        from build_extension import manifest_with_wheels
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    wheels = ["./wheels/scipy-1.17.1-cp311-cp311-manylinux_2_27_x86_64.whl", "./wheels/trimesh-5.2.4-py3-none-any.whl"]
+    written = tomllib.loads(manifest_with_wheels((ROOT / "blender_manifest.toml").read_text(), wheels, "linux-x64"))
+    original = tomllib.loads((ROOT / "blender_manifest.toml").read_text())
+    assert written["wheels"] == wheels and written["platforms"] == ["linux-x64"]
+    assert written["blender_version_min"] == original["blender_version_min"] and written["blender_version_max"] == "5.1.0"
+    assert written["permissions"] == original["permissions"] and written["build"] == original["build"]

@@ -91,6 +91,11 @@ class Checkpoint:
             return problem
         subjects, vertices = self.dictionary.subjects, identity.vertex_count
         width = self.dictionary.geometry.shape[-1]
+        tensors = {"dictionary.geometry": self.dictionary.geometry, "dictionary.texture": self.dictionary.texture,
+                   **{f"sdf.{k}": v for k, v in self.sdf_state.items()}, **{f"rgb.{k}": v for k, v in self.rgb_state.items()}}
+        integers = [f"{key} ({value.dtype})" for key, value in tensors.items() if not value.is_floating_point()]
+        if integers:
+            return f"{', '.join(integers[:3])} hold integers, not features or weights"
         if self.dictionary.vertex_count != vertices:
             return (f"the codebooks have {self.dictionary.vertex_count} rows (vertices) but the body identity says "
                     f"{vertices} vertices")

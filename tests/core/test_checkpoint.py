@@ -76,6 +76,8 @@ def torus_body():
      "the codebooks are 16 features wide but the decoder config's feature_dim is 32"),
     ({"subject_vertices": torch.zeros(3, 80, 3)}, "subject_vertices has shape (3, 80, 3), expected (2, 80, 3)"),
     ({"pca": {"geometry_mean": torch.zeros(5)}}, "pca.geometry_mean has shape (5,), expected (80, 32)"),
+    ({"dictionary": Dictionary(torch.zeros(2, 80, 32, dtype=torch.int32), torch.zeros(2, 80, 32))},
+     "dictionary.geometry (torch.int32) hold integers, not features or weights"),
 ])
 def test_parts_that_disagree_are_refused_before_saving_and_on_loading(tmp_path, monkeypatch, parts, problem):
     good = Checkpoint.from_decoders(torus_body(), sdf_decoder(), rgb_decoder(), Dictionary.random(2, 80))

@@ -53,6 +53,8 @@ def _kernels():
             distance[i] = sign * wp.length(p - points[i])
             face[i] = hit.face
             uv[i] = wp.vec2(hit.u, hit.v)
+        else:
+            face[i] = -1
 
     return wp, query
 
@@ -97,6 +99,10 @@ class MeshQuery:
             wp.launch(self._kernel, dim=n, inputs=[self._mesh.id, points, int(sign == "normal"), out_d, out_f, out_uv])
             distance[start:stop], face[start:stop], uv[start:stop] = out_d.numpy(), out_f.numpy(), out_uv.numpy()
             yield Progress(stop // 2 if sign == "winding" else stop, total, message)
+        missed = face < 0  # a NaN point, or one over 1e8 m away, would read as on face 0
+        if missed.any():
+            raise ValueError(f"{int(missed.sum())} query points have no closest point on the mesh (NaN or over "
+                             f"1e8 m away), e.g. {queries[missed][0].tolist()}")
         if sign == "winding":
             # Big batches: libigl rebuilds its tree per call (~1 s per 1M faces).
             for start in range(0, total, 4 * CHUNK):

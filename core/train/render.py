@@ -1,8 +1,8 @@
 """Rendering for the 2D adversarial stage (paper Supp. B.2).
 
 Real patches: the scan ray-cast from 4 cameras at 0/90/180/270 degrees on a 2 m circle around the
-body's hips (colour and camera-space normal per pixel), cut into square patches around the
-body's joints. Fake patches: the same pixels' rays marched through the implicit surface of a
+body's centre, its mean vertex (colour and camera-space normal per pixel), cut into square patches
+around the body's joints. Fake patches: the same pixels' rays marched through the implicit surface of a
 sampled codebook; the first SDF sign change (refined by a secant step) is the surface point,
 whose colour comes from the RGB decoder and normal from central finite differences of the SDF.
 Background pixels are 0 in both.
@@ -99,6 +99,8 @@ def _ray_kernel():
 
 def raycast(vertices: np.ndarray, faces: np.ndarray, origins: torch.Tensor, directions: torch.Tensor):
     """First hits of rays on a triangle mesh: (face (N,) int64, -1 for a miss; barycentric (N, 3))."""
+    if len(faces) == 0:  # warp's BVH of no faces crashes the process
+        raise ValueError("Cannot ray-cast a mesh without faces")
     wp, kernel = _ray_kernel()
     mesh = wp.Mesh(points=wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3),
                    indices=wp.array(np.asarray(faces, np.int32).ravel(), dtype=int))
@@ -117,6 +119,8 @@ def march(sdf: Callable[[torch.Tensor], torch.Tensor], origins: torch.Tensor, di
           near: torch.Tensor, far: torch.Tensor, samples: int = 32) -> tuple[torch.Tensor, torch.Tensor]:
     """First outside-to-inside sign change of `sdf` along each ray between near and far (N,):
     (surface points (N, 3), hit mask (N,)). No gradient."""
+    if samples < 2:
+        raise ValueError(f"march needs 2 or more samples a ray to find a sign change, got {samples}")
     with torch.no_grad():
         steps = torch.linspace(0.0, 1.0, samples, device=origins.device)
         depths = near[:, None] + (far - near)[:, None] * steps[None]  # (N, S)

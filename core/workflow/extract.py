@@ -72,6 +72,8 @@ class Grid:
 
 MAX_TEXTURE_SIZE = 8192  # the Blender operator's maximum too
 MAX_GRID_POINTS = 2.5e8  # ~1 GB per float32 volume, 9x the default 300^3 (a ~2 mm voxel over a body)
+# Coarse-to-fine levels whose smallest grid, (2^levels + 1)^3 points, stays within MAX_GRID_POINTS
+MAX_LEVELS = int(math.log2(math.floor(MAX_GRID_POINTS ** (1 / 3)) - 1))
 
 
 def make_grid(body_vertices, resolution=None, voxel_size: float | None = None, padding: float = EXTRACT_PADDING,
@@ -86,6 +88,8 @@ def make_grid(body_vertices, resolution=None, voxel_size: float | None = None, p
     extent = high - low
     if resolution is not None and voxel_size is not None:
         raise ValueError("give resolution or voxel_size, not both")
+    if not 0 <= levels <= MAX_LEVELS:  # a coarser start would need a grid over the limit however large the voxel
+        raise ValueError(f"levels must be 0 to {MAX_LEVELS}, got {levels}")
     step = 2 ** levels
     if resolution is not None:
         given = np.asarray(resolution)
@@ -430,10 +434,12 @@ class ExtractOptions:
 
     def __post_init__(self):
         # texture_size: the bake holds float RGB arrays of texture_size^2 texels, 0.8 GB each at 8192
-        refuse_out_of_range(self, {"levels": self.levels >= 0, "padding": self.padding >= 0, "band": self.band > 0,
+        refuse_out_of_range(self, {"levels": 0 <= self.levels <= MAX_LEVELS, "padding": self.padding >= 0,
+                                   "band": self.band > 0,
                                    "texture_size": 16 <= self.texture_size <= MAX_TEXTURE_SIZE,
                                    "atlas_faces": self.atlas_faces >= 100, "seam_padding": self.seam_padding >= 0},
-                            f"levels >= 0, padding >= 0 m, band > 0, texture_size 16 to {MAX_TEXTURE_SIZE} px, "
+                            f"levels 0 to {MAX_LEVELS}, padding >= 0 m, band > 0, texture_size 16 to "
+                            f"{MAX_TEXTURE_SIZE} px, "
                             f"atlas_faces >= 100, seam_padding >= 0 texels")
         if self.subdivide and self.atlas:
             raise ValueError("subdivide=True has no effect with atlas=True (the mesh is decimated to atlas_faces "

@@ -262,7 +262,12 @@ def test_grid_options_and_refusals(avatar):
             make_grid(box, voxel_size=suggested, padding=0.05, levels=levels)
             with pytest.raises(ValueError, match="at least"):
                 make_grid(box, voxel_size=suggested - 1e-4, padding=0.05, levels=levels)
+    # The finest coarse-to-fine start still fits the limit; one level more never can (its refusal
+    # used to search for a voxel size for ever).
+    assert make_grid(box, voxel_size=0.05, levels=9).counts == (513, 513, 513)
+    with pytest.raises(ValueError, match="levels must be 0 to 9, got 10"):
+        make_grid(box, voxel_size=0.05, levels=10)
     for options in ({"texture_size": 0}, {"texture_size": 16384}, {"atlas_faces": 3}, {"levels": -1},
-                    {"padding": -0.5}):
+                    {"levels": 10}, {"padding": -0.5}):
         with pytest.raises(ValueError, match="ExtractOptions out of range: " + next(iter(options))):
             ExtractOptions(**options)

@@ -40,6 +40,17 @@ def test_signed_distance_matches_exact_box():
     np.testing.assert_allclose(truth.normals[on][middle], outward, atol=1e-5)
 
 
+def test_a_point_without_a_closest_point_is_refused_not_put_on_face_0():
+    from core.scan.distance import MeshQuery
+
+    box = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    query = MeshQuery(np.asarray(box.vertices), np.asarray(box.faces))
+    assert np.allclose(query.closest(np.array([[2.0, 0.0, 0.0]]), sign="normal").distance, 1.5)
+    with pytest.raises(ValueError, match=r"1 query points have no closest point on the mesh \(NaN or over 1e8 m "
+                                         r"away\), e.g. \[nan, 0.0, 0.0\]"):
+        query.closest(np.array([[2.0, 0.0, 0.0], [np.nan, 0.0, 0.0]]))
+
+
 def test_sign_survives_a_hole():
     sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.5)
     centres = sphere.triangles_center

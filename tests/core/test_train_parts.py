@@ -3,6 +3,7 @@ distributed run."""
 import time
 from datetime import timedelta
 
+import numpy as np
 import pytest
 import torch
 
@@ -211,3 +212,18 @@ def test_ring_cameras_of_a_y_up_body_see_what_the_z_up_ring_sees():
                                torch.tensor([0.0, 0.0, 2.0]))  # the front view looks at the face (+Z)
     with pytest.raises(ValueError, match="up_axis"):
         ring_cameras(centre, up_axis="x")
+
+
+def test_ray_casting_and_marching_refuse_what_they_cannot_do():
+    """A mesh without faces (warp's BVH of it crashes the process) and a march of one sample."""
+    from core.train.render import march, raycast
+
+    origins, directions = torch.zeros(2, 3), torch.tensor([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
+    with pytest.raises(ValueError, match="Cannot ray-cast a mesh without faces"):
+        raycast(np.zeros((3, 3)), np.zeros((0, 3), np.int64), origins, directions)
+    sphere = lambda x: x.norm(dim=1) - 0.5
+    near, far = torch.full((2,), 1.0), torch.full((2,), 3.0)
+    points, hit = march(sphere, origins - 2 * directions, directions, near, far, samples=9)
+    assert hit.all() and torch.allclose(points.norm(dim=1), torch.full((2,), 0.5), atol=1e-6)
+    with pytest.raises(ValueError, match="march needs 2 or more samples a ray"):
+        march(sphere, origins - 2 * directions, directions, near, far, samples=1)

@@ -26,9 +26,6 @@ class Avatar:
 
     def check_topology(self, body_model) -> None:
         """Refuse a body mesh that no longer has the body model's vertices (edited in Edit Mode)."""
-        if self.kind != body_model.kind:
-            raise UserError(f"'{self.armature.name}' is a {self.kind} avatar but the engine body is "
-                            f"{body_model.kind}: switch 'Body model' in the preferences")
         try:
             blender_data.check_topology(self.body, body_model.vertex_count, body_model.faces)
         except ValueError as error:
@@ -51,10 +48,12 @@ class Avatar:
                             f"first, or start from a dictionary entry or a random sample (New Avatar)")
         return geometry, texture
 
-    def write(self, model, geometry=None, texture=None) -> None:
+    def write(self, body_model, model, geometry=None, texture=None) -> None:
         """Store new codebooks made with `model`'s decoders (either may be None: unchanged, read
-        through `codebooks` with the same model), in Edit Mode too."""
+        through `codebooks` with the same model), in Edit Mode too, refused unless the body mesh
+        still has `body_model`'s topology."""
         with out_of_edit_mode(self.body):
+            self.check_topology(body_model)  # after Edit Mode's changes (a sort, a delete) are stored
             for kind, codebook in (("geometry", geometry), ("texture", texture)):
                 if codebook is not None:
                     blender_data.write_codebook(self.body, kind, np.asarray(codebook, np.float32))
@@ -65,8 +64,9 @@ class Avatar:
         evaluates them: refused when that is not the posed body itself."""
         skinning = [m for m in self.body.modifiers if m.type == "ARMATURE" and m.object == self.armature]
         depsgraph = context.evaluated_depsgraph_get()
-        # Hidden (H) objects are still evaluated; ones disabled in viewports, or in a collection that is, are not.
-        evaluated = any(obj.original == self.body for obj in depsgraph.objects)
+        # Hidden (H) objects are still evaluated (in depsgraph.ids, though not in depsgraph.objects,
+        # which lists visible ones); ones disabled in viewports, or in a collection that is, are not.
+        evaluated = any(isinstance(data, bpy.types.Object) and data.original == self.body for data in depsgraph.ids)
         if not evaluated or not skinning or not skinning[0].show_viewport:
             raise UserError(f"'{self.body.name}' is not posed in the viewport (the object or a collection it is in "
                             f"is disabled in viewports, or its Armature modifier is off or gone), so the engine "
@@ -157,16 +157,22 @@ def active(context, changes: bool = True) -> Avatar:
             raise UserError(f"'{avatar.armature.name}' has {len(same)} {role.lower()} meshes ({', '.join(same)}): a "
                             f"copy (Shift+D) is still parented to it. Delete the copy or clear its parent "
                             f"(Alt+P > Clear Parent), then run this again")
-    sharing = avatar.body.data.users - 1  # the features live on the mesh: a shared one edits every user's avatar
+    # The features live on the mesh: a shared one edits every user's avatar (a fake user is no object).
+    sharing = sum(obj.data == avatar.body.data for obj in bpy.data.objects) - 1
     if changes and sharing > 0:
         raise UserError(f"'{avatar.body.name}' shares its mesh with {sharing} other object(s) (a linked duplicate, "
                         f"Alt+D), so a change here would change those avatars too: select the body and use Object > "
                         f"Relations > Make Single User > Object & Data, then run this again")
-    linked = [obj for obj in (avatar.armature, avatar.body, avatar.body.data) if obj.library is not None]
-    if changes and linked:
-        raise UserError(f"'{avatar.armature.name}' is linked from {linked[0].library.filepath}, so it cannot change "
-                        f"here: make it local with its mesh (select the armature and body, Object > Relations > "
-                        f"Make Local > Selected Objects and Data)")
+    # Linked data cannot change; nor can a library override's mesh attributes (writes do nothing,
+    # so a change would report success and keep nothing).
+    foreign = [obj for obj in (avatar.armature, avatar.body, avatar.body.data)
+               if obj.library is not None or obj.override_library is not None]
+    if changes and foreign:
+        where = (f"linked from {foreign[0].library.filepath}" if foreign[0].library is not None else
+                 f"a library override ('{foreign[0].name}') of linked data")
+        raise UserError(f"'{avatar.armature.name}' is {where}, so it cannot change here: make it local with its "
+                        f"mesh (select the armature and body, Object > Relations > Make Local > Selected Objects and "
+                        f"Data)")
     return avatar
 
 

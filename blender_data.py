@@ -45,24 +45,30 @@ def new_mesh(name: str, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray 
     bottom, Blender's convention), colors (V, 3) in [0, 1] as the point colour attribute "Col"."""
     faces = np.asarray(faces, dtype=np.int32)
     mesh = bpy.data.meshes.new(name)
-    mesh.vertices.add(len(vertices))
-    mesh.vertices.foreach_set("co", np.asarray(vertices, dtype=np.float32).ravel())
-    mesh.loops.add(faces.size)
-    mesh.loops.foreach_set("vertex_index", faces.ravel())
-    mesh.polygons.add(len(faces))
-    mesh.polygons.foreach_set("loop_start", np.arange(0, faces.size, 3, dtype=np.int32))
-    mesh.update(calc_edges=True)
-    mesh.validate()
-    if uv is not None:
-        uv = np.asarray(uv, np.float32)
-        corners = uv[faces] if uv.ndim == 2 else uv  # loops follow the faces' corners
-        mesh.uv_layers.new(name="UVMap").uv.foreach_set("vector", corners.reshape(-1))
-    if colors is not None:
-        rgba = np.concatenate([np.asarray(colors, np.float32), np.ones((len(colors), 1), np.float32)], axis=1)
-        attribute = mesh.color_attributes.new("Col", "BYTE_COLOR", "POINT")
-        attribute.data.foreach_set("color_srgb", rgba.ravel())  # the decoder's colours are sRGB values
-        mesh.color_attributes.active_color = attribute
-    mesh.shade_smooth()
+    try:  # a mesh half built is removed, not left in the file
+        mesh.vertices.add(len(vertices))
+        mesh.vertices.foreach_set("co", np.asarray(vertices, dtype=np.float32).ravel())
+        mesh.loops.add(faces.size)
+        mesh.loops.foreach_set("vertex_index", faces.ravel())
+        mesh.polygons.add(len(faces))
+        mesh.polygons.foreach_set("loop_start", np.arange(0, faces.size, 3, dtype=np.int32))
+        mesh.update(calc_edges=True)
+        if uv is not None:
+            uv = np.asarray(uv, np.float32)
+            corners = uv[faces] if uv.ndim == 2 else uv  # loops follow the faces' corners
+            mesh.uv_layers.new(name="UVMap").uv.foreach_set("vector", corners.reshape(-1))
+        if colors is not None:
+            rgba = np.concatenate([np.asarray(colors, np.float32), np.ones((len(colors), 1), np.float32)], axis=1)
+            attribute = mesh.color_attributes.new("Col", "BYTE_COLOR", "POINT")
+            attribute.data.foreach_set("color_srgb", rgba.ravel())  # the decoder's colours are sRGB values
+            mesh.color_attributes.active_color = attribute
+        # Last: validate drops what Blender refuses (a duplicated triangle in a scan) with its UVs
+        # and colours; before them it left fewer corners than the arrays have.
+        mesh.validate()
+        mesh.shade_smooth()
+    except BaseException:
+        bpy.data.meshes.remove(mesh)
+        raise
     return mesh
 
 
@@ -142,9 +148,9 @@ def selected_vertices(body) -> np.ndarray:
 
 
 def set_bone_poses(armature, bone_names, rotations: np.ndarray, root_translation=(0.0, 0.0, 0.0)) -> None:
-    """Pose bones' rotations (J, 3, 3) in their rest frames (`matrix_basis`), the inverse of
-    `local_bone_poses` for rotations; the root bone (the first) takes `root_translation` in its
-    rest frame, as BodyModel.pose does, the other bones' translations are cleared."""
+    """Pose bones' rotations (J, 3, 3) in their rest frames (`matrix_basis`, BodyModel.pose's
+    convention); the root bone (the first) takes `root_translation` in its rest frame, as
+    BodyModel.pose does, the other bones' translations are cleared."""
     for j, (name, rotation) in enumerate(zip(bone_names, np.asarray(rotations, np.float64))):
         basis = np.eye(4)
         basis[:3, :3] = rotation
@@ -172,18 +178,6 @@ def evaluated_vertices(body, depsgraph) -> np.ndarray:
     finally:
         evaluated.to_mesh_clear()
     return coords.reshape(-1, 3).astype(np.float64)
-
-
-def local_bone_poses(armature, bone_names) -> tuple[np.ndarray, np.ndarray]:
-    """Each pose bone's rotation (J, 3, 3) and translation (J, 3) in its rest frame
-    (`PoseBone.matrix_basis`), in the body model's bone order."""
-    rotations = np.empty((len(bone_names), 3, 3))
-    translations = np.empty((len(bone_names), 3))
-    for j, name in enumerate(bone_names):
-        basis = np.array(armature.pose.bones[name].matrix_basis)
-        rotations[j] = basis[:3, :3]
-        translations[j] = basis[:3, 3]
-    return rotations, translations
 
 
 # The codebook lives on the body mesh as point attributes, 16 floats per FLOAT4X4 attribute, so it

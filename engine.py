@@ -9,6 +9,7 @@ from pathlib import Path
 
 import bpy
 
+from .blender_data import FLOATS_PER_ATTRIBUTE
 from .operators.base import UserError
 
 EXTENSION_DIR = Path(__file__).resolve().parent
@@ -112,7 +113,13 @@ def checkpoint(body):
             f"Humans, or install the extension build that ships models/default.safetensors")
     key = (str(path.resolve()), path.stat().st_mtime_ns, body.kind, body.vertex_count)
     if _loaded["key"] != key:
-        _loaded.update(key=key, model=load_checkpoint(path, body), decoders={})
+        model = load_checkpoint(path, body)
+        features = model.config.feature_dim
+        if features % FLOATS_PER_ATTRIBUTE:  # refused before an avatar is made that could not hold them
+            raise UserError(f"The model {path} has {features} features per vertex; a body mesh stores them in "
+                            f"blocks of {FLOATS_PER_ATTRIBUTE}, so the extension takes models whose feature_dim is a "
+                            f"multiple of {FLOATS_PER_ATTRIBUTE} (the official configuration has 32)")
+        _loaded.update(key=key, model=model, decoders={})
     return _loaded["model"]
 
 

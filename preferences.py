@@ -18,7 +18,7 @@ def _devices(self, context):
             import torch
 
             if torch.cuda.is_available():
-                _DEVICE_ITEMS.append(("CUDA", "CUDA", f"Run extraction and view rendering on {torch.cuda.get_device_name(0)}"))
+                _DEVICE_ITEMS.append(("CUDA", "CUDA", f"Run extraction, paint views and texture refits on {torch.cuda.get_device_name(0)}"))
         except ImportError:  # the engine check reports missing packages when an operator runs
             pass
     return _DEVICE_ITEMS

@@ -41,7 +41,7 @@ class EDITABLE_HUMANS_OT_new_avatar(HardenedOperator):
             settings = context.scene.editable_humans_new_body
             shape = {key: getattr(settings, key) for key in ANNY_PHENOTYPES}
         avatar = avatars.create(context, body, shape, name)
-        avatar.write(model, geometry.numpy(), texture.numpy())
+        avatar.write(body, model, geometry.numpy(), texture.numpy())
         settings = avatar.armature.editable_humans
         settings.subject, settings.seed_geometry, settings.seed_texture = self.subject, self.seed_geometry, self.seed_texture
         self.report({"INFO"}, f"Added avatar '{avatar.armature.name}'")
@@ -70,7 +70,8 @@ class EDITABLE_HUMANS_OT_sample(HardenedOperator):
         if not (self.geometry and self.texture):
             avatar.codebooks(body, model)  # the kind not sampled is kept: it must be there
         geometry, texture = sample_codebooks(model, self.seed_geometry, self.seed_texture)
-        avatar.write(model, geometry.numpy() if self.geometry else None, texture.numpy() if self.texture else None)
+        avatar.write(body, model, geometry.numpy() if self.geometry else None,
+                     texture.numpy() if self.texture else None)
         settings = avatar.armature.editable_humans  # the seeds used (the redo panel may have changed them)
         if self.geometry:
             settings.seed_geometry = self.seed_geometry

@@ -177,6 +177,9 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
 
         def apply(context, result):
             (geometry, texture), scan, (shape, pose), new = result
+            # The scan's mesh first: made from the file's data, it is what can still fail, before anything changed.
+            scan_mesh = blender_data.new_mesh(f"{path.stem} Scan", scan.vertices, scan.faces, scan.face_uvs,
+                                              None if scan.has_texture else scan.vertex_colors)
             self.save_registration(body, new)
             avatar = avatars.create(context, body, shape, path.stem, keep_mode=True)
             if pose is not None:
@@ -184,11 +187,9 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
             else:
                 self.report({"WARNING"}, f"{path.name}: the registration has no {body.kind} pose parameters; the "
                                          f"avatar stands in the rest pose with the default shape")
-            avatar.write(model, geometry.numpy(), texture.numpy())
+            avatar.write(body, model, geometry.numpy(), texture.numpy())
             avatar.armature.editable_humans.scan_path = str(path)
-            reference = bpy.data.objects.new(f"{path.stem} Scan", blender_data.new_mesh(
-                f"{path.stem} Scan", scan.vertices, scan.faces, scan.face_uvs,
-                None if scan.has_texture else scan.vertex_colors))
+            reference = bpy.data.objects.new(f"{path.stem} Scan", scan_mesh)
             image = blender_data.image_from_array(f"{path.stem} Scan", scan.texture) if scan.has_texture else None
             reference.data.materials.append(blender_data.surface_material(f"{path.stem} Scan", image))
             context.collection.objects.link(reference)
@@ -231,7 +232,8 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
             with avatars.out_of_edit_mode(avatar.body):  # vertices deleted while the job ran: refused here too
                 avatar.check_topology(body)
             self.save_registration(body, new)
-            avatar.write(model, geometry.numpy() if self.geometry else None, texture.numpy() if self.texture else None)
+            avatar.write(body, model, geometry.numpy() if self.geometry else None,
+                         texture.numpy() if self.texture else None)
             avatar.armature.editable_humans.scan_path = str(path)
             self.report({"INFO"}, f"Fitted '{avatar.armature.name}' to {path.name}")
             if other_scan or new is not None:  # fitted on that scan's registered body, not on this avatar's

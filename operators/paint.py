@@ -71,8 +71,8 @@ def before_save(*_) -> None:
     """Before a save: the views of a deleted avatar (its body in no collection, or removed) go
     with their companions, since their fake users and their pointer to the body would keep the
     whole avatar, unseen, in the file; then the body (its mesh is written while an object uses
-    it). Paint lives in the image buffer, and the packed copy the .blend keeps is the render until
-    packed again."""
+    it). Likewise a Swap source pointing at a deleted avatar would keep its armature. Paint lives
+    in the image buffer, and the packed copy the .blend keeps is the render until packed again."""
     for image in [i for i in bpy.data.images if FINGERPRINT in i]:
         body = image.get(BODY)
         if body is None or not body.users_collection:
@@ -81,6 +81,15 @@ def before_save(*_) -> None:
                 bpy.data.objects.remove(body)
         elif image.is_dirty:
             image.pack()
+    deleted = set()
+    for obj in bpy.data.objects:
+        source = obj.editable_humans.swap_source
+        if source is not None and not source.users_collection:
+            obj.editable_humans.swap_source = None
+            deleted.add(source)
+    for source in deleted:
+        if source.users == 0:  # else Blender writes its armature data, which this object held
+            bpy.data.objects.remove(source)
 
 
 def engine_avatar(context, avatar):
@@ -262,9 +271,7 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
             texture, error = result
             texture = texture.cpu().numpy()
             avatar = avatars.by_name(name)
-            with avatars.out_of_edit_mode(avatar.body):  # vertices deleted or sorted while the job ran: refused
-                avatar.check_topology(body_model)
-            avatar.write(model, texture=texture)
+            avatar.write(body_model, model, texture=texture)  # vertices deleted or sorted while the job ran: refused
             for image_name, view in used.items():  # the paint refitted: kept in the .blend, no longer new
                 image = bpy.data.images.get(image_name)
                 if image is not None:

@@ -58,7 +58,7 @@ class EDITABLE_HUMANS_OT_swap(HardenedOperator):
         geometry, texture = swap(*target.codebooks(body, model), *source.codebooks(body, model), vertices,
                                  geometry=self.geometry, texture=self.texture, feather_rings=self.feather,
                                  faces=body.faces)
-        target.write(model, geometry if self.geometry else None, texture if self.texture else None)
+        target.write(body, model, geometry if self.geometry else None, texture if self.texture else None)
         self.report({"INFO"}, f"Copied {' and '.join(k for k in ('geometry', 'texture') if getattr(self, k))} of "
                               f"{len(vertices)} vertices from '{source.armature.name}'")
         return {"FINISHED"}

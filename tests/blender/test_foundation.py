@@ -90,7 +90,9 @@ def test_posing_in_blender_matches_core_lbs(scene, installed):
 
     body_model = installed.core.body.load_body("anny")
     rest = body_model.rest({"weight": 0.7, "muscle": 0.3})
-    rotations, translations = installed.blender_data.local_bone_poses(armature, body_model.bone_names)
+    # BodyModel.pose takes each bone's matrix_basis (its pose in its rest frame)
+    basis = np.array([np.array(armature.pose.bones[name].matrix_basis) for name in body_model.bone_names])
+    rotations, translations = basis[:, :3, :3], basis[:, :3, 3]
     core = body_model.pose(rest, rotations, translations)[0].numpy()
     assert np.abs(core - rest.vertices).max() > 0.2  # the arm really moved
     assert np.linalg.norm(core - blender, axis=1).max() < 1e-3

@@ -579,6 +579,7 @@ def test_a_deleted_avatar_leaves_the_saved_file_with_its_paint_views(ops, instal
                                                          for key in (paint.POINTS, paint.RENDERED)])
     deleted = new_avatar(ops, source="DICTIONARY", subject=0)
     assert ops.render_views(resolution=64) == {"FINISHED"}
+    kept.editable_humans.swap_source = deleted  # the Edit panel's Source: a pointer that would keep it too
     body = parts(installed, deleted).body
     deleted_name, mesh = deleted.name, body.data.name
     names = {deleted_name, body.name}
@@ -590,7 +591,7 @@ def test_a_deleted_avatar_leaves_the_saved_file_with_its_paint_views(ops, instal
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     bpy.ops.wm.open_mainfile(filepath=str(path))
     assert not names & set(bpy.data.objects.keys()) and mesh not in bpy.data.meshes
-    assert deleted_name not in bpy.data.armatures
+    assert deleted_name not in bpy.data.armatures and bpy.data.objects[kept_name].editable_humans.swap_source is None
     assert sorted(bpy.data.images.keys()) == kept_images
     assert len(paint.view_images(parts(installed, bpy.data.objects[kept_name]).body)) == 4
 
@@ -753,6 +754,12 @@ def test_a_body_blender_does_not_pose_is_refused(ops, installed, monkeypatch):
     user_error(monkeypatch, ops.extract, "a collection it is in is disabled in viewports", **COARSE)
     hidden.hide_viewport = False
     assert ops.extract(**COARSE) == {"FINISHED"}
+    # Hidden with H (after extracting, to see the surface): still posed by Blender, so taken.
+    posed = parts(installed, armature).posed_body(bpy.context)
+    body.hide_set(True)
+    np.testing.assert_array_equal(parts(installed, armature).posed_body(bpy.context), posed)
+    assert ops.extract(**COARSE) == {"FINISHED"}
+    body.hide_set(False)
     before = snapshot(installed)
     body.modifiers.new("Smooth", "SUBSURF")
     user_error(monkeypatch, ops.extract, r"other modifiers on \(Smooth\)", **COARSE)
@@ -972,12 +979,23 @@ def test_copies_reordered_bodies_and_linked_avatars_are_refused(ops, installed, 
     assert_unchanged(installed, before)
     for obj in (twin.body, twin.armature):
         bpy.data.objects.remove(obj)
+    # A fake user on the mesh (Blender File view, shield icon) is no second avatar.
+    body.data.use_fake_user = True
+    bpy.context.view_layer.objects.active = armature
+    assert ops.sample(texture=True) == {"FINISHED"}
+    body.data.use_fake_user = False
     # Sort Elements (vertex count kept, order not): the rows would pair with other vertices.
+    data = installed.blender_data
+    rows = lambda: (lambda g: g[np.lexsort(g.T)])(data.read_codebook(body, "geometry"))  # in any vertex order
+    before = rows()
     bpy.context.view_layer.objects.active = body
     bpy.ops.object.mode_set(mode="EDIT")
     bpy.ops.mesh.select_all(action="SELECT")
     bpy.ops.mesh.sort_elements(type="RANDOMIZE", elements={"VERT"})
+    # Still in Edit Mode, sampling both kinds reads nothing: the write itself refuses the order.
+    user_error(monkeypatch, ops.sample, "not its triangles", geometry=True, texture=True)
     bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_array_equal(rows(), before)  # the same rows, moved with their vertices only
     user_error(monkeypatch, ops.extract, "not its triangles", **COARSE)
     # An avatar linked from another file (File > Link) beside a local one of the same name.
     path = tmp_path / "library.blend"
@@ -992,6 +1010,18 @@ def test_copies_reordered_bodies_and_linked_avatars_are_refused(ops, installed, 
     assert linked.library is not None and linked != local
     bpy.context.view_layer.objects.active = linked
     user_error(monkeypatch, ops.sample, "is linked from .*library.blend", texture=True)
+    # Library overrides of it (Object > Library Override > Make): writes to their mesh would do nothing.
+    linked_body = next(o for o in target.objects if o.parent == linked)
+    armature_override = linked.override_create(remap_local_usages=True)
+    body_override = linked_body.override_create(remap_local_usages=True)
+    body_override.data = linked_body.data.override_create(remap_local_usages=True)
+    body_override.parent = armature_override
+    for obj in (armature_override, body_override):
+        if not obj.users_collection:
+            bpy.context.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = armature_override
+    user_error(monkeypatch, ops.sample, r"is a library override \('.*'\) of linked data, so it cannot change here: "
+                                        r"make it local", texture=True)
     new_avatar(ops, source="DICTIONARY", subject=0)
     user_error(monkeypatch, ops.swap, f"2 objects are named '{local.name}'", source=local.name, vertex_group="region_head")
 
@@ -1068,6 +1098,16 @@ def test_bad_scans_and_checkpoints_are_refused(ops, installed, scan_path, checkp
     other = replace(model, body=BodyIdentity("anny", 13718, 27000, "0123456789abcdef"))
     monkeypatch.setenv("EDITABLE_HUMANS_CHECKPOINT", str(save_checkpoint(tmp_path / "other.safetensors", other)))
     user_error(monkeypatch, ops.new_avatar, "was made for body anny .*load it with the body it was trained on")
+    # Features a body mesh cannot hold (in blocks of 16 floats): refused before an avatar is made.
+    from core.body import load_body
+    from core.checkpoint import Checkpoint
+    from core.model import DecoderConfig, Dictionary, rgb_decoder, sdf_decoder
+
+    narrow = DecoderConfig(feature_dim=24)
+    odd_model = Checkpoint.from_decoders(load_body("anny"), sdf_decoder(narrow), rgb_decoder(narrow),
+                                         Dictionary.random(1, 13718, narrow))
+    monkeypatch.setenv("EDITABLE_HUMANS_CHECKPOINT", str(save_checkpoint(tmp_path / "narrow.safetensors", odd_model)))
+    user_error(monkeypatch, ops.new_avatar, r"has 24 features per vertex; a body mesh stores them in blocks of 16")
     assert_unchanged(installed, before)
 
 
@@ -1091,6 +1131,26 @@ def test_preferences_defaults(installed, monkeypatch, tmp_path):
     monkeypatch.setattr(engine, "ENVIRONMENT_CACHE", None)  # as if Blender started without the variable
     assert str(engine.cache_folder()).startswith(user_dir)
     assert not str(engine.cache_folder()).startswith(str(engine.EXTENSION_DIR))
+
+
+def test_import_scan_takes_a_scan_with_a_repeated_triangle(ops, installed, scan_path, tmp_path):
+    """Blender's mesh check drops a repeated face; the scan's UVs used to be laid out for the file's
+    face count, which failed the import after the avatar was made, and left it behind."""
+    import shutil
+
+    import bpy
+
+    folder = tmp_path / "0000"
+    folder.mkdir()
+    for part in scan_path.parent.glob(f"{scan_path.stem}*"):
+        shutil.copy2(part, folder / part.name)
+    copy = folder / scan_path.name
+    lines = copy.read_text().splitlines()
+    faces = [line for line in lines if line.startswith("f ")]
+    copy.write_text("\n".join(lines + [faces[0]]) + "\n")
+    assert ops.import_scan(filepath=str(copy), **FAST_FIT) == {"FINISHED"}
+    (scan,) = [o for o in bpy.context.view_layer.objects.active.children if o.editable_humans.role == "SCAN"]
+    assert len(scan.data.polygons) == len(faces) and len(scan.data.uv_layers[0].uv) == 3 * len(faces)
 
 
 def test_import_scan_takes_a_registration_beside_a_ply_scan(ops, installed, scan_path, tmp_path):

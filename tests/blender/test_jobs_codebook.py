@@ -31,9 +31,16 @@ def long_job(installed):
 
 
 def test_job_runs_in_a_thread_and_returns_the_result(long_job):
-    job = long_job.Job("Count", counting_steps(5)).start()
+    ran_in = []
+
+    def steps():
+        ran_in.append(threading.current_thread())
+        return (yield from counting_steps(5))
+
+    job = long_job.Job("Count", steps()).start()
     assert job.wait(10) and job.result == 10 and job.error is None and not job.cancelled
     assert job.progress.fraction == 1.0
+    assert ran_in[0] is not threading.main_thread() and ran_in[0].name == "editable_humans:Count"
 
 
 def test_job_cancel_stops_between_steps(long_job):

@@ -116,8 +116,9 @@ def test_a_body_only_avatar_samples_both_kinds_first(scene, checkpoint, installe
 
 
 def test_body_in_edit_mode_panel_and_a_job_result(avatar, installed):
-    """Edit Mode on the body (where swaps are selected): the panel draws in full, and a long
-    job ending then still stores its features and leaves the user editing."""
+    """Edit Mode on the body (where swaps are selected): the panel draws in full, and writing
+    features then (what a long job's apply does when it ends) stores them and leaves the user
+    editing."""
     import numpy as np
 
     avatars, blender_data = installed.avatars, installed.blender_data

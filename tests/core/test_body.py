@@ -43,7 +43,12 @@ def test_anny_triangles_do_not_depend_on_rounding(body):
 
     assert (shorter_ac(noisy) != shorter_ac(template)).any()
     assert np.array_equal(_split_quads_canonically(faces, noisy), body.faces)
-    assert body.topology_hash() == "0bfa78859612afc2"  # the shipped model's (models/default.safetensors)
+    import json
+
+    from safetensors import safe_open
+
+    with safe_open(Path(__file__).resolve().parents[2] / "models" / "default.safetensors", "pt") as shipped:
+        assert body.topology_hash() == json.loads(shipped.metadata()["body"])["topology_hash"]  # the model loads
 
 
 def test_targets_are_read_as_anny_reads_them(tmp_path):

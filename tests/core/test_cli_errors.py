@@ -121,8 +121,8 @@ def test_register_leaves_neither_file_when_the_second_write_fails(scan_copy, mon
 
     def full_disk_on_second_write(file, mode="r", *args, **kwargs):
         if "w" in mode:
-            writes.append(file)
-            if len(writes) == 2:
+            writes.append(str(file))
+            if str(file).endswith("_smpl.json.partial"):  # the parameters, written after the body OBJ
                 raise OSError(28, "No space left on device")
         return real_open(file, mode, *args, **kwargs)
 
@@ -132,6 +132,7 @@ def test_register_leaves_neither_file_when_the_second_write_fails(scan_copy, mon
     monkeypatch.setattr(io, "open", full_disk_on_second_write)
     assert main(command) == 2
     assert "No space left on device" in _error_line(capsys)
+    assert any(w.endswith("_smpl.obj.partial") for w in writes)  # the body was written first, then taken away
     assert sorted(p.name for p in scan_copy.parent.iterdir()) == before
 
 

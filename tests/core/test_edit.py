@@ -118,23 +118,29 @@ def test_sample_codebooks_seeded_and_independent(workflow_model, anny):
 
 
 def test_repose_moves_the_surface_with_the_body(avatar, anny):
+    """The same codebooks on the same shape in two poses: a point at a fixed face, barycentre and
+    offset along the face's normal keeps its SDF (the features ride their faces), while the
+    point left where it was is far from the moved surface."""
     from core.synth.poses import pose_rotations
 
-    rest = anny.rest()
-    rotations = pose_rotations(anny, rest, "wave", jitter=0.0, rng=np.random.default_rng(0))
-    moved = repose(avatar, body=anny, rotations=rotations)
-    assert not torch.equal(moved.body_vertices, avatar.body_vertices)
-    # A point at the same face, barycentrics and offset along the normal keeps its SDF: the
-    # codebook moves with the body. Only approximately (here within 2 cm, where the part moved
-    # > 5 cm): the direction n the decoders see is in world axes, as in the paper.
-    def probe(a, face):
-        v = a.body_vertices[a.faces[face]]
-        n = torch.nn.functional.normalize(torch.linalg.cross(v[1] - v[0], v[2] - v[0]), dim=0)
-        return (v.mean(0) + 0.01 * n)[None]
+    rotations = pose_rotations(anny, anny.rest(), "wave", jitter=0.0, rng=np.random.default_rng(0))
+    standing, waving = repose(avatar, body=anny), repose(avatar, body=anny, rotations=rotations)
+    assert not torch.equal(waving.body_vertices, avatar.body_vertices)
+    faces = torch.as_tensor(standing.faces)
+    shift = (waving.body_vertices - standing.body_vertices).norm(dim=1)[faces].max(dim=1).values
+    moved = torch.nonzero(shift > 0.05)[:, 0]  # the raised arm's faces
+    assert len(moved) > 1000
 
-    shift = (moved.body_vertices - avatar.body_vertices).norm(dim=1)[avatar.faces].max(dim=1).values
-    rotated = int(torch.nonzero(shift > 0.05)[0])
-    assert torch.allclose(avatar.sdf(probe(avatar, rotated)), moved.sdf(probe(moved, rotated)), atol=0.02)
+    def probe(a):
+        v = a.body_vertices[faces[moved]]
+        n = torch.nn.functional.normalize(torch.linalg.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), dim=1)
+        return v.mean(1) + 0.01 * n
+
+    # Not exactly: the direction n the decoders see is in world axes, as in the paper. The shipped
+    # model gives 0.04 mm here; the codebook zeroed, 4.5 mm; the old place, 36 cm.
+    follows = (standing.sdf(probe(standing)) - waving.sdf(probe(waving))).abs().median()
+    stays = (standing.sdf(probe(standing)) - waving.sdf(probe(standing))).abs().median()
+    assert follows < 1e-3 and stays > 0.05, (follows, stays)
     with pytest.raises(ValueError, match="same body topology"):
         repose(avatar, torch.zeros(10, 3))
     with pytest.raises(ValueError, match=r"rotations are one pose, \(J, 3, 3\), got shape \(1, \d+, 3, 3\)"):

@@ -1,6 +1,7 @@
 """The face tree behind the warp kernels: closest distances against libigl's exact ones on
 meshes of every size class (one face, fewer faces than a leaf holds, counts that leave leaves
-part-filled, thousands) and on the real Anny body."""
+part-filled, thousands), and its layout on the real Anny body (distances there:
+test_query.py)."""
 import numpy as np
 import pytest
 import torch
@@ -43,7 +44,7 @@ def test_every_face_sits_in_one_leaf_slot_inside_its_boxes():
     slot_faces = tree.slot_faces.long()
     assert sorted(slot_faces[slot_faces >= 0].tolist()) == list(range(len(faces)))
     # each leaf's box (stored with its parent) holds the corners of its faces
-    boxes = torch.cat([tree.child_boxes[:, :6], tree.child_boxes[:, 6:]], dim=1).reshape(-1, 6)  # nodes 1, 2, ...
+    boxes = tree.child_boxes.reshape(-1, 6)  # node i's two children in a row: nodes 1, 2, ...
     leaf = torch.arange(len(slot_faces)) // LEAF_SIZE
     box = boxes[tree.first_leaf + leaf - 1][slot_faces >= 0]
     corners = vertices[faces[slot_faces[slot_faces >= 0]]]

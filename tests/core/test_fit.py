@@ -51,8 +51,13 @@ def test_fit_held_out_scan(workflow_model, held_out, anny):
     start = mean_codebooks(checkpoint)
     progress = []
     geometry, texture = run_steps(fit_scan_steps(checkpoint, anny, scan, body_vertices, options=FAST), progress.append)
-    # The same seed gives the same avatar, bit for bit, on any number of threads.
-    again = run_steps(fit_scan_steps(checkpoint, anny, scan, body_vertices, options=FAST))
+    # The same seed gives the same avatar, bit for bit, on another number of threads too.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1 if threads > 1 else 2)
+    try:
+        again = run_steps(fit_scan_steps(checkpoint, anny, scan, body_vertices, options=FAST))
+    finally:
+        torch.set_num_threads(threads)
     assert torch.equal(again[0], geometry) and torch.equal(again[1], texture)
     losses = [p.values["sdf"] for p in progress if "sdf" in p.values]
     assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5])

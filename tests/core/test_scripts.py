@@ -102,3 +102,23 @@ def test_the_wheel_manifest_lists_the_wheels_and_caps_blender_at_python_3_11():
     assert written["wheels"] == wheels and written["platforms"] == ["linux-x64"]
     assert written["blender_version_min"] == original["blender_version_min"] and written["blender_version_max"] == "5.1.0"
     assert written["permissions"] == original["permissions"] and written["build"] == original["build"]
+
+
+def test_the_extension_imports_its_own_modules_relatively():
+    """Installed, the extension is the package bl_ext.<repo>.editable_humans: an absolute import of
+    one of its own modules (`from core.body import ...`) finds nothing there, though every other
+    test passes, since they run with the repository root on sys.path."""
+    import ast
+
+    packed = [ROOT / name for name in ("__init__.py", "avatars.py", "blender_data.py", "dependencies.py", "engine.py",
+                                       "preferences.py", "properties.py", "registration.py")]
+    packed += [path for folder in ("core", "operators", "panels") for path in (ROOT / folder).rglob("*.py")]
+    own = {path.stem for path in ROOT.glob("*.py")} | {"core", "operators", "panels"}
+    absolute = []
+    for path in packed:
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = [alias.name for alias in node.names] if isinstance(node, ast.Import) else \
+                [node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module else []
+            absolute += [f"{path.relative_to(ROOT)}:{node.lineno} {name}" for name in names
+                         if name.split(".")[0] in own]
+    assert len(packed) > 60 and absolute == []

@@ -1,5 +1,5 @@
 """SMPL-X behind the BodyModel interface, on a synthetic file with the official key layout,
-against the SMPL-X formula written out here; the generic mesh body."""
+against the SMPL-X formula written out here (the generic mesh body: test_mesh_body.py)."""
 import numpy as np
 import pytest
 import torch

@@ -34,7 +34,8 @@ def main() -> int:
         parser.error(f"the target {args.target} is the source file: its shrunk copy would replace it; give another "
                      f"target")
     if not checkpoint.pca:
-        raise SystemExit(f"{args.source} has no PCA statistics (trained on < 2 subjects): sampling would not work")
+        raise SystemExit(f"error: {args.source} has no PCA statistics (trained on < 2 subjects): sampling would not "
+                         f"work")
     keep = min(args.entries, checkpoint.dictionary.subjects)
     dictionary = Dictionary(checkpoint.dictionary.geometry[:keep], checkpoint.dictionary.texture[:keep])
     bodies = checkpoint.subject_vertices[:keep] if checkpoint.subject_vertices is not None else None

@@ -223,6 +223,25 @@ def test_export_model_refuses_its_source_and_a_folder_in_one_line(tmp_path, anny
     assert load_checkpoint(folder / "default.safetensors").dictionary.subjects == 3
 
 
+def test_export_model_keeps_the_first_entries_and_every_subject_s_statistics(tmp_path, anny_checkpoint):
+    body, checkpoint = anny_checkpoint
+    source = save_checkpoint(tmp_path / "model.safetensors", checkpoint)
+    script = [sys.executable, str(ROOT / "scripts" / "export_model.py")]
+    done = subprocess.run([*script, str(source), str(tmp_path / "two.safetensors"), "--entries", "2"],
+                          capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.startswith(f"{tmp_path / 'two.safetensors'}: 2 of 3 entries"), done
+    two = load_checkpoint(tmp_path / "two.safetensors", body=body)
+    assert two.dictionary.subjects == 2 and two.decoder_fingerprint == checkpoint.decoder_fingerprint
+    step = checkpoint.dictionary.geometry[:2].abs().amax(dim=-1, keepdim=True) / 127  # int8, a scale per row
+    assert ((two.dictionary.geometry - checkpoint.dictionary.geometry[:2]).abs() <= step).all()
+    assert torch.allclose(two.pca["geometry_std"], checkpoint.pca["geometry_std"])  # of all 3 subjects, kept float
+    without = save_checkpoint(tmp_path / "no_pca.safetensors", dataclasses.replace(checkpoint, pca={}))
+    refused = subprocess.run([*script, str(without), str(tmp_path / "x.safetensors")], capture_output=True, text=True)
+    assert refused.returncode == 1 and refused.stderr.strip() == (f"error: {without} has no PCA statistics (trained on "
+                                                                  f"< 2 subjects): sampling would not work")
+    assert not (tmp_path / "x.safetensors").exists()
+
+
 def official_state(generator, subjects, vertices, frequencies, out):
     """One of the release's state dicts, with its key names and shapes."""
     pe = 3 * (1 + 2 * frequencies)

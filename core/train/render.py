@@ -2,9 +2,10 @@
 
 Real patches: the scan ray-cast from 4 cameras at 0/90/180/270 degrees on a 2 m circle around the
 body's centre, its mean vertex (colour and camera-space normal per pixel), cut into square patches
-around the body's joints. Fake patches: the same pixels' rays marched through the implicit surface of a
-sampled codebook; the first SDF sign change (refined by a secant step) is the surface point,
-whose colour comes from the RGB decoder and normal from central finite differences of the SDF.
+around the body's joints. Fake patches: the same pixels' rays marched through the implicit surface
+of a sampled codebook; the first SDF sign change (refined by a secant step; a gap between two
+samples that may hide a thin part is sampled again) is the surface point, whose colour comes
+from the RGB decoder and normal from central finite differences of the SDF.
 Background pixels are 0 in both.
 """
 from __future__ import annotations
@@ -115,26 +116,55 @@ def raycast(vertices: np.ndarray, faces: np.ndarray, origins: torch.Tensor, dire
     return face_ids, torch.stack([u, v, 1.0 - u - v], dim=1)  # warp: p = u*v0 + v*v1 + (1-u-v)*v2
 
 
+REFINE_SAMPLES = 8  # samples added inside a gap between two samples that may hide a thin part
+
+
 def march(sdf: Callable[[torch.Tensor], torch.Tensor], origins: torch.Tensor, directions: torch.Tensor,
           near: torch.Tensor, far: torch.Tensor, samples: int = 32) -> tuple[torch.Tensor, torch.Tensor]:
     """First outside-to-inside sign change of `sdf` along each ray between near and far (N,):
     (surface points (N, 3), hit mask (N,)). No gradient."""
     if samples < 2:
         raise ValueError(f"march needs 2 or more samples a ray to find a sign change, got {samples}")
+
+    def along(rows: torch.Tensor, depths: torch.Tensor) -> torch.Tensor:
+        points = origins[rows, None] + depths[..., None] * directions[rows, None]
+        return sdf(points.reshape(-1, 3)).reshape(depths.shape)
+
     with torch.no_grad():
-        steps = torch.linspace(0.0, 1.0, samples, device=origins.device)
-        depths = near[:, None] + (far - near)[:, None] * steps[None]  # (N, S)
-        points = origins[:, None] + depths[..., None] * directions[:, None]
-        values = sdf(points.reshape(-1, 3)).reshape(len(origins), samples)
-        crossing = (values[:, :-1] > 0) & (values[:, 1:] <= 0)
-        hit = crossing.any(dim=1)
-        first = crossing.float().argmax(dim=1)
-        rows = torch.arange(len(origins), device=origins.device)
-        v0, v1 = values[rows, first], values[rows, first + 1]
-        d0, d1 = depths[rows, first], depths[rows, first + 1]
-        depth = d0 + (d1 - d0) * v0 / (v0 - v1).clamp_min(1e-9)  # secant step to the zero
+        every = torch.arange(len(origins), device=origins.device)
+        depths = near[:, None] + (far - near)[:, None] * torch.linspace(0.0, 1.0, samples, device=origins.device)[None]
+        values = along(every, depths)  # (N, S)
+        depth, hit = _first_crossing(depths, values)
+        # A part thinner than the spacing (a finger seen edge-on: 3 cm over a 0.9 m span) can lie
+        # between two samples outside it, and the ray then ends on what is behind it. As the SDF is
+        # about a distance, only where the two values add up to less than the spacing: the first
+        # such gap, if no sign change comes before it, is sampled again REFINE_SAMPLES times.
+        spacing = ((far - near) / (samples - 1))[:, None]
+        outside = values[:, :-1] > 0
+        narrow = outside & (values[:, 1:] > 0) & (values[:, :-1] + values[:, 1:] < spacing)
+        first = (narrow | outside & (values[:, 1:] <= 0)).float().argmax(dim=1)
+        rows = every[narrow[every, first]]
+        if len(rows):
+            gap = first[rows]
+            inner = torch.linspace(0.0, 1.0, REFINE_SAMPLES + 2, device=origins.device)[None]
+            fine = depths[rows, gap, None] + (depths[rows, gap + 1] - depths[rows, gap])[:, None] * inner
+            fine_values = torch.cat([values[rows, gap, None], along(rows, fine[:, 1:-1]), values[rows, gap + 1, None]],
+                                    dim=1)
+            fine_depth, fine_hit = _first_crossing(fine, fine_values)
+            depth[rows[fine_hit]], hit[rows[fine_hit]] = fine_depth[fine_hit], True
         depth = torch.where(hit, depth, near)  # misses: a finite point, masked out by the caller
         return origins + depth[:, None] * directions, hit
+
+
+def _first_crossing(depths: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per row of samples (depths, values (N, S)): the depth of the first outside-to-inside sign
+    change, by a secant step between its two samples, and whether there is one."""
+    crossing = (values[:, :-1] > 0) & (values[:, 1:] <= 0)
+    first = crossing.float().argmax(dim=1)
+    rows = torch.arange(len(values), device=values.device)
+    v0, v1 = values[rows, first], values[rows, first + 1]
+    d0, d1 = depths[rows, first], depths[rows, first + 1]
+    return d0 + (d1 - d0) * v0 / (v0 - v1).clamp_min(1e-9), crossing.any(dim=1)
 
 
 def finite_difference_normals(sdf: Callable[[torch.Tensor], torch.Tensor], points: torch.Tensor, eps: float = 2e-3) -> torch.Tensor:

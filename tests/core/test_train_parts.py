@@ -227,3 +227,24 @@ def test_ray_casting_and_marching_refuse_what_they_cannot_do():
     assert hit.all() and torch.allclose(points.norm(dim=1), torch.full((2,), 0.5), atol=1e-6)
     with pytest.raises(ValueError, match="march needs 2 or more samples a ray"):
         march(sphere, origins - 2 * directions, directions, near, far, samples=1)
+
+
+def test_marching_finds_a_part_thinner_than_its_sample_spacing():
+    """A 1.5 cm slab in front of a sphere, rays 0.9 m long with 32 samples (2.9 cm apart): no
+    sample falls inside the slab, yet the rays end on it, not on the sphere behind it."""
+    from core.train.render import march
+
+    slab = lambda x: torch.maximum(x[:, 2] - 0.515, 0.5 - x[:, 2])
+    sphere = lambda x: (x - torch.tensor([0.0, 0.0, 0.75])).norm(dim=1) - 0.1
+    scene = lambda x: torch.minimum(slab(x), sphere(x))
+    origins = torch.tensor([[0.0, 0.0, 0.0], [0.02, -0.03, 0.0], [0.3, 0.3, 0.0]])
+    directions = torch.tensor([[0.0, 0.0, 1.0]]).expand(3, 3)
+    near, far = torch.zeros(3), torch.full((3,), 0.9)
+    depths = torch.linspace(0.0, 0.9, 32)
+    assert not ((depths >= 0.5) & (depths <= 0.515)).any()
+    points, hit = march(scene, origins, directions, near, far)
+    assert hit.all()
+    torch.testing.assert_close(points[:, 2], torch.full((3,), 0.5), atol=1e-4, rtol=0)
+    # Nothing thin on the way: the sphere's front, as before.
+    points, hit = march(sphere, origins[:2], directions[:2], near[:2], far[:2])
+    assert hit.all() and (points - torch.tensor([0.0, 0.0, 0.75])).norm(dim=1).sub(0.1).abs().max() < 1e-3

@@ -1133,6 +1133,38 @@ def test_preferences_defaults(installed, monkeypatch, tmp_path):
     assert not str(engine.cache_folder()).startswith(str(engine.EXTENSION_DIR))
 
 
+def test_the_model_checkpoint_preference_is_loaded_and_reloaded_when_rewritten(installed, checkpoint, monkeypatch,
+                                                                               tmp_path):
+    """Without $EDITABLE_HUMANS_CHECKPOINT the preference names the model; a file rewritten in
+    place (a retrained model saved over the old one) is read again, not served from memory."""
+    import os
+    from dataclasses import replace
+
+    import bpy
+
+    from core.checkpoint import load_checkpoint, save_checkpoint
+    from core.model import Dictionary
+
+    engine = sub(installed, "engine")
+    prefs = bpy.context.preferences.addons[installed.__name__].preferences
+    model = load_checkpoint(checkpoint)
+    path = save_checkpoint(tmp_path / "mine.safetensors", model)
+    monkeypatch.delenv("EDITABLE_HUMANS_CHECKPOINT")
+    prefs.checkpoint = str(path)
+    try:
+        body = engine.body_model()
+        assert engine.checkpoint_path() == path
+        assert engine.checkpoint(body).dictionary.subjects == model.dictionary.subjects
+        one = Dictionary(model.dictionary.geometry[:1], model.dictionary.texture[:1])
+        subjects = None if model.subject_vertices is None else model.subject_vertices[:1]
+        save_checkpoint(path, replace(model, dictionary=one, subject_vertices=subjects))
+        later = path.stat().st_mtime_ns + 10**9  # a file time the cache has not seen, on any file system
+        os.utime(path, ns=(later, later))
+        assert engine.checkpoint(body).dictionary.subjects == 1
+    finally:
+        prefs.checkpoint = ""
+
+
 def test_import_scan_takes_a_scan_with_a_repeated_triangle(ops, installed, scan_path, tmp_path):
     """Blender's mesh check drops a repeated face; the scan's UVs used to be laid out for the file's
     face count, which failed the import after the avatar was made, and left it behind."""

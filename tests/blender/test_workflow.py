@@ -1131,6 +1131,22 @@ def test_preferences_defaults(installed, monkeypatch, tmp_path):
     monkeypatch.setattr(engine, "ENVIRONMENT_CACHE", None)  # as if Blender started without the variable
     assert str(engine.cache_folder()).startswith(user_dir)
     assert not str(engine.cache_folder()).startswith(str(engine.EXTENSION_DIR))
+    # Threads: the preference, else every core
+    import os
+
+    import torch
+
+    threads = torch.get_num_threads()
+    try:
+        prefs.threads = 1
+        engine.configure()
+        assert torch.get_num_threads() == 1
+        prefs.threads = 0
+        engine.configure()
+        assert torch.get_num_threads() == os.cpu_count()
+    finally:
+        prefs.threads = 0
+        torch.set_num_threads(threads)
 
 
 def test_the_model_checkpoint_preference_is_loaded_and_reloaded_when_rewritten(installed, checkpoint, monkeypatch,

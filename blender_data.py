@@ -300,6 +300,15 @@ def image_from_array(name: str, pixels: np.ndarray, float_buffer: bool = False,
     return image
 
 
+def pack_pixels(image) -> None:
+    """Keep an image's pixel buffer as its packed copy in the .blend. `pack()` packs the buffer of
+    an image with changes, but re-reads the file of one without: an image made here has none, so
+    its packed copy was dropped (a view an undo had left with paint in a clean buffer)."""
+    if not image.is_dirty:
+        set_image_pixels(image, image_to_array(image))  # the same pixels, now a change to pack
+    image.pack()
+
+
 def image_to_array(image) -> np.ndarray:
     """(H, W, 4) float32 pixels, row 0 at the top."""
     width, height = image.size

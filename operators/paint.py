@@ -51,19 +51,41 @@ def refitted_digest(texture: np.ndarray, pixels: np.ndarray) -> str:
                     for a in (texture, pixels))
 
 
+def unreadable(image) -> str | None:
+    """Why a view's paint cannot be compared with its render (so neither refitted nor known to
+    be absent), or None."""
+    rendered, points = image.get(RENDERED), image.get(POINTS)
+    if rendered is None or points is None:
+        return "its companion images ('... Points', '... Rendered') were deleted"
+    if tuple(rendered.size) != tuple(image.size):
+        return "it was resized after rendering"
+    if image.is_float:  # a 16-bit PNG, a TIFF or an EXR loaded into it: Blender keeps those pixels linear
+        return "it holds float pixels (a 16-bit or EXR file was loaded into it), which Blender keeps linear"
+    return None
+
+
 def has_paint(image, texture: np.ndarray) -> bool:
     """Whether a view holds paint on the body that is not in the avatar's `texture` codebook
-    (M, F) yet: no refit used these pixels to write this texture."""
+    (M, F) yet: no refit used these pixels to write this texture. An unreadable view counts as
+    painted: nothing may replace it unasked."""
     from .. import blender_data
 
-    rendered, points = image.get(RENDERED), image.get(POINTS)
-    if rendered is None or points is None or tuple(rendered.size) != tuple(image.size):
-        return False  # refit refuses such a view with its own message
-    on_body = blender_data.image_to_array(points)[..., 3] > 0.5
+    if unreadable(image):
+        return True
+    on_body = blender_data.image_to_array(image[POINTS])[..., 3] > 0.5
+    rendered = image[RENDERED]
     pixels = blender_data.image_to_array(image)
     if not new_paint(pixels, blender_data.image_to_array(rendered))[on_body].any():
         return False
     return image.get(REFITTED) != refitted_digest(texture, pixels)
+
+
+def _differs_from_render(image) -> bool:
+    from .. import blender_data
+
+    if unreadable(image):
+        return True
+    return bool(new_paint(blender_data.image_to_array(image), blender_data.image_to_array(image[RENDERED])).any())
 
 
 @bpy.app.handlers.persistent
@@ -73,14 +95,18 @@ def before_save(*_) -> None:
     whole avatar, unseen, in the file; then the body (its mesh is written while an object uses
     it). Likewise a Swap source pointing at a deleted avatar would keep its armature. Paint lives
     in the image buffer, and the packed copy the .blend keeps is the render until packed again."""
+    from .. import blender_data
+
     for image in [i for i in bpy.data.images if FINGERPRINT in i]:
         body = image.get(BODY)
         if body is None or not body.users_collection:
             remove_view(image)
             if body is not None and body.users == 0:  # its last view
                 bpy.data.objects.remove(body)
-        elif image.is_dirty:
-            image.pack()
+        elif image.is_dirty or _differs_from_render(image):
+            # An undone refit restores the packed copy it replaced (the render) but not the pixel
+            # buffer, which still holds the paint and is not dirty: packed too, or lost on reopening.
+            blender_data.pack_pixels(image)
     deleted = set()
     for obj in bpy.data.objects:
         source = obj.editable_humans.swap_source
@@ -136,7 +162,13 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
         def refuse_unrefitted_paint(avatar) -> None:
             """A render replaces the views of the same names; paint not refitted yet is not thrown
             away (checked again when the render ends: the user may paint while it runs)."""
-            painted = [i for i in view_images(avatar.body) if i.get(LABEL, names[0]) in names and has_paint(i, texture)]
+            replaced = [i for i in view_images(avatar.body) if i.get(LABEL, names[0]) in names]
+            odd = [f"'{i.name}' ({unreadable(i)})" for i in replaced if unreadable(i)]
+            if odd:
+                its, it = ("their", "them") if len(odd) > 1 else ("its", "it")
+                raise UserError(f"{', '.join(odd)}: {its} paint can be neither refitted nor kept, so the render does "
+                                f"not replace {it}: delete {it} (Outliner > Blender File > Images), then render again")
+            painted = [i for i in replaced if has_paint(i, texture)]
             if painted:
                 from ..core.workflow.refit import avatar_fingerprint
 
@@ -164,10 +196,10 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
             for k, (label, camera) in enumerate(zip(names, views.cameras)):
                 image = blender_data.image_from_array(f"{name} {label}", views.images[k], fake_user=True)
                 points = np.concatenate([views.points[k], views.mask[k][..., None]], axis=2)
-                image[POINTS] = blender_data.image_from_array(f"{name} {label} Points", points, float_buffer=True,
-                                                              fake_user=True)
-                image[RENDERED] = blender_data.image_from_array(f"{name} {label} Rendered", views.images[k],
-                                                                fake_user=True)
+                # The companions live as long as their view points at them (no fake user: a view
+                # deleted by hand takes them along at the next save).
+                image[POINTS] = blender_data.image_from_array(f"{name} {label} Points", points, float_buffer=True)
+                image[RENDERED] = blender_data.image_from_array(f"{name} {label} Rendered", views.images[k])
                 image[BODY], image[FINGERPRINT], image[VIEW], image[LABEL] = avatar.body, views.fingerprint, k, label
                 image[CAMERA] = [*camera.origin.tolist(), *camera.rotation.reshape(-1).tolist(), camera.focal]
                 images.append(image)
@@ -227,17 +259,16 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
                             f"them one at a time (Refit Texture (This View)), or render them at one Resolution")
         read, edited, points, painted = [], [], [], []
         for image in batch:
-            if image.get(POINTS) is None or image.get(RENDERED) is None:
-                raise UserError(f"The companion images of '{image.name}' ('... Points', '... Rendered') were deleted: "
-                                f"render the views again")
+            if unreadable(image):
+                raise UserError(f"Image '{image.name}' cannot be refitted: {unreadable(image)}. Delete it "
+                                f"(Outliner > Blender File > Images) and render the views again")
             if image.colorspace_settings.name != "sRGB":  # the pixels would be read as other colours
                 raise UserError(f"Image '{image.name}' is in the {image.colorspace_settings.name} colour space: set "
                                 f"it back to sRGB (Image Editor sidebar, Image > Color Space)")
             view, where = blender_data.image_to_array(image), blender_data.image_to_array(image[POINTS])
-            if not view.shape == where.shape == (*tuple(image[RENDERED].size)[::-1], 4):
-                raise UserError(f"Image '{image.name}' was resized after rendering: render the views again")
-            # The paint: what differs from the view as rendered. Elsewhere the refit keeps the
-            # colours the avatar has now (a texture sampled or swapped meanwhile stays).
+            # The paint: what differs from the view as rendered. With Only painted areas the refit
+            # keeps the avatar's colours of now elsewhere (a texture sampled or swapped meanwhile
+            # stays); off, the views as they are are the targets everywhere.
             painted.append(new_paint(view, blender_data.image_to_array(image[RENDERED])))
             read.append(view)
             edited.append(view[..., :3])
@@ -276,7 +307,7 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
                 image = bpy.data.images.get(image_name)
                 if image is not None:
                     image[REFITTED] = refitted_digest(texture, view)  # the pixels as read: later strokes stay new
-                    image.pack()
+                    blender_data.pack_pixels(image)
             if error > REFIT_WARNING_ERROR:
                 self.report({"WARNING"}, f"Refitted the texture of '{name}', but the paint comes back {error:.2f} off on "
                                          f"average (colours 0-1): more Steps may help; some colours (saturated hues) "

@@ -557,12 +557,37 @@ def test_paint_is_kept_through_texture_changes_renders_and_saves(ops, installed,
     user_error(monkeypatch, ops.render_views, "shows nothing of", views="CAMERA", resolution=64)
     assert len(paint.view_images(body)) == 5
     # Views the refit cannot read right are refused, naming what to do.
-    front = paint.view_images(body)[0]
+    front, left = (next(i for i in paint.view_images(body) if i[paint.LABEL] == label) for label in ("Front", "Left"))
     front.colorspace_settings.name = "Linear Rec.709"
     user_error(monkeypatch, ops.refit_texture, "colour space: set it back to sRGB", image=front.name)
     front.colorspace_settings.name = "sRGB"
     bpy.data.images.remove(front[paint.POINTS])
-    user_error(monkeypatch, ops.refit_texture, "companion images .* were deleted: render the views again")
+    user_error(monkeypatch, ops.refit_texture, r"cannot be refitted: its companion images .* were deleted. Delete it "
+                                               r"\(Outliner > Blender File > Images\) and render the views again")
+    # A 16-bit PNG of the view loaded into it (an outside editor's round trip): float pixels, linear.
+    back = next(i for i in paint.view_images(body) if i[paint.LABEL] == "Back")
+    sixteen = bpy.data.images.new("sixteen", *back.size, float_buffer=True)
+    data.set_image_pixels(sixteen, data.image_to_array(back))
+    sixteen.filepath_raw, sixteen.file_format = str(tmp_path / "back16.png"), "PNG"
+    sixteen.save()
+    back.unpack(method="REMOVE")
+    back.filepath, back.source = str(tmp_path / "back16.png"), "FILE"
+    back.reload()
+    assert back.is_float and back.colorspace_settings.name == "sRGB"
+    user_error(monkeypatch, ops.refit_texture, r"cannot be refitted: it holds float pixels", image=back.name)
+    # Nor replaced by a render: they may hold paint that can no longer be told from the render.
+    left.scale(32, 32)
+    user_error(monkeypatch, ops.render_views, r"'.* Front' \(its companion images .* were deleted\), '.* Left' \(it "
+                                              r"was resized after rendering\), '.* Back' \(it holds float pixels.*\): "
+                                              r"their paint can be neither refitted nor kept, so the render does not "
+                                              r"replace them: delete them", resolution=64)
+    # Deleted by hand, as advised: its companions go with it at the next save (they have no fake user).
+    companions = [left[paint.POINTS].name, left[paint.RENDERED].name]
+    bpy.data.images.remove(left)
+    path = tmp_path / "deleted_view.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    assert not set(companions) & set(bpy.data.images.keys())
 
 
 def test_a_deleted_avatar_leaves_the_saved_file_with_its_paint_views(ops, installed, tmp_path):
@@ -613,7 +638,7 @@ def test_a_body_deleted_beside_its_paint_views_is_no_avatar_any_more(ops, instal
     user_error(monkeypatch, ops.sample, "No active avatar", geometry=True, texture=True)
 
 
-def test_an_undone_refit_leaves_the_paint_not_refitted(ops, installed, monkeypatch):
+def test_an_undone_refit_leaves_the_paint_not_refitted(ops, installed, monkeypatch, tmp_path):
     """Undo brings the texture back but not an image's pixel buffer: the paint still on the view
     is then paint the texture lacks, which a new render must not throw away."""
     import bpy
@@ -635,6 +660,16 @@ def test_an_undone_refit_leaves_the_paint_not_refitted(ops, installed, monkeypat
     assert paint.has_paint(front, before)
     bpy.context.view_layer.objects.active = bpy.data.objects[name]
     user_error(monkeypatch, ops.render_views, "hold paint not refitted yet", resolution=64)
+    # The pixel buffer holds the paint but is not dirty (the refit had packed it): a save keeps it.
+    assert not front.is_dirty
+    path = tmp_path / "undone.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    body = parts(installed, bpy.data.objects[name]).body
+    front = paint.view_images(body)[0]
+    np.testing.assert_allclose(data.image_to_array(front)[block, :3], [(1.0, 0.0, 0.0)] * int(block.sum()), atol=1e-6)
+    assert paint.has_paint(front, data.read_codebook(body, "texture"))
+    bpy.context.view_layer.objects.active = bpy.data.objects[name]
     assert ops.refit_texture(steps=5) == {"FINISHED"}  # and it refits as before the undo
 
 

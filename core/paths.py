@@ -40,17 +40,20 @@ def prepare_output(path: Path, option: str, folder: bool = False) -> None:
 
 
 @contextmanager
-def output_folder(path: Path, option: str):
-    """prepare_output(path, option, folder=True) for the work of the block; a folder it had to make
-    is taken away again when the block fails and left it empty (the user's own folders stay)."""
-    path = Path(path)
-    made = not path.exists()
-    prepare_output(path, option, folder=True)
+def output_folder(path: Path, option: str, folder: bool = True):
+    """prepare_output(path, option, folder) for the work of the block; the folders it had to make
+    are taken away again when the block fails (or is interrupted) and left them empty (the
+    user's own folders stay)."""
+    target = Path(path) if folder else Path(path).parent
+    made = [p for p in (target, *target.parents) if not p.exists()]  # deepest first
+    prepare_output(path, option, folder=folder)
     try:
         yield
     except BaseException:
-        if made and not any(path.iterdir()):
-            path.rmdir()
+        for created in made:
+            if any(created.iterdir()):
+                break
+            created.rmdir()
         raise
 
 

@@ -159,6 +159,10 @@ class Registration:
         shape = body.check_shape(shape)
         vertices, joints = _posed(body, body.rest(shape), rotations, translations)
         info = data.get("registration", {})
+        if not isinstance(info, Mapping) or not isinstance(info.get("diagnostics", {}), Mapping) or \
+                not isinstance(info.get("warnings", []), list) or not fits_type(info.get("scan_scale", 1.0), float):
+            raise ValueError('"registration" must be {"scan_scale": number, "diagnostics": {...}, "warnings": [...]}, '
+                             'as register writes it')
         return cls(body.kind, shape, rotations, translations, vertices, joints, float(info.get("scan_scale", 1.0)),
                    dict(info.get("diagnostics", {})), list(info.get("warnings", [])))
 

@@ -46,8 +46,8 @@ def run(args) -> int:
     if args.params:
         try:
             init = Registration.from_json(json.loads(Path(args.params).read_text()), body)
-        except ValueError as error:  # not json (json.JSONDecodeError is a ValueError) or not a parameter file
-            raise ValueError(f"--params {args.params}: {error}") from error
+        except (OSError, ValueError) as error:  # missing, a folder, not json (a ValueError), not a parameter file
+            raise ValueError(f"--params {args.params}: {getattr(error, 'strerror', None) or error}") from error
     landmarks = None
     if args.landmarks:
         try:
@@ -55,9 +55,9 @@ def run(args) -> int:
             if not isinstance(raw, dict):
                 raise ValueError(f"the file holds a json {type(raw).__name__}, not an object")
             landmarks = {int(k): tuple(finite_point(v, f"the point of vertex {k}")) for k, v in raw.items()}
-        except (TypeError, ValueError) as error:  # not json, not an object, or not vertex id -> 3 numbers
-            raise ValueError(f'--landmarks {args.landmarks}: {error}; expected json {{"body vertex id": [x, y, z]}}') \
-                from error
+        except (OSError, TypeError, ValueError) as error:  # missing, not json, not vertex id -> 3 numbers
+            raise ValueError(f'--landmarks {args.landmarks}: {getattr(error, "strerror", None) or error}; expected json '
+                             f'{{"body vertex id": [x, y, z]}}') from error
     scan = load_scan(scan_path, units=args.units, up=args.up)
     check_outputs(scan_path, out, "--out")  # before the registration's minute, after a scan that loads
     options = RegisterOptions(init_pose=init_pose, init_params=init, fit_shape=not args.no_shape)

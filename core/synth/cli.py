@@ -33,7 +33,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from ..paths import prepare_output
+    from ..paths import output_folder
     from . import write_dataset
 
     if args.subjects < 1 or args.poses < 1:
@@ -54,20 +54,20 @@ def run(args) -> int:
         raise ValueError(f"--spacing must be at most {MAX_SPACING} m, not {args.spacing:g}: a coarser grid loses the "
                          f"hands and leaves parts of the body outside the scan (default 0.006)")
     out = Path(args.out)
-    prepare_output(out, "--out", folder=True)
-    if any(out.iterdir()):  # old subject folders would stay, unlisted in synth.json, and be trained on too
+    if out.is_dir() and any(out.iterdir()):  # old subject folders would stay, unlisted in synth.json, and be trained on
         raise ValueError(f"--out {out} is not empty: synth writes a whole new dataset; give a new or empty "
                          f"folder, or delete this one first")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     start = time.perf_counter()
-    try:
-        files = write_dataset(out, args.subjects, args.poses, args.seed, target_faces=args.faces,
-                              texture_size=args.texture, spacing=args.spacing)
-    except BaseException:
-        # The folder was empty: a failed or interrupted run leaves it so, and running again is not refused.
-        for child in out.iterdir():
-            shutil.rmtree(child) if child.is_dir() else child.unlink()
-        raise
+    with output_folder(out, "--out"):  # a folder it made goes again if the run fails
+        try:
+            files = write_dataset(out, args.subjects, args.poses, args.seed, target_faces=args.faces,
+                                  texture_size=args.texture, spacing=args.spacing)
+        except BaseException:
+            # The folder was empty: a failed or interrupted run leaves it so, and running again is not refused.
+            for child in out.iterdir():
+                shutil.rmtree(child) if child.is_dir() else child.unlink()
+            raise
     print(f"wrote {args.subjects * args.poses} scans ({len(files)} files) to {args.out} "
           f"in {time.perf_counter() - start:.1f} s")
     return 0

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from ..defaults import GROUND_TRUTH_MB
-from ..paths import output_folder, replaced_when_written
+from ..paths import output_folder, prepare_output, replaced_when_written
 from .config import DEFAULT_PRESET, FLAG_OPTIONS, PRESETS, load_config
 
 
@@ -87,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {args.out} already holds a model ({MODEL_FILE}) but no {STATE_FILE} to resume: "
                          f"choose another --out, or move the model away first")
     records = training_records(args.data)  # a missing or scan-less --data is refused before --out is created
+    if args.cache is not None:  # a file there would fail only after the first scan's ground truth (minutes)
+        prepare_output(args.cache, "--cache", folder=True)
     if args.resume:  # before the scans load and sample (minutes)
         check_resumed_scans(state["scans"], [record.name for record in records])
     with output_folder(args.out, "--out"):  # taken away again if the scans fail to load

@@ -96,7 +96,17 @@ def smpl_d_fit(body_vertices, body_faces, scan, steps: int = SMPL_D_STEPS, point
                lr: float = 2e-3, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """SMPL+D-style baseline: (vertices, faces, vertex colours in [0, 1]) of the once-subdivided
     body with per-vertex offsets fitted to the scan (module doc)."""
+    from ..progress import run_steps
+
+    return run_steps(smpl_d_fit_steps(body_vertices, body_faces, scan, steps, points, smooth, lr, seed))
+
+
+def smpl_d_fit_steps(body_vertices, body_faces, scan, steps: int = SMPL_D_STEPS, points: int = 50_000,
+                     smooth: float = 10.0, lr: float = 2e-3, seed: int = 0):
+    """smpl_d_fit as a step generator: Progress after each step (about 0.5 s each here)."""
     from scipy.spatial import cKDTree
+
+    from ..progress import Progress
 
     from ..scan.distance import MeshQuery
 
@@ -111,7 +121,7 @@ def smpl_d_fit(body_vertices, body_faces, scan, steps: int = SMPL_D_STEPS, point
     offsets = torch.zeros_like(base, requires_grad=True)
     laplacian = _laplacian(faces, len(vertices))
     optimizer = torch.optim.Adam([offsets], lr=lr)
-    for _ in range(steps):
+    for step in range(steps):
         current = (base + offsets).detach().numpy()
         to_scan = torch.as_tensor(scan_query.closest(current).point, dtype=torch.float32)  # mesh -> scan
         nearest = torch.as_tensor(cKDTree(current).query(scan_points.numpy(), workers=-1)[1])  # scan -> mesh
@@ -122,6 +132,7 @@ def smpl_d_fit(body_vertices, body_faces, scan, steps: int = SMPL_D_STEPS, point
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
+        yield Progress(step + 1, steps, "fitting offsets", {"loss": float(loss)})
     fitted = (base + offsets).detach().numpy().astype(np.float64)
     hit = scan_query.closest(fitted)
     colors = scan.colors_at(hit.face, hit.barycentric)
@@ -196,9 +207,9 @@ def score_fit(avatar, body, scan, body_vertices, extract, points: int = SURFACE_
     scores = {"ours": ours, "bare body": surface_metrics(body_vertices, body.query_faces(), scan.vertices, scan.faces,
                                                          points)}
     if smpl_d_steps is not None:
-        report(f"{name}: SMPL+D baseline ({smpl_d_steps} steps)")
         started = time.perf_counter()
-        d_v, d_f, d_c = smpl_d_fit(body_vertices, body.query_faces(), scan, steps=smpl_d_steps)
+        d_v, d_f, d_c = run_steps(smpl_d_fit_steps(body_vertices, body.query_faces(), scan, steps=smpl_d_steps),
+                                  _stage_reporter(report, name, "SMPL+D baseline"))
         smpl_d = surface_metrics(d_v, d_f, scan.vertices, scan.faces, points)
         smpl_d.update(rgb_l1=surface_color_error(d_v, d_f, d_c, scan), fit_seconds=time.perf_counter() - started)
         scores["SMPL+D"] = smpl_d
@@ -301,7 +312,7 @@ def markdown_table(results: list[ScanResult], command: str) -> str:
     return "\n".join(lines) + f"\n\nCommand: `{command}`\n"
 
 
-DEFAULT_CHECKPOINT = Path("models/default.safetensors")
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "default.safetensors"  # from any folder
 
 
 def add_arguments(parser) -> None:
@@ -315,7 +326,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--gt", type=Path, help="ground-truth scan or folder (same file stems as --pred, any format; Y up, "
                                                 "units detected, like every scan)")
     parser.add_argument("--data", type=Path, help="held-out dataset folder: fit + baselines + table")
-    parser.add_argument("--checkpoint", type=Path, help=f"model for --data (default {DEFAULT_CHECKPOINT})")
+    parser.add_argument("--checkpoint", type=Path, help="model for --data (default: the shipped models/default.safetensors)")
     parser.add_argument("--scans", type=int, help="--data: evaluate the first N subjects")
     parser.add_argument("--voxel", type=float, help="--data: marching-cubes voxel size in m (default 300^3-equivalent)")
     parser.add_argument("--fit-steps", type=int, help="--data: fit step budget")
@@ -348,15 +359,24 @@ def _check_options(args) -> None:
                           ("--smpl-d-steps", args.smpl_d_steps), ("--points", args.points)):
         if value is not None and value < 1:
             raise ValueError(f"{option} must be at least 1, not {value}")
-    if args.voxel is not None and not args.voxel > 0:
+    if args.voxel is not None and not 0 < args.voxel < float("inf"):
         raise ValueError(f"--voxel must be a positive size in metres, not {args.voxel:g}")
+    inputs = [p.resolve() for p in (args.data, args.pred, args.gt) if p is not None]
+    for option, path, suffix, what in (("--json", args.json, ".json", "the report is JSON"),
+                                       ("--table", args.table, ".md", "the table is a markdown page")):
+        if path is None:
+            continue
+        if path.suffix.lower() != suffix:  # a scan or mesh given by mistake is not replaced
+            raise ValueError(f"{option} {path}: {what}: name it *{suffix}")
+        within = [p for p in inputs if path.resolve().is_relative_to(p)]
+        if within:  # it would replace, or be read as, one of the data
+            raise ValueError(f"{option} {path} is within the input {within[0]}: write it elsewhere")
 
 
 def run(args) -> int:
-    import shlex
-    import sys
+    from contextlib import ExitStack
 
-    from ..paths import prepare_output, replaced_when_written
+    from ..paths import output_folder
     from ..scan.layouts import open_dataset
 
     _check_options(args)
@@ -364,8 +384,13 @@ def run(args) -> int:
     if args.data is not None:
         if not args.checkpoint.is_file():
             raise ValueError(f"No model at {args.checkpoint}: train one (python -m core train ...) or pass --checkpoint")
-        if args.table and args.table.exists():  # refuse a page without a generated block before the fits
-            generated_span(args.table.read_text(), args.table)
+        if args.table and args.table.is_file():  # refuse a page without a generated block before the fits
+            try:
+                page = args.table.read_text()
+            except UnicodeDecodeError as error:
+                raise ValueError(f"--table {args.table} is not a text page ({error.reason}): give a markdown page, or "
+                                 f"a new file") from None
+            generated_span(page, args.table)
         open_dataset(args.data)  # a missing or scan-less folder, before --table/--json folders are made
     else:  # existence first: a missing path is neither a file nor a folder
         for option, path in (("--pred", args.pred), ("--gt", args.gt)):
@@ -373,9 +398,20 @@ def run(args) -> int:
                 raise ValueError(f"{option} {path} does not exist: pass an existing mesh file or folder of meshes")
         if args.pred.is_dir() != args.gt.is_dir():
             raise ValueError("--pred and --gt must both be files or both be folders")
-    for option, path in (("--table", args.table), ("--json", args.json)):  # before the work, after every check
-        if path is not None:
-            prepare_output(path, option)
+    with ExitStack() as outputs:  # their folders made before the work, after every check; gone if it fails
+        for option, path in (("--table", args.table), ("--json", args.json)):
+            if path is not None:
+                outputs.enter_context(output_folder(path, option, folder=False))
+        _evaluate_and_write(args)
+    return 0
+
+
+def _evaluate_and_write(args) -> None:
+    import shlex
+    import sys
+
+    from ..paths import replaced_when_written
+
     if args.data is not None:
         command = "python -m core " + shlex.join(args.argv)  # args.argv: set by core.__main__.main
         from .fit import FitOptions
@@ -397,7 +433,6 @@ def run(args) -> int:
     if args.json:
         with replaced_when_written(args.json) as temporary:
             temporary.write_text(json.dumps([r.__dict__ for r in results], indent=1))
-    return 0
 
 
 def _evaluate_files(pred: Path, gt: Path, points: int, pred_units: str, pred_up: str) -> list[ScanResult]:
@@ -456,11 +491,13 @@ def _document(table: str, args) -> str:
     grid = f"{args.voxel * 1000:g} mm voxels" if args.voxel else "the default 300^3-equivalent grid"
     steps = f" ({args.fit_steps} fit steps)" if args.fit_steps else ""
     baseline_steps = f" (SMPL+D: {args.smpl_d_steps} steps)" if args.smpl_d_steps else ""
+    model = Path(args.checkpoint).resolve()
+    shown = model.relative_to(Path.cwd()) if model.is_relative_to(Path.cwd()) else model  # no machine's folders
     return (
         "# Evaluation\n\nFitting accuracy on a held-out generated set (metrics in "
         f"core/workflow/evaluate.py): each subject's first scan is fitted{steps} (decoders frozen) and extracted at "
         f"{grid}; baselines on the same scans{baseline_steps}. 'ours, reposed' is the fitted avatar "
         "reposed to the subject's second scan's body and scored against that scan.\n\n"
-        f"Model: `{args.checkpoint}`. Paper (SIZER, Table 1): ours 1.364/1.423 mm, NC 0.949, F 0.997; "
+        f"Model: `{shown}`. Paper (SIZER, Table 1): ours 1.364/1.423 mm, NC 0.949, F 0.997; "
         "SMPL+D 5.192/2.854 mm, 0.911, 0.962.\n\n" + table
     )

@@ -155,4 +155,7 @@ def test_synth_that_stops_midway_leaves_its_folder_empty(tmp_path, monkeypatch):
 
     monkeypatch.setattr("core.synth.write_dataset", interrupted)
     assert main([*SYNTH, "--out", str(tmp_path / "data")]) != 0  # core.__main__ turns Ctrl-C into a line
-    assert list((tmp_path / "data").iterdir()) == []
+    assert not (tmp_path / "data").exists()  # made by the run, so taken away
+    (tmp_path / "mine").mkdir()
+    assert main([*SYNTH, "--out", str(tmp_path / "mine")]) != 0
+    assert list((tmp_path / "mine").iterdir()) == []  # the user's own folder stays, empty

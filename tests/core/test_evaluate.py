@@ -220,7 +220,9 @@ def test_pred_up_and_units_read_a_blender_export_like_the_engine_frame_original(
     assert json.loads(out.read_text())[0]["metrics"] == pytest.approx(original, rel=1e-3, abs=1e-3)
 
 
-def test_data_refuses_a_scan_without_registered_body_before_fitting(synth_dir, tmp_path, capsys):
+def test_data_refuses_a_scan_without_registered_body_before_fitting(synth_dir, tmp_path, capsys, monkeypatch):
+    """Also from another folder, with the default model (the shipped one, found from the package);
+    the folders made for --table and --json go again with the refusal."""
     import shutil
 
     from core.__main__ import main
@@ -229,11 +231,35 @@ def test_data_refuses_a_scan_without_registered_body_before_fitting(synth_dir, t
     unregistered.mkdir(parents=True)
     for suffix in (".obj", ".mtl", ".png"):  # the scan, without its _smpl.obj and parameter json
         shutil.copy(synth_dir / "0000" / f"mesh-f00000{suffix}", unregistered)
-    model = Path(__file__).resolve().parents[2] / "models" / "default.safetensors"
-    assert main(["evaluate", "--data", str(tmp_path / "data"), "--checkpoint", str(model)]) == 2
+    monkeypatch.chdir(tmp_path)
+    assert main(["evaluate", "--data", "data", "--table", "out/docs/EVALUATION.md", "--json", "results/r.json"]) == 2
     error = capsys.readouterr().err
-    assert error.startswith(f"error: {unregistered / 'mesh-f00000.obj'} has no registered body: register it first "
-                            f"(python -m core register --scan "), error
+    assert error.startswith(f"error: {Path('data') / '0000' / 'mesh-f00000.obj'} has no registered body: register it "
+                            f"first (python -m core register --scan "), error
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
+
+
+def test_outputs_that_would_replace_inputs_or_cannot_be_written_are_named(synth_dir, tmp_path, capsys):
+    from core.__main__ import main
+
+    scan = synth_dir / "0000" / "mesh-f00000.obj"
+    body = synth_dir / "0000" / "mesh-f00000_smpl.obj"
+    folder = tmp_path / "page.md"
+    folder.mkdir()
+    (tmp_path / "binary.md").write_bytes(b"\xff\xfe not text")
+    for argv, message in (
+            (["--pred", str(body), "--gt", str(scan), "--json", str(scan)],
+             f"--json {scan}: the report is JSON: name it *.json"),
+            (["--data", str(synth_dir), "--json", str(synth_dir / "0000" / "r.json")],
+             f"--json {synth_dir / '0000' / 'r.json'} is within the input {synth_dir}: write it elsewhere"),
+            (["--data", str(synth_dir), "--table", str(tmp_path / "t.txt")], "the table is a markdown page: name it *.md"),
+            (["--data", str(synth_dir), "--table", str(folder)], f"--table {folder} is a folder: give a file path"),
+            (["--data", str(synth_dir), "--table", str(tmp_path / "binary.md")], "is not a text page"),
+            (["--data", str(synth_dir), "--voxel", "inf"], "--voxel must be a positive size in metres, not inf")):
+        assert main(["evaluate", *argv]) == 2, argv
+        error = capsys.readouterr().err
+        assert error.startswith("error: ") and message in error and error.count("\n") == 1, (argv, error)
+    assert scan.read_bytes().startswith(b"#") or scan.read_bytes()[:2] in (b"v ", b"mt")  # still the mesh
 
 
 def test_bad_input_is_an_error_line_not_a_traceback(tmp_path):
@@ -275,6 +301,6 @@ def test_table_records_the_command_given_to_main(synth_dir, tmp_path, capsys):
         {"ours", "bare body", "SMPL+D", "ours, reposed"}
     progress = capsys.readouterr().err.splitlines()
     for stage in ("fit [0/2] ", "fit [2/2] ", "extraction [0/",  # the ground truth may be cached already
-                  "SMPL+D baseline (5 steps)", "extraction reposed to mesh-f00001 [0/"):
+                  "SMPL+D baseline [1/5] ", "SMPL+D baseline [5/5] ", "extraction reposed to mesh-f00001 [0/"):
         assert any(line.startswith(f"0000/mesh-f00000: {stage}") for line in progress), (stage, progress)
     assert len(progress) < 40, progress

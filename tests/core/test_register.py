@@ -256,6 +256,18 @@ def test_register_command_params_imply_the_params_start(body, walking, tmp_path,
         assert main([*command[:-1], str(tmp_path / "bad.json")]) == 2
         error = capsys.readouterr().err
         assert error.startswith(f"error: --params {tmp_path / 'bad.json'}: ") and message in error, error
+    # ... and its registration record, and files that are not there or not files (a traceback, or no option named).
+    for record in (5, {"diagnostics": [1]}):
+        params = {**start.to_json(body.bone_names), "registration": record}
+        (tmp_path / "bad.json").write_text(json.dumps(params))
+        assert main([*command[:-1], str(tmp_path / "bad.json")]) == 2
+        assert f'error: --params {tmp_path / "bad.json"}: "registration" must be' in capsys.readouterr().err
+    for option, path, message in (("--params", tmp_path / "none.json", "No such file or directory"),
+                                  ("--params", tmp_path, "Is a directory"),
+                                  ("--landmarks", tmp_path, "Is a directory")):
+        argv = [*command[:-1], str(path)] if option == "--params" else [*command, option, str(path)]
+        assert main(argv) == 2
+        assert capsys.readouterr().err.startswith(f"error: {option} {path}: {message}")
     # --out names the OBJ: another name is refused, not renamed over whatever has the .obj name.
     assert main([*command[:6], str(tmp_path / "body.v1"), *command[7:]]) == 2
     assert f"error: --out {tmp_path / 'body.v1'} must be an .obj path" in capsys.readouterr().err

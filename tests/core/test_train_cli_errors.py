@@ -176,6 +176,14 @@ def test_an_unwritable_out_is_refused_before_the_scans_load(synth_dir, tmp_path,
     assert taken.read_text() == "not a folder"
 
 
+def test_a_cache_that_cannot_be_a_folder_is_refused_before_the_scans_load(synth_dir, tmp_path, capsys,
+                                                                          refuse_loading):
+    (tmp_path / "cache.json").write_text("{}")
+    message = train_error(capsys, tmp_path, "--cache", str(tmp_path / "cache.json"), data=synth_dir)
+    assert f"--cache {tmp_path / 'cache.json'}: cannot create the folder" in message
+    assert not (tmp_path / "run").exists()
+
+
 def test_data_without_scans_is_refused_before_out_is_created(tmp_path, capsys, refuse_loading):
     missing = tmp_path / "no_such_folder"
     assert train_error(capsys, tmp_path, data=missing) == f"error: Dataset folder not found: {missing}"

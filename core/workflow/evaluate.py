@@ -132,7 +132,7 @@ def smpl_d_fit_steps(body_vertices, body_faces, scan, steps: int = SMPL_D_STEPS,
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-        yield Progress(step + 1, steps, "fitting offsets", {"loss": float(loss)})
+        yield Progress(step + 1, steps, "fitting offsets", {"loss": float(loss.detach())})
     fitted = (base + offsets).detach().numpy().astype(np.float64)
     hit = scan_query.closest(fitted)
     colors = scan.colors_at(hit.face, hit.barycentric)

@@ -19,7 +19,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def render_mesh(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray, path: Path, size: int) -> None:
+def render_mesh(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray, path: Path, size: int,
+                light: str = "STUDIO") -> None:
+    """Workbench render of a mesh in its vertex colours (sRGB values in [0, 1]), from the front."""
     import bpy
 
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -28,7 +30,7 @@ def render_mesh(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray, pa
     mesh.from_pydata(vertices.tolist(), [], faces.tolist())
     attribute = mesh.color_attributes.new("colour", "FLOAT_COLOR", "POINT")
     rgba = np.concatenate([colours, np.ones((len(colours), 1))], axis=1).astype(np.float32)
-    attribute.data.foreach_set("color", rgba.ravel())
+    attribute.data.foreach_set("color_srgb", rgba.ravel())  # the decoder's colours are sRGB values
     mesh.shade_smooth()
     scene.collection.objects.link(bpy.data.objects.new("sample", mesh))
     camera = bpy.data.objects.new("camera", bpy.data.cameras.new("camera"))
@@ -39,9 +41,10 @@ def render_mesh(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray, pa
     camera.data.lens = 55
     scene.camera = camera
     scene.render.engine = "BLENDER_WORKBENCH"
+    scene.view_settings.view_transform = "Standard"  # the colours as they are, not AgX's tone curve
     scene.world = bpy.data.worlds.new("white")
     scene.world.color = (1.0, 1.0, 1.0)
-    scene.display.shading.light = "STUDIO"
+    scene.display.shading.light = light
     scene.display.shading.color_type = "VERTEX"
     scene.render.resolution_x = size
     scene.render.resolution_y = int(size * 1.5)

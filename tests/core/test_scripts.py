@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -122,3 +124,23 @@ def test_the_extension_imports_its_own_modules_relatively():
             absolute += [f"{path.relative_to(ROOT)}:{node.lineno} {name}" for name in names
                          if name.split(".")[0] in own]
     assert len(packed) > 60 and absolute == []
+
+
+def test_sample_renders_show_the_vertex_colours_as_they_are(tmp_path):
+    """The decoder's colours are sRGB values: stored as such and shown without a tone curve, a
+    flat-lit render shows them back (read as linear under AgX, a mid orange came out pale grey)."""
+    import trimesh
+    from PIL import Image
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        from render_samples import render_mesh
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    box = trimesh.creation.box(extents=(0.6, 0.3, 1.2))
+    colour = np.array([0.8, 0.45, 0.1])
+    render_mesh(np.asarray(box.vertices) + [0.0, 0.0, 1.0], np.asarray(box.faces), np.tile(colour, (8, 1)),
+                tmp_path / "box.png", 64, light="FLAT")
+    pixels = np.asarray(Image.open(tmp_path / "box.png").convert("RGB")) / 255
+    middle = pixels[pixels.shape[0] // 2, pixels.shape[1] // 2]
+    np.testing.assert_allclose(middle, colour, atol=0.01)

@@ -50,10 +50,13 @@ def output_folder(path: Path, option: str, folder: bool = True):
     try:
         yield
     except BaseException:
-        for created in made:
-            if any(created.iterdir()):
-                break
-            created.rmdir()
+        try:
+            for created in made:
+                if any(created.iterdir()):
+                    break
+                created.rmdir()
+        except OSError:  # gone already (another torchrun rank cleaned up): the work's error is the one to see
+            pass
         raise
 
 

@@ -110,7 +110,8 @@ def before_save(*_) -> None:
     deleted = set()
     for obj in bpy.data.objects:
         source = obj.editable_humans.swap_source
-        if source is not None and not source.users_collection:
+        # A linked object is in no local collection when only a pointer links it: not deleted.
+        if source is not None and not source.users_collection and obj.library is None and source.library is None:
             obj.editable_humans.swap_source = None
             deleted.add(source)
     for source in deleted:

@@ -103,7 +103,7 @@ def smpl_d_fit(body_vertices, body_faces, scan, steps: int = SMPL_D_STEPS, point
 
 def smpl_d_fit_steps(body_vertices, body_faces, scan, steps: int = SMPL_D_STEPS, points: int = 50_000,
                      smooth: float = 10.0, lr: float = 2e-3, seed: int = 0):
-    """smpl_d_fit as a step generator: Progress after each step (about 0.5 s each here)."""
+    """smpl_d_fit as a step generator: Progress after each step."""
     from scipy.spatial import cKDTree
 
     from ..progress import Progress

@@ -1036,6 +1036,7 @@ def test_copies_reordered_bodies_and_linked_avatars_are_refused(ops, installed, 
     path = tmp_path / "library.blend"
     new_avatar(ops, source="DICTIONARY", subject=1)
     local = bpy.context.view_layer.objects.active
+    local.editable_humans.swap_source = armature  # linked along with it, in no local collection
     bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True)
     with bpy.data.libraries.load(str(path), link=True) as (source, target):
         target.objects = [n for n in source.objects if n.startswith(local.name)]
@@ -1045,6 +1046,11 @@ def test_copies_reordered_bodies_and_linked_avatars_are_refused(ops, installed, 
     assert linked.library is not None and linked != local
     bpy.context.view_layer.objects.active = linked
     user_error(monkeypatch, ops.sample, "is linked from .*library.blend", texture=True)
+    # A save takes the linked Swap source for what it is, not for a deleted avatar.
+    source = linked.editable_humans.swap_source
+    assert source is not None and source.library is not None and not source.users_collection
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "with_link.blend"), copy=True)
+    assert linked.editable_humans.swap_source == source
     # Library overrides of it (Object > Library Override > Make): writes to their mesh would do nothing.
     linked_body = next(o for o in target.objects if o.parent == linked)
     armature_override = linked.override_create(remap_local_usages=True)

@@ -184,6 +184,17 @@ def test_a_cache_that_cannot_be_a_folder_is_refused_before_the_scans_load(synth_
     assert not (tmp_path / "run").exists()
 
 
+def test_the_work_s_error_survives_a_run_folder_another_rank_took_away(tmp_path):
+    """Each torchrun rank may have made --out; the first to fail removes it, and the others'
+    cleanup must not replace their error with a missing folder's."""
+    from core.paths import output_folder
+
+    with pytest.raises(ValueError, match="a scan has no faces"):
+        with output_folder(tmp_path / "run", "--out"):
+            (tmp_path / "run").rmdir()  # another rank's cleanup
+            raise ValueError("a scan has no faces")
+
+
 def test_data_without_scans_is_refused_before_out_is_created(tmp_path, capsys, refuse_loading):
     missing = tmp_path / "no_such_folder"
     assert train_error(capsys, tmp_path, data=missing) == f"error: Dataset folder not found: {missing}"

@@ -164,7 +164,7 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
             """A render replaces the views of the same names; paint not refitted yet is not thrown
             away (checked again when the render ends: the user may paint while it runs)."""
             replaced = [i for i in view_images(avatar.body) if i.get(LABEL, names[0]) in names]
-            odd = [f"'{i.name}' ({unreadable(i)})" for i in replaced if unreadable(i)]
+            odd = [f"'{i.name}' ({why})" for i in replaced if (why := unreadable(i))]
             if odd:
                 its, it = ("their", "them") if len(odd) > 1 else ("its", "it")
                 raise UserError(f"{', '.join(odd)}: {its} paint can be neither refitted nor kept, so the render does "
@@ -260,8 +260,8 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
                             f"them one at a time (Refit Texture (This View)), or render them at one Resolution")
         read, edited, points, painted = [], [], [], []
         for image in batch:
-            if unreadable(image):
-                raise UserError(f"Image '{image.name}' cannot be refitted: {unreadable(image)}. Delete it "
+            if why := unreadable(image):
+                raise UserError(f"Image '{image.name}' cannot be refitted: {why}. Delete it "
                                 f"(Outliner > Blender File > Images) and render the views again")
             if image.colorspace_settings.name != "sRGB":  # the pixels would be read as other colours
                 raise UserError(f"Image '{image.name}' is in the {image.colorspace_settings.name} colour space: set "

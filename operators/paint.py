@@ -34,11 +34,14 @@ def remove_view(image) -> None:
     bpy.data.images.remove(image)
 
 
-def new_paint(pixels: np.ndarray, rendered: np.ndarray) -> np.ndarray:
-    """(H, W) the pixels of a view that differ from its Rendered companion: the paint."""
+def view_paint(image) -> tuple[np.ndarray, np.ndarray]:
+    """A readable view's pixels (H, W, 4) and its paint (H, W): where they differ from its
+    Rendered companion."""
+    from .. import blender_data
     from ..core.workflow.refit import RefitOptions
 
-    return np.abs(pixels[..., :3] - rendered[..., :3]).max(-1) > RefitOptions().change_threshold
+    pixels, rendered = blender_data.image_to_array(image), blender_data.image_to_array(image[RENDERED])
+    return pixels, np.abs(pixels[..., :3] - rendered[..., :3]).max(-1) > RefitOptions().change_threshold
 
 
 def refitted_digest(texture: np.ndarray, pixels: np.ndarray) -> str:
@@ -72,20 +75,14 @@ def has_paint(image, texture: np.ndarray) -> bool:
 
     if unreadable(image):
         return True
-    on_body = blender_data.image_to_array(image[POINTS])[..., 3] > 0.5
-    rendered = image[RENDERED]
-    pixels = blender_data.image_to_array(image)
-    if not new_paint(pixels, blender_data.image_to_array(rendered))[on_body].any():
+    pixels, paint = view_paint(image)
+    if not paint[blender_data.image_to_array(image[POINTS])[..., 3] > 0.5].any():  # none on the body
         return False
     return image.get(REFITTED) != refitted_digest(texture, pixels)
 
 
 def _differs_from_render(image) -> bool:
-    from .. import blender_data
-
-    if unreadable(image):
-        return True
-    return bool(new_paint(blender_data.image_to_array(image), blender_data.image_to_array(image[RENDERED])).any())
+    return unreadable(image) is not None or bool(view_paint(image)[1].any())
 
 
 @bpy.app.handlers.persistent
@@ -266,11 +263,12 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
             if image.colorspace_settings.name != "sRGB":  # the pixels would be read as other colours
                 raise UserError(f"Image '{image.name}' is in the {image.colorspace_settings.name} colour space: set "
                                 f"it back to sRGB (Image Editor sidebar, Image > Color Space)")
-            view, where = blender_data.image_to_array(image), blender_data.image_to_array(image[POINTS])
             # The paint: what differs from the view as rendered. With Only painted areas the refit
             # keeps the avatar's colours of now elsewhere (a texture sampled or swapped meanwhile
             # stays); off, the views as they are are the targets everywhere.
-            painted.append(new_paint(view, blender_data.image_to_array(image[RENDERED])))
+            view, paint = view_paint(image)
+            where = blender_data.image_to_array(image[POINTS])
+            painted.append(paint)
             read.append(view)
             edited.append(view[..., :3])
             points.append(where)

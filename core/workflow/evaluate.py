@@ -92,18 +92,10 @@ def _laplacian(faces: np.ndarray, count: int):
                                    check_invariants=True).coalesce()
 
 
-def smpl_d_fit(body_vertices, body_faces, scan, steps: int = SMPL_D_STEPS, points: int = 50_000, smooth: float = 10.0,
-               lr: float = 2e-3, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """SMPL+D-style baseline: (vertices, faces, vertex colours in [0, 1]) of the once-subdivided
-    body with per-vertex offsets fitted to the scan (module doc)."""
-    from ..progress import run_steps
-
-    return run_steps(smpl_d_fit_steps(body_vertices, body_faces, scan, steps, points, smooth, lr, seed))
-
-
 def smpl_d_fit_steps(body_vertices, body_faces, scan, steps: int = SMPL_D_STEPS, points: int = 50_000,
                      smooth: float = 10.0, lr: float = 2e-3, seed: int = 0):
-    """smpl_d_fit as a step generator: Progress after each step."""
+    """SMPL+D-style baseline, Progress after each step: returns (vertices, faces, vertex colours
+    in [0, 1]) of the once-subdivided body with per-vertex offsets fitted to the scan (module doc)."""
     from scipy.spatial import cKDTree
 
     from ..progress import Progress

@@ -6,7 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.workflow.evaluate import smpl_d_fit, surface_color_error, surface_metrics
+from core.progress import run_steps
+from core.workflow.evaluate import smpl_d_fit_steps, surface_color_error, surface_metrics
 
 
 def _sphere(radius=0.5):
@@ -30,7 +31,7 @@ def test_smpl_d_beats_the_bare_body(synth_records, anny):
     scan, registered = synth_records[0].load()
     body = np.asarray(registered.posed_vertices(anny))
     bare = surface_metrics(body, anny.query_faces(), scan.vertices, scan.faces, points=20_000)
-    vertices, faces, colors = smpl_d_fit(body, anny.query_faces(), scan, steps=40, points=20_000)
+    vertices, faces, colors = run_steps(smpl_d_fit_steps(body, anny.query_faces(), scan, steps=40, points=20_000))
     fitted = surface_metrics(vertices, faces, scan.vertices, scan.faces, points=20_000)
     assert fitted["chamfer_gt_to_pred_mm"] < 0.8 * bare["chamfer_gt_to_pred_mm"], (fitted, bare)
     assert colors.shape == (len(vertices), 3) and 0 <= colors.min() and colors.max() <= 1
@@ -41,12 +42,13 @@ def test_smpl_d_beats_the_bare_body(synth_records, anny):
     from core.scan.io import without_unused_vertices
 
     own = Scan(*without_unused_vertices(*subdivide_body(body, anny.query_faces())))
-    vertices, faces, _ = smpl_d_fit(body, anny.query_faces(), own, steps=40, points=20_000)
+    vertices, faces, _ = run_steps(smpl_d_fit_steps(body, anny.query_faces(), own, steps=40, points=20_000))
     itself = surface_metrics(vertices, faces, own.vertices, own.faces, points=20_000)
     assert max(itself["chamfer_pred_to_gt_mm"], itself["chamfer_gt_to_pred_mm"]) < 0.23, itself
     # The same seed, the same baseline, bit for bit (a few steps show it).
-    short = smpl_d_fit(body, anny.query_faces(), own, steps=5, points=20_000)[0]
-    np.testing.assert_array_equal(smpl_d_fit(body, anny.query_faces(), own, steps=5, points=20_000)[0], short)
+    short = run_steps(smpl_d_fit_steps(body, anny.query_faces(), own, steps=5, points=20_000))[0]
+    again = run_steps(smpl_d_fit_steps(body, anny.query_faces(), own, steps=5, points=20_000))[0]
+    np.testing.assert_array_equal(again, short)
 
 
 

@@ -4,19 +4,18 @@ warp's own `mesh_query_point` walks a tree of single triangles and, at each tria
 sliver test (a square root and a division) before the closest-point test. This tree is built
 for the query instead (docs/ARCHITECTURE.md, "BVH library", has the measurements):
 
-* balanced: every node splits its faces in two halves (by centroid) along the axis whose two
-  halves have the smaller summed box surface, so the tree is complete and implicit (the children
-  of node i are 2i+1 and 2i+2: no child pointers to load);
-* the two children's boxes are stored together with their parent (one 48-byte load per visit);
+* split by the surface area heuristic: each node's faces, in centroid order along one axis, are
+  cut where the two parts' box areas, each times its leaf count, add up to the least (up to
+  CUTS cuts tried per axis): 12-20 % faster queries than halves of equal size;
+* the two children's boxes and ids are stored together with their parent (one 64-byte load
+  per visit);
 * leaves hold up to LEAF_SIZE faces as (a, b - a, c - a), ready for the closest-point test.
 
-It is built in numpy, once per posed mesh (0.07-0.1 s for the 26,692-face Anny body on the
-2-core CPU, 1.9 s for it subdivided twice, 427k faces), and handed to the kernels as tensors on
-the mesh's device.
+It is built in numpy, once per posed mesh (0.23 s for the 26,692-face Anny body on the 2-core
+CPU), and handed to the kernels as tensors on the mesh's device.
 """
 
 import functools
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,17 +26,20 @@ LEAF_SIZE = 4  # 2, 4, 8, 16 measured: 4 fastest on the Anny body
 # degenerate and is measured by its edges: float32 rounding would leave nothing of its plane
 # weights. The same test in core/query.py's closest-point steps.
 FLAT = 1.0e-6
-STACK_SIZE = 64  # a depth-first walk needs at most depth + 1 entries; depth is log2(faces / LEAF_SIZE)
+STACK_SIZE = 64  # a depth-first walk holds one entry per level at most: MEDIAN_FROM_DEPTH + log2(2^23 / LEAF_SIZE)
+MEDIAN_FROM_DEPTH = 32  # deeper nodes split at the median, so the stack suffices for any mesh
+CUTS = 64  # cuts tried per node and axis: 64 gave faster queries than 32, for a slower build
 
 
 @dataclass(frozen=True)
 class FaceTree:
-    """child_boxes (I, 12): for internal node i, the (lower, upper) corners of children 2i+1 and
-    2i+2; leaf j is node first_leaf + j and owns slots j*LEAF_SIZE .. +LEAF_SIZE, whose faces are
+    """nodes (I, 16): for internal node i, the (lower, upper) corners of its two children's
+    boxes, then the two children's node ids (float32, exact below 2^24) and two zeros. Ids from
+    first_leaf on are leaves: leaf j owns slots j*LEAF_SIZE .. +LEAF_SIZE, whose faces are
     slot_faces (-1: empty) with corners slot_triangles (S, 3, 3) = (a, b - a, c - a) (an empty
-    slot's at 3e38, never the closest)."""
+    slot's at 3e38, never the closest). A tree of one leaf has first_leaf 0 and one unused node."""
 
-    child_boxes: torch.Tensor
+    nodes: torch.Tensor
     first_leaf: int
     slot_faces: torch.Tensor
     slot_triangles: torch.Tensor
@@ -45,47 +47,128 @@ class FaceTree:
 
 def build_face_tree(vertices: torch.Tensor, faces: torch.Tensor) -> FaceTree:
     """The tree over faces (F, 3) int64 of vertices (M, 3), float32, on the vertices' device
-    (built on the CPU, where its few dozen whole-array steps per level are cheapest)."""
+    (built on the CPU, level by level, each level a few dozen whole-array steps)."""
     tri = vertices.detach().float().cpu().numpy()[faces.cpu().numpy()]  # (F, 3, 3)
     bounds = np.concatenate([tri.min(axis=1), -tri.max(axis=1)], axis=1)  # (F, 6): lower, -upper
     face_count = len(tri)
+    if 2 * face_count >= 2**24:
+        raise ValueError(f"a face tree holds fewer than {2**23} faces, got {face_count}")
     positions = np.arange(face_count)
-    levels = max(0, math.ceil(math.log2(math.ceil(face_count / LEAF_SIZE))))
-    # Per axis, the faces sorted by node, then by centroid along the axis: sorted once, then
-    # each level's split keeps every node's halves in that order (a stable partition).
+    # Per axis, the faces sorted by node, then by centroid along the axis: sorted once, then each
+    # split keeps both halves in that order (a stable partition). So a node owns one run of
+    # positions [start, start + count) in every axis's order, and its children split that run.
     by_axis = np.argsort(tri.mean(axis=1), axis=0, kind="stable").T  # (3, F)
-    start, count = np.zeros(1, np.int64), np.full(1, face_count, np.int64)
-    for _ in range(levels):
-        left = (count + 1) // 2  # the halves: left gets the rounded-up one
-        child_start = np.stack([start, start + left], axis=1).reshape(-1)
-        child_count = np.stack([left, count - left], axis=1).reshape(-1)
-        cost = np.stack([_half_area(_segment_min(np.take(bounds, faces_a, axis=0), child_count)).reshape(-1, 2).sum(axis=1)
-                         for faces_a in by_axis], axis=1)
-        axis = cost.argmin(axis=1)  # per node: the axis whose halves have the smaller surface
-        node = np.repeat(np.arange(len(start)), count)  # of each position
-        child = node * 2 + (positions - start[node] >= left[node])
+    node_start, node_count = np.zeros(2 * face_count, np.int64), np.zeros(2 * face_count, np.int64)
+    node_depth, node_children = np.zeros(2 * face_count, np.int64), np.full((2 * face_count, 2), -1)
+    node_count[0], node_total = face_count, 1
+    # The level's runs in position order: the nodes to split and the leaves carried down.
+    node = np.zeros(1, np.int64)
+    depth = 0
+    while (node_count[node] > LEAF_SIZE).any():
+        start, count = node_start[node], node_count[node]
+        split = count > LEAF_SIZE
+        axis, left = _split(bounds, by_axis, start, count, split, median=depth >= MEDIAN_FROM_DEPTH)
+        run = np.repeat(np.arange(len(node)), count)  # of each position
+        child = run * 2 + (positions - start[run] >= left[run])
         face_child = np.empty(face_count, np.int64)
-        face_child[by_axis[axis[node], positions]] = child
-        start, count = child_start, child_count
-        by_axis = np.stack([_stable_partition(faces_a, face_child[faces_a], start) for faces_a in by_axis])
+        face_child[by_axis[axis[run], positions]] = child
+        child_start = np.stack([start, start + left], axis=1).reshape(-1)
+        by_axis = np.stack([_stable_partition(faces_a, face_child[faces_a], child_start) for faces_a in by_axis])
+        depth += 1
+        new = node_total + np.arange(2 * split.sum()).reshape(-1, 2)
+        node_total += new.size
+        node_children[node[split]] = new
+        node_start[new] = child_start.reshape(-1, 2)[split]
+        node_count[new] = np.stack([left, count - left], axis=1)[split]
+        node_depth[new] = depth
+        node = np.where(split[:, None], node_children[node], np.stack([node, np.full(len(node), -1)], axis=1))
+        node = node[node >= 0]
+    return _layout(tri, bounds, by_axis[0], node_start[:node_total], node_count[:node_total],
+                   node_depth[:node_total], node_children[:node_total], vertices.device)
+
+
+def _split(bounds: np.ndarray, by_axis: np.ndarray, start: np.ndarray, count: np.ndarray, split: np.ndarray,
+           median: bool):
+    """For each run of positions (start, count) in by_axis (3, F) (the faces, with their bounds
+    (F, 6), in each axis's centroid order): the axis and the size of the left part with the
+    least surface area cost, each part's box area times its leaves, ceil(faces / LEAF_SIZE).
+    The cuts tried lie between chunks of ceil(count / CUTS) faces; with median, the one cut is
+    between the halves (the left gets the rounded-up one). Runs not to split keep all their
+    faces on the left."""
+    axis, left = np.zeros(len(start), np.int64), count.copy()
+    start, count = start[split], count[split]
+    size = (count + 1) // 2 if median else -(-count // CUTS)
+    chunks = -(-count // size)
+    run = np.repeat(np.arange(len(count)), chunks)  # of each chunk
+    first_chunk = np.cumsum(chunks) - chunks
+    before = (np.arange(len(run)) - first_chunk[run] + 1) * size[run]  # faces up to this chunk's end
+    last = before >= count[run]
+    before[last] = count[run[last]]
+    lengths = torch.from_numpy(before - np.where(np.arange(len(run)) == first_chunk[run], 0, np.roll(before, 1)))
+    after = count[run] - before
+    taken = np.repeat(start - np.cumsum(count) + count, count) + np.arange(count.sum())  # the runs' positions
+    cost = np.empty((len(run), 3))
+    for k, faces_a in enumerate(by_axis):
+        boxes = torch.segment_reduce(torch.from_numpy(bounds[faces_a[taken]]), "min", lengths=lengths, axis=0).numpy()
+        # Each run's prefix and suffix boxes from one cumulative minimum over all runs: each run
+        # is shifted below the one before it (above, backwards), so none reaches into the next.
+        shift = (run * (2.0 * np.abs(boxes).max() + 1.0))[:, None]
+        prefix = np.minimum.accumulate(boxes - shift, axis=0) + shift
+        suffix = np.minimum.accumulate((boxes + shift)[::-1], axis=0)[::-1] - shift
+        suffix = np.concatenate([suffix[1:], suffix[-1:]])  # the chunks after this one
+        cost[:, k] = np.where(last, np.inf, _area(prefix) * np.ceil(before / LEAF_SIZE)
+                              + _area(suffix) * np.ceil(after / LEAF_SIZE))
+    counts = torch.from_numpy(chunks)
+    least = torch.segment_reduce(torch.from_numpy(cost), "min", lengths=counts, axis=0).numpy()
+    best_axis = least.argmin(axis=1)
+    runs = np.arange(len(count))
+    best = cost[np.arange(len(run)), best_axis[run]] == least[runs, best_axis][run]
+    cut = torch.segment_reduce(torch.from_numpy(np.where(best, before, count.max()).astype(np.float64)), "min",
+                               lengths=counts).numpy()
+    axis[split], left[split] = best_axis, cut.astype(np.int64)
+    return axis, left
+
+
+def _area(bounds: np.ndarray) -> np.ndarray:
+    """Half the surface of boxes given as (lower, -upper) rows."""
+    edge = -bounds[:, 3:] - bounds[:, :3]
+    return edge[:, 0] * edge[:, 1] + edge[:, 1] * edge[:, 2] + edge[:, 2] * edge[:, 0]
+
+
+def _layout(tri, bounds, order, start, count, depth, children, device) -> FaceTree:
+    """The FaceTree of built nodes (start, count, depth, children (-1: a leaf)) over the faces
+    in `order`: internal nodes numbered depth first (parent, left subtree, right subtree), then
+    the leaves left to right, so that neighbouring faces sit in neighbouring memory."""
+    internal = children[:, 0] >= 0
+    internal_ids, leaf_ids = np.flatnonzero(internal), np.flatnonzero(~internal)
+    internal_ids = internal_ids[np.lexsort((depth[internal_ids], start[internal_ids]))]
+    leaf_ids = leaf_ids[np.argsort(start[leaf_ids], kind="stable")]
+    number = np.empty(len(start), np.int64)
+    number[internal_ids] = np.arange(len(internal_ids))
+    number[leaf_ids] = len(internal_ids) + np.arange(len(leaf_ids))
     slot = np.arange(LEAF_SIZE)
-    filled = slot[None] < count[:, None]  # (leaves, LEAF_SIZE)
-    slot_faces = np.where(filled, by_axis[0][np.where(filled, start[:, None] + slot[None], 0)], -1).reshape(-1)
+    leaf_count = count[leaf_ids]
+    filled = slot[None] < leaf_count[:, None]  # (leaves, LEAF_SIZE)
+    slot_faces = np.where(filled, order[np.where(filled, start[leaf_ids][:, None] + slot[None], 0)], -1).reshape(-1)
     # An empty slot's triangle lies at float32's end, too far to ever be the closest.
     corners = np.where((slot_faces >= 0)[:, None, None], tri[slot_faces], np.float32(3e38))
     slot_triangles = np.stack([corners[:, 0], corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]], axis=1)
-    level_boxes = [_segment_min(np.take(bounds, by_axis[0], axis=0), count)]  # the leaves'
-    while len(level_boxes[0]) > 1:
-        level_boxes.insert(0, level_boxes[0].reshape(-1, 2, 6).min(axis=1))
-    nodes = np.concatenate(level_boxes)  # heap order: the root first
-    nodes[:, 3:] *= -1
-    child_boxes = np.concatenate([nodes[1::2], nodes[2::2]], axis=1) if len(nodes) > 1 else np.zeros((1, 12))
-    device = vertices.device
+    boxes = np.empty((len(start), 6), np.float32)  # (lower, -upper), filled from the leaves up
+    boxes[leaf_ids] = _segment_min(np.take(bounds, order, axis=0), leaf_count)
+    for level in range(depth.max(), -1, -1):
+        at_level = internal_ids[depth[internal_ids] == level]
+        boxes[at_level] = np.minimum(boxes[children[at_level, 0]], boxes[children[at_level, 1]])
+    boxes[:, 3:] *= -1
+    nodes = np.zeros((max(1, len(internal_ids)), 16), np.float32)
+    if len(internal_ids):
+        left, right = children[internal_ids, 0], children[internal_ids, 1]
+        nodes[:, :12] = np.concatenate([boxes[left], boxes[right]], axis=1)
+        nodes[:, 12], nodes[:, 13] = number[left], number[right]
 
     def tensor(array, dtype):
         return torch.as_tensor(np.ascontiguousarray(array), dtype=dtype, device=device)
 
-    return FaceTree(child_boxes=tensor(child_boxes, torch.float32), first_leaf=len(count) - 1,
+    return FaceTree(nodes=tensor(nodes, torch.float32), first_leaf=len(internal_ids),
                     slot_faces=tensor(slot_faces, torch.int32), slot_triangles=tensor(slot_triangles, torch.float32))
 
 
@@ -108,21 +191,15 @@ def _segment_min(values: np.ndarray, count: np.ndarray) -> np.ndarray:
     return torch.segment_reduce(torch.from_numpy(values), "min", lengths=torch.from_numpy(count), axis=0).numpy()
 
 
-def _half_area(bounds: np.ndarray) -> np.ndarray:
-    """Half the surface of boxes given as (lower, -upper) rows; 0 for an empty box (inf rows)."""
-    edge = np.nan_to_num(np.maximum(-bounds[:, 3:] - bounds[:, :3], 0), posinf=0.0)
-    return edge[:, 0] * edge[:, 1] + edge[:, 1] * edge[:, 2] + edge[:, 2] * edge[:, 0]
-
-
 @functools.lru_cache(maxsize=1)
 def warp_types():
-    """For kernels that take a FaceTree's arrays: the child-box vector type, and the wp.funcs
+    """For kernels that take a FaceTree's arrays: the node vector type, and the wp.funcs
     closest_face(x, *tree arrays) -> (face, squared distance) and triangle_distance2(x, a, b - a,
     c - a), the squared distance it measures faces by."""
     from .warp_runtime import load_warp
 
     wp = load_warp()
-    child_boxes_type = wp.types.vector(length=12, dtype=wp.float32)
+    node_type = wp.types.vector(length=16, dtype=wp.float32)
     stack_type = wp.types.vector(length=STACK_SIZE, dtype=wp.int32)
     stack_distance_type = wp.types.vector(length=STACK_SIZE, dtype=wp.float32)
 
@@ -177,7 +254,7 @@ def warp_types():
         return wp.dot(gap, gap)
 
     @wp.func
-    def closest_face(x: wp.vec3, child_boxes: wp.array(dtype=child_boxes_type), first_leaf: int,
+    def closest_face(x: wp.vec3, nodes: wp.array(dtype=node_type), first_leaf: int,
                      slot_faces: wp.array(dtype=wp.int32), slot_triangles: wp.array(dtype=wp.mat33)):
         """The id of the face closest to x (-1 if none, e.g. x not finite) and its squared
         distance. Depth first, nearer child first; the farther one waits on the stack with its
@@ -199,16 +276,16 @@ def warp_types():
                         best_slot = slot + k
                 node = -1
             else:
-                b = child_boxes[node]
+                b = nodes[node]
                 left_distance2 = box_distance2(x, wp.vec3(b[0], b[1], b[2]), wp.vec3(b[3], b[4], b[5]))
                 right_distance2 = box_distance2(x, wp.vec3(b[6], b[7], b[8]), wp.vec3(b[9], b[10], b[11]))
-                near = 2 * node + 1
-                far = near + 1
+                near = int(b[12])
+                far = int(b[13])
                 near_distance2 = left_distance2
                 far_distance2 = right_distance2
                 if right_distance2 < left_distance2:
                     near = far
-                    far = near - 1
+                    far = int(b[12])
                     near_distance2 = right_distance2
                     far_distance2 = left_distance2
                 node = -1
@@ -227,4 +304,4 @@ def warp_types():
             face = slot_faces[best_slot]
         return face, best
 
-    return child_boxes_type, closest_face, triangle_distance2
+    return node_type, closest_face, triangle_distance2

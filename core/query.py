@@ -349,7 +349,7 @@ def _warp_kernels():
     from .warp_runtime import KERNEL_MODULE, load_warp
 
     wp = load_warp()
-    child_boxes_type, tree_closest_face, triangle_distance2 = warp_types()
+    node_type, tree_closest_face, triangle_distance2 = warp_types()
 
     # The float32 no-gradient path of BodyQuery.local_coords in one pass per point. It follows
     # _closest_on_triangles, BodyQuery._refine and the sign/direction of local_coords step by step
@@ -409,7 +409,7 @@ def _warp_kernels():
         return bary, feature
 
     @wp.kernel(module=KERNEL_MODULE)
-    def local_coords(child_boxes: wp.array(dtype=child_boxes_type), first_leaf: int, slot_faces: wp.array(dtype=wp.int32),
+    def local_coords(nodes: wp.array(dtype=node_type), first_leaf: int, slot_faces: wp.array(dtype=wp.int32),
                      slot_triangles: wp.array(dtype=wp.mat33), points: wp.array(dtype=wp.vec3), vertices: wp.array(dtype=wp.vec3),
                      triangles: wp.array(dtype=wp.vec3i), across: wp.array(dtype=wp.vec3i),
                      edge_faces: wp.array(dtype=wp.vec3i), vertex_faces: wp.array(dtype=wp.int32),
@@ -419,7 +419,7 @@ def _warp_kernels():
                      directions: wp.array(dtype=wp.vec3), closests: wp.array(dtype=wp.vec3)):
         i = wp.tid()
         x = points[i]
-        face, best = tree_closest_face(x, child_boxes, first_leaf, slot_faces, slot_triangles)
+        face, best = tree_closest_face(x, nodes, first_leaf, slot_faces, slot_triangles)
         if face < 0:
             faces[i] = -1
             return
@@ -472,13 +472,13 @@ def _warp_kernels():
         closests[i] = closest
 
     @wp.kernel(module=KERNEL_MODULE)
-    def closest_face(child_boxes: wp.array(dtype=child_boxes_type), first_leaf: int, slot_faces: wp.array(dtype=wp.int32),
+    def closest_face(nodes: wp.array(dtype=node_type), first_leaf: int, slot_faces: wp.array(dtype=wp.int32),
                      slot_triangles: wp.array(dtype=wp.mat33), points: wp.array(dtype=wp.vec3),
                      vertices: wp.array(dtype=wp.vec3), triangles: wp.array(dtype=wp.vec3i),
                      faces: wp.array(dtype=wp.int32), border: wp.array(dtype=wp.uint8)):
         i = wp.tid()
         x = points[i]
-        face, best = tree_closest_face(x, child_boxes, first_leaf, slot_faces, slot_triangles)
+        face, best = tree_closest_face(x, nodes, first_leaf, slot_faces, slot_triangles)
         faces[i] = face
         # Closest point on (or within float32 noise of) the face's border: refine this one.
         border[i] = wp.uint8(0)
@@ -501,8 +501,8 @@ class _WarpFinder:
         self._wp = wp
         self._device = "cpu" if vertices.device.type == "cpu" else f"cuda:{vertices.device.index or 0}"
         tree = build_face_tree(vertices, faces)
-        child_boxes_type = warp_types()[0]
-        self._tree = [wp.from_torch(tree.child_boxes, dtype=child_boxes_type), tree.first_leaf,
+        node_type = warp_types()[0]
+        self._tree = [wp.from_torch(tree.nodes, dtype=node_type), tree.first_leaf,
                       wp.from_torch(tree.slot_faces), wp.from_torch(tree.slot_triangles, dtype=wp.mat33)]
 
     def find(self, x: torch.Tensor, body: "BodyQuery") -> tuple[torch.Tensor, torch.Tensor]:

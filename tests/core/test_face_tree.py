@@ -1,13 +1,13 @@
 """The face tree behind the warp kernels: closest distances against libigl's exact ones on
 meshes of every size class (one face, fewer faces than a leaf holds, counts that leave leaves
-part-filled, thousands), and its layout on the real Anny body (distances there:
-test_query.py)."""
+part-filled, thousands, copies of one face), and its layout on the real Anny body (distances
+there: test_query.py)."""
 import numpy as np
 import pytest
 import torch
 
 from core.body import load_body
-from core.face_tree import LEAF_SIZE, build_face_tree
+from core.face_tree import LEAF_SIZE, MEDIAN_FROM_DEPTH, STACK_SIZE, build_face_tree
 from core.query import BodyQuery
 
 
@@ -36,6 +36,21 @@ def test_closest_distances_are_exact(face_count):
         np.testing.assert_allclose(local.d.abs().double().numpy(), exact, rtol=1e-5, atol=1e-6)
 
 
+def tree_parts(tree):
+    """Per node id: its box (from its parent's row; the root's is None) and its depth, and the
+    internal nodes' child ids, read from the FaceTree's rows."""
+    nodes = tree.nodes.numpy()
+    children = nodes[: tree.first_leaf, 12:14].astype(np.int64)
+    node_count = tree.first_leaf + len(tree.slot_faces) // LEAF_SIZE
+    boxes = np.full((node_count, 6), np.nan, np.float32)
+    depth = np.zeros(node_count, np.int64)
+    for parent in range(tree.first_leaf):  # depth first: a parent comes before its children
+        for side in range(2):
+            boxes[children[parent, side]] = nodes[parent, 6 * side:6 * side + 6]
+            depth[children[parent, side]] = depth[parent] + 1
+    return boxes, depth, children
+
+
 def test_every_face_sits_in_one_leaf_slot_inside_its_boxes():
     body = load_body("anny")
     vertices = torch.as_tensor(body.rest().vertices, dtype=torch.float32)
@@ -43,14 +58,40 @@ def test_every_face_sits_in_one_leaf_slot_inside_its_boxes():
     tree = build_face_tree(vertices, faces)
     slot_faces = tree.slot_faces.long()
     assert sorted(slot_faces[slot_faces >= 0].tolist()) == list(range(len(faces)))
+    boxes, depth, children = tree_parts(tree)
+    # every node but the root is the child of exactly one internal node, which comes before it
+    assert sorted(children.reshape(-1).tolist()) == list(range(1, len(boxes)))
+    assert (children > np.arange(tree.first_leaf)[:, None]).all()
     # each leaf's box (stored with its parent) holds the corners of its faces
-    boxes = tree.child_boxes.reshape(-1, 6)  # node i's two children in a row: nodes 1, 2, ...
     leaf = torch.arange(len(slot_faces)) // LEAF_SIZE
-    box = boxes[tree.first_leaf + leaf - 1][slot_faces >= 0]
+    box = torch.from_numpy(boxes[tree.first_leaf + leaf.numpy()])[slot_faces >= 0]
     corners = vertices[faces[slot_faces[slot_faces >= 0]]]
     assert (corners >= box[:, None, :3]).all() and (corners <= box[:, None, 3:]).all()
+    # and an internal node's box holds its children's
+    inner = np.arange(1, tree.first_leaf)
+    for side in range(2):
+        child = boxes[children[inner, side]]
+        assert (child[:, :3] >= boxes[inner, :3]).all() and (child[:, 3:] <= boxes[inner, 3:]).all()
     # the stored corners are the face's (a, b - a, c - a)
     stored = tree.slot_triangles[slot_faces >= 0]
     np.testing.assert_allclose(stored[:, 0], corners[:, 0])
     np.testing.assert_allclose(stored[:, 1], corners[:, 1] - corners[:, 0], atol=1e-7)
-    assert len(slot_faces) == LEAF_SIZE * (tree.first_leaf + 1)
+    assert depth.max() < STACK_SIZE
+
+
+def test_faces_the_area_cost_cannot_tell_apart_still_give_a_shallow_tree():
+    """2000 copies of one triangle: every cut costs the same, so each split takes off only the
+    first chunk; from MEDIAN_FROM_DEPTH on the halves are equal, so the walk's stack suffices."""
+    import igl
+
+    rng = np.random.default_rng(0)
+    one = rng.normal(0, 0.1, (3, 3))
+    vertices = torch.tensor(np.tile(one, (2000, 1)))
+    faces = np.arange(6000).reshape(-1, 3)
+    tree = build_face_tree(vertices.float(), torch.as_tensor(faces))
+    depth = tree_parts(tree)[1]
+    assert MEDIAN_FROM_DEPTH < depth.max() < STACK_SIZE
+    x = torch.tensor(rng.uniform(-0.5, 0.5, (2000, 3)))
+    exact = np.sqrt(igl.point_mesh_squared_distance(x.numpy(), one, np.array([[0, 1, 2]]))[0])
+    local = BodyQuery(vertices.float(), faces).local_coords(x.float())
+    np.testing.assert_allclose(local.d.abs().double().numpy(), exact, rtol=1e-5, atol=1e-6)

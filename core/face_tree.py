@@ -12,7 +12,8 @@ for the query instead (docs/ARCHITECTURE.md, "BVH library", has the measurements
 * leaves hold up to LEAF_SIZE faces as (a, b - a, c - a), ready for the closest-point test.
 
 It is built in numpy, once per posed mesh (0.23 s for the 26,692-face Anny body on the 2-core
-CPU), and handed to the kernels as tensors on the mesh's device.
+CPU, 4.2-5.5 s for it subdivided twice, 427k faces, against 0.08 and 1.8-2.4 s when it halved
+every node), and handed to the kernels as tensors on the mesh's device.
 """
 
 import functools
@@ -51,6 +52,9 @@ def build_face_tree(vertices: torch.Tensor, faces: torch.Tensor) -> FaceTree:
     tri = vertices.detach().float().cpu().numpy()[faces.cpu().numpy()]  # (F, 3, 3)
     bounds = np.concatenate([tri.min(axis=1), -tri.max(axis=1)], axis=1)  # (F, 6): lower, -upper
     face_count = len(tri)
+    if not np.isfinite(tri).all():  # a NaN box would leave no cut to choose
+        raise ValueError("face corners are NaN, infinite or beyond float32's range (|x| > 3.4e38): "
+                         "no closest face is defined; check what made the vertices")
     if 2 * face_count >= 2**24:
         raise ValueError(f"a face tree holds fewer than {2**23} faces, got {face_count}")
     positions = np.arange(face_count)
@@ -111,8 +115,9 @@ def _split(bounds: np.ndarray, by_axis: np.ndarray, start: np.ndarray, count: np
     for k, faces_a in enumerate(by_axis):
         boxes = torch.segment_reduce(torch.from_numpy(bounds[faces_a[taken]]), "min", lengths=lengths, axis=0).numpy()
         # Each run's prefix and suffix boxes from one cumulative minimum over all runs: each run
-        # is shifted below the one before it (above, backwards), so none reaches into the next.
-        shift = (run * (2.0 * np.abs(boxes).max() + 1.0))[:, None]
+        # is shifted below the one before it (above, backwards) by more than the values' span,
+        # so none reaches into the next (a step relative to the values keeps tiny meshes exact).
+        shift = (run * (4.0 * np.abs(boxes).max()))[:, None]
         prefix = np.minimum.accumulate(boxes - shift, axis=0) + shift
         suffix = np.minimum.accumulate((boxes + shift)[::-1], axis=0)[::-1] - shift
         suffix = np.concatenate([suffix[1:], suffix[-1:]])  # the chunks after this one
@@ -279,13 +284,15 @@ def warp_types():
                 b = nodes[node]
                 left_distance2 = box_distance2(x, wp.vec3(b[0], b[1], b[2]), wp.vec3(b[3], b[4], b[5]))
                 right_distance2 = box_distance2(x, wp.vec3(b[6], b[7], b[8]), wp.vec3(b[9], b[10], b[11]))
-                near = int(b[12])
-                far = int(b[13])
+                left = int(b[12])
+                right = int(b[13])
+                near = left
+                far = right
                 near_distance2 = left_distance2
                 far_distance2 = right_distance2
                 if right_distance2 < left_distance2:
-                    near = far
-                    far = int(b[12])
+                    near = right
+                    far = left
                     near_distance2 = right_distance2
                     far_distance2 = left_distance2
                 node = -1

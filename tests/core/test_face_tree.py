@@ -95,3 +95,16 @@ def test_faces_the_area_cost_cannot_tell_apart_still_give_a_shallow_tree():
     exact = np.sqrt(igl.point_mesh_squared_distance(x.numpy(), one, np.array([[0, 1, 2]]))[0])
     local = BodyQuery(vertices.float(), faces).local_coords(x.float())
     np.testing.assert_allclose(local.d.abs().double().numpy(), exact, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, 1e39])
+def test_corners_without_a_float32_value_are_refused_by_name(bad):
+    """A NaN box left no cut to choose (an IndexError); 1e39, a finite float64 coordinate that
+    BodyQuery lets through, is inf in float32."""
+    vertices, faces = triangle_soup(50, seed=3)
+    vertices[7, 1] = bad
+    with pytest.raises(ValueError, match="beyond float32's range"):
+        build_face_tree(vertices, torch.as_tensor(faces))
+    if np.isfinite(bad):
+        with pytest.raises(ValueError, match="beyond float32's range"):
+            BodyQuery(vertices, faces)

@@ -531,15 +531,16 @@ class _WarpFinder:
                   wp.from_torch(body._edge_face32, dtype=wp.vec3i), wp.from_torch(body._vertex_face32),
                   *(wp.from_torch(normals.float().contiguous(), dtype=wp.vec3)
                     for normals in (body._face_normals, body._edge_normals, body._vertex_normals))]
-        self._launch(self._local_coords, points, shared, outs)
-        outs[0] = _checked_faces(outs[0].long(), points)
-        if order is not None:
-            for k, value in enumerate(outs):
-                outs[k] = torch.empty_like(value).index_copy_(0, order, value)
-        return tuple(outs)
+        results = self._launch(self._local_coords, points, shared, outs, order)
+        results[0] = _checked_faces(results[0].long(), x)
+        return tuple(results)
 
-    def _launch(self, kernel, points: torch.Tensor, shared: list, outs: list[torch.Tensor]) -> None:
-        """kernel(*tree, points, *shared, *outs) over the points, split over CPU threads."""
+    def _launch(self, kernel, points: torch.Tensor, shared: list, outs: list[torch.Tensor],
+                order: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """kernel(*tree, points, *shared, *outs) over the points, split over CPU threads; the
+        outs, or with `order` (points = x[order]; CPU only, where a launch has run when it returns)
+        new tensors with the rows back in x's order, each thread putting back its own rows."""
+        results = outs if order is None else [torch.empty_like(out) for out in outs]
         wp = self._wp
         threads = 1 if self._device != "cpu" else min(_cpu_threads(), max(1, len(points) // 4096))
         bounds = np.linspace(0, len(points), threads + 1).astype(int)
@@ -552,6 +553,9 @@ class _WarpFinder:
         def launch(lo: int, hi: int) -> None:
             inputs = [*self._tree, wrap(points[lo:hi]), *shared, *(wrap(out[lo:hi]) for out in outs)]
             wp.launch(kernel, dim=hi - lo, inputs=inputs, device=self._device)
+            if order is not None:
+                for result, out in zip(results, outs):
+                    result.index_copy_(0, order[lo:hi], out[lo:hi])
 
         if threads == 1:
             launch(0, len(points))
@@ -572,6 +576,7 @@ class _WarpFinder:
             if errors:
                 raise errors[0]
         wp.synchronize_device(self._device)
+        return results
 
 
 def _spatial_order(x: torch.Tensor, cell: float = 0.02) -> torch.Tensor:

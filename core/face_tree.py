@@ -6,7 +6,7 @@ for the query instead (docs/ARCHITECTURE.md, "BVH library", has the measurements
 
 * split by the surface area heuristic: each node's faces, in centroid order along one axis, are
   cut where the two parts' box areas, each times its leaf count, add up to the least (up to
-  CUTS cuts tried per axis): 12-20 % faster queries than halves of equal size;
+  CUTS cuts tried per axis): about 12 % faster queries than halves of equal size;
 * the two children's boxes and ids are stored together with their parent (one 64-byte load
   per visit);
 * leaves hold up to LEAF_SIZE faces as (a, b - a, c - a), ready for the closest-point test.
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-LEAF_SIZE = 4  # 2, 4, 8, 16 measured: 4 fastest on the Anny body
+LEAF_SIZE = 4  # 2, 3, 4, 8, 16 measured on the Anny body (docs/ARCHITECTURE.md): 4 kept
 # A face with |ab x ac|^2 <= FLAT |ab|^2 |ac|^2 (sine of the angle at a below 1e-3) counts as
 # degenerate and is measured by its edges: float32 rounding would leave nothing of its plane
 # weights. The same test in core/query.py's closest-point steps.

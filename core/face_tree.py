@@ -108,12 +108,12 @@ def _split(bounds: np.ndarray, by_axis: np.ndarray, start: np.ndarray, count: np
     before = (np.arange(len(run)) - first_chunk[run] + 1) * size[run]  # faces up to this chunk's end
     last = before >= count[run]
     before[last] = count[run[last]]
-    lengths = torch.from_numpy(before - np.where(np.arange(len(run)) == first_chunk[run], 0, np.roll(before, 1)))
+    lengths = before - np.where(np.arange(len(run)) == first_chunk[run], 0, np.roll(before, 1))
     after = count[run] - before
     taken = np.repeat(start - np.cumsum(count) + count, count) + np.arange(count.sum())  # the runs' positions
     cost = np.empty((len(run), 3))
     for k, faces_a in enumerate(by_axis):
-        boxes = torch.segment_reduce(torch.from_numpy(bounds[faces_a[taken]]), "min", lengths=lengths, axis=0).numpy()
+        boxes = _segment_min(bounds[faces_a[taken]], lengths)
         # Each run's prefix and suffix boxes from one cumulative minimum over all runs: each run
         # is shifted below the one before it (above, backwards) by more than the values' span,
         # so none reaches into the next (a step relative to the values keeps tiny meshes exact).
@@ -123,13 +123,11 @@ def _split(bounds: np.ndarray, by_axis: np.ndarray, start: np.ndarray, count: np
         suffix = np.concatenate([suffix[1:], suffix[-1:]])  # the chunks after this one
         cost[:, k] = np.where(last, np.inf, _area(prefix) * np.ceil(before / LEAF_SIZE)
                               + _area(suffix) * np.ceil(after / LEAF_SIZE))
-    counts = torch.from_numpy(chunks)
-    least = torch.segment_reduce(torch.from_numpy(cost), "min", lengths=counts, axis=0).numpy()
+    least = _segment_min(cost, chunks)
     best_axis = least.argmin(axis=1)
     runs = np.arange(len(count))
     best = cost[np.arange(len(run)), best_axis[run]] == least[runs, best_axis][run]
-    cut = torch.segment_reduce(torch.from_numpy(np.where(best, before, count.max()).astype(np.float64)), "min",
-                               lengths=counts).numpy()
+    cut = _segment_min(np.where(best, before, count.max()).astype(np.float64), chunks)
     axis[split], left[split] = best_axis, cut.astype(np.int64)
     return axis, left
 

@@ -9,7 +9,11 @@ for the query instead (docs/ARCHITECTURE.md, "BVH library", has the measurements
   CUTS cuts tried per axis): about 12 % faster queries than halves of equal size;
 * the two children's boxes and ids are stored together with their parent (one 64-byte load
   per visit);
-* leaves hold up to LEAF_SIZE faces as (a, b - a, c - a), ready for the closest-point test.
+* a leaf holds up to LEAF_SIZE = 4 faces, one per lane of a vec4: its LEAF_ROWS rows carry what
+  the distance to a face needs, precomputed (corner, edges, unit normal, the dual vectors that give
+  the barycentrics in the plane, inverse squared edge lengths), so the four faces are measured
+  together, with vec4 arithmetic and no branch or division: about 14 % faster local coordinates
+  than one face at a time with the region-by-region test.
 
 It is built in numpy, once per posed mesh (0.23 s for the 26,692-face Anny body on the 2-core
 CPU, 4.2-5.5 s for it subdivided twice, 427k faces, against 0.08 and 1.8-2.4 s when it halved
@@ -22,7 +26,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-LEAF_SIZE = 4  # 2, 3, 4, 8, 16 measured on the Anny body (docs/ARCHITECTURE.md): 4 kept
+LEAF_SIZE = 4  # the lanes of a vec4; 2, 3, 4, 8, 16 were measured with one face at a time (docs/ARCHITECTURE.md)
+# Per leaf, rows of 4 lanes (one per slot), x, y, z rows for each vector: the corner a, the edges
+# ab, bc, ca, the unit normal, the dual vectors g_u and g_v (p = a + u ab + v ac for p in the
+# face's plane, u = (p - a).g_u, v = (p - a).g_v), 1/|ab|^2, 1/|bc|^2, 1/|ca|^2 (0 for a
+# zero-length edge), and the limit of u + v inside (1; -1 for a degenerate face or an empty slot,
+# which are measured by their edges alone).
+LEAF_ROWS = 25
 # A face with |ab x ac|^2 <= FLAT |ab|^2 |ac|^2 (sine of the angle at a below 1e-3) counts as
 # degenerate and is measured by its edges: float32 rounding would leave nothing of its plane
 # weights. The same test in core/query.py's closest-point steps.
@@ -37,13 +47,14 @@ class FaceTree:
     """nodes (I, 16): for internal node i, the (lower, upper) corners of its two children's
     boxes, then the two children's node ids (float32, exact below 2^24) and two zeros. Ids from
     first_leaf on are leaves: leaf j owns slots j*LEAF_SIZE .. +LEAF_SIZE, whose faces are
-    slot_faces (-1: empty) with corners slot_triangles (S, 3, 3) = (a, b - a, c - a) (an empty
-    slot's at 3e38, never the closest). A tree of one leaf has first_leaf 0 and one unused node."""
+    slot_faces (-1: empty), and rows j*LEAF_ROWS .. +LEAF_ROWS of leaf_rows (L * LEAF_ROWS, 4),
+    lane k for slot k (an empty slot's corner at 3e38, never the closest). A tree of one leaf has
+    first_leaf 0 and one unused node."""
 
     nodes: torch.Tensor
     first_leaf: int
     slot_faces: torch.Tensor
-    slot_triangles: torch.Tensor
+    leaf_rows: torch.Tensor
 
 
 def build_face_tree(vertices: torch.Tensor, faces: torch.Tensor) -> FaceTree:
@@ -155,7 +166,6 @@ def _layout(tri, bounds, order, start, count, depth, children, device) -> FaceTr
     slot_faces = np.where(filled, order[np.where(filled, start[leaf_ids][:, None] + slot[None], 0)], -1).reshape(-1)
     # An empty slot's triangle lies at float32's end, too far to ever be the closest.
     corners = np.where((slot_faces >= 0)[:, None, None], tri[slot_faces], np.float32(3e38))
-    slot_triangles = np.stack([corners[:, 0], corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]], axis=1)
     boxes = np.empty((len(start), 6), np.float32)  # (lower, -upper), filled from the leaves up
     boxes[leaf_ids] = _segment_min(np.take(bounds, order, axis=0), leaf_count)
     for level in range(depth.max(), -1, -1):
@@ -172,7 +182,26 @@ def _layout(tri, bounds, order, start, count, depth, children, device) -> FaceTr
         return torch.as_tensor(np.ascontiguousarray(array), dtype=dtype, device=device)
 
     return FaceTree(nodes=tensor(nodes, torch.float32), first_leaf=len(internal_ids),
-                    slot_faces=tensor(slot_faces, torch.int32), slot_triangles=tensor(slot_triangles, torch.float32))
+                    slot_faces=tensor(slot_faces, torch.int32), leaf_rows=tensor(_leaf_rows(corners), torch.float32))
+
+
+def _leaf_rows(corners: np.ndarray) -> np.ndarray:
+    """The leaves' rows (L * LEAF_ROWS, 4) of the slots' corners (S, 3, 3), in float64 first."""
+    a = corners[:, 0].astype(np.float64)
+    ab, ac = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]  # in float32, as the corners
+    ab, ac = ab.astype(np.float64), ac.astype(np.float64)
+    d00, d01, d11 = (ab * ab).sum(1), (ab * ac).sum(1), (ac * ac).sum(1)
+    normal = np.cross(ab, ac)
+    area2 = (normal * normal).sum(1)
+    flat = area2 <= FLAT * d00 * d11  # an empty slot too: its edges are zero
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g_u = np.where(flat[:, None], 0.0, (d11[:, None] * ab - d01[:, None] * ac) / area2[:, None])
+        g_v = np.where(flat[:, None], 0.0, (d00[:, None] * ac - d01[:, None] * ab) / area2[:, None])
+        unit_normal = np.where(flat[:, None], 0.0, normal / np.sqrt(area2)[:, None])
+        inverse = [np.where(length2 > 0, 1.0 / length2, 0.0) for length2 in (d00, ((ac - ab) ** 2).sum(1), d11)]
+    rows = np.concatenate([a, ab, ac - ab, -ac, unit_normal, g_u, g_v, np.stack(inverse, 1), np.where(flat, -1.0, 1.0)[:, None]],
+                          axis=1)  # (S, LEAF_ROWS)
+    return rows.reshape(-1, LEAF_SIZE, LEAF_ROWS).transpose(0, 2, 1).reshape(-1, LEAF_SIZE)
 
 
 def _stable_partition(faces: np.ndarray, child: np.ndarray, child_start: np.ndarray) -> np.ndarray:
@@ -198,7 +227,7 @@ def _segment_min(values: np.ndarray, count: np.ndarray) -> np.ndarray:
 def warp_types():
     """For kernels that take a FaceTree's arrays: the node vector type, and the wp.funcs
     closest_face(x, *tree arrays) -> (face, squared distance) and triangle_distance2(x, a, b - a,
-    c - a), the squared distance it measures faces by."""
+    c - a), a squared distance to one face (region by region; equal to the tree's to rounding)."""
     from .warp_runtime import load_warp
 
     wp = load_warp()
@@ -257,8 +286,12 @@ def warp_types():
         return wp.dot(gap, gap)
 
     @wp.func
+    def lane_dot(x: wp.vec4, y: wp.vec4, z: wp.vec4, ex: wp.vec4, ey: wp.vec4, ez: wp.vec4):
+        return wp.cw_mul(x, ex) + wp.cw_mul(y, ey) + wp.cw_mul(z, ez)
+
+    @wp.func
     def closest_face(x: wp.vec3, nodes: wp.array(dtype=node_type), first_leaf: int,
-                     slot_faces: wp.array(dtype=wp.int32), slot_triangles: wp.array(dtype=wp.mat33)):
+                     slot_faces: wp.array(dtype=wp.int32), leaf_rows: wp.array(dtype=wp.vec4)):
         """The id of the face closest to x (-1 if none, e.g. x not finite) and its squared
         distance. Depth first, nearer child first; the farther one waits on the stack with its
         box distance."""
@@ -270,13 +303,38 @@ def warp_types():
         node = int(0)
         while node >= 0:
             if node >= first_leaf:
-                slot = (node - first_leaf) * LEAF_SIZE
+                # the leaf's four faces at once: the plane's distance where x projects inside a
+                # face, else the nearest edge's
+                leaf = node - first_leaf
+                row = leaf * LEAF_ROWS
+                px = wp.vec4(x[0]) - leaf_rows[row]
+                py = wp.vec4(x[1]) - leaf_rows[row + 1]
+                pz = wp.vec4(x[2]) - leaf_rows[row + 2]
+                plane = lane_dot(px, py, pz, leaf_rows[row + 12], leaf_rows[row + 13], leaf_rows[row + 14])
+                u = lane_dot(px, py, pz, leaf_rows[row + 15], leaf_rows[row + 16], leaf_rows[row + 17])
+                v = lane_dot(px, py, pz, leaf_rows[row + 18], leaf_rows[row + 19], leaf_rows[row + 20])
+                edge = wp.vec4(3.0e38)
+                for side in range(3):  # edges ab, bc, ca, with p - a, p - b, p - c in (px, py, pz)
+                    ex = leaf_rows[row + 3 + 3 * side]
+                    ey = leaf_rows[row + 4 + 3 * side]
+                    ez = leaf_rows[row + 5 + 3 * side]
+                    t = wp.min(wp.max(wp.cw_mul(lane_dot(px, py, pz, ex, ey, ez), leaf_rows[row + 21 + side]),
+                                      wp.vec4(0.0)), wp.vec4(1.0))
+                    gx = px - wp.cw_mul(t, ex)
+                    gy = py - wp.cw_mul(t, ey)
+                    gz = pz - wp.cw_mul(t, ez)
+                    edge = wp.min(edge, lane_dot(gx, gy, gz, gx, gy, gz))
+                    px = px - ex
+                    py = py - ey
+                    pz = pz - ez
+                limit = leaf_rows[row + 24]
                 for k in range(LEAF_SIZE):
-                    corners = slot_triangles[slot + k]
-                    distance2 = triangle_distance2(x, corners[0], corners[1], corners[2])
+                    distance2 = edge[k]
+                    if u[k] >= 0.0 and v[k] >= 0.0 and u[k] + v[k] <= limit[k]:
+                        distance2 = plane[k] * plane[k]
                     if distance2 < best:
                         best = distance2
-                        best_slot = slot + k
+                        best_slot = leaf * LEAF_SIZE + k
                 node = -1
             else:
                 b = nodes[node]

@@ -410,7 +410,7 @@ def _warp_kernels():
 
     @wp.kernel(module=KERNEL_MODULE)
     def local_coords(nodes: wp.array(dtype=node_type), first_leaf: int, slot_faces: wp.array(dtype=wp.int32),
-                     slot_triangles: wp.array(dtype=wp.mat33), points: wp.array(dtype=wp.vec3), vertices: wp.array(dtype=wp.vec3),
+                     leaf_rows: wp.array(dtype=wp.vec4), points: wp.array(dtype=wp.vec3), vertices: wp.array(dtype=wp.vec3),
                      triangles: wp.array(dtype=wp.vec3i), across: wp.array(dtype=wp.vec3i),
                      edge_faces: wp.array(dtype=wp.vec3i), vertex_faces: wp.array(dtype=wp.int32),
                      face_normals: wp.array(dtype=wp.vec3), edge_normals: wp.array2d(dtype=wp.vec3),
@@ -419,16 +419,18 @@ def _warp_kernels():
                      directions: wp.array(dtype=wp.vec3), closests: wp.array(dtype=wp.vec3)):
         i = wp.tid()
         x = points[i]
-        face, best = tree_closest_face(x, nodes, first_leaf, slot_faces, slot_triangles)
+        face, best = tree_closest_face(x, nodes, first_leaf, slot_faces, leaf_rows)
         if face < 0:
             faces[i] = -1
             return
         tri = triangles[face]
         bary, feature = closest_on_triangle(x, vertices[tri[0]], vertices[tri[1]], vertices[tri[2]])
         # Closest point on (or within float32 noise of) the face's border: check the neighbours,
-        # by the tree's own squared distance (best is the found face's).
+        # measured as the face itself is here (the tree's four-lane distances round otherwise).
         if wp.min(wp.min(bary[0], bary[1]), bary[2]) < 1.0e-5:
             winner = face
+            corner = vertices[tri[0]]
+            best = triangle_distance2(x, corner, vertices[tri[1]] - corner, vertices[tri[2]] - corner)
             neighbours = across[face]
             for k in range(3):
                 other = neighbours[k]
@@ -473,12 +475,12 @@ def _warp_kernels():
 
     @wp.kernel(module=KERNEL_MODULE)
     def closest_face(nodes: wp.array(dtype=node_type), first_leaf: int, slot_faces: wp.array(dtype=wp.int32),
-                     slot_triangles: wp.array(dtype=wp.mat33), points: wp.array(dtype=wp.vec3),
+                     leaf_rows: wp.array(dtype=wp.vec4), points: wp.array(dtype=wp.vec3),
                      vertices: wp.array(dtype=wp.vec3), triangles: wp.array(dtype=wp.vec3i),
                      faces: wp.array(dtype=wp.int32), border: wp.array(dtype=wp.uint8)):
         i = wp.tid()
         x = points[i]
-        face, best = tree_closest_face(x, nodes, first_leaf, slot_faces, slot_triangles)
+        face, best = tree_closest_face(x, nodes, first_leaf, slot_faces, leaf_rows)
         faces[i] = face
         # Closest point on (or within float32 noise of) the face's border: refine this one.
         border[i] = wp.uint8(0)
@@ -503,7 +505,7 @@ class _WarpFinder:
         tree = build_face_tree(vertices, faces)
         node_type = warp_types()[0]
         self._tree = [wp.from_torch(tree.nodes, dtype=node_type), tree.first_leaf,
-                      wp.from_torch(tree.slot_faces), wp.from_torch(tree.slot_triangles, dtype=wp.mat33)]
+                      wp.from_torch(tree.slot_faces), wp.from_torch(tree.leaf_rows, dtype=wp.vec4)]
 
     def find(self, x: torch.Tensor, body: "BodyQuery") -> tuple[torch.Tensor, torch.Tensor]:
         """Face ids and border flags (see BodyQuery._refine) of x against body (the one built on)."""

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from core.body import load_body
-from core.face_tree import LEAF_SIZE, MEDIAN_FROM_DEPTH, STACK_SIZE, build_face_tree
+from core.face_tree import LEAF_ROWS, LEAF_SIZE, MEDIAN_FROM_DEPTH, STACK_SIZE, build_face_tree
 from core.query import BodyQuery
 
 
@@ -35,6 +35,34 @@ def test_closest_distances_are_exact(face_count):
         local = BodyQuery(vertices.to(dtype), faces).local_coords(x.to(dtype))
         np.testing.assert_allclose(local.d.abs().double().numpy(), exact, rtol=1e-5, atol=1e-6)
 
+
+
+def test_degenerate_faces_are_measured_by_their_edges():
+    """Faces with no plane to project on: collinear corners, two equal corners, and slivers
+    just flat enough to count as degenerate (FLAT); a leaf measures them by their edges. libigl
+    is the reference but for the collinear ones (it misjudges those by centimetres): their
+    segments, in numpy."""
+    import igl
+
+    rng = np.random.default_rng(4)
+    a, b = rng.uniform(-0.3, 0.3, (2, 30, 3))
+    t = rng.uniform(0.2, 0.8, (30, 1))
+    side = np.cross(b - a, rng.normal(size=(30, 3)))
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    c = np.concatenate([(a + t * (b - a))[:10], a[10:20], (a + t * (b - a) + 1e-5 * side)[20:]])
+    vertices = torch.tensor(np.stack([a, b, c], axis=1).reshape(-1, 3))
+    faces = np.arange(90).reshape(-1, 3)
+    x = torch.tensor(rng.uniform(-0.4, 0.4, (5000, 3)))
+    exact = np.sqrt(igl.point_mesh_squared_distance(x.numpy(), vertices.numpy(), faces[10:])[0])
+    p = x.numpy()[:, None]
+    for start, end in ((a, b), (b, c), (c, a)):
+        edge = (end - start)[:10]
+        t = np.clip(((p - start[:10]) * edge).sum(2) / (edge * edge).sum(1), 0, 1)[..., None]
+        exact = np.minimum(exact, np.linalg.norm(p - start[:10] - t * edge, axis=2).min(axis=1))
+    local = BodyQuery(vertices.float(), faces).local_coords(x.float())
+    np.testing.assert_allclose(local.d.abs().double().numpy(), exact, rtol=1e-5, atol=1e-6)
+    rows = build_face_tree(vertices.float(), torch.as_tensor(faces)).leaf_rows
+    assert (rows.reshape(-1, LEAF_ROWS, LEAF_SIZE)[:, 24] == -1).all()  # every one of them
 
 def tree_parts(tree):
     """Per node id: its box (from its parent's row; the root's is None) and its depth, and the
@@ -72,11 +100,23 @@ def test_every_face_sits_in_one_leaf_slot_inside_its_boxes():
     for side in range(2):
         child = boxes[children[inner, side]]
         assert (child[:, :3] >= boxes[inner, :3]).all() and (child[:, 3:] <= boxes[inner, 3:]).all()
-    # the stored corners are the face's (a, b - a, c - a)
-    stored = tree.slot_triangles[slot_faces >= 0]
-    np.testing.assert_allclose(stored[:, 0], corners[:, 0])
-    np.testing.assert_allclose(stored[:, 1], corners[:, 1] - corners[:, 0], atol=1e-7)
     assert depth.max() < STACK_SIZE
+    # each slot's lane of its leaf's rows: a, the edges ab, bc, ca, a unit normal, and the dual
+    # vectors that give back (s, t) of a point a + s ab + t ac of the face's plane
+    rows = tree.leaf_rows.reshape(-1, LEAF_ROWS, LEAF_SIZE).permute(0, 2, 1).reshape(-1, LEAF_ROWS)
+    lane = rows[slot_faces >= 0].double()
+    a, ab, bc, ca = corners[:, 0].double(), *(corners[:, k] - corners[:, j] for j, k in ((0, 1), (1, 2), (2, 0)))
+    for first, value in ((0, a), (3, ab), (6, bc), (9, ca)):
+        np.testing.assert_allclose(lane[:, first:first + 3], value, atol=1e-7)
+    normal = lane[:, 12:15]
+    np.testing.assert_allclose(normal.norm(dim=1), 1, atol=1e-6)
+    assert (torch.einsum("fk,fk->f", normal, ab.double()).abs() < 1e-6).all()
+    st = torch.as_tensor(np.random.default_rng(0).uniform(-1, 2, (len(lane), 2)))
+    offset = st[:, :1] * ab.double() - st[:, 1:] * ca.double()  # p - a
+    np.testing.assert_allclose(torch.stack([torch.einsum("fk,fk->f", offset, lane[:, 15:18]),
+                                            torch.einsum("fk,fk->f", offset, lane[:, 18:21])], 1), st, atol=1e-3)
+    np.testing.assert_allclose(lane[:, 21] * (ab.double() ** 2).sum(1), 1, rtol=1e-6)
+    assert (lane[:, 24] == 1).all() and (rows[slot_faces < 0, 24] == -1).all()  # no Anny face is degenerate
 
 
 def test_faces_the_area_cost_cannot_tell_apart_still_give_a_shallow_tree():

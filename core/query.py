@@ -612,7 +612,12 @@ class _FcpwFinder:
 
 
 def _checked_faces(faces: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """faces, refused where -1: the tree's walk starts from a squared distance of 1e30."""
     if (faces < 0).any():
-        bad = points[faces < 0][0].tolist()
-        raise ValueError(f"No closest face for query point {bad} (non-finite coordinates?)")
+        bad = points[faces < 0]
+        finite = torch.isfinite(bad).all(dim=1)
+        if not finite.all():
+            raise ValueError(f"Query point {bad[~finite][0].tolist()} has non-finite coordinates: no closest face")
+        raise ValueError(f"Query point {bad[0].tolist()} is more than 1e15 m from every face of the body: "
+                         "no closest face; check the points' units and transform")
     return faces

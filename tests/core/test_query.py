@@ -233,6 +233,8 @@ def test_bad_input_is_refused(posed):
         query.local_coords(torch.zeros(4, 2, dtype=torch.float64))
     with pytest.raises(ValueError, match="non-finite"):
         query.closest_faces(torch.tensor([[float("nan"), 0.0, 0.0]]))
+    with pytest.raises(ValueError, match="more than 1e15 m from every face"):
+        query.closest_faces(torch.tensor([[0.0, 0.0, 0.0], [0.0, 2e15, 0.0]]))
     with pytest.raises(ValueError, match="backend"):
         BodyQuery(vertices, faces, backend="open3d")
     with pytest.raises(ValueError, match="outside"):

@@ -27,15 +27,17 @@ import numpy as np
 import torch
 
 LEAF_SIZE = 4  # the lanes of a vec4; 2, 3, 4, 8, 16 were measured with one face at a time (docs/ARCHITECTURE.md)
-# Per leaf, rows of 4 lanes (one per slot), x, y, z rows for each vector: the corner a, the edges
-# ab, bc, ca, the unit normal, the dual vectors g_u and g_v (p = a + u ab + v ac for p in the
-# face's plane, u = (p - a).g_u, v = (p - a).g_v), 1/|ab|^2, 1/|bc|^2, 1/|ca|^2 (0 for a
-# zero-length edge), and the limit of u + v inside (1; -1 for a degenerate face or an empty slot,
-# which are measured by their edges alone).
+# Per leaf, rows of 4 lanes (one per slot), x, y, z rows for each vector: the corner a (the one
+# facing the face's longest edge, _leaf_rows), the edges ab, bc, ca, the unit normal, the dual
+# vectors g_u and g_v (p = a + u ab + v ac for p in the face's plane, u = (p - a).g_u,
+# v = (p - a).g_v), 1/|ab|^2, 1/|bc|^2, 1/|ca|^2 (0 for a zero-length edge), and the limit of
+# u + v inside (1; -1 for a degenerate face or an empty slot, which are measured by their edges
+# alone).
 LEAF_ROWS = 25
 # A face with |ab x ac|^2 <= FLAT |ab|^2 |ac|^2 (sine of the angle at a below 1e-3) counts as
 # degenerate and is measured by its edges: float32 rounding would leave nothing of its plane
-# weights. The same test in core/query.py's closest-point steps.
+# weights. The same test in core/query.py's closest-point steps, at the face's first corner; in
+# the leaves at the corner facing the longest edge, so only faces flat at their widest angle.
 FLAT = 1.0e-6
 STACK_SIZE = 64  # a depth-first walk holds one entry per level at most: MEDIAN_FROM_DEPTH + log2(2^23 / LEAF_SIZE)
 MEDIAN_FROM_DEPTH = 32  # deeper nodes split at the median, so the stack suffices for any mesh
@@ -186,7 +188,15 @@ def _layout(tri, bounds, order, start, count, depth, children, device) -> FaceTr
 
 
 def _leaf_rows(corners: np.ndarray) -> np.ndarray:
-    """The leaves' rows (L * LEAF_ROWS, 4) of the slots' corners (S, 3, 3), in float64 first."""
+    """The leaves' rows (L * LEAF_ROWS, 4) of the slots' corners (S, 3, 3), in float64 first.
+    Each face's corners are turned (order kept) so that a is the corner opposite its longest
+    edge: u + v then rounds by at most ~2 eps |p - a| in distance across bc. With the tip of a
+    needle at a, g_u and g_v are long and nearly opposite, and their float32 sum moved the inside
+    test across bc by microns (a point beyond it read as on the face)."""
+    opposite = np.stack([((corners[:, (k + 1) % 3] - corners[:, (k + 2) % 3]).astype(np.float64) ** 2).sum(1)
+                         for k in range(3)], axis=1)  # (S, 3): the squared length of the edge facing each corner
+    turn = (opposite.argmax(axis=1)[:, None] + np.arange(3)) % 3
+    corners = np.take_along_axis(corners, turn[:, :, None], axis=1)
     a = corners[:, 0].astype(np.float64)
     ab, ac = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]  # in float32, as the corners
     ab, ac = ab.astype(np.float64), ac.astype(np.float64)

@@ -64,6 +64,24 @@ def test_degenerate_faces_are_measured_by_their_edges():
     rows = build_face_tree(vertices.float(), torch.as_tensor(faces)).leaf_rows
     assert (rows.reshape(-1, LEAF_ROWS, LEAF_SIZE)[:, 24] == -1).all()  # every one of them
 
+
+def test_a_point_just_beyond_a_needles_short_edge_gets_the_nearer_face():
+    """A 1 m needle whose tip (corner a) has an angle of 0.095 degrees, just above FLAT, and a
+    small plate: the point lies in the needle's plane 1e-5 m beyond its short edge bc and 4.9e-6
+    m from the plate. With the needle's tip as the leaf's corner a, u + v (from two long, nearly
+    opposite dual vectors) rounded in float32 so that the point read as inside the needle."""
+    vertices = torch.tensor([[-0.05261000245809555, -0.45194849371910095, 0.19987551867961884],
+                             [-0.2465980052947998, 0.11491768807172775, 1.000519871711731],
+                             [-0.24856416881084442, 0.11572029441595078, 1.0016982555389404],
+                             [-0.24814604222774506, 0.11604040116071701, 1.0021449327468872],
+                             [-0.24870842695236206, 0.11508147418498993, 1.0008140802383423],
+                             [-0.24700167775154114, 0.11529872566461563, 1.0010738372802734]], dtype=torch.float32)
+    x = torch.tensor([[-0.24795211851596832, 0.11547758430242538, 1.001341462135315]], dtype=torch.float32)
+    query = BodyQuery(vertices, np.array([[0, 1, 2], [3, 4, 5]]))
+    assert query._finder.find(x, query)[0].tolist() == [1]
+    local = query.local_coords(x)
+    assert local.face.tolist() == [1] and abs(abs(float(local.d[0])) - 4.9365e-6) < 1e-8
+
 def tree_parts(tree):
     """Per node id: its box (from its parent's row; the root's is None) and its depth, and the
     internal nodes' child ids, read from the FaceTree's rows."""
@@ -102,10 +120,15 @@ def test_every_face_sits_in_one_leaf_slot_inside_its_boxes():
         assert (child[:, :3] >= boxes[inner, :3]).all() and (child[:, 3:] <= boxes[inner, 3:]).all()
     assert depth.max() < STACK_SIZE
     # each slot's lane of its leaf's rows: a, the edges ab, bc, ca, a unit normal, and the dual
-    # vectors that give back (s, t) of a point a + s ab + t ac of the face's plane
+    # vectors that give back (s, t) of a point a + s ab + t ac of the face's plane; the corners
+    # turned (order kept) so that bc is the longest edge
     rows = tree.leaf_rows.reshape(-1, LEAF_ROWS, LEAF_SIZE).permute(0, 2, 1).reshape(-1, LEAF_ROWS)
     lane = rows[slot_faces >= 0].double()
+    first = torch.stack([(corners[:, (k + 1) % 3] - corners[:, (k + 2) % 3]).double().norm(dim=1) for k in range(3)],
+                        dim=1).argmax(dim=1)
+    corners = corners.gather(1, ((first[:, None] + torch.arange(3)) % 3)[:, :, None].expand(-1, 3, 3))
     a, ab, bc, ca = corners[:, 0].double(), *(corners[:, k] - corners[:, j] for j, k in ((0, 1), (1, 2), (2, 0)))
+    assert (bc.norm(dim=1) >= torch.maximum(ab.norm(dim=1), ca.norm(dim=1))).all()
     for first, value in ((0, a), (3, ab), (6, bc), (9, ca)):
         np.testing.assert_allclose(lane[:, first:first + 3], value, atol=1e-7)
     normal = lane[:, 12:15]

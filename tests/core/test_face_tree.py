@@ -36,7 +36,6 @@ def test_closest_distances_are_exact(face_count):
         np.testing.assert_allclose(local.d.abs().double().numpy(), exact, rtol=1e-5, atol=1e-6)
 
 
-
 def test_degenerate_faces_are_measured_by_their_edges():
     """Faces with no plane to project on: collinear corners, two equal corners, and slivers
     just flat enough to count as degenerate (FLAT); a leaf measures them by their edges. libigl
@@ -81,6 +80,7 @@ def test_a_point_just_beyond_a_needles_short_edge_gets_the_nearer_face():
     assert query._finder.find(x, query)[0].tolist() == [1]
     local = query.local_coords(x)
     assert local.face.tolist() == [1] and abs(abs(float(local.d[0])) - 4.9365e-6) < 1e-8
+
 
 def tree_parts(tree):
     """Per node id: its box (from its parent's row; the root's is None) and its depth, and the
@@ -129,8 +129,8 @@ def test_every_face_sits_in_one_leaf_slot_inside_its_boxes():
     corners = corners.gather(1, ((first[:, None] + torch.arange(3)) % 3)[:, :, None].expand(-1, 3, 3))
     a, ab, bc, ca = corners[:, 0].double(), *(corners[:, k] - corners[:, j] for j, k in ((0, 1), (1, 2), (2, 0)))
     assert (bc.norm(dim=1) >= torch.maximum(ab.norm(dim=1), ca.norm(dim=1))).all()
-    for first, value in ((0, a), (3, ab), (6, bc), (9, ca)):
-        np.testing.assert_allclose(lane[:, first:first + 3], value, atol=1e-7)
+    for column, value in ((0, a), (3, ab), (6, bc), (9, ca)):
+        np.testing.assert_allclose(lane[:, column:column + 3], value, atol=1e-7)
     normal = lane[:, 12:15]
     np.testing.assert_allclose(normal.norm(dim=1), 1, atol=1e-6)
     assert (torch.einsum("fk,fk->f", normal, ab.double()).abs() < 1e-6).all()

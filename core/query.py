@@ -234,13 +234,16 @@ def _closest_on_triangles(
     of the closest feature. Inside the triangle's prism it is the plane projection; elsewhere the
     closest point of the nearest edge segment (which covers the vertices)."""
     ab, ac, ap = b - a, c - a, x - a
-    d00, d01, d11, d20, d21 = _dot(ab, ab), _dot(ab, ac), _dot(ac, ac), _dot(ap, ab), _dot(ap, ac)
-    den = d00 * d11 - d01 * d01  # |ab x ac|^2
+    d00, d11, d20 = _dot(ab, ab), _dot(ac, ac), _dot(ap, ab)
+    # Weights from cross products with the normal: |ab|^2 |ac|^2 - (ab.ac)^2 cancels to a few
+    # bits in float32 on slivers (centimetres off at a sine of 1e-3), these do not.
+    normal = torch.cross(ab, ac, dim=1)
+    den = _dot(normal, normal)
     # A (nearly) degenerate face (FLAT): its plane weights would be rounding noise, its edges decide.
     flat = den <= FLAT * d00 * d11
     den = torch.where(flat, torch.ones_like(den), den)
-    w1 = (d11 * d20 - d01 * d21) / den
-    w2 = (d00 * d21 - d01 * d20) / den
+    w1 = _dot(torch.cross(ap, ac, dim=1), normal) / den
+    w2 = _dot(torch.cross(ab, ap, dim=1), normal) / den
     w0 = 1 - w1 - w2
     inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0) & ~flat
 
@@ -369,16 +372,15 @@ def _warp_kernels():
         ac = c - a
         ap = x - a
         d00 = wp.dot(ab, ab)
-        d01 = wp.dot(ab, ac)
         d11 = wp.dot(ac, ac)
         d20 = wp.dot(ap, ab)
-        d21 = wp.dot(ap, ac)
-        den = d00 * d11 - d01 * d01
+        normal = wp.cross(ab, ac)
+        den = wp.dot(normal, normal)
         flat = den <= FLAT * d00 * d11
         if flat:
             den = 1.0
-        w1 = (d11 * d20 - d01 * d21) / den
-        w2 = (d00 * d21 - d01 * d20) / den
+        w1 = wp.dot(wp.cross(ap, ac), normal) / den
+        w2 = wp.dot(wp.cross(ab, ap), normal) / den
         w0 = 1.0 - w1 - w2
         if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0 and not flat:
             return wp.vec3(w0, w1, w2), 0

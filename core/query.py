@@ -15,8 +15,6 @@ correct on closed meshes and continuous across edges.
 """
 
 import functools
-import os
-import threading
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -24,6 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from .face_tree import FLAT, build_face_tree, warp_types
+from .warp_runtime import cpu_threads, split_over_threads
 
 BVH_BACKENDS = ("warp", "fcpw")
 
@@ -343,10 +342,6 @@ def _pseudo_normals(vertices: torch.Tensor, faces: torch.Tensor, edges: tuple[to
     return face_normals, edge_normals, F.normalize(vertex_normals, dim=1)
 
 
-def _cpu_threads() -> int:
-    return max(1, min(torch.get_num_threads(), os.cpu_count() or 1))
-
-
 @functools.lru_cache(maxsize=1)
 def _warp_kernels():
     """warp and its kernels, compiled once per process (cached on disk by warp)."""
@@ -547,8 +542,7 @@ class _WarpFinder:
         new tensors with the rows back in x's order, each thread putting back its own rows."""
         results = outs if order is None else [torch.empty_like(out) for out in outs]
         wp = self._wp
-        threads = 1 if self._device != "cpu" else min(_cpu_threads(), max(1, len(points) // 4096))
-        bounds = np.linspace(0, len(points), threads + 1).astype(int)
+        threads = 1 if self._device != "cpu" else min(cpu_threads(), max(1, len(points) // 4096))
 
         def wrap(value: torch.Tensor):
             if value.dim() == 2 and value.shape[1] == 3 and value.is_floating_point():
@@ -562,24 +556,7 @@ class _WarpFinder:
                 for result, out in zip(results, outs):
                     result.index_copy_(0, order[lo:hi], out[lo:hi])
 
-        if threads == 1:
-            launch(0, len(points))
-        else:
-            errors = []
-
-            def launch_part(lo: int, hi: int) -> None:
-                try:
-                    launch(lo, hi)
-                except Exception as error:  # re-raised below: a thread's error would otherwise leave its rows unset
-                    errors.append(error)
-
-            workers = [threading.Thread(target=launch_part, args=(lo, hi)) for lo, hi in zip(bounds[:-1], bounds[1:])]
-            for worker in workers:
-                worker.start()
-            for worker in workers:
-                worker.join()
-            if errors:
-                raise errors[0]
+        split_over_threads(launch, len(points), threads)
         wp.synchronize_device(self._device)
         return results
 

@@ -1,5 +1,6 @@
 """warp-lang, imported and initialised quietly in one place for the modules that compile BVH
-kernels (core.query, core.scan.distance, core.train.render) and before anny initialises it."""
+kernels (core.query, core.scan.distance, core.train.render) and before anny initialises it; and
+the split of a CPU launch over threads."""
 import os
 import sys
 import tempfile
@@ -51,3 +52,36 @@ def _without_driver_warning(init) -> None:
     kept = "".join(line for line in text.splitlines(keepends=True) if _NO_DRIVER not in line)
     if kept:
         sys.stderr.write(kept)
+
+
+def cpu_threads() -> int:
+    """Threads for CPU launches: torch's setting (OMP_NUM_THREADS, torch.set_num_threads), at
+    most the cores."""
+    import torch
+
+    return max(1, min(torch.get_num_threads(), os.cpu_count() or 1))
+
+
+def split_over_threads(task, count: int, threads: int) -> None:
+    """task(lo, hi) over [0, count) cut into `threads` parts, each on its own thread: warp runs a
+    CPU launch on one thread and releases the GIL meanwhile, so the parts run at once. The first
+    error is raised once every part has ended (a part's error would otherwise leave its rows unset)."""
+    bounds = [count * k // threads for k in range(threads + 1)]
+    if threads <= 1:
+        task(0, count)
+        return
+    errors = []
+
+    def part(lo: int, hi: int) -> None:
+        try:
+            task(lo, hi)
+        except Exception as error:
+            errors.append(error)
+
+    workers = [threading.Thread(target=part, args=(lo, hi)) for lo, hi in zip(bounds[:-1], bounds[1:])]
+    for worker in workers:
+        worker.start()
+    for worker in workers:
+        worker.join()
+    if errors:
+        raise errors[0]

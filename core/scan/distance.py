@@ -2,8 +2,9 @@
 
 One routine serves the synthetic generator (distance to the posed body) and ground-truth sampling
 (distance to a scan). Measured on this 2-core machine with 300k queries on the 27k-face Anny body:
-warp-lang's BVH closest point 0.52 s (single-threaded, but 2x libigl's AABB tree), libigl's fast
-winding number 1.0 s (both cores), warp's own winding-number sign 2.6 s.
+warp-lang's BVH closest point 0.52 s on one thread (2x libigl's AABB tree; each batch is now split
+over the CPU threads), libigl's fast winding number 1.0 s (both cores), warp's own winding-number
+sign 2.6 s.
 
 Signs:
 - "winding": inside where the generalised winding number (Barill et al. 2018, libigl's fast
@@ -20,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..progress import Progress, Steps, run_steps
+from ..warp_runtime import cpu_threads, split_over_threads
 
 CHUNK = 100_000  # queries per call: bounds memory and gives progress on big jobs
 
@@ -96,7 +98,12 @@ class MeshQuery:
             n = stop - start
             out_d, out_f, out_uv = wp.zeros(n, dtype=float), wp.zeros(n, dtype=int), wp.zeros(n, dtype=wp.vec2)
             points = wp.array((queries[start:stop] - self.centre).astype(np.float32), dtype=wp.vec3)
-            wp.launch(self._kernel, dim=n, inputs=[self._mesh.id, points, int(sign == "normal"), out_d, out_f, out_uv])
+
+            def launch(lo: int, hi: int) -> None:
+                wp.launch(self._kernel, dim=hi - lo, inputs=[self._mesh.id, points[lo:hi], int(sign == "normal"),
+                                                            out_d[lo:hi], out_f[lo:hi], out_uv[lo:hi]])
+
+            split_over_threads(launch, n, min(cpu_threads(), max(1, n // 4096)))
             distance[start:stop], face[start:stop], uv[start:stop] = out_d.numpy(), out_f.numpy(), out_uv.numpy()
             yield Progress(stop // 2 if sign == "winding" else stop, total, message)
         missed = face < 0  # a NaN point, or one over 1e8 m away, would read as on face 0

@@ -37,11 +37,11 @@ def timed(fn, repeats: int) -> float:
 def warp_mesh_query(vertices: torch.Tensor, faces: np.ndarray, x: torch.Tensor):
     """A call that finds the closest faces with warp's own wp.Mesh BVH in one launch (one thread
     on the CPU): the tree the engine used before core/face_tree.py."""
-    from core.warp_runtime import KERNEL_MODULE, load_warp
+    from core.warp_runtime import KERNEL_OPTIONS, load_warp
 
     wp = load_warp()
 
-    @wp.kernel(module=KERNEL_MODULE)
+    @wp.kernel(**KERNEL_OPTIONS)
     def closest(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.int32)):
         i = wp.tid()
         out[i] = wp.mesh_query_point_no_sign(mesh, points[i], 1.0e30).face

@@ -345,7 +345,7 @@ def _pseudo_normals(vertices: torch.Tensor, faces: torch.Tensor, edges: tuple[to
 @functools.lru_cache(maxsize=1)
 def _warp_kernels():
     """warp and its kernels, compiled once per process (cached on disk by warp)."""
-    from .warp_runtime import KERNEL_MODULE, load_warp
+    from .warp_runtime import KERNEL_OPTIONS, load_warp
 
     wp = load_warp()
     node_type, tree_closest_face, triangle_distance2 = warp_types()
@@ -406,7 +406,7 @@ def _warp_kernels():
                 feature = 4
         return bary, feature
 
-    @wp.kernel(module=KERNEL_MODULE)
+    @wp.kernel(**KERNEL_OPTIONS)
     def local_coords(nodes: wp.array(dtype=node_type), first_leaf: int, slot_faces: wp.array(dtype=wp.int32),
                      leaf_rows: wp.array(dtype=wp.vec4), points: wp.array(dtype=wp.vec3), vertices: wp.array(dtype=wp.vec3),
                      triangles: wp.array(dtype=wp.vec3i), across: wp.array(dtype=wp.vec3i),
@@ -471,7 +471,7 @@ def _warp_kernels():
         directions[i] = -offset / wp.max(wp.length(offset), 1.0e-6)
         closests[i] = closest
 
-    @wp.kernel(module=KERNEL_MODULE)
+    @wp.kernel(**KERNEL_OPTIONS)
     def closest_face(nodes: wp.array(dtype=node_type), first_leaf: int, slot_faces: wp.array(dtype=wp.int32),
                      leaf_rows: wp.array(dtype=wp.vec4), points: wp.array(dtype=wp.vec3),
                      vertices: wp.array(dtype=wp.vec3), triangles: wp.array(dtype=wp.vec3i),

@@ -9,11 +9,13 @@ import threading
 # warp's native init prints this on every machine without an NVIDIA driver; the engine picks
 # its device from torch and says so itself, so the line is only noise there.
 _NO_DRIVER = "Could not find or load the NVIDIA CUDA driver"
-# For @wp.kernel(module=...): a module per kernel, named by the kernel's code. By default warp
-# names a kernel's module (and its disk cache) after the Python module defining it, which is
-# `core.query` in scripts and `bl_ext.<repo>.editable_humans.core.query` in Blender: the same
-# kernels were compiled (~8 s each on 2 cores) once per name.
-KERNEL_MODULE = "unique"
+# For @wp.kernel(**KERNEL_OPTIONS). A module per kernel, named by the kernel's code: by default
+# warp names a kernel's module (and its disk cache) after the Python module defining it, which is
+# `core.query` in scripts and `bl_ext.<repo>.editable_humans.core.query` in Blender, so the same
+# kernels were compiled once per name. No adjoint code: nothing differentiates through a kernel
+# (torch recomputes what needs a gradient), and without it a first compile of the local
+# coordinates kernel takes 4.0 s instead of 7.8 s on the 2-core CPU.
+KERNEL_OPTIONS = {"module": "unique", "enable_backward": False}
 _lock = threading.Lock()
 _initialised = False
 

@@ -36,11 +36,11 @@ class Closest:
 
 @functools.lru_cache(maxsize=1)
 def _kernels():
-    from ..warp_runtime import KERNEL_MODULE, load_warp
+    from ..warp_runtime import KERNEL_OPTIONS, load_warp
 
     wp = load_warp()
 
-    @wp.kernel(module=KERNEL_MODULE)
+    @wp.kernel(**KERNEL_OPTIONS)
     def query(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), use_sign: int,
               distance: wp.array(dtype=float), face: wp.array(dtype=int), uv: wp.array(dtype=wp.vec2)):
         i = wp.tid()

@@ -79,11 +79,11 @@ def ring_cameras(centre: torch.Tensor, distance: float = 2.0, resolution: int = 
 
 @functools.lru_cache(maxsize=1)
 def _ray_kernel():
-    from ..warp_runtime import KERNEL_MODULE, load_warp
+    from ..warp_runtime import KERNEL_OPTIONS, load_warp
 
     wp = load_warp()
 
-    @wp.kernel(module=KERNEL_MODULE)
+    @wp.kernel(**KERNEL_OPTIONS)
     def cast(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
              t: wp.array(dtype=float), face: wp.array(dtype=int), uv: wp.array(dtype=wp.vec2)):
         i = wp.tid()

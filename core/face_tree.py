@@ -235,9 +235,8 @@ def _segment_min(values: np.ndarray, count: np.ndarray) -> np.ndarray:
 
 @functools.lru_cache(maxsize=1)
 def warp_types():
-    """For kernels that take a FaceTree's arrays: the node vector type, and the wp.funcs
-    closest_face(x, *tree arrays) -> (face, squared distance) and triangle_distance2(x, a, b - a,
-    c - a), a squared distance to one face (region by region; equal to the tree's to rounding)."""
+    """For kernels that take a FaceTree's arrays: the node vector type, and the wp.func
+    closest_face(x, *tree arrays) -> (face, squared distance)."""
     from .warp_runtime import load_warp
 
     wp = load_warp()
@@ -248,51 +247,6 @@ def warp_types():
     @wp.func
     def box_distance2(x: wp.vec3, lower: wp.vec3, upper: wp.vec3):
         gap = wp.max(wp.max(lower - x, x - upper), wp.vec3(0.0))
-        return wp.dot(gap, gap)
-
-    @wp.func
-    def segment_distance2(p: wp.vec3, start: wp.vec3, direction: wp.vec3):
-        t = wp.clamp(wp.dot(p - start, direction) / wp.max(wp.dot(direction, direction), 1.0e-30), 0.0, 1.0)
-        gap = p - start - t * direction
-        return wp.dot(gap, gap)
-
-    @wp.func
-    def triangle_distance2(x: wp.vec3, a: wp.vec3, ab: wp.vec3, ac: wp.vec3):
-        # Squared distance to the closest point, found region by region (corner, edge, inside).
-        # A triangle with a zero-length edge or (nearly) no area (FLAT) is measured by its edges.
-        ap = x - a
-        d1 = wp.dot(ab, ap)
-        d2 = wp.dot(ac, ap)
-        if d1 <= 0.0 and d2 <= 0.0:
-            return wp.dot(ap, ap)
-        bp = ap - ab
-        d3 = wp.dot(ab, bp)
-        d4 = wp.dot(ac, bp)
-        if d3 >= 0.0 and d4 <= d3:
-            return wp.dot(bp, bp)
-        vc = d1 * d4 - d3 * d2
-        if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0 and d1 > d3:
-            gap = ap - (d1 / (d1 - d3)) * ab
-            return wp.dot(gap, gap)
-        cp = ap - ac
-        d5 = wp.dot(ab, cp)
-        d6 = wp.dot(ac, cp)
-        if d6 >= 0.0 and d5 <= d6:
-            return wp.dot(cp, cp)
-        vb = d5 * d2 - d1 * d6
-        if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0 and d2 > d6:
-            gap = ap - (d2 / (d2 - d6)) * ac
-            return wp.dot(gap, gap)
-        va = d3 * d6 - d5 * d4
-        if va <= 0.0 and d4 - d3 >= 0.0 and d5 - d6 >= 0.0 and (d4 - d3) + (d5 - d6) > 0.0:
-            gap = bp - ((d4 - d3) / ((d4 - d3) + (d5 - d6))) * (ac - ab)
-            return wp.dot(gap, gap)
-        area2 = va + vb + vc  # |ab x ac|^2
-        if area2 <= FLAT * wp.dot(ab, ab) * wp.dot(ac, ac):
-            return wp.min(wp.min(segment_distance2(x, a, ab), segment_distance2(x, a, ac)),
-                          segment_distance2(x, a + ab, ac - ab))
-        scale = 1.0 / area2
-        gap = ap - (vb * scale) * ab - (vc * scale) * ac
         return wp.dot(gap, gap)
 
     @wp.func
@@ -377,4 +331,4 @@ def warp_types():
             face = slot_faces[best_slot]
         return face, best
 
-    return node_type, closest_face, triangle_distance2
+    return node_type, closest_face

@@ -348,7 +348,7 @@ def _warp_kernels():
     from .warp_runtime import KERNEL_OPTIONS, load_warp
 
     wp = load_warp()
-    node_type, tree_closest_face, triangle_distance2 = warp_types()
+    node_type, tree_closest_face = warp_types()
 
     # The float32 no-gradient path of BodyQuery.local_coords in one pass per point. It follows
     # _closest_on_triangles, BodyQuery._refine and the sign/direction of local_coords step by step
@@ -406,6 +406,11 @@ def _warp_kernels():
                 feature = 4
         return bary, feature
 
+    @wp.func
+    def squared_gap(x: wp.vec3, vertices: wp.array(dtype=wp.vec3), tri: wp.vec3i, bary: wp.vec3):
+        gap = x - (bary[0] * vertices[tri[0]] + bary[1] * vertices[tri[1]] + bary[2] * vertices[tri[2]])
+        return wp.dot(gap, gap)
+
     @wp.kernel(**KERNEL_OPTIONS)
     def local_coords(nodes: wp.array(dtype=node_type), first_leaf: int, slot_faces: wp.array(dtype=wp.int32),
                      leaf_rows: wp.array(dtype=wp.vec4), points: wp.array(dtype=wp.vec3), vertices: wp.array(dtype=wp.vec3),
@@ -424,17 +429,17 @@ def _warp_kernels():
         tri = triangles[face]
         bary, feature = closest_on_triangle(x, vertices[tri[0]], vertices[tri[1]], vertices[tri[2]])
         # Closest point on (or within float32 noise of) the face's border: check the neighbours,
-        # measured as the face itself is here (the tree's four-lane distances round otherwise).
+        # each measured by its closest point as the face itself is here and in _refine (the tree's
+        # four-lane distances round otherwise).
         if wp.min(wp.min(bary[0], bary[1]), bary[2]) < 1.0e-5:
             winner = face
-            corner = vertices[tri[0]]
-            best = triangle_distance2(x, corner, vertices[tri[1]] - corner, vertices[tri[2]] - corner)
+            best = squared_gap(x, vertices, tri, bary)
             neighbours = across[face]
             for k in range(3):
                 other = neighbours[k]
                 t = triangles[other]
-                corner = vertices[t[0]]
-                squared = triangle_distance2(x, corner, vertices[t[1]] - corner, vertices[t[2]] - corner)
+                other_bary, other_feature = closest_on_triangle(x, vertices[t[0]], vertices[t[1]], vertices[t[2]])
+                squared = squared_gap(x, vertices, t, other_bary)
                 # ties (within _tie_tolerance) go to the lowest face id, as in BodyQuery._refine
                 tie = squared <= best * (1.0 + 1.9073486e-6) + 1.0e-20 and best <= squared * (1.0 + 1.9073486e-6) + 1.0e-20
                 if (tie and other < winner) or (not tie and squared < best):

@@ -190,6 +190,22 @@ def test_slivers_get_exact_distances_in_float32(sine):
             np.testing.assert_allclose(local.d.abs().double().numpy(), np.abs(height[face]), atol=1e-5)
 
 
+def test_the_border_check_measures_needles_as_the_closest_point_does():
+    """Five needles of a 1 m fan (from a helper's review): the tree finds face 2, 6.5 um from x,
+    whose closest point is on its border. The kernel's check of the neighbours measured faces 2
+    and 3 at 4.2 mm with the Gram-form region test in float32 and moved to face 1, 0.85 mm away."""
+    vertices = torch.tensor([[0.30000013, -0.20000008, 1.2000004], [-0.2484974, -1.0361521, 0.9000004],
+                             [-0.2474464, -1.0368408, 0.90000045], [-0.2463947, -1.0375282, 0.9000001],
+                             [-0.24534167, -1.0382136, 0.89999986], [-0.24428762, -1.0388987, 0.90000015],
+                             [-0.24323316, -1.039582, 0.90000045]], dtype=torch.float32)
+    faces = np.array([[0, 1, 2], [3, 0, 2], [0, 3, 4], [0, 4, 5], [0, 5, 6]])
+    x = torch.tensor([[-0.06750741, -0.7648748, 0.99782234]], dtype=torch.float32)
+    exact = BodyQuery(vertices.double(), faces).local_coords(x.double())
+    local = BodyQuery(vertices, faces).local_coords(x)
+    assert abs(float(exact.d[0]) + 6.4656e-6) < 1e-9 and int(exact.face[0]) in (2, 3)
+    assert int(local.face[0]) in (2, 3) and abs(float(local.d[0] - exact.d[0])) < 1e-7
+
+
 def test_compiled_path_matches_the_torch_path(posed):
     """float32 without gradient goes through one warp kernel (with the spatial ordering of large
     batches); it must give what the exact float64 torch path gives for the same points."""

@@ -36,8 +36,8 @@ LEAF_SIZE = 4  # the lanes of a vec4; 2, 3, 4, 8, 16 were measured with one face
 LEAF_ROWS = 25
 # A face with |ab x ac|^2 <= FLAT |ab|^2 |ac|^2 (sine of the angle at a below 1e-3) counts as
 # degenerate and is measured by its edges: float32 rounding would leave nothing of its plane
-# weights. The same test in core/query.py's closest-point steps, at the face's first corner; in
-# the leaves at the corner facing the longest edge, so only faces flat at their widest angle.
+# weights. Judged at the corner facing the longest edge, so only faces flat at their widest angle
+# count, in the leaves and in core/query.py's closest-point steps alike.
 FLAT = 1.0e-6
 STACK_SIZE = 64  # a depth-first walk holds one entry per level at most: MEDIAN_FROM_DEPTH + log2(2^23 / LEAF_SIZE)
 MEDIAN_FROM_DEPTH = 32  # deeper nodes split at the median, so the stack suffices for any mesh

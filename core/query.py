@@ -231,7 +231,32 @@ def _closest_on_triangles(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Barycentric weights (N, 3) of the closest point to x on triangles (a, b, c), and the code
     of the closest feature. Inside the triangle's prism it is the plane projection; elsewhere the
-    closest point of the nearest edge segment (which covers the vertices)."""
+    closest point of the nearest edge segment (which covers the vertices). Each face is measured
+    from the corner facing its longest edge, the widest angle, whose sine is the largest: its
+    plane weights then round least (on a needle measured from its tip they were 1e-5 m off in
+    float32), and FLAT is judged there, as in the face tree's leaves."""
+    turn = _turn(_dot(c - b, c - b), _dot(a - c, a - c), _dot(b - a, b - a))
+    once, twice = (turn == 1)[:, None], (turn == 2)[:, None]  # turned corners (b, c, a) and (c, a, b)
+    bary, feature = _closest_on_turned(x, torch.where(once, b, torch.where(twice, c, a)),
+                                       torch.where(once, c, torch.where(twice, a, b)),
+                                       torch.where(once, a, torch.where(twice, b, c)))
+    # where, not gather: its backward adds in a fixed order (fits are reproducible, evaluate.py)
+    bary = torch.where(once, bary.roll(1, dims=1), torch.where(twice, bary.roll(2, dims=1), bary))
+    edge, vertex = (feature >= _EDGE) & (feature < _VERTEX), feature >= _VERTEX
+    feature = torch.where(edge, _EDGE + (feature - _EDGE + turn) % 3,
+                          torch.where(vertex, _VERTEX + (feature - _VERTEX + turn) % 3, feature))
+    return bary, feature
+
+
+def _turn(bc2: torch.Tensor, ca2: torch.Tensor, ab2: torch.Tensor) -> torch.Tensor:
+    """0, 1 or 2: the corner facing the longest edge (squared lengths given; ties to the lower corner)."""
+    return torch.where((ca2 > bc2) & (ca2 >= ab2), 1, torch.where((ab2 > bc2) & (ab2 > ca2), 2, 0))
+
+
+def _closest_on_turned(
+    x: torch.Tensor, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """_closest_on_triangles in the corners' own order."""
     ab, ac, ap = b - a, c - a, x - a
     d00, d11, d20 = _dot(ab, ab), _dot(ac, ac), _dot(ap, ab)
     # Weights from cross products with the normal: |ab|^2 |ac|^2 - (ab.ac)^2 cancels to a few
@@ -362,7 +387,7 @@ def _warp_kernels():
         return t, wp.dot(gap, gap)
 
     @wp.func
-    def closest_on_triangle(x: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+    def closest_on_turned(x: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
         ab = b - a
         ac = c - a
         ap = x - a
@@ -404,6 +429,40 @@ def _warp_kernels():
                 feature = 6
             elif t2 >= 1.0:
                 feature = 4
+        return bary, feature
+
+    @wp.func
+    def closest_on_triangle(x: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+        # from the corner facing the longest edge, as _closest_on_triangles
+        bc2 = wp.dot(c - b, c - b)
+        ca2 = wp.dot(a - c, a - c)
+        ab2 = wp.dot(b - a, b - a)
+        turn = int(0)
+        if ca2 > bc2 and ca2 >= ab2:
+            turn = 1
+        elif ab2 > bc2 and ab2 > ca2:
+            turn = 2
+        first = a
+        second = b
+        third = c
+        if turn == 1:
+            first = b
+            second = c
+            third = a
+        elif turn == 2:
+            first = c
+            second = a
+            third = b
+        turned, feature = closest_on_turned(x, first, second, third)  # one copy of it in the kernel
+        bary = turned
+        if turn == 1:
+            bary = wp.vec3(turned[2], turned[0], turned[1])
+        elif turn == 2:
+            bary = wp.vec3(turned[1], turned[2], turned[0])
+        if feature >= 4:
+            feature = 4 + (feature - 4 + turn) % 3
+        elif feature >= 1:
+            feature = 1 + (feature - 1 + turn) % 3
         return bary, feature
 
     @wp.func

@@ -168,26 +168,30 @@ def test_a_non_manifold_edge_answers_with_one_face():
     assert set(BodyQuery(vertices.float(), faces).local_coords(x.float()).face.tolist()) == {0}
 
 
+@pytest.mark.parametrize("shape", ["cap", "needle"])
 @pytest.mark.parametrize("sine", [1.05e-3, 2e-3, 1e-2])
-def test_slivers_get_exact_distances_in_float32(sine):
-    """20 cm faces whose widest angle has a sine just above FLAT's 1e-3 and up: points up to 1
-    mm over the centroid. Plane weights from |ab|^2 |ac|^2 - (ab.ac)^2 were a centimetre off at
-    1.05e-3 and 70 microns at 1e-2 in float32, on both paths."""
+def test_slivers_get_exact_distances_in_float32(sine, shape):
+    """20 cm slivers with an angle of this sine at their first corner: caps (the third corner
+    near the middle of the first edge, the widest angle about twice as flat) and needles (that
+    corner their tip), points 1e-8 to 1e-3 m over the centroid. Plane weights from |ab|^2 |ac|^2 -
+    (ab.ac)^2 were a centimetre off on the caps at 1.05e-3 and 70 microns at 1e-2 in float32, on
+    both paths; from the needles' tips the cross products still left 1.5e-5 m."""
     rng = np.random.default_rng(int(sine * 1e5))
     along = rng.normal(size=(20, 3))
     along /= np.linalg.norm(along, axis=1, keepdims=True)
     side = np.cross(along, rng.normal(size=(20, 3)))
     side /= np.linalg.norm(side, axis=1, keepdims=True)
     a = rng.uniform(-0.3, 0.3, (20, 3))
-    corners = np.stack([a, a + 0.2 * along, a + 0.1 * (np.sqrt(1 - sine**2) * along + sine * side)], axis=1)
+    reach = 0.1 if shape == "cap" else 0.2
+    corners = np.stack([a, a + 0.2 * along, a + reach * (np.sqrt(1 - sine**2) * along + sine * side)], axis=1)
     normal = np.cross(along, side)
-    height = rng.uniform(-1e-3, 1e-3, (20, 10))
+    height = rng.choice([-1.0, 1.0], (20, 10)) * 10 ** rng.uniform(-8, -3, (20, 10))  # on the face, where its weights count
     x = corners.mean(axis=1)[:, None] + height[..., None] * normal[:, None]
     for face in range(20):  # one face per body: no neighbour is nearer
         query = BodyQuery(torch.tensor(corners[face], dtype=torch.float32), np.array([[0, 1, 2]]))
         points = torch.tensor(x[face], dtype=torch.float32)
         for local in (query.local_coords(points), query.local_coords(points, torch.zeros(10, dtype=torch.int64))):
-            np.testing.assert_allclose(local.d.abs().double().numpy(), np.abs(height[face]), atol=1e-5)
+            np.testing.assert_allclose(local.d.abs().double().numpy(), np.abs(height[face]), atol=1e-6)
 
 
 def test_the_border_check_measures_needles_as_the_closest_point_does():

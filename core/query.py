@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from .face_tree import FLAT, build_face_tree, warp_types
-from .warp_runtime import cpu_threads, split_over_threads
+from .warp_runtime import split_over_threads
 
 BVH_BACKENDS = ("warp", "fcpw")
 
@@ -606,7 +606,6 @@ class _WarpFinder:
         new tensors with the rows back in x's order, each thread putting back its own rows."""
         results = outs if order is None else [torch.empty_like(out) for out in outs]
         wp = self._wp
-        threads = 1 if self._device != "cpu" else min(cpu_threads(), max(1, len(points) // 4096))
 
         def wrap(value: torch.Tensor):
             if value.dim() == 2 and value.shape[1] == 3 and value.is_floating_point():
@@ -620,7 +619,10 @@ class _WarpFinder:
                 for result, out in zip(results, outs):
                     result.index_copy_(0, order[lo:hi], out[lo:hi])
 
-        split_over_threads(launch, len(points), threads)
+        if self._device == "cpu":
+            split_over_threads(launch, len(points))
+        else:
+            launch(0, len(points))
         wp.synchronize_device(self._device)
         return results
 

@@ -16,6 +16,7 @@ _NO_DRIVER = "Could not find or load the NVIDIA CUDA driver"
 # (torch recomputes what needs a gradient), and without it a first compile of the local
 # coordinates kernel takes 4.0 s instead of 7.8 s on the 2-core CPU.
 KERNEL_OPTIONS = {"module": "unique", "enable_backward": False}
+MIN_PART = 4096  # points per thread at least: below that a thread costs more than it gives
 _lock = threading.Lock()
 _initialised = False
 
@@ -56,22 +57,19 @@ def _without_driver_warning(init) -> None:
         sys.stderr.write(kept)
 
 
-def cpu_threads() -> int:
-    """Threads for CPU launches: torch's setting (OMP_NUM_THREADS, torch.set_num_threads), at
-    most the cores."""
+def split_over_threads(task, count: int) -> None:
+    """task(lo, hi) over [0, count) cut into parts of at least MIN_PART, one per CPU thread (torch's
+    setting: OMP_NUM_THREADS, torch.set_num_threads; at most the cores), each on its own thread:
+    warp runs a CPU launch on one thread and releases the GIL meanwhile, so the parts run at once.
+    The first error is raised once every part has ended (a part's error would otherwise leave its
+    rows unset)."""
     import torch
 
-    return max(1, min(torch.get_num_threads(), os.cpu_count() or 1))
-
-
-def split_over_threads(task, count: int, threads: int) -> None:
-    """task(lo, hi) over [0, count) cut into `threads` parts, each on its own thread: warp runs a
-    CPU launch on one thread and releases the GIL meanwhile, so the parts run at once. The first
-    error is raised once every part has ended (a part's error would otherwise leave its rows unset)."""
-    bounds = [count * k // threads for k in range(threads + 1)]
+    threads = min(torch.get_num_threads(), os.cpu_count() or 1, max(1, count // MIN_PART))
     if threads <= 1:
         task(0, count)
         return
+    bounds = [count * k // threads for k in range(threads + 1)]
     errors = []
 
     def part(lo: int, hi: int) -> None:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..progress import Progress, Steps, run_steps
-from ..warp_runtime import cpu_threads, split_over_threads
+from ..warp_runtime import split_over_threads
 
 CHUNK = 100_000  # queries per call: bounds memory and gives progress on big jobs
 
@@ -103,7 +103,7 @@ class MeshQuery:
                 wp.launch(self._kernel, dim=hi - lo, inputs=[self._mesh.id, points[lo:hi], int(sign == "normal"),
                                                             out_d[lo:hi], out_f[lo:hi], out_uv[lo:hi]])
 
-            split_over_threads(launch, n, min(cpu_threads(), max(1, n // 4096)))
+            split_over_threads(launch, n)
             distance[start:stop], face[start:stop], uv[start:stop] = out_d.numpy(), out_f.numpy(), out_uv.numpy()
             yield Progress(stop // 2 if sign == "winding" else stop, total, message)
         missed = face < 0  # a NaN point, or one over 1e8 m away, would read as on face 0

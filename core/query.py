@@ -235,7 +235,8 @@ def _closest_on_triangles(
     from the corner facing its longest edge, the widest angle, whose sine is the largest: its
     plane weights then round least (on a needle measured from its tip they were 1e-5 m off in
     float32), and FLAT is judged there, as in the face tree's leaves."""
-    turn = _turn(_dot(c - b, c - b), _dot(a - c, a - c), _dot(b - a, b - a))
+    # the corner facing the longest edge; ties to the lower corner (argmax's first), as in the kernel
+    turn = torch.stack([_dot(c - b, c - b), _dot(a - c, a - c), _dot(b - a, b - a)], dim=1).argmax(dim=1)
     once, twice = (turn == 1)[:, None], (turn == 2)[:, None]  # turned corners (b, c, a) and (c, a, b)
     bary, feature = _closest_on_turned(x, torch.where(once, b, torch.where(twice, c, a)),
                                        torch.where(once, c, torch.where(twice, a, b)),
@@ -246,11 +247,6 @@ def _closest_on_triangles(
     feature = torch.where(edge, _EDGE + (feature - _EDGE + turn) % 3,
                           torch.where(vertex, _VERTEX + (feature - _VERTEX + turn) % 3, feature))
     return bary, feature
-
-
-def _turn(bc2: torch.Tensor, ca2: torch.Tensor, ab2: torch.Tensor) -> torch.Tensor:
-    """0, 1 or 2: the corner facing the longest edge (squared lengths given; ties to the lower corner)."""
-    return torch.where((ca2 > bc2) & (ca2 >= ab2), 1, torch.where((ab2 > bc2) & (ab2 > ca2), 2, 0))
 
 
 def _closest_on_turned(

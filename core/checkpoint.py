@@ -2,9 +2,10 @@
 
 Tensors: `sdf.<key>` / `rgb.<key>` (decoder state dicts), `dictionary.geometry` and
 `dictionary.texture` (N, M, F), optional `pca.<name>` and `subject_vertices` (N, M, 3).
-Metadata (strings): format, version, config (JSON DecoderConfig), body (JSON BodyIdentity).
+Metadata (strings): format, version, config (JSON DecoderConfig), body (JSON BodyIdentity),
+int8 (JSON list of the compact tensors), digest (sha256 of the stored tensors, checked on load).
 Codebooks only mean something on the topology they were trained on, so the body identity is
-checked on load. The parts' shapes are checked on save and on load (Checkpoint.inconsistency).
+checked on load. The parts' shapes and values are checked on save and on load (Checkpoint.inconsistency).
 """
 from __future__ import annotations
 
@@ -84,15 +85,18 @@ class Checkpoint:
         return cls(sdf.config, BodyIdentity.of(body), sdf.state_dict(), rgb.state_dict(), dictionary, **extra)
 
     def inconsistency(self) -> str | None:
-        """How the parts disagree (body identity, codebooks, config, subject bodies, PCA means),
-        else None. Save and load both ask, so no file is written that loading would refuse."""
+        """How the parts disagree (body identity, codebooks, config, subject bodies, PCA means,
+        decoder weights) or what they hold that no model can (integers, NaN), else None. Save and load both ask, so no file is written that loading would refuse."""
         identity = self.body
         if (problem := identity.problem()) is not None:
             return problem
         subjects, vertices = self.dictionary.subjects, identity.vertex_count
         width = self.dictionary.geometry.shape[-1]
         tensors = {"dictionary.geometry": self.dictionary.geometry, "dictionary.texture": self.dictionary.texture,
-                   **{f"sdf.{k}": v for k, v in self.sdf_state.items()}, **{f"rgb.{k}": v for k, v in self.rgb_state.items()}}
+                   **{f"sdf.{k}": v for k, v in self.sdf_state.items()}, **{f"rgb.{k}": v for k, v in self.rgb_state.items()},
+                   **{f"pca.{k}": v for k, v in self.pca.items()}}
+        if self.subject_vertices is not None:
+            tensors["subject_vertices"] = self.subject_vertices
         integers = [f"{key} ({value.dtype})" for key, value in tensors.items() if not value.is_floating_point()]
         if integers:
             return f"{', '.join(integers[:3])} hold integers, not features or weights"
@@ -108,6 +112,12 @@ class Checkpoint:
             mean = self.pca.get(f"{kind}_mean")
             if mean is not None and tuple(mean.shape) != (vertices, width):
                 return f"pca.{kind}_mean has shape {tuple(mean.shape)}, expected ({vertices}, {width})"
+        for name, make, state in (("sdf", sdf_decoder, self.sdf_state), ("rgb", rgb_decoder, self.rgb_state)):
+            if (problem := _state_mismatch(state, make(self.config).state_dict())) is not None:
+                return f"the {name} decoder weights do not fit the decoder config ({problem})"
+        not_finite = [key for key, value in tensors.items() if not torch.isfinite(value).all()]
+        if not_finite:  # a diverged training, or a file damaged inside its data
+            return f"{', '.join(not_finite[:3])} hold NaN or infinite values"
         return None
 
     @functools.cached_property
@@ -125,12 +135,11 @@ class Checkpoint:
         """Fresh SDF and RGB decoders with the stored weights."""
         decoders = []
         for name, make, state in (("sdf", sdf_decoder, self.sdf_state), ("rgb", rgb_decoder, self.rgb_state)):
+            decoder = make(self.config)
+            if (problem := _state_mismatch(state, decoder.state_dict())) is not None:
+                raise CheckpointError(f"The {name} decoder weights do not fit the decoder config {self.config}: {problem}")
             # in the weights' dtype (float32 in files), not torch's default, which a script may have changed
-            decoder = make(self.config).to(next(iter(state.values())).dtype)
-            try:
-                decoder.load_state_dict(state)
-            except RuntimeError as error:
-                raise CheckpointError(f"The {name} decoder weights do not fit the stored config {self.config}: {error}") from error
+            decoder.to(next(iter(state.values())).dtype).load_state_dict(state)
             decoders.append(decoder)
         return decoders[0], decoders[1]
 
@@ -142,6 +151,28 @@ class Checkpoint:
         return NeuralAvatar(
             body_vertices, faces, self.dictionary.geometry[subject], self.dictionary.texture[subject], sdf, rgb, **options
         )
+
+
+def _state_mismatch(state: dict[str, torch.Tensor], expected: dict[str, torch.Tensor]) -> str | None:
+    """How a decoder state dict differs in keys or shapes from a decoder's own, else None (one
+    line, where load_state_dict's error lists every key)."""
+    missing, unexpected = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
+    wrong = [f"{key} {tuple(state[key].shape)} instead of {tuple(value.shape)}" for key, value in expected.items()
+             if key in state and state[key].shape != value.shape]
+    parts = [(f"no {', '.join(missing[:3])}" + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")) if missing else "",
+             f"unexpected {', '.join(unexpected[:3])}" if unexpected else "", ", ".join(wrong[:3])]
+    return "; ".join(part for part in parts if part) or None
+
+
+def _digest(tensors: dict[str, torch.Tensor]) -> str:
+    """sha256 of the tensors as stored (names, dtypes, shapes, bytes): safetensors checks its
+    header, not the data, so a flipped or overwritten byte would load as a wrong weight."""
+    digest = hashlib.sha256()
+    for key in sorted(tensors):
+        value = tensors[key].contiguous()
+        digest.update(f"{key} {value.dtype} {tuple(value.shape)};".encode())
+        digest.update(value.reshape(-1).view(torch.uint8).numpy())
+    return digest.hexdigest()
 
 
 # compact=True stores the large float tensors as int8 with one float16 scale per row (last axis):
@@ -203,6 +234,7 @@ def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint, compact: bo
         "config": json.dumps(checkpoint.config.to_dict()),
         "body": json.dumps(asdict(checkpoint.body)),
         "int8": json.dumps(quantized),
+        "digest": _digest(tensors),
     }
     # Bytes written through open(), so the file gets the umask's mode (save_file writes a 0600 file,
     # and reading the umask means setting it, which races with other threads).
@@ -242,6 +274,9 @@ def load_checkpoint(path: str | os.PathLike, body=None) -> Checkpoint:
     if version != str(VERSION):
         raise CheckpointError(f"{path} has checkpoint version {version}; this engine reads only version {VERSION}: "
                               f"update Editable Humans, or train the model again with this one (python -m core train)")
+    if "digest" in metadata and metadata["digest"] != _digest(tensors):  # files saved before the digest have none
+        raise CheckpointError(f"{path} is damaged: its data does not match the digest saved with it (a partial copy, a "
+                              f"disk error or an edit by another tool): copy or save it again")
     try:
         for key in json.loads(metadata.get("int8", "[]")):
             tensors[key] = tensors[key].float() * tensors.pop(_SCALE + key).float() / 127
@@ -263,7 +298,6 @@ def load_checkpoint(path: str | os.PathLike, body=None) -> Checkpoint:
     if problem:
         raise CheckpointError(f"{path} is inconsistent: {problem}; it was written by another tool or is damaged: "
                               f"use a good copy, or write it again with this engine (train or import-official)")
-    checkpoint.decoders()  # the weights fit the config
     if body is not None:
         identity.check(body, str(path))
     return checkpoint

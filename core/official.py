@@ -6,7 +6,8 @@ The file holds `['sdf']` and `['rgb']` state dicts, each with `dictionary.featur
 same layout under `embedder.*`, `layers.*`, `lout.*`. The subjects' posed SMPL-X meshes are not
 in the file (the release keeps them apart); pass them as `subject_vertices` to keep them.
 `python -m core import-official PTH --out FILE.safetensors [--smplx-dir D] [--gender G]` writes
-the imported checkpoint (without subject meshes).
+the imported checkpoint (without subject meshes), with PCA statistics of its dictionary for
+sampling (16 components each, as the official config; the file holds none).
 """
 from __future__ import annotations
 
@@ -18,6 +19,9 @@ import torch
 from .body.smplx_body import add_smplx_arguments, smplx_from_arguments
 from .checkpoint import BodyIdentity, Checkpoint, CheckpointError
 from .model import DecoderConfig, Dictionary
+from .train.pca import pca_entries
+
+OFFICIAL_PCA_DIMS = 16  # shape_pca_dim and color_pca_dim of the official config
 
 
 def _decoder_shape(state: dict, name: str, source: Path) -> dict:
@@ -98,12 +102,14 @@ def import_official(path: str | os.PathLike, body, subject_vertices: torch.Tenso
             f"{path} has codebooks for {dictionary.vertex_count} vertices (SMPL-X topology) but the body is "
             f"{BodyIdentity.of(body).describe()}; import it with the SMPL-X body (load_body('smplx'))"
         )
-    checkpoint = Checkpoint(config, BodyIdentity.of(body), states["sdf"], states["rgb"], dictionary,
+    # The release samples avatars by PCA over its dictionary, as training here does; the file holds no
+    # statistics, so they are computed from its codebooks with the official dimensions.
+    pca = pca_entries(dictionary.geometry, dictionary.texture, OFFICIAL_PCA_DIMS, OFFICIAL_PCA_DIMS)
+    checkpoint = Checkpoint(config, BodyIdentity.of(body), states["sdf"], states["rgb"], dictionary, pca=pca,
                             subject_vertices=subject_vertices)
-    problem = checkpoint.inconsistency()  # the subject meshes given, which the file does not hold
+    problem = checkpoint.inconsistency()  # e.g. the weights against the derived config, the subject meshes given
     if problem:
         raise CheckpointError(f"Cannot import {path}: {problem}")
-    checkpoint.decoders()  # the weights fit the derived config
     return checkpoint
 
 

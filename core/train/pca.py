@@ -47,6 +47,18 @@ def fit_pca(dictionary: torch.Tensor, dims: int) -> PCAStats:
     )
 
 
+def pca_entries(geometry: torch.Tensor, texture: torch.Tensor, geometry_dims: int, texture_dims: int
+                ) -> dict[str, torch.Tensor]:
+    """A checkpoint's `pca` of dictionaries (N, M, F): {kind}_mean, _basis, _std for geometry and
+    texture; none for fewer than 2 subjects, where there is nothing to sample from."""
+    entries = {}
+    if len(geometry) >= 2:
+        for kind, dims, dictionary in (("geometry", geometry_dims, geometry), ("texture", texture_dims, texture)):
+            stats = fit_pca(dictionary, dims)
+            entries.update({f"{kind}_mean": stats.mean, f"{kind}_basis": stats.basis, f"{kind}_std": stats.std})
+    return entries
+
+
 def sample_differentiable(
     dictionary: torch.Tensor, dims: int, count: int = 1, generator: torch.Generator | None = None,
     latent: torch.Tensor | None = None,

@@ -34,7 +34,7 @@ from ..query import BodyQuery, blend
 from .adversarial import PatchDiscriminator, PathLengthRegularizer, discriminator_loss, generator_loss, r1_penalty
 from .config import TrainConfig
 from .losses import reconstruction_losses, weighted_loss
-from .pca import fit_pca, sample_differentiable
+from .pca import pca_entries, sample_differentiable
 from .render import approximate_joints, finite_difference_normals, march, patch_pixels, ring_cameras
 
 STATE_FILE = "train_state.pt"
@@ -510,12 +510,7 @@ class Trainer:
 
     def checkpoint(self) -> Checkpoint:
         dictionary = Dictionary(self.geometry.detach().cpu(), self.texture.detach().cpu())
-        pca = {}
-        if dictionary.subjects >= 2:
-            for kind, dims, codebooks in (("geometry", self.config.pca_geometry, dictionary.geometry),
-                                          ("texture", self.config.pca_texture, dictionary.texture)):
-                stats = fit_pca(codebooks, dims)
-                pca.update({f"{kind}_mean": stats.mean, f"{kind}_basis": stats.basis, f"{kind}_std": stats.std})
+        pca = pca_entries(dictionary.geometry, dictionary.texture, self.config.pca_geometry, self.config.pca_texture)
         subject_vertices = torch.stack([self._subject_body(i) for i in range(dictionary.subjects)])
         return Checkpoint(
             self.sdf_decoder.config, BodyIdentity.of(self.body),

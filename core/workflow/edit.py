@@ -116,7 +116,8 @@ def pca_stats(checkpoint, kind: str) -> PCAStats:
     missing = [k for k in keys if k not in checkpoint.pca]
     if missing:
         raise ValueError(f"the checkpoint has no PCA statistics ({', '.join(missing)}): it was trained on fewer "
-                         f"than 2 subjects, so there is nothing to sample; start from a dictionary entry instead")
+                         f"than 2 subjects, so there is nothing to sample (or it was imported from an official .pth "
+                         f"before imports computed them: import it again); start from a dictionary entry instead")
     return PCAStats(*(checkpoint.pca[k].float() for k in keys))
 
 

@@ -78,6 +78,13 @@ def torus_body():
     ({"pca": {"geometry_mean": torch.zeros(5)}}, "pca.geometry_mean has shape (5,), expected (80, 32)"),
     ({"dictionary": Dictionary(torch.zeros(2, 80, 32, dtype=torch.int32), torch.zeros(2, 80, 32))},
      "dictionary.geometry (torch.int32) hold integers, not features or weights"),
+    # weights of another config (e.g. a config replaced after training), and none at all
+    ({"config": DecoderConfig(hidden_dim=16)}, "the sdf decoder weights do not fit the decoder config "
+     "(layers.0.weight (128, 65) instead of (16, 65), layers.0.bias (128,) instead of (16,), layers.1.weight (128, 128) "
+     "instead of (16, 16))"),
+    ({"rgb_state": {}}, "the rgb decoder weights do not fit the decoder config (no embedder.bands, layers.0.bias, "
+     "layers.0.weight and 8 more)"),
+    ({"pca": {"geometry_mean": torch.full((80, 32), float("nan"))}}, "pca.geometry_mean hold NaN or infinite values"),
 ])
 def test_parts_that_disagree_are_refused_before_saving_and_on_loading(tmp_path, monkeypatch, parts, problem):
     good = Checkpoint.from_decoders(torus_body(), sdf_decoder(), rgb_decoder(), Dictionary.random(2, 80))
@@ -167,6 +174,27 @@ def test_corrupt_files_are_refused_clearly(tmp_path, anny_checkpoint):
     with pytest.raises(CheckpointError, match="version 9.* reads only version 1: update Editable Humans, or train "
                                               "the model again"):
         load_checkpoint(tmp_path / "v9.safetensors")
+
+
+def test_a_byte_damaged_inside_the_data_is_refused_by_the_digest(tmp_path, anny_checkpoint):
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    body, checkpoint = anny_checkpoint
+    path = save_checkpoint(tmp_path / "model.safetensors", checkpoint)
+    data = bytearray(path.read_bytes())
+    data[-3] ^= 0x40  # a bit of the last tensor's data: the header still reads
+    damaged = tmp_path / "damaged.safetensors"
+    damaged.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="damaged.safetensors is damaged: its data does not match the digest"):
+        load_checkpoint(damaged)
+    # A file saved before the digest existed (the shipped model is one) loads unchecked.
+    with safe_open(str(path), framework="pt") as handle:
+        metadata, tensors = handle.metadata(), {key: handle.get_tensor(key) for key in handle.keys()}
+    del metadata["digest"]
+    save_file(tensors, str(tmp_path / "older.safetensors"), metadata=metadata)
+    older = load_checkpoint(tmp_path / "older.safetensors", body=body)
+    assert torch.equal(older.dictionary.texture, checkpoint.dictionary.texture)
 
 
 def test_a_failed_save_is_an_os_error_naming_the_path_and_leaves_nothing(tmp_path, anny_checkpoint, monkeypatch):
@@ -290,6 +318,16 @@ def test_official_import_reproduces_the_official_forward_pass(tmp_path):
     torch.save(raw, tmp_path / "official.pth")
     checkpoint = import_official(tmp_path / "official.pth", body)
     assert checkpoint.config == DecoderConfig() and checkpoint.dictionary.subjects == 2
+    # Random avatars from the import's PCA: of two subjects, on the line through their codebooks.
+    from core.workflow.edit import sample_codebooks
+
+    geometry, texture = sample_codebooks(checkpoint, 4, 5)
+    for sampled, books in ((geometry, checkpoint.dictionary.geometry), (texture, checkpoint.dictionary.texture)):
+        along = books[1] - books[0]
+        offset = sampled - books.mean(0)
+        assert offset.norm() > 0.1 * along.norm()  # not the mean itself
+        share = (offset * along).sum() / along.square().sum()
+        torch.testing.assert_close(offset, share * along, atol=1e-3, rtol=0)  # entries ~0.1: float32 SVD
     # ... survives our own format, then predicts like the release for subject 1.
     checkpoint = load_checkpoint(save_checkpoint(tmp_path / "imported.safetensors", checkpoint), body=body)
     vertices = body.rest().vertices

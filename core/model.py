@@ -8,6 +8,7 @@ bands 2^0..2^(K-1), laid out band by band.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
 from typing import get_type_hints
 
@@ -63,8 +64,9 @@ class DecoderConfig:
             raise ValueError(
                 f"DecoderConfig.direction_layer must be in 1..{self.num_layers - 1}, got {self.direction_layer}"
             )
-        if self.sdf_frequencies < 0 or self.rgb_frequencies < 0 or self.codebook_std < 0:
-            raise ValueError(f"DecoderConfig frequencies and codebook_std must be >= 0: {self}")
+        # written so that NaN fails too (a config's JSON may hold NaN, which json.loads reads)
+        if self.sdf_frequencies < 0 or self.rgb_frequencies < 0 or not 0 <= self.codebook_std < math.inf:
+            raise ValueError(f"DecoderConfig frequencies must be >= 0 and codebook_std a finite number >= 0: {self}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -112,7 +114,7 @@ class FieldDecoder(nn.Module):
 
     def forward(self, features: torch.Tensor, x_l: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
         lead = features.shape[:-1]
-        parts = [self.embedder(x_l).reshape(-1, self.embedder.out_dim), features.reshape(-1, features.shape[-1])]
+        parts = [self.embedder(x_l.reshape(-1, 3)), features.reshape(-1, features.shape[-1])]
         for i, layer in enumerate(self.layers):
             if i == self.config.direction_layer:
                 parts.append(n.reshape(-1, 3))
@@ -198,7 +200,11 @@ class NeuralAvatar(nn.Module):
     ):
         super().__init__()
         body_vertices = torch.as_tensor(body_vertices)
+        if body_vertices.dim() != 2 or body_vertices.shape[-1] != 3:  # e.g. BodyModel.pose's (B, M, 3)
+            raise ValueError(f"body_vertices must be one posed body (M, 3), got {tuple(body_vertices.shape)}"
+                             + (": pass one of the batch, e.g. posed[0]" if body_vertices.dim() == 3 else ""))
         count = len(body_vertices)
+        geometry_codebook, texture_codebook = torch.as_tensor(geometry_codebook), torch.as_tensor(texture_codebook)
         for name, codebook, decoder in (("geometry", geometry_codebook, sdf_decoder), ("texture", texture_codebook, rgb_decoder)):
             width = decoder.config.feature_dim
             if tuple(codebook.shape) != (count, width):
@@ -214,8 +220,8 @@ class NeuralAvatar(nn.Module):
         # One dtype for everything: the BVH, local coordinates and decoders (`.to(dtype)` keeps it).
         self.register_buffer("body_vertices", body_vertices.to(geometry_codebook.dtype).clone())
         self.register_buffer("faces", torch.as_tensor(faces, dtype=torch.int64).clone())
-        self.geometry_codebook = nn.Parameter(torch.as_tensor(geometry_codebook).clone())
-        self.texture_codebook = nn.Parameter(torch.as_tensor(texture_codebook).clone())
+        self.geometry_codebook = nn.Parameter(geometry_codebook.clone())
+        self.texture_codebook = nn.Parameter(texture_codebook.clone())
         self.sdf_decoder = sdf_decoder
         self.rgb_decoder = rgb_decoder
         self.memory_budget = memory_budget

@@ -92,6 +92,9 @@ class BodyQuery:
             raise ValueError(f"Unknown BVH backend '{backend}'; available: {list(BVH_BACKENDS)}")
         if backend == "fcpw" and vertices.device.type != "cpu":
             raise ValueError("The fcpw backend runs on the CPU only; use backend='warp' on CUDA")
+        if vertices.device.type not in ("cpu", "cuda"):  # warp would take any other device for a CUDA one
+            raise ValueError(f"closest-point queries run on the CPU or CUDA, not on {vertices.device}: move the body "
+                             f"(and the points) with .to('cpu')")
         self.vertices = vertices
         self.faces = faces
         self.backend = backend
@@ -211,6 +214,9 @@ class BodyQuery:
         if not isinstance(x, torch.Tensor) or x.dim() != 2 or x.shape[1] != 3 or not x.is_floating_point():
             shape = tuple(x.shape) if hasattr(x, "shape") else type(x).__name__
             raise ValueError(f"query points must be a float (N, 3) torch tensor, got {shape}")
+        if x.dtype not in (torch.float32, torch.float64):  # the vertices are refused in half precision too
+            raise ValueError(f"query points must be float32 or float64, got {x.dtype}: in half precision closest "
+                             f"points are millimetres off (use .float())")
         if x.device != self.device:
             raise ValueError(f"query points are on {x.device} but the body is on {self.device}; move one of them")
         return x

@@ -208,15 +208,17 @@ def read_npz(path: str | os.PathLike, keys: Sequence[str], optional: Sequence[st
 
 
 def checked_array(name: str, array, shape: tuple[int | str, ...], dtype=np.float64) -> np.ndarray:
-    """`array` as `dtype`, refused unless it has `shape` (a str entry: any size, that name in
-    the message), holds numbers (integers for an integer dtype) and only finite ones."""
+    """A copy of `array` as `dtype` (a body keeps its own arrays: a caller reusing its buffer must
+    not move the body or change its topology hash), refused unless it has `shape` (a str entry:
+    any size, that name in the message), holds numbers (integers for an integer dtype) and only
+    finite ones."""
     array = np.asarray(array)
     if array.ndim != len(shape) or any(isinstance(n, int) and n != m for n, m in zip(shape, array.shape)):
         raise ValueError(f"{name} must have shape ({', '.join(map(str, shape))}), got {array.shape}")
     integer = np.issubdtype(dtype, np.integer)
     if not np.issubdtype(array.dtype, np.integer if integer else np.number):
         raise ValueError(f"{name} must hold {'integers' if integer else 'numbers'}, got dtype {array.dtype}")
-    array = array.astype(dtype, copy=False)
+    array = array.astype(dtype, copy=True)
     if not np.isfinite(array).all():
         raise ValueError(f"{name} has NaN or infinite values")
     return array

@@ -64,6 +64,17 @@ def test_bad_arrays_are_refused(change, message):
         MeshBody(**{**ARRAYS, **change})
 
 
+def test_the_body_keeps_its_own_arrays():
+    """A caller reusing its buffers moves neither the body nor its topology hash."""
+    vertices, faces, matrices = ARRAYS["vertices"].copy(), ARRAYS["faces"].astype(np.int64), ARRAYS["bone_matrices"].copy()
+    body = MeshBody(**{**ARRAYS, "vertices": vertices, "faces": faces, "bone_matrices": matrices})
+    rest, topology = body.rest().vertices.copy(), body.topology_hash()
+    vertices += 5.0
+    faces[:] = faces[:, ::-1].copy()
+    matrices[:, :3, 3] = 1.0
+    assert np.array_equal(body.rest().vertices, rest) and body.topology_hash() == topology
+
+
 def test_bad_arrays_in_a_file_name_it(tmp_path):
     np.savez(tmp_path / "body.npz", **{**ARRAYS, "bone_parts": np.array(["torso", "arm"])})
     with pytest.raises(ValueError, match=r"body.npz: bone_parts must give each of the 2 bones"):

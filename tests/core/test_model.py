@@ -130,6 +130,30 @@ def test_features_of_another_width_are_refused_by_the_decoder():
             decoder(torch.zeros(4, width), x_l, n)
 
 
+def test_a_decoder_takes_inputs_with_leading_dimensions_as_the_flat_rows():
+    decoder = sdf_decoder()
+    generator = torch.Generator().manual_seed(0)
+    features, x_l, n = (torch.randn(2, 5, width, generator=generator) for width in (32, 3, 3))
+    flat = decoder(features.reshape(10, 32), x_l.reshape(10, 3), n.reshape(10, 3))
+    assert torch.equal(decoder(features, x_l, n), flat.reshape(2, 5, 1))
+
+
+def test_numpy_codebooks_are_taken_and_a_batch_of_bodies_is_refused(avatar):
+    _, model = avatar
+    geometry, texture = model.geometry_codebook.detach().numpy(), model.texture_codebook.detach().numpy()
+    from_numpy = NeuralAvatar(model.body_vertices, model.faces, geometry, texture, model.sdf_decoder, model.rgb_decoder)
+    x = points_near(model.body_vertices, 200, seed=3)
+    assert torch.equal(from_numpy.sdf(x), model.sdf(x))
+    with pytest.raises(ValueError, match=r"body_vertices must be one posed body \(M, 3\), got \(1, \d+, 3\): pass one "
+                                         r"of the batch, e.g. posed\[0\]"):
+        NeuralAvatar(model.body_vertices[None], model.faces, geometry, texture, model.sdf_decoder, model.rgb_decoder)
+
+
+def test_a_nan_codebook_std_is_refused():
+    with pytest.raises(ValueError, match="codebook_std a finite number >= 0"):
+        DecoderConfig(codebook_std=float("nan"))
+
+
 def test_codebooks_of_another_dtype_are_refused(avatar):
     _, model = avatar
     with pytest.raises(ValueError, match=r"one dtype, got \['torch.float32', 'torch.float64'\]"):

@@ -275,6 +275,9 @@ def test_bad_input_is_refused(posed):
         query.local_coords(torch.zeros(4, 2, dtype=torch.float64))
     with pytest.raises(ValueError, match="non-finite"):
         query.closest_faces(torch.tensor([[float("nan"), 0.0, 0.0]]))
+    for half in (torch.float16, torch.bfloat16):  # millimetres off, as half-precision vertices (refused too)
+        with pytest.raises(ValueError, match=f"query points must be float32 or float64, got {half}"):
+            query.local_coords(vertices[:4].to(half))
     with pytest.raises(ValueError, match="more than 1e15 m from every face"):
         query.closest_faces(torch.tensor([[0.0, 0.0, 0.0], [0.0, 2e15, 0.0]]))
     with pytest.raises(ValueError, match="backend"):

@@ -1,9 +1,27 @@
-"""Checks of option values: their range (FitOptions, RefitOptions, ExtractOptions) and their
+"""Checks of option values: their type and range (FitOptions, RefitOptions, ExtractOptions), and their
 type as read from json (TrainConfig, DecoderConfig, registration parameters)."""
 from __future__ import annotations
 
+from numbers import Integral, Real
 from types import NoneType, UnionType
-from typing import get_args, get_origin
+from typing import get_args, get_origin, get_type_hints
+
+
+def refuse_wrong_types(options) -> None:
+    """A ValueError naming the options' fields declared int, float or bool that hold another
+    type: steps=3.0 would fail in range() only after the work before it, a string in the range
+    checks (call this first)."""
+    numbers = {int: Integral, float: Real, bool: bool}  # numpy's integers and floats count too
+    described = {int: "an integer", float: "a number", bool: "True or False"}
+
+    def fits(value, kind) -> bool:
+        return isinstance(value, numbers[kind]) and (kind is bool or not isinstance(value, bool))
+
+    kinds = get_type_hints(type(options))
+    wrong = [f"{name}={getattr(options, name)!r} (must be {described[kind]})" for name, kind in kinds.items()
+             if kind in numbers and not fits(getattr(options, name), kind)]
+    if wrong:
+        raise ValueError(f"{type(options).__name__}: {', '.join(wrong)}")
 
 
 def refuse_out_of_range(options, checks: dict[str, bool], rule: str) -> None:

@@ -221,12 +221,13 @@ def score_reposed(avatar, target_scan, target_body_vertices, extract, points: in
 
 
 def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolution_voxel: float | None = None,
-                     fit_options=None, smpl_d_steps: int = SMPL_D_STEPS, points: int = SURFACE_POINTS,
+                     fit_options=None, smpl_d_steps: int | None = SMPL_D_STEPS, points: int = SURFACE_POINTS,
                      repose: bool = True, log=print, report: Callable[[str], None] = lambda line: None
                      ) -> list[ScanResult]:
-    """Fit each scan's first frame with the model, compare with the baselines; with `repose`,
-    also repose the fitted avatar to the subject's second frame and score it there. `log` gets
-    each subject's metrics, `report` the progress of each subject's stages (minutes each)."""
+    """Fit each scan's first frame with the model, compare with the baselines (SMPL+D left out
+    with smpl_d_steps None); with `repose`, also repose the fitted avatar to the subject's second
+    frame and score it there. `log` gets each subject's metrics, `report` the progress of each
+    subject's stages (minutes each)."""
     from ..body import load_body
     from ..checkpoint import load_checkpoint
     from ..scan.layouts import open_dataset, unregistered_scans_error
@@ -264,8 +265,8 @@ def evaluate_dataset(data_dir, checkpoint_path, count: int | None = None, resolu
         scores = score_fit(avatar, body, scan, body_vertices, extract, points, smpl_d_steps, report, name)
         scores["ours"]["fit_seconds"] = fit_seconds
         results += [ScanResult(name, method, metrics) for method, metrics in scores.items()]
-        log(f"{name}: ours {_short(scores['ours'])} | bare {_short(scores['bare body'])} | "
-            f"SMPL+D {_short(scores['SMPL+D'])}")
+        log(f"{name}: " + " | ".join(f"{label} {_short(scores[method])}" for method, label in
+                                     (("ours", "ours"), ("bare body", "bare"), ("SMPL+D", "SMPL+D")) if method in scores))
         if repose and len(frames) > 1:
             target_scan, target_registered = frames[1].load()
             reposed = score_reposed(avatar, target_scan, target_registered.posed_vertices(body), extract, points,

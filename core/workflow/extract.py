@@ -22,7 +22,7 @@ from typing import Iterator
 import numpy as np
 import torch
 
-from ..checks import refuse_out_of_range
+from ..checks import refuse_out_of_range, refuse_wrong_types
 from ..defaults import EXTRACT_PADDING
 from ..paths import write_together
 from ..progress import Progress, Steps, relabelled
@@ -433,6 +433,7 @@ class ExtractOptions:
     seam_padding: int = 4  # texels grown around each chart
 
     def __post_init__(self):
+        refuse_wrong_types(self)
         # texture_size: the bake holds float RGB arrays of texture_size^2 texels, 0.8 GB each at 8192
         refuse_out_of_range(self, {"levels": 0 <= self.levels <= MAX_LEVELS, "padding": self.padding >= 0,
                                    "band": self.band > 0,

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..checks import refuse_out_of_range
+from ..checks import refuse_out_of_range, refuse_wrong_types
 from ..defaults import FIT_POINTS_PER_STEP, FIT_STEPS
 from ..model import FieldDecoder
 from ..progress import Progress, Steps, relabelled
@@ -49,6 +49,7 @@ class FitOptions:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        refuse_wrong_types(self)
         # patience 0 never stopped a fit: the plateau test's mean of no steps is NaN
         refuse_out_of_range(self, {"steps": self.steps >= 1, "points_per_step": self.points_per_step >= 1,
                                    "patience": self.patience >= 1, "min_steps": self.min_steps >= 0,
@@ -60,8 +61,9 @@ class FitOptions:
 
 @dataclass
 class FitSamples:
-    """Ground truth around a scan, engine frame: points (N, 3), sdf (N,), rgb (N, 3) in [0, 1],
-    normals (N, 3) unit (core.groundtruth.GroundTruth converts with `from_ground_truth`)."""
+    """Ground truth around a scan, engine frame: points (N, 3), sdf (N,), rgb (N, 3) in [0, 1]
+    (uint8 0..255, as GroundTruth stores it, is divided by 255), normals (N, 3) unit
+    (core.groundtruth.GroundTruth converts with `from_ground_truth`)."""
 
     points: torch.Tensor
     sdf: torch.Tensor
@@ -72,18 +74,22 @@ class FitSamples:
         n = len(self.points)
         shapes = {"points": (n, 3), "sdf": (n,), "rgb": (n, 3), "normals": (n, 3)}
         for name, shape in shapes.items():
-            value = torch.as_tensor(getattr(self, name)).float().cpu()  # where the fit runs (frozen_decoders)
+            value = torch.as_tensor(getattr(self, name))
+            scale = 255.0 if name == "rgb" and value.dtype == torch.uint8 else 1.0
+            value = value.float().cpu() / scale  # where the fit runs (frozen_decoders)
             if tuple(value.shape) != shape:
                 raise ValueError(f"FitSamples.{name} must have shape {shape}, got {tuple(value.shape)}")
             setattr(self, name, value)
         if n == 0:
             raise ValueError("FitSamples: no ground-truth points")
+        outside = ~((self.rgb >= 0) & (self.rgb <= 1)).all(dim=1)  # NaN too
+        if outside.any():  # 0..255 floats would be chased through the decoder's sigmoid
+            raise ValueError(f"FitSamples.rgb must be colours in [0, 1] (or uint8 0..255); {int(outside.sum())} of "
+                             f"{n} are not, e.g. {self.rgb[outside][0].tolist()}: divide 0..255 floats by 255")
 
     @classmethod
     def from_ground_truth(cls, truth) -> "FitSamples":
-        rgb = np.asarray(truth.rgb)
-        rgb = rgb.astype(np.float32) / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float32)
-        return cls(*(torch.from_numpy(np.array(a, np.float32)) for a in (truth.points, truth.sdf, rgb, truth.normals)))
+        return cls(*(torch.from_numpy(np.array(a)) for a in (truth.points, truth.sdf, truth.rgb, truth.normals)))
 
 
 def frozen_decoders(model, device: torch.device | str = "cpu") -> tuple[FieldDecoder, FieldDecoder]:

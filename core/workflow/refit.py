@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ..checks import refuse_out_of_range
+from ..checks import refuse_out_of_range, refuse_wrong_types
 from ..defaults import REFIT_STEPS
 from ..progress import Progress, Steps, run_steps
 from ..query import BodyQuery
@@ -144,6 +144,7 @@ class RefitOptions:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        refuse_wrong_types(self)
         refuse_out_of_range(self, {"steps": self.steps >= 1, "pixels_per_step": self.pixels_per_step >= 1,
                                    "patience": self.patience >= 1, "min_steps": self.min_steps >= 0,
                                    "tolerance": self.tolerance >= 0},
@@ -170,7 +171,8 @@ def refit_texture_steps(avatar, views: PaintViews, edited_images, only_changed: 
                         options: RefitOptions = RefitOptions()) -> Steps[torch.Tensor]:
     """Refit the avatar's texture codebook to painted views (module doc). edited_images
     (V, R, R, 3|4) float in [0, 1] or uint8, same layout as views.images. Returns the new
-    texture codebook (M, F) float32; the avatar is not modified."""
+    texture codebook (M, F) in the avatar's dtype (the refit itself runs in float32); the avatar
+    is not modified."""
     if views.fingerprint != avatar_fingerprint(avatar):
         raise ValueError("these views were rendered from a different avatar, pose or geometry: render the "
                          "views again (Render Paint Views; render_paint_views in scripts) and paint on those")
@@ -185,7 +187,7 @@ def refit_texture_steps(avatar, views: PaintViews, edited_images, only_changed: 
                          "Paint on a view first (Image Editor, Mode: Paint), or turn off 'Only painted areas' "
                          "(only_changed=False) to refit to the views as they are")
     device = avatar.body_vertices.device  # every tensor below lives with the avatar (CPU or GPU)
-    points = torch.from_numpy(views.points[views.mask]).to(device)
+    points = torch.from_numpy(np.asarray(views.points[views.mask], np.float32)).to(device)  # as the decoders
     targets = torch.from_numpy(edited[views.mask]).to(device)
     _, rgb_net = frozen_decoders(avatar, device)
     local = FixedLocal(BodyQuery(avatar.body_vertices.detach().float(), avatar.faces), points, jacobian=False)
@@ -216,14 +218,14 @@ def refit_texture_steps(avatar, views: PaintViews, edited_images, only_changed: 
                        {"rgb": history[-1], "pixels": float(len(rows_in_use)), "rows": float(len(free))})
         if done:
             break
-    result = texture.clone()
-    result[free] = variable.detach()
+    refitted = texture.index_put((free,), variable.detach())
     # How close the paint comes back (the decoder cannot reach every colour: saturated hues come
     # back duller), over the painted pixels, or every pixel when none was painted.
     checked = torch.nonzero(torch.from_numpy(changed[views.mask]).to(device))[:, 0] if changed.any() \
         else torch.arange(len(local), device=device)
     with torch.no_grad():
-        colour = rgb_net(local.blend(result, checked), local.uvd[checked], local.n[checked])
+        colour = rgb_net(local.blend(refitted, checked), local.uvd[checked], local.n[checked])
     yield Progress(step, options.steps, "paint matched",
                    {"paint_error": (colour - targets[checked]).abs().mean().item()})
-    return result
+    # in the avatar's dtype, the rows not refitted as they were (float64 ones too)
+    return avatar.texture_codebook.detach().index_put((free,), refitted[free].to(avatar.texture_codebook.dtype))

@@ -306,3 +306,16 @@ def test_table_records_the_command_given_to_main(synth_dir, tmp_path, capsys):
                   "SMPL+D baseline [1/5] ", "SMPL+D baseline [5/5] ", "extraction reposed to mesh-f00001 [0/"):
         assert any(line.startswith(f"0000/mesh-f00000: {stage}") for line in progress), (stage, progress)
     assert len(progress) < 40, progress
+
+
+def test_evaluating_without_the_smpl_d_baseline_leaves_it_out(synth_dir):
+    from core.workflow.evaluate import evaluate_dataset
+    from core.workflow.fit import FitOptions
+
+    model = Path(__file__).resolve().parents[2] / "models" / "default.safetensors"
+    lines = []
+    results = evaluate_dataset(synth_dir, model, count=1, resolution_voxel=0.05, fit_options=FitOptions(steps=2),
+                               smpl_d_steps=None, points=2000, repose=False, log=lines.append)
+    assert {r.method for r in results} == {"ours", "bare body"}
+    assert len(lines) == 1 and lines[0].startswith("0000/mesh-f00000: ours CD ") and " | bare CD " in lines[0]
+    assert "SMPL+D" not in lines[0]

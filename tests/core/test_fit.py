@@ -176,6 +176,28 @@ def test_fit_refuses_bad_codebooks(workflow_model, held_out, anny):
             FitOptions(**bad)
 
 
+def test_fit_samples_take_uint8_colours_and_refuse_0_to_255_floats():
+    points, sdf, normals = torch.zeros(4, 3), torch.zeros(4), torch.tensor([[0.0, 0.0, 1.0]] * 4)
+    rgb = torch.tensor([[0, 128, 255]] * 4, dtype=torch.uint8)  # as GroundTruth stores colours
+    assert torch.equal(FitSamples(points, sdf, rgb, normals).rgb, rgb.float() / 255)
+    with pytest.raises(ValueError, match=r"FitSamples.rgb must be colours in \[0, 1\] \(or uint8 0..255\); 4 of 4 "
+                                         r"are not, e.g. \[0.0, 128.0, 255.0\]: divide 0..255 floats by 255"):
+        FitSamples(points, sdf, rgb.float(), normals)
+
+
+def test_options_of_the_wrong_type_are_refused_before_any_work():
+    from core.workflow import ExtractOptions
+
+    for make, bad, kind in ((FitOptions, {"steps": 3.0}, "an integer"), (RefitOptions, {"steps": "3"}, "an integer"),
+                            (ExtractOptions, {"texture_size": 64.0}, "an integer"),
+                            (ExtractOptions, {"dense": 1}, "True or False"), (FitOptions, {"min_steps": True}, "an integer"),
+                            (FitOptions, {"lr_texture": "0.01"}, "a number")):
+        name, value = next(iter(bad.items()))
+        with pytest.raises(ValueError, match=rf"^{make.__name__}: {name}={value!r} \(must be {kind}\)$"):
+            make(**bad)
+    assert FitOptions(steps=np.int64(3), lr_geometry=1).steps == 3  # numpy integers and ints as floats pass
+
+
 @pytest.fixture(scope="module")
 def views(avatar):
     return render_paint_views(avatar, resolution=96)
@@ -214,6 +236,24 @@ def test_refit_changes_only_texture_rows_under_the_paint(avatar, views):
     assert abs(reported - (refitted.rgb(painted) - red).abs().mean().item()) < 1e-4
     x = avatar.body_vertices[::7] + 0.03 * torch.randn(len(avatar.body_vertices[::7]), 3)
     assert torch.equal(refitted.sdf(x), avatar.sdf(x))
+
+
+def test_a_float64_avatar_refits_as_in_float32_and_keeps_its_dtype_and_other_rows(avatar, views):
+    import copy
+    import dataclasses
+
+    edited = views.images.copy()
+    rows, cols = np.nonzero(views.mask[0])
+    r0, c0 = int(np.median(rows)), int(np.median(cols))
+    edited[0][r0 - 4:r0 + 4, c0 - 4:c0 + 4] = [0.0, 0.0, 1.0]
+    options = RefitOptions(steps=5, min_steps=5)
+    narrow = run_steps(refit_texture_steps(avatar, views, edited, options=options))
+    wide = copy.deepcopy(avatar).double()
+    wide_views = dataclasses.replace(views, points=views.points.astype(np.float64))  # e.g. rebuilt through numpy
+    texture = run_steps(refit_texture_steps(wide, wide_views, edited, options=options))
+    assert texture.dtype == torch.float64 and torch.equal(texture.float(), narrow)
+    kept = (narrow == avatar.texture_codebook.detach()).all(1)
+    assert 0 < (~kept).sum() < len(kept) and torch.equal(texture[kept], wide.texture_codebook.detach()[kept])
 
 
 def test_refit_cancel_and_refusals(avatar, views, adam_updates):

@@ -251,7 +251,7 @@ def fit_scan_steps(model, body, scan, body_vertices, init: tuple | None = None, 
     values["sampled"], so that the fit's fraction never goes back."""
     from ..groundtruth import DEFAULT_BUDGET, cached_ground_truth_steps
 
-    body_vertices = np.asarray(body_vertices, np.float64)
+    body_vertices = np.asarray(torch.as_tensor(body_vertices).detach().cpu(), np.float64)  # a CUDA avatar's too
     # By default training's budget, so scans already used for training hit the same cache entry.
     sampling = cached_ground_truth_steps(scan, body_vertices, body.faces, budget_bytes=budget_bytes or DEFAULT_BUDGET)
     truth = yield from relabelled(sampling, lambda p: Progress(0, options.steps, p.message, {"sampled": p.fraction}))

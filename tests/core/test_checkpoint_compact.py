@@ -34,6 +34,7 @@ def test_compact_round_trip(anny, tmp_path):
         metadata, tensors = handle.metadata(), {key: handle.get_tensor(key) for key in handle.keys()}
     scale = next(key for key in tensors if key.endswith("dictionary.geometry") and key != "dictionary.geometry")
     tensors[scale] = tensors[scale][:, :2].contiguous()
+    del metadata["digest"]  # written by another tool: without this engine's digest, so the scales are what fails
     save_file(tensors, str(small), metadata=metadata)
     with pytest.raises(CheckpointError, match="has incomplete or invalid metadata or tensors: RuntimeError"):
         load_checkpoint(small, anny)

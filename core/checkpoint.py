@@ -85,7 +85,7 @@ class Checkpoint:
         return cls(sdf.config, BodyIdentity.of(body), sdf.state_dict(), rgb.state_dict(), dictionary, **extra)
 
     def inconsistency(self) -> str | None:
-        """How the parts disagree (body identity, codebooks, config, subject bodies, PCA means,
+        """How the parts disagree (body identity, codebooks, config, subject bodies, PCA statistics,
         decoder weights) or what they hold that no model can (integers, NaN), else None. Save and load both ask, so no file is written that loading would refuse."""
         identity = self.body
         if (problem := identity.problem()) is not None:
@@ -109,9 +109,18 @@ class Checkpoint:
         if bodies is not None and tuple(bodies.shape) != (subjects, vertices, 3):
             return f"subject_vertices has shape {tuple(bodies.shape)}, expected ({subjects}, {vertices}, 3)"
         for kind in ("geometry", "texture"):
-            mean = self.pca.get(f"{kind}_mean")
+            names = ("mean", "basis", "std")
+            given = [name for name in names if f"{kind}_{name}" in self.pca]
+            if not given:
+                continue
+            mean, basis, std = (self.pca.get(f"{kind}_{name}") for name in names)
             if mean is not None and tuple(mean.shape) != (vertices, width):
                 return f"pca.{kind}_mean has shape {tuple(mean.shape)}, expected ({vertices}, {width})"
+            if len(given) < 3:  # sampling needs all three
+                return f"pca.{kind} has {', '.join(given)} but not {', '.join(n for n in names if n not in given)}"
+            if basis.dim() != 3 or tuple(basis.shape[1:]) != (vertices, width) or tuple(std.shape) != basis.shape[:1]:
+                return (f"pca.{kind}_basis has shape {tuple(basis.shape)} and pca.{kind}_std {tuple(std.shape)}, "
+                        f"expected (D, {vertices}, {width}) and (D,)")
         for name, make, state in (("sdf", sdf_decoder, self.sdf_state), ("rgb", rgb_decoder, self.rgb_state)):
             if (problem := _state_mismatch(state, make(self.config).state_dict())) is not None:
                 return f"the {name} decoder weights do not fit the decoder config ({problem})"

@@ -84,7 +84,12 @@ def torus_body():
      "instead of (16, 16))"),
     ({"rgb_state": {}}, "the rgb decoder weights do not fit the decoder config (no embedder.bands, layers.0.bias, "
      "layers.0.weight and 8 more)"),
-    ({"pca": {"geometry_mean": torch.full((80, 32), float("nan"))}}, "pca.geometry_mean hold NaN or infinite values"),
+    ({"pca": {"geometry_mean": torch.zeros(80, 32), "geometry_std": torch.ones(2)}},
+     "pca.geometry has mean, std but not basis"),
+    ({"pca": {"geometry_mean": torch.zeros(80, 32), "geometry_basis": torch.zeros(2, 80, 32), "geometry_std": torch.ones(3)}},
+     "pca.geometry_basis has shape (2, 80, 32) and pca.geometry_std (3,), expected (D, 80, 32) and (D,)"),
+    ({"dictionary": Dictionary(torch.zeros(2, 80, 32), torch.full((2, 80, 32), float("nan")))},
+     "dictionary.texture hold NaN or infinite values"),
 ])
 def test_parts_that_disagree_are_refused_before_saving_and_on_loading(tmp_path, monkeypatch, parts, problem):
     good = Checkpoint.from_decoders(torus_body(), sdf_decoder(), rgb_decoder(), Dictionary.random(2, 80))

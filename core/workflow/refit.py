@@ -9,7 +9,8 @@ bit-identical.
 
 only_changed=True refits locally: the free rows are the vertices of the body faces under changed
 pixels, and the loss covers every painted-view pixel that reaches a free row (unchanged pixels
-hold their rendered colour), so the paint does not bleed and all other rows stay bit-identical.
+hold their rendered colour, or the avatar's colour of now where its texture changed since the
+render), so the paint does not bleed and all other rows stay bit-identical.
 """
 from __future__ import annotations
 
@@ -31,8 +32,17 @@ from .fit import FixedLocal, _plateau, frozen_decoders, refuse_inference_mode
 
 def avatar_fingerprint(avatar) -> str:
     """Identifies the surface views were rendered from: body vertices and geometry codebook."""
+    return _fingerprint(avatar.body_vertices, avatar.geometry_codebook)
+
+
+def texture_fingerprint(avatar) -> str:
+    """Identifies the colours views were rendered with: the texture codebook."""
+    return _fingerprint(avatar.texture_codebook)
+
+
+def _fingerprint(*tensors: torch.Tensor) -> str:
     digest = hashlib.sha256()
-    for tensor in (avatar.body_vertices, avatar.geometry_codebook):
+    for tensor in tensors:
         digest.update(tensor.detach().cpu().float().contiguous().numpy().tobytes())
     return digest.hexdigest()[:20]
 
@@ -41,7 +51,8 @@ def avatar_fingerprint(avatar) -> str:
 class PaintViews:
     """Rendered views of an avatar. images (V, R, R, 3) float32 in [0, 1], row 0 at the top,
     0 off the surface; mask (V, R, R) bool, pixel hits the surface; points (V, R, R, 3) float32
-    the surface point under each hit pixel; cameras one per view; fingerprint of the avatar."""
+    the surface point under each hit pixel; cameras one per view; fingerprint of the avatar's
+    surface and texture_fingerprint of the colours in images ("": the avatar's of now)."""
 
     images: np.ndarray
     mask: np.ndarray
@@ -49,6 +60,7 @@ class PaintViews:
     cameras: list[Camera]
     fingerprint: str = ""
     timings: dict[str, float] = field(default_factory=dict)
+    texture_fingerprint: str = ""
 
     @property
     def resolution(self) -> int:
@@ -120,7 +132,8 @@ def render_paint_views_steps(avatar, cameras: list[Camera] | None = None, resolu
         masks.append(hit.numpy().reshape(size, size))
         points.append(where.reshape(size, size, 3))
     timings["total"] = time.perf_counter() - started
-    return PaintViews(np.stack(images), np.stack(masks), np.stack(points), list(cameras), avatar_fingerprint(avatar), timings)
+    return PaintViews(np.stack(images), np.stack(masks), np.stack(points), list(cameras), avatar_fingerprint(avatar), timings,
+                      texture_fingerprint(avatar))
 
 
 def render_paint_views(avatar, cameras: list[Camera] | None = None, resolution: int = 1024,
@@ -189,6 +202,14 @@ def refit_texture_steps(avatar, views: PaintViews, edited_images, only_changed: 
     device = avatar.body_vertices.device  # every tensor below lives with the avatar (CPU or GPU)
     points = torch.from_numpy(np.asarray(views.points[views.mask], np.float32)).to(device)  # as the decoders
     targets = torch.from_numpy(edited[views.mask]).to(device)
+    if only_changed and views.texture_fingerprint not in ("", texture_fingerprint(avatar)):
+        # The texture changed since the render (a refit, swap or sample): the unpainted pixels hold
+        # the avatar's colours of now, as in the Blender operator, or the refit would pull the
+        # rows it frees back toward the colours of the render.
+        yield Progress(0, options.steps, "colours of the views now")
+        with torch.no_grad():
+            now = avatar.rgb(points.to(avatar.body_vertices.dtype)).float()
+        targets = torch.where(torch.from_numpy(changed[views.mask]).to(device)[:, None], targets, now)
     _, rgb_net = frozen_decoders(avatar, device)
     local = FixedLocal(BodyQuery(avatar.body_vertices.detach().float(), avatar.faces), points, jacobian=False)
     texture = avatar.texture_codebook.detach().float().clone()

@@ -256,6 +256,30 @@ def test_a_float64_avatar_refits_as_in_float32_and_keeps_its_dtype_and_other_row
     assert 0 < (~kept).sum() < len(kept) and torch.equal(texture[kept], wide.texture_codebook.detach()[kept])
 
 
+def test_painting_views_rendered_before_a_texture_change_refits_as_on_views_rendered_after(avatar, views):
+    """The texture changed after the views were rendered (a swap, a sample, an earlier refit):
+    the unpainted pixels around the paint keep the colours of now, not those of the render."""
+    import copy
+
+    from .workflow_fixtures import perturbed
+
+    changed = copy.deepcopy(avatar)
+    with torch.no_grad():
+        changed.texture_codebook.copy_(perturbed(avatar.texture_codebook.detach(), seed=4))
+    fresh = render_paint_views(changed, resolution=96)
+    assert np.array_equal(fresh.points, views.points) and np.array_equal(fresh.mask, views.mask)  # same surface
+    assert np.abs(fresh.images - views.images)[views.mask].max() > 0.05  # other colours
+    rows, cols = np.nonzero(views.mask[1])
+    r0, c0 = int(np.median(rows)), int(np.median(cols))
+    results = []
+    for rendered in (views, fresh):
+        edited = rendered.images.copy()
+        edited[1, r0 - 5:r0 + 5, c0 - 5:c0 + 5] = [0.0, 1.0, 0.0]
+        results.append(run_steps(refit_texture_steps(changed, rendered, edited, options=RefitOptions(steps=8, min_steps=8))))
+    assert not torch.equal(results[1], changed.texture_codebook.detach())
+    torch.testing.assert_close(results[0], results[1], atol=2e-5, rtol=0)
+
+
 def test_refit_cancel_and_refusals(avatar, views, adam_updates):
     edited = views.images.copy()
     edited[views.mask] = 1.0 - edited[views.mask]

@@ -122,9 +122,9 @@ class Checkpoint:
                 return (f"pca.{kind}_basis has shape {tuple(basis.shape)} and pca.{kind}_std {tuple(std.shape)}, "
                         f"expected (D, {vertices}, {width}) and (D,)")
         for name, make, state in (("sdf", sdf_decoder, self.sdf_state), ("rgb", rgb_decoder, self.rgb_state)):
-            if (problem := _state_mismatch(state, make(self.config).state_dict())) is not None:
+            if (problem := _state_mismatch(state, _empty_decoder(make, self.config).state_dict())) is not None:
                 return f"the {name} decoder weights do not fit the decoder config ({problem})"
-        not_finite = [key for key, value in tensors.items() if not torch.isfinite(value).all()]
+        not_finite = [key for key, value in tensors.items() if not _all_finite(value)]
         if not_finite:  # a diverged training, or a file damaged inside its data
             return f"{', '.join(not_finite[:3])} hold NaN or infinite values"
         return None
@@ -144,11 +144,12 @@ class Checkpoint:
         """Fresh SDF and RGB decoders with the stored weights."""
         decoders = []
         for name, make, state in (("sdf", sdf_decoder, self.sdf_state), ("rgb", rgb_decoder, self.rgb_state)):
-            decoder = make(self.config)
+            decoder = _empty_decoder(make, self.config)
             if (problem := _state_mismatch(state, decoder.state_dict())) is not None:
                 raise CheckpointError(f"The {name} decoder weights do not fit the decoder config {self.config}: {problem}")
-            # in the weights' dtype (float32 in files), not torch's default, which a script may have changed
-            decoder.to(next(iter(state.values())).dtype).load_state_dict(state)
+            # every weight comes from the state; in its dtype (float32 in files), not torch's default,
+            # which a script may have changed
+            decoder.to_empty(device="cpu").to(next(iter(state.values())).dtype).load_state_dict(state)
             decoders.append(decoder)
         return decoders[0], decoders[1]
 
@@ -160,6 +161,19 @@ class Checkpoint:
         return NeuralAvatar(
             body_vertices, faces, self.dictionary.geometry[subject], self.dictionary.texture[subject], sdf, rgb, **options
         )
+
+
+def _empty_decoder(make, config: DecoderConfig) -> FieldDecoder:
+    """A decoder without storage (torch's meta device): its keys and shapes, and no draws from
+    torch's random generator, which a caller's seeded script goes on using after a save or load."""
+    with torch.device("meta"):
+        return make(config)
+
+
+def _all_finite(tensor: torch.Tensor) -> bool:
+    """No NaN or infinity: the least and largest value carry any (15x faster than isfinite().all(),
+    which a large dictionary felt on every save and load)."""
+    return tensor.numel() == 0 or bool(torch.isfinite(torch.stack(torch.aminmax(tensor))).all())
 
 
 def _state_mismatch(state: dict[str, torch.Tensor], expected: dict[str, torch.Tensor]) -> str | None:

@@ -102,14 +102,15 @@ def import_official(path: str | os.PathLike, body, subject_vertices: torch.Tenso
             f"{path} has codebooks for {dictionary.vertex_count} vertices (SMPL-X topology) but the body is "
             f"{BodyIdentity.of(body).describe()}; import it with the SMPL-X body (load_body('smplx'))"
         )
-    # The release samples avatars by PCA over its dictionary, as training here does; the file holds no
-    # statistics, so they are computed from its codebooks with the official dimensions.
-    pca = pca_entries(dictionary.geometry, dictionary.texture, OFFICIAL_PCA_DIMS, OFFICIAL_PCA_DIMS)
-    checkpoint = Checkpoint(config, BodyIdentity.of(body), states["sdf"], states["rgb"], dictionary, pca=pca,
+    checkpoint = Checkpoint(config, BodyIdentity.of(body), states["sdf"], states["rgb"], dictionary,
                             subject_vertices=subject_vertices)
     problem = checkpoint.inconsistency()  # e.g. the weights against the derived config, the subject meshes given
     if problem:
         raise CheckpointError(f"Cannot import {path}: {problem}")
+    # The release samples avatars by PCA over its dictionary, as training here does; the file holds no
+    # statistics, so they are computed from its codebooks with the official dimensions (after the
+    # checks: the SVD of NaN codebooks fails with a bare LinAlgError).
+    checkpoint.pca = pca_entries(dictionary.geometry, dictionary.texture, OFFICIAL_PCA_DIMS, OFFICIAL_PCA_DIMS)
     return checkpoint
 
 

@@ -75,14 +75,16 @@ class FitSamples:
         shapes = {"points": (n, 3), "sdf": (n,), "rgb": (n, 3), "normals": (n, 3)}
         for name, shape in shapes.items():
             value = torch.as_tensor(getattr(self, name))
-            scale = 255.0 if name == "rgb" and value.dtype == torch.uint8 else 1.0
-            value = value.float().cpu() / scale  # where the fit runs (frozen_decoders)
+            eight_bit = name == "rgb" and value.dtype == torch.uint8
+            value = value.float().cpu()  # where the fit runs (frozen_decoders)
+            if eight_bit:
+                value = value / 255.0
             if tuple(value.shape) != shape:
                 raise ValueError(f"FitSamples.{name} must have shape {shape}, got {tuple(value.shape)}")
             setattr(self, name, value)
         if n == 0:
             raise ValueError("FitSamples: no ground-truth points")
-        outside = ~((self.rgb >= 0) & (self.rgb <= 1)).all(dim=1)  # NaN too
+        outside = ~((self.rgb >= -1e-6) & (self.rgb <= 1 + 1e-6)).all(dim=1)  # NaN too; rounding as refit's images
         if outside.any():  # 0..255 floats would be chased through the decoder's sigmoid
             raise ValueError(f"FitSamples.rgb must be colours in [0, 1] (or uint8 0..255); {int(outside.sum())} of "
                              f"{n} are not, e.g. {self.rgb[outside][0].tolist()}: divide 0..255 floats by 255")

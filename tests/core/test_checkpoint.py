@@ -181,6 +181,18 @@ def test_corrupt_files_are_refused_clearly(tmp_path, anny_checkpoint):
         load_checkpoint(tmp_path / "v9.safetensors")
 
 
+def test_saving_and_loading_draw_nothing_from_torch_s_generator(tmp_path, anny_checkpoint):
+    """A seeded script goes on with the same random numbers after a save, load or decoders()."""
+    _, checkpoint = anny_checkpoint
+    torch.manual_seed(5)
+    expected = torch.rand(4)
+    torch.manual_seed(5)
+    loaded = load_checkpoint(save_checkpoint(tmp_path / "model.safetensors", checkpoint))
+    sdf, _ = loaded.decoders()
+    assert torch.equal(torch.rand(4), expected)
+    assert all(torch.equal(value, checkpoint.sdf_state[key]) for key, value in sdf.state_dict().items())
+
+
 def test_a_byte_damaged_inside_the_data_is_refused_by_the_digest(tmp_path, anny_checkpoint):
     from safetensors import safe_open
     from safetensors.torch import save_file
@@ -363,6 +375,12 @@ def test_official_import_reproduces_the_official_forward_pass(tmp_path):
     with pytest.raises(CheckpointError, match=r"Cannot import .*official.pth: subject_vertices has shape \(3, 10475, 3\), "
                                               r"expected \(2, 10475, 3\)"):
         import_official(tmp_path / "official.pth", body, subject_vertices=torch.zeros(3, 10475, 3))
+    broken = {"sdf": raw["sdf"], "rgb": dict(raw["rgb"])}
+    broken["rgb"]["dictionary.feature_codebooks"] = raw["rgb"]["dictionary.feature_codebooks"].clone()
+    broken["rgb"]["dictionary.feature_codebooks"][1, 7, 3] = float("nan")
+    torch.save(broken, tmp_path / "nan.pth")  # named before its PCA is computed (an SVD of NaN fails)
+    with pytest.raises(CheckpointError, match=r"Cannot import .*nan.pth: dictionary.texture hold NaN or infinite"):
+        import_official(tmp_path / "nan.pth", body)
     (tmp_path / "cut.pth").write_bytes((tmp_path / "official.pth").read_bytes()[:5000])
     with pytest.raises(CheckpointError, match="truncated or corrupt"):
         import_official(tmp_path / "cut.pth", body)

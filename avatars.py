@@ -105,6 +105,9 @@ def _in_object_mode(obj):
     """Object Mode during the block, left from obj's mode (for all objects in it at once), then
     that mode again for the same objects, with the selection and active object from before."""
     layer = bpy.context.view_layer
+    if layer.objects.get(obj.name) != obj:  # mode_set would fail with Blender's own error
+        raise UserError(f"'{obj.name}' is in {obj.mode.replace('_', ' ').title()} Mode in another scene or view "
+                        f"layer: switch back to it (or leave that mode there), then run this again")
     previous, mode = layer.objects.active, obj.mode
     in_mode = [o for o in layer.objects if o.mode == mode]
     selected = [o for o in layer.objects if o.select_get()]
@@ -151,6 +154,29 @@ def active(context, changes: bool = True) -> Avatar:
     if avatar is None:
         raise UserError("No active avatar: select an avatar's armature, body or surface (or add one with "
                         "Humans > New Avatar)")
+    return _usable(avatar, changes)
+
+
+def job_key(avatar: Avatar) -> tuple[str, str | None]:
+    """What a long job re-finds its avatar by when it ends (`refind`): the armature's name and the
+    library it is linked from (a local avatar may have a linked namesake)."""
+    library = avatar.armature.library
+    return avatar.armature.name, library.filepath if library is not None else None
+
+
+def refind(key: tuple[str, str | None], changes: bool = True) -> Avatar:
+    """The avatar of `job_key` when a job ends (Python references to Blender objects do not
+    survive undo steps taken meanwhile), checked again as `active` checks it: a copy, a linked
+    duplicate or a library override made while the job ran is refused too."""
+    avatar = avatar_of(bpy.data.objects.get(key))
+    if avatar is None:
+        raise UserError(f"The avatar '{key[0]}' was deleted or renamed while the job ran: nothing was changed")
+    return _usable(avatar, changes)
+
+
+def _usable(avatar: Avatar, changes: bool) -> Avatar:
+    """`avatar`, refused where it has two bodies or surfaces, or (`changes`) shares its mesh or is
+    linked data."""
     for role in ("BODY", "SURFACE"):
         same = [child.name for child in avatar.armature.children if child.editable_humans.role == role]
         if len(same) > 1:
@@ -212,11 +238,3 @@ def create(context, body_model, shape: dict, name: str = "Human", keep_mode: boo
         context.view_layer.objects.active = armature
     return Avatar(armature, body, None)
 
-
-def by_name(armature_name: str) -> Avatar:
-    """The avatar whose armature has this name (long jobs re-find theirs when they finish:
-    Python references to Blender objects do not survive undo steps taken meanwhile)."""
-    avatar = avatar_of(bpy.data.objects.get(armature_name))
-    if avatar is None:
-        raise UserError(f"The avatar '{armature_name}' was deleted or renamed while the job ran: nothing was changed")
-    return avatar

@@ -3,6 +3,7 @@ atlas, baked texture) as the avatar's surface mesh, skinned with the body's weig
 follows the armature at once (a live preview until the next extraction)."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import bpy
@@ -35,7 +36,8 @@ class EDITABLE_HUMANS_OT_extract(ExtractSettings, LongJobOperator):
         options = ExtractOptions(voxel_size=self.voxel_size or (None if final else PREVIEW_VOXEL), atlas=final,
                                  texture_size=self.texture_size, padding=self.padding,
                                  **({"atlas_faces": self.atlas_faces} if self.atlas_faces else {}))
-        name = avatar.armature.name
+        key = avatars.job_key(avatar)
+        name = key[0]
 
         def steps():
             mesh = yield from extract_steps(neural, options)
@@ -45,7 +47,7 @@ class EDITABLE_HUMANS_OT_extract(ExtractSettings, LongJobOperator):
 
         def apply(context, result):
             mesh, skin = result
-            avatar = avatars.by_name(name)
+            avatar = avatars.refind(key)
             data = blender_data.new_mesh(f"{name} Surface", skin.rest_vertices, mesh.faces, mesh.uv,
                                          None if mesh.has_texture else mesh.vertex_colors)
             image = blender_data.image_from_array(f"{name} Texture", mesh.texture) if mesh.has_texture else None
@@ -54,7 +56,8 @@ class EDITABLE_HUMANS_OT_extract(ExtractSettings, LongJobOperator):
             if surface is None:
                 data.materials.append(material)
                 surface = bpy.data.objects.new(f"{name} Surface", data)
-                context.collection.objects.link(surface)
+                # beside its avatar: the active collection, or the scene, may have changed while the job ran
+                avatar.armature.users_collection[0].objects.link(surface)
                 surface.editable_humans.role = "SURFACE"
                 surface.editable_humans.body_kind = body.kind
             # The surface's mesh, vertex groups and modifier cannot change in Edit Mode (the user
@@ -136,6 +139,14 @@ class EDITABLE_HUMANS_OT_export_surface(HardenedOperator, ExportHelper):
         if not surface.visible_get():
             raise UserError(f"'{surface.name}' is hidden: show it (Outliner eye and monitor icons) to export it")
         path = Path(bpy.path.abspath(self.filepath)).with_suffix(self.extension())
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise UserError(f"Cannot export to {path}: its folder cannot be made ({error.strerror or error}): pick "
+                            f"another folder") from error
+        if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+            raise UserError(f"Cannot export to {path}: the folder or the file is not writable here: pick another "
+                            f"folder or file name")
         layer = context.view_layer
         # The exporters work on Object Mode data (body or surface may be in Edit Mode).
         with avatars.out_of_edit_mode(avatar.body), avatars.out_of_edit_mode(surface):
@@ -150,6 +161,10 @@ class EDITABLE_HUMANS_OT_export_surface(HardenedOperator, ExportHelper):
                                               export_apply=True, export_skins=False)
                 else:
                     export_obj(surface, path)
+            except (RuntimeError, OSError) as error:  # the exporters' errors carry their whole traceback
+                lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+                raise UserError(f"Could not write {path} ({lines[-1] if lines else type(error).__name__}): check "
+                                f"that there is room and the file is not open elsewhere") from error
             finally:
                 surface.select_set(False)
                 for obj in selected:

@@ -180,7 +180,11 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
             # The scan's mesh first: made from the file's data, it is what can still fail, before anything changed.
             scan_mesh = blender_data.new_mesh(f"{path.stem} Scan", scan.vertices, scan.faces, scan.face_uvs,
                                               None if scan.has_texture else scan.vertex_colors)
-            self.save_registration(body, new)
+            try:
+                self.save_registration(body, new)
+            except Exception:
+                bpy.data.meshes.remove(scan_mesh)  # nothing left behind
+                raise
             avatar = avatars.create(context, body, shape, path.stem, keep_mode=True)
             if pose is not None:
                 blender_data.set_bone_poses(avatar.armature, body.bone_names, *pose)
@@ -192,7 +196,7 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
             reference = bpy.data.objects.new(f"{path.stem} Scan", scan_mesh)
             image = blender_data.image_from_array(f"{path.stem} Scan", scan.texture) if scan.has_texture else None
             reference.data.materials.append(blender_data.surface_material(f"{path.stem} Scan", image))
-            context.collection.objects.link(reference)
+            avatar.armature.users_collection[0].objects.link(reference)  # beside its avatar
             reference.parent = avatar.armature
             reference.editable_humans.role = "SCAN"
             reference.hide_render = True
@@ -224,11 +228,11 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
         own_scan = avatar.armature.editable_humans.scan_path
         other_scan = not own_scan or Path(bpy.path.abspath(own_scan)).resolve() != path.resolve()
         steps = self.fit_job(model, body, path, init)
-        name = avatar.armature.name
+        key = avatars.job_key(avatar)
 
         def apply(context, result):
             (geometry, texture), _, _, new = result
-            avatar = avatars.by_name(name)  # refused before the registration is saved
+            avatar = avatars.refind(key)  # refused before the registration is saved
             with avatars.out_of_edit_mode(avatar.body):  # vertices deleted while the job ran: refused here too
                 avatar.check_topology(body)
             self.save_registration(body, new)

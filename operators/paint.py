@@ -155,7 +155,8 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
             cameras = [Camera(torch.tensor(origin, dtype=torch.float32), torch.tensor(rotation, dtype=torch.float32),
                               focal, self.resolution)]
             names = (camera.name,)
-        name = avatar.armature.name
+        key = avatars.job_key(avatar)
+        name = key[0]
 
         def refuse_unrefitted_paint(avatar) -> None:
             """A render replaces the views of the same names; paint not refitted yet is not thrown
@@ -182,7 +183,7 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
         refuse_unrefitted_paint(avatar)
 
         def apply(context, views):
-            avatar = avatars.by_name(name)
+            avatar = avatars.refind(key, changes=False)
             refuse_unrefitted_paint(avatar)
             empty = [label for label, mask in zip(names, views.mask) if not mask.any()]
             if empty:
@@ -276,7 +277,8 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
         mask = points[..., 3] > 0.5
         cameras = [Camera(torch.tensor(i[CAMERA][:3]), torch.tensor(i[CAMERA][3:12]).reshape(3, 3), i[CAMERA][12],
                           i.size[0]) for i in batch]
-        options, only_changed, name = RefitOptions(steps=self.steps), self.only_changed, avatar.armature.name
+        options, only_changed, key = RefitOptions(steps=self.steps), self.only_changed, avatars.job_key(avatar)
+        name = key[0]
 
         def steps():
             yield Progress(0, options.steps, "colours of the rendered views")
@@ -300,7 +302,7 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
         def apply(context, result):
             texture, error = result
             texture = texture.cpu().numpy()
-            avatar = avatars.by_name(name)
+            avatar = avatars.refind(key)
             avatar.write(body_model, model, texture=texture)  # vertices deleted or sorted while the job ran: refused
             for image_name, view in used.items():  # the paint refitted: kept in the .blend, no longer new
                 image = bpy.data.images.get(image_name)

@@ -50,6 +50,12 @@ class EDITABLE_HUMANS_OT_swap(HardenedOperator):
             vertices = blender_data.vertex_group_members(target.body, self.vertex_group)
             where = f"vertex group '{self.vertex_group}'"
         else:
+            # Outside Edit Mode the mesh keeps the selection of whenever it was last edited (a new
+            # body's is all of it), which the user does not see: one click would swap the whole avatar.
+            if target.body.mode != "EDIT":
+                raise UserError(f"No vertex group given and '{target.body.name}' is not in Edit Mode: select the "
+                                f"body vertices to swap in Edit Mode (Tab on '{target.body.name}'), or pick a Group "
+                                f"(Humans > Edit)")
             vertices = blender_data.selected_vertices(target.body)
             where = "the selected vertices"
         if not len(vertices):

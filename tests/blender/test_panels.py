@@ -130,7 +130,7 @@ def test_body_in_edit_mode_panel_and_a_job_result(avatar, installed):
     assert any("features stored" in label for label in drawn["labels"])
     geometry = np.random.default_rng(0).normal(size=(len(target.body.data.vertices), 32)).astype(np.float32)
     body_model, model = importlib.import_module(f"{installed.__name__}.engine").load()
-    avatars.by_name(avatar.name).write(body_model, model, geometry=geometry)
+    target.write(body_model, model, geometry=geometry)
     assert target.body.mode == "EDIT"
     bpy.ops.object.mode_set(mode="OBJECT")
     np.testing.assert_array_equal(blender_data.read_codebook(target.body, "geometry"), geometry)

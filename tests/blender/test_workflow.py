@@ -251,7 +251,7 @@ def test_fit_is_one_undo_step(ops, installed, scan_path, capfd):
     assert "keeps its own shape" not in capfd.readouterr().out
 
 
-def test_swap_on_a_vertex_group_changes_only_its_rows(ops, installed):
+def test_swap_on_a_vertex_group_changes_only_its_rows(ops, installed, monkeypatch):
     import bpy
 
     source = new_avatar(ops, source="DICTIONARY", subject=1)
@@ -267,6 +267,10 @@ def test_swap_on_a_vertex_group_changes_only_its_rows(ops, installed):
     np.testing.assert_array_equal(after[0][~inside], before[0][~inside])
     np.testing.assert_array_equal(after[1], before[1])  # texture off
 
+    # No group and the body not in Edit Mode: its mesh keeps a selection the user does not see
+    # (a new avatar's is the whole body), so the swap is refused.
+    user_error(monkeypatch, ops.swap, f"No vertex group given and '{body.name}' is not in Edit Mode", source=source.name)
+    np.testing.assert_array_equal(codebooks(installed, target)[1], after[1])
     # Edit Mode selection: two vertices, geometry and texture.
     bpy.context.view_layer.objects.active = body
     bpy.ops.object.mode_set(mode="EDIT")
@@ -701,7 +705,7 @@ def test_paint_made_while_views_render_is_not_thrown_away(ops, installed, monkey
                                [(1.0, 0.0, 0.0)] * int(block.sum()), atol=1e-6)
 
 
-def test_extraction_follows_the_pose_and_the_surface_follows_the_armature(ops, installed, tmp_path):
+def test_extraction_follows_the_pose_and_the_surface_follows_the_armature(ops, installed, tmp_path, monkeypatch):
     import bpy
 
     armature = new_avatar(ops, source="DICTIONARY", subject=0)
@@ -752,6 +756,13 @@ def test_extraction_follows_the_pose_and_the_surface_follows_the_armature(ops, i
     assert ops.export_surface(filepath=str(tmp_path / "a.glb"), file_format="GLB") == {"FINISHED"}
     assert ops.export_surface(filepath=str(tmp_path / "a.glb"), file_format="OBJ") == {"FINISHED"}  # -> a.obj
     assert all(obj.select_get() for obj in layer.objects) and layer.objects.active == armature
+    # A folder that cannot be made, one nobody may write to: one line that names the path, no exporter traceback.
+    monkeypatch.setenv("EDITABLE_HUMANS_RAISE_ERRORS", "0")
+    for target in ("/proc/editable_humans/a.glb", "/proc/a.glb", "/proc/a.obj"):
+        with pytest.raises(RuntimeError, match=rf"(Cannot export to|Could not write) {re.escape(target)}") as error:
+            ops.export_surface(filepath=target, file_format=target[-3:].upper())
+        assert "Traceback" not in str(error.value)
+    monkeypatch.setenv("EDITABLE_HUMANS_RAISE_ERRORS", "1")
     triangles = sum(len(p.vertices) - 2 for p in surface.data.polygons)
     posed = np.array([armature.matrix_world @ Vector(v) for v in follows])  # world space, as shown
     for name in ("a.glb", "a.obj"):  # both Y up; both as posed on screen, not the stored rest pose
@@ -879,6 +890,55 @@ def until_ended(operator, message="did not end"):
         assert time.monotonic() < deadline, f"{operator.bl_label} {message}"
         time.sleep(0.05)
     return outcome
+
+
+def test_a_job_ends_on_its_avatar_as_it_is_then(ops, installed, scan_path, monkeypatch):
+    """What changed while a job ran counts when it ends: a linked duplicate of the body (Alt+D)
+    makes the fit refuse to write (it would change both avatars), as it would at the start; a
+    surface extracted while another collection became active goes beside its avatar."""
+    import bpy
+
+    long_job = installed.operators.long_job
+    started = []
+
+    def start_interactively(self, context):
+        started.append(self)
+        return self.start_modal(context)
+
+    monkeypatch.setattr(long_job.LongJobOperator, "run", start_interactively)
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    body = parts(installed, armature).body
+    before = codebooks(installed, armature)
+    assert ops.fit(filepath=str(scan_path), **FAST_FIT) == {"RUNNING_MODAL"}
+    twin = bpy.data.objects.new("Twin Body", body.data)  # the mesh shared, as Alt+D's copy shares it
+    bpy.context.collection.objects.link(twin)
+    with pytest.raises(Exception, match=f"'{body.name}' shares its mesh with 1 other object"):
+        until_ended(started[-1])
+    assert all(np.array_equal(a, b) for a, b in zip(codebooks(installed, armature), before))
+    bpy.data.objects.remove(twin)
+
+    other = bpy.data.collections.new("Elsewhere")
+    bpy.context.scene.collection.children.link(other)
+    assert ops.extract(**COARSE) == {"RUNNING_MODAL"}
+    bpy.context.view_layer.active_layer_collection = bpy.context.view_layer.layer_collection.children["Elsewhere"]
+    assert until_ended(started[-1]) == {"FINISHED"}
+    surface = parts(installed, armature).surface
+    assert list(surface.users_collection) == list(armature.users_collection) and not other.objects
+
+    # The body left in Edit Mode in its scene while the window shows another: a refusal that says so.
+    scene = bpy.context.window.scene
+    assert ops.fit(filepath=str(scan_path), **FAST_FIT) == {"RUNNING_MODAL"}
+    layer = bpy.context.view_layer
+    layer.objects.active = body
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.context.window.scene = bpy.data.scenes.new("Other Scene")
+    try:
+        with pytest.raises(Exception, match=f"'{body.name}' is in Edit Mode in another scene or view layer: switch back"):
+            until_ended(started[-1])
+    finally:
+        bpy.context.window.scene = scene
+    bpy.ops.object.mode_set(mode="OBJECT")
+    assert all(np.array_equal(a, b) for a, b in zip(codebooks(installed, armature), before))
 
 
 def test_cancel_leaves_everything_as_it_was(ops, installed, scan_path, monkeypatch):

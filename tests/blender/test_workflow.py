@@ -1106,6 +1106,11 @@ def test_copies_reordered_bodies_and_linked_avatars_are_refused(ops, installed, 
     assert linked.library is not None and linked != local
     bpy.context.view_layer.objects.active = linked
     user_error(monkeypatch, ops.sample, "is linked from .*library.blend", texture=True)
+    # Its views (a read) are its own, not those of the local avatar of its name.
+    paint, images = installed.operators.paint, set(bpy.data.images)
+    assert ops.render_views(resolution=32) == {"FINISHED"}
+    views = [image for image in set(bpy.data.images) - images if paint.FINGERPRINT in image]
+    assert len(views) == 4 and all(image[paint.BODY].library is not None for image in views)
     # A save takes the linked Swap source for what it is, not for a deleted avatar.
     source = linked.editable_humans.swap_source
     assert source is not None and source.library is not None and not source.users_collection

@@ -989,6 +989,14 @@ def test_cancel_leaves_everything_as_it_was(ops, installed, scan_path, monkeypat
         assert job.done and job.cancelled and job.result is None and job.error is None
         assert applied == []
         assert_unchanged(installed, before)
+    # Esc after the last step, before a timer event applies the result: nothing is applied either.
+    esc_pressed.set()  # the job runs through
+    assert ops.extract(**COARSE) == {"RUNNING_MODAL"}
+    job = long_job.ACTIVE_JOB
+    assert job.wait(120) and job.result is not None
+    assert started[-1].modal(bpy.context, Event("ESC", "PRESS")) == {"RUNNING_MODAL"}
+    assert until_ended(started[-1]) == {"CANCELLED"} and applied == []
+    assert_unchanged(installed, before)
     # Blender itself ends the modal handler (a file opened or a new one): cancel() stops the job.
     esc_pressed.clear()
     assert ops.extract(**COARSE) == {"RUNNING_MODAL"}

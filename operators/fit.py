@@ -159,6 +159,8 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
         from .. import avatars, blender_data, engine
         from ..core.synth.poses import axis_angle_to_rotations
 
+        if not self.filepath:  # Path("") would be the working folder, "not found" a riddle
+            raise UserError("No scan file chosen: pick an OBJ, PLY, GLB or glTF scan to import and fit")
         body, model = engine.load()
         path = Path(bpy.path.abspath(self.filepath))
 

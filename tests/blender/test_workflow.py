@@ -1191,6 +1191,7 @@ def test_bad_scans_and_checkpoints_are_refused(ops, installed, scan_path, checkp
         lines.append(line)
     smpl.write_text("\n".join(lines) + "\n")
     user_error(monkeypatch, ops.import_scan, "is not registered to it", filepath=str(far / scan_path.name))
+    user_error(monkeypatch, ops.import_scan, "No scan file chosen: pick an OBJ, PLY, GLB or glTF scan", filepath="")
     # A pose for a bone the body lacks: refused before the fit (no half-made avatar after it).
     odd = tmp_path / "odd" / "0000"
     shutil.copytree(scan_path.parent, odd)

@@ -390,7 +390,13 @@ def test_swap_refuses_bad_input(ops, installed, monkeypatch):
     user_error(monkeypatch, ops.swap, "source is the active avatar", source=target.name)
     body = parts(installed, target).body
     body.data.vertices.foreach_set("select", np.zeros(13718, bool))
+    user_error(monkeypatch, ops.swap, f"'{body.name}' is not in Edit Mode", source=source.name)
+    bpy.context.view_layer.objects.active = body
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="DESELECT")
     user_error(monkeypatch, ops.swap, "No vertices to swap", source=source.name)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    bpy.context.view_layer.objects.active = target
     user_error(monkeypatch, ops.swap, r"no vertex group 'nope': pick one in Humans > Edit > Group \(regions: region_",
                source=source.name, vertex_group="nope")
     assert_unchanged(installed, before)

@@ -105,7 +105,7 @@ def _in_object_mode(obj):
     """Object Mode during the block, left from obj's mode (for all objects in it at once), then
     that mode again for the same objects, with the selection and active object from before."""
     layer = bpy.context.view_layer
-    if layer.objects.get(obj.name) != obj:  # mode_set would fail with Blender's own error
+    if not any(other == obj for other in layer.objects):  # mode_set would fail with Blender's own error
         raise UserError(f"'{obj.name}' is in {obj.mode.replace('_', ' ').title()} Mode in another scene or view "
                         f"layer: switch back to it (or leave that mode there), then run this again")
     previous, mode = layer.objects.active, obj.mode

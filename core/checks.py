@@ -11,15 +11,9 @@ def refuse_wrong_types(options) -> None:
     """A ValueError naming the options' fields declared int, float or bool that hold another
     type: steps=3.0 would fail in range() only after the work before it, a string in the range
     checks (call this first)."""
-    numbers = {int: Integral, float: Real, bool: bool}  # numpy's integers and floats count too
-    described = {int: "an integer", float: "a number", bool: "True or False"}
-
-    def fits(value, kind) -> bool:
-        return isinstance(value, numbers[kind]) and (kind is bool or not isinstance(value, bool))
-
     kinds = get_type_hints(type(options))
-    wrong = [f"{name}={getattr(options, name)!r} (must be {described[kind]})" for name, kind in kinds.items()
-             if kind in numbers and not fits(getattr(options, name), kind)]
+    wrong = [f"{name}={getattr(options, name)!r} (must be {describe_type(kind)})" for name, kind in kinds.items()
+             if kind in (int, float, bool) and not fits_type(getattr(options, name), kind)]
     if wrong:
         raise ValueError(f"{type(options).__name__}: {', '.join(wrong)}")
 
@@ -32,8 +26,8 @@ def refuse_out_of_range(options, checks: dict[str, bool], rule: str) -> None:
 
 
 def fits_type(value, kind) -> bool:
-    """Whether `value` is of the annotated type `kind`; JSON's integers count as floats, its
-    booleans as neither (True would pass as an int)."""
+    """Whether `value` is of the annotated type `kind`; integers count as floats, booleans as
+    neither (True would pass as an int), numpy's integers and floats as Python's."""
     if get_origin(kind) is UnionType:
         return any(fits_type(value, option) for option in get_args(kind))
     if get_origin(kind) is tuple:
@@ -41,7 +35,7 @@ def fits_type(value, kind) -> bool:
         return isinstance(value, tuple) and len(value) == len(options) and all(map(fits_type, value, options))
     if isinstance(value, bool):
         return kind is bool
-    return isinstance(value, (int, float)) if kind is float else isinstance(value, kind)
+    return isinstance(value, {float: Real, int: Integral}.get(kind, kind))
 
 
 def describe_type(kind) -> str:
@@ -49,4 +43,4 @@ def describe_type(kind) -> str:
         return " or ".join(describe_type(option) for option in get_args(kind))
     if get_origin(kind) is tuple:
         return f"a list of {len(get_args(kind))} numbers"
-    return {int: "an integer", float: "a number", str: "a string", NoneType: "null"}[kind]
+    return {int: "an integer", float: "a number", bool: "a boolean", str: "a string", NoneType: "null"}[kind]

@@ -74,17 +74,13 @@ class FitSamples:
         n = len(self.points)
         shapes = {"points": (n, 3), "sdf": (n,), "rgb": (n, 3), "normals": (n, 3)}
         for name, shape in shapes.items():
-            value = torch.as_tensor(getattr(self, name))
-            eight_bit = name == "rgb" and value.dtype == torch.uint8
-            value = value.float().cpu()  # where the fit runs (frozen_decoders)
-            if eight_bit:
-                value = value / 255.0
+            value = torch.as_tensor(getattr(self, name)).cpu()  # where the fit runs (frozen_decoders)
             if tuple(value.shape) != shape:
                 raise ValueError(f"FitSamples.{name} must have shape {shape}, got {tuple(value.shape)}")
-            setattr(self, name, value)
+            setattr(self, name, value if name == "rgb" else value.float())
         if n == 0:
             raise ValueError("FitSamples: no ground-truth points")
-        outside = ~((self.rgb >= -1e-6) & (self.rgb <= 1 + 1e-6)).all(dim=1)  # NaN too; rounding as refit's images
+        self.rgb, outside = unit_colours(self.rgb)
         if outside.any():  # 0..255 floats would be chased through the decoder's sigmoid
             raise ValueError(f"FitSamples.rgb must be colours in [0, 1] (or uint8 0..255); {int(outside.sum())} of "
                              f"{n} are not, e.g. {self.rgb[outside][0].tolist()}: divide 0..255 floats by 255")
@@ -92,6 +88,16 @@ class FitSamples:
     @classmethod
     def from_ground_truth(cls, truth) -> "FitSamples":
         return cls(*(torch.from_numpy(np.array(a)) for a in (truth.points, truth.sdf, truth.rgb, truth.normals)))
+
+
+def unit_colours(colours: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(float32 colours (..., 3) in [0, 1], whether each lies outside): uint8 is divided by 255;
+    floats may round 1e-6 past either end; NaN is outside. The ground truth's and the painted
+    images' colours."""
+    if colours.dtype == torch.uint8:
+        return colours.float() / 255.0, torch.zeros(colours.shape[:-1], dtype=torch.bool)
+    colours = colours.float()
+    return colours, ~((colours >= -1e-6) & (colours <= 1 + 1e-6)).all(dim=-1)
 
 
 def frozen_decoders(model, device: torch.device | str = "cpu") -> tuple[FieldDecoder, FieldDecoder]:

@@ -27,7 +27,7 @@ from ..progress import Progress, Steps, run_steps
 from ..query import BodyQuery
 from ..train.render import Camera, raycast, ring_cameras
 from .extract import avatar_sdf, largest_component, make_grid, marching_cubes, narrow_band_sdf
-from .fit import FixedLocal, _plateau, frozen_decoders, refuse_inference_mode
+from .fit import FixedLocal, _plateau, frozen_decoders, refuse_inference_mode, unit_colours
 
 
 def avatar_fingerprint(avatar) -> str:
@@ -171,13 +171,10 @@ def _edited(views: PaintViews, edited_images) -> np.ndarray:
     if edited.ndim != 4 or edited.shape[:3] != views.images.shape[:3] or edited.shape[3] not in (3, 4):
         raise ValueError(f"edited images must be {views.images.shape[:3]} x 3 (or 4) channels like the rendered "
                          f"views, got {edited.shape}: paint on the images render_paint_views made")
-    edited = edited[..., :3]
-    if edited.dtype == np.uint8:
-        edited = edited.astype(np.float32) / 255.0
-    edited = edited.astype(np.float32)
-    if not np.isfinite(edited).all() or edited.min() < -1e-6 or edited.max() > 1 + 1e-6:
+    edited, outside = unit_colours(torch.from_numpy(np.array(edited[..., :3])))  # a copy: never the caller's buffer
+    if outside.any():
         raise ValueError("edited images must hold colours in [0, 1] (float) or 0..255 (uint8)")
-    return edited
+    return edited.numpy()
 
 
 def refit_texture_steps(avatar, views: PaintViews, edited_images, only_changed: bool = True,

@@ -190,7 +190,7 @@ def test_options_of_the_wrong_type_are_refused_before_any_work():
 
     for make, bad, kind in ((FitOptions, {"steps": 3.0}, "an integer"), (RefitOptions, {"steps": "3"}, "an integer"),
                             (ExtractOptions, {"texture_size": 64.0}, "an integer"),
-                            (ExtractOptions, {"dense": 1}, "True or False"), (FitOptions, {"min_steps": True}, "an integer"),
+                            (ExtractOptions, {"dense": 1}, "a boolean"), (FitOptions, {"min_steps": True}, "an integer"),
                             (FitOptions, {"lr_texture": "0.01"}, "a number")):
         name, value = next(iter(bad.items()))
         with pytest.raises(ValueError, match=rf"^{make.__name__}: {name}={value!r} \(must be {kind}\)$"):

@@ -86,7 +86,8 @@ class Checkpoint:
 
     def inconsistency(self) -> str | None:
         """How the parts disagree (body identity, codebooks, config, subject bodies, PCA statistics,
-        decoder weights) or what they hold that no model can (integers, NaN), else None. Save and load both ask, so no file is written that loading would refuse."""
+        decoder weights) or what they hold that no model can (integers, NaN), else None. Save and
+        load both ask, so no file is written that loading would refuse."""
         identity = self.body
         if (problem := identity.problem()) is not None:
             return problem

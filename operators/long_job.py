@@ -187,12 +187,13 @@ class LongJobOperator(HardenedOperator):
         redraw_panels(context)
         if not job.done:
             return {"PASS_THROUGH"}
-        if not (job.cancelled or job.cancel_requested) and job.error is None and _tool_in_use(context):
+        if not job.cancel_requested and job.error is None and _tool_in_use(context):
             context.workspace.status_text_set(f"{self.bl_label}: done, applied when the tool in use ends")
             return {"PASS_THROUGH"}
         self._finish_modal(context)
-        # Esc after the last step counts too (the result waits for this timer, or for a tool in use)
-        if job.cancelled or job.cancel_requested:
+        # Esc after the last step counts too (the result waits for this timer, or for a tool in use);
+        # a job that stopped itself was asked to
+        if job.cancel_requested:
             self.report({"WARNING"}, f"{self.bl_label} cancelled: nothing was changed")
             return {"CANCELLED"}
         if job.error is not None:

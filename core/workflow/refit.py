@@ -246,4 +246,4 @@ def refit_texture_steps(avatar, views: PaintViews, edited_images, only_changed: 
     yield Progress(step, options.steps, "paint matched",
                    {"paint_error": (colour - targets[checked]).abs().mean().item()})
     # in the avatar's dtype, the rows not refitted as they were (float64 ones too)
-    return avatar.texture_codebook.detach().index_put((free,), refitted[free].to(avatar.texture_codebook.dtype))
+    return avatar.texture_codebook.detach().index_put((free,), variable.detach().to(avatar.texture_codebook.dtype))

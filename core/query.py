@@ -25,6 +25,7 @@ from .face_tree import FLAT, build_face_tree, warp_types
 from .warp_runtime import split_over_threads
 
 BVH_BACKENDS = ("warp", "fcpw")
+SPATIAL_ORDER_FROM = 65536  # queries from which sorting them by cell pays for itself
 
 # Codes of the closest feature: 0 interior, 1-3 edge (v0v1, v1v2, v2v0), 4-6 vertex v0, v1, v2.
 _INTERIOR, _EDGE, _VERTEX = 0, 1, 4
@@ -585,7 +586,7 @@ class _WarpFinder:
     def local(self, x: torch.Tensor, body: "BodyQuery") -> tuple[torch.Tensor, ...]:
         """Float32 (face, bary, d, n, closest) of BodyQuery.local_coords, computed in the kernel."""
         wp = self._wp
-        order = _spatial_order(x) if self._device == "cpu" and len(x) >= 65536 else None
+        order = spatial_order(x) if self._device == "cpu" and len(x) >= SPATIAL_ORDER_FROM else None
         points = (x if order is None else x.index_select(0, order)).contiguous()
         n = len(points)
         f32 = {"dtype": torch.float32, "device": x.device}  # not the default dtype, which a caller may have changed
@@ -629,9 +630,10 @@ class _WarpFinder:
         return results
 
 
-def _spatial_order(x: torch.Tensor, cell: float = 0.02) -> torch.Tensor:
+def spatial_order(x: torch.Tensor, cell: float = 0.02) -> torch.Tensor:
     """A permutation that visits the points cell by cell: neighbouring queries then walk the same
-    BVH nodes, which the CPU caches keep (about 25 % faster on 1M points here). Cells grow past
+    BVH nodes, which the CPU caches keep (about 25 % faster on 1M points on the Anny body here;
+    core.scan.distance sorts its big batches too). Cells grow past
     `cell` where the points span more than 1000 of them, so the keys fit in int32 (24 ms for 1M
     points instead of 40 with int64 keys)."""
     low, high = torch.aminmax(x, dim=0)

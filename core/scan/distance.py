@@ -87,24 +87,33 @@ class MeshQuery:
         """`closest` as a step generator: Progress after each chunk of the BVH and sign passes."""
         if sign not in (None, "normal", "winding"):
             raise ValueError(f"sign must be None, 'normal' or 'winding', not {sign!r}")
+        import torch
+
+        from ..query import SPATIAL_ORDER_FROM, spatial_order
+
         wp = self._wp
         queries = np.asarray(queries, dtype=np.float64).reshape(-1, 3)
         total = len(queries)
         distance = np.empty(total)
         face = np.empty(total, dtype=np.int64)
         uv = np.empty((total, 2))
+        centred = (queries - self.centre).astype(np.float32)
+        # Queried cell by cell (results written back in the caller's order): on a big mesh, whose
+        # tree does not fit the caches, random order is what made evaluation's metrics slow.
+        order = spatial_order(torch.from_numpy(centred)).numpy() if total >= SPATIAL_ORDER_FROM else np.arange(total)
         for start in range(0, total, CHUNK):
             stop = min(start + CHUNK, total)
             n = stop - start
             out_d, out_f, out_uv = wp.zeros(n, dtype=float), wp.zeros(n, dtype=int), wp.zeros(n, dtype=wp.vec2)
-            points = wp.array((queries[start:stop] - self.centre).astype(np.float32), dtype=wp.vec3)
+            rows = order[start:stop]
+            points = wp.array(centred[rows], dtype=wp.vec3)
 
             def launch(lo: int, hi: int) -> None:
                 wp.launch(self._kernel, dim=hi - lo, inputs=[self._mesh.id, points[lo:hi], int(sign == "normal"),
                                                             out_d[lo:hi], out_f[lo:hi], out_uv[lo:hi]])
 
             split_over_threads(launch, n)
-            distance[start:stop], face[start:stop], uv[start:stop] = out_d.numpy(), out_f.numpy(), out_uv.numpy()
+            distance[rows], face[rows], uv[rows] = out_d.numpy(), out_f.numpy(), out_uv.numpy()
             yield Progress(stop // 2 if sign == "winding" else stop, total, message)
         missed = face < 0  # a NaN point, or one over 1e8 m away, would read as on face 0
         if missed.any():

@@ -51,6 +51,31 @@ def test_a_point_without_a_closest_point_is_refused_not_put_on_face_0():
         query.closest(np.array([[2.0, 0.0, 0.0], [np.nan, 0.0, 0.0]]))
 
 
+def test_big_query_batches_are_answered_in_the_callers_order():
+    """From SPATIAL_ORDER_FROM points on, MeshQuery walks the points cell by cell, over two chunks
+    here: every row's answer must still be its own point's (batches below the threshold are not
+    reordered), and match libigl's exact closest points."""
+    import igl
+
+    from core.query import SPATIAL_ORDER_FROM
+    from core.scan.distance import CHUNK, MeshQuery
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
+    vertices, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    count = CHUNK + SPATIAL_ORDER_FROM
+    points = np.random.default_rng(3).normal(0.0, 0.4, (count, 3))
+    query = MeshQuery(vertices, faces)
+    whole = query.closest(points, sign="normal")
+    small = SPATIAL_ORDER_FROM // 2
+    parts = [query.closest(points[k:k + small], sign="normal") for k in range(0, count, small)]
+    np.testing.assert_array_equal(whole.face, np.concatenate([part.face for part in parts]))
+    np.testing.assert_array_equal(whole.distance, np.concatenate([part.distance for part in parts]))
+    np.testing.assert_array_equal(whole.point, np.concatenate([part.point for part in parts]))
+    exact = np.sqrt(igl.point_mesh_squared_distance(points, vertices, faces.astype(np.int64))[0])
+    np.testing.assert_allclose(np.abs(whole.distance), exact, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(whole.point - points, axis=1), exact, atol=1e-6)
+
+
 def test_sign_survives_a_hole():
     sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.5)
     centres = sphere.triangles_center

@@ -64,7 +64,8 @@ def registered_body_path(scan_path: Path) -> Path:
 
 
 def custom_humans_body_files(scan_path: Path, split_root: Path) -> tuple[Path | None, Path | None]:
-    """(body mesh, body parameters) of a scan in the CustomHumans layout, None where missing:
+    """(body mesh, body parameters) of a scan in the CustomHumans layout (and `register`'s files in
+    any layout), None where missing:
     <stem>_smpl.obj beside the scan or in <split_root>/smplx/<subject>/; the parameters written
     with that mesh (<stem>_smpl.json, by `python -m core register`), else <stem>.json (the generator)
     when it holds body parameters (another tool may keep its own <stem>.json there)."""
@@ -114,8 +115,11 @@ class THuman2:
             mesh = folder / f"{folder.name}.obj"
             if not mesh.is_file():
                 continue
-            fit_dirs = [folder] + ([self.fits / folder.name] if self.fits else [])
-            yield ScanRecord(folder.name, folder.name, mesh, *thuman2_body_files(fit_dirs))
+            # This project's registration (`python -m core register`) first, as scan_record does.
+            body, params = custom_humans_body_files(mesh, self.root.parent)
+            if body is None and params is None:
+                body, params = thuman2_body_files([folder] + ([self.fits / folder.name] if self.fits else []))
+            yield ScanRecord(folder.name, folder.name, mesh, body, params)
 
     def __len__(self) -> int:
         return sum(1 for _ in self.records())

@@ -155,6 +155,17 @@ def test_thuman_layout(synth_records, tmp_path):
     np.testing.assert_allclose(loaded_body.vertices, body.vertices, atol=2e-6)
     with pytest.raises(ValueError, match="no CustomHumans"):
         open_dataset(tmp_path / "thuman" / "0525")
+    # `python -m core register` writes <id>_smpl.obj / .json (what the unregistered-scan error asks
+    # for): a dataset record takes that body before THuman2.0's own fit, as a single scan file does.
+    registered = subject / "0525_smpl.obj"
+    shutil.copy(record.body_mesh, registered)
+    shutil.copy(record.body_params, subject / "0525_smpl.json")
+    (subject / "mesh_smplx.obj").write_text("v 0 0 0\n")  # not even a mesh: must not be read
+    in_dataset = next(open_dataset(tmp_path / "thuman").records())
+    assert (in_dataset.body_mesh, in_dataset.body_params) == (registered, subject / "0525_smpl.json")
+    single = scan_record(subject / "0525.obj")
+    assert (single.body_mesh, single.body_params) == (in_dataset.body_mesh, in_dataset.body_params)
+    np.testing.assert_allclose(in_dataset.load()[1].vertices, body.vertices, atol=2e-6)
     # With an SMPL-X body (10,475 vertices) the Y-up files keep their axes: SMPL-X's own frame.
     smplx = tmp_path / "smplx" / "0526"
     smplx.mkdir(parents=True)

@@ -265,10 +265,11 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y") -> Scan:
     scan.vertices = to_engine_frame(scan.vertices, up, UNIT_SCALE[units])
     scan.file_units = units
     extent = robust_extents(scan.vertices)
-    if up == "y" and extent[2] < 0.5 * extent.max():  # a standing person read with the wrong up axis lies down
-        _warn(notes, f"{path}: read Y up, the scan lies on its side (height {extent[2]:.2f} m of a "
-                     f"{extent.max():.2f} m extent): if the file is Z up, read it with up='z' (--up z; "
-                     f"for evaluate's --pred, --pred-up z)")
+    if extent[2] < 0.5 * extent.max():  # a standing person read with the wrong up axis lies down
+        other = "z" if up == "y" else "y"
+        _warn(notes, f"{path}: read {up.upper()} up, the scan lies on its side (height {extent[2]:.2f} m of a "
+                     f"{extent.max():.2f} m extent): if the file is {other.upper()} up, read it with up='{other}' "
+                     f"(--up {other}; for evaluate's --pred, --pred-up {other})")
     return scan
 
 
@@ -338,6 +339,8 @@ def _merge(meshes, path: Path, notes: list[str]):
         material = getattr(visual, "material", None) if visual.kind == "texture" else None
         if uv is not None:
             image = getattr(material, "image", None) or getattr(material, "baseColorTexture", None)
+            if _is_trimesh_stand_in(image):  # UVs but no image in the file (or no material library)
+                image = None
         colors = None
         if visual.kind == "vertex":
             colors = _unit_colours(visual.vertex_colors)
@@ -346,13 +349,17 @@ def _merge(meshes, path: Path, notes: list[str]):
         parts.append((vertices, faces, None if uv is None else np.asarray(uv, dtype=np.float64), image, colors,
                       _base_colour(material)))
     textured = [p for p in parts if p[3] is not None]
+    fallback = ("vertex colours" if any(p[4] is not None for p in parts) else
+                "material colours" if any(p[5] is not None for p in parts) else "grey")
+    named = _referenced_textures(path)
     if not textured and any(p[2] is not None for p in parts):
-        missing = _referenced_textures(path)
-        fallback = ("vertex colours" if any(p[4] is not None for p in parts) else
-                    "material colours" if any(p[5] is not None for p in parts) else "grey")
-        _warn(notes, f"{path}: texture {missing or '(none named)'} not found or unreadable (put the image "
+        _warn(notes, f"{path}: texture {named or '(the file names none)'} not found or unreadable (put the image "
                      f"beside the file, with the name its material gives, forward slashes); colours fall back to "
                      f"{fallback}")
+    elif not textured and named and any(Path(path.parent, n).is_file() for n in named):
+        # trimesh keeps an OBJ's UVs only when every face has them
+        _warn(notes, f"{path}: its texture {named} is not used, since not every face has UVs (each face needs "
+                     f"'f v/vt ...' indices); colours fall back to {fallback}")
     tints = {tuple(p[5].astype(np.float64).round(3).tolist()) for p in textured if p[5] is not None}
     tints = sorted(tints - {(1.0, 1.0, 1.0)})
     if tints:  # as glTF asks; trimesh's default material writes 0.4 (this project's own exports did before)
@@ -482,7 +489,8 @@ def _atlas(blocks: list[np.ndarray]) -> tuple[np.ndarray, list[tuple[int, int]]]
 
 
 def _referenced_textures(path: Path) -> list[str]:
-    """Image names an OBJ's material library asks for (to name a missing texture)."""
+    """Image names an OBJ's material library asks for, or the library's own name where it is
+    missing (to name a missing texture)."""
     if path.suffix.lower() != ".obj":
         return []
     names = []
@@ -491,10 +499,19 @@ def _referenced_textures(path: Path) -> list[str]:
             if line.startswith("mtllib"):
                 mtl = path.parent / line.split(maxsplit=1)[1].strip()
                 if mtl.is_file():
-                    names += re.findall(r"map_Kd\s+(.+)", mtl.read_text(errors="replace"))
+                    names += [n.strip() for n in re.findall(r"map_Kd\s+(.+)", mtl.read_text(errors="replace"))]
+                else:
+                    names.append(f"{mtl.name} (the material library)")
     except OSError:
         return []
-    return [n.strip() for n in names]
+    return names
+
+
+def _is_trimesh_stand_in(image) -> bool:
+    """Whether `image` is the 2x2 grey (100, 100, 100) image trimesh gives UVs without a texture."""
+    if image is None or getattr(image, "size", None) != (2, 2):
+        return False
+    return bool((np.asarray(image.convert("RGBA")) == (100, 100, 100, 255)).all())
 
 
 def _weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -490,6 +490,30 @@ def test_obj_vertex_colours_are_kept_when_its_texture_is_missing(tmp_path):
     np.testing.assert_allclose(vertex_colours(scan), [[1, 0, 0]] * 4)
 
 
+def test_uvs_without_an_image_are_no_texture(tmp_path):
+    """Without a material library (or without its image) trimesh gives UVs a 2x2 grey stand-in
+    image: that is no texture, so the file's vertex colours are kept, with a warning; a texture
+    the faces cannot use (one face without UVs drops them all) is named too."""
+    corners = "".join(f"v {x} {y} 0 1 0 0\n" for x, y in ((0, 0), (1, 0), (1, 1.7), (0, 1.7)))
+    uvs = "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
+    (tmp_path / "plain.obj").write_text(corners + uvs + "f 1/1 2/2 3/3\nf 1/1 3/3 4/4\n")
+    plain = load_scan(tmp_path / "plain.obj", units="m")
+    assert not plain.has_texture and any("fall back to vertex colours" in note for note in plain.notes)
+    np.testing.assert_allclose(vertex_colours(plain), [[1, 0, 0]] * 4)
+    (tmp_path / "gone.obj").write_text("mtllib gone.mtl\n" + corners + uvs + "f 1/1 2/2 3/3\nf 1/1 3/3 4/4\n")
+    gone = load_scan(tmp_path / "gone.obj", units="m")
+    assert any("gone.mtl (the material library)" in note for note in gone.notes)
+    np.testing.assert_allclose(vertex_colours(gone), [[1, 0, 0]] * 4)
+    from PIL import Image
+
+    Image.fromarray(np.full((8, 8, 3), 200, np.uint8)).save(tmp_path / "skin.png")
+    (tmp_path / "skin.mtl").write_text("newmtl skin\nmap_Kd skin.png\n")
+    (tmp_path / "partly.obj").write_text("mtllib skin.mtl\n" + corners.replace(" 1 0 0\n", "\n") + uvs +
+                                         "usemtl skin\nf 1/1 2/2 3/3\nf 1 3 4\n")
+    partly = load_scan(tmp_path / "partly.obj", units="m")
+    assert any("['skin.png'] is not used, since not every face has UVs" in note for note in partly.notes)
+
+
 def test_a_z_up_file_read_y_up_says_it_lies_on_its_side(tmp_path, loaded):
     import trimesh
 
@@ -498,6 +522,11 @@ def test_a_z_up_file_read_y_up_says_it_lies_on_its_side(tmp_path, loaded):
     assert any("lies on its side" in note and "up='z'" in note for note in lying.notes)
     assert not any("lies on its side" in note for note in load_scan(tmp_path / "z_up.ply", units="m", up="z").notes)
     assert not any("lies on its side" in note for note in loaded[0].notes)  # a Y-up scan read Y up
+    trimesh.creation.capsule(height=1.4, radius=0.15).apply_transform(
+        trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0])).export(tmp_path / "y_up.ply")
+    assert any("read Z up, the scan lies on its side" in note and "up='y'" in note
+               for note in load_scan(tmp_path / "y_up.ply", units="m", up="z").notes)
+    assert not any("lies on its side" in note for note in load_scan(tmp_path / "y_up.ply", units="m").notes)
 
 
 def test_broken_files_in_a_dataset_are_named_by_their_full_path(synth_dir, tmp_path):

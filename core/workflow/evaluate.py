@@ -16,6 +16,7 @@ is not penalised), coloured per vertex from the scan.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -316,8 +317,9 @@ def add_arguments(parser) -> None:
                              "core.workflow.export_mesh write; z: Z-up files)")
     parser.add_argument("--pred-units", choices=("auto", "m", "cm", "mm"),
                         help="--pred files' units (default m, as Blender exports)")
-    parser.add_argument("--gt", type=Path, help="ground-truth scan or folder (same file stems as --pred, any format; Y up, "
+    parser.add_argument("--gt", type=Path, help="ground-truth scan or folder (same file stems as --pred, any format; "
                                                 "units detected, like every scan)")
+    parser.add_argument("--gt-up", choices=("y", "z"), help="--gt files' up axis (default y, like every scan)")
     parser.add_argument("--data", type=Path, help="held-out dataset folder: fit + baselines + table")
     parser.add_argument("--checkpoint", type=Path, help="model for --data (default: the shipped models/default.safetensors)")
     parser.add_argument("--scans", type=int, help="--data: evaluate the first N subjects")
@@ -337,7 +339,7 @@ def _check_options(args) -> None:
         return [f"--{name.replace('_', '-')}" for name in names if getattr(args, name) is not None]
 
     data_only = given("checkpoint", "scans", "voxel", "fit_steps", "smpl_d_steps", "table")
-    files_only = given("pred_up", "pred_units")
+    files_only = given("pred_up", "pred_units", "gt_up")
     if args.data is not None and (args.pred is not None or args.gt is not None):
         raise ValueError("--data evaluates a held-out dataset, --pred/--gt compare meshes: give one or the other")
     if args.data is None and (args.pred is None or args.gt is None):
@@ -346,7 +348,7 @@ def _check_options(args) -> None:
         raise ValueError(f"{', '.join(data_only)}: only for --data (a held-out dataset), ignored by --pred/--gt; "
                          f"drop {'it' if len(data_only) == 1 else 'them'}, or pass --data")
     if args.data is not None and files_only:
-        raise ValueError(f"{', '.join(files_only)}: only for --pred (the predicted meshes' frame), ignored by --data; "
+        raise ValueError(f"{', '.join(files_only)}: only for --pred/--gt (the meshes' frames), ignored by --data; "
                          f"drop {'it' if len(files_only) == 1 else 'them'}, or pass --pred and --gt")
     for option, value in (("--scans", args.scans), ("--fit-steps", args.fit_steps),
                           ("--smpl-d-steps", args.smpl_d_steps), ("--points", args.points)):
@@ -401,7 +403,6 @@ def run(args) -> int:
 
 def _evaluate_and_write(args) -> None:
     import shlex
-    import sys
 
     from ..paths import replaced_when_written
 
@@ -418,7 +419,8 @@ def _evaluate_and_write(args) -> None:
         if args.table:
             write_generated(args.table, _document(table, args))
     else:
-        results = _evaluate_files(args.pred, args.gt, args.points, args.pred_units or "m", args.pred_up or "y")
+        results = _evaluate_files(args.pred, args.gt, args.points, args.pred_units or "m", args.pred_up or "y",
+                                  args.gt_up or "y")
         for r in results:
             print(f"{r.name}: {_short(r.metrics)}")
         if len(results) > 1:
@@ -428,23 +430,39 @@ def _evaluate_and_write(args) -> None:
             temporary.write_text(json.dumps([r.__dict__ for r in results], indent=1))
 
 
-def _evaluate_files(pred: Path, gt: Path, points: int, pred_units: str, pred_up: str) -> list[ScanResult]:
-    from ..scan.io import SCAN_SUFFIXES, load_scan
+def _evaluate_files(pred: Path, gt: Path, points: int, pred_units: str, pred_up: str, gt_up: str = "y",
+                    log: Callable[[str], None] = lambda line: print(line, file=sys.stderr)) -> list[ScanResult]:
+    from ..scan.io import SCAN_SUFFIXES, load_scan, robust_extents
 
     if pred.is_dir():  # run() checked that both exist and are of one kind
         # paired by file stem, so a .glb prediction finds its .obj scan
-        truth = {g.stem: g for g in sorted(gt.iterdir()) if g.suffix.lower() in SCAN_SUFFIXES}
-        meshes = [p for p in sorted(pred.iterdir()) if p.suffix.lower() in SCAN_SUFFIXES]
+        meshes, truths = ([p for p in sorted(folder.iterdir()) if p.suffix.lower() in SCAN_SUFFIXES]
+                          for folder in (pred, gt))
+        for folder, files in ((pred, meshes), (gt, truths)):
+            stems = [f.stem for f in files]
+            twins = [f.name for f in files if stems.count(f.stem) > 1]
+            if twins:  # which of them would be compared is a guess
+                raise ValueError(f"{folder} holds meshes of one name in several formats ({', '.join(twins[:4])}): "
+                                 f"keep one of each")
+        truth = {g.stem: g for g in truths}
         missing = [p.name for p in meshes if p.stem not in truth]
         if missing or not meshes:
             raise ValueError(f"no ground truth in {gt} with the name of {missing[:3]} (any mesh format)" if missing
                              else f"no meshes in {pred}")
+        unmatched = sorted(set(truth) - {p.stem for p in meshes})
+        if unmatched:
+            log(f"note: {len(unmatched)} ground truth(s) in {gt} have no prediction and are not scored: "
+                f"{', '.join(unmatched[:5])}")
         pairs = [(p, truth[p.stem]) for p in meshes]
     else:
         pairs = [(pred, gt)]
     results = []
     for p, g in pairs:
-        a, b = load_scan(p, units=pred_units, up=pred_up), load_scan(g, units="auto", up="y")
+        a, b = load_scan(p, units=pred_units, up=pred_up), load_scan(g, units="auto", up=gt_up)
+        size, truth_size = robust_extents(a.vertices).max(), robust_extents(b.vertices).max()
+        if not 0.2 < size / truth_size < 5:  # units: cm read as m is 100x
+            raise ValueError(f"{p}: read in {pred_units}, its largest extent is {size:.3g} m against the ground "
+                             f"truth's {truth_size:.3g} m ({g.name}): pass --pred-units (auto, cm or mm) for its units")
         results.append(ScanResult(p.name, "ours", surface_metrics(a.vertices, a.faces, b.vertices, b.faces, points)))
     return results
 

@@ -158,9 +158,10 @@ def test_pred_and_gt_of_different_kinds_are_refused(tmp_path, capsys):
 @pytest.mark.parametrize("options, message", [
     (["--checkpoint", "m.safetensors"], "--checkpoint: only for --data (a held-out dataset), ignored by --pred/--gt; "
                                         "drop it, or pass --data"),
-    (["--data", "d", "--pred-up", "z"], "--pred-up: only for --pred (the predicted meshes' frame), ignored by --data; "
+    (["--data", "d", "--pred-up", "z"], "--pred-up: only for --pred/--gt (the meshes' frames), ignored by --data; "
                                         "drop it, or pass --pred and --gt"),
-    (["--data", "d", "--pred-units", "mm", "--pred-up", "y"], "--pred-up, --pred-units: only for --pred"),
+    (["--data", "d", "--pred-units", "mm", "--pred-up", "y"], "--pred-up, --pred-units: only for --pred/--gt"),
+    (["--data", "d", "--gt-up", "y"], "--gt-up: only for --pred/--gt"),
 ])
 def test_options_of_the_other_mode_are_refused(options, message, tmp_path, capsys):
     """Each option is refused where it would be ignored, even at its default value."""
@@ -186,7 +187,7 @@ def test_a_missing_pred_or_gt_is_named(pred, gt, missing, tmp_path, capsys):
     assert not report.parent.exists()  # refused before the output folder is made
 
 
-def test_pred_up_and_units_read_a_blender_export_like_the_engine_frame_original(synth_records, tmp_path):
+def test_pred_up_and_units_read_a_blender_export_like_the_engine_frame_original(synth_records, tmp_path, capsys):
     """A prediction exported Y-up in millimetres scores the same as its Z-up metre original; read
     in the wrong frame, it does not."""
     import dataclasses
@@ -220,6 +221,22 @@ def test_pred_up_and_units_read_a_blender_export_like_the_engine_frame_original(
     assert main(["evaluate", "--pred", str(tmp_path / "as_glb"), "--gt", str(gt.parent), "--points", "20000",
                  "--json", str(out)]) == 0
     assert json.loads(out.read_text())[0]["metrics"] == pytest.approx(original, rel=1e-3, abs=1e-3)
+    # A Z-up ground truth is read with --gt-up z; one in cm read as metres is refused, not scored;
+    # two ground truths of one name leave the pairing a guess; a ground truth without a prediction
+    # is named.
+    save_scan(scan, tmp_path / "gt_z_up" / "scan.ply", up="z")
+    assert evaluate("z_up", "--pred-up", "z", "--gt", str(tmp_path / "gt_z_up" / "scan.ply"), "--gt-up", "z") == \
+        pytest.approx(original, rel=1e-4, abs=1e-4)
+    save_scan(dataclasses.replace(pred, vertices=pred.vertices * 100), tmp_path / "y_up_cm" / "scan.ply", up="y")
+    assert main(["evaluate", "--pred", str(tmp_path / "y_up_cm" / "scan.ply"), "--gt", str(gt)]) == 2
+    assert "read in m, its largest extent is 1" in capsys.readouterr().err  # 1xx m
+    save_scan(scan, tmp_path / "gt" / "scan.obj", up="y")
+    assert main(["evaluate", "--pred", str(tmp_path / "as_glb"), "--gt", str(gt.parent)]) == 2
+    assert "holds meshes of one name in several formats (scan.obj, scan.ply): keep one" in capsys.readouterr().err
+    (tmp_path / "gt" / "scan.obj").unlink()
+    save_scan(scan, tmp_path / "gt" / "other.ply", up="y")
+    assert main(["evaluate", "--pred", str(tmp_path / "as_glb"), "--gt", str(gt.parent), "--points", "2000"]) == 0
+    assert "1 ground truth(s) in" in capsys.readouterr().err
 
 
 def test_data_refuses_a_scan_without_registered_body_before_fitting(synth_dir, tmp_path, capsys, monkeypatch):

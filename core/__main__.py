@@ -38,11 +38,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(module.run(args) or 0)
     # CheckpointError, RegistrationError and json.JSONDecodeError are ValueErrors; OSError covers
-    # missing or unreadable files (FileNotFoundError, IsADirectoryError, PermissionError).
-    except (ValueError, OSError) as error:
+    # missing or unreadable files (FileNotFoundError, IsADirectoryError, PermissionError); MemoryError
+    # settings that ask for too much (numpy's "Unable to allocate 38.5 GiB ...").
+    except (ValueError, OSError, MemoryError) as error:
         if os.environ.get(TRACEBACK_ENV) == "1":
             traceback.print_exc()
-        print(f"error: {error}", file=sys.stderr)
+        hint = " (out of memory: choose smaller settings)" if isinstance(error, MemoryError) else ""
+        print(f"error: {error}{hint}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # Ctrl-C where a command has no handling of its own (train has): one line
         print(f"{args.command}: interrupted", file=sys.stderr)

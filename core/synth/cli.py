@@ -13,6 +13,9 @@ MIN_FACES = 1000  # fewer cannot hold a person's shape (decimating to a handful 
 # Coarser grids lose the hands and leave the body outside the scan: of subject 3000's skin 1 % is
 # outside at 0.01 m, 17 % (31 % of the hands) at 0.02 m; at 0.3 m the "person" is 24 faces.
 MAX_SPACING = 0.01
+# Memory grows as 1 / spacing^3: 0.003 m took 3.2 GB and 37 s a scan here (2026-12-25, /usr/bin/time);
+# the scan is decimated to --faces afterwards, so a finer grid adds little.
+MIN_SPACING = 0.003
 MAX_TEXTURE = 8192  # a 3-byte texel image of 8192^2 is 200 MB; 4x that per doubling
 
 
@@ -28,8 +31,8 @@ def add_arguments(parser) -> None:
                         help="texture size in pixels; grown, with a warning, to the 4 px a face the atlas needs "
                              "(4 * ceil(sqrt(faces)): 800 for 40,000 faces)")
     parser.add_argument("--spacing", type=float, default=0.006,
-                        help=f"marching-cubes grid spacing (m), at most {MAX_SPACING}: a coarser grid loses the "
-                             f"hands and leaves parts of the body outside the scan")
+                        help=f"marching-cubes grid spacing (m), {MIN_SPACING} to {MAX_SPACING}: a coarser grid loses "
+                             f"the hands and leaves parts of the body outside the scan, a finer one needs GBs")
 
 
 def run(args) -> int:
@@ -50,6 +53,10 @@ def run(args) -> int:
         raise ValueError(f"--texture must be a size of 1 to {MAX_TEXTURE} pixels, not {args.texture} (default 2048)")
     if not args.spacing > 0:  # also refuses nan
         raise ValueError(f"--spacing must be a positive grid spacing in metres, not {args.spacing:g} (default 0.006)")
+    if args.spacing < MIN_SPACING:
+        raise ValueError(f"--spacing must be at least {MIN_SPACING} m, not {args.spacing:g}: memory grows as "
+                         f"1 / spacing^3 ({MIN_SPACING} takes about 3 GB) and the scan is decimated to --faces anyway "
+                         f"(default 0.006)")
     if args.spacing > MAX_SPACING:
         raise ValueError(f"--spacing must be at most {MAX_SPACING} m, not {args.spacing:g}: a coarser grid loses the "
                          f"hands and leaves parts of the body outside the scan (default 0.006)")

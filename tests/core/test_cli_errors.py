@@ -5,6 +5,7 @@ import re
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from core.__main__ import main
@@ -35,6 +36,7 @@ def scan_copy(synth_dir, tmp_path) -> Path:
     ([*SYNTH, "--spacing", "0"], "--spacing must be a positive grid spacing in metres, not 0"),
     ([*SYNTH, "--spacing", "-0.01"], "--spacing must be a positive"),
     ([*SYNTH, "--spacing", "nan"], "--spacing must be a positive"),
+    ([*SYNTH, "--spacing", "0.0001"], "--spacing must be at least 0.003 m, not 0.0001"),  # 38 GB before
     ([*SYNTH, "--faces", "0"], "--faces must be at least 1000"),
     ([*SYNTH, "--faces", "-5"], "--faces must be at least 1000"),
     ([*SYNTH, "--texture", "0"], "--texture must be a size of 1 to 8192 pixels, not 0"),
@@ -159,3 +161,17 @@ def test_synth_that_stops_midway_leaves_its_folder_empty(tmp_path, monkeypatch):
     (tmp_path / "mine").mkdir()
     assert main([*SYNTH, "--out", str(tmp_path / "mine")]) != 0
     assert list((tmp_path / "mine").iterdir()) == []  # the user's own folder stays, empty
+
+
+def test_settings_that_ask_for_more_memory_than_there_is_are_one_error_line(tmp_path, capsys):
+    """numpy's MemoryError ("Unable to allocate ... TiB") was a traceback."""
+    import trimesh
+
+    person = trimesh.creation.capsule(height=1.4, radius=0.2)
+    person.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))  # Y up
+    person.export(tmp_path / "pred.ply")
+    person.export(tmp_path / "gt.ply")
+    assert main(["evaluate", "--pred", str(tmp_path / "pred.ply"), "--gt", str(tmp_path / "gt.ply"),
+                 "--points", str(10**13)]) == 2
+    line = _error_line(capsys)
+    assert "Unable to allocate" in line and line.endswith("(out of memory: choose smaller settings)")

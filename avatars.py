@@ -147,36 +147,39 @@ def avatar_of(obj) -> Avatar | None:
     return Avatar(armature, children["BODY"], children.get("SURFACE"))
 
 
-def active(context, changes: bool = True) -> Avatar:
+def active(context, changes: bool = True, edits_mesh: bool = True) -> Avatar:
     """The active object's avatar (its reads and writes leave Edit Mode only while they run);
-    `changes`: the operator will change it, so it must not be linked from another file."""
+    `changes`: the operator will change it, so it must not be linked from another file;
+    `edits_mesh`: that change writes the body's mesh (its features), so the mesh must be its own."""
     avatar = avatar_of(context.active_object)
     if avatar is None:
         raise UserError("No active avatar: select an avatar's armature, body or surface (or add one with "
                         "Humans > New Avatar)")
-    return _usable(avatar, changes)
+    return _usable(avatar, changes, edits_mesh)
 
 
-def job_key(avatar: Avatar) -> tuple[str, str | None]:
-    """What a long job re-finds its avatar by when it ends (`refind`): the armature's name and the
-    library it is linked from (a local avatar may have a linked namesake)."""
-    library = avatar.armature.library
-    return avatar.armature.name, library.filepath if library is not None else None
+def job_key(avatar: Avatar) -> tuple[int, str]:
+    """What a long job re-finds its avatar by when it ends (`refind`): the armature's session_uid,
+    which stays through undo, redo and renames and is never another object's in this session (a
+    name could pass to another avatar while the job ran), and its name for messages."""
+    return avatar.armature.session_uid, avatar.armature.name
 
 
-def refind(key: tuple[str, str | None], changes: bool = True) -> Avatar:
+def refind(key: tuple[int, str], changes: bool = True, edits_mesh: bool = True) -> Avatar:
     """The avatar of `job_key` when a job ends (Python references to Blender objects do not
     survive undo steps taken meanwhile), checked again as `active` checks it: a copy, a linked
     duplicate or a library override made while the job ran is refused too."""
-    avatar = avatar_of(bpy.data.objects.get(key))
+    armature = next((obj for obj in bpy.data.objects if obj.session_uid == key[0]), None)
+    avatar = avatar_of(armature)
     if avatar is None:
-        raise UserError(f"The avatar '{key[0]}' was deleted or renamed while the job ran: nothing was changed")
-    return _usable(avatar, changes)
+        raise UserError(f"The avatar '{key[1]}' was deleted while the job ran (or another file was opened): "
+                        f"nothing was changed")
+    return _usable(avatar, changes, edits_mesh)
 
 
-def _usable(avatar: Avatar, changes: bool) -> Avatar:
-    """`avatar`, refused where it has two bodies or surfaces, or (`changes`) shares its mesh or is
-    linked data."""
+def _usable(avatar: Avatar, changes: bool, edits_mesh: bool = True) -> Avatar:
+    """`avatar`, refused where it has two bodies or surfaces, or (`changes`) is linked data or
+    (and `edits_mesh`) shares its body's mesh."""
     for role in ("BODY", "SURFACE"):
         same = [child.name for child in avatar.armature.children if child.editable_humans.role == role]
         if len(same) > 1:
@@ -185,7 +188,7 @@ def _usable(avatar: Avatar, changes: bool) -> Avatar:
                             f"(Alt+P > Clear Parent), then run this again")
     # The features live on the mesh: a shared one edits every user's avatar (a fake user is no object).
     sharing = sum(obj.data == avatar.body.data for obj in bpy.data.objects) - 1
-    if changes and sharing > 0:
+    if changes and edits_mesh and sharing > 0:
         raise UserError(f"'{avatar.body.name}' shares its mesh with {sharing} other object(s) (a linked duplicate, "
                         f"Alt+D), so a change here would change those avatars too: select the body and use Object > "
                         f"Relations > Make Single User > Object & Data, then run this again")

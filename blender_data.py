@@ -147,24 +147,35 @@ def selected_vertices(body) -> np.ndarray:
     return np.flatnonzero(selected)
 
 
+def pose_bones(armature, bone_names) -> list:
+    """The armature's pose bones of the body model's bone names, in order; a bone renamed or
+    deleted is refused by name (the body model poses its bones by name)."""
+    missing = [name for name in bone_names if name not in armature.pose.bones]
+    if missing:
+        more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
+        raise ValueError(f"'{armature.name}' has no bone '{missing[0]}'{more}: the body model poses its bones by "
+                         f"these names, so rename it back (Outliner or the Bone properties), or undo its deletion")
+    return [armature.pose.bones[name] for name in bone_names]
+
+
 def set_bone_poses(armature, bone_names, rotations: np.ndarray, root_translation=(0.0, 0.0, 0.0)) -> None:
     """Pose bones' rotations (J, 3, 3) in their rest frames (`matrix_basis`, BodyModel.pose's
     convention); the root bone (the first) takes `root_translation` in its rest frame, as
     BodyModel.pose does, the other bones' translations are cleared."""
-    for j, (name, rotation) in enumerate(zip(bone_names, np.asarray(rotations, np.float64))):
+    for j, (bone, rotation) in enumerate(zip(pose_bones(armature, bone_names), np.asarray(rotations, np.float64))):
         basis = np.eye(4)
         basis[:3, :3] = rotation
         if j == 0:
             basis[:3, 3] = root_translation
-        armature.pose.bones[name].matrix_basis = Matrix(basis.tolist())
+        bone.matrix_basis = Matrix(basis.tolist())
 
 
 def skinning_transforms(armature, bone_names) -> np.ndarray:
     """(J, 4, 4) each bone's current posed @ inverse(rest) matrix in armature space: what the
     Armature modifier applies to the vertices of its group."""
     out = np.empty((len(bone_names), 4, 4))
-    for j, name in enumerate(bone_names):
-        out[j] = np.array(armature.pose.bones[name].matrix @ armature.data.bones[name].matrix_local.inverted())
+    for j, bone in enumerate(pose_bones(armature, bone_names)):
+        out[j] = np.array(bone.matrix @ bone.bone.matrix_local.inverted())
     return out
 
 

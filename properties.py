@@ -58,8 +58,9 @@ class ExtractSettings:
     texture_size: bpy.props.IntProperty(name="Texture size", default=1024, min=64, max=8192,
                                         description="Final: side of the baked texture in pixels")
     atlas_faces: bpy.props.IntProperty(name="Atlas faces", default=0, min=0,
-                                       description="Final: decimate to about this many faces before UV atlasing "
-                                                   "(atlasing time grows with it); 0: the engine's default")
+                                       description="Final: decimate to about this many faces (at least 100) "
+                                                   "before UV atlasing (atlasing time grows with it); 0: the "
+                                                   "engine's default")
 
 
 EXTRACT_SETTINGS = ("quality", "voxel_size", "padding", "texture_size", "atlas_faces")

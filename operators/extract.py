@@ -25,19 +25,22 @@ class EDITABLE_HUMANS_OT_extract(ExtractSettings, LongJobOperator):
     def prepare(self, context):
         from .. import avatars, blender_data, engine
         from ..core.skin_transfer import transfer_skin
-        from ..core.workflow.extract import ExtractOptions, extract_steps
+        from ..core.workflow.extract import MIN_ATLAS_FACES, ExtractOptions, extract_steps
 
-        avatar = avatars.active(context)
+        # Reads the body's mesh and writes objects of this avatar only: an Alt+D copy may extract.
+        avatar = avatars.active(context, edits_mesh=False)
         body, model = engine.load(avatar)
         vertices = avatar.posed_body(context)
         neural = engine.neural_avatar(model, body, vertices, *avatar.codebooks(body, model))
         transforms = blender_data.skinning_transforms(avatar.armature, body.bone_names)
         final = self.quality == "FINAL"
+        if final and 0 < self.atlas_faces < MIN_ATLAS_FACES:
+            raise UserError(f"Atlas faces must be 0 (the engine's default) or at least {MIN_ATLAS_FACES}, not "
+                            f"{self.atlas_faces} (Output > Options)")
         options = ExtractOptions(voxel_size=self.voxel_size or (None if final else PREVIEW_VOXEL), atlas=final,
                                  texture_size=self.texture_size, padding=self.padding,
-                                 **({"atlas_faces": self.atlas_faces} if self.atlas_faces else {}))
+                                 **({"atlas_faces": self.atlas_faces} if final and self.atlas_faces else {}))
         key = avatars.job_key(avatar)
-        name = key[0]
 
         def steps():
             mesh = yield from extract_steps(neural, options)
@@ -47,7 +50,8 @@ class EDITABLE_HUMANS_OT_extract(ExtractSettings, LongJobOperator):
 
         def apply(context, result):
             mesh, skin = result
-            avatar = avatars.refind(key)
+            avatar = avatars.refind(key, edits_mesh=False)
+            name = avatar.armature.name
             data = blender_data.new_mesh(f"{name} Surface", skin.rest_vertices, mesh.faces, mesh.uv,
                                          None if mesh.has_texture else mesh.vertex_colors)
             image = blender_data.image_from_array(f"{name} Texture", mesh.texture) if mesh.has_texture else None
@@ -138,7 +142,11 @@ class EDITABLE_HUMANS_OT_export_surface(HardenedOperator, ExportHelper):
             raise UserError(f"'{avatar.armature.name}' has no surface yet: Extract Surface first (Humans > Output)")
         if not surface.visible_get():
             raise UserError(f"'{surface.name}' is hidden: show it (Outliner eye and monitor icons) to export it")
-        path = Path(bpy.path.abspath(self.filepath)).with_suffix(self.extension())
+        chosen = Path(bpy.path.abspath(self.filepath))
+        only_extension = chosen.name.lower() in (".glb", ".obj")
+        if not Path(self.filepath).name or self.filepath.endswith(("/", "\\")) or chosen.is_dir() or only_extension:
+            raise UserError(f"Export Surface needs a file name, not '{self.filepath}': type one in the file browser")
+        path = chosen.with_suffix(self.extension())
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as error:

@@ -156,7 +156,6 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
                               focal, self.resolution)]
             names = (camera.name,)
         key = avatars.job_key(avatar)
-        name = key[0]
 
         def refuse_unrefitted_paint(avatar) -> None:
             """A render replaces the views of the same names; paint not refitted yet is not thrown
@@ -184,6 +183,7 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
 
         def apply(context, views):
             avatar = avatars.refind(key, changes=False)
+            name = avatar.armature.name
             refuse_unrefitted_paint(avatar)
             empty = [label for label, mask in zip(names, views.mask) if not mask.any()]
             if empty:
@@ -278,7 +278,6 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
         cameras = [Camera(torch.tensor(i[CAMERA][:3]), torch.tensor(i[CAMERA][3:12]).reshape(3, 3), i[CAMERA][12],
                           i.size[0]) for i in batch]
         options, only_changed, key = RefitOptions(steps=self.steps), self.only_changed, avatars.job_key(avatar)
-        name = key[0]
 
         def steps():
             yield Progress(0, options.steps, "colours of the rendered views")
@@ -303,6 +302,7 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
             texture, error = result
             texture = texture.cpu().numpy()
             avatar = avatars.refind(key)
+            name = avatar.armature.name
             avatar.write(body_model, model, texture=texture)  # vertices deleted or sorted while the job ran: refused
             for image_name, view in used.items():  # the paint refitted: kept in the .blend, no longer new
                 image = bpy.data.images.get(image_name)

@@ -71,6 +71,7 @@ class Grid:
 
 
 MAX_TEXTURE_SIZE = 8192  # the Blender operator's maximum too
+MIN_ATLAS_FACES = 100  # the fewest faces `atlas_faces` may ask for (the Blender operator's too)
 MAX_GRID_POINTS = 2.5e8  # ~1 GB per float32 volume, 9x the default 300^3 (a ~2 mm voxel over a body)
 # Coarse-to-fine levels whose smallest grid, (2^levels + 1)^3 points, stays within MAX_GRID_POINTS
 MAX_LEVELS = int(math.log2(math.floor(MAX_GRID_POINTS ** (1 / 3)) - 1))
@@ -438,10 +439,10 @@ class ExtractOptions:
         refuse_out_of_range(self, {"levels": 0 <= self.levels <= MAX_LEVELS, "padding": self.padding >= 0,
                                    "band": self.band > 0,
                                    "texture_size": 16 <= self.texture_size <= MAX_TEXTURE_SIZE,
-                                   "atlas_faces": self.atlas_faces >= 100, "seam_padding": self.seam_padding >= 0},
+                                   "atlas_faces": self.atlas_faces >= MIN_ATLAS_FACES, "seam_padding": self.seam_padding >= 0},
                             f"levels 0 to {MAX_LEVELS}, padding >= 0 m, band > 0, texture_size 16 to "
                             f"{MAX_TEXTURE_SIZE} px, "
-                            f"atlas_faces >= 100, seam_padding >= 0 texels")
+                            f"atlas_faces >= {MIN_ATLAS_FACES}, seam_padding >= 0 texels")
         if self.subdivide and self.atlas:
             raise ValueError("subdivide=True has no effect with atlas=True (the mesh is decimated to atlas_faces "
                              "before the UV atlas; the baked texture holds the detail): use atlas=False for a "

@@ -769,6 +769,13 @@ def test_extraction_follows_the_pose_and_the_surface_follows_the_armature(ops, i
             ops.export_surface(filepath=target, file_format=target[-3:].upper())
         assert "Traceback" not in str(error.value)
     monkeypatch.setenv("EDITABLE_HUMANS_RAISE_ERRORS", "1")
+    # No file name (a folder, the browser's name field cleared, a bare extension): refused; before,
+    # a folder 'out/' wrote out.glb beside it and '' failed on Path('.').
+    (tmp_path / "out").mkdir()
+    for target in (f"{tmp_path}/out/", str(tmp_path / "out"), "", str(tmp_path / ".glb")):
+        user_error(monkeypatch, ops.export_surface, "Export Surface needs a file name", filepath=target,
+                   file_format="GLB")
+    assert not list(tmp_path.glob("*.glb.glb")) and not (tmp_path / "out.glb").exists()
     triangles = sum(len(p.vertices) - 2 for p in surface.data.polygons)
     posed = np.array([armature.matrix_world @ Vector(v) for v in follows])  # world space, as shown
     for name in ("a.glb", "a.obj"):  # both Y up; both as posed on screen, not the stored rest pose
@@ -816,7 +823,17 @@ def test_a_body_blender_does_not_pose_is_refused(ops, installed, monkeypatch):
     body.modifiers.new("Smooth", "SUBSURF")
     user_error(monkeypatch, ops.extract, r"other modifiers on \(Smooth\)", **COARSE)
     body.modifiers.remove(body.modifiers["Smooth"])
+    # A bone renamed (F2): the body model poses bones by name; it was a KeyError traceback.
+    bone = armature.data.bones["lowerarm01.L"]
+    bone.name = "forearm.L"
+    user_error(monkeypatch, ops.extract, r"has no bone 'lowerarm01.L': the body model poses its bones by these "
+                                         r"names, so rename it back", **COARSE)
+    armature.data.bones["forearm.L"].name = "lowerarm01.L"
+    # Atlas faces below the engine's least: named by the panel's option; Preview does not atlas.
+    user_error(monkeypatch, ops.extract, r"Atlas faces must be 0 \(the engine's default\) or at least 100, not 50",
+               quality="FINAL", voxel_size=0.03, atlas_faces=50)
     assert_unchanged(installed, before)
+    assert ops.extract(atlas_faces=50, **COARSE) == {"FINISHED"}
 
 
 def test_a_surface_cut_by_the_grid_is_closed_and_the_user_warned(ops, installed, capfd):
@@ -925,11 +942,20 @@ def test_a_job_ends_on_its_avatar_as_it_is_then(ops, installed, scan_path, monke
 
     other = bpy.data.collections.new("Elsewhere")
     bpy.context.scene.collection.children.link(other)
+    namesake = new_avatar(ops, source="DICTIONARY", subject=1)
+    bpy.context.view_layer.objects.active = armature
     assert ops.extract(**COARSE) == {"RUNNING_MODAL"}
     bpy.context.view_layer.active_layer_collection = bpy.context.view_layer.layer_collection.children["Elsewhere"]
+    # Renamed while the job runs, and its old name given to another avatar: the result is still
+    # its own (it was found by name, so went to the other one), named as it is now.
+    name = armature.name
+    armature.name = "Renamed Human"
+    namesake.name = name
     assert until_ended(started[-1]) == {"FINISHED"}
     surface = parts(installed, armature).surface
     assert list(surface.users_collection) == list(armature.users_collection) and not other.objects
+    assert surface.name == "Renamed Human Surface" and parts(installed, namesake).surface is None
+    bpy.context.view_layer.objects.active = armature
 
     # The body left in Edit Mode in its scene while the window shows another: a refusal that says so.
     scene = bpy.context.window.scene
@@ -1086,7 +1112,11 @@ def test_copies_reordered_bodies_and_linked_avatars_are_refused(ops, installed, 
     user_error(monkeypatch, ops.sample, r"shares its mesh with 1 other object\(s\) \(a linked duplicate, Alt\+D\)",
                texture=True)
     assert_unchanged(installed, before)
-    for obj in (twin.body, twin.armature):
+    # Extraction only reads the shared mesh: the copy gets a surface of its own, the original none.
+    assert ops.extract(**COARSE) == {"FINISHED"}
+    twin = parts(installed, twin.armature)
+    assert twin.surface is not None and parts(installed, armature).surface is None
+    for obj in (twin.surface, twin.body, twin.armature):
         bpy.data.objects.remove(obj)
     # A fake user on the mesh (Blender File view, shield icon) is no second avatar.
     body.data.use_fake_user = True

@@ -55,7 +55,9 @@ def run(args: argparse.Namespace) -> int:
     # Every option is checked before the scans load (minutes) and training starts (hours).
     device = process_device(parse_device(args.device))
     overrides = {name: getattr(args, name) for name in FLAG_OPTIONS if getattr(args, name) is not None}
-    config = load_config(args.config, args.preset, **overrides)
+    # A resumed run goes on with the options it was saved with, but those given now.
+    state = load_state(resume_path(args.out), device) if args.resume else None
+    config = load_config(args.config, args.preset, state.get("config") if state else None, **overrides)
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be >= 1 (the total, resumed steps included), got {args.steps}")
     if args.steps is None and config.epochs < 1:
@@ -71,7 +73,6 @@ def run(args: argparse.Namespace) -> int:
                          f"or more, or start at most {config.batch_size} processes (torchrun --nproc_per_node)")
     changes = []
     if args.resume:
-        state = load_state(resume_path(args.out), device)
         changes = resumed_config_changes(state.get("config", {}), config)
         done, scan_count = int(state["step"]), len(state["scans"])
         total = planned_steps(config, scan_count, args.steps)
@@ -95,8 +96,8 @@ def run(args: argparse.Namespace) -> int:
         distributed = init_distributed(device)
         say = print if distributed.is_main else (lambda *a, **k: None)
         if changes:
-            say(f"warning: resuming with options changed since the run was saved: {', '.join(changes)}; it goes on "
-                f"with the new values", file=sys.stderr)
+            say(f"warning: resuming with options changed from those the run was saved with: {', '.join(changes)}; it "
+                f"goes on with the new values", file=sys.stderr)
         body = load_body("anny")
         say(f"Loading scans from {args.data} ...", flush=True)
         budget = {"budget_mb": args.budget_mb} if args.budget_mb is not None else {}
@@ -134,7 +135,11 @@ def run(args: argparse.Namespace) -> int:
                 if trainer.step < total and trainer.on_any_rank(stop.requested):
                     together = True
                     if distributed.is_main:
-                        say(f"\nStopped at step {trainer.step}: saved {trainer.save()}; continue with --resume")
+                        saved = trainer.save()
+                        say(f"\nStopped at step {trainer.step}: " + (
+                            f"saved {saved}; continue with --resume" if saved is not None else
+                            f"nothing saved, its last {trainer.skipped_in_a_row} updates were skipped (non-finite "
+                            f"losses); --resume continues from the last state saved in {args.out}, if any"))
                     return 130
         together = True
     except KeyboardInterrupt:  # a second Ctrl-C or SIGTERM: at once, mid-step, so nothing is saved
@@ -159,7 +164,11 @@ def run(args: argparse.Namespace) -> int:
             if together:
                 dist.barrier()
             dist.destroy_process_group()
-    say(f"Done: {args.out / 'model.safetensors'}")
+    if trainer.skipped_in_a_row:
+        say(f"Done, but the last {trainer.skipped_in_a_row} updates were skipped (non-finite losses): "
+            f"{args.out} holds the state saved before them")
+    else:
+        say(f"Done: {args.out / 'model.safetensors'}")
     return 0
 
 

@@ -132,11 +132,13 @@ def _check_preset(preset) -> None:
         raise ValueError(f"Unknown training preset '{preset}'; available: {sorted(PRESETS)}")
 
 
-def load_config(path: str | Path | None = None, preset: str | None = None, **overrides) -> TrainConfig:
+def load_config(path: str | Path | None = None, preset: str | None = None, resumed: dict | None = None,
+                **overrides) -> TrainConfig:
     """A preset, updated by a JSON file of options, then overrides (every one given is applied,
     None included: adversarial_from_epoch=None is off). The preset: `preset` if given (as
     --preset beats the file, like every option on the command line), else the file's "preset",
-    else DEFAULT_PRESET."""
+    else DEFAULT_PRESET. `resumed`: the options a resumed run was saved with, which take the
+    preset's place unless a preset is chosen (--preset, or the file's)."""
     data: dict = {}
     if path is not None:
         try:
@@ -149,9 +151,14 @@ def load_config(path: str | Path | None = None, preset: str | None = None, **ove
         file_preset = data.pop("preset", None)
         _check_preset(file_preset)
         preset = file_preset if preset is None else preset
-    preset = DEFAULT_PRESET if preset is None else preset
+    if preset is None and resumed is not None:
+        known = {f.name for f in fields(TrainConfig)}  # an older run may hold options since removed
+        base = {name: value for name, value in resumed.items() if name in known}
+        preset = base.get("preset", DEFAULT_PRESET)
+    else:
+        preset = DEFAULT_PRESET if preset is None else preset
+        base = PRESETS[preset].to_dict()
     _check_preset(preset)
-    base = PRESETS[preset].to_dict()
     base.update(data)
     base.update(overrides)
     return replace(TrainConfig.from_dict(base), preset=preset)

@@ -472,6 +472,7 @@ class Trainer:
                              f"scan or registered body under the same name, or another --budget-mb): resume with the "
                              f"data folder and --budget-mb the run was started with, or start a new run")
         self.step = int(state["step"])
+        self._saved_step = self.step  # what the state file holds, named if the run diverges
         # A divergence is counted over a resume too (states saved before 2026-12-24 have no count).
         self.skipped_in_a_row = int(state.get("skipped_in_a_row", 0))
         self.sdf_decoder.load_state_dict(state["sdf"])
@@ -492,14 +493,19 @@ class Trainer:
     def _diverged_restart(self) -> str:
         state = self.out_dir / STATE_FILE
         if state.exists():
-            return f"The last saved state is {state}; resume from it"
+            step = f" (step {self._saved_step})" if self._saved_step is not None else ""
+            return f"The last saved state{step} is {state}; resume from it"
         return f"No state was saved yet (every {self.config.checkpoint_every} steps): start again"
 
-    def save(self) -> Path:
+    def save(self) -> Path | None:
         """The training state (for --resume) and the model checkpoint, written together (a failed
         or interrupted save leaves both as they were), once a step: a stop or the end on a
-        checkpoint step finds it saved."""
+        checkpoint step finds it saved. Nothing is written (None) while updates are skipped: an
+        exploding run's weights give the non-finite losses, and the state saved before them is
+        the one to resume from with lower rates."""
         path = self.out_dir / STATE_FILE
+        if self.skipped_in_a_row:
+            return None
         if self._saved_step == self.step:
             return path
         self.out_dir.mkdir(parents=True, exist_ok=True)

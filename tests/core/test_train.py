@@ -172,14 +172,21 @@ def test_updates_with_non_finite_gradients_are_skipped(scans, anny, tmp_path):
         run_steps(stuck.run(50))  # before the first save: there is no state to resume from
     assert stuck.step == MAX_SKIPPED_IN_A_ROW
     assert all(torch.equal(a, b) for a, b in zip(initial, weights(stuck)))
-    # Resumed in the middle of such a streak, it stops at the same step as the uninterrupted run.
+    # Nothing is saved amid such a streak (an exploding run's weights would replace the last good
+    # state, from which the message says to resume): a run that ends in one leaves no state, and
+    # one that enters it after a save keeps that state, named by its step.
     halfway = Trainer([broken], anny, config, tmp_path / "halfway")
-    run_steps(halfway.run(5))  # saved at its end
-    resumed = Trainer([broken], anny, config, tmp_path / "halfway")
-    resumed.load_state_dict(torch.load(tmp_path / "halfway" / "train_state.pt", weights_only=True))
-    with pytest.raises(TrainingDiverged, match=f"{MAX_SKIPPED_IN_A_ROW} updates in a row"):
-        run_steps(resumed.run(50))
-    assert resumed.step == MAX_SKIPPED_IN_A_ROW
+    run_steps(halfway.run(5))
+    assert halfway.skipped_in_a_row == 5 and not (tmp_path / "halfway").exists()
+    every_2 = {**SMALL, "batch_size": 1, "checkpoint_every": 2}
+    run_steps(Trainer(scans, anny, load_config(**every_2), tmp_path / "good").run(2))
+    saved = torch.load(tmp_path / "good" / "train_state.pt", weights_only=True)
+    exploding = Trainer(scans, anny, load_config(**every_2, lr_decoder=1e30, lr_codebook=1e30), tmp_path / "good")
+    exploding.load_state_dict(saved)
+    with pytest.raises(TrainingDiverged, match=r"The last saved state \(step 2\) is .*train_state.pt; resume"):
+        run_steps(exploding.run(50))
+    kept = torch.load(tmp_path / "good" / "train_state.pt", weights_only=True)
+    assert kept["step"] == 2 and torch.equal(kept["geometry"], saved["geometry"])
 
 
 def torchrun(*arguments: str, timeout: float = 300) -> subprocess.CompletedProcess:

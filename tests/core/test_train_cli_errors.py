@@ -298,8 +298,23 @@ def test_a_resume_with_changed_options_names_them(saved_run, synth_dir, tmp_path
     assert main(["train", "--data", str(synth_dir), "--out", str(run), "--resume", *SMALL, "--steps", "2",
                  "--batch-size", "1", "--seed", "4"]) == 0
     warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning:")]
-    assert warnings == ["warning: resuming with options changed since the run was saved: batch_size 2 -> 1, seed 0 -> 4; "
-                        "it goes on with the new values"]
+    assert warnings == ["warning: resuming with options changed from those the run was saved with: batch_size 2 -> 1, "
+                        "seed 0 -> 4; it goes on with the new values"]
+
+
+def test_a_resume_goes_on_with_the_options_it_was_saved_with(saved_run, synth_dir, tmp_path, capsys):
+    """`--resume` alone (as the refusal of an existing --out suggests) keeps the run's own options;
+    it took the preset's before (batch_size 4, 20,480 points, the 2D stage from epoch 10)."""
+    import torch
+
+    run = resumable(saved_run, tmp_path)
+    saved = torch.load(run / "train_state.pt", weights_only=True)["config"]
+    assert main(["train", "--data", str(synth_dir), "--out", str(run), "--resume", "--steps", "2",
+                 "--budget-mb", "1"]) == 0
+    assert not [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning:")]
+    resumed = torch.load(run / "train_state.pt", weights_only=True)
+    assert resumed["step"] == 2 and resumed["config"] == saved
+    assert (saved["batch_size"], saved["points_per_scan"], saved["adversarial_from_epoch"]) == (2, 1024, None)
 
 
 def test_a_one_subject_dataset_says_the_2d_stage_stays_off(synth_dir, tmp_path, capsys):

@@ -45,6 +45,7 @@ log = logging.getLogger(__name__)
 KINDS = ("surface", "near", "body", "space")
 ARRAYS = ("points", "sdf", "rgb", "normals", "kind")  # one .npy each in a cache entry
 BYTES_PER_POINT = 12 + 4 + 12 + 3 + 1
+MIN_BUDGET_BYTES = (1000 + 64) * BYTES_PER_POINT  # 1000 points and the .npy headers
 DEFAULT_BUDGET = GROUND_TRUTH_MB * 2**20
 FORMAT_VERSION = 1
 
@@ -84,7 +85,7 @@ def points_for_budget(budget_bytes: int) -> int:
     count = int(budget_bytes) // BYTES_PER_POINT - 64  # leave room for the .npy headers
     if count < 1000:
         raise ValueError(f"A ground-truth budget of {budget_bytes} bytes holds under 1000 points; "
-                         f"give at least {1064 * BYTES_PER_POINT} bytes")
+                         f"give at least {MIN_BUDGET_BYTES} bytes")
     return count
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 import os
 import pickle
 import signal
@@ -16,6 +17,7 @@ from pathlib import Path
 import torch
 
 from ..defaults import GROUND_TRUTH_MB
+from ..groundtruth import MIN_BUDGET_BYTES
 from ..paths import output_folder, prepare_output, replaced_when_written
 from .config import DEFAULT_PRESET, FLAG_OPTIONS, PRESETS, load_config
 
@@ -37,8 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr-half-life-steps", type=int, help="steps per halving of the learning rates (default 500)")
     parser.add_argument("--resume", action="store_true", help="continue from RUN/train_state.pt")
     parser.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
-    parser.add_argument("--cache", type=Path, help="ground-truth cache folder (default: the engine cache)")
-    parser.add_argument("--budget-mb", type=float, help=f"ground-truth cache size per scan in MiB (default {GROUND_TRUTH_MB})")
+    parser.add_argument("--cache", type=Path, help="ground-truth cache folder (default: <engine cache>/groundtruth)")
+    parser.add_argument("--budget-mb", type=float, help=f"ground-truth cache size per scan in MiB (default {GROUND_TRUTH_MB}; "
+                                                        f"a resumed run's own)")
 
 
 MAX_BUDGET_MB = 4096
@@ -63,9 +66,18 @@ def run(args: argparse.Namespace) -> int:
     if args.steps is None and config.epochs < 1:
         raise ValueError("epochs is 0 (set by --epochs or --config): nothing would be trained; give --epochs or "
                          "--steps of 1 or more")
-    if args.budget_mb is not None and not 0 < args.budget_mb <= MAX_BUDGET_MB:
-        raise ValueError(f"--budget-mb must be above 0 and at most {MAX_BUDGET_MB} (MiB of ground truth per scan, all "
-                         f"held in memory), got {args.budget_mb}")
+    min_budget_mb = math.ceil(MIN_BUDGET_BYTES / 2 ** 20 * 1000) / 1000  # as printed: 0.033
+    if args.budget_mb is not None and not min_budget_mb <= args.budget_mb <= MAX_BUDGET_MB:
+        raise ValueError(f"--budget-mb must be {min_budget_mb:g} (1000 points) to {MAX_BUDGET_MB} (MiB of ground "
+                         f"truth per scan, all held in memory), got {args.budget_mb:g}")
+    budget_mb = args.budget_mb
+    if state is not None:  # the samples of another budget differ: found only after every scan loads
+        saved_budget = state.get("budget_mb")  # states saved before 2026-12-25 have none
+        if budget_mb is not None and saved_budget is not None and budget_mb != saved_budget:
+            raise ValueError(f"--resume: the run was started with --budget-mb {saved_budget:g}, not {budget_mb:g}, "
+                             f"so its samples differ: drop --budget-mb, or start a new run")
+        budget_mb = saved_budget if budget_mb is None else budget_mb
+    budget_mb = GROUND_TRUTH_MB if budget_mb is None else budget_mb
     world = launched_world_size()
     if world > config.batch_size:
         raise ValueError(f"batch_size {config.batch_size} is global, split over the {world} processes torchrun "
@@ -100,15 +112,15 @@ def run(args: argparse.Namespace) -> int:
                 f"goes on with the new values", file=sys.stderr)
         body = load_body("anny")
         say(f"Loading scans from {args.data} ...", flush=True)
-        budget = {"budget_mb": args.budget_mb} if args.budget_mb is not None else {}
         # The real views (ray-cast per scan, minutes) only for a 2D stage this run reaches.
         start_2d = config.adversarial_from_epoch
         first_2d_step = None if start_2d is None else start_2d * steps_per_epoch(len(records), config.batch_size)
         renders_2d = first_2d_step is not None and planned_steps(config, len(records), args.steps) > first_2d_step
-        scans = run_steps(load_training_scans(args.data, body, cache_dir=args.cache, **budget, render_views=renders_2d,
+        scans = run_steps(load_training_scans(args.data, body, cache_dir=args.cache, budget_mb=budget_mb,
+                                              render_views=renders_2d,
                                               resolution=config.render_resolution),
                           lambda p: say(f"  {p}", flush=True))
-        trainer = Trainer(scans, body, config, args.out, device=device, distributed=distributed)
+        trainer = Trainer(scans, body, config, args.out, device=device, distributed=distributed, budget_mb=budget_mb)
         if args.resume:
             trainer.load_state_dict(state)
             del state  # its tensors, on the device, are copies of the trainer's now

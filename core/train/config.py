@@ -78,6 +78,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= {low}, got {value} {_source(name)}")
             if value == float("inf"):  # JSON's Infinity: an infinite rate or weight trains NaN weights
                 raise ValueError(f"{name} must be finite, got {value} {_source(name)}")
+        if not 0 <= self.seed < 2 ** 63:  # torch's generators take 64 bits: 2^64 failed after the scans loaded
+            raise ValueError(f"seed must be 0 to 2^63 - 1, got {self.seed} {_source('seed')}")
         if self.patch_size < 8 or self.patch_size & (self.patch_size - 1):
             raise ValueError(f"patch_size must be a power of two >= 8, got {self.patch_size} {_source('patch_size')}")
         if self.patch_size > self.render_resolution:

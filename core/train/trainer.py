@@ -126,10 +126,13 @@ class Trainer:
         device: str | torch.device = "cpu",
         distributed: Distributed = Distributed(),
         decoder_config: DecoderConfig = DecoderConfig(),
+        budget_mb: float | None = None,
     ) -> None:
+        """budget_mb: the ground-truth budget the scans were sampled with, kept in the state so
+        that a resume samples them again with it (None: not known)."""
         if not scans:
             raise ValueError("No training scans: point --data at a folder of registered scans")
-        self.scans, self.body, self.config = scans, body, config
+        self.scans, self.body, self.config, self.budget_mb = scans, body, config, budget_mb
         self.out_dir = Path(out_dir)
         self.device = torch.device(device)
         self.dist = distributed
@@ -450,6 +453,7 @@ class Trainer:
             "history": self.history,
             "scans": [s.name for s in self.scans],
             "scan_digests": self.scan_digests,
+            "budget_mb": self.budget_mb,
         }
 
     @functools.cached_property
@@ -542,8 +546,10 @@ def _box_interval(origins, directions, low, high) -> tuple[torch.Tensor, torch.T
 def check_resumed_scans(saved: list[str], names: list[str]) -> None:
     """A ValueError unless --data gives the scans (by name, in order) a resumed run was saved with."""
     if saved != names:
-        raise ValueError(f"--resume: the run was trained on scans {saved[:3]}... but --data gives {names[:3]}...: "
-                         f"resume with the same data folder")
+        first = next((k for k, (a, b) in enumerate(zip(saved, names)) if a != b), min(len(saved), len(names)))
+        saved_there, given_there = (repr(n[first]) if first < len(n) else "nothing" for n in (saved, names))
+        raise ValueError(f"--resume: the run was trained on {len(saved)} scans, --data gives {len(names)}; scan "
+                         f"{first + 1} was {saved_there}, --data gives {given_there}: resume with the same data folder")
 
 
 def resumed_config_changes(saved: dict, config: TrainConfig) -> list[str]:

@@ -129,8 +129,11 @@ def test_steps_epochs_and_budget_must_be_positive(tmp_path, capsys, refuse_loadi
         assert f"--steps must be >= 1 (the total, resumed steps included), got {steps}" in train_error(
             capsys, tmp_path, "--steps", steps)
     assert "nothing would be trained" in train_error(capsys, tmp_path, "--epochs", "0")
-    for budget in ("0", "-1", "nan", "inf", "1e9"):
-        assert "--budget-mb must be above 0 and at most 4096" in train_error(capsys, tmp_path, "--budget-mb", budget)
+    for budget in ("0", "-1", "nan", "inf", "1e9", "0.01"):  # 0.01 failed after the body and a scan had loaded
+        assert "--budget-mb must be 0.033 (1000 points) to 4096" in train_error(capsys, tmp_path, "--budget-mb", budget)
+    for seed in (str(2 ** 64), "-1"):  # 2^64 failed in torch.manual_seed after the scans had loaded
+        assert f"seed must be 0 to 2^63 - 1, got {seed} (set by --seed or --config)" in train_error(
+            capsys, tmp_path, "--seed", seed)
     assert not (tmp_path / "run").exists()
 
 
@@ -277,13 +280,34 @@ def test_a_resume_on_other_data_is_refused(saved_run, synth_dir, tmp_path, capsy
     resumable(saved_run, tmp_path)
     other = tmp_path / "other"
     shutil.copytree(synth_dir / "0000", other / "0007")
-    assert "--resume: the run was trained on scans ['0000/mesh-f00000', '0000/mesh-f00001']... but --data gives " \
-           "['0007/mesh-f00000', '0007/mesh-f00001']...: resume with the same data folder" in train_error(
+    assert "--resume: the run was trained on 2 scans, --data gives 2; scan 1 was '0000/mesh-f00000', --data gives " \
+           "'0007/mesh-f00000': resume with the same data folder" in train_error(
                capsys, tmp_path, "--resume", *SMALL, "--steps", "2", data=other)
+    shutil.rmtree(other / "0007")  # the same first scan, the second one missing
+    shutil.copytree(synth_dir / "0000", other / "0000")
+    (other / "0000" / "mesh-f00001.obj").unlink()
+    assert "the run was trained on 2 scans, --data gives 1; scan 2 was '0000/mesh-f00001', --data gives nothing" in \
+        train_error(capsys, tmp_path, "--resume", *SMALL, "--steps", "2", data=other)
 
 
-def test_a_resume_with_another_budget_is_refused(saved_run, synth_dir, tmp_path, capsys):
+def test_a_resume_with_another_budget_is_refused(saved_run, synth_dir, tmp_path, capsys, monkeypatch):
+    """The budget is in the state: another one is refused before the scans load (a resume without
+    --budget-mb takes the run's, test_a_resume_goes_on_with_the_options_it_was_saved_with); a
+    state saved before it was kept is refused once the samples are found to differ."""
+    import torch
+
     run = resumable(saved_run, tmp_path)
+    saved = (run / "train_state.pt").read_bytes()
+    with monkeypatch.context() as patch:
+        patch.setattr("core.train.data.load_training_scans", lambda *a, **k: pytest.fail("the scans were loaded"))
+        assert main(["train", "--data", str(synth_dir), "--out", str(run), "--resume", *SMALL[:-1], "2",
+                     "--steps", "2"]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "error: --resume: the run was started with --budget-mb 1, not 2, so its samples differ: drop --budget-mb, or "
+        "start a new run")
+    older = torch.load(run / "train_state.pt", weights_only=True)
+    del older["budget_mb"]
+    torch.save(older, run / "train_state.pt")
     saved = (run / "train_state.pt").read_bytes()
     assert main(["train", "--data", str(synth_dir), "--out", str(run), "--resume", *SMALL[:-1], "2", "--steps", "2"]) == 2
     error = capsys.readouterr().err.strip().splitlines()[-1]

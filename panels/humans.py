@@ -173,6 +173,10 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
             row.enabled = avatar.surface is not None
             row.operator("editable_humans.export_surface", text="glTF").file_format = "GLB"
             row.operator("editable_humans.export_surface", text="OBJ").file_format = "OBJ"
+            if avatar.surface is None and avatar.body.hide_render:
+                # Extraction hid the body from renders for its surface; with the surface deleted,
+                # F12 would render nothing of the avatar.
+                body.prop(avatar.body, "hide_render", text="Render the Body (no surface)", invert_checkbox=True)
 
 
 def refit_settings(layout, settings) -> None:

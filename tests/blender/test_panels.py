@@ -99,6 +99,17 @@ def test_main_panel_without_and_with_an_avatar(scene, checkpoint, installed):
     assert any("features stored" in label for label in drawn["labels"])
 
 
+def test_a_deleted_surface_leaves_the_body_offered_back_to_renders(avatar, installed):
+    """Extraction hides the body from renders (the surface is rendered); once the surface is
+    deleted, the Output panel offers the body back to renders, else F12 shows nothing of it."""
+    body = installed.avatars.avatar_of(avatar).body
+    assert "hide_render" not in draw(bpy.types.EDITABLE_HUMANS_PT_main)["props"]
+    assert bpy.ops.editable_humans.extract(quality="PREVIEW", voxel_size=0.03) == {"FINISHED"}
+    assert body.hide_render and "hide_render" not in draw(bpy.types.EDITABLE_HUMANS_PT_main)["props"]
+    bpy.data.objects.remove(installed.avatars.avatar_of(avatar).surface)
+    assert "hide_render" in draw(bpy.types.EDITABLE_HUMANS_PT_main)["props"]
+
+
 def test_a_body_only_avatar_samples_both_kinds_first(scene, checkpoint, installed):
     """Sampling one kind keeps the other, which a Body Only avatar does not have yet: its panel
     offers both at once, then one at a time."""

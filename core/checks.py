@@ -8,14 +8,23 @@ from typing import get_args, get_origin, get_type_hints
 
 
 def refuse_wrong_types(options) -> None:
-    """A ValueError naming the options' fields declared int, float or bool that hold another
-    type: steps=3.0 would fail in range() only after the work before it, a string in the range
-    checks (call this first)."""
+    """A ValueError naming the options' fields declared int, float or bool (alone, in a union
+    with None or in a tuple) that hold another type: steps=3.0 would fail in range() only after
+    the work before it, a string in the range checks (call this first)."""
     kinds = get_type_hints(type(options))
     wrong = [f"{name}={getattr(options, name)!r} (must be {describe_type(kind)})" for name, kind in kinds.items()
-             if kind in (int, float, bool) and not fits_type(getattr(options, name), kind)]
+             if _numeric(kind) and not fits_type(getattr(options, name), kind)]
     if wrong:
         raise ValueError(f"{type(options).__name__}: {', '.join(wrong)}")
+
+
+def _numeric(kind) -> bool:
+    """Whether an annotation is made of int, float and bool alone (`int | None` and
+    `tuple[int, int, int]` too): the fields refuse_wrong_types checks."""
+    if get_origin(kind) in (UnionType, tuple):
+        options = get_args(kind)
+        return all(option is NoneType or _numeric(option) for option in options)
+    return kind in (int, float, bool)
 
 
 def refuse_out_of_range(options, checks: dict[str, bool], rule: str) -> None:
@@ -27,12 +36,13 @@ def refuse_out_of_range(options, checks: dict[str, bool], rule: str) -> None:
 
 def fits_type(value, kind) -> bool:
     """Whether `value` is of the annotated type `kind`; integers count as floats, booleans as
-    neither (True would pass as an int), numpy's integers and floats as Python's."""
+    neither (True would pass as an int), numpy's integers and floats as Python's, a list as a
+    tuple."""
     if get_origin(kind) is UnionType:
         return any(fits_type(value, option) for option in get_args(kind))
     if get_origin(kind) is tuple:
         options = get_args(kind)
-        return isinstance(value, tuple) and len(value) == len(options) and all(map(fits_type, value, options))
+        return isinstance(value, (tuple, list)) and len(value) == len(options) and all(map(fits_type, value, options))
     if isinstance(value, bool):
         return kind is bool
     return isinstance(value, {float: Real, int: Integral}.get(kind, kind))

@@ -191,11 +191,15 @@ def test_options_of_the_wrong_type_are_refused_before_any_work():
     for make, bad, kind in ((FitOptions, {"steps": 3.0}, "an integer"), (RefitOptions, {"steps": "3"}, "an integer"),
                             (ExtractOptions, {"texture_size": 64.0}, "an integer"),
                             (ExtractOptions, {"dense": 1}, "a boolean"), (FitOptions, {"min_steps": True}, "an integer"),
-                            (FitOptions, {"lr_texture": "0.01"}, "a number")):
+                            (FitOptions, {"lr_texture": "0.01"}, "a number"),
+                            # optional fields too (they were not checked: a string voxel failed in make_grid)
+                            (ExtractOptions, {"voxel_size": "0.01"}, "a number or null"),
+                            (ExtractOptions, {"resolution": 64.5}, "an integer or a list of 3 numbers or null")):
         name, value = next(iter(bad.items()))
         with pytest.raises(ValueError, match=rf"^{make.__name__}: {name}={value!r} \(must be {kind}\)$"):
             make(**bad)
     assert FitOptions(steps=np.int64(3), lr_geometry=1).steps == 3  # numpy integers and ints as floats pass
+    assert ExtractOptions(resolution=[33, 17, 65]).resolution == [33, 17, 65]  # a list as a tuple
 
 
 @pytest.fixture(scope="module")

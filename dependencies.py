@@ -34,15 +34,19 @@ def require(packages=ENGINE_PACKAGES) -> None:
     for name, requirement in packages.items():
         try:
             importlib.import_module(name)
-        except ImportError:
-            missing.append(requirement)
-        except Exception as error:  # installed but failing to load (a wheel for another glibc or CUDA)
+        except ModuleNotFoundError as error:
+            needed = (error.name or "").split(".")[0]
+            if needed == name:
+                missing.append(requirement)
+            elif needed not in packages:  # it fails for want of something else (an engine package is named itself)
+                broken[requirement] = f"{type(error).__name__}: {error}"
+        except Exception as error:  # installed but failing to load (a wheel for another glibc, CUDA or numpy)
             broken[requirement] = f"{type(error).__name__}: {error}"
     if missing or broken:
         problems = [f"needs the Python package(s) {', '.join(missing)}, which this Blender cannot import"] if missing else []
         problems += [f"{requirement} is installed but fails to load ({error})" for requirement, error in broken.items()]
         raise MissingDependency(
             f"Editable Humans {'; '.join(problems)}. Install the extension zip that bundles its wheels (README: "
-            f"'Build the extension'), or run: \"{sys.executable}\" -m pip install "
+            f"'Build and install the extension'), or run: \"{sys.executable}\" -m pip install "
             f"{'--force-reinstall ' if broken else ''}{' '.join(missing + list(broken))}"
         )

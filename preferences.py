@@ -19,7 +19,7 @@ def _devices(self, context):
 
             if torch.cuda.is_available():
                 _DEVICE_ITEMS.append(("CUDA", "CUDA", f"Run extraction, paint views and texture refits on {torch.cuda.get_device_name(0)}"))
-        except ImportError:  # the engine check reports missing packages when an operator runs
+        except Exception:  # missing or failing to load (an OSError from a DLL): the engine check says so when an operator runs
             pass
     return _DEVICE_ITEMS
 

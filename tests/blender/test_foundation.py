@@ -1,4 +1,5 @@
 """The extension as a user gets it: built with Blender's tool, installed from the zip, enabled."""
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -168,23 +169,30 @@ def test_every_engine_package_is_checked_and_pinned_as_in_requirements(scene, mo
         bpy.ops.editable_humans.add_body()
 
 
-def test_a_package_that_is_installed_but_fails_to_load_is_named(scene, monkeypatch):
-    """The usual failure of a wheel built for another glibc or CUDA: an OSError at import."""
+@pytest.mark.parametrize("name, requirement, error", [
+    ("fcpw", "fcpw==1.2.0", OSError("libfcpw_deps.so.1: cannot open shared object file")),
+    # An extension module for another architecture: an ImportError, which was reported as missing
+    # with a pip install that found it "already satisfied".
+    ("xatlas", "xatlas==0.0.11", ImportError("xatlas.cpython-311-x86_64-linux-gnu.so: invalid ELF header")),
+])
+def test_a_package_that_is_installed_but_fails_to_load_is_named(name, requirement, error, scene, monkeypatch):
+    """The usual failure of a wheel built for another glibc, CUDA or architecture: an error at import."""
     import importlib.abc
 
     import bpy
 
     class BrokenLibrary(importlib.abc.MetaPathFinder):
-        def find_spec(self, name, path, target=None):
-            if name == "fcpw":
-                raise OSError("libfcpw_deps.so.1: cannot open shared object file")
+        def find_spec(self, wanted, path, target=None):
+            if wanted == name:
+                raise error
             return None
 
-    monkeypatch.delitem(sys.modules, "fcpw", raising=False)
+    monkeypatch.delitem(sys.modules, name, raising=False)
     monkeypatch.setattr(sys, "meta_path", [BrokenLibrary(), *sys.meta_path])
     monkeypatch.setenv("EDITABLE_HUMANS_RAISE_ERRORS", "0")
-    with pytest.raises(RuntimeError, match=r"fcpw==1\.2\.0 is installed but fails to load \(OSError: libfcpw_deps"
-                                           r".*pip install --force-reinstall fcpw==1\.2\.0"):
+    with pytest.raises(RuntimeError, match=rf"{re.escape(requirement)} is installed but fails to load "
+                                           rf"\({type(error).__name__}: .*pip install --force-reinstall "
+                                           rf"{re.escape(requirement)}$"):
         bpy.ops.editable_humans.add_body()
 
 

@@ -132,7 +132,7 @@ def smpl_d_fit_steps(body_vertices, body_faces, scan, steps: int = SMPL_D_STEPS,
     return fitted, faces, np.asarray(colors, np.float32)
 
 
-def surface_color_error(vertices, faces, colors, scan, points: int = 100_000, seed: int = 0) -> float:
+def surface_color_error(vertices, faces, colors, scan, points: int = SURFACE_POINTS, seed: int = 0) -> float:
     """Mean L1 (0..1 per channel) between the scan's colour at points sampled on the scan and
     the prediction's vertex colours interpolated at its closest surface point. Every method is
     measured on the same scan points, so per-vertex colours copied from the scan (SMPL+D) do
@@ -196,7 +196,7 @@ def score_fit(avatar, body, scan, body_vertices, extract, points: int = SURFACE_
 
     mesh = run_steps(extract_steps(avatar, extract), _stage_reporter(report, name, "extraction"))
     ours = surface_metrics(mesh.vertices, mesh.faces, scan.vertices, scan.faces, points)
-    ours.update(rgb_l1=surface_color_error(mesh.vertices, mesh.faces, mesh.vertex_colors, scan))
+    ours.update(rgb_l1=surface_color_error(mesh.vertices, mesh.faces, mesh.vertex_colors, scan, points))
     scores = {"ours": ours, "bare body": surface_metrics(body_vertices, body.query_faces(), scan.vertices, scan.faces,
                                                          points)}
     if smpl_d_steps is not None:
@@ -204,7 +204,7 @@ def score_fit(avatar, body, scan, body_vertices, extract, points: int = SURFACE_
         d_v, d_f, d_c = run_steps(smpl_d_fit_steps(body_vertices, body.query_faces(), scan, steps=smpl_d_steps),
                                   _stage_reporter(report, name, "SMPL+D baseline"))
         smpl_d = surface_metrics(d_v, d_f, scan.vertices, scan.faces, points)
-        smpl_d.update(rgb_l1=surface_color_error(d_v, d_f, d_c, scan), fit_seconds=time.perf_counter() - started)
+        smpl_d.update(rgb_l1=surface_color_error(d_v, d_f, d_c, scan, points), fit_seconds=time.perf_counter() - started)
         scores["SMPL+D"] = smpl_d
     return scores
 

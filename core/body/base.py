@@ -81,6 +81,10 @@ class BodyModel(ABC):
 
     def check_shape(self, shape: Mapping[str, float] | None) -> dict[str, float]:
         """Validated shape parameters; unknown names or values outside the range are refused."""
+        if shape is not None and not isinstance(shape, Mapping):
+            raise ValueError(f"{self.kind} shape parameters are a mapping of names to values (e.g. "
+                             f"{{{self.shape_names[0]!r}: 0.5}}), not {type(shape).__name__}" if self.shape_names else
+                             f"a {self.kind} body has no shape parameters, got {type(shape).__name__}")
         shape = dict(shape or {})
         unknown = sorted(set(shape) - set(self.shape_names))
         if unknown:
@@ -236,8 +240,12 @@ def checked_faces(name: str, faces, vertex_count: int) -> np.ndarray:
 def checked_parents(name: str, parents, joints: int) -> np.ndarray:
     """(J,) int64 parent ids, refused unless each is -1 (a root) or an earlier bone, as FK needs."""
     parents = checked_array(name, parents, (joints,), np.int64)
-    if any(not -1 <= p < j for j, p in enumerate(parents)):
-        raise ValueError(f"{name} must give, for each bone, -1 or the index of an earlier bone")
+    wrong = [(j, int(p)) for j, p in enumerate(parents) if not -1 <= p < j]
+    if wrong:
+        j, p = wrong[0]
+        raise ValueError(f"{name} must give, for each bone, -1 or the index of an earlier bone; bone {j} has parent "
+                         f"{p}" + (f" ({len(wrong) - 1} more)" if len(wrong) > 1 else "") +
+                         ": order the bones parents first")
     return parents
 
 

@@ -36,7 +36,7 @@ class MeshBody(BodyModel):
     ):
         """vertices (M, 3); faces (F, 3) integer triangles; weights (M, J) dense skin weights;
         bone_names (J,) distinct; bone_parents (J,) with -1 for roots, parents before children;
-        bone_matrices (J, 4, 4) invertible world-from-bone rest matrices. bone_parts (J,) names
+        bone_matrices (J, 4, 4) rigid world-from-bone rest matrices; faces wound outward. bone_parts (J,) names
         each bone's base.FINE_PARTS part for the standard regions; without it each bone's
         dominant vertices form a region named after the bone. Anything else is a ValueError."""
         self._vertices = checked_array("vertices", vertices, ("M", 3))
@@ -49,12 +49,22 @@ class MeshBody(BodyModel):
             raise ValueError(f"bone_names must be distinct; {repeated} appear more than once")
         self.bone_parents = checked_parents("bone_parents", bone_parents, joints)
         self._matrices = checked_array("bone_matrices", bone_matrices, (joints, 4, 4))
-        # pose() inverts them: a singular or non-affine one would fail there, far from the cause.
-        linear = np.linalg.svd(self._matrices[:, :3, :3], compute_uv=False)
-        bad = ~(linear[:, -1] > 1e-9 * linear[:, 0]) | (np.abs(self._matrices[:, 3] - [0, 0, 0, 1]).max(axis=1) > 1e-6)
+        # A bone's rest frame is a rotation and a position, as Blender's edit bones hold it: scale
+        # or shear would stretch the skin under a pure rotation, a mirror turn it the wrong way.
+        linear = self._matrices[:, :3, :3]
+        rigid = (np.abs(linear @ linear.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2)) < 1e-5) & \
+            (np.linalg.det(linear) > 0)
+        bad = ~rigid | (np.abs(self._matrices[:, 3] - [0, 0, 0, 1]).max(axis=1) > 1e-6)
         if bad.any():
-            raise ValueError(f"bone_matrices must be invertible affine matrices (last row 0 0 0 1); those of bone(s) "
-                             f"{[self.bone_names[j] for j in np.flatnonzero(bad)]} are not")
+            raise ValueError(f"bone_matrices must be rigid rest frames (a rotation, no scale, shear or mirror, and a "
+                             f"position; last row 0 0 0 1); those of bone(s) "
+                             f"{[self.bone_names[j] for j in np.flatnonzero(bad)][:5]} are not: apply the scale of "
+                             f"the rig before exporting it")
+        corners = self._vertices[self.faces]
+        volume = np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])).sum() / 6
+        if volume < 0:  # the sign of every distance to the body would flip
+            raise ValueError(f"faces are wound inward (the mesh encloses {volume:.3g} m^3, a negative volume): flip "
+                             f"them (Blender: Mesh > Normals > Flip, or Recalculate Outside) before exporting")
         self.skin_indices, self.skin_weights = sparse_skin(weights, (count, joints))
         if bone_parts is not None:
             parts = _names("bone_parts", bone_parts)

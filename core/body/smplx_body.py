@@ -40,10 +40,10 @@ def smplx_dir(folder: str | os.PathLike | None = None) -> Path:
     """Where the SMPL-X files are looked for: `folder`, else $EDITABLE_HUMANS_SMPLX_DIR, else
     <cache>/smplx."""
     if folder is not None:
-        return Path(folder)
+        return Path(folder).expanduser()
     env = os.environ.get(SMPLX_DIR_ENV)
     if env:
-        return Path(env)
+        return Path(env).expanduser()  # a ~ in a variable is not expanded by the shell when quoted
     from ..paths import cache_root
 
     return cache_root() / "smplx"

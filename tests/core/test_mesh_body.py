@@ -52,7 +52,15 @@ def test_unreadable_files_are_refused_naming_the_file(tmp_path):
     (dict(faces=ARRAYS["faces"] + 0.7), r"faces must hold integers, got dtype float64"),
     (dict(vertices=np.where(np.eye(4, 3) == 1, np.nan, ARRAYS["vertices"])), r"vertices has NaN or infinite values"),
     (dict(bone_matrices=np.stack([np.eye(4), np.diag([1.0, 0, 1, 1])])),
-     r"bone_matrices must be invertible affine matrices \(last row 0 0 0 1\); those of bone\(s\) \['arm'\] are not"),
+     r"bone_matrices must be rigid rest frames \(a rotation, no scale, shear or mirror, and a position; last row 0 0 "
+     r"0 1\); those of bone\(s\) \['arm'\] are not: apply the scale"),
+    # Scaled or mirrored frames posed the skin stretched or turned the wrong way.
+    (dict(bone_matrices=np.stack([np.eye(4), np.diag([2.0, 1, 1, 1])])), r"rigid rest frames .* \['arm'\] are not"),
+    (dict(bone_matrices=np.stack([np.diag([-1.0, 1, 1, 1]), np.eye(4)])), r"rigid rest frames .* \['root'\] are not"),
+    (dict(faces=ARRAYS["faces"][:, ::-1]), r"faces are wound inward \(the mesh encloses -0.167 m\^3, a negative "
+                                           r"volume\): flip them"),
+    (dict(bone_parents=np.array([1, -1])), r"bone_parents must give, for each bone, -1 or the index of an earlier "
+                                           r"bone; bone 0 has parent 1: order the bones parents first"),
     (dict(bone_matrices=np.zeros((2, 4, 4))), r"those of bone\(s\) \['root', 'arm'\] are not"),
     (dict(bone_names=["root", "root"]), r"bone_names must be distinct; \['root'\] appear more than once"),
     (dict(bone_names="ra"), r"bone_names must be a sequence of names, one per bone, got 'ra'"),
@@ -118,3 +126,10 @@ def test_a_mesh_body_from_anny_s_arrays_poses_as_anny(tmp_path):
         MeshBody(**{**arrays, "weights": arrays["weights"][:, :3]})
     with pytest.raises(ValueError, match="Unknown"):
         body.rest({"height": 0.5})
+
+
+def test_shape_parameters_must_be_a_mapping():
+    """An array of betas gave numpy's "truth value of an array is ambiguous"."""
+    body = MeshBody(**ARRAYS)
+    with pytest.raises(ValueError, match="a mesh body has no shape parameters, got ndarray"):
+        body.rest(np.zeros(10))

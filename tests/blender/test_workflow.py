@@ -114,6 +114,14 @@ def test_import_scan_fits_a_new_avatar_in_the_registered_shape(ops, installed, s
     assert scan.data.materials[0].node_tree.nodes.get("Image Texture").image.size[0] == 1024
     geometry, texture = codebooks(installed, armature)
     assert geometry.shape == (13718, 32) and texture.shape == (13718, 32)
+    # Fitted: both codebooks moved from the model's mean, where the fit starts.
+    import importlib
+
+    from core.workflow.fit import mean_codebooks
+
+    _, model = importlib.import_module(f"{installed.__name__}.engine").load()
+    start = [book.numpy() for book in mean_codebooks(model)]
+    assert not np.array_equal(geometry, start[0]) and not np.array_equal(texture, start[1])
     # The avatar's posed body is the registered one (the fit used it).
     from core.scan.registration import load_body_mesh
 
@@ -249,6 +257,11 @@ def test_fit_is_one_undo_step(ops, installed, scan_path, capfd):
     capfd.readouterr()
     assert ops.fit(geometry=False, **FAST_FIT) == {"FINISHED"}
     assert "keeps its own shape" not in capfd.readouterr().out
+    # Both kinds on: the geometry codebook is fitted and written too.
+    texture_only = codebooks(installed, imported)
+    assert ops.fit(**FAST_FIT) == {"FINISHED"}
+    both = codebooks(installed, imported)
+    assert not np.array_equal(both[0], texture_only[0]) and not np.array_equal(both[1], texture_only[1])
 
 
 def test_swap_on_a_vertex_group_changes_only_its_rows(ops, installed, monkeypatch):

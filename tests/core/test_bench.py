@@ -32,6 +32,11 @@ def test_bench_query_takes_the_best_of_the_repeats_for_sdf_rgb_too(monkeypatch, 
     report = json.loads(capsys.readouterr().out)
     row, = report["results"]
     assert calls == [200] * 4 and row["sdf_rgb_per_s"] > 0, (calls, row)  # one untimed warm-up, then 3
+    # ... of which the fastest counts: calls of 0.08, 0.02 and 0.05 s after a slow first one.
+    import time
+
+    durations = iter([0.3, 0.08, 0.02, 0.05])
+    assert 0.02 <= bench_query.timed(lambda: time.sleep(next(durations)), 3) < 0.05
     # The host is named (platform.processor() alone is empty on Linux): figures vary by host.
     assert report["machine"]["cpu"] and report["machine"]["cores"] >= 1 and report["machine"]["torch_threads"] >= 1
 

@@ -104,7 +104,10 @@ def _unwritable_locations(tmp_path, scan, synth_dir):
     ]
 
 
-def test_output_locations_are_checked_before_the_work(scan_copy, synth_dir, tmp_path, capsys):
+def test_output_locations_are_checked_before_the_work(scan_copy, synth_dir, tmp_path, capsys, monkeypatch):
+    # The work itself fails the test: the refusal must come first.
+    for work in ("core.synth.write_dataset", "core.workflow.evaluate.evaluate_dataset"):
+        monkeypatch.setattr(work, lambda *args, **kwargs: pytest.fail("the work began before the refusal"))
     for argv, option in _unwritable_locations(tmp_path, scan_copy, synth_dir):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err

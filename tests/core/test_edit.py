@@ -65,8 +65,11 @@ def test_swap_refusals(anny):
         swap(a, a, a, a, [1], feather_rings=2, faces=anny.faces + anny.vertex_count)  # another body's faces
     with pytest.raises(ValueError, match="vertex ids must be integers, got float64"):
         swap(a, a, a, a, [1.7])  # not vertex 1
-    g, t = swap(a.numpy(), a.numpy(), a.numpy() + 1, a.numpy(), [3], texture=False)
-    assert isinstance(g, np.ndarray) and g[3].min() == 1 and g.sum() == 32 and t.sum() == 0
+    # One kind off: that kind is the destination's, though the source's differs there.
+    g, t = swap(a.numpy(), a.numpy(), a.numpy() + 1, a.numpy() + 2, [3], texture=False)
+    assert isinstance(g, np.ndarray) and g[3].min() == 1 and g.sum() == 32 and np.array_equal(t, a.numpy())
+    g, t = swap(a.numpy(), a.numpy(), a.numpy() + 1, a.numpy() + 2, [3], geometry=False)
+    assert np.array_equal(g, a.numpy()) and t[3].min() == 2 and t.sum() == 64
     # an avatar's codebooks (Parameters) as the source or the destination: plain arrays back, no graph
     parameter = torch.nn.Parameter(a + 1)
     g, t = swap(a.numpy(), a.numpy(), parameter, parameter, [3])

@@ -215,11 +215,16 @@ def test_refit_changes_only_texture_rows_under_the_paint(avatar, views):
     edited[0][patch] = [1.0, 0.0, 0.0]
     geometry_before = avatar.geometry_codebook.detach().clone()
     texture_before = avatar.texture_codebook.detach().clone()
+    decoders_before = [{k: v.clone() for k, v in net.state_dict().items()} for net in (avatar.sdf_decoder,
+                                                                                       avatar.rgb_decoder)]
     progress = []
     texture = run_steps(refit_texture_steps(avatar, views, edited, options=RefitOptions(steps=60, min_steps=60)),
                         progress.append)
     assert torch.equal(avatar.geometry_codebook.detach(), geometry_before)  # inputs untouched
     assert torch.equal(avatar.texture_codebook.detach(), texture_before)
+    # The shared decoders too: the SDF (geometry codebook and SDF decoder) is then bit-identical.
+    for net, before in zip((avatar.sdf_decoder, avatar.rgb_decoder), decoders_before):
+        assert all(torch.equal(value, before[name]) for name, value in net.state_dict().items())
     # Only rows under the paint moved: the vertices of the body faces closest to painted pixels' points.
     from core.query import BodyQuery
 
@@ -227,7 +232,7 @@ def test_refit_changes_only_texture_rows_under_the_paint(avatar, views):
     under = BodyQuery(avatar.body_vertices.detach().float(), avatar.faces).local_coords(painted).vertex_ids
     moved = torch.nonzero((texture != texture_before).any(1))[:, 0]
     assert len(moved) > 0 and set(moved.tolist()) <= set(under.flatten().tolist())
-    # The painted pixels moved toward the paint; the SDF is bit-identical everywhere.
+    # The painted pixels moved toward the paint.
     from core.model import NeuralAvatar
 
     refitted = NeuralAvatar(avatar.body_vertices, avatar.faces, avatar.geometry_codebook.detach(), texture,

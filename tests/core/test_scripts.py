@@ -23,6 +23,11 @@ def test_plot_training_draws_run_logs_and_refuses_folders_without_one(tmp_path):
     done = script("plot_training.py", run, "--out", tmp_path / "curves.png", "--window", 5)
     assert done.returncode == 0, done.stderr
     assert (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The curves are drawn: pixels in matplotlib's first line colour (#1f77b4), not empty axes.
+    from PIL import Image
+
+    pixels = np.asarray(Image.open(tmp_path / "curves.png").convert("RGB")).astype(int)
+    assert (np.abs(pixels - [31, 119, 180]).max(axis=-1) < 40).sum() > 200
     # Two runs of one folder name (branches in a/run and b/run): both drawn, labelled by path.
     (tmp_path / "b").mkdir()
     shutil.copytree(run, tmp_path / "b" / "run")

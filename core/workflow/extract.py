@@ -273,7 +273,7 @@ def marching_cubes(volume: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarr
     if capped:
         volume, low = np.pad(volume, 1, constant_values=float(grid.spacing.max())), low - grid.spacing
     vertices, faces, _, _ = skimage_mc(volume, 0.0, spacing=tuple(grid.spacing), allow_degenerate=False)
-    return vertices + low, faces[:, ::-1].astype(np.int64), capped  # skimage winds them inward for sdf < 0 inside
+    return vertices + low, faces.astype(np.int64), capped  # skimage winds them outward for sdf < 0 inside
 
 
 def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -542,17 +542,25 @@ def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y", frame_up: s
     if mesh.has_texture and suffix != ".ply":
         # Named after the file: OBJ's .mtl and .png beside it (trimesh's "material.*" by default,
         # which a second export to the same folder overwrote).
-        # White diffuse: trimesh's default (0.4) becomes glTF's baseColorFactor, which multiplies the texture.
-        material = trimesh.visual.material.SimpleMaterial(image=Image.fromarray(mesh.texture), name=path.stem,
-                                                          diffuse=[255, 255, 255, 255])
-        visual = trimesh.visual.TextureVisuals(uv=mesh.uv, image=Image.fromarray(mesh.texture), material=material)
+        # A white base colour (trimesh's default 0.4 multiplied the texture) and no metal: a
+        # SimpleMaterial reached glTF without metallicFactor, whose default 1.0 shows skin as metal.
+        material = trimesh.visual.material.PBRMaterial(name=path.stem, baseColorTexture=Image.fromarray(mesh.texture),
+                                                       baseColorFactor=[255, 255, 255, 255], metallicFactor=0.0,
+                                                       roughnessFactor=1.0)
+        visual = trimesh.visual.TextureVisuals(uv=mesh.uv, material=material)
     else:
         visual = trimesh.visual.ColorVisuals(vertex_colors=colors)
     if up not in ("y", "z") or frame_up not in ("y", "z"):
         raise ValueError(f"export_mesh: up and frame_up must be 'y' or 'z', not {up!r}, {frame_up!r}")
     turn = (lambda v: v) if up == frame_up else z_up_to_y_up if up == "y" else y_up_to_z_up
-    vertices, normals = turn(mesh.vertices), turn(mesh.normals)
-    out = trimesh.Trimesh(vertices, mesh.faces, vertex_normals=normals, visual=visual, process=False)
+    vertices, normals, faces = turn(mesh.vertices), turn(mesh.normals), mesh.faces
+    if suffix == ".ply" and mesh.uv is not None:
+        # No UVs in the file: the copies of a seam vertex (same position, normal and colour
+        # but for the bake) are one vertex again, so the surface is not cut at every seam.
+        _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
+        vertices, normals, faces = vertices[first], normals[first], inverse.ravel()[faces]
+        visual = trimesh.visual.ColorVisuals(vertex_colors=colors[first])
+    out = trimesh.Trimesh(vertices, faces, vertex_normals=normals, visual=visual, process=False)
     if suffix == ".obj":
         text, files = trimesh.exchange.obj.export_obj(out, return_texture=True, mtl_name=f"{path.stem}.mtl")
         files[path.name] = text.encode()  # last: the .obj names its .mtl and .png

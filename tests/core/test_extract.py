@@ -131,17 +131,27 @@ def test_textured_mesh_and_export(avatar, tmp_path):
     assert np.median(error) < 1.5 / 255 and error.mean() < 0.01
     for suffix in (".obj", ".ply", ".glb", ".gltf"):
         path = export_mesh(mesh, tmp_path / f"avatar{suffix}")
-        loaded = trimesh.load(path, force="mesh")
+        loaded = trimesh.load(path, force="mesh", process=False)
         assert len(loaded.faces) == len(mesh.faces)
         # written Y up, so the scan loader (Y up by default) gives back the engine-frame surface
         back = load_scan(path, units="m")
         assert cKDTree(mesh.vertices).query(back.vertices)[0].max() < 1e-5
         assert not any("base colour" in note for note in back.notes)  # the texture's colours as baked
+    # The PLY, which has no UVs, is one closed surface: not cut at every UV seam.
+    ply = trimesh.load(tmp_path / "avatar.ply", force="mesh", process=False)
+    assert len(ply.vertices) == len(np.unique(mesh.vertices, axis=0)) and ply.is_watertight == closed.is_watertight
+    # glTF's metallicFactor defaults to 1 (skin shown as metal): the material says 0.
+    import json
+    import struct
+
+    data = (tmp_path / "avatar.glb").read_bytes()
+    document = json.loads(data[20:20 + struct.unpack("<I", data[12:16])[0]])
+    assert document["materials"][0]["pbrMetallicRoughness"]["metallicFactor"] == 0
     engine_frame = trimesh.load(export_mesh(mesh, tmp_path / "z_up.ply", up="z"), force="mesh", process=False)
-    assert np.allclose(engine_frame.vertices, mesh.vertices, atol=1e-6)
+    assert cKDTree(engine_frame.vertices).query(mesh.vertices)[0].max() < 1e-6
     # a mesh in a Y-up body frame (SMPL-X) is written Y up as it is
     y_up_frame = trimesh.load(export_mesh(mesh, tmp_path / "y_frame.ply", frame_up="y"), force="mesh", process=False)
-    assert np.allclose(y_up_frame.vertices, mesh.vertices, atol=1e-6)
+    assert cKDTree(y_up_frame.vertices).query(mesh.vertices)[0].max() < 1e-6
     with pytest.raises(ValueError, match="Cannot export"):
         export_mesh(mesh, tmp_path / "avatar.fbx")
     # Two textured OBJs in one folder keep their own material and texture files.
@@ -271,3 +281,15 @@ def test_grid_options_and_refusals(avatar):
                     {"levels": 10}, {"padding": -0.5}):
         with pytest.raises(ValueError, match="ExtractOptions out of range: " + next(iter(options))):
             ExtractOptions(**options)
+
+
+def test_marching_cubes_winds_its_triangles_outward():
+    """As its docstring says (it wound them inward, which the extraction's orientation undid)."""
+    from core.scan.io import signed_volume
+    from core.workflow.extract import marching_cubes
+
+    grid = make_grid(np.array([[-0.3, -0.3, -0.3], [0.3, 0.3, 0.3]]), resolution=33, padding=0.05, levels=0)
+    axes = [grid.low[k] + grid.spacing[k] * np.arange(grid.counts[k]) for k in range(3)]
+    points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    vertices, faces, capped = marching_cubes(np.linalg.norm(points, axis=-1) - 0.25, grid)
+    assert not capped and signed_volume(vertices, faces) == pytest.approx(4 / 3 * np.pi * 0.25 ** 3, rel=0.02)

@@ -516,10 +516,26 @@ def bake_texture(avatar, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray
     """(size, size, 3) uint8: the RGB field at each covered texel's 3D point, seams padded."""
     image = np.zeros((size, size, 3), np.float32)
     filled = np.zeros((size, size), bool)
+    covered = np.zeros(len(faces), bool)
+
+    def rgb(points: np.ndarray) -> np.ndarray:
+        return avatar.rgb(torch.from_numpy(points).to(avatar.body_vertices.dtype)).float().cpu().numpy()
+
     for rows, cols, face, bary in rasterize_uv(uv, faces, size):
-        points = np.einsum("nk,nkc->nc", bary, vertices[faces[face]])
-        image[rows, cols] = avatar.rgb(torch.from_numpy(points).to(avatar.body_vertices.dtype)).float().cpu().numpy()
+        image[rows, cols] = rgb(np.einsum("nk,nkc->nc", bary, vertices[faces[face]]))
         filled[rows, cols] = True
+        covered[face] = True
+    # A chart thinner than a texel covers no texel centre, and padding may not reach it: the
+    # texel under each such face's UV centroid, where free, takes the colour at its 3D centroid
+    # (it read the black background).
+    thin = np.flatnonzero(~covered)
+    centre = uv[faces[thin]].astype(np.float64).mean(axis=1)
+    rows = np.clip(np.floor((1.0 - centre[:, 1]) * size), 0, size - 1).astype(np.int64)
+    cols = np.clip(np.floor(centre[:, 0] * size), 0, size - 1).astype(np.int64)
+    free = ~filled[rows, cols]
+    if free.any():
+        image[rows[free], cols[free]] = rgb(vertices[faces[thin[free]]].mean(axis=1))
+        filled[rows[free], cols[free]] = True
     image = dilate_texture(image, filled, seam_padding)
     return np.round(np.clip(image, 0, 1) * 255).astype(np.uint8)
 

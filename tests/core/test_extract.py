@@ -293,3 +293,18 @@ def test_marching_cubes_winds_its_triangles_outward():
     points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
     vertices, faces, capped = marching_cubes(np.linalg.norm(points, axis=-1) - 0.25, grid)
     assert not capped and signed_volume(vertices, faces) == pytest.approx(4 / 3 * np.pi * 0.25 ** 3, rel=0.02)
+
+
+def test_charts_thinner_than_a_texel_are_baked_not_left_black(avatar):
+    """At 64 px many faces (whole thin charts) cover no texel centre, and without seam padding
+    nothing reaches them: the texel under each one's UV centroid must hold a baked colour, not
+    the black background."""
+    mesh = run_steps(extract_steps(avatar, voxel_size=0.015, texture_size=64, atlas_faces=4000, seam_padding=0))
+    centre = mesh.uv[mesh.faces].astype(np.float64).mean(axis=1)
+    rows = np.clip(np.floor((1.0 - centre[:, 1]) * 64), 0, 63).astype(int)
+    cols = np.clip(np.floor(centre[:, 0] * 64), 0, 63).astype(int)
+    covered = np.zeros(len(mesh.faces), bool)
+    for _, _, face, _ in rasterize_uv(mesh.uv, mesh.faces, 64):
+        covered[face] = True
+    assert (~covered).sum() > 10  # the case at hand
+    assert not (mesh.texture[rows[~covered], cols[~covered]] == 0).all(axis=1).any()

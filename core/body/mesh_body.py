@@ -7,6 +7,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from ..scan.io import signed_volume
 from .base import (FINE_PARTS, BodyModel, RestPose, bone_display_lengths, checked_array, checked_faces, checked_parents,
                    read_npz, regions_from_weights, sparse_skin)
 
@@ -60,8 +61,7 @@ class MeshBody(BodyModel):
                              f"position; last row 0 0 0 1); those of bone(s) "
                              f"{[self.bone_names[j] for j in np.flatnonzero(bad)][:5]} are not: apply the scale of "
                              f"the rig before exporting it")
-        corners = self._vertices[self.faces]
-        volume = np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])).sum() / 6
+        volume = signed_volume(self._vertices, self.faces)
         if volume < 0:  # the sign of every distance to the body would flip
             raise ValueError(f"faces are wound inward (the mesh encloses {volume:.3g} m^3, a negative volume): flip "
                              f"them (Blender: Mesh > Normals > Flip, or Recalculate Outside) before exporting")

@@ -351,7 +351,7 @@ def _merge(meshes, path: Path, notes: list[str]):
     textured = [p for p in parts if p[3] is not None]
     fallback = ("vertex colours" if any(p[4] is not None for p in parts) else
                 "material colours" if any(p[5] is not None for p in parts) else "grey")
-    named = _referenced_textures(path)
+    named = _referenced_textures(path) if not textured else []  # reads the OBJ again: only to explain
     if not textured and any(p[2] is not None for p in parts):
         _warn(notes, f"{path}: texture {named or '(the file names none)'} not found or unreadable (put the image "
                      f"beside the file, with the name its material gives, forward slashes); colours fall back to "

@@ -30,18 +30,20 @@ class MissingDependency(RuntimeError):
 
 def require(packages=ENGINE_PACKAGES) -> None:
     """Raise MissingDependency naming every package this Blender cannot import, and how to fix it."""
-    missing, broken = [], {}  # requirement -> its import error
-    for name, requirement in packages.items():
+    errors = {}  # import name -> its error
+    for name in packages:
         try:
             importlib.import_module(name)
-        except ModuleNotFoundError as error:
-            needed = (error.name or "").split(".")[0]
-            if needed == name:
-                missing.append(requirement)
-            elif needed not in packages:  # it fails for want of something else (an engine package is named itself)
-                broken[requirement] = f"{type(error).__name__}: {error}"
-        except Exception as error:  # installed but failing to load (a wheel for another glibc, CUDA or numpy)
-            broken[requirement] = f"{type(error).__name__}: {error}"
+        except Exception as error:
+            errors[name] = error
+    # Missing: no module of that name. Broken: installed but failing to load (a wheel for another
+    # glibc, CUDA, architecture or numpy), unless only for want of an engine package named missing.
+    absent = {name for name, error in errors.items()
+              if isinstance(error, ModuleNotFoundError) and (error.name or "").split(".")[0] == name}
+    missing = [packages[name] for name in packages if name in absent]
+    broken = {packages[name]: f"{type(error).__name__}: {error}" for name, error in errors.items()
+              if name not in absent and not (isinstance(error, ModuleNotFoundError)
+                                             and (error.name or "").split(".")[0] in absent)}
     if missing or broken:
         problems = [f"needs the Python package(s) {', '.join(missing)}, which this Blender cannot import"] if missing else []
         problems += [f"{requirement} is installed but fails to load ({error})" for requirement, error in broken.items()]

@@ -514,14 +514,20 @@ def _is_trimesh_stand_in(image) -> bool:
     return bool((np.asarray(image.convert("RGBA")) == (100, 100, 100, 255)).all())
 
 
-def _weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Merge exact duplicate positions (loaders split vertices at UV seams), keeping the order
-    of first appearance."""
+def weld_indices(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact duplicate positions merged (loaders and UV atlases split vertices at seams), in the
+    order of first appearance: (the vertex kept for each merged one (K,), each vertex's merged
+    id (V,))."""
     _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
     order = np.argsort(first)
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
-    return vertices[first[order]], rank[inverse.ravel()][faces]
+    return first[order], rank[inverse.ravel()]
+
+
+def _weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    kept, merged = weld_indices(vertices)
+    return vertices[kept], merged[faces]
 
 
 def used_vertices(faces: np.ndarray, vertex_count: int) -> tuple[np.ndarray, np.ndarray]:

@@ -548,7 +548,7 @@ def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y", frame_up: s
     import trimesh
     from PIL import Image
 
-    from ..scan.io import y_up_to_z_up, z_up_to_y_up
+    from ..scan.io import weld_indices, y_up_to_z_up, z_up_to_y_up
 
     path = Path(path)
     suffix = path.suffix.lower()
@@ -573,9 +573,9 @@ def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y", frame_up: s
     if suffix == ".ply" and mesh.uv is not None:
         # No UVs in the file: the copies of a seam vertex (same position, normal and colour
         # but for the bake) are one vertex again, so the surface is not cut at every seam.
-        _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
-        vertices, normals, faces = vertices[first], normals[first], inverse.ravel()[faces]
-        visual = trimesh.visual.ColorVisuals(vertex_colors=colors[first])
+        kept, merged = weld_indices(vertices)
+        vertices, normals, faces = vertices[kept], normals[kept], merged[faces]
+        visual = trimesh.visual.ColorVisuals(vertex_colors=colors[kept])
     out = trimesh.Trimesh(vertices, faces, vertex_normals=normals, visual=visual, process=False)
     if suffix == ".obj":
         text, files = trimesh.exchange.obj.export_obj(out, return_texture=True, mtl_name=f"{path.stem}.mtl")

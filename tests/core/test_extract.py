@@ -7,6 +7,7 @@ import torch
 import trimesh
 from scipy.spatial import cKDTree
 
+from core.defaults import EXTRACT_PADDING
 from core.progress import run_steps
 from core.scan.io import load_scan
 from core.workflow import ExtractOptions, export_mesh, extract_steps
@@ -258,6 +259,10 @@ def test_grid_options_and_refusals(avatar):
     for bad in (0.0, -0.01, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="voxel_size must be a positive length"):
             make_grid(vertices, voxel_size=bad)
+    thinnest = (vertices.max(0) - vertices.min(0)).min() + 2 * EXTRACT_PADDING
+    make_grid(vertices, voxel_size=thinnest / 2)
+    with pytest.raises(ValueError, match=r"more than half the padded body's thinnest side .* in metres"):
+        make_grid(vertices, voxel_size=thinnest / 2 * 1.001)  # a size in cm read as m: no point inside the body
     with pytest.raises(ValueError, match=r"more than this machine should hold \(2\.5e\+08 points\).* at least \d\.\d mm"):
         make_grid(vertices, voxel_size=0.001)  # 1 mm: 5 GB of volume alone, refused before any work
     # The size the refusal suggests is accepted, and a tenth of a millimetre less is not, for

@@ -123,6 +123,18 @@ def checkpoint(body):
     return _loaded["model"]
 
 
+def loaded_fingerprint() -> str | None:
+    """The decoder fingerprint of the preference's checkpoint if it is loaded already, else None
+    (panels draw on every redraw and must not load a model)."""
+    path = checkpoint_path()
+    try:
+        current = (str(path.resolve()), path.stat().st_mtime_ns)
+    except OSError:
+        return None
+    key = _loaded["key"]
+    return _loaded["model"].decoder_fingerprint if key is not None and key[:2] == current else None
+
+
 def decoders(model, where) -> tuple:
     """The checkpoint's SDF and RGB decoders on device `where`, frozen and shared by every avatar
     built from the checkpoint in use there (another model's are made afresh)."""

@@ -71,16 +71,21 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
             column.label(text="Select an avatar to edit it", icon="INFO")
             return
         settings = avatar.armature.editable_humans
-        from .. import blender_data
+        from .. import blender_data, engine
 
         has_features = blender_data.has_codebook(avatar.body, "geometry")
-        complete = has_features and blender_data.has_codebook(avatar.body, "texture")
+        made_with, loaded = blender_data.read_model_stamp(avatar.body), engine.loaded_fingerprint()
+        other_model = bool(made_with and loaded and made_with != loaded)  # one kind alone would be refused
+        complete = has_features and blender_data.has_codebook(avatar.body, "texture") and not other_model
         header, body = column.panel("editable_humans_avatar")
         header.label(text=f"Avatar: {avatar.armature.name}", icon="OUTLINER_OB_ARMATURE")
         if body:
             body.label(text=f"{avatar.kind} body, {len(avatar.body.data.vertices)} vertices, "
                             f"{'features stored' if has_features else 'no features yet'}")
-            # One kind alone can be sampled once both exist (Body Only has neither): until then, both at once.
+            if other_model:
+                body.label(text="Features made with another model: sample or fit both kinds anew", icon="ERROR")
+            # One kind alone can be sampled once both exist with the loaded model (Body Only has
+            # neither): until then, both at once.
             for kind, seed in (("geometry", "seed_geometry"), ("texture", "seed_texture")):
                 row = body.row(align=True)
                 row.prop(settings, seed, text=kind.capitalize())

@@ -126,6 +126,33 @@ def test_a_body_only_avatar_samples_both_kinds_first(scene, checkpoint, installe
     assert bpy.ops.editable_humans.sample(**samples[1]) == {"FINISHED"}
 
 
+def test_features_of_another_model_get_both_kinds_offered(avatar, checkpoint, installed, monkeypatch, tmp_path):
+    """One kind alone is refused for features made with another model, and the refusal says to
+    make both anew: once that model is loaded, the panel offers both at once."""
+    import torch
+
+    from core.checkpoint import load_checkpoint, save_checkpoint
+
+    def samples():
+        drawn = draw(bpy.types.EDITABLE_HUMANS_PT_main)
+        return [(text, values) for idname, text, values in drawn["buttons"] if idname == "editable_humans.sample"]
+
+    def texts():
+        return [text for text, _ in samples()]
+
+    assert texts() == ["", ""]  # one button per kind
+    model = load_checkpoint(checkpoint)
+    model.sdf_state["lout.bias"] = model.sdf_state["lout.bias"] + torch.tensor(0.01)  # other decoders, same shapes
+    monkeypatch.setenv("EDITABLE_HUMANS_CHECKPOINT", str(save_checkpoint(tmp_path / "retrained.safetensors", model)))
+    assert texts() == ["", ""]  # the new model not loaded yet: the panel does not load it
+    importlib.import_module(f"{installed.__name__}.engine").load()  # what any button does first
+    ((text, both),) = samples()
+    assert text == "Sample Geometry and Texture" and both["geometry"] and both["texture"]
+    assert any("another model" in label for label in draw(bpy.types.EDITABLE_HUMANS_PT_main)["labels"])
+    assert bpy.ops.editable_humans.sample(**both) == {"FINISHED"}
+    assert texts() == ["", ""]
+
+
 def test_body_in_edit_mode_panel_and_a_job_result(avatar, installed):
     """Edit Mode on the body (where swaps are selected): the panel draws in full, and writing
     features then (what a long job's apply does when it ends) stores them and leaves the user

@@ -86,6 +86,11 @@ class EDITABLE_HUMANS_PG_new_avatar(AvatarStart, bpy.types.PropertyGroup):
     """Where the next New Avatar starts (the scene's, like its phenotype sliders)."""
 
 
+def is_other_armature(settings, obj) -> bool:
+    """What a Swap Source may be: another avatar's armature than the one `settings` belong to."""
+    return obj.editable_humans.role == "ARMATURE" and obj != settings.id_data
+
+
 class EDITABLE_HUMANS_PG_object(AvatarStart, ExtractSettings, FitSampling, bpy.types.PropertyGroup):
     """What an object is to Editable Humans."""
 
@@ -113,7 +118,7 @@ class EDITABLE_HUMANS_PG_object(AvatarStart, ExtractSettings, FitSampling, bpy.t
     fit_geometry: bpy.props.BoolProperty(name="Geometry", default=True, description="Fit the geometry features")
     fit_texture: bpy.props.BoolProperty(name="Texture", default=True, description="Fit the texture features")
     swap_source: bpy.props.PointerProperty(
-        name="Source", type=bpy.types.Object, poll=lambda self, obj: obj.editable_humans.role == "ARMATURE",
+        name="Source", type=bpy.types.Object, poll=is_other_armature,
         description="The avatar (armature) whose features are copied into this one")
     swap_group: bpy.props.StringProperty(
         name="Vertex group", description="Body vertex group to swap (e.g. region_upper_body); empty: "

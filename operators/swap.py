@@ -14,6 +14,10 @@ class EDITABLE_HUMANS_OT_swap(HardenedOperator):
     bl_label = "Swap Features"
 
     source: bpy.props.StringProperty(name="Source", description="Armature of the avatar to copy from")
+    source_library: bpy.props.StringProperty(
+        name="Source library", description="File path of the library the source is linked from, as Blender shows "
+                                           "it; empty: the local avatar of that name (a library override is local), "
+                                           "else the one linked avatar of it")
     vertex_group: bpy.props.StringProperty(name="Vertex group", description="Empty: the Edit Mode selection")
     geometry: bpy.props.BoolProperty(name="Geometry", default=True)
     texture: bpy.props.BoolProperty(name="Texture", default=True)
@@ -26,11 +30,15 @@ class EDITABLE_HUMANS_OT_swap(HardenedOperator):
         if not (self.geometry or self.texture):
             raise UserError("Nothing to swap: turn on Geometry and/or Texture")
         target = avatars.active(context)
-        namesakes = [obj for obj in bpy.data.objects if obj.name == self.source]
-        if len(namesakes) > 1:  # a local and a linked object may share a name
-            raise UserError(f"{len(namesakes)} objects are named '{self.source}' (one linked from "
-                            f"{next(o.library.filepath for o in namesakes if o.library)}): rename the local one")
-        source = avatars.avatar_of(namesakes[0] if namesakes else None)
+        # Names are unique per file: a local object and linked ones may share one.
+        source = bpy.data.objects.get((self.source, self.source_library or None))
+        if source is None and not self.source_library:
+            linked = [obj for obj in bpy.data.objects if obj.name == self.source and obj.library is not None]
+            if len(linked) > 1:
+                raise UserError(f"{len(linked)} linked objects are named '{self.source}' (from "
+                                f"{', '.join(o.library.filepath for o in linked)}): set the source library too")
+            source = linked[0] if linked else None
+        source = avatars.avatar_of(source)
         if source is None:
             raise UserError(f"No source avatar '{self.source}': pick the avatar to copy from in Humans > Edit")
         if source.armature == target.armature:

@@ -71,7 +71,7 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
             column.label(text="Select an avatar to edit it", icon="INFO")
             return
         settings = avatar.armature.editable_humans
-        from .. import blender_data, engine
+        from .. import avatars, blender_data, engine
 
         has_features = blender_data.has_codebook(avatar.body, "geometry")
         made_with, loaded = blender_data.read_model_stamp(avatar.body), engine.loaded_fingerprint()
@@ -133,8 +133,13 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
             row.prop(settings, "swap_geometry", toggle=True)
             row.prop(settings, "swap_texture", toggle=True)
             body.prop(settings, "feather")
-            operator = body.operator("editable_humans.swap", icon="UV_SYNC_SELECT")
-            operator.source = settings.swap_source.name if settings.swap_source else ""
+            source = settings.swap_source
+            row = body.row()
+            # enabled for an avatar other than this one (the field also keeps a deleted one's object)
+            row.enabled = source is not None and source != avatar.armature and avatars.avatar_of(source) is not None
+            operator = row.operator("editable_humans.swap", icon="UV_SYNC_SELECT")
+            operator.source = source.name if source else ""
+            operator.source_library = source.library.filepath if source and source.library else ""
             operator.vertex_group = settings.swap_group
             operator.geometry, operator.texture = settings.swap_geometry, settings.swap_texture
             operator.feather = settings.feather

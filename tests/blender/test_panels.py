@@ -11,17 +11,22 @@ import pytest
 class CheckingLayout:
     """Records a draw: operator idnames and (owner, property) pairs must exist in Blender."""
 
-    def __init__(self, record):
+    def __init__(self, record, parent=None):
         self.record = record
+        self.parent = parent
         self.enabled = True
 
     def _child(self, *args, **kwargs):
-        return CheckingLayout(self.record)
+        return CheckingLayout(self.record, self)
+
+    def _enabled(self) -> bool:
+        """As Blender greys a layout out: its own `enabled` and every parent's."""
+        return self.enabled and (self.parent is None or self.parent._enabled())
 
     row = column = box = split = grid_flow = _child
 
     def panel(self, idname, default_closed=False):
-        return CheckingLayout(self.record), CheckingLayout(self.record)
+        return CheckingLayout(self.record, self), CheckingLayout(self.record, self)
 
     def label(self, text="", icon="NONE"):
         self.record["labels"].append(text)
@@ -46,6 +51,8 @@ class CheckingLayout:
         self.record["operators"].append(idname)
         properties = OperatorProperties(rna)
         self.record["buttons"].append((idname, kwargs.get("text"), properties.values))
+        if not self._enabled():
+            self.record["disabled"].append(idname)
         return properties
 
 
@@ -63,7 +70,7 @@ class OperatorProperties:
 
 
 def draw(panel_class, context=None):
-    record = {"labels": [], "props": [], "operators": [], "progress": [], "buttons": []}
+    record = {"labels": [], "props": [], "operators": [], "progress": [], "buttons": [], "disabled": []}
     context = context or bpy.context
     if hasattr(panel_class, "poll"):
         assert panel_class.poll(context) in (True, False)
@@ -124,6 +131,27 @@ def test_a_body_only_avatar_samples_both_kinds_first(scene, checkpoint, installe
     assert samples == [{"geometry": True, "texture": False, "seed_geometry": 0},
                        {"geometry": False, "texture": True, "seed_texture": 0}]
     assert bpy.ops.editable_humans.sample(**samples[1]) == {"FINISHED"}
+
+
+def test_swap_is_enabled_for_another_live_avatar_only(avatar, installed):
+    """Swap needs a source other than the avatar itself: the button is greyed out until one is
+    set, and the Source field does not offer the avatar itself."""
+    settings = avatar.editable_humans
+    assert "editable_humans.swap" in draw(bpy.types.EDITABLE_HUMANS_PT_main)["disabled"]
+    assert bpy.ops.editable_humans.new_avatar(source="DICTIONARY", subject=1) == {"FINISHED"}
+    other = bpy.context.view_layer.objects.active
+    bpy.context.view_layer.objects.active = avatar
+    poll = installed.properties.is_other_armature  # what the Source field offers
+    assert poll(settings, other) and not poll(settings, avatar) and not poll(settings, bpy.data.objects["Human 1 Body"])
+    settings.swap_group = "region_head"
+    settings.swap_source = other
+    drawn = draw(bpy.types.EDITABLE_HUMANS_PT_main)
+    assert "editable_humans.swap" not in drawn["disabled"]
+    (values,) = [v for idname, _, v in drawn["buttons"] if idname == "editable_humans.swap"]
+    assert values["source"] == other.name and values["source_library"] == ""
+    assert bpy.ops.editable_humans.swap(**values) == {"FINISHED"}
+    settings.swap_source = avatar  # Python's assignment skips the poll
+    assert "editable_humans.swap" in draw(bpy.types.EDITABLE_HUMANS_PT_main)["disabled"]
 
 
 def test_features_of_another_model_get_both_kinds_offered(avatar, checkpoint, installed, monkeypatch, tmp_path):

@@ -1173,6 +1173,19 @@ def test_copies_reordered_bodies_and_linked_avatars_are_refused(ops, installed, 
     assert source is not None and source.library is not None and not source.users_collection
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "with_link.blend"), copy=True)
     assert linked.editable_humans.swap_source == source
+    # A Swap source by name is the local avatar of that name (an override is local too); the
+    # linked one is reached with its library's path, which the panel passes.
+    bpy.context.view_layer.objects.active = local
+    assert ops.sample(texture=True, seed_texture=7) == {"FINISHED"}  # the local one's texture now differs
+    destination = new_avatar(ops, source="DICTIONARY", subject=0)
+    head = installed.blender_data.vertex_group_members(parts(installed, destination).body, "region_head")
+    for source, library in ((local, ""), (linked, linked.library.filepath)):
+        assert ops.swap(source=local.name, source_library=library, vertex_group="region_head", geometry=False) == {
+            "FINISHED"}
+        np.testing.assert_array_equal(codebooks(installed, destination)[1][head], codebooks(installed, source)[1][head])
+    assert not np.array_equal(codebooks(installed, local)[1][head], codebooks(installed, linked)[1][head])
+    user_error(monkeypatch, ops.swap, f"No source avatar '{local.name}'", source=local.name,
+               source_library="//elsewhere.blend", vertex_group="region_head")
     # Library overrides of it (Object > Library Override > Make): writes to their mesh would do nothing.
     linked_body = next(o for o in target.objects if o.parent == linked)
     armature_override = linked.override_create(remap_local_usages=True)
@@ -1185,8 +1198,6 @@ def test_copies_reordered_bodies_and_linked_avatars_are_refused(ops, installed, 
     bpy.context.view_layer.objects.active = armature_override
     user_error(monkeypatch, ops.sample, r"is a library override \('.*'\) of linked data, so it cannot change here: "
                                         r"make it local", texture=True)
-    new_avatar(ops, source="DICTIONARY", subject=0)
-    user_error(monkeypatch, ops.swap, f"2 objects are named '{local.name}'", source=local.name, vertex_group="region_head")
 
 
 def test_second_long_job_is_refused(ops, installed, monkeypatch):

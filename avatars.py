@@ -218,7 +218,7 @@ def create(context, body_model, shape: dict, name: str = "Human", keep_mode: boo
         rest = body_model.rest(shape or None)
         armature = blender_data.new_armature(
             context, name, body_model.bone_names, body_model.bone_parents, rest.bone_matrices, rest.bone_lengths)
-        body = blender_data.new_body_mesh(context, f"{name} Body", rest.vertices, body_model.faces, armature)
+        body = blender_data.new_body_mesh(f"{name} Body", rest.vertices, body_model.faces, armature)
         blender_data.set_skin_weights(body, body_model.bone_names, body_model.skin_indices, body_model.skin_weights)
         blender_data.set_region_groups(body, body_model.regions)
         # Stand on the floor at the 3D cursor: the body model's origin is at the pelvis. A Y-up body

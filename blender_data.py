@@ -11,13 +11,24 @@ REGION_PREFIX = "region_"  # region vertex groups; bone groups carry the bare bo
 MADE_HERE = "editable_humans_made"  # on the materials and images the add-on creates (and may remove)
 
 
+def new_objects_collection(context) -> bpy.types.Collection:
+    """Where new objects go, as Blender's Add menu puts them: the active collection, or the
+    scene's own when that one is linked from a library or an override of one (no object can be
+    added to those)."""
+    collection = context.collection
+    if collection.library is not None or collection.override_library is not None:
+        return context.scene.collection
+    return collection
+
+
 def new_armature(
     context, name: str, bone_names, bone_parents, bone_matrices: np.ndarray, bone_lengths: np.ndarray
 ) -> bpy.types.Object:
-    """An Armature object whose bones' rest matrices are exactly `bone_matrices` (armature space)."""
+    """An Armature object whose bones' rest matrices are exactly `bone_matrices` (armature space),
+    in the collection new objects go to."""
     data = bpy.data.armatures.new(name)
     armature = bpy.data.objects.new(name, data)
-    context.collection.objects.link(armature)
+    new_objects_collection(context).objects.link(armature)
     previous_active = context.view_layer.objects.active
     context.view_layer.objects.active = armature
     bpy.ops.object.mode_set(mode="EDIT")
@@ -92,10 +103,16 @@ def add_armature_modifier(obj, armature) -> None:
     modifier.use_deform_preserve_volume = modifier.use_multi_modifier = False
 
 
-def new_body_mesh(context, name: str, vertices: np.ndarray, faces: np.ndarray, armature) -> bpy.types.Object:
-    """A mesh child of `armature`, deformed by it through an Armature modifier."""
+def link_beside(obj, armature) -> None:
+    """Put a new part of an avatar in its armature's collection (the active collection may be
+    another one by now, e.g. after a job ran)."""
+    armature.users_collection[0].objects.link(obj)
+
+
+def new_body_mesh(name: str, vertices: np.ndarray, faces: np.ndarray, armature) -> bpy.types.Object:
+    """A mesh child of `armature`, deformed by it through an Armature modifier, beside it."""
     body = bpy.data.objects.new(name, new_mesh(name, vertices, faces))
-    context.collection.objects.link(body)
+    link_beside(body, armature)
     add_armature_modifier(body, armature)
     return body
 

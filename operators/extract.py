@@ -60,8 +60,7 @@ class EDITABLE_HUMANS_OT_extract(ExtractSettings, LongJobOperator):
             if surface is None:
                 data.materials.append(material)
                 surface = bpy.data.objects.new(f"{name} Surface", data)
-                # beside its avatar: the active collection, or the scene, may have changed while the job ran
-                avatar.armature.users_collection[0].objects.link(surface)
+                blender_data.link_beside(surface, avatar.armature)
                 surface.editable_humans.role = "SURFACE"
                 surface.editable_humans.body_kind = body.kind
             # The surface's mesh, vertex groups and modifier cannot change in Edit Mode (the user

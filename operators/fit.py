@@ -198,7 +198,7 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
             reference = bpy.data.objects.new(f"{path.stem} Scan", scan_mesh)
             image = blender_data.image_from_array(f"{path.stem} Scan", scan.texture) if scan.has_texture else None
             reference.data.materials.append(blender_data.surface_material(f"{path.stem} Scan", image))
-            avatar.armature.users_collection[0].objects.link(reference)  # beside its avatar
+            blender_data.link_beside(reference, avatar.armature)
             reference.parent = avatar.armature
             reference.editable_humans.role = "SCAN"
             reference.hide_render = True

@@ -114,6 +114,28 @@ def test_add_body_from_edit_mode(scene):
     assert bpy.context.mode == "OBJECT" and armature.type == "ARMATURE"
 
 
+def test_a_linked_active_collection_sends_the_avatar_to_the_scene_collection(scene, tmp_path):
+    """No object can be added to a collection linked from a library: the avatar goes where
+    Blender's Add menu puts objects then, the scene's own collection, and nothing is left over."""
+    import bpy
+
+    props = bpy.data.collections.new("Props")
+    scene.collection.children.link(props)
+    props.objects.link(bpy.data.objects.new("Crate", bpy.data.meshes.new("Crate")))
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "props.blend"))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    with bpy.data.libraries.load(str(tmp_path / "props.blend"), link=True) as (_, linked):
+        linked.collections = ["Props"]
+    bpy.context.scene.collection.children.link(linked.collections[0])
+    layer = bpy.context.view_layer
+    layer.active_layer_collection = layer.layer_collection.children["Props"]
+    assert bpy.context.collection.library is not None
+    armature, body = add_body()
+    scene_collection = bpy.context.scene.collection
+    assert list(armature.users_collection) == [scene_collection] and list(body.users_collection) == [scene_collection]
+    assert all(obj.users_collection for obj in bpy.data.objects)  # no object left out of every collection
+
+
 def test_missing_dependency_is_reported_with_install_hint(scene, monkeypatch):
     import bpy
 

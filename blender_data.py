@@ -362,8 +362,14 @@ def camera_in_space(camera, space, render, resolution: int) -> tuple[np.ndarray,
     if camera.type != "CAMERA":  # any object can be the scene camera (Ctrl+Numpad0)
         raise ValueError(f"the scene camera '{camera.name}' is not a camera (its type is {camera.type.title()}): make "
                          f"a camera the active one (select it, Ctrl+Numpad0) for paint views")
-    matrix = np.array(space.matrix_world.inverted() @ camera.matrix_world)
+    placed = np.array(camera.matrix_world)
+    placed[:3, :3] /= np.linalg.norm(placed[:3, :3], axis=0)  # Blender renders through a scaled camera unscaled
+    matrix = np.linalg.inv(np.array(space.matrix_world)) @ placed
     axes = matrix[:3, :3] / np.linalg.norm(matrix[:3, :3], axis=0)
+    if np.abs(axes.T @ axes - np.eye(3)).max() > 1e-5:  # the engine's pinhole camera needs square axes
+        raise ValueError(f"'{space.name}' is scaled unevenly (scale {tuple(round(v, 4) for v in space.scale)}) or "
+                         f"sheared by a parent, so the camera seen from the avatar is no pinhole camera: give it the "
+                         f"same scale on every axis for Active Camera views (or render Front/Back/Sides)")
     rotation = np.stack([axes[:, 0], axes[:, 1], -axes[:, 2]])  # Blender cameras look down -Z
     data = camera.data
     if data.type != "PERSP":

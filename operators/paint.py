@@ -35,13 +35,16 @@ def remove_view(image) -> None:
 
 
 def view_paint(image) -> tuple[np.ndarray, np.ndarray]:
-    """A readable view's pixels (H, W, 4) and its paint (H, W): where they differ from its
-    Rendered companion."""
+    """A readable view's colours (H, W, 3), its pixels laid over its Rendered companion by their
+    alpha (an erased, transparent pixel shows the render), and its paint (H, W): where those
+    differ from the render."""
     from .. import blender_data
     from ..core.workflow.refit import RefitOptions
 
-    pixels, rendered = blender_data.image_to_array(image), blender_data.image_to_array(image[RENDERED])
-    return pixels, np.abs(pixels[..., :3] - rendered[..., :3]).max(-1) > RefitOptions().change_threshold
+    pixels, rendered = blender_data.image_to_array(image), blender_data.image_to_array(image[RENDERED])[..., :3]
+    alpha = pixels[..., 3:]
+    colours = pixels[..., :3] * alpha + rendered * (1.0 - alpha)  # Blender's byte images keep straight alpha
+    return colours, np.abs(colours - rendered).max(-1) > RefitOptions().change_threshold
 
 
 def refitted_digest(texture: np.ndarray, pixels: np.ndarray) -> str:
@@ -60,6 +63,8 @@ def unreadable(image) -> str | None:
     rendered, points = image.get(RENDERED), image.get(POINTS)
     if rendered is None or points is None:
         return "its companion images ('... Points', '... Rendered') were deleted"
+    if not all(image.size) or not all(rendered.size) or not all(points.size):
+        return "it or a companion image has no pixels (a file it was unpacked to is missing)"
     if tuple(rendered.size) != tuple(image.size):
         return "it was resized after rendering"
     if image.is_float:  # a 16-bit PNG, a TIFF or an EXR loaded into it: Blender keeps those pixels linear
@@ -75,10 +80,10 @@ def has_paint(image, texture: np.ndarray) -> bool:
 
     if unreadable(image):
         return True
-    pixels, paint = view_paint(image)
+    colours, paint = view_paint(image)
     if not paint[blender_data.image_to_array(image[POINTS])[..., 3] > 0.5].any():  # none on the body
         return False
-    return image.get(REFITTED) != refitted_digest(texture, pixels)
+    return image.get(REFITTED) != refitted_digest(texture, colours)
 
 
 def _differs_from_render(image) -> bool:
@@ -100,7 +105,7 @@ def before_save(*_) -> None:
             remove_view(image)
             if body is not None and body.users == 0:  # its last view
                 bpy.data.objects.remove(body)
-        elif image.is_dirty or _differs_from_render(image):
+        elif all(image.size) and (image.is_dirty or _differs_from_render(image)):  # size 0: no pixels to keep
             # An undone refit restores the packed copy it replaced (the render) but not the pixel
             # buffer, which still holds the paint and is not dirty: packed too, or lost on reopening.
             blender_data.pack_pixels(image)
@@ -251,28 +256,29 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
                                 f"to refit their paint, or render new views (Render Paint Views; delete views that "
                                 f"hold paint first, Outliner > Blender File > Images)")
             raise UserError(f"'{avatar.armature.name}' has no paint views: Render Paint Views, paint, then refit")
+        for image in batch:  # before the sizes: a resized view is named as such
+            if why := unreadable(image):
+                raise UserError(f"Image '{image.name}' cannot be refitted: {why}. Delete it "
+                                f"(Outliner > Blender File > Images) and render the views again")
+            if image.colorspace_settings.name != "sRGB":  # the pixels would be read as other colours
+                # Changing it back reloads the image from its packed copy: the paint is packed first.
+                blender_data.pack_pixels(image)
+                raise UserError(f"Image '{image.name}' is in the {image.colorspace_settings.name} colour space: set "
+                                f"it back to sRGB (Image Editor sidebar, Image > Color Space)")
         sizes = {image.name: image.size[0] for image in batch}
         if len(set(sizes.values())) > 1:  # one refit compares every view pixel for pixel: one image size
             listed = ", ".join(f"{n} {size}px" for n, size in sizes.items())
             raise UserError(f"The paint views of '{avatar.armature.name}' have different resolutions ({listed}): refit "
                             f"them one at a time (Refit Texture (This View)), or render them at one Resolution")
-        read, edited, points, painted = [], [], [], []
+        edited, points, painted = [], [], []
         for image in batch:
-            if why := unreadable(image):
-                raise UserError(f"Image '{image.name}' cannot be refitted: {why}. Delete it "
-                                f"(Outliner > Blender File > Images) and render the views again")
-            if image.colorspace_settings.name != "sRGB":  # the pixels would be read as other colours
-                raise UserError(f"Image '{image.name}' is in the {image.colorspace_settings.name} colour space: set "
-                                f"it back to sRGB (Image Editor sidebar, Image > Color Space)")
             # The paint: what differs from the view as rendered. With Only painted areas the refit
             # keeps the avatar's colours of now elsewhere (a texture sampled or swapped meanwhile
             # stays); off, the views as they are are the targets everywhere.
-            view, paint = view_paint(image)
-            where = blender_data.image_to_array(image[POINTS])
+            colours, paint = view_paint(image)
             painted.append(paint)
-            read.append(view)
-            edited.append(view[..., :3])
-            points.append(where)
+            edited.append(colours)
+            points.append(blender_data.image_to_array(image[POINTS]))
         edited, points, painted = np.stack(edited), np.stack(points), np.stack(painted)
         mask = points[..., 3] > 0.5
         cameras = [Camera(torch.tensor(i[CAMERA][:3]), torch.tensor(i[CAMERA][3:12]).reshape(3, 3), i[CAMERA][12],
@@ -296,7 +302,7 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
                 error = progress.values.get("paint_error", error)
                 yield progress
 
-        used = {image.name: view for image, view in zip(batch, read)}
+        used = {image.name: colours for image, colours in zip(batch, edited)}
 
         def apply(context, result):
             texture, error = result
@@ -304,10 +310,10 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
             avatar = avatars.refind(key)
             name = avatar.armature.name
             avatar.write(body_model, model, texture=texture)  # vertices deleted or sorted while the job ran: refused
-            for image_name, view in used.items():  # the paint refitted: kept in the .blend, no longer new
+            for image_name, colours in used.items():  # the paint refitted: kept in the .blend, no longer new
                 image = bpy.data.images.get(image_name)
                 if image is not None:
-                    image[REFITTED] = refitted_digest(texture, view)  # the pixels as read: later strokes stay new
+                    image[REFITTED] = refitted_digest(texture, colours)  # the pixels as read: later strokes stay new
                     blender_data.pack_pixels(image)
             if error > REFIT_WARNING_ERROR:
                 self.report({"WARNING"}, f"Refitted the texture of '{name}', but the paint comes back {error:.2f} off on "

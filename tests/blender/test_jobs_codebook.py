@@ -171,17 +171,28 @@ def test_camera_in_space_projects_like_blender(scene, installed, width, height, 
     bpy.context.view_layer.update()
     resolution = 512
     blender_data = importlib.import_module(installed.__name__ + ".blender_data")
-    origin, rotation, focal = blender_data.camera_in_space(camera, space, scene.render, resolution)
-    engine = Camera(torch.tensor(origin, dtype=torch.float64), torch.tensor(rotation, dtype=torch.float64), focal,
-                    resolution)
     points = np.array([[0.2, 0.1, 0.9], [-0.3, 0.0, 1.5], [0.1, -0.2, 0.4]])  # in the space's frame
     centre, side = (resolution - 1) / 2, max(width, height)
-    for point, (row, col) in zip(points, engine.project(torch.tensor(points)).numpy()):
-        x, y, depth = world_to_camera_view(scene, camera, space.matrix_world @ Vector(point))
-        assert depth > 0
-        # The square image spans the frame's longer side, centred; Blender's y counts up from the bottom.
-        assert col == pytest.approx(centre + (x - 0.5) * width / side * resolution, abs=1e-3)
-        assert row == pytest.approx(centre - (y - 0.5) * height / side * resolution, abs=1e-3)
+    # As placed; with the space (armature) scaled evenly and the camera unevenly, which Blender
+    # renders through unscaled.
+    for camera_scale, space_scale in (((1.0, 1.0, 1.0), (1.0, 1.0, 1.0)), ((2.0, 1.0, 0.5), (1.3, 1.3, 1.3))):
+        camera.scale, space.scale = camera_scale, space_scale
+        bpy.context.view_layer.update()
+        origin, rotation, focal = blender_data.camera_in_space(camera, space, scene.render, resolution)
+        engine = Camera(torch.tensor(origin, dtype=torch.float64), torch.tensor(rotation, dtype=torch.float64), focal,
+                        resolution)
+        for point, (row, col) in zip(points, engine.project(torch.tensor(points)).numpy()):
+            x, y, depth = world_to_camera_view(scene, camera, space.matrix_world @ Vector(point))
+            assert depth > 0
+            # The square image spans the frame's longer side, centred; Blender's y counts up from the bottom.
+            assert col == pytest.approx(centre + (x - 0.5) * width / side * resolution, abs=1e-3)
+            assert row == pytest.approx(centre - (y - 0.5) * height / side * resolution, abs=1e-3)
+    space.scale = (1.0, 1.0, 1.5)  # the camera seen from an unevenly scaled avatar is no pinhole camera
+    bpy.context.view_layer.update()
+    with pytest.raises(ValueError, match=r"'Space' is scaled unevenly \(scale \(1.0, 1.0, 1.5\)\)"):
+        blender_data.camera_in_space(camera, space, scene.render, resolution)
+    space.scale = (1.0, 1.0, 1.0)
+    bpy.context.view_layer.update()
     data.shift_x = 0.1  # an off-centre frame the engine's camera cannot look through: refused
     with pytest.raises(ValueError, match="lens shift"):
         blender_data.camera_in_space(camera, space, scene.render, resolution)

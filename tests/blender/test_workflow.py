@@ -613,6 +613,56 @@ def test_paint_is_kept_through_texture_changes_renders_and_saves(ops, installed,
     assert not set(companions) & set(bpy.data.images.keys())
 
 
+def test_paint_survives_a_colour_space_slip_erasing_a_resize_and_a_missing_view_file(ops, installed, monkeypatch,
+                                                                                       tmp_path):
+    """Following the colour-space refusal's advice keeps the paint; erased (transparent) pixels
+    show the render, so they are no paint; a resized view is named as such by an all-views refit;
+    a view whose file went missing neither breaks the save nor costs the other views their paint."""
+    import bpy
+
+    data, paint = sub(installed, "blender_data"), sub(installed, "operators.paint")
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    name, body = armature.name, parts(installed, armature).body
+    assert ops.render_views(resolution=64) == {"FINISHED"}
+    front, left, back, right = paint.view_images(body)
+    # Another colour space picked by mistake, then paint: refused; setting it back reloads the
+    # image from its packed copy, which the refusal made hold the paint.
+    front.colorspace_settings.name = "Linear Rec.709"
+    block = paint_block(installed, front)
+    red = [(1.0, 0.0, 0.0)] * int(block.sum())
+    user_error(monkeypatch, ops.refit_texture, "colour space: set it back to sRGB", image=front.name)
+    front.colorspace_settings.name = "sRGB"
+    np.testing.assert_allclose(data.image_to_array(front)[block, :3], red, atol=1e-6)
+    # Erased to transparent: the render shows through, nothing to refit; half erased: half paint.
+    rendered = data.image_to_array(left[paint.RENDERED])[..., :3]
+    pixels = data.image_to_array(left)
+    pixels[20:40, 24:40] = (0.0, 0.0, 0.0, 0.0)
+    data.set_image_pixels(left, pixels)
+    assert not paint.view_paint(left)[1].any()
+    user_error(monkeypatch, ops.refit_texture, "do not differ", image=left.name)
+    pixels[20:40, 24:40] = (1.0, 0.0, 0.0, 0.5)
+    data.set_image_pixels(left, pixels)
+    colours = paint.view_paint(left)[0]
+    np.testing.assert_allclose(colours[20:40, 24:40], 0.5 * rendered[20:40, 24:40] + [0.5, 0.0, 0.0], atol=3e-3)
+    # One view resized: the refit of all views names it, as the render does.
+    right.scale(32, 32)
+    user_error(monkeypatch, ops.refit_texture, f"'{right.name}' cannot be refitted: it was resized after rendering")
+    paint.remove_view(right)
+    # The Back view unpacked to a file that then went missing (File > External Data, the .blend
+    # moved without it): the save still packs the paint of the others.
+    back.filepath_raw, back.file_format = str(tmp_path / "back.png"), "PNG"
+    back.save()
+    back.unpack(method="REMOVE")
+    back.filepath, back.source = str(tmp_path / "back.png"), "FILE"
+    (tmp_path / "back.png").unlink()
+    back.reload()
+    assert tuple(back.size) == (0, 0) and "has no pixels" in paint.unreadable(back)
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "missing_view.blend"))
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "missing_view.blend"))
+    front = paint.view_images(parts(installed, bpy.data.objects[name]).body)[0]
+    np.testing.assert_allclose(data.image_to_array(front)[block, :3], red, atol=1e-6)
+
+
 def test_a_deleted_avatar_leaves_the_saved_file_with_its_paint_views(ops, installed, tmp_path):
     """Paint views have fake users and point at their body, which kept a deleted avatar, unseen,
     in the .blend: a save drops the views of a body that is in no collection any more."""

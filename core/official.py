@@ -125,6 +125,9 @@ def run(args) -> int:
 
     if args.out.suffix != ".safetensors":
         raise ValueError(f"--out {args.out}: an Editable Humans checkpoint is a .safetensors file")
+    if not args.pth.is_file():  # before the SMPL-X files, whose absence would be named instead
+        raise FileNotFoundError(f"{args.pth} is a folder: give the official checkpoint file (.pth)" if args.pth.is_dir()
+                                else f"Official checkpoint not found: {args.pth}")
     body = smplx_from_arguments(args)
     checkpoint = import_official(args.pth, body)
     args.out.parent.mkdir(parents=True, exist_ok=True)

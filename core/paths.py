@@ -28,6 +28,10 @@ def prepare_output(path: Path, option: str, folder: bool = False) -> None:
     """Create the folder an output file goes into (`folder`: the output folder itself) before any
     long work, so that a location that cannot be written fails at once, naming the option."""
     target = Path(path) if folder else Path(path).parent
+    existing = next(p for p in (target, *target.parents) if p.exists())
+    if not existing.is_dir():  # mkdir would say only "File exists"
+        raise NotADirectoryError(f"{option} {path}: {existing} is a file, not a folder: "
+                                 f"give {'a folder' if folder else 'a file path in a folder'}")
     try:
         target.mkdir(parents=True, exist_ok=True)
     except OSError as error:

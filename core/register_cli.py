@@ -37,6 +37,7 @@ def run(args) -> int:
     check_scan_file(scan_path)
     # After the checks above, which need no torch (~2 s to import): a mistyped path is refused at once.
     from .body import load_body
+    from .paths import output_folder
     from .progress import run_steps
     from .register import RegisterOptions, Registration, finite_point
     from .register_files import check_outputs, register_scan_steps, write_registration
@@ -59,13 +60,14 @@ def run(args) -> int:
             raise ValueError(f'--landmarks {args.landmarks}: {getattr(error, "strerror", None) or error}; expected json '
                              f'{{"body vertex id": [x, y, z]}}') from error
     scan = load_scan(scan_path, units=args.units, up=args.up)
-    check_outputs(scan_path, out, "--out")  # before the registration's minute, after a scan that loads
     options = RegisterOptions(init_pose=init_pose, init_params=init, fit_shape=not args.no_shape)
-    with warnings.catch_warnings():  # printed once below, from the notes
+    # folders made for --out go again if the registration fails or is interrupted
+    with output_folder(out, "--out", folder=False), warnings.catch_warnings():  # printed once below, from the notes
+        check_outputs(scan_path, out, "--out")  # before the registration's minute, after a scan that loads
         warnings.simplefilter("ignore", UserWarning)
         result, notes = run_steps(register_scan_steps(scan, body, options, args.up, landmarks),
                                   lambda p: print(p, file=sys.stderr, flush=True))
-    write_registration(out, result, body, args.up)
+        write_registration(out, result, body, args.up)
     for note in notes:
         if note not in scan.notes:  # the scan loader's notes were logged as it read the file
             print(f"warning: {note}", file=sys.stderr)

@@ -189,6 +189,8 @@ def _warn(notes: list[str], message: str) -> None:
 
 def check_scan_file(path: Path) -> None:
     """Refuse a path that is not an existing file in one of the scan formats."""
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a folder: give a scan file (one of {list(SCAN_SUFFIXES)})")
     if not path.is_file():
         raise FileNotFoundError(f"Scan file not found: {path}")
     if path.suffix.lower() not in SCAN_SUFFIXES:

@@ -128,6 +128,9 @@ class THuman2:
 def open_dataset(root: str | Path, fits: str | Path | None = None):
     """The layout under root, detected: CustomHumans (mesh-f*.obj) or THuman2.0 (<id>/<id>.obj)."""
     root = Path(root)
+    if root.is_file():
+        raise NotADirectoryError(f"{root} is a file: give the dataset folder (the one holding a folder per scan or "
+                                 f"subject)")
     if not root.is_dir():
         raise FileNotFoundError(f"Dataset folder not found: {root}")
     folders = [p for p in sorted(root.iterdir()) if p.is_dir()]

@@ -432,7 +432,7 @@ def _evaluate_and_write(args) -> None:
 
 def _evaluate_files(pred: Path, gt: Path, points: int, pred_units: str, pred_up: str, gt_up: str = "y",
                     log: Callable[[str], None] = lambda line: print(line, file=sys.stderr)) -> list[ScanResult]:
-    from ..scan.io import SCAN_SUFFIXES, load_scan, robust_extents
+    from ..scan.io import SCAN_SUFFIXES, UNIT_SCALE, load_scan, robust_extents
 
     if pred.is_dir():  # run() checked that both exist and are of one kind
         # paired by file stem, so a .glb prediction finds its .obj scan
@@ -461,8 +461,12 @@ def _evaluate_files(pred: Path, gt: Path, points: int, pred_units: str, pred_up:
         a, b = load_scan(p, units=pred_units, up=pred_up), load_scan(g, units="auto", up=gt_up)
         size, truth_size = robust_extents(a.vertices).max(), robust_extents(b.vertices).max()
         if not 0.2 < size / truth_size < 5:  # units: cm read as m is 100x
-            raise ValueError(f"{p}: read in {pred_units}, its largest extent is {size:.3g} m against the ground "
-                             f"truth's {truth_size:.3g} m ({g.name}): pass --pred-units (auto, cm or mm) for its units")
+            scale = UNIT_SCALE[a.file_units] * truth_size / size  # metres per file unit that would match
+            units = min(UNIT_SCALE, key=lambda u: abs(np.log(UNIT_SCALE[u] / scale)))
+            hint = (f"pass --pred-units {units}" if 0.2 < UNIT_SCALE[units] / scale < 5 else
+                    "no units (m, cm, mm) match: check the file")
+            raise ValueError(f"{p}: read in {a.file_units}, its largest extent is {size:.3g} m against the ground "
+                             f"truth's {truth_size:.3g} m ({g.name}): {hint}")
         results.append(ScanResult(p.name, "ours", surface_metrics(a.vertices, a.faces, b.vertices, b.faces, points)))
     return results
 

@@ -112,9 +112,38 @@ def test_output_locations_are_checked_before_the_work(scan_copy, synth_dir, tmp_
         assert main(argv) == 2, argv
         err = capsys.readouterr().err
         line = err.strip().splitlines()[-1]
-        assert line.startswith(f"error: {option} {tmp_path / 'a_file'}/") and "cannot create the folder" in line, err
-        assert "pick a writable location" in line
+        assert line.startswith(f"error: {option} {tmp_path / 'a_file'}/") and "a_file is a file, not a folder" in line, err
         assert "trying start" not in err  # refused before registering
+
+
+def test_paths_of_the_wrong_kind_are_named_as_such(scan_copy, tmp_path, capsys):
+    """A folder given for a file or a file for a folder is said to be one, not "not found"; a
+    run inside its dataset and a missing official checkpoint are refused before any work."""
+    data = scan_copy.parent.parent
+    for argv, message in [
+        (["register", "--scan", str(data), "--out", str(tmp_path / "b.obj")], f"{data} is a folder: give a scan file"),
+        (["train", "--data", str(scan_copy), "--out", str(tmp_path / "run")], f"{scan_copy} is a file: give the dataset folder"),
+        ([*SYNTH, "--out", str(scan_copy)], f"--out {scan_copy}: {scan_copy} is a file, not a folder: give a folder"),
+        (["train", "--data", str(data), "--out", str(data / "run")], "is inside --data"),
+        (["train", "--data", str(data), "--out", str(data)], "is inside --data"),
+        (["import-official", str(tmp_path / "missing.pth"), "--out", str(tmp_path / "m.safetensors")],
+         "Official checkpoint not found"),
+        (["import-official", str(tmp_path), "--out", str(tmp_path / "m.safetensors")], "is a folder: give the official"),
+    ]:
+        assert main(argv) == 2, argv
+        assert message in _error_line(capsys), argv
+    assert sorted(p.name for p in data.iterdir()) == ["0000"] and not (tmp_path / "run").exists()
+
+
+def test_register_that_fails_late_takes_away_the_folders_it_made(scan_copy, tmp_path, capsys):
+    """Landmarks of vertices the body does not have are refused once the body and scan are
+    loaded: the folders made for --out go again."""
+    (tmp_path / "landmarks.json").write_text('{"99999": [0.0, 1.0, 0.0]}')
+    out = tmp_path / "made" / "deeper" / "body.obj"
+    assert main(["register", "--scan", str(scan_copy), "--out", str(out), "--landmarks",
+                 str(tmp_path / "landmarks.json")]) == 2
+    assert "landmark vertex ids must be in 0..13717" in _error_line(capsys)
+    assert not (tmp_path / "made").exists()
 
 
 def test_register_leaves_neither_file_when_the_second_write_fails(scan_copy, monkeypatch, capsys):

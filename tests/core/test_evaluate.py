@@ -1,6 +1,7 @@
 """Metrics on known cases and the SMPL+D baseline on a generated scan."""
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -229,7 +230,7 @@ def test_pred_up_and_units_read_a_blender_export_like_the_engine_frame_original(
         pytest.approx(original, rel=1e-4, abs=1e-4)
     save_scan(dataclasses.replace(pred, vertices=pred.vertices * 100), tmp_path / "y_up_cm" / "scan.ply", up="y")
     assert main(["evaluate", "--pred", str(tmp_path / "y_up_cm" / "scan.ply"), "--gt", str(gt)]) == 2
-    assert "read in m, its largest extent is 1" in capsys.readouterr().err  # 1xx m
+    assert re.search(r"read in m, its largest extent is 1\d\d m .*: pass --pred-units cm$", capsys.readouterr().err.strip())
     save_scan(scan, tmp_path / "gt" / "scan.obj", up="y")
     assert main(["evaluate", "--pred", str(tmp_path / "as_glb"), "--gt", str(gt.parent)]) == 2
     assert "holds meshes of one name in several formats (scan.obj, scan.ply): keep one" in capsys.readouterr().err

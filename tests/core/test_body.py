@@ -140,6 +140,20 @@ def test_identity_pose_is_rest_and_bad_shape_is_refused(body):
     assert body.rest({"height": 1.0}).vertices[:, 2].ptp() > rest.vertices[:, 2].ptp() + 0.1
 
 
+def test_translations_alone_pose_a_batch(body):
+    """rotations=None means rest rotations, as many as the translations ask for; translations of
+    another batch layout are refused, not reshaped."""
+    rest, joints = body.rest(), len(body.bone_names)
+    translations = torch.zeros(3, joints, 3, dtype=torch.float64)
+    translations[:, 0] = torch.tensor([[0.0, 0.0, 0.1], [0.2, 0.0, 0.0], [0.0, -0.3, 0.0]])
+    posed = body.pose(rest, None, translations)
+    identity = torch.eye(3, dtype=torch.float64).expand(3, joints, 3, 3)
+    torch.testing.assert_close(posed, body.pose(rest, identity, translations), rtol=0, atol=0)
+    torch.testing.assert_close(posed[1] - posed[0], torch.tensor([0.2, 0.0, -0.1], dtype=torch.float64).expand_as(posed[0]))
+    with pytest.raises(ValueError, match=r"translations must have shape \(4, 104, 3\) for anny, got \(2, 2, 104, 3\)"):
+        body.pose(rest, identity[:1].expand(4, joints, 3, 3), torch.zeros(2, 2, joints, 3))
+
+
 def test_warp_init_drops_only_the_missing_driver_line(capfd):
     """warp's native init writes to file descriptor 2; its missing-driver line is dropped (the
     engine picks its device from torch), anything else it writes is passed on."""

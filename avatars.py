@@ -205,6 +205,16 @@ def _usable(avatar: Avatar, changes: bool, edits_mesh: bool = True) -> Avatar:
     return avatar
 
 
+def stand_on_cursor(context, armature, vertices: np.ndarray) -> None:
+    """Move a new, unscaled armature so that its body's vertices (M, 3), armature space, as posed,
+    stand on the floor at the 3D cursor: the lowest one at the cursor's height, the middle of
+    their footprint over it."""
+    world = vertices @ np.array(armature.rotation_euler.to_matrix()).T
+    low, high = world.min(0), world.max(0)
+    armature.location = np.array(context.scene.cursor.location) - [(low[0] + high[0]) / 2, (low[1] + high[1]) / 2,
+                                                                   low[2]]
+
+
 def create(context, body_model, shape: dict, name: str = "Human", keep_mode: bool = False) -> Avatar:
     """New armature + skinned body mesh at the 3D cursor, standing on the floor, made the
     selection and the active object in Object Mode, as Blender's Add menu does. `keep_mode`: made
@@ -221,13 +231,12 @@ def create(context, body_model, shape: dict, name: str = "Human", keep_mode: boo
         body = blender_data.new_body_mesh(f"{name} Body", rest.vertices, body_model.faces, armature)
         blender_data.set_skin_weights(body, body_model.bone_names, body_model.skin_indices, body_model.skin_weights)
         blender_data.set_region_groups(body, body_model.regions)
-        # Stand on the floor at the 3D cursor: the body model's origin is at the pelvis. A Y-up body
-        # frame (SMPL-X) turns upright: +90 degrees about X, Blender's own Y-up import mapping; the
-        # avatar's objects keep the body frame in armature space, which the engine works in.
+        # Stand on the floor at the 3D cursor. A Y-up body frame (SMPL-X) turns upright: +90
+        # degrees about X, Blender's own Y-up import mapping; the avatar's objects keep the body
+        # frame in armature space, which the engine works in.
         if body_model.up_axis == "y":
             armature.rotation_euler = (math.pi / 2, 0.0, 0.0)
-        armature.location = context.scene.cursor.location
-        armature.location.z -= float(np.min(rest.vertices[:, {"z": 2, "y": 1}[body_model.up_axis]]))
+        stand_on_cursor(context, armature, rest.vertices)
         for obj, role in ((armature, "ARMATURE"), (body, "BODY")):
             obj.editable_humans.role = role
             obj.editable_humans.body_kind = body_model.kind

@@ -11,8 +11,8 @@ from .registration import register_classes, unregister_classes
 
 SCAN_UP_AXES = [("Y", "Y", "Y up: research scans, glTF, most OBJ exports"),
                 ("Z", "Z", "Z up: files written in Blender's convention")]
-SCAN_UP_AXIS_HELP = "The scan file's up axis, for registering a scan that has no registered body (a registered " \
-                    "scan's files record theirs)"
+SCAN_UP_AXIS_HELP = "The scan file's up axis, where its files do not record it: a scan with no registered body, " \
+                    "or a body mesh alone (register's and the generator's parameter files record theirs)"
 REGISTER_STARTS = [("AUTO", "Auto", "Try the A- and the T-pose (slower)"),
                    ("APOSE", "A-pose", "Arms down at an angle"),
                    ("TPOSE", "T-pose", "Arms stretched out sideways")]

@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 
 import bpy
+import numpy as np
 from bpy_extras.io_utils import ImportHelper
 
 from ..core.defaults import FIT_STEPS
@@ -55,7 +56,7 @@ class FitOperator(FitSampling, LongJobOperator):
     def fit_job(self, model, body, scan_path: Path, init, placement=None):
         """The job: read the scan and its registered body, or register it when it has none (and
         `register_scan` is on); refuse a body that does not sit in the scan (and what
-        `placement(registered)` refuses), then fit. Returns (codebooks, scan, placement's answer,
+        `placement(registered, its posed vertices)` refuses), then fit. Returns (codebooks, scan, placement's answer,
         the new registration for `save_registration`, or None when the scan had one)."""
         from ..core.progress import Progress, relabelled
         from ..core.register import MAJOR_BONES, RegisterOptions
@@ -110,11 +111,11 @@ class FitOperator(FitSampling, LongJobOperator):
                 advice = (f"registering it did not place the body in the scan: try the other Scan up axis or "
                           f"another Start pose (nothing was written){''.join(f'; {w}' for w in warnings)}")
             else:
-                scan, registered = record.load()
+                scan, registered = record.load(up=up)  # the Scan up axis, unless the files record theirs
                 advice = None
             vertices = registered.posed_vertices(body)
             check_registration(scan, vertices, scan_path.name, advice)
-            placed = placement(registered) if placement is not None else None  # refused before the fit
+            placed = placement(registered, vertices) if placement is not None else None  # refused before the fit
             codebooks = yield from fit_scan_steps(model, body, scan, vertices, init, options, budget_bytes=budget)
             return codebooks, scan, placed, new
 
@@ -136,6 +137,12 @@ class FitOperator(FitSampling, LongJobOperator):
                               f"{out.with_suffix('.json').name} beside it (delete them to register it again)")
         for warning in warnings:
             self.report({"WARNING"}, warning)
+
+    def report_scan_notes(self, scan, new) -> None:
+        """What reading the scan noticed (a texture not found, units converted, faces dropped),
+        as warnings in Blender; a new registration's warnings hold them already."""
+        for note in scan.notes if new is None else ():
+            self.report({"WARNING"}, note)
 
     def execute(self, context):
         if self.use_modal and not bpy.app.background:
@@ -164,32 +171,46 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
         body, model = engine.load()
         path = Path(bpy.path.abspath(self.filepath))
 
-        def placement(registered):
-            """The avatar's shape and pose (None: no pose) from the registration, checked."""
+        def placement(registered, vertices):
+            """From the registration, checked: the avatar's shape, its pose (None: none), the body
+            those parameters pose (M, 3) and the offset (3,) of the registered body mesh from it."""
             params = registered.params if registered.kind == body.kind else {}
             shape = body.check_shape(params.get("shape", {}))
             pose = params.get("pose")
             if pose is None:
-                return shape, None
-            # Registrations write a root translation; the generator's bodies stand at the origin.
-            return shape, (axis_angle_to_rotations(body, pose.get("bones", {})),
-                           pose.get("root_translation", (0.0, 0.0, 0.0)))
+                return shape, None, None, np.zeros(3)
+            # Registrations write a root translation (the root bone is the first); the generator's
+            # bodies stand at the origin.
+            rotations = axis_angle_to_rotations(body, pose.get("bones", {}))
+            translations = np.zeros((len(body.bone_names), 3))
+            translations[0] = pose.get("root_translation", (0.0, 0.0, 0.0))
+            posed = body.pose(body.rest(shape or None), rotations, translations)[0].numpy()
+            # A body mesh away from where its parameters put it (a scan far from the origin with
+            # the generator's json, which places the body at it): the scan reference moves with it.
+            return shape, (rotations, translations[0]), posed, (vertices - posed).mean(0)
 
         steps = self.fit_job(model, body, path, None, placement)
 
         def apply(context, result):
-            (geometry, texture), scan, (shape, pose), new = result
+            from ..core.scan.io import GREY
+
+            (geometry, texture), scan, (shape, pose, posed, offset), new = result
             # The scan's mesh first: made from the file's data, it is what can still fail, before anything changed.
-            scan_mesh = blender_data.new_mesh(f"{path.stem} Scan", scan.vertices, scan.faces, scan.face_uvs,
-                                              None if scan.has_texture else scan.vertex_colors)
+            colours = None if scan.has_texture else scan.vertex_colors
+            if colours is None and not scan.has_texture:  # grey, as the fit took it (the material reads colours)
+                colours = np.full((len(scan.vertices), 3), GREY, np.float32)
+            scan_mesh = blender_data.new_mesh(f"{path.stem} Scan", scan.vertices - offset, scan.faces, scan.face_uvs,
+                                              colours)
             try:
                 self.save_registration(body, new)
             except Exception:
                 bpy.data.meshes.remove(scan_mesh)  # nothing left behind
                 raise
             avatar = avatars.create(context, body, shape, path.stem, keep_mode=True)
+            self.report_scan_notes(scan, new)
             if pose is not None:
                 blender_data.set_bone_poses(avatar.armature, body.bone_names, *pose)
+                avatars.stand_on_cursor(context, avatar.armature, posed)  # as posed, not in the rest pose
             else:
                 self.report({"WARNING"}, f"{path.name}: the registration has no {body.kind} pose parameters; the "
                                          f"avatar stands in the rest pose with the default shape")
@@ -233,11 +254,12 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
         key = avatars.job_key(avatar)
 
         def apply(context, result):
-            (geometry, texture), _, _, new = result
+            (geometry, texture), scan, _, new = result
             avatar = avatars.refind(key)  # refused before the registration is saved
             with avatars.out_of_edit_mode(avatar.body):  # vertices deleted while the job ran: refused here too
                 avatar.check_topology(body)
             self.save_registration(body, new)
+            self.report_scan_notes(scan, new)
             avatar.write(body, model, geometry.numpy() if self.geometry else None,
                          texture.numpy() if self.texture else None)
             avatar.armature.editable_humans.scan_path = str(path)

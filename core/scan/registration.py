@@ -22,7 +22,7 @@ class RegisteredBody:
     vertices: np.ndarray | None = None  # (M, 3) posed, engine frame
     params: dict = field(default_factory=dict)
     source: Path | None = None
-    file_up: str = "y"  # up axis of the scan and body files it came with (`register --up`)
+    file_up: str | None = None  # up axis the files it came with record (`register --up`); None: unrecorded
 
     def posed_vertices(self, body: BodyModel) -> np.ndarray:
         """Vertices from the mesh, or by posing the body model with the parameters."""
@@ -105,8 +105,9 @@ def load_body_params(path: str | Path) -> RegisteredBody:
                          f"restore the file or {REREGISTER_HINT}") from error
     if _generator_params(data):
         params = data["body"]
-        file_up = data.get("registration", {}).get("up", "y")
-        if file_up not in ("y", "z"):
+        # register's files record it under "registration", the generator's at the top ("Y")
+        file_up = data.get("registration", {}).get("up", str(data.get("up", "")).lower() or None)
+        if file_up not in ("y", "z", None):
             raise ValueError(f"{path}: registration.up must be 'y' or 'z', got {file_up!r}")
         return RegisteredBody(params["model"], params=params, source=path, file_up=file_up)
     if _smplx_params(data):

@@ -239,7 +239,7 @@ def test_clearing_the_cache_preference_falls_back_to_the_environment(installed, 
         # A file where the folder should be: refused naming the preference, the environment unchanged.
         (tmp_path / "a_file").write_text("")
         prefs.cache_folder = str(tmp_path / "a_file")
-        with pytest.raises(engine.UserError, match="The cache folder .*a_file: cannot create the folder .*Preferences > Add-ons > Editable Humans > Cache"):
+        with pytest.raises(engine.UserError, match="The cache folder .*a_file: .*a_file is a file, not a folder.*Preferences > Add-ons > Editable Humans > Cache"):
             engine.configure()
         assert os.environ["EDITABLE_HUMANS_CACHE"] == str(fallback)
     finally:

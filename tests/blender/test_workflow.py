@@ -141,9 +141,9 @@ def test_interactive_import_reads_the_scan_in_the_job(ops, installed, scan_path,
     started, readers = [], []
     read = ScanRecord.load
 
-    def recorded_read(self):
+    def recorded_read(self, *args, **kwargs):
         readers.append(threading.current_thread())
-        return read(self)
+        return read(self, *args, **kwargs)
 
     def start_interactively(self, context):
         started.append(self)
@@ -1457,6 +1457,74 @@ def test_import_scan_takes_a_registration_beside_a_ply_scan(ops, installed, scan
     np.testing.assert_allclose(armature.pose.bones[body.bone_names[0]].location, translation, atol=1e-6)
     registered_mesh = load_body_mesh(tmp_path / "scan_smpl.obj", up="y").vertices
     assert np.abs(parts(installed, armature).posed_body(bpy.context) - registered_mesh).max() < 1e-3
+    # As posed, it stands on the floor at the cursor (not lifted by the root translation), inside its scan.
+    body_world, scan_world = world_boxes(installed, armature)
+    np.testing.assert_allclose(body_world[0, 2], 0.0, atol=1e-4)
+    np.testing.assert_allclose(body_world[:, :2].mean(0), 0.0, atol=1e-4)
+    np.testing.assert_allclose(scan_world, body_world, atol=0.03)
+
+
+def world_boxes(installed, armature):
+    """(lower, upper) corners of an avatar's posed body and of its scan reference, world space."""
+    import bpy
+
+    avatar = parts(installed, armature)
+    (scan,) = [o for o in armature.children if o.editable_humans.role == "SCAN"]
+    bpy.context.view_layer.update()
+    body = installed.blender_data.evaluated_vertices(avatar.body, bpy.context.evaluated_depsgraph_get())
+    boxes = []
+    for obj, local in ((avatar.body, body), (scan, np.array([v.co[:] for v in scan.data.vertices]))):
+        world = local @ np.array(obj.matrix_world)[:3, :3].T + np.array(obj.matrix_world)[:3, 3]
+        boxes.append(np.stack([world.min(0), world.max(0)]))
+    return boxes
+
+
+def shifted_obj(source, target, transform) -> None:
+    """An OBJ copy with each vertex position replaced by transform(x, y, z)."""
+    lines = []
+    for line in source.read_text().splitlines():
+        if line.startswith("v "):
+            line = "v " + " ".join(f"{c:.6f}" for c in transform(*map(float, line.split()[1:4])))
+        lines.append(line)
+    target.write_text("\n".join(lines) + "\n")
+
+
+def test_import_scan_of_files_moved_or_turned_keeps_avatar_and_scan_together(ops, installed, scan_path, tmp_path,
+                                                                                capfd):
+    """A scan and its body mesh 3 m from the origin with the generator's json (which poses the body
+    at it): the scan reference stays on the avatar. A scan that lost its texture is shown grey, as
+    it was fitted, and its loader's warning is reported. A Z-up scan with a body mesh alone (no
+    file records the axis) is read with the Scan up axis given."""
+    import shutil
+
+    import bpy
+
+    far = tmp_path / "far"
+    far.mkdir()
+    shutil.copy2(scan_path.with_suffix(".json"), far)
+    shutil.copy2(scan_path.with_suffix(".mtl"), far)  # its png stays behind
+    for stem in (scan_path.stem, f"{scan_path.stem}_smpl"):
+        shifted_obj(scan_path.with_name(f"{stem}.obj"), far / f"{stem}.obj", lambda x, y, z: (x + 3.0, y + 2.0, z))
+    capfd.readouterr()
+    assert ops.import_scan(filepath=str(far / scan_path.name), **FAST_FIT) == {"FINISHED"}
+    assert re.search(r"Warning: .*texture .*mesh-f00000\.png.* not found", capfd.readouterr().out)
+    armature = bpy.context.view_layer.objects.active
+    body_world, scan_world = world_boxes(installed, armature)
+    np.testing.assert_allclose(body_world[0, 2], 0.0, atol=1e-4)
+    np.testing.assert_allclose(scan_world, body_world, atol=0.03)
+    (scan,) = [o for o in armature.children if o.editable_humans.role == "SCAN"]
+    colours = np.empty(len(scan.data.vertices) * 4, np.float32)
+    scan.data.attributes["Col"].data.foreach_get("color_srgb", colours)  # as the file stores colours
+    np.testing.assert_allclose(colours.reshape(-1, 4)[:, :3], 0.5, atol=1 / 255)  # bytes
+
+    turned = tmp_path / "turned"
+    turned.mkdir()
+    for stem in (scan_path.stem, f"{scan_path.stem}_smpl"):  # Y up -> Z up: (x, y, z) -> (x, -z, y)
+        shifted_obj(scan_path.with_name(f"{stem}.obj"), turned / f"{stem}.obj", lambda x, y, z: (x, -z, y))
+    assert ops.import_scan(filepath=str(turned / scan_path.name), up_axis="Z", **FAST_FIT) == {"FINISHED"}
+    _, scan_world = world_boxes(installed, bpy.context.view_layer.objects.active)
+    extent = scan_world[1] - scan_world[0]
+    assert extent[2] > 1.5 * extent[:2].max()  # standing, not on its side
 
 
 def test_fit_operators_default_to_the_engine_fit(installed):

@@ -172,9 +172,9 @@ def test_a_kept_model_is_not_overwritten_by_a_new_run(synth_dir, tmp_path, capsy
 def test_an_unwritable_out_is_refused_before_the_scans_load(synth_dir, tmp_path, capsys, refuse_loading):
     taken = tmp_path / "a_file"
     taken.write_text("not a folder")
-    assert f"--out {taken}: cannot create the folder {taken}" in train_error(capsys, tmp_path, out=taken,
+    assert f"--out {taken}: {taken} is a file, not a folder" in train_error(capsys, tmp_path, out=taken,
                                                                                data=synth_dir)
-    assert f"--out {taken / 'run'}: cannot create the folder" in train_error(capsys, tmp_path, out=taken / "run",
+    assert f"--out {taken / 'run'}: {taken} is a file, not a folder" in train_error(capsys, tmp_path, out=taken / "run",
                                                                               data=synth_dir)
     assert taken.read_text() == "not a folder"
 
@@ -183,7 +183,7 @@ def test_a_cache_that_cannot_be_a_folder_is_refused_before_the_scans_load(synth_
                                                                           refuse_loading):
     (tmp_path / "cache.json").write_text("{}")
     message = train_error(capsys, tmp_path, "--cache", str(tmp_path / "cache.json"), data=synth_dir)
-    assert f"--cache {tmp_path / 'cache.json'}: cannot create the folder" in message
+    assert f"--cache {tmp_path / 'cache.json'}: {tmp_path / 'cache.json'} is a file, not a folder" in message
     assert not (tmp_path / "run").exists()
 
 

@@ -76,6 +76,12 @@ class Checkpoint:
     pca: dict[str, torch.Tensor] = field(default_factory=dict)
     subject_vertices: torch.Tensor | None = None  # (N, M, 3) each subject's posed body, when known
 
+    def __post_init__(self):
+        # numpy arrays (what RestPose holds and .numpy() gives) are taken as tensors
+        if self.subject_vertices is not None:
+            self.subject_vertices = torch.as_tensor(self.subject_vertices)
+        self.pca = {name: torch.as_tensor(value) for name, value in self.pca.items()}
+
     @classmethod
     def from_decoders(cls, body, sdf: FieldDecoder, rgb: FieldDecoder, dictionary: Dictionary, **extra) -> "Checkpoint":
         """One config is stored for both decoders, so they must share it."""

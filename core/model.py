@@ -224,10 +224,12 @@ class NeuralAvatar(nn.Module):
         self.texture_codebook = nn.Parameter(texture_codebook.clone())
         self.sdf_decoder = sdf_decoder
         self.rgb_decoder = rgb_decoder
-        self.memory_budget = memory_budget
+        if isinstance(memory_budget, bool) or not isinstance(memory_budget, (int, float)) or not 0 < memory_budget < math.inf:
+            raise ValueError(f"memory_budget must be a positive number of bytes, got {memory_budget!r}")
+        self.memory_budget = int(memory_budget)
         self.backend = backend
         self._query: BodyQuery | None = None
-        self._query_version = -1  # of body_vertices when the BVH was built (in-place edits count)
+        self._query_built_on: torch.Tensor | None = None  # a copy of body_vertices when the BVH was built
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -237,9 +239,11 @@ class NeuralAvatar(nn.Module):
     @property
     def query(self) -> BodyQuery:
         vertices = self.body_vertices
-        if self._query is None or self._query.vertices is not vertices or self._query_version != vertices._version:
+        # Compared by value: writes through .data or a numpy view change neither the tensor nor its
+        # version counter, and the old tree would then serve the new vertices (~20 us for Anny).
+        if self._query is None or self._query.vertices is not vertices or not torch.equal(self._query_built_on, vertices):
             self._query = BodyQuery(vertices, self.faces, backend=self.backend)
-            self._query_version = vertices._version
+            self._query_built_on = vertices.detach().clone()
         return self._query
 
     def local(self, x: torch.Tensor, face_ids: torch.Tensor | None = None) -> LocalCoords:

@@ -63,11 +63,17 @@ def _decoder_shape(state: dict, name: str, source: Path) -> dict:
             "direction_layer": widened[0], "frequencies": len(bands)}
 
 
+def check_official_path(path: Path) -> None:
+    if path.is_dir():
+        raise CheckpointError(f"{path} is a folder: give the official checkpoint file (.pth)")
+    if not path.is_file():
+        raise CheckpointError(f"No official checkpoint at {path}")
+
+
 def import_official(path: str | os.PathLike, body, subject_vertices: torch.Tensor | None = None) -> Checkpoint:
     """A Checkpoint from an official `.pth`, bound to `body` (an SMPL-X body: same vertex count)."""
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"No official checkpoint at {path}")
+    check_official_path(path)
     try:
         raw = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many types for bad pickles / zip archives
@@ -125,9 +131,7 @@ def run(args) -> int:
 
     if args.out.suffix != ".safetensors":
         raise ValueError(f"--out {args.out}: an Editable Humans checkpoint is a .safetensors file")
-    if not args.pth.is_file():  # before the SMPL-X files, whose absence would be named instead
-        raise FileNotFoundError(f"{args.pth} is a folder: give the official checkpoint file (.pth)" if args.pth.is_dir()
-                                else f"Official checkpoint not found: {args.pth}")
+    check_official_path(args.pth)  # before the SMPL-X files, whose absence would be named instead
     body = smplx_from_arguments(args)
     checkpoint = import_official(args.pth, body)
     args.out.parent.mkdir(parents=True, exist_ok=True)

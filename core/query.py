@@ -174,7 +174,11 @@ class BodyQuery:
             return LocalCoords(face=face, vertex_ids=self.faces.index_select(0, face), bary=bary, d=d, n=n, closest=closest)
         if face_ids is None:
             face_ids = self.closest_faces(x)
-        face_ids = torch.as_tensor(face_ids, dtype=torch.int64, device=self.device)
+        face_ids = torch.as_tensor(face_ids, device=self.device)
+        if face_ids.is_floating_point() or face_ids.is_complex() or face_ids.dtype == torch.bool:
+            raise ValueError(f"face_ids must be integers (face indices), got {face_ids.dtype}: a cast would truncate "
+                             f"them to other faces")
+        face_ids = face_ids.long()
         if face_ids.shape != (len(x),):
             raise ValueError(f"face_ids must have shape ({len(x)},), got {tuple(face_ids.shape)}")
         outside = (face_ids < 0) | (face_ids >= len(self.faces))

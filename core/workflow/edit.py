@@ -2,6 +2,8 @@
 repose. All are pure functions: inputs are never modified, results are new arrays."""
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 
@@ -138,7 +140,8 @@ def sample_codebooks(checkpoint, seed_geometry: int, seed_texture: int, scale: f
 def repose(avatar, body_vertices=None, *, body=None, shape=None, rotations=None, translations=None):
     """The same codebooks on a differently posed body: give the posed vertices (M, 3), or a
     body model with shape parameters and bone rotations (J, 3, 3) (+ translations (J, 3)).
-    Returns a new NeuralAvatar (sharing the frozen decoders); `avatar` is unchanged."""
+    Returns a new NeuralAvatar with copies of the codebooks and decoders: casting, moving or
+    training either avatar leaves the other as it is."""
     if body_vertices is None:
         if body is None:
             raise ValueError("repose: give body_vertices, or body= with shape/rotations")
@@ -158,6 +161,7 @@ def repose(avatar, body_vertices=None, *, body=None, shape=None, rotations=None,
     if tuple(body_vertices.shape) != tuple(avatar.body_vertices.shape):
         raise ValueError(f"the posed body has shape {tuple(body_vertices.shape)} but the avatar's body is "
                          f"{tuple(avatar.body_vertices.shape)}: repose needs the same body topology")
+    # the decoders copied (~100k weights each): shared, `.double()` on one broke the other
     return NeuralAvatar(body_vertices.to(avatar.body_vertices), avatar.faces, avatar.geometry_codebook.detach(),
-                        avatar.texture_codebook.detach(), avatar.sdf_decoder, avatar.rgb_decoder,
-                        memory_budget=avatar.memory_budget, backend=avatar.backend)
+                        avatar.texture_codebook.detach(), copy.deepcopy(avatar.sdf_decoder),
+                        copy.deepcopy(avatar.rgb_decoder), memory_budget=avatar.memory_budget, backend=avatar.backend)

@@ -57,6 +57,11 @@ def test_round_trip(tmp_path, anny_checkpoint):
     before = checkpoint.avatar(2, vertices, body.query_faces())
     after = loaded.avatar(2, vertices, body.query_faces())
     assert torch.equal(before.sdf(x), after.sdf(x)) and torch.equal(before.rgb(x), after.rgb(x))
+    # Subject bodies given as numpy (what RestPose holds) are taken as tensors.
+    bodies = np.stack([body.rest().vertices.astype(np.float32)] * checkpoint.dictionary.subjects)
+    with_bodies = dataclasses.replace(checkpoint, subject_vertices=bodies)
+    reloaded = load_checkpoint(save_checkpoint(tmp_path / "bodies.safetensors", with_bodies), body=body)
+    np.testing.assert_array_equal(reloaded.subject_vertices.numpy(), bodies)
     with pytest.raises(IndexError, match="3 subjects"):
         loaded.avatar(3, vertices, body.query_faces())
 

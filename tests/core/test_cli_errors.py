@@ -127,7 +127,7 @@ def test_paths_of_the_wrong_kind_are_named_as_such(scan_copy, tmp_path, capsys):
         (["train", "--data", str(data), "--out", str(data / "run")], "is inside --data"),
         (["train", "--data", str(data), "--out", str(data)], "is inside --data"),
         (["import-official", str(tmp_path / "missing.pth"), "--out", str(tmp_path / "m.safetensors")],
-         "Official checkpoint not found"),
+         "No official checkpoint at"),
         (["import-official", str(tmp_path), "--out", str(tmp_path / "m.safetensors")], "is a folder: give the official"),
     ]:
         assert main(argv) == 2, argv

@@ -146,5 +146,10 @@ def test_repose_moves_the_surface_with_the_body(avatar, anny):
     assert follows < 1e-3 and stays > 0.05, (follows, stays)
     with pytest.raises(ValueError, match="same body topology"):
         repose(avatar, torch.zeros(10, 3))
+    # Its own decoders: casting it (or training it) leaves the original as it was.
+    x = probe(standing)
+    before = avatar.sdf(x)
+    waving.double()
+    assert waving.sdf(x.double()).dtype == torch.float64 and torch.equal(avatar.sdf(x), before)
     with pytest.raises(ValueError, match=r"rotations are one pose, \(J, 3, 3\), got shape \(1, \d+, 3, 3\)"):
         repose(avatar, body=anny, rotations=rotations[None])

@@ -171,6 +171,21 @@ def test_the_bvh_follows_body_vertices_changed_in_place(avatar):
     lifted = moved.sdf(x)
     shifted = copy.deepcopy(moved)  # a copy builds its BVH afresh: the reference
     assert torch.equal(lifted, shifted.sdf(x)) and not torch.allclose(lifted, before)
+    # Writes that leave the tensor's version counter as it was: through .data and a numpy view.
+    for write in (lambda v: v.data.add_(torch.tensor([0.0, 0.0, 0.05])), lambda v: v.numpy().__iadd__([0.0, 0.0, 0.05])):
+        write(moved.body_vertices)
+        assert torch.equal(moved.sdf(x), copy.deepcopy(moved).sdf(x))
+
+
+def test_a_memory_budget_that_is_no_byte_count_is_refused(avatar):
+    _, model = avatar
+    parts = (model.body_vertices, model.faces, model.geometry_codebook.detach(), model.texture_codebook.detach(),
+             model.sdf_decoder, model.rgb_decoder)
+    x = points_near(model.body_vertices, 100, seed=7)
+    assert torch.equal(NeuralAvatar(*parts, memory_budget=1e8).sdf(x), model.sdf(x))  # 100 MB written as a float
+    for bad in (None, "64MB", 0, -5, float("nan"), True):
+        with pytest.raises(ValueError, match="memory_budget must be a positive number of bytes"):
+            NeuralAvatar(*parts, memory_budget=bad)
 
 
 def test_half_precision_and_inference_mode_are_refused_clearly(avatar):

@@ -289,6 +289,9 @@ def test_bad_input_is_refused(posed):
         with pytest.raises(ValueError, match=rf"1 face_ids are not faces of this body \(0 to {len(faces) - 1}\), "
                                              rf"e.g. {ids[1]}"):
             query.local_coords(x, torch.tensor(ids))
+    with pytest.raises(ValueError, match="face_ids must be integers .*, got torch.float32: a cast would truncate"):
+        query.local_coords(x, torch.tensor([0.9, 1.9, 2.9]))  # faces 0, 1, 2 before
+    assert torch.equal(query.local_coords(x, np.array([0, 1, 2], np.int32)).face, torch.tensor([0, 1, 2]))
     broken = vertices.clone()
     broken[[5, 9], 0] = float("nan")  # the faces around them would silently drop out of the tree
     with pytest.raises(ValueError, match="2 body vertices are NaN or infinite"):

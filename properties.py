@@ -110,6 +110,9 @@ class EDITABLE_HUMANS_PG_object(AvatarStart, ExtractSettings, FitSampling, bpy.t
     # Panel settings of the avatar (on its armature): saved with it, one set per avatar.
     scan_path: bpy.props.StringProperty(name="Scan", subtype="FILE_PATH",
                                         description="The scan this avatar was fitted to")
+    # The scan Import Scan and Fit made the avatar from (its shape and pose are that scan's): the
+    # Scan field above is the panel's input too, so it cannot tell.
+    imported_scan: bpy.props.StringProperty(options={"HIDDEN"})
     scan_up_axis: bpy.props.EnumProperty(name="Scan up axis", items=SCAN_UP_AXES, default="Y",
                                          description=SCAN_UP_AXIS_HELP)
     scan_start_pose: bpy.props.EnumProperty(name="Start pose", items=REGISTER_STARTS, default="AUTO",

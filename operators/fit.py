@@ -88,21 +88,25 @@ class FitOperator(FitSampling, LongJobOperator):
         # Read here: the worker never touches bpy, this operator's properties included.
         registering, up = RegisterOptions(init_pose=self.register_start.lower()), self.up_axis.lower()
 
+        # A registration takes the first half of the bar, counted in as many units as the fit's steps.
+        head = options.steps if record is None else 0
+        total = head + options.steps
+
         def steps():
             new = None
-            yield Progress(0, options.steps, f"Reading {scan_path.name}")
-            if record is None:  # counted as step 0 of the fit, like the ground-truth sampling
+            yield Progress(0, total, f"Reading {scan_path.name}")
+            if record is None:
                 scan = load_scan(scan_path, up=up)
                 file = real_path.stat()
                 key = (str(real_path), file.st_mtime_ns, file.st_size, up, registering.init_pose, body.kind)
                 if key in _unsaved_registration:
-                    yield Progress(0, options.steps, f"Registering {scan_path.name}: taken from the unsaved "
-                                                     f"registration of its last fit")
+                    yield Progress(head, total, f"Registering {scan_path.name}: taken from the unsaved "
+                                                f"registration of its last fit")
                     registration, warnings = _unsaved_registration[key]
                 else:
                     registration, warnings = yield from relabelled(
                         register_scan_steps(scan, body, registering, up),
-                        lambda p: Progress(0, options.steps, f"Registering {scan_path.name}: {p.message}",
+                        lambda p: Progress(int(p.fraction * head), total, f"Registering {scan_path.name}: {p.message}",
                                            {"registered": p.fraction}))
                     _unsaved_registration.clear()
                     _unsaved_registration[key] = registration, warnings
@@ -116,7 +120,8 @@ class FitOperator(FitSampling, LongJobOperator):
             vertices = registered.posed_vertices(body)
             check_registration(scan, vertices, scan_path.name, advice)
             placed = placement(registered, vertices) if placement is not None else None  # refused before the fit
-            codebooks = yield from fit_scan_steps(model, body, scan, vertices, init, options, budget_bytes=budget)
+            codebooks = yield from relabelled(fit_scan_steps(model, body, scan, vertices, init, options, budget_bytes=budget),
+                                              lambda p: Progress(head + p.step, total, p.message, p.values))
             return codebooks, scan, placed, new
 
         return steps()
@@ -215,7 +220,7 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
                 self.report({"WARNING"}, f"{path.name}: the registration has no {body.kind} pose parameters; the "
                                          f"avatar stands in the rest pose with the default shape")
             avatar.write(body, model, geometry.numpy(), texture.numpy())
-            avatar.armature.editable_humans.scan_path = str(path)
+            avatar.armature.editable_humans.scan_path = avatar.armature.editable_humans.imported_scan = str(path)
             reference = bpy.data.objects.new(f"{path.stem} Scan", scan_mesh)
             image = blender_data.image_from_array(f"{path.stem} Scan", scan.texture) if scan.has_texture else None
             reference.data.materials.append(blender_data.surface_material(f"{path.stem} Scan", image))
@@ -248,7 +253,7 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
         # Fitting one kind keeps the other: start from the avatar's; both start from the model's mean.
         init = None if (self.geometry and self.texture) else avatar.codebooks(body, model)
         path = Path(bpy.path.abspath(path))
-        own_scan = avatar.armature.editable_humans.scan_path
+        own_scan = avatar.armature.editable_humans.imported_scan
         other_scan = not own_scan or Path(bpy.path.abspath(own_scan)).resolve() != path.resolve()
         steps = self.fit_job(model, body, path, init)
         key = avatars.job_key(avatar)

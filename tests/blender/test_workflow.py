@@ -199,13 +199,17 @@ def test_import_scan_and_fit_register_a_scan_that_has_no_registered_body(ops, in
     with monkeypatch.context() as patch:
         patch.setattr(long_job.LongJobOperator, "run", start_interactively)
         assert ops.import_scan(filepath=str(scan), register_start="APOSE", steps=1000) == {"RUNNING_MODAL"}
-        job = long_job.ACTIVE_JOB
+        job, fractions = long_job.ACTIVE_JOB, []
         while job.progress is None or "loss" not in job.progress.values:  # registered, now fitting
             assert not job.done, job.error
+            fractions.append(job.progress.fraction if job.progress is not None else 0.0)
             time.sleep(0.1)
+        fitting = job.progress.fraction
         job.cancel()
         outcome = until_ended(started[-1])
     assert outcome == {"CANCELLED"} and sorted(p.name for p in bare.iterdir()) == files
+    # The registration fills the first half of the bar, which never goes back.
+    assert fractions == sorted(fractions) and 0.25 < fractions[-1] <= 0.5 <= fitting, (fractions[-5:], fitting)
     assert_unchanged(installed, before)
     # A fit whose avatar loses a vertex while it runs fails and writes no registration either.
     damaged = parts(installed, new_avatar(ops, source="DICTIONARY", subject=1)).body
@@ -251,9 +255,16 @@ def test_fit_is_one_undo_step(ops, installed, scan_path, capfd):
     assert bpy.ops.ed.undo() == {"FINISHED"}
     restored = codebooks(installed, bpy.data.objects[name])  # undo rebuilt the objects
     np.testing.assert_array_equal(restored[1], before[1])
-    # Refitting an avatar to its own scan says nothing more.
+    # The panel's way, its Scan field set and passed by its button: still said.
+    armature = bpy.data.objects[name]
+    armature.editable_humans.scan_path = str(scan_path)
+    bpy.context.view_layer.objects.active = armature
+    capfd.readouterr()
+    assert ops.fit(filepath=armature.editable_humans.scan_path, geometry=False, **FAST_FIT) == {"FINISHED"}
+    assert "keeps its own shape and pose" in capfd.readouterr().out
+    # Refitting an avatar to the scan Import Scan and Fit made it from says nothing more.
     imported = new_avatar(ops, source="DICTIONARY", subject=1)
-    imported.editable_humans.scan_path = str(scan_path)
+    imported.editable_humans.scan_path = imported.editable_humans.imported_scan = str(scan_path)
     capfd.readouterr()
     assert ops.fit(geometry=False, **FAST_FIT) == {"FINISHED"}
     assert "keeps its own shape" not in capfd.readouterr().out

@@ -157,10 +157,14 @@ def run(args: argparse.Namespace) -> int:
                             f"losses); --resume continues from the last state saved in {args.out}, if any"))
                     return 130
         together = True
-    except KeyboardInterrupt:  # a second Ctrl-C or SIGTERM: at once, mid-step, so nothing is saved
+    except KeyboardInterrupt:  # a second Ctrl-C or SIGTERM: at once, mid-step (or once the stop's save is done)
         if distributed.is_main:
-            say(f"\nInterrupted during step {trainer.step + 1}: nothing saved; --resume continues from the "
-                f"last state saved in {args.out}, if any")
+            if trainer.saved_step == trainer.step:
+                say(f"\nInterrupted after step {trainer.step}, whose state is saved in {args.out}: continue with "
+                    f"--resume")
+            else:
+                say(f"\nInterrupted during step {trainer.step + 1}: nothing saved; --resume continues from the "
+                    f"last state saved in {args.out}, if any")
         return 130
     except TrainingDiverged as error:  # nothing saved: the last saved state is the good one
         print(f"\n{error}", file=sys.stderr)

@@ -152,7 +152,7 @@ class Trainer:
         )
         self.step = 0
         self.skipped_in_a_row = 0
-        self._saved_step: int | None = None
+        self.saved_step: int | None = None  # the step the state file holds (written or resumed from)
         self.history: list[dict] = []
         self.colour_discriminator = PatchDiscriminator(config.patch_size).to(self.device)
         self.normal_discriminator = PatchDiscriminator(config.patch_size).to(self.device)
@@ -476,7 +476,7 @@ class Trainer:
                              f"scan or registered body under the same name, or another --budget-mb): resume with the "
                              f"data folder and --budget-mb the run was started with, or start a new run")
         self.step = int(state["step"])
-        self._saved_step = self.step  # what the state file holds, named if the run diverges
+        self.saved_step = self.step  # what the state file holds, named if the run diverges
         # A divergence is counted over a resume too (states saved before 2026-12-24 have no count).
         self.skipped_in_a_row = int(state.get("skipped_in_a_row", 0))
         self.sdf_decoder.load_state_dict(state["sdf"])
@@ -497,7 +497,7 @@ class Trainer:
     def _diverged_restart(self) -> str:
         state = self.out_dir / STATE_FILE
         if state.exists():
-            step = f" (step {self._saved_step})" if self._saved_step is not None else ""
+            step = f" (step {self.saved_step})" if self.saved_step is not None else ""
             return f"The last saved state{step} is {state}; resume from it"
         return f"No state was saved yet (every {self.config.checkpoint_every} steps): start again"
 
@@ -510,12 +510,12 @@ class Trainer:
         path = self.out_dir / STATE_FILE
         if self.skipped_in_a_row:
             return None
-        if self._saved_step == self.step:
+        if self.saved_step == self.step:
             return path
         self.out_dir.mkdir(parents=True, exist_ok=True)
         write_together({path: lambda temporary: torch.save(self.state_dict(), temporary),  # renamed last
                         self.out_dir / MODEL_FILE: lambda temporary: save_checkpoint(temporary, self.checkpoint())})
-        self._saved_step = self.step
+        self.saved_step = self.step
         return path
 
     def checkpoint(self) -> Checkpoint:

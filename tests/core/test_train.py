@@ -275,6 +275,26 @@ def test_sigterm_stops_after_a_whole_step_that_resumes(synth_dir, tmp_path):
     assert len((tmp_path / "run" / "log.csv").read_text().splitlines()) == stopped + 1
 
 
+def test_an_interrupt_just_after_a_save_names_the_saved_step(synth_dir, tmp_path, monkeypatch, capsys):
+    """A second Ctrl-C can land once the stop's save (or a checkpoint step's) is written: the
+    message then names that saved step instead of saying nothing was saved."""
+    from core.__main__ import main
+    from core.train.trainer import Trainer
+
+    write = Trainer.save
+
+    def saved_then_interrupted(self):
+        path = write(self)
+        raise KeyboardInterrupt  # the signal arrives right after the files are in place
+
+    monkeypatch.setattr(Trainer, "save", saved_then_interrupted)
+    out = tmp_path / "run"
+    assert main(["train", "--data", str(synth_dir), "--out", str(out), "--steps", "2", "--batch-size", "1",
+                 "--points-per-scan", "512", "--adversarial-from-epoch", "-1", "--budget-mb", "1"]) == 130
+    assert f"Interrupted after step 2, whose state is saved in {out}: continue with --resume" in capsys.readouterr().out
+    assert torch.load(out / "train_state.pt", weights_only=True)["step"] == 2
+
+
 def test_config_presets_and_overrides(tmp_path):
     assert load_config().preset == "official" and load_config().w_sdf == 100.0
     paper = load_config(preset="paper")

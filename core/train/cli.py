@@ -99,10 +99,10 @@ def run(args: argparse.Namespace) -> int:
     elif (args.out / MODEL_FILE).exists():  # a model kept without its run state: a new run would replace it
         raise ValueError(f"--out {args.out} already holds a model ({MODEL_FILE}) but no {STATE_FILE} to resume: "
                          f"choose another --out, or move the model away first")
+    records = training_records(args.data)  # a missing or scan-less --data is refused before --out is created
     if Path(args.data).resolve() in (Path(args.out).resolve(), *Path(args.out).resolve().parents):
         raise ValueError(f"--out {args.out} is inside --data {args.data}: the run's files would be written into the "
                          f"dataset; choose an --out outside it")
-    records = training_records(args.data)  # a missing or scan-less --data is refused before --out is created
     if args.cache is not None:  # a file there would fail only after the first scan's ground truth (minutes)
         prepare_output(args.cache, "--cache", folder=True)
     if args.resume:  # before the scans load and sample (minutes)

@@ -544,6 +544,31 @@ def bake_texture(avatar, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray
     return np.round(np.clip(image, 0, 1) * 255).astype(np.uint8)
 
 
+def _textured_obj(path: Path, vertices, normals, uv, faces, texture) -> dict[str, bytes]:
+    """<stem>.png, .mtl and the .obj (last: it names the others) with each position written once and
+    the UVs indexed on their own, so importers (Blender's too) give one connected surface with UV
+    seams; trimesh's writer repeats a position for each of its UVs, which cut it at every seam."""
+    import io
+
+    from PIL import Image
+
+    from ..scan.io import weld_indices
+
+    name = path.stem
+    kept, merged = weld_indices(vertices)  # the seam copies share a position and a normal
+    image = io.BytesIO()
+    Image.fromarray(texture).save(image, format="PNG")
+    material = f"newmtl {name}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {name}.png\n"
+    corners = np.stack([merged[faces] + 1, faces + 1], axis=2)  # (F, 3, 2): position/normal and UV ids
+    lines = [f"mtllib {name}.mtl", f"usemtl {name}"]
+    lines += [f"v {x:.7f} {y:.7f} {z:.7f}" for x, y, z in vertices[kept]]
+    lines += [f"vt {u:.7f} {v:.7f}" for u, v in uv]
+    lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in normals[kept]]
+    lines += ["f " + " ".join(f"{p}/{t}/{p}" for p, t in face) for face in corners.tolist()]
+    return {f"{name}.png": image.getvalue(), f"{name}.mtl": material.encode(),
+            path.name: ("\n".join(lines) + "\n").encode()}
+
+
 def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y", frame_up: str = "z") -> Path:
     """Write OBJ (+MTL+PNG), PLY (vertex colours) or GLB/glTF through trimesh. Textured formats
     get the baked image when there is one, else vertex colours. up: the file's up axis, "y" (as
@@ -581,9 +606,10 @@ def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y", frame_up: s
         vertices, normals, faces = vertices[kept], normals[kept], merged[faces]
         visual = trimesh.visual.ColorVisuals(vertex_colors=colors[kept])
     out = trimesh.Trimesh(vertices, faces, vertex_normals=normals, visual=visual, process=False)
-    if suffix == ".obj":
-        text, files = trimesh.exchange.obj.export_obj(out, return_texture=True, mtl_name=f"{path.stem}.mtl")
-        files[path.name] = text.encode()  # last: the .obj names its .mtl and .png
+    if suffix == ".obj" and mesh.has_texture:
+        files = _textured_obj(path, vertices, normals, mesh.uv, faces, mesh.texture)
+    elif suffix == ".obj":  # vertex colours: one per position, no seams
+        files = {path.name: trimesh.exchange.obj.export_obj(out).encode()}
     elif suffix == ".gltf":  # buffers inside the file: trimesh's gltf_buffer_0.bin was shared by every export
         files = {path.name: out.export(file_type="gltf", embed_buffers=True)["model.gltf"]}
     else:

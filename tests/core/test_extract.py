@@ -138,9 +138,13 @@ def test_textured_mesh_and_export(avatar, tmp_path):
         back = load_scan(path, units="m")
         assert cKDTree(mesh.vertices).query(back.vertices)[0].max() < 1e-5
         assert not any("base colour" in note for note in back.notes)  # the texture's colours as baked
-    # The PLY, which has no UVs, is one closed surface: not cut at every UV seam.
+    # The PLY, which has no UVs, is one closed surface: not cut at every UV seam; the OBJ writes
+    # each position once too, its UVs indexed apart, so importers keep the surface connected.
     ply = trimesh.load(tmp_path / "avatar.ply", force="mesh", process=False)
     assert len(ply.vertices) == len(np.unique(mesh.vertices, axis=0)) and ply.is_watertight == closed.is_watertight
+    obj_lines = (tmp_path / "avatar.obj").read_text().splitlines()
+    counts = {kind: sum(line.startswith(kind + " ") for line in obj_lines) for kind in ("v", "vt", "vn", "f")}
+    assert counts == {"v": len(ply.vertices), "vt": len(mesh.vertices), "vn": len(ply.vertices), "f": len(mesh.faces)}
     # glTF's metallicFactor defaults to 1 (skin shown as metal): the material says 0.
     import json
     import struct

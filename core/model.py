@@ -224,7 +224,8 @@ class NeuralAvatar(nn.Module):
         self.texture_codebook = nn.Parameter(texture_codebook.clone())
         self.sdf_decoder = sdf_decoder
         self.rgb_decoder = rgb_decoder
-        if isinstance(memory_budget, bool) or not isinstance(memory_budget, (int, float)) or not 0 < memory_budget < math.inf:
+        if isinstance(memory_budget, bool) or not isinstance(memory_budget, (int, float)) or \
+                not 0 < memory_budget < math.inf:
             raise ValueError(f"memory_budget must be a positive number of bytes, got {memory_budget!r}")
         self.memory_budget = int(memory_budget)
         self.backend = backend
@@ -241,7 +242,8 @@ class NeuralAvatar(nn.Module):
         vertices = self.body_vertices
         # Compared by value: writes through .data or a numpy view change neither the tensor nor its
         # version counter, and the old tree would then serve the new vertices (~20 us for Anny).
-        if self._query is None or self._query.vertices is not vertices or not torch.equal(self._query_built_on, vertices):
+        built_on = self._query_built_on
+        if self._query is None or self._query.vertices is not vertices or not torch.equal(built_on, vertices):
             self._query = BodyQuery(vertices, self.faces, backend=self.backend)
             self._query_built_on = vertices.detach().clone()
         return self._query

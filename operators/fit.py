@@ -56,8 +56,9 @@ class FitOperator(FitSampling, LongJobOperator):
     def fit_job(self, model, body, scan_path: Path, init, placement=None):
         """The job: read the scan and its registered body, or register it when it has none (and
         `register_scan` is on); refuse a body that does not sit in the scan (and what
-        `placement(registered, its posed vertices)` refuses), then fit. Returns (codebooks, scan, placement's answer,
-        the new registration for `save_registration`, or None when the scan had one)."""
+        `placement(registered, its posed vertices)` refuses), then fit. Returns (codebooks, scan,
+        placement's answer, the new registration for `save_registration`, or None when the scan
+        had one)."""
         from ..core.progress import Progress, relabelled
         from ..core.register import MAJOR_BONES, RegisterOptions
         from ..core.register_files import register_scan_steps, registered_body
@@ -120,8 +121,8 @@ class FitOperator(FitSampling, LongJobOperator):
             vertices = registered.posed_vertices(body)
             check_registration(scan, vertices, scan_path.name, advice)
             placed = placement(registered, vertices) if placement is not None else None  # refused before the fit
-            codebooks = yield from relabelled(fit_scan_steps(model, body, scan, vertices, init, options, budget_bytes=budget),
-                                              lambda p: Progress(head + p.step, total, p.message, p.values))
+            fit = fit_scan_steps(model, body, scan, vertices, init, options, budget_bytes=budget)
+            codebooks = yield from relabelled(fit, lambda p: Progress(head + p.step, total, p.message, p.values))
             return codebooks, scan, placed, new
 
         return steps()

@@ -160,7 +160,8 @@ class BodyModel(ABC):
         local[..., :3, :3] = rotations
         if translations is not None:
             given = torch.as_tensor(translations).to("cpu", torch.float64)
-            translations = given.reshape(-1, joints, 3) if given.shape in ((joints, 3), (len(given), joints, 3)) else None
+            layouts = ((joints, 3), (len(given), joints, 3))
+            translations = given.reshape(-1, joints, 3) if given.shape in layouts else None
             if translations is None or len(translations) not in (1, batch):
                 raise ValueError(f"translations must have shape ({batch}, {joints}, 3) for {self.kind}, "
                                  f"got {tuple(given.shape)}")

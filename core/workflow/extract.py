@@ -107,7 +107,8 @@ def make_grid(body_vertices, resolution=None, voxel_size: float | None = None, p
         if voxel_size > extent.min() / 2:  # no grid point would fall inside the body: no surface
             raise ValueError(f"voxel_size {voxel_size:g} m is more than half the padded body's thinnest side "
                              f"({extent.min():.2f} m): nothing of the body would show. Voxel sizes are in metres "
-                             "(1 cm is 0.01); leave it unset for the default (as many points as 300^3 over the bounds: about 4 mm on a person)")
+                             "(1 cm is 0.01); leave it unset for the default (as many points as 300^3 over the "
+                             "bounds: about 4 mm on a person)")
         spacing = np.full(3, float(voxel_size))
         counts = _voxel_counts(extent, float(voxel_size), step)
     if np.prod(counts.astype(np.float64)) > MAX_GRID_POINTS:  # before any work: the volume alone is 4 bytes a point

@@ -149,7 +149,8 @@ def test_translations_alone_pose_a_batch(body):
     posed = body.pose(rest, None, translations)
     identity = torch.eye(3, dtype=torch.float64).expand(3, joints, 3, 3)
     torch.testing.assert_close(posed, body.pose(rest, identity, translations), rtol=0, atol=0)
-    torch.testing.assert_close(posed[1] - posed[0], torch.tensor([0.2, 0.0, -0.1], dtype=torch.float64).expand_as(posed[0]))
+    lift = torch.tensor([0.2, 0.0, -0.1], dtype=torch.float64)
+    torch.testing.assert_close(posed[1] - posed[0], lift.expand_as(posed[0]))
     with pytest.raises(ValueError, match=r"translations must have shape \(4, 104, 3\) for anny, got \(2, 2, 104, 3\)"):
         body.pose(rest, identity[:1].expand(4, joints, 3, 3), torch.zeros(2, 2, joints, 3))
 

@@ -21,6 +21,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -70,8 +71,6 @@ def git_files(*options: str) -> list[str]:
 def stage_sources(stage: Path, out: Path) -> None:
     """Copy the files git shows (tracked, and untracked ones not ignored) into `stage`, leaving
     out the output folder `out` (an unignored one in the checkout would pack the last zip)."""
-    if stage.exists():
-        shutil.rmtree(stage)
     out = out.resolve()
     untracked = [name for name in git_files("--others", "--exclude-standard")
                  if not (ROOT / name).resolve().is_relative_to(out)]
@@ -131,15 +130,17 @@ def main(argv: list[str] | None = None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         parser.error(f"--out {args.out}: {error.strerror or error}")
-    stage = args.out / "stage"
-    stage_sources(stage, args.out)
-    if args.with_wheels:
-        add_wheels(stage, HOST_PLATFORM)
-        run_tool("build", "--source-dir", str(stage), "--output-dir", str(args.out), "--split-platforms")
-    else:
-        run_tool("validate", str(stage))
-        run_tool("build", "--source-dir", str(stage), "--output-dir", str(args.out))
-    shutil.rmtree(stage)
+    # A folder of its own in --out (beside the zip, on its disk; a user's "stage" there was wiped),
+    # removed however the build ends.
+    with tempfile.TemporaryDirectory(prefix=".stage-", dir=args.out) as staging:
+        stage = Path(staging)
+        stage_sources(stage, args.out)
+        if args.with_wheels:
+            add_wheels(stage, HOST_PLATFORM)
+            run_tool("build", "--source-dir", str(stage), "--output-dir", str(args.out), "--split-platforms")
+        else:
+            run_tool("validate", str(stage))
+            run_tool("build", "--source-dir", str(stage), "--output-dir", str(args.out))
     for built in sorted(args.out.glob("editable_humans-*.zip")):
         print(built)
     return 0

@@ -73,6 +73,8 @@ def test_the_extension_zip_packs_the_files_git_shows(tmp_path):
     (clone / ".git" / "info" / "exclude").write_text("scratch/\n")
     (clone / "core" / "defaults.py").write_text((clone / "core" / "defaults.py").read_text() + "# edited\n")
     (clone / "LICENSE").unlink(missing_ok=True)
+    (tmp_path / "d" / "stage").mkdir(parents=True)  # a folder of the user's beside the zip stays as it is
+    (tmp_path / "d" / "stage" / "notes.txt").write_text("mine")
     built = subprocess.run([sys.executable, str(clone / "scripts" / "build_extension.py"), "--out", str(tmp_path / "d")],
                            cwd=clone, capture_output=True, text=True, timeout=300)
     assert built.returncode == 0, built.stderr
@@ -83,7 +85,8 @@ def test_the_extension_zip_packs_the_files_git_shows(tmp_path):
         assert packed.read("core/defaults.py").decode().endswith("# edited\n")
     assert {"models/finetuned.safetensors", "core/a note.txt", "models/default.safetensors", "__init__.py"} <= names
     assert not any(name.startswith(("scratch/", "tests/", "stage/")) for name in names) and "LICENSE" not in names
-    assert [p.name for p in (tmp_path / "d").iterdir()] == [archive.name]  # the staged copy is gone
+    assert sorted(p.name for p in (tmp_path / "d").iterdir()) == sorted([archive.name, "stage"])  # the staged copy is gone
+    assert (tmp_path / "d" / "stage" / "notes.txt").read_text() == "mine"
     # An output folder inside the checkout that git does not ignore: the last zip is not packed.
     for _ in range(2):
         again = subprocess.run([sys.executable, str(clone / "scripts" / "build_extension.py"), "--out", "mydist"],

@@ -2,7 +2,8 @@
 
 f(x) = min( d_body(x) - max_layers(offset_layer(x)),  volume_layers(x) )
 
-d_body is the signed distance to the posed body (warp BVH, pseudo-normal sign: the skin is closed); each offset layer
+d_body is the signed distance to the posed body (warp BVH, pseudo-normal sign: the skin is closed;
+by winding number where that reads a point deeper than FOLD_CHECK_DEPTH); each offset layer
 pushes the surface out by its thickness where its mask covers the closest body point; volumes
 (skirts, hair) are analytic shapes in a bone's rest frame. The field is negative on the body
 (every layer is at least SKIN_OFFSET out); the meshed scan holds the body up to the meshing
@@ -109,6 +110,10 @@ def volume_field(garment: Garment, q: np.ndarray, marks: Landmarks) -> np.ndarra
 
 
 VOLUME_BONES = {"skirt": "root", "hair_long": "head", "hair_bun": "head"}
+# Where the skinned body folds onto itself (bent elbows) the pseudo-normal sign is wrong for some
+# points outside it, 6-8 cm away: they read as inside and grew fins of cloth. Points read deeper
+# than this are signed again by winding number (a limb is thinner; inside the torso it agrees).
+FOLD_CHECK_DEPTH = 0.03
 
 
 @dataclass
@@ -128,6 +133,9 @@ class PosedSubject:
     def evaluate(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Field value, winning garment index and pattern coordinates (rest frame) per point."""
         hit = self._query.closest(points, sign="normal")
+        deep = np.flatnonzero(hit.distance < -FOLD_CHECK_DEPTH)
+        if len(deep):
+            hit.distance[deep] = np.abs(hit.distance[deep]) * self._query.winding_sign(points[deep])
         attrs = interpolate(self.attrs, self.faces, hit)
         garments = self.subject.garments
         offsets = np.full((len(points), len(garments)), -np.inf)

@@ -69,6 +69,34 @@ def test_garments_sit_at_their_offsets(synth_records, anny):
     assert np.median(distance[head_top]) > 0.008  # the hair volume
 
 
+def test_the_field_is_outside_on_the_grid_walls_of_a_folded_elbow(anny):
+    """Subject 20's second frame bends its elbows until the skin folds onto itself: the
+    pseudo-normal sign read points 6-8 cm outside as inside, and the scan grew fins of cloth,
+    cut flat at the grid's walls. The walls must read outside."""
+    from core.synth.field import pose_subject
+    from core.synth.generate import subject_poses
+    from core.synth.outfit import body_attributes, sample_subject
+    from core.synth.poses import pose_rotations
+
+    subject = sample_subject(20, anny)
+    rest = anny.rest(subject.shape)
+    attributes, marks = body_attributes(anny, rest)
+    assert subject_poses(20, 2)[1] == "elbows_bent"
+    rotations = pose_rotations(anny, rest, "elbows_bent", jitter=1.0, rng=np.random.default_rng([20, 1]))
+    posed = pose_subject(anny, rest, subject, attributes, marks, rotations)
+    low, high = posed.bounds()
+    walls = []
+    for axis in range(3):
+        others = [k for k in range(3) if k != axis]
+        grid = np.meshgrid(*[np.arange(low[k], high[k] + 0.01, 0.01) for k in others], indexing="ij")
+        for value in (low[axis], high[axis]):
+            wall = np.empty((grid[0].size, 3))
+            wall[:, others[0]], wall[:, others[1]], wall[:, axis] = grid[0].ravel(), grid[1].ravel(), value
+            walls.append(wall)
+    field, _, _ = posed.evaluate(np.concatenate(walls))
+    assert (field > 0).all(), f"{(field <= 0).sum()} wall points read inside"
+
+
 def test_same_subject_across_poses(synth_records):
     metas = [json.loads(r.body_params.read_text()) for r in synth_records]
     assert metas[0]["outfit"] == metas[1]["outfit"]

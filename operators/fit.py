@@ -202,9 +202,9 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
 
             (geometry, texture), scan, (shape, pose, posed, offset), new = result
             # The scan's mesh first: made from the file's data, it is what can still fail, before anything changed.
-            colours = None if scan.has_texture else scan.vertex_colors
-            if colours is None and not scan.has_texture:  # grey, as the fit took it (the material reads colours)
-                colours = np.full((len(scan.vertices), 3), GREY, np.float32)
+            colours = None  # a texture, else its colours, else grey as the fit took it (the material reads colours)
+            if not scan.has_texture:
+                colours = scan.vertex_colors if scan.vertex_colors is not None else np.full((len(scan.vertices), 3), GREY)
             scan_mesh = blender_data.new_mesh(f"{path.stem} Scan", scan.vertices - offset, scan.faces, scan.face_uvs,
                                               colours)
             try:

@@ -570,24 +570,17 @@ def _textured_obj(path: Path, vertices, normals, uv, faces, texture) -> dict[str
             path.name: ("\n".join(lines) + "\n").encode()}
 
 
-def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y", frame_up: str = "z") -> Path:
-    """Write OBJ (+MTL+PNG), PLY (vertex colours) or GLB/glTF through trimesh. Textured formats
-    get the baked image when there is one, else vertex colours. up: the file's up axis, "y" (as
-    glTF requires and scans, Blender's importers and `evaluate --pred` expect) or "z";
-    frame_up: the mesh's own, the body model's `up_axis` ("z" for Anny, "y" for SMPL-X)."""
+def _trimesh_files(path: Path, mesh: TexturedMesh, vertices, normals) -> dict[str, bytes]:
+    """The file (named as `path`) trimesh writes for a PLY, a GLB/glTF or an OBJ with vertex
+    colours, of the mesh's vertices and normals in the file's frame."""
     import trimesh
     from PIL import Image
 
-    from ..scan.io import weld_indices, y_up_to_z_up, z_up_to_y_up
+    from ..scan.io import weld_indices
 
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix not in (".obj", ".ply", ".glb", ".gltf"):
-        raise ValueError(f"Cannot export '{suffix}': use .obj, .ply, .glb or .gltf")
+    suffix, faces = path.suffix.lower(), mesh.faces
     colors = np.round(np.clip(mesh.vertex_colors, 0, 1) * 255).astype(np.uint8)
     if mesh.has_texture and suffix != ".ply":
-        # Named after the file: OBJ's .mtl and .png beside it (trimesh's "material.*" by default,
-        # which a second export to the same folder overwrote).
         # A white base colour (trimesh's default 0.4 multiplied the texture) and no metal: a
         # SimpleMaterial reached glTF without metallicFactor, whose default 1.0 shows skin as metal.
         material = trimesh.visual.material.PBRMaterial(name=path.stem, baseColorTexture=Image.fromarray(mesh.texture),
@@ -596,10 +589,6 @@ def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y", frame_up: s
         visual = trimesh.visual.TextureVisuals(uv=mesh.uv, material=material)
     else:
         visual = trimesh.visual.ColorVisuals(vertex_colors=colors)
-    if up not in ("y", "z") or frame_up not in ("y", "z"):
-        raise ValueError(f"export_mesh: up and frame_up must be 'y' or 'z', not {up!r}, {frame_up!r}")
-    turn = (lambda v: v) if up == frame_up else z_up_to_y_up if up == "y" else y_up_to_z_up
-    vertices, normals, faces = turn(mesh.vertices), turn(mesh.normals), mesh.faces
     if suffix == ".ply" and mesh.uv is not None:
         # No UVs in the file: the copies of a seam vertex (same position, normal and colour
         # but for the bake) are one vertex again, so the surface is not cut at every seam.
@@ -607,14 +596,32 @@ def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y", frame_up: s
         vertices, normals, faces = vertices[kept], normals[kept], merged[faces]
         visual = trimesh.visual.ColorVisuals(vertex_colors=colors[kept])
     out = trimesh.Trimesh(vertices, faces, vertex_normals=normals, visual=visual, process=False)
+    if suffix == ".obj":  # vertex colours: one per position, no seams
+        return {path.name: trimesh.exchange.obj.export_obj(out).encode()}
+    if suffix == ".gltf":  # buffers inside the file: trimesh's gltf_buffer_0.bin was shared by every export
+        return {path.name: out.export(file_type="gltf", embed_buffers=True)["model.gltf"]}
+    return {path.name: out.export(file_type=suffix[1:])}
+
+
+def export_mesh(mesh: TexturedMesh, path: str | Path, up: str = "y", frame_up: str = "z") -> Path:
+    """Write OBJ (+MTL+PNG), PLY (vertex colours) or GLB/glTF. Textured formats get the baked
+    image when there is one, else vertex colours. up: the file's up axis, "y" (as glTF requires
+    and scans, Blender's importers and `evaluate --pred` expect) or "z"; frame_up: the mesh's
+    own, the body model's `up_axis` ("z" for Anny, "y" for SMPL-X)."""
+    from ..scan.io import y_up_to_z_up, z_up_to_y_up
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".obj", ".ply", ".glb", ".gltf"):
+        raise ValueError(f"Cannot export '{suffix}': use .obj, .ply, .glb or .gltf")
+    if up not in ("y", "z") or frame_up not in ("y", "z"):
+        raise ValueError(f"export_mesh: up and frame_up must be 'y' or 'z', not {up!r}, {frame_up!r}")
+    turn = (lambda v: v) if up == frame_up else z_up_to_y_up if up == "y" else y_up_to_z_up
+    vertices, normals = turn(mesh.vertices), turn(mesh.normals)
     if suffix == ".obj" and mesh.has_texture:
-        files = _textured_obj(path, vertices, normals, mesh.uv, faces, mesh.texture)
-    elif suffix == ".obj":  # vertex colours: one per position, no seams
-        files = {path.name: trimesh.exchange.obj.export_obj(out).encode()}
-    elif suffix == ".gltf":  # buffers inside the file: trimesh's gltf_buffer_0.bin was shared by every export
-        files = {path.name: out.export(file_type="gltf", embed_buffers=True)["model.gltf"]}
+        files = _textured_obj(path, vertices, normals, mesh.uv, mesh.faces, mesh.texture)
     else:
-        files = {path.name: out.export(file_type=suffix[1:])}
+        files = _trimesh_files(path, mesh, vertices, normals)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_together({path.with_name(name): data for name, data in files.items()})  # a failed write leaves the old files
     return path

@@ -248,6 +248,22 @@ def _obj_colours_in_unit_range(data: bytes) -> tuple[bytes, bool]:
     return b"\n".join(lines), True
 
 
+def _ply_colours_in_unit_range(mesh) -> bool:
+    """Float `red green blue` vertex properties written 0-255 (trimesh multiplies float colours by
+    255 and clips them: white) divided by 255 into the mesh's colours, by the OBJ rule (above 2 is
+    0-255); whether it did."""
+    import trimesh
+
+    raw = getattr(mesh, "metadata", {}).get("_ply_raw", {}).get("vertex", {}).get("data", {})
+    names = raw.dtype.names or () if isinstance(raw, np.ndarray) else raw  # binary: a structured array
+    channels = [raw[name] if name in names else None for name in ("red", "green", "blue")]
+    if any(c is None or c.dtype.kind != "f" for c in channels) or max(float(c.max()) for c in channels) <= 2.0:
+        return False
+    colours = np.concatenate([np.asarray(c, np.float64).reshape(-1, 1) for c in channels], axis=1) / 255
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.round(colours.clip(0, 1) * 255).astype(np.uint8))
+    return True
+
+
 def load_scan(path: str | Path, units: str = "auto", up: str = "y", keep_axes: bool = False) -> Scan:
     """A textured scan from OBJ(+MTL+image), PLY (vertex colours) or GLB/glTF.
 
@@ -263,13 +279,14 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y", keep_axes: b
         # maintain_order would keep one UV per position and break UV seams; _weld restores sharing.
         if path.suffix.lower() == ".obj":  # read once: its text is checked for relative indices first
             text, scaled = _obj_colours_in_unit_range(_obj_with_absolute_indices(path.read_bytes()))
-            if scaled:
-                _warn(notes, f"{path}: its vertex colours are on a 0-255 scale; divided by 255")
             loaded = trimesh.load(io.BytesIO(text), file_type="obj", process=False, resolver=_mtl_resolver(str(path)))
         else:
             loaded = trimesh.load(str(path), process=False)
+            scaled = path.suffix.lower() == ".ply" and _ply_colours_in_unit_range(loaded)
     except Exception as error:  # trimesh raises many types on broken files
         raise ValueError(f"{path}: could not be read as a mesh ({error})") from error
+    if scaled:
+        _warn(notes, f"{path}: its vertex colours are on a 0-255 scale; divided by 255")
     for geometry in loaded.geometry.values() if isinstance(loaded, trimesh.Scene) else [loaded]:
         _colours_as_visual(geometry, linear=path.suffix.lower() in (".glb", ".gltf"))
     meshes = _placed_meshes(loaded, path)

@@ -898,3 +898,29 @@ def test_gltf_vertex_colours_are_read_by_their_component_type(tmp_path):
         scan = load_scan(tmp_path / f"{name}.gltf", units="m")
         np.testing.assert_allclose(vertex_colours(scan), [srgb(expected)] * len(scan.vertices), atol=0.6 / 255,
                                    err_msg=name)
+
+
+@pytest.mark.parametrize("encoding", ["ascii", "binary_little_endian"])
+def test_ply_float_colours_on_a_0_255_scale_are_divided(tmp_path, encoding):
+    """`property float red` holding 204.0: trimesh multiplied by 255 and clipped to white."""
+    def write(colour):
+        header = (f"ply\nformat {encoding} 1.0\nelement vertex 4\n" +
+                  "".join(f"property float {p}\n" for p in ("x", "y", "z", "red", "green", "blue")) +
+                  "element face 2\nproperty list uchar int vertex_indices\nend_header\n")
+        rows = np.array([[x, y, 0, *colour] for x, y in ((0, 0), (1, 0), (1, 1.7), (0, 1.7))], np.float32)
+        faces = np.array([[3, 0, 1, 2], [3, 0, 2, 3]])
+        if encoding == "ascii":
+            data = "".join(" ".join(f"{v:g}" for v in row) + "\n" for row in rows)
+            data += "".join(" ".join(map(str, f)) + "\n" for f in faces)
+            (tmp_path / "scan.ply").write_text(header + data)
+        else:
+            data = rows.astype("<f4").tobytes() + b"".join(bytes([3]) + f[1:].astype("<i4").tobytes() for f in faces)
+            (tmp_path / "scan.ply").write_bytes(header.encode() + data)
+        return load_scan(tmp_path / "scan.ply", units="m")
+
+    scan = write((204, 102, 26))
+    np.testing.assert_allclose(vertex_colours(scan), [[0.8, 0.4, 26 / 255]] * 4, atol=1 / 510)
+    assert any("vertex colours are on a 0-255 scale; divided by 255" in note for note in scan.notes)
+    scan = write((0.8, 0.4, 0.1))  # float colours in 0-1 are read as they are
+    np.testing.assert_allclose(vertex_colours(scan), [[0.8, 0.4, 0.1]] * 4, atol=1 / 510)
+    assert not any("0-255" in note for note in scan.notes)

@@ -67,10 +67,6 @@ def run(args: argparse.Namespace) -> int:
     config = load_config(args.config, args.preset, state.get("config") if state else None, **overrides)
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be >= 1 (the total, resumed steps included), got {args.steps}")
-    if args.lr_half_life_steps is not None and config.lr_decay_from_step is None:
-        raise ValueError(f"--lr-half-life-steps {args.lr_half_life_steps} does nothing without --lr-decay-from-step "
-                         f"(the step the halving starts after): the learning rates would stay constant; add it, or "
-                         f"drop --lr-half-life-steps")
     steps = args.steps
     # The total the run was given (None: its epochs; states before 2026-12-25), unless the epochs
     # are set anew (--epochs, or a --config or --preset that changes them).

@@ -163,4 +163,9 @@ def load_config(path: str | Path | None = None, preset: str | None = None, resum
     _check_preset(preset)
     base.update(data)
     base.update(overrides)
-    return replace(TrainConfig.from_dict(base), preset=preset)
+    config = replace(TrainConfig.from_dict(base), preset=preset)
+    if ("lr_half_life_steps" in data or "lr_half_life_steps" in overrides) and config.lr_decay_from_step is None:
+        raise ValueError(f"lr_half_life_steps {config.lr_half_life_steps} {_source('lr_half_life_steps')} does nothing "
+                         f"without lr_decay_from_step (--lr-decay-from-step, the step the halving starts after): the "
+                         f"learning rates would stay constant; set it, or drop lr_half_life_steps")
+    return config

@@ -374,8 +374,15 @@ def test_a_plain_resume_reads_the_run_s_own_cache(synth_dir, tmp_path, capsys, m
 
 
 def test_a_half_life_without_a_decay_start_is_refused(tmp_path, capsys, refuse_loading):
-    assert "--lr-half-life-steps 100 does nothing without --lr-decay-from-step" in train_error(
-        capsys, tmp_path, *SMALL, "--lr-half-life-steps", "100")
+    assert ("lr_half_life_steps 100 (set by --lr-half-life-steps or --config) does nothing without "
+            "lr_decay_from_step (--lr-decay-from-step") in train_error(capsys, tmp_path, *SMALL, "--lr-half-life-steps",
+                                                                       "100")
+    # From a --config file too, where it changed nothing before.
+    (tmp_path / "decay.json").write_text('{"lr_half_life_steps": 300}')
+    assert "lr_half_life_steps 300 (set by --lr-half-life-steps or --config) does nothing" in train_error(
+        capsys, tmp_path, *SMALL, "--config", str(tmp_path / "decay.json"))
+    (tmp_path / "decay.json").write_text('{"lr_half_life_steps": 300, "lr_decay_from_step": 5}')
+    assert "does nothing" not in train_error(capsys, tmp_path, *SMALL, "--config", str(tmp_path / "decay.json"))
 
 
 def test_a_one_subject_dataset_says_the_2d_stage_stays_off(synth_dir, tmp_path, capsys):

@@ -96,7 +96,12 @@ def run(args: argparse.Namespace) -> int:
     elif args.step == "paint":
         ops.render_views(resolution=args.resolution)
     elif args.step == "refit":
-        ops.refit_texture(only_changed=not args.everywhere)
+        try:
+            ops.refit_texture(only_changed=not args.everywhere)
+        except RuntimeError as error:
+            if "Only painted areas" in str(error):  # the report names the panel's option; here it is a flag
+                print("error: here, refit to the views as they are with --everywhere", file=sys.stderr)
+            raise
     else:
         ops.extract(quality="FINAL" if args.final else "PREVIEW")
         if args.glb:

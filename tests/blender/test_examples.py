@@ -37,3 +37,9 @@ def test_a_step_saves_the_blend_and_a_refusal_is_reported_once(extension_zip, ch
     assert refused.returncode == 2
     assert (refused.stdout + refused.stderr).count("No source avatar 'nobody'") == 1
     assert not (tmp_path / "b.blend").exists()
+    # A refit of unpainted views names the script's flag, not only the panel's option.
+    views = steps("paint", "--blend", blend, "--resolution", 64, "--save", tmp_path / "c.blend", *common)
+    assert views.returncode == 0, views.stderr
+    unpainted = steps("refit", "--blend", tmp_path / "c.blend", "--save", tmp_path / "d.blend", *common)
+    assert unpainted.returncode == 2 and "with --everywhere" in unpainted.stderr, unpainted.stdout + unpainted.stderr
+    assert not (tmp_path / "d.blend").exists()

@@ -17,6 +17,8 @@ def closed_decimation(vertices: np.ndarray, faces: np.ndarray, target_faces: int
     Where two sheets nearly touch (fingers, hands on a skirt) every setting glues them along
     edges of 4 faces: then the faces within keep_radius of those edges are kept as they are and
     only the rest is decimated. largest_piece: keep only the largest connected piece (see tidied)."""
+    if (edge_face_counts(faces)[1] != 2).any():  # open already: no setting closes it (6 tries for nothing)
+        return None
     folds = []
     for setting in aggressiveness:
         reduced = decimated(vertices, faces, target_faces, setting, largest_piece)

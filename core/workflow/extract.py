@@ -328,7 +328,8 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int, keep_ra
              largest_piece: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Quadric decimation to about `target_faces`, closed where the surface is: one try, then the
     faces within keep_radius of the edges it folded kept as they are (every extraction's fingers
-    came out with 12-35 edges of 1, 3 or 4 faces). Every piece stays without `largest_piece`."""
+    came out with 12-35 edges of 1, 3 or 4 faces); an open surface in, one plain decimation. Every
+    piece stays without `largest_piece`."""
     if len(faces) <= target_faces:
         return vertices, faces
     reduced = closed_decimation(vertices, faces, target_faces, keep_radius, AGGRESSIVENESS[:1], largest_piece)

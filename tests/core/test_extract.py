@@ -254,6 +254,23 @@ def test_decimation_for_the_atlas_keeps_every_piece_unless_asked_for_the_largest
         assert len(mesh.split(only_watertight=True)) == pieces and mesh.is_watertight, largest
 
 
+def test_an_open_surface_is_decimated_once(monkeypatch):
+    """No setting closes an open surface: it used to be decimated six times (each try, its rounds
+    and the fallback), 2.5 s instead of 0.4 on 295k faces."""
+    import fast_simplification
+
+    from core.workflow.extract import decimate
+
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.5)
+    faces = sphere.faces[sphere.triangles_center[:, 2] < 0.3]  # a cap cut off: open
+    calls = []
+    simplify = fast_simplification.simplify
+    monkeypatch.setattr(fast_simplification, "simplify", lambda *a, **k: calls.append(1) or simplify(*a, **k))
+    kept_v, kept_f = decimate(sphere.vertices, faces, 3000, 0.02)
+    assert len(calls) == 1 and 2500 < len(kept_f) < 3500
+    assert not trimesh.Trimesh(kept_v, kept_f, process=False).is_watertight
+
+
 def test_vertex_colours_are_written_linear_in_gltf_and_srgb_in_ply(avatar, tmp_path):
     """glTF's COLOR_0 is linear by its spec (an sRGB one shows washed out in viewers), PLY's is
     sRGB; both load back as the mesh's own (sRGB) colours."""

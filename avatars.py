@@ -92,33 +92,22 @@ class Avatar:
         return vertices
 
 
-@contextmanager
 def out_of_edit_mode(obj):
     """Object Mode for obj during the block, then its Edit Mode again if it was in it: in Edit
     Mode the mesh's attributes cannot be read or written (leaving it would write old ones back).
     The one way the add-on leaves Edit Mode, so that the user stays in it (selecting swaps) through
     every operator and through a long job that ends meanwhile."""
-    if obj.mode != "EDIT":
-        yield
-        return
-    with _in_object_mode(obj):
-        yield
+    return in_object_mode(obj) if obj.mode == "EDIT" else nullcontext()
 
 
 @contextmanager
 def in_object_mode(obj):
-    """Object Mode for obj during the block, then its mode again (Sculpt, a paint mode, Edit)."""
+    """Object Mode during the block, left from obj's mode (Edit, Sculpt, a paint mode; for all
+    objects in it at once), then that mode again for the same objects, with the selection and
+    active object from before."""
     if obj.mode == "OBJECT":
         yield
         return
-    with _in_object_mode(obj):
-        yield
-
-
-@contextmanager
-def _in_object_mode(obj):
-    """Object Mode during the block, left from obj's mode (for all objects in it at once), then
-    that mode again for the same objects, with the selection and active object from before."""
     layer = bpy.context.view_layer
     if not any(other == obj for other in layer.objects):  # mode_set would fail with Blender's own error
         raise UserError(f"'{obj.name}' is in {obj.mode.replace('_', ' ').title()} Mode in another scene or view "
@@ -245,7 +234,7 @@ def create(context, body_model, shape: dict, name: str = "Human", keep_mode: boo
     busy = keep_mode and active is not None and active.mode != "OBJECT"
     if not busy and context.mode != "OBJECT":
         bpy.ops.object.mode_set(mode="OBJECT")
-    with _in_object_mode(active) if busy else nullcontext():  # adding objects needs Object Mode
+    with in_object_mode(active) if busy else nullcontext():  # adding objects needs Object Mode
         rest = body_model.rest(shape or None)
         armature = blender_data.new_armature(
             context, name, body_model.bone_names, body_model.bone_parents, rest.bone_matrices, rest.bone_lengths)

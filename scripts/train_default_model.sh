@@ -16,7 +16,7 @@ mkdir -p "$WORK"
 [ -f "$WORK/test/synth.json" ] || $PY -m core synth --out "$WORK/test" --subjects 6 --poses 2 --seed 2
 # 2. Base stage: official preset (its 2D stage starts at epoch 10), 4096 points per scan and
 #    step to fit a CPU time budget.
-COMMON="--data $WORK/train --preset official --points-per-scan 4096 --batch-size 4 --seed 0"
+COMMON="--data $WORK/train --points-per-scan 4096 --batch-size 4 --seed 0"
 # A rerun (after a failure or Ctrl-C) continues each stage from its saved state and skips a
 # stage already at its step (train refuses a --resume that would train nothing).
 step_of() { $PY -c 'import sys, torch; print(torch.load(sys.argv[1], weights_only=False)["step"])' "$1/train_state.pt"; }
@@ -26,7 +26,9 @@ train_to() {  # train_to STEPS RUN [options]: train RUN up to STEPS steps in all
   if [ -f "$run/train_state.pt" ]; then
     done_steps=$(step_of "$run")  # a state that cannot be read stops the script (set -e)
     [ "$done_steps" -lt "$steps" ] || return 0
-    set -- --resume "$@"
+    set -- --resume "$@"  # with the run's saved options: a --preset would reset those not given here
+  else
+    set -- --preset official "$@"
   fi
   $PY -m core train $COMMON --out "$run" --steps "$steps" "$@"
 }

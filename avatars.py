@@ -85,8 +85,12 @@ class Avatar:
         with out_of_edit_mode(self.body), out_of_edit_mode(self.armature):
             vertices = blender_data.evaluated_vertices(self.body, context.evaluated_depsgraph_get())
         # In armature space, where the engine, the bones and the surface work: a body moved off its
-        # armature (G in the viewport) is taken where it is seen.
-        relative = np.array(self.armature.matrix_world.inverted() @ self.body.matrix_world)
+        # armature (G in the viewport) is taken where it is seen. From its own matrices, not the
+        # world ones: inverting a rotated armature's float32 world matrix came ~6e-8 off identity,
+        # which moved every vertex and so refused the paint views as "another pose".
+        relative = np.array(self.body.matrix_parent_inverse, np.float64) @ np.array(self.body.matrix_basis)
+        if self.body.constraints:  # they place it in the world: take where it is seen
+            relative = np.array(self.armature.matrix_world.inverted() @ self.body.matrix_world)
         if not np.allclose(relative, np.eye(4), atol=1e-9):
             vertices = vertices @ relative[:3, :3].T + relative[:3, 3]
         return vertices

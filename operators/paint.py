@@ -14,17 +14,41 @@ RING_VIEW_NAMES = ("Front", "Left", "Back", "Right")  # core's ring cameras at 0
 REFIT_WARNING_ERROR = 0.08  # mean colour error (0-1) on the painted pixels above which a refit warns
 # Custom properties of a paint-view image: its avatar's body, companion images (the surface
 # point and mask of each pixel; the view as rendered, which painting and refits leave alone), the
-# fingerprint of the surface it shows, its camera (origin 3, rotation 9, focal), view number,
+# fingerprint of the surface it shows, with the digest of its geometry features and the posed
+# body's vertices (float32) beside it, its camera (origin 3, rotation 9, focal), view number,
 # label (Front, ..., or the camera's name) and, once a refit used it, the digests of the texture
 # that refit wrote and of the view's pixels it read (refitted_digest).
-BODY, POINTS, RENDERED, FINGERPRINT, CAMERA, VIEW, LABEL, REFITTED = (
-    f"editable_humans_{k}" for k in ("body", "points", "rendered", "fingerprint", "camera", "view", "label",
-                                     "refitted"))
+BODY, POINTS, RENDERED, FINGERPRINT, GEOMETRY, POSE, CAMERA, VIEW, LABEL, REFITTED = (
+    f"editable_humans_{k}" for k in ("body", "points", "rendered", "fingerprint", "geometry", "pose", "camera",
+                                     "view", "label", "refitted"))
+# Metres a body vertex may move and still show the pose a view was rendered in: Blender's Armature
+# modifier poses the body of a turned and scaled armature ~6e-8 m off, not bit for bit.
+POSE_TOLERANCE = 1e-5
 
 
 def view_images(body) -> list:
     """The paint-view images rendered from this body, in view order."""
     return sorted((i for i in bpy.data.images if i.get(BODY) == body and FINGERPRINT in i), key=lambda i: i[VIEW])
+
+
+def surface_now(neural) -> tuple[str, str, np.ndarray]:
+    """What shows_surface compares a view with: the avatar's fingerprint, its geometry features'
+    digest and its posed body's vertices (float32)."""
+    from ..core.workflow.refit import avatar_fingerprint, geometry_fingerprint
+
+    return avatar_fingerprint(neural), geometry_fingerprint(neural), neural.body_vertices.detach().cpu().float().numpy()
+
+
+def shows_surface(image, now: tuple[str, str, np.ndarray]) -> bool:
+    """Whether a view was rendered from the surface `now` (surface_now): the same geometry features
+    and every body vertex within POSE_TOLERANCE; a view rendered before 2026-12-25 has only the
+    fingerprint, compared exactly."""
+    fingerprint, geometry, vertices = now
+    if POSE not in image:
+        return image[FINGERPRINT] == fingerprint
+    pose = np.asarray(image[POSE], np.float32).reshape(-1, 3)
+    return (image.get(GEOMETRY) == geometry and pose.shape == vertices.shape
+            and float(np.abs(pose - vertices).max()) <= POSE_TOLERANCE)
 
 
 def remove_view(image) -> None:
@@ -177,10 +201,7 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
                                 f"not replace {it}: delete {it} (Outliner > Blender File > Images), then render again")
             painted = [i for i in replaced if has_paint(i, texture)]
             if painted:
-                from ..core.workflow.refit import avatar_fingerprint
-
-                now = avatar_fingerprint(neural)
-                other_pose = any(i[FINGERPRINT] != now for i in painted)
+                other_pose = not all(shows_surface(i, rendered_from) for i in painted)
                 refit = ("put the avatar back in the pose and geometry they were rendered in and Refit Texture"
                          if other_pose else "Refit Texture first")
                 raise UserError(f"{', '.join(i.name for i in painted)} hold paint not refitted yet: {refit}, or "
@@ -188,6 +209,7 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
                                 f"render again")
 
         texture = neural.texture_codebook.detach().cpu().numpy()  # as stored on the body (float32)
+        rendered_from = surface_now(neural)
         refuse_unrefitted_paint(avatar)
 
         def apply(context, views):
@@ -209,6 +231,7 @@ class EDITABLE_HUMANS_OT_render_views(LongJobOperator):
                 image[POINTS] = blender_data.image_from_array(f"{name} {label} Points", points, float_buffer=True)
                 image[RENDERED] = blender_data.image_from_array(f"{name} {label} Rendered", views.images[k])
                 image[BODY], image[FINGERPRINT], image[VIEW], image[LABEL] = avatar.body, views.fingerprint, k, label
+                image[GEOMETRY], image[POSE] = rendered_from[1], rendered_from[2].ravel()
                 image[CAMERA] = [*camera.origin.tolist(), *camera.rotation.reshape(-1).tolist(), camera.focal]
                 images.append(image)
             for area in context.screen.areas if context.screen else ():
@@ -236,11 +259,12 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
         from .. import avatars, blender_data
         from ..core.progress import Progress
         from ..core.train.render import Camera
-        from ..core.workflow.refit import PaintViews, RefitOptions, avatar_fingerprint, refit_texture_steps
+        from ..core.workflow.refit import PaintViews, RefitOptions, refit_texture_steps
 
         avatar = avatars.active(context)
         body_model, model, neural = engine_avatar(context, avatar)
-        fingerprint = avatar_fingerprint(neural)
+        now = surface_now(neural)
+        fingerprint = now[0]
         if self.image:
             chosen = bpy.data.images.get(self.image)
             if chosen is None or FINGERPRINT not in chosen:
@@ -249,9 +273,9 @@ class EDITABLE_HUMANS_OT_refit_texture(LongJobOperator):
             if chosen[BODY] != avatar.body:
                 raise UserError(f"Image '{self.image}' shows another avatar: make '{avatar.armature.name}' active or "
                                 f"paint on its own views")
-            batch = [chosen] if chosen[FINGERPRINT] == fingerprint else []
+            batch = [chosen] if shows_surface(chosen, now) else []
         else:
-            batch = [i for i in view_images(avatar.body) if i[FINGERPRINT] == fingerprint]
+            batch = [i for i in view_images(avatar.body) if shows_surface(i, now)]
         if not batch:
             older = [i.name for i in ([chosen] if self.image else view_images(avatar.body))]
             if older:

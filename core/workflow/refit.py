@@ -35,6 +35,11 @@ def avatar_fingerprint(avatar) -> str:
     return _fingerprint(avatar.body_vertices, avatar.geometry_codebook)
 
 
+def geometry_fingerprint(avatar) -> str:
+    """Identifies the geometry codebook alone (the body is compared with a tolerance in Blender)."""
+    return _fingerprint(avatar.geometry_codebook)
+
+
 def texture_fingerprint(avatar) -> str:
     """Identifies the colours views were rendered with: the texture codebook."""
     return _fingerprint(avatar.texture_codebook)

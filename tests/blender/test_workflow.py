@@ -728,6 +728,40 @@ def test_a_body_deleted_beside_its_paint_views_is_no_avatar_any_more(ops, instal
                                         f"undo that", geometry=True, texture=True)
 
 
+def test_paint_is_refitted_after_the_avatar_is_turned_scaled_or_parented(ops, installed, monkeypatch):
+    """Turning or scaling the armature, or an Empty it is parented to, changes neither the pose nor
+    the body: its paint views stay refittable (inverting the float32 world matrix came ~6e-8 off
+    identity, which moved every vertex, so the views read as "another pose")."""
+    import bpy
+
+    paint = sub(installed, "operators.paint")
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    body = parts(installed, armature).body
+    layout = bpy.data.objects.new("Layout", None)
+    bpy.context.scene.collection.objects.link(layout)
+    assert ops.render_views(resolution=64) == {"FINISHED"}
+    for move in (lambda: setattr(armature, "rotation_euler", (0.0, 0.0, 0.65)),
+                 lambda: setattr(armature, "scale", (1.5, 1.5, 1.5)),
+                 lambda: setattr(armature, "parent", layout),
+                 lambda: setattr(layout, "rotation_euler", (0.0, 0.0, 0.44))):
+        move()
+        bpy.context.view_layer.update()
+        paint_block(installed, paint.view_images(body)[0])
+        bpy.context.view_layer.objects.active = armature
+        assert ops.refit_texture(steps=2) == {"FINISHED"}
+    assert ops.render_views(resolution=64) == {"FINISHED"}
+    # Views rendered before the body's vertices were kept with them: compared by fingerprint.
+    for view in paint.view_images(body):
+        del view[paint.POSE]
+    paint_block(installed, paint.view_images(body)[0])
+    assert ops.refit_texture(steps=2) == {"FINISHED"}
+    bone = armature.pose.bones["upperarm01.L"]
+    bone.rotation_mode, bone.rotation_euler = "XYZ", (0.0, 0.0, 0.2)
+    bpy.context.view_layer.update()
+    paint_block(installed, paint.view_images(body)[0], colour=(0.0, 0.0, 1.0))
+    user_error(monkeypatch, ops.refit_texture, "in another pose or geometry", steps=2)
+
+
 def test_an_undone_refit_leaves_the_paint_not_refitted(ops, installed, monkeypatch, tmp_path):
     """Undo brings the texture back but not an image's pixel buffer: the paint still on the view
     is then paint the texture lacks, which a new render must not throw away."""

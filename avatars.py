@@ -200,22 +200,27 @@ def _usable(avatar: Avatar, changes: bool, edits_mesh: bool = True) -> Avatar:
             raise UserError(f"'{avatar.armature.name}' has {len(same)} {role.lower()} meshes ({', '.join(same)}): a "
                             f"copy (Shift+D) is still parented to it. Delete the copy or clear its parent "
                             f"(Alt+P > Clear Parent), then run this again")
-    # The features live on the mesh: a shared one edits every user's avatar (a fake user is no object).
-    sharing = sum(obj.data == avatar.body.data for obj in bpy.data.objects) - 1
+    # Linked data cannot change; nor can a library override's mesh attributes (writes do nothing,
+    # so a change would report success and keep nothing).
+    foreign = [data for data in (avatar.armature, avatar.body, avatar.body.data)
+               if data.library is not None or data.override_library is not None]
+    if changes and foreign:
+        what = (f"'{avatar.armature.name}'" if foreign[0] == avatar.armature else
+                f"'{foreign[0].name}', the {'body mesh' if foreign[0] == avatar.body.data else 'body'} of "
+                f"'{avatar.armature.name}',")
+        where = (f"linked from {foreign[0].library.filepath}" if foreign[0].library is not None else
+                 "a library override of linked data")
+        raise UserError(f"{what} is {where}, so it cannot change here: make it local "
+                        f"with its mesh (select the armature and body, Object > Relations > Make Local > Selected "
+                        f"Objects and Data)")
+    # The features live on the mesh: a shared one edits every user's avatar. Only objects in a
+    # scene count: a deleted one kept by a paint view, or a library's hidden original, is none.
+    sharing = sum(obj.data == avatar.body.data and obj != avatar.body and obj.library is None
+                  and bool(obj.users_collection) for obj in bpy.data.objects)
     if changes and edits_mesh and sharing > 0:
         raise UserError(f"'{avatar.body.name}' shares its mesh with {sharing} other object(s) (a linked duplicate, "
                         f"Alt+D), so a change here would change those avatars too: select the body and use Object > "
                         f"Relations > Make Single User > Object & Data, then run this again")
-    # Linked data cannot change; nor can a library override's mesh attributes (writes do nothing,
-    # so a change would report success and keep nothing).
-    foreign = [obj for obj in (avatar.armature, avatar.body, avatar.body.data)
-               if obj.library is not None or obj.override_library is not None]
-    if changes and foreign:
-        where = (f"linked from {foreign[0].library.filepath}" if foreign[0].library is not None else
-                 f"a library override ('{foreign[0].name}') of linked data")
-        raise UserError(f"'{avatar.armature.name}' is {where}, so it cannot change here: make it local with its "
-                        f"mesh (select the armature and body, Object > Relations > Make Local > Selected Objects and "
-                        f"Data)")
     return avatar
 
 

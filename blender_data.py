@@ -103,10 +103,14 @@ def add_armature_modifier(obj, armature) -> None:
     modifier.use_deform_preserve_volume = modifier.use_multi_modifier = False
 
 
-def link_beside(obj, armature) -> None:
-    """Put a new part of an avatar in its armature's collection (the active collection may be
-    another one by now, e.g. after a job ran)."""
-    armature.users_collection[0].objects.link(obj)
+def link_beside(obj, beside) -> None:
+    """Put a new part of an avatar in a collection of `beside` (the active collection may be
+    another one by now, e.g. after a job ran): one in the active scene (an avatar linked into
+    two scenes is in a collection of each), else that scene's own."""
+    scene = bpy.context.scene
+    in_scene = {scene.collection, *scene.collection.children_recursive}
+    collection = next((c for c in beside.users_collection if c in in_scene), scene.collection)
+    collection.objects.link(obj)
 
 
 def new_body_mesh(name: str, vertices: np.ndarray, faces: np.ndarray, armature) -> bpy.types.Object:

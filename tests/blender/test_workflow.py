@@ -1173,6 +1173,27 @@ def test_a_job_ends_on_its_avatar_as_it_is_then(ops, installed, scan_path, monke
     assert all(np.array_equal(a, b) for a, b in zip(codebooks(installed, armature), before))
 
 
+def test_a_surface_goes_into_the_scene_it_is_extracted_in(ops, installed):
+    """An avatar linked into a second scene (Ctrl+L > Link Objects to Scene) and extracted there:
+    the surface went into the body's first collection, of the other scene, hidden from this one."""
+    import bpy
+
+    armature = new_avatar(ops, source="DICTIONARY", subject=0)
+    body = parts(installed, armature).body
+    scene, layout = bpy.context.window.scene, bpy.data.scenes.new("Layout")
+    for obj in (armature, body):
+        layout.collection.objects.link(obj)
+    bpy.context.window.scene = layout
+    try:
+        bpy.context.view_layer.objects.active = armature
+        assert ops.extract(**COARSE) == {"FINISHED"}
+        surface = parts(installed, armature).surface
+        assert list(surface.users_collection) == [layout.collection]
+        assert surface.name in bpy.context.view_layer.objects
+    finally:
+        bpy.context.window.scene = scene
+
+
 def test_cancel_leaves_everything_as_it_was(ops, installed, scan_path, monkeypatch):
     """The interactive path: the job starts in its worker thread, Esc cancels it while its first
     step runs, the timer sees it stop, the operator ends CANCELLED; apply never runs."""
@@ -1316,8 +1337,19 @@ def test_copies_reordered_bodies_and_linked_avatars_are_refused(ops, installed, 
     assert ops.extract(**COARSE) == {"FINISHED"}
     twin = parts(installed, twin.armature)
     assert twin.surface is not None and parts(installed, armature).surface is None
-    for obj in (twin.surface, twin.body, twin.armature):
-        bpy.data.objects.remove(obj)
+    # Deleted (X) after views of it were rendered, the copy's body lives on for those views, in no
+    # scene: no second avatar any more.
+    bpy.context.view_layer.objects.active = twin.armature
+    assert ops.render_views(resolution=32) == {"FINISHED"}
+    for obj in bpy.context.view_layer.objects:
+        obj.select_set(obj in (twin.surface, twin.body, twin.armature))
+    twin_body = twin.body.name
+    bpy.ops.object.delete()
+    assert twin_body in bpy.data.objects and not bpy.data.objects[twin_body].users_collection
+    bpy.context.view_layer.objects.active = armature
+    assert ops.sample(texture=True) == {"FINISHED"}
+    for image in [i for i in bpy.data.images if i.get(installed.operators.paint.BODY) == bpy.data.objects[twin_body]]:
+        installed.operators.paint.remove_view(image)
     # A fake user on the mesh (Blender File view, shield icon) is no second avatar.
     body.data.use_fake_user = True
     bpy.context.view_layer.objects.active = armature
@@ -1383,8 +1415,13 @@ def test_copies_reordered_bodies_and_linked_avatars_are_refused(ops, installed, 
         if not obj.users_collection:
             bpy.context.collection.objects.link(obj)
     bpy.context.view_layer.objects.active = armature_override
-    user_error(monkeypatch, ops.sample, r"is a library override \('.*'\) of linked data, so it cannot change here: "
-                                        r"make it local", texture=True)
+    user_error(monkeypatch, ops.sample, f"'{armature_override.name}' is a library override of linked data, so it "
+                                        f"cannot change here: make it local", texture=True)
+    # Overrides of the objects only, as Blender makes them by default: the mesh stays linked, and
+    # the hidden linked original that uses it is no linked duplicate (Alt+D), which it was taken for.
+    body_override.data = linked_body.data
+    user_error(monkeypatch, ops.sample, f"'{armature_override.name}' is a library override of linked data",
+               texture=True)
 
 
 def test_second_long_job_is_refused(ops, installed, monkeypatch):

@@ -126,6 +126,8 @@ def before_save(*_) -> None:
 
     for image in [i for i in bpy.data.images if FINGERPRINT in i]:
         body = image.get(BODY)
+        if image.library is not None:  # linked from a library, with its body: not this file's to remove or pack
+            continue
         if body is None or not body.users_collection:
             remove_view(image)
             if body is not None and body.users == 0:  # its last view

@@ -762,6 +762,30 @@ def test_paint_is_refitted_after_the_avatar_is_turned_scaled_or_parented(ops, in
     user_error(monkeypatch, ops.refit_texture, "in another pose or geometry", steps=2)
 
 
+def test_a_paint_view_linked_from_a_library_stays_linked_through_a_save(ops, installed, tmp_path):
+    """A view linked on its own (File > Link > Image, say as a reference): its body is linked along
+    in no collection, which a save took for a deleted avatar and removed with the view."""
+    import bpy
+
+    paint = installed.operators.paint
+    new_avatar(ops, source="DICTIONARY", subject=0)
+    assert ops.render_views(resolution=32) == {"FINISHED"}
+    library = tmp_path / "views.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(library))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    with bpy.data.libraries.load(str(library), link=True) as (source, target):
+        target.images = [name for name in source.images if name.endswith(" Front")]
+    name = target.images[0].name
+    reference = bpy.data.materials.new("Reference")  # a user, which a file needs to keep a link
+    reference.use_fake_user = True
+    reference.node_tree.nodes.new("ShaderNodeTexImage").image = target.images[0]
+    path = tmp_path / "linking.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    linked = [i for i in bpy.data.images if paint.FINGERPRINT in i]
+    assert [i.name for i in linked] == [name] and linked[0].library is not None
+
+
 def test_an_undone_refit_leaves_the_paint_not_refitted(ops, installed, monkeypatch, tmp_path):
     """Undo brings the texture back but not an image's pixel buffer: the paint still on the view
     is then paint the texture lacks, which a new render must not throw away."""

@@ -467,6 +467,12 @@ def _evaluate_files(pred: Path, gt: Path, points: int, pred_units: str, pred_up:
                     "no units (m, cm, mm) match: check the file")
             raise ValueError(f"{p}: read in {a.file_units}, its largest extent is {size:.3g} m against the ground "
                              f"truth's {truth_size:.3g} m ({g.name}): {hint}")
+        gap = np.linalg.norm(a.vertices.mean(axis=0) - b.vertices.mean(axis=0))
+        if gap > truth_size / 2:  # the scores would measure the offset, not the surface
+            raise ValueError(f"{p}: its centre is {gap:.3g} m from the ground truth's ({g.name}, {truth_size:.3g} m "
+                             f"across): the two are not in one frame. A surface exported from Blender sits where its "
+                             f"avatar stands in the scene: compare it with its scan reference exported from the same "
+                             f"scene, or check --pred-up / --gt-up")
         results.append(ScanResult(p.name, "ours", surface_metrics(a.vertices, a.faces, b.vertices, b.faces, points)))
     return results
 

@@ -258,6 +258,12 @@ def test_pred_up_and_units_read_a_blender_export_like_the_engine_frame_original(
     save_scan(dataclasses.replace(pred, vertices=pred.vertices * 100), tmp_path / "y_up_cm" / "scan.ply", up="y")
     assert main(["evaluate", "--pred", str(tmp_path / "y_up_cm" / "scan.ply"), "--gt", str(gt)]) == 2
     assert re.search(r"read in m, its largest extent is 1\d\d m .*: pass --pred-units cm$", capsys.readouterr().err.strip())
+    # One a metre off (an export from where the avatar stands in a Blender scene) is refused too:
+    # its scores would measure the offset (Chamfer 0.58 m).
+    save_scan(dataclasses.replace(pred, vertices=pred.vertices + [1.0, 0.0, 0.0]), tmp_path / "off" / "scan.ply", up="y")
+    assert main(["evaluate", "--pred", str(tmp_path / "off" / "scan.ply"), "--gt", str(gt)]) == 2
+    assert re.search(r"its centre is 1 m from the ground truth's \(scan.ply, 1.\d+ m across\): the two are not in "
+                     r"one frame", capsys.readouterr().err)
     save_scan(scan, tmp_path / "gt" / "scan.obj", up="y")
     assert main(["evaluate", "--pred", str(tmp_path / "as_glb"), "--gt", str(gt.parent)]) == 2
     assert "holds meshes of one name in several formats (scan.obj, scan.ply): keep one" in capsys.readouterr().err

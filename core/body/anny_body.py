@@ -1,7 +1,8 @@
 """Anny (naver/anny, Apache-2.0 code, CC0 MakeHuman assets): the embedded default body.
 
 13,718 vertices, 27,420 triangles, 104 bones, metres, Z up, rest pose an A-pose with the
-pelvis at the origin. Phenotype parameters (gender, age, muscle, weight, height, proportions)
+soles at z = -0.82 whatever the phenotype (the top of the head at -0.16 for age 0, 0.81 for
+0.5, 1.00 for 1). Phenotype parameters (gender, age, muscle, weight, height, proportions)
 are in [0, 1], default 0.5.
 """
 from __future__ import annotations

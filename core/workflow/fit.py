@@ -12,7 +12,7 @@ fixed in x, where training also moves them with the barycentrics. Measured on th
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -260,6 +260,12 @@ def fit_scan_steps(model, body, scan, body_vertices, init: tuple | None = None, 
     from ..groundtruth import DEFAULT_BUDGET, cached_ground_truth_steps
 
     body_vertices = np.asarray(torch.as_tensor(body_vertices).detach().cpu(), np.float64)  # a CUDA avatar's too
+    # The samples and the body are float32, which keeps ~4 um within 50 m of the origin: a scan far
+    # from it (a georeferenced photogrammetry export, 5e6 m) is fitted moved by its body's centre
+    # rounded to 100 m (the features do not depend on where the body stands); one near it stays as it is.
+    offset = np.round(body_vertices.mean(axis=0) / 100.0) * 100.0
+    if offset.any():
+        scan, body_vertices = replace(scan, vertices=scan.vertices - offset), body_vertices - offset
     # By default training's budget, so scans already used for training hit the same cache entry.
     sampling = cached_ground_truth_steps(scan, body_vertices, body.faces, budget_bytes=budget_bytes or DEFAULT_BUDGET)
     truth = yield from relabelled(sampling, lambda p: Progress(0, options.steps, p.message, {"sampled": p.fraction}))

@@ -69,6 +69,23 @@ def test_fit_held_out_scan(workflow_model, held_out, anny):
     assert fitted["fscore"] >= before["fscore"], (fitted, before)
 
 
+def test_a_scan_far_from_the_origin_fits_as_near_it(workflow_model, held_out, anny):
+    """A georeferenced scan (UTM-like coordinates, 5e6 m): its float32 samples were millimetres off
+    and their signs half wrong (Chamfer 408 mm); it fits as the same scan at the origin."""
+    import dataclasses
+
+    checkpoint, _ = workflow_model
+    scan, body_vertices = held_out
+    offset = np.array([5.0e5, 5.0e6, 0.0])
+    far = dataclasses.replace(scan, vertices=scan.vertices + offset)
+    near = _extract_metrics(checkpoint, anny, body_vertices, *run_steps(
+        fit_scan_steps(checkpoint, anny, scan, body_vertices, options=FAST)), scan)
+    codebooks = run_steps(fit_scan_steps(checkpoint, anny, far, np.asarray(body_vertices) + offset, options=FAST))
+    moved = _extract_metrics(checkpoint, anny, body_vertices, *codebooks, scan)  # the features, back at the origin
+    assert moved["chamfer_gt_to_pred_mm"] < 1.1 * near["chamfer_gt_to_pred_mm"], (moved, near)
+    assert moved["fscore"] > near["fscore"] - 0.01, (moved, near)
+
+
 @pytest.fixture
 def adam_updates(monkeypatch):
     """The number of Adam updates made in the test (a spy: each update still runs)."""

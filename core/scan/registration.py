@@ -150,7 +150,8 @@ def json_holds_body_params(path: Path) -> bool:
 def check_registration(scan: Scan, body_vertices: np.ndarray, name: str = "scan", advice: str | None = None) -> float:
     """Refuse a body that does not sit in the scan (wrong units, wrong up axis, misregistration),
     ending the message with `advice` when given (else with what to check in the files). Returns
-    the mean body-to-scan distance in metres."""
+    the median body-to-scan distance in metres: a median, as a scan cut at the knees leaves the
+    shins 10 cm from it on average (the mean refused the true body of such a partial scan)."""
     from ..scan.distance import MeshQuery
 
     # Sizes without stray vertices, as the units check measures them (one floater 3 m away is no
@@ -164,11 +165,11 @@ def check_registration(scan: Scan, body_vertices: np.ndarray, name: str = "scan"
             + (advice or "their units differ - give both in the same units")
         )
     sample = body_vertices[:: max(1, len(body_vertices) // 2000)]
-    mean = float(np.abs(MeshQuery(scan.vertices, scan.faces).closest(sample).distance).mean())
-    if mean > 0.08:
+    median = float(np.median(np.abs(MeshQuery(scan.vertices, scan.faces).closest(sample).distance)))
+    if median > 0.05:
         raise ValueError(
-            f"{name}: the registered body is on average {mean * 100:.1f} cm from the scan; "
+            f"{name}: half the registered body is more than {median * 100:.1f} cm from the scan; "
             + (advice or "it is not registered to it (wrong up axis, offset or a different scan). Check the files "
                          "belong together.")
         )
-    return mean
+    return median

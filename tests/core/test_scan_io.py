@@ -133,6 +133,10 @@ def test_y_up_files_become_z_up_and_bodies_follow(synth_records, loaded, anny):
     floater = scan.vertices[scan.faces[0]] + [3.0, 0.0, 0.0]
     far = Scan(np.vstack([scan.vertices, floater]), np.vstack([scan.faces, len(scan.vertices) + np.arange(3)[None]]))
     assert check_registration(far, body.vertices) < 0.03
+    # Nor is a scan cut at the knees (the shins 10 cm from it on average) a misregistration.
+    z = scan.vertices[:, 2]
+    cut = Scan(scan.vertices, scan.faces[(z[scan.faces] > z.min() + 0.28 * np.ptp(z)).all(axis=1)])
+    assert check_registration(cut, body.vertices) < 0.03
     # The parameters in the json pose Anny onto the same mesh as the _smpl.obj.
     params = load_body_params(synth_records[0].body_params)
     np.testing.assert_allclose(params.posed_vertices(anny), body.vertices, atol=2e-6)

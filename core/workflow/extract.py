@@ -82,7 +82,8 @@ def make_grid(body_vertices, resolution=None, voxel_size: float | None = None, p
               levels: int = 0) -> Grid:
     """The grid over the body's bounds grown by `padding`: `resolution` points per axis (an int
     or 3 ints), or a cubic `voxel_size` in metres, or by default isotropic voxels giving as many
-    points as 300^3. Counts are rounded up to 1 + a multiple of 2^levels: a resolution then
+    points as 300^3 over the bounds grown by at most the default padding (more padding widens the
+    grid, not its voxels: at 1 m they were 10.6 mm, coarser than a Preview). Counts are rounded up to 1 + a multiple of 2^levels: a resolution then
     spreads over the same bounds (finer), a voxel size grows the bounds. Grids above
     MAX_GRID_POINTS are refused before any work."""
     vertices = np.asarray(body_vertices, np.float64)
@@ -102,7 +103,8 @@ def make_grid(body_vertices, resolution=None, voxel_size: float | None = None, p
         spacing = extent / (counts - 1)
     else:
         if voxel_size is None:
-            voxel_size = float(np.cbrt(np.prod(extent) / DENSE_EQUIVALENT ** 3))
+            bounds = extent - 2 * max(0.0, padding - EXTRACT_PADDING)
+            voxel_size = float(np.cbrt(np.prod(bounds) / DENSE_EQUIVALENT ** 3))
         if not 0 < voxel_size < np.inf:
             raise ValueError(f"voxel_size must be a positive length in metres, got {voxel_size}")
         if voxel_size > extent.min() / 2:  # no grid point would fall inside the body: no surface

@@ -291,6 +291,10 @@ def test_vertex_colours_are_written_linear_in_gltf_and_srgb_in_ply(avatar, tmp_p
 def test_grid_options_and_refusals(avatar):
     vertices = avatar.body_vertices.numpy()
     grid = make_grid(vertices, levels=4)
+    # More padding (as the capped-surface warning advises) widens the default grid, not its voxels.
+    wide = make_grid(vertices, padding=0.5, levels=4)
+    np.testing.assert_array_equal(wide.spacing, grid.spacing)
+    assert all(w > g for w, g in zip(wide.counts, grid.counts))
     assert 1 <= grid.size / 300 ** 3 < 1.25 and all((c - 1) % 16 == 0 for c in grid.counts)
     per_axis = make_grid(vertices, resolution=(33, 17, 65))
     assert per_axis.counts == (33, 17, 65)

@@ -102,9 +102,11 @@ def make_grid(body_vertices, resolution=None, voxel_size: float | None = None, p
         counts = (np.ceil((np.broadcast_to(given, (3,)) - 1) / step).astype(np.int64) * step) + 1
         spacing = extent / (counts - 1)
     else:
-        if voxel_size is None:
+        if voxel_size is None:  # the finest the grid's cap allows where a padding near 1 m would pass it
             bounds = extent - 2 * max(0.0, padding - EXTRACT_PADDING)
             voxel_size = float(np.cbrt(np.prod(bounds) / DENSE_EQUIVALENT ** 3))
+            if np.prod(_voxel_counts(extent, voxel_size, step).astype(np.float64)) > MAX_GRID_POINTS:
+                voxel_size = _finest_voxel(extent, step)
         if not 0 < voxel_size < np.inf:
             raise ValueError(f"voxel_size must be a positive length in metres, got {voxel_size}")
         if voxel_size > extent.min() / 2:  # no grid point would fall inside the body: no surface

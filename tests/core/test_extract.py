@@ -11,7 +11,8 @@ from core.defaults import EXTRACT_PADDING
 from core.progress import run_steps
 from core.scan.io import load_scan
 from core.workflow import ExtractOptions, export_mesh, extract_steps
-from core.workflow.extract import Grid, _crossing_cells, dense_sdf, dilate_texture, make_grid, narrow_band_sdf, rasterize_uv
+from core.workflow.extract import (MAX_GRID_POINTS, Grid, _crossing_cells, dense_sdf, dilate_texture, make_grid,
+                                   narrow_band_sdf, rasterize_uv)
 
 from .workflow_fixtures import avatar, workflow_model  # noqa: F401  (fixtures)
 
@@ -295,6 +296,8 @@ def test_grid_options_and_refusals(avatar):
     wide = make_grid(vertices, padding=0.5, levels=4)
     np.testing.assert_array_equal(wide.spacing, grid.spacing)
     assert all(w > g for w, g in zip(wide.counts, grid.counts))
+    widest = make_grid(vertices, padding=1.0, levels=4)  # past the grid's cap at those voxels: the finest under it
+    assert widest.size <= MAX_GRID_POINTS and widest.spacing[0] < 0.006  # 5 mm here, 10.6 mm before
     assert 1 <= grid.size / 300 ** 3 < 1.25 and all((c - 1) % 16 == 0 for c in grid.counts)
     per_axis = make_grid(vertices, resolution=(33, 17, 65))
     assert per_axis.counts == (33, 17, 65)

@@ -8,6 +8,11 @@ from .core.body.anny_phenotypes import ANNY_PHENOTYPES
 from .core.defaults import EXTRACT_PADDING, FIT_POINTS_PER_STEP, FIT_STEPS, GROUND_TRUTH_MB, REFIT_STEPS
 from .registration import register_classes, unregister_classes
 
+# File paths that may be relative to the .blend ("//scans/x.obj"): Blender 5.0 warns on those
+# unless a property says it takes them (a flag Blender 4.2 lacks).
+BLEND_RELATIVE = ({"PATH_SUPPORTS_BLEND_RELATIVE"} if "is_path_supports_blend_relative" in
+                  bpy.types.Property.bl_rna.properties else set())
+
 
 SCAN_UP_AXES = [("Y", "Y", "Y up: research scans, glTF, most OBJ exports"),
                 ("Z", "Z", "Z up: files written in Blender's convention")]
@@ -108,7 +113,7 @@ class EDITABLE_HUMANS_PG_object(AvatarStart, ExtractSettings, FitSampling, bpy.t
     body_kind: bpy.props.StringProperty(name="Body model", default="")
     shape: bpy.props.PointerProperty(type=EDITABLE_HUMANS_PG_phenotypes)
     # Panel settings of the avatar (on its armature): saved with it, one set per avatar.
-    scan_path: bpy.props.StringProperty(name="Scan", subtype="FILE_PATH",
+    scan_path: bpy.props.StringProperty(name="Scan", subtype="FILE_PATH", options=BLEND_RELATIVE,
                                         description="The scan this avatar was fitted to")
     # The scan Import Scan and Fit made the avatar from (its shape and pose are that scan's): the
     # Scan field above is the panel's input too, so it cannot tell.

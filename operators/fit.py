@@ -11,7 +11,8 @@ import numpy as np
 from bpy_extras.io_utils import ImportHelper
 
 from ..core.defaults import FIT_STEPS
-from ..properties import REGISTER_START_HELP, REGISTER_STARTS, SCAN_UP_AXES, SCAN_UP_AXIS_HELP, FitSampling
+from ..properties import (BLEND_RELATIVE, REGISTER_START_HELP, REGISTER_STARTS, SCAN_UP_AXES, SCAN_UP_AXIS_HELP,
+                          FitSampling)
 from .base import UserError
 from .long_job import LongJobOperator
 
@@ -156,6 +157,17 @@ class FitOperator(FitSampling, LongJobOperator):
         return super().execute(context)
 
 
+def kept_path(path: Path) -> str:
+    """A scan's path as its avatar keeps it: relative to the saved .blend ("//scans/x.obj"), so
+    that the project folder can move; absolute before the first save, or on another drive."""
+    if not bpy.data.filepath:
+        return str(path)
+    try:
+        return bpy.path.relpath(str(path))
+    except ValueError:  # another drive (Windows)
+        return str(path)
+
+
 class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
     """Import a scan with its registered body and fit a new avatar to it"""
 
@@ -221,7 +233,7 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
                 self.report({"WARNING"}, f"{path.name}: the registration has no {body.kind} pose parameters; the "
                                          f"avatar stands in the rest pose with the default shape")
             avatar.write(body, model, geometry.numpy(), texture.numpy())
-            avatar.armature.editable_humans.scan_path = avatar.armature.editable_humans.imported_scan = str(path)
+            avatar.armature.editable_humans.scan_path = avatar.armature.editable_humans.imported_scan = kept_path(path)
             reference = bpy.data.objects.new(f"{path.stem} Scan", scan_mesh)
             image = blender_data.image_from_array(f"{path.stem} Scan", scan.texture) if scan.has_texture else None
             reference.data.materials.append(blender_data.surface_material(f"{path.stem} Scan", image))
@@ -240,7 +252,7 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
     bl_idname = "editable_humans.fit"
     bl_label = "Fit to Scan"
 
-    filepath: bpy.props.StringProperty(name="Scan", subtype="FILE_PATH",
+    filepath: bpy.props.StringProperty(name="Scan", subtype="FILE_PATH", options=BLEND_RELATIVE,
                                        description="Scan to fit; empty: the avatar's scan")
 
     def prepare(self, context):
@@ -268,7 +280,7 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
             self.report_scan_notes(scan, new)
             avatar.write(body, model, geometry.numpy() if self.geometry else None,
                          texture.numpy() if self.texture else None)
-            avatar.armature.editable_humans.scan_path = str(path)
+            avatar.armature.editable_humans.scan_path = kept_path(path)
             self.report({"INFO"}, f"Fitted '{avatar.armature.name}' to {path.name}")
             if other_scan or new is not None:  # fitted on that scan's registered body, not on this avatar's
                 self.report({"WARNING"}, f"'{avatar.armature.name}' keeps its own shape and pose, so it now wears "

@@ -134,6 +134,26 @@ def test_import_scan_fits_a_new_avatar_in_the_registered_shape(ops, installed, s
     assert np.abs(avatar.posed_body(bpy.context) - registered).max() < 1e-3
 
 
+def test_a_project_folder_moves_with_its_scans(ops, installed, scan_path, tmp_path):
+    """In a saved .blend the avatar keeps its scan relative to it ("//scans/..."): the project
+    folder moved (another machine, a renamed drive), Fit still finds the scan."""
+    import shutil
+
+    import bpy
+
+    project = tmp_path / "project"
+    shutil.copytree(scan_path.parent, project / "scans")
+    bpy.ops.wm.save_as_mainfile(filepath=str(project / "avatar.blend"))
+    assert ops.import_scan(filepath=str(project / "scans" / scan_path.name), **FAST_FIT) == {"FINISHED"}
+    name = bpy.context.view_layer.objects.active.name
+    assert bpy.data.objects[name].editable_humans.scan_path == f"//scans/{scan_path.name}"
+    bpy.ops.wm.save_mainfile()
+    shutil.move(project, tmp_path / "moved")
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "moved" / "avatar.blend"))
+    bpy.context.view_layer.objects.active = bpy.data.objects[name]
+    assert ops.fit(**FAST_FIT) == {"FINISHED"}
+
+
 def test_interactive_import_reads_the_scan_in_the_job(ops, installed, scan_path, monkeypatch):
     """Started from the UI, Import Scan returns to Blender before the scan is read: the files
     (seconds for a big scan) are read by the job's worker thread, not on the main thread."""

@@ -87,6 +87,7 @@ def test_register_names_the_units_given_when_they_make_no_person(scan_copy, caps
     assert main(["register", "--scan", str(scan_copy), "--out", str(out), "--units", "cm"]) == 2
     line = _error_line(capsys)
     assert re.search(r"the scan is 0\.01\d+ m across in cm: not the size of one standing person", line), line
+    assert "a child under about 0.8 m tall is not registered: give its registered body beside the scan" in line
     assert not out.exists()
 
 

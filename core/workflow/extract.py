@@ -139,6 +139,16 @@ def _finest_voxel(extent: np.ndarray, step: int) -> float:
     return tenths / 1e4  # as the typed size: 15 / 1e4 is the float 0.0015
 
 
+# Points per sdf call on a grid: a call's lattice indices (int64) and points (float64, then float32)
+# take ~60 bytes a point, 15 times the float32 volume (a whole 2.5e8-point grid at once ran out of memory).
+SDF_CHUNK = 1 << 18
+
+
+def _lattice_index(flat: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Lattice indices (N, 3) of C-order flat indices (N,) in an array of `shape`."""
+    return np.stack(np.unravel_index(flat, shape), axis=1)
+
+
 def _upsample(values: np.ndarray) -> np.ndarray:
     """Trilinear x2 refinement of a lattice: (n) -> (2n - 1) per axis."""
     for axis in range(3):
@@ -204,10 +214,10 @@ def _corners_of_crossing_cells_near(points: np.ndarray, values: np.ndarray) -> n
 
 
 def narrow_band_sdf(sdf, grid: Grid, levels: int = 4, band: float = 1.0, coarse_band: float = 2.0,
-                    max_closure: int = 8) -> Steps[tuple[np.ndarray, int]]:
+                    max_closure: int = 8, chunk: int = SDF_CHUNK) -> Steps[tuple[np.ndarray, int]]:
     """The SDF on `grid` ((n-1) divisible by 2^levels) evaluated coarse to fine (module doc).
-    sdf(points (N, 3) float32 ndarray) -> (N,) ndarray. Returns (volume float32, points
-    evaluated)."""
+    sdf(points (N, 3) float32 ndarray) -> (N,) ndarray, called with at most `chunk` points.
+    Returns (volume float32, points evaluated)."""
     step = 2 ** levels
     if any((c - 1) % step for c in grid.counts):
         raise ValueError(f"grid counts {grid.counts} need (n - 1) divisible by {step}; use make_grid(levels={levels})")
@@ -215,16 +225,19 @@ def narrow_band_sdf(sdf, grid: Grid, levels: int = 4, band: float = 1.0, coarse_
 
     def run(values: np.ndarray, known: np.ndarray, flat: np.ndarray, stride: int) -> None:
         nonlocal evaluated
-        if len(flat):
-            index = np.stack(np.unravel_index(flat, values.shape), axis=1)
-            values.reshape(-1)[flat] = sdf(grid.points(index * stride).astype(np.float32))
-            known.reshape(-1)[flat] = True
-            evaluated += len(flat)
+        for lo in range(0, len(flat), chunk):
+            part = flat[lo:lo + chunk]
+            values.reshape(-1)[part] = sdf(grid.points(_lattice_index(part, values.shape) * stride).astype(np.float32))
+        known.reshape(-1)[flat] = True
+        evaluated += len(flat)
 
     coarse_shape = tuple((c - 1) // step + 1 for c in grid.counts)
     values = np.zeros(coarse_shape, np.float32)
     known = np.zeros(coarse_shape, bool)
-    run(values, known, np.arange(values.size), step)
+    # The coarsest lattice a chunk of flat indices at a time: with levels=0 it is the whole grid,
+    # whose flat indices alone would be 8 bytes a point.
+    for lo in range(0, values.size, chunk):
+        run(values, known, np.arange(lo, min(lo + chunk, values.size)), step)
     for level in range(levels - 1, -1, -1):
         stride = 2 ** level
         yield Progress(levels - level, levels + 1, f"narrow band: level {level}", {"evaluated": float(evaluated)})
@@ -248,13 +261,13 @@ def narrow_band_sdf(sdf, grid: Grid, levels: int = 4, band: float = 1.0, coarse_
     return values, evaluated
 
 
-def dense_sdf(sdf, grid: Grid, chunk: int = 1 << 18) -> np.ndarray:
-    """The SDF at every grid point (the reference narrow_band_sdf is measured against)."""
-    axes = [np.arange(c) for c in grid.counts]
-    index = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    out = np.empty(len(index), np.float32)
-    for lo in range(0, len(index), chunk):
-        out[lo:lo + chunk] = sdf(grid.points(index[lo:lo + chunk]).astype(np.float32))
+def dense_sdf(sdf, grid: Grid, chunk: int = SDF_CHUNK) -> np.ndarray:
+    """The SDF at every grid point (the reference narrow_band_sdf is measured against), C order,
+    `chunk` points per sdf call; the lattice indices too are built a chunk at a time."""
+    out = np.empty(grid.size, np.float32)
+    for lo in range(0, grid.size, chunk):
+        index = _lattice_index(np.arange(lo, min(lo + chunk, grid.size)), grid.counts)
+        out[lo:lo + chunk] = sdf(grid.points(index).astype(np.float32))
     return out.reshape(grid.counts)
 
 

@@ -1,5 +1,6 @@
 """Extraction: narrow band equals dense, textured output, export, cancel."""
 import re
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -63,6 +64,35 @@ def test_narrow_band_evaluates_every_crossing_cell(band, coarse_band):
     assert np.array_equal(volume[corners], dense[corners])
     if band == 1.0:  # the default band finds all of the dense grid's surface
         assert np.array_equal(_crossing_cells(volume), _crossing_cells(dense))
+
+
+def _traced_peak(compute):
+    """compute()'s result and the peak bytes numpy (and Python) allocated during it."""
+    tracemalloc.start()
+    try:
+        return compute(), tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+@pytest.mark.parametrize("dense", [True, False])
+def test_whole_grid_sdf_holds_little_more_than_the_volume(dense):
+    # dense_sdf and the coarsest level (levels=0: the whole grid) build their lattice indices and
+    # points a chunk at a time: all at once they are 15+ times the volume (a 2.5e8-point grid ran
+    # out of memory).
+    grid = Grid(np.zeros(3), np.full(3, 0.01), (101, 101, 101))
+    calls = []
+
+    def sdf(points):
+        calls.append(len(points))
+        return (np.linalg.norm(points - 0.5, axis=1) - 0.3).astype(np.float32)
+
+    compute = (lambda: dense_sdf(sdf, grid, chunk=4096)) if dense else \
+        (lambda: run_steps(narrow_band_sdf(sdf, grid, levels=0, chunk=4096))[0])
+    volume, peak = _traced_peak(compute)
+    assert max(calls) <= 4096 and sum(calls) == grid.size
+    assert peak < 2 * volume.nbytes  # the volume, levels=0's evaluated mask (a quarter of it), a chunk
+    assert np.array_equal(volume, dense_sdf(sdf, grid, chunk=grid.size))  # the same values as in one call
 
 
 def rasterized(uv, faces, size, **block):

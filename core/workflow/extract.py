@@ -422,7 +422,8 @@ def dilate_texture(image: np.ndarray, filled: np.ndarray, rings: int) -> np.ndar
     neighbours), so bilinear/mip-mapped lookups at chart borders do not see the background.
     Works on a one-texel frame that is never filled, so neighbours need no bounds checks."""
     height, width = filled.shape
-    image = np.pad(image.astype(np.float32), ((1, 1), (1, 1), (0, 0)))
+    # The padded image is the one copy (a float32 image needs no other): 0.8 GB at 8192 px.
+    image = np.pad(image.astype(np.float32, copy=False), ((1, 1), (1, 1), (0, 0)))
     filled = np.pad(filled, 1)
     flat_image, flat_filled = image.reshape(-1, image.shape[2]), filled.reshape(-1)
     shifts = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
@@ -561,8 +562,15 @@ def bake_texture(avatar, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray
     if free.any():
         image[rows[free], cols[free]] = rgb(vertices[faces[thin[free]]].mean(axis=1))
         filled[rows[free], cols[free]] = True
-    image = dilate_texture(image, filled, seam_padding)
-    return np.round(np.clip(image, 0, 1) * 255).astype(np.uint8)
+    return _to_uint8(dilate_texture(image, filled, seam_padding))
+
+
+def _to_uint8(image: np.ndarray) -> np.ndarray:
+    """Floats in [0, 1] (clipped) as rounded uint8, computed in `image` itself: each full-size
+    float temporary would be 0.8 GB at 8192 px."""
+    np.clip(image, 0, 1, out=image)
+    image *= 255
+    return np.round(image, out=image).astype(np.uint8)
 
 
 def _textured_obj(path: Path, vertices, normals, uv, faces, texture) -> dict[str, bytes]:

@@ -12,8 +12,8 @@ from core.defaults import EXTRACT_PADDING
 from core.progress import run_steps
 from core.scan.io import load_scan
 from core.workflow import ExtractOptions, export_mesh, extract_steps
-from core.workflow.extract import (MAX_GRID_POINTS, Grid, _crossing_cells, dense_sdf, dilate_texture, make_grid,
-                                   narrow_band_sdf, rasterize_uv)
+from core.workflow.extract import (MAX_GRID_POINTS, Grid, _crossing_cells, _to_uint8, dense_sdf, dilate_texture,
+                                   make_grid, narrow_band_sdf, rasterize_uv)
 
 from .workflow_fixtures import avatar, workflow_model  # noqa: F401  (fixtures)
 
@@ -138,6 +138,20 @@ def test_seam_padding_grows_charts_by_the_mean_of_filled_neighbours():
     assert np.allclose(out[0, 6], 0) and np.allclose(out[3, 3], 0)  # nothing wraps around, one ring only
     assert np.array_equal(out[filled], image[filled])
     assert (dilate_texture(image, filled, rings=6).sum(2) > 0).all()
+
+
+def test_seam_padding_and_the_bytes_copy_the_texture_no_more_than_once():
+    # The bake's float image is 0.8 GB at 8192 px: one padded copy while dilating, none in the
+    # conversion to bytes but the uint8 result.
+    image = np.zeros((512, 512, 3), np.float32)
+    filled = np.zeros((512, 512), bool)
+    image[200:300, 200:300], filled[200:300, 200:300] = 0.5, True
+    out, peak = _traced_peak(lambda: dilate_texture(image, filled, rings=2))
+    assert peak < 1.5 * image.nbytes and np.allclose(out[198:302, 198:302], 0.5)
+    values = np.random.default_rng(0).uniform(-0.5, 1.5, image.shape).astype(np.float32)
+    expected = np.round(np.clip(values, 0, 1) * 255).astype(np.uint8)
+    texels, peak = _traced_peak(lambda: _to_uint8(values))
+    assert peak < 0.5 * values.nbytes and np.array_equal(texels, expected)
 
 
 def test_textured_mesh_and_export(avatar, tmp_path):

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..body.base import BodyModel
-from ..scan.io import Scan, robust_extents, to_engine_frame
+from ..scan.io import Scan, _warn, robust_extents, to_engine_frame
 
 SMPLX_KEYS = ("betas", "global_orient", "body_pose", "transl")
 REREGISTER_HINT = "re-run python -m core register --scan S --out <stem>_smpl.obj"
@@ -172,4 +172,23 @@ def check_registration(scan: Scan, body_vertices: np.ndarray, name: str = "scan"
             + (advice or "it is not registered to it (wrong up axis, offset or a different scan). Check the files "
                          "belong together.")
         )
+    far = _share_far_from(scan, body_vertices, FAR_FROM_BODY)
+    if far > 0.05:  # a wide skirt in motion: 0.7 % (its hem 8-30 cm from the legs); a floor: most of it
+        _warn(scan.notes, f"{name}: {far:.0%} of the scan's surface is more than {FAR_FROM_BODY * 100:.0f} cm from "
+                          f"the registered body (another object, such as a floor or a chair?): a fit puts it into "
+                          f"the avatar; crop the scan to the person")
     return median
+
+
+FAR_FROM_BODY = 0.3  # m
+
+
+def _share_far_from(scan: Scan, body_vertices: np.ndarray, distance: float) -> float:
+    """The share of the scan's area whose faces' centres lie more than `distance` from every body
+    vertex (a vertex is within a few cm of the body's surface: precise enough at 30 cm)."""
+    from scipy.spatial import cKDTree
+
+    corners = scan.vertices[scan.faces]
+    areas = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    far = cKDTree(body_vertices).query(corners.mean(axis=1), distance_upper_bound=distance)[0] == np.inf
+    return float(areas[far].sum() / max(areas.sum(), 1e-30))

@@ -137,6 +137,16 @@ def test_y_up_files_become_z_up_and_bodies_follow(synth_records, loaded, anny):
     z = scan.vertices[:, 2]
     cut = Scan(scan.vertices, scan.faces[(z[scan.faces] > z.min() + 0.28 * np.ptp(z)).all(axis=1)])
     assert check_registration(cut, body.vertices) < 0.03
+    assert not cut.notes and not scan.notes  # no more than a skirt's hem far from the body
+    # A floor 2 m across in the scan is fitted into the avatar: said so (a registration of a scan
+    # without one passes the check).
+    low = scan.vertices[:, 2].min()
+    floor = np.array([[-1, -1, low], [1, -1, low], [1, 1, low], [-1, 1, low]], float)
+    with_floor = Scan(np.vstack([scan.vertices, floor]),
+                      np.vstack([scan.faces, len(scan.vertices) + np.array([[0, 1, 2], [0, 2, 3]])]))
+    assert check_registration(with_floor, body.vertices) < 0.03
+    assert any("of the scan's surface is more than 30 cm from the registered body (another object, such as a floor"
+               in note for note in with_floor.notes), with_floor.notes
     # The parameters in the json pose Anny onto the same mesh as the _smpl.obj.
     params = load_body_params(synth_records[0].body_params)
     np.testing.assert_allclose(params.posed_vertices(anny), body.vertices, atol=2e-6)

@@ -36,8 +36,8 @@ import numpy as np
 
 from .defaults import GROUND_TRUTH_MB
 from .paths import cache_root
-from .progress import Progress, Steps, run_steps
-from .scan.distance import MeshQuery
+from .progress import Progress, Steps, relabelled, run_steps
+from .scan.distance import CHUNK, MeshQuery
 from .scan.io import Scan
 
 log = logging.getLogger(__name__)
@@ -93,47 +93,71 @@ def ground_truth_steps(scan: Scan, count: int, body_vertices: np.ndarray | None 
                        body_faces: np.ndarray | None = None, config: SamplingConfig = SamplingConfig()
                        ) -> Steps[GroundTruth]:
     """`count` samples around the scan (see the module doc); yields Progress (off-surface samples
-    done / total) while their distances are found, chunk by chunk."""
+    done / total) while their distances are found, chunk by chunk. Each chunk is written straight
+    into the result's arrays, so memory stays near the result's size (float64 intermediates for
+    all points took 12-15 times more). The random draws come in the same order as for one batch
+    of all points, so the samples do not depend on the chunk size."""
     rng = np.random.default_rng(config.seed)
     shares = np.array([config.surface, config.near, config.body if body_vertices is not None else 0.0, config.space])
     if body_vertices is None:
         shares[1] += config.body
     counts = np.floor(shares / shares.sum() * count).astype(int)
     counts[1] += count - counts.sum()
-    areas = scan.face_areas()
-    cdf = np.cumsum(areas) / areas.sum()
+    truth = GroundTruth(points=np.empty((count, 3), np.float32), sdf=np.zeros(count, np.float32),
+                        rgb=np.empty((count, 3), np.uint8), normals=np.empty((count, 3), np.float32),
+                        kind=np.repeat(np.arange(len(KINDS), dtype=np.uint8), counts))
+    scan_cdf = _area_cdf(scan.vertices, scan.faces)
+    vertex_normals = scan.vertex_normals()
 
     def on_surface(n: int, vertices, faces, face_cdf):
+        """Chunks (face, barycentrics, points) of n points uniform by area."""
         face = np.minimum(np.searchsorted(face_cdf, rng.random(n)), len(faces) - 1)
         r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
-        bary = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
-        return face, bary, np.einsum("nk,nkc->nc", bary, vertices[faces[face]])
+        for lo in range(0, n, CHUNK):
+            f, s1, s2 = face[lo:lo + CHUNK], r1[lo:lo + CHUNK], r2[lo:lo + CHUNK]
+            bary = np.stack([1 - s1, s1 * (1 - s2), s1 * s2], axis=1)
+            yield f, bary, np.einsum("nk,nkc->nc", bary, vertices[faces[f]])
 
-    face, bary, surface = on_surface(counts[0], scan.vertices, scan.faces, cdf)
-    _, _, near = on_surface(counts[1], scan.vertices, scan.faces, cdf)
-    near += rng.normal(0.0, config.sigma, near.shape)
-    body = np.empty((0, 3))
-    if counts[2]:
-        body_areas = Scan(body_vertices, body_faces).face_areas()
-        _, _, body = on_surface(counts[2], body_vertices, body_faces, np.cumsum(body_areas) / body_areas.sum())
-        body += rng.normal(0.0, config.body_sigma, body.shape)
-    low, high = scan.vertices.min(0) - 0.1, scan.vertices.max(0) + 0.1
-    space = low + rng.random((counts[3], 3)) * (high - low)
-    queries = np.concatenate([near, body, space])
-    message = "sampling the scan's ground truth"
-    yield Progress(0, len(queries), message)
-    hit = yield from MeshQuery(scan.vertices, scan.faces).closest_steps(queries, sign="winding", message=message)
-    all_face = np.concatenate([face, hit.face])
-    all_bary = np.concatenate([bary, hit.barycentric])
-    normals = np.einsum("nk,nkc->nc", all_bary, scan.vertex_normals()[scan.faces[all_face]])
-    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    rgb = np.round(np.clip(scan.colors_at(all_face, all_bary), 0, 1) * 255).astype(np.uint8)
-    return GroundTruth(
-        points=np.concatenate([surface, queries]).astype(np.float32),
-        sdf=np.concatenate([np.zeros(counts[0]), hit.distance]).astype(np.float32),
-        rgb=rgb, normals=normals.astype(np.float32),
-        kind=np.repeat(np.arange(len(KINDS), dtype=np.uint8), counts),
-    )
+    def off_surface():
+        """Chunks of the near, body and space samples, in this order."""
+        for _, _, points in on_surface(counts[1], scan.vertices, scan.faces, scan_cdf):
+            yield points + rng.normal(0.0, config.sigma, points.shape)
+        if counts[2]:
+            body_cdf = _area_cdf(body_vertices, body_faces)
+            for _, _, points in on_surface(counts[2], body_vertices, body_faces, body_cdf):
+                yield points + rng.normal(0.0, config.body_sigma, points.shape)
+        low, high = scan.vertices.min(0) - 0.1, scan.vertices.max(0) + 0.1
+        for lo in range(0, counts[3], CHUNK):
+            yield low + rng.random((min(CHUNK, counts[3] - lo), 3)) * (high - low)
+
+    def write(rows: slice, points, face, bary) -> None:
+        """Points, closest-point normals and colours of rows (their sdf is written by the caller)."""
+        truth.points[rows] = points
+        normals = np.einsum("nk,nkc->nc", bary, vertex_normals[scan.faces[face]])
+        truth.normals[rows] = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        truth.rgb[rows] = np.round(np.clip(scan.colors_at(face, bary), 0, 1) * 255)
+
+    lo = 0
+    for face, bary, points in on_surface(counts[0], scan.vertices, scan.faces, scan_cdf):
+        write(slice(lo, lo + len(face)), points, face, bary)
+        lo += len(face)
+    query = MeshQuery(scan.vertices, scan.faces)
+    total, message = count - counts[0], "sampling the scan's ground truth"
+    yield Progress(0, total, message)
+    for queries in off_surface():
+        done = lo - counts[0]
+        hit = yield from relabelled(query.closest_steps(queries, sign="winding"),
+                                    lambda p, done=done: Progress(done + p.step, total, message))
+        rows = slice(lo, lo + len(queries))
+        truth.sdf[rows] = hit.distance
+        write(rows, queries, hit.face, hit.barycentric)
+        lo += len(queries)
+    return truth
+
+
+def _area_cdf(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    areas = Scan(vertices, faces).face_areas()
+    return np.cumsum(areas) / areas.sum()
 
 
 def _reporter(progress: Callable[[int, int], None] | None) -> Callable[[Progress], None] | None:

@@ -30,8 +30,7 @@ CHUNK = 100_000  # queries per call: bounds memory and gives progress on big job
 class Closest:
     distance: np.ndarray  # (N,) signed (negative inside) or unsigned
     face: np.ndarray  # (N,) int64 closest triangle
-    barycentric: np.ndarray  # (N, 3) weights of the triangle's three corners
-    point: np.ndarray  # (N, 3) closest point on the surface
+    barycentric: np.ndarray  # (N, 3) weights of the triangle's three corners (closest point: `interpolate`)
 
 
 @functools.lru_cache(maxsize=1)
@@ -96,7 +95,7 @@ class MeshQuery:
         total = len(queries)
         distance = np.empty(total)
         face = np.empty(total, dtype=np.int64)
-        uv = np.empty((total, 2))
+        bary = np.empty((total, 3))
         centred = (queries - self.centre).astype(np.float32)
         # Queried cell by cell (results written back in the caller's order): on a big mesh, whose
         # tree does not fit the caches, random order is what made evaluation's metrics slow.
@@ -113,29 +112,35 @@ class MeshQuery:
                                                             out_d[lo:hi], out_f[lo:hi], out_uv[lo:hi]])
 
             split_over_threads(launch, n)
-            distance[rows], face[rows], uv[rows] = out_d.numpy(), out_f.numpy(), out_uv.numpy()
+            uv = out_uv.numpy().astype(np.float64)
+            distance[rows], face[rows] = out_d.numpy(), out_f.numpy()
+            bary[rows] = np.column_stack([uv, 1.0 - uv.sum(1)])
             yield Progress(stop // 2 if sign == "winding" else stop, total, message)
         missed = face < 0  # a NaN point, or one over 1e8 m away, would read as on face 0
         if missed.any():
             raise ValueError(f"{int(missed.sum())} query points have no closest point on the mesh (NaN or over "
                              f"1e8 m away), e.g. {queries[missed][0].tolist()}")
         if sign == "winding":
-            # Big batches: libigl rebuilds its tree per call (~1 s per 1M faces).
-            for start in range(0, total, 4 * CHUNK):
-                stop = min(start + 4 * CHUNK, total)
+            for start in range(0, total, CHUNK):
+                stop = min(start + CHUNK, total)
                 distance[start:stop] = np.abs(distance[start:stop]) * self.winding_sign(queries[start:stop])
                 yield Progress((total + stop) // 2, total, message)
-        bary = np.stack([uv[:, 0], uv[:, 1], 1.0 - uv.sum(axis=1)], axis=1)
-        corners = self.vertices[self.faces[face]]
-        point = np.einsum("nk,nkc->nc", bary, corners)
-        return Closest(distance, face, bary, point)
+        return Closest(distance, face, bary)
 
     def winding_sign(self, queries: np.ndarray) -> np.ndarray:
         """-1 inside (winding number > 0.5), +1 outside."""
+        winding = self._winding_tree.winding_number(np.ascontiguousarray(queries, dtype=np.float64))
+        return np.where(winding > 0.5, -1.0, 1.0)
+
+    @functools.cached_property
+    def _winding_tree(self):
+        """libigl's fast-winding-number tree, built once (~1 s per 1M faces) for all chunks and calls:
+        the same numbers as igl.fast_winding_number, which rebuilds it on every call."""
         import igl
 
-        winding = igl.fast_winding_number(self.vertices, self.faces, np.ascontiguousarray(queries, dtype=np.float64))
-        return np.where(winding > 0.5, -1.0, 1.0)
+        tree = igl.FastWindingNumberBVH()
+        tree.init(self.vertices, self.faces)
+        return tree
 
 
 def interpolate(values: np.ndarray, faces: np.ndarray, hit: Closest) -> np.ndarray:

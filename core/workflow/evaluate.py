@@ -101,7 +101,7 @@ def smpl_d_fit_steps(body_vertices, body_faces, scan, steps: int = SMPL_D_STEPS,
 
     from ..progress import Progress
 
-    from ..scan.distance import MeshQuery
+    from ..scan.distance import MeshQuery, interpolate
 
     from ..scan.io import without_unused_vertices
 
@@ -116,7 +116,8 @@ def smpl_d_fit_steps(body_vertices, body_faces, scan, steps: int = SMPL_D_STEPS,
     optimizer = torch.optim.Adam([offsets], lr=lr)
     for step in range(steps):
         current = (base + offsets).detach().numpy()
-        to_scan = torch.as_tensor(scan_query.closest(current).point, dtype=torch.float32)  # mesh -> scan
+        to_scan = interpolate(scan_query.vertices, scan_query.faces, scan_query.closest(current))  # mesh -> scan
+        to_scan = torch.as_tensor(to_scan, dtype=torch.float32)
         nearest = torch.as_tensor(cKDTree(current).query(scan_points.numpy(), workers=-1)[1])  # scan -> mesh
         moved = base + offsets
         # embedding, not indexing: its backward is deterministic on several threads (query.blend_rows)

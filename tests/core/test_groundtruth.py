@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.groundtruth import KINDS, SamplingConfig, cached_ground_truth, points_for_budget, \
+from core.groundtruth import BYTES_PER_POINT, KINDS, SamplingConfig, cached_ground_truth, points_for_budget, \
     sample_ground_truth
 from core.scan.io import Scan, load_scan, save_scan
 from core.synth.texture import _cell_barycentrics, atlas
@@ -58,7 +58,7 @@ def test_big_query_batches_are_answered_in_the_callers_order():
     import igl
 
     from core.query import SPATIAL_ORDER_FROM
-    from core.scan.distance import CHUNK, MeshQuery
+    from core.scan.distance import CHUNK, MeshQuery, interpolate
 
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
     vertices, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
@@ -70,10 +70,35 @@ def test_big_query_batches_are_answered_in_the_callers_order():
     parts = [query.closest(points[k:k + small], sign="normal") for k in range(0, count, small)]
     np.testing.assert_array_equal(whole.face, np.concatenate([part.face for part in parts]))
     np.testing.assert_array_equal(whole.distance, np.concatenate([part.distance for part in parts]))
-    np.testing.assert_array_equal(whole.point, np.concatenate([part.point for part in parts]))
+    np.testing.assert_array_equal(whole.barycentric, np.concatenate([part.barycentric for part in parts]))
     exact = np.sqrt(igl.point_mesh_squared_distance(points, vertices, faces.astype(np.int64))[0])
     np.testing.assert_allclose(np.abs(whole.distance), exact, atol=1e-6)
-    np.testing.assert_allclose(np.linalg.norm(whole.point - points, axis=1), exact, atol=1e-6)
+    point = interpolate(vertices, faces, whole)
+    np.testing.assert_allclose(np.linalg.norm(point - points, axis=1), exact, atol=1e-6)
+
+
+def test_sampling_memory_per_point_stays_near_the_stored_bytes():
+    """Samples are built chunk by chunk straight into the result's float32/uint8 arrays: each
+    extra point costs its 32 stored bytes and its share of the random draws (~45 bytes in all),
+    not the float64 intermediates of all points at once (~250 bytes, 12-15x the budget in RSS on
+    a 40k-face scan). Measured as the growth of numpy's traced peak from N to 2N points, past the
+    fixed cost of one chunk."""
+    import tracemalloc
+
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    scan = Scan(np.asarray(sphere.vertices), np.asarray(sphere.faces))
+    sample_ground_truth(scan, 2000)  # warp's and libigl's one-time set-up, outside the measure
+
+    def peak(count: int) -> int:
+        tracemalloc.start()
+        try:
+            sample_ground_truth(scan, count)
+            return tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+
+    per_point = (peak(600_000) - peak(300_000)) / 300_000
+    assert per_point < 2 * BYTES_PER_POINT, f"{per_point:.0f} bytes per point"
 
 
 def test_sign_survives_a_hole():

@@ -783,7 +783,10 @@ def _result(body: BodyModel, rig: _Rig, shape_model: _ShapeModel, state: _State,
     to_body = np.sqrt(igl.point_mesh_squared_distance(scan.points[::4], vertices, faces)[0])
     sign_type = (igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER if scan.closed
                  else igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
-    signed = igl.signed_distance(vertices[rig.skin], scan.vertices, scan.faces, sign_type)[0]
+    # Relative to the scan's centre: far from the origin libigl's winding-number signs go wrong (at
+    # UTM coordinates over 70 % of a well-fitted body read as outside the scan).
+    centre = 0.5 * (scan.vertices.min(0) + scan.vertices.max(0))
+    signed = igl.signed_distance(vertices[rig.skin] - centre, scan.vertices - centre, scan.faces, sign_type)[0]
     diagnostics = {
         "mean_scan_to_body_m": float(to_body.mean()),
         "coverage_5cm": float((to_body < 0.05).mean()),

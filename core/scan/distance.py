@@ -129,17 +129,20 @@ class MeshQuery:
 
     def winding_sign(self, queries: np.ndarray) -> np.ndarray:
         """-1 inside (winding number > 0.5), +1 outside."""
-        winding = self._winding_tree.winding_number(np.ascontiguousarray(queries, dtype=np.float64))
-        return np.where(winding > 0.5, -1.0, 1.0)
+        # Centred like the BVH: far from the origin libigl's winding number loses the sign (on a
+        # test scan 4.5 % of signs flipped 100 km away, 43 % at UTM coordinates).
+        centred = np.asarray(queries, dtype=np.float64) - self.centre
+        return np.where(self._winding_tree.winding_number(centred) > 0.5, -1.0, 1.0)
 
     @functools.cached_property
     def _winding_tree(self):
-        """libigl's fast-winding-number tree, built once (~1 s per 1M faces) for all chunks and calls:
-        the same numbers as igl.fast_winding_number, which rebuilds it on every call."""
+        """libigl's fast-winding-number tree on the centred mesh, built once (~1 s per 1M faces)
+        for all chunks and calls: the same numbers as igl.fast_winding_number, which rebuilds it
+        on every call."""
         import igl
 
         tree = igl.FastWindingNumberBVH()
-        tree.init(self.vertices, self.faces)
+        tree.init(self.vertices - self.centre, self.faces)
         return tree
 
 

@@ -101,6 +101,22 @@ def test_sampling_memory_per_point_stays_near_the_stored_bytes():
     assert per_point < 2 * BYTES_PER_POINT, f"{per_point:.0f} bytes per point"
 
 
+def test_winding_signs_at_utm_coordinates_match_those_at_the_origin():
+    """A scan in UTM coordinates (~500 km east, 5000 km north): libigl's winding number is taken
+    relative to the mesh's centre, like the BVH's distances (uncentred, 13 % of these signs flipped)."""
+    from core.scan.distance import MeshQuery
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
+    vertices, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    points = np.random.default_rng(0).normal(0.0, 0.4, (20_000, 3))
+    offset = np.array([5e5, 5e6, 100.0])
+    here = MeshQuery(vertices, faces).closest(points, sign="winding").distance
+    far = MeshQuery(vertices + offset, faces).closest(points + offset, sign="winding").distance
+    assert 0.2 < (here < 0).mean() < 0.8
+    np.testing.assert_array_equal(np.sign(far), np.sign(here))
+    np.testing.assert_allclose(far, here, atol=1e-6)
+
+
 def test_sign_survives_a_hole():
     sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.5)
     centres = sphere.triangles_center

@@ -106,13 +106,13 @@ def test_refuses_a_sphere(body):
         register(sphere.vertices, sphere.faces, body)
 
 
-def _refine(scan_vertices, scan_faces, body, truth, shift=(0.0, 0.0, 0.0)):
-    """A short pose-only fit from the true parameters (the body moved by `shift`): what a scan's
-    preparation does to the fit."""
+def _refine(scan_vertices, scan_faces, body, truth, shift=(0.0, 0.0, 0.0), iterations=20):
+    """A short pose-only fit (`iterations` steps) from the true parameters (the body moved by
+    `shift`): what a scan's preparation does to the fit."""
     start = _start(body, truth)
     # The root's local translation that moves the whole body by `shift`.
     start.translations[0] = body.rest(truth["shape"]).bone_matrices[0][:3, :3].T @ np.asarray(shift)
-    options = RegisterOptions(init_pose="params", init_params=start, fit_shape=False, iterations=(0, 0, 20))
+    options = RegisterOptions(init_pose="params", init_params=start, fit_shape=False, iterations=(0, 0, iterations))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         result = register(scan_vertices, scan_faces, body, options)
@@ -185,6 +185,20 @@ def test_a_front_only_scan_away_from_the_origin_keeps_its_orientation(body, walk
     # A front-only scan leaves the depth loosely held (~6 cm off after this short fit from the truth).
     error = np.linalg.norm(moved.vertices - (truth["vertices"] + shift), axis=1).mean()
     assert error < 0.1, f"mean vertex error {100 * error:.2f} cm; {messages}"
+
+
+def test_a_scan_at_utm_coordinates_is_judged_as_at_the_origin(body, walking):
+    """A survey scan in UTM coordinates (~500 km east, 5000 km north): the body's signed distances
+    to the scan are taken relative to the scan's centre, where libigl's winding-number sign holds
+    (uncentred, most of a well-fitted body read as poking out of the closed scan)."""
+    vertices, faces, truth = walking
+    shift = np.array([5e5, 5e6, 100.0])
+    # The true body, not fitted (no iterations): the same body at both places, so the same diagnostics.
+    moved, messages = _refine(vertices + shift, faces, body, truth, shift, iterations=0)
+    at_origin, _ = _refine(vertices, faces, body, truth, iterations=0)
+    assert "pokes out" not in messages, messages
+    del moved.diagnostics["seconds"], at_origin.diagnostics["seconds"]
+    assert moved.diagnostics == pytest.approx(at_origin.diagnostics, abs=1e-3)
 
 
 def test_a_scan_in_two_pieces_one_above_the_other_is_one_person(body, walking):

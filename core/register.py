@@ -326,9 +326,9 @@ def _check_scan(vertices: np.ndarray, faces: np.ndarray, units: str, notes: list
     if not PERSON_SIZE[0] <= extent <= PERSON_SIZE[1]:
         raise RegistrationError(
             f"the scan is {extent:.3g} m across in {units}: not the size of one standing person "
-            f"({PERSON_SIZE[0]}-{PERSON_SIZE[1]} m); check the units or that the file holds one person "
-            f"(a child under about {PERSON_SIZE[0]} m tall is not registered: give its registered body "
-            f"beside the scan)")
+            f"({PERSON_SIZE[0]}-{PERSON_SIZE[1]} m); check the units or that the file holds one person"
+            + (f" (a child under about {PERSON_SIZE[0]} m tall is not registered: give its registered body "
+               f"beside the scan)" if extent < PERSON_SIZE[0] else ""))
     return UNIT_SCALE[units]
 
 

@@ -120,7 +120,10 @@ class FitOperator(FitSampling, LongJobOperator):
                 scan, registered = record.load(up=up)  # the Scan up axis, unless the files record theirs
                 advice = None
             vertices = registered.posed_vertices(body)
+            loaded_notes = len(scan.notes)
             check_registration(scan, vertices, scan_path.name, advice)
+            if new is not None:  # its warnings are reported in place of the scan's notes: the check's too
+                new = (*new[:3], [*new[3], *scan.notes[loaded_notes:]])
             placed = placement(registered, vertices) if placement is not None else None  # refused before the fit
             fit = fit_scan_steps(model, body, scan, vertices, init, options, budget_bytes=budget)
             codebooks = yield from relabelled(fit, lambda p: Progress(head + p.step, total, p.message, p.values))

@@ -161,10 +161,14 @@ def load_config(path: str | Path | None = None, preset: str | None = None, resum
         preset = DEFAULT_PRESET if preset is None else preset
         base = PRESETS[preset].to_dict()
     _check_preset(preset)
+    # A half-life set anew (a flag, or a file's value other than the preset's or run's: a full dump
+    # of the options repeats it) without a decay start would change nothing.
+    before = base.get("lr_half_life_steps")
+    half_life_set = "lr_half_life_steps" in overrides or data.get("lr_half_life_steps", before) != before
     base.update(data)
     base.update(overrides)
     config = replace(TrainConfig.from_dict(base), preset=preset)
-    if ("lr_half_life_steps" in data or "lr_half_life_steps" in overrides) and config.lr_decay_from_step is None:
+    if half_life_set and config.lr_decay_from_step is None:
         raise ValueError(f"lr_half_life_steps {config.lr_half_life_steps} {_source('lr_half_life_steps')} does nothing "
                          f"without lr_decay_from_step (--lr-decay-from-step, the step the halving starts after): the "
                          f"learning rates would stay constant; set it, or drop lr_half_life_steps")

@@ -29,7 +29,7 @@ from ..paths import write_together
 from ..progress import Progress, Steps, relabelled
 from ..scan.io import without_unused_vertices
 
-DENSE_EQUIVALENT = 300  # default grid: as many points as 300^3, isotropic, over the padded body
+DENSE_EQUIVALENT = 300  # default grid: as many points as 300^3, isotropic, over the body + the default padding
 
 
 @dataclass
@@ -83,8 +83,9 @@ def make_grid(body_vertices, resolution=None, voxel_size: float | None = None, p
     """The grid over the body's bounds grown by `padding`: `resolution` points per axis (an int
     or 3 ints), or a cubic `voxel_size` in metres, or by default isotropic voxels giving as many
     points as 300^3 over the bounds grown by at most the default padding (more padding widens the
-    grid, not its voxels: at 1 m they were 10.6 mm, coarser than a Preview). Counts are rounded up to 1 + a multiple of 2^levels: a resolution then
-    spreads over the same bounds (finer), a voxel size grows the bounds. Grids above
+    grid, not its voxels, up to the finest the grid's cap allows: at 1 m they were 10.6 mm,
+    coarser than a Preview). Counts are rounded up to 1 + a multiple of 2^levels: a resolution
+    then spreads over the same bounds (finer), a voxel size grows the bounds. Grids above
     MAX_GRID_POINTS are refused before any work."""
     vertices = np.asarray(body_vertices, np.float64)
     low, high = vertices.min(0) - padding, vertices.max(0) + padding

@@ -381,6 +381,10 @@ def test_a_half_life_without_a_decay_start_is_refused(tmp_path, capsys, refuse_l
     (tmp_path / "decay.json").write_text('{"lr_half_life_steps": 300}')
     assert "lr_half_life_steps 300 (set by --lr-half-life-steps or --config) does nothing" in train_error(
         capsys, tmp_path, *SMALL, "--config", str(tmp_path / "decay.json"))
+    # A full dump of the options (the preset's half-life, no decay) is read as before.
+    from core.train.config import TrainConfig
+    (tmp_path / "dump.json").write_text(json.dumps(TrainConfig().to_dict()))
+    assert "does nothing" not in train_error(capsys, tmp_path, *SMALL, "--config", str(tmp_path / "dump.json"))
     (tmp_path / "decay.json").write_text('{"lr_half_life_steps": 300, "lr_decay_from_step": 5}')
     assert "does nothing" not in train_error(capsys, tmp_path, *SMALL, "--config", str(tmp_path / "decay.json"))
 

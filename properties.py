@@ -118,6 +118,9 @@ class EDITABLE_HUMANS_PG_object(AvatarStart, ExtractSettings, FitSampling, bpy.t
     # The scan Import Scan and Fit made the avatar from (its shape and pose are that scan's): the
     # Scan field above is the panel's input too, so it cannot tell.
     imported_scan: bpy.props.StringProperty(options={"HIDDEN"})
+    # The absolute path of the scan a fit put in the Scan field (kept relative to the .blend there):
+    # Save As into another folder or an Append remaps Blender's own paths, not this one.
+    scan_path_absolute: bpy.props.StringProperty(options={"HIDDEN"})
     scan_up_axis: bpy.props.EnumProperty(name="Scan up axis", items=SCAN_UP_AXES, default="Y",
                                          description=SCAN_UP_AXIS_HELP)
     scan_start_pose: bpy.props.EnumProperty(name="Start pose", items=REGISTER_STARTS, default="AUTO",

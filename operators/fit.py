@@ -160,15 +160,26 @@ class FitOperator(FitSampling, LongJobOperator):
         return super().execute(context)
 
 
-def kept_path(path: Path) -> str:
-    """A scan's path as its avatar keeps it: relative to the saved .blend ("//scans/x.obj"), so
-    that the project folder can move; absolute before the first save, or on another drive."""
-    if not bpy.data.filepath:
-        return str(path)
-    try:
-        return bpy.path.relpath(str(path))
-    except ValueError:  # another drive (Windows)
-        return str(path)
+def keep_scan_path(settings, path: Path) -> None:
+    """The avatar's Scan: relative to the saved .blend ("//scans/x.obj"), so that the project
+    folder can move (absolute before the first save, or on another drive), and absolute beside it
+    (scan_path_absolute), for a .blend saved into another folder."""
+    settings.scan_path = settings.scan_path_absolute = str(path)
+    if bpy.data.filepath:
+        try:
+            settings.scan_path = bpy.path.relpath(str(path))
+        except ValueError:  # another drive (Windows)
+            pass
+
+
+def avatar_scan(settings, given: str) -> Path:
+    """The scan file a Fit of `given` (empty: the avatar's Scan) reads: the Scan where it is, else
+    where it was when the fit set it, if the .blend moved away from it."""
+    path = Path(bpy.path.abspath(given or settings.scan_path))
+    kept = Path(settings.scan_path_absolute) if settings.scan_path_absolute else None
+    if given in ("", settings.scan_path) and not path.exists() and kept is not None and kept.is_file():
+        return kept
+    return path
 
 
 class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
@@ -236,7 +247,8 @@ class EDITABLE_HUMANS_OT_import_scan(FitOperator, ImportHelper):
                 self.report({"WARNING"}, f"{path.name}: the registration has no {body.kind} pose parameters; the "
                                          f"avatar stands in the rest pose with the default shape")
             avatar.write(body, model, geometry.numpy(), texture.numpy())
-            avatar.armature.editable_humans.scan_path = avatar.armature.editable_humans.imported_scan = kept_path(path)
+            keep_scan_path(avatar.armature.editable_humans, path)
+            avatar.armature.editable_humans.imported_scan = str(path)
             reference = bpy.data.objects.new(f"{path.stem} Scan", scan_mesh)
             image = blender_data.image_from_array(f"{path.stem} Scan", scan.texture) if scan.has_texture else None
             reference.data.materials.append(blender_data.surface_material(f"{path.stem} Scan", image))
@@ -263,12 +275,11 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
 
         avatar = avatars.active(context)
         body, model = engine.load(avatar)
-        path = self.filepath or avatar.armature.editable_humans.scan_path
-        if not path:
+        if not (self.filepath or avatar.armature.editable_humans.scan_path):
             raise UserError(f"'{avatar.armature.name}' has no scan: pick a scan file to fit")
         # Fitting one kind keeps the other: start from the avatar's; both start from the model's mean.
         init = None if (self.geometry and self.texture) else avatar.codebooks(body, model)
-        path = Path(bpy.path.abspath(path))
+        path = avatar_scan(avatar.armature.editable_humans, self.filepath)
         own_scan = avatar.armature.editable_humans.imported_scan
         other_scan = not own_scan or Path(bpy.path.abspath(own_scan)).resolve() != path.resolve()
         steps = self.fit_job(model, body, path, init)
@@ -283,7 +294,7 @@ class EDITABLE_HUMANS_OT_fit(FitOperator):
             self.report_scan_notes(scan, new)
             avatar.write(body, model, geometry.numpy() if self.geometry else None,
                          texture.numpy() if self.texture else None)
-            avatar.armature.editable_humans.scan_path = kept_path(path)
+            keep_scan_path(avatar.armature.editable_humans, path)
             self.report({"INFO"}, f"Fitted '{avatar.armature.name}' to {path.name}")
             if other_scan or new is not None:  # fitted on that scan's registered body, not on this avatar's
                 self.report({"WARNING"}, f"'{avatar.armature.name}' keeps its own shape and pose, so it now wears "

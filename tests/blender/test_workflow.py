@@ -138,6 +138,7 @@ def test_a_project_folder_moves_with_its_scans(ops, installed, scan_path, tmp_pa
     """In a saved .blend the avatar keeps its scan relative to it ("//scans/..."): the project
     folder moved (another machine, a renamed drive), Fit still finds the scan."""
     import shutil
+    from pathlib import Path
 
     import bpy
 
@@ -152,6 +153,12 @@ def test_a_project_folder_moves_with_its_scans(ops, installed, scan_path, tmp_pa
     bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "moved" / "avatar.blend"))
     bpy.context.view_layer.objects.active = bpy.data.objects[name]
     assert ops.fit(**FAST_FIT) == {"FINISHED"}
+    # Saved into another folder (Blender remaps its own relative paths, not the add-on's), the
+    # Scan reads the file where the last fit found it.
+    (tmp_path / "elsewhere").mkdir()
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "elsewhere" / "avatar.blend"))
+    assert not Path(bpy.path.abspath(bpy.data.objects[name].editable_humans.scan_path)).exists()
+    assert ops.fit(filepath=bpy.data.objects[name].editable_humans.scan_path, **FAST_FIT) == {"FINISHED"}
 
 
 def test_interactive_import_reads_the_scan_in_the_job(ops, installed, scan_path, monkeypatch):

@@ -141,8 +141,10 @@ def _finest_voxel(extent: np.ndarray, step: int) -> float:
 
 
 # Points per sdf call on a grid: a call's lattice indices (int64) and points (float64, then float32)
-# take ~60 bytes a point, 15 times the float32 volume (a whole 2.5e8-point grid at once ran out of memory).
-SDF_CHUNK = 1 << 18
+# take ~60 bytes a point, 15 times the float32 volume (a whole 2.5e8-point grid at once ran out of
+# memory); 2M points (~120 MB) keep a default extraction's band levels in one call each, whose
+# queries run faster in bulk (2^18-point calls made its SDF stage ~15 % slower).
+SDF_CHUNK = 1 << 21
 
 
 def _lattice_index(flat: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:

@@ -188,7 +188,7 @@ def _share_far_from(scan: Scan, body_vertices: np.ndarray, distance: float) -> f
     vertex (a vertex is within a few cm of the body's surface: precise enough at 30 cm)."""
     from scipy.spatial import cKDTree
 
-    corners = scan.vertices[scan.faces]
-    areas = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
-    far = cKDTree(body_vertices).query(corners.mean(axis=1), distance_upper_bound=distance)[0] == np.inf
+    areas = scan.face_areas()
+    centres = scan.vertices[scan.faces].mean(axis=1)
+    far = cKDTree(body_vertices).query(centres, distance_upper_bound=distance)[0] == np.inf
     return float(areas[far].sum() / max(areas.sum(), 1e-30))

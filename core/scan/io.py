@@ -228,6 +228,8 @@ def _obj_with_absolute_indices(data: bytes) -> bytes:
     return b"\n".join(lines)
 
 
+# Float colours above this are on a 0-255 scale (a 0-1 file's rounding gives 1.0004 at most).
+UNIT_COLOUR_MAX = 2.0
 _OBJ_COLOUR = re.compile(rb"(?m)^v[ \t]+\S+[ \t]+\S+[ \t]+\S+[ \t]+(\S+)[ \t]+(\S+)[ \t]+(\S+)")
 
 
@@ -237,7 +239,7 @@ def _obj_colours_in_unit_range(data: bytes) -> tuple[bytes, bool]:
     whether it did."""
     sample = _OBJ_COLOUR.findall(data[:1 << 20])
     try:
-        if not sample or max(float(value) for row in sample for value in row) <= 2.0:
+        if not sample or max(float(value) for row in sample for value in row) <= UNIT_COLOUR_MAX:
             return data, False
     except ValueError:  # not numbers: trimesh's error names the file
         return data, False
@@ -258,7 +260,8 @@ def _ply_colours_in_unit_range(mesh) -> bool:
     raw = getattr(mesh, "metadata", {}).get("_ply_raw", {}).get("vertex", {}).get("data", {})
     names = raw.dtype.names or () if isinstance(raw, np.ndarray) else raw  # binary: a structured array
     channels = [raw[name] if name in names else None for name in ("red", "green", "blue")]
-    if any(c is None or c.dtype.kind != "f" for c in channels) or max(float(c.max()) for c in channels) <= 2.0:
+    if any(c is None or c.dtype.kind != "f" for c in channels) or \
+            max(float(c.max()) for c in channels) <= UNIT_COLOUR_MAX:
         return False
     colours = np.concatenate([np.asarray(c, np.float64).reshape(-1, 1) for c in channels], axis=1) / 255
     mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.round(colours.clip(0, 1) * 255).astype(np.uint8))

@@ -13,8 +13,9 @@ from typing import Mapping
 import numpy as np
 
 from .anny_phenotypes import ANNY_PHENOTYPES
-from .base import BodyModel, RestPose, bone_display_lengths, largest_component_faces, regions_from_weights
+from .base import BodyModel, RestPose, bone_display_lengths, regions_from_weights
 from ..paths import anny_cache_dir
+from ..scan.io import largest_piece_faces
 
 
 @functools.lru_cache(maxsize=1)
@@ -145,7 +146,7 @@ class AnnyBody(BodyModel):
         """The skin only: Anny's eyeballs and mouth interior are separate closed shells, inside or
         behind the skin, that a scan never shows and that would flip the sign of d between them
         and the skin."""
-        return largest_component_faces(self.faces, self.vertex_count)
+        return largest_piece_faces(self.faces, self.vertex_count)
 
     def rest(self, shape: Mapping[str, float] | None = None) -> RestPose:
         import torch

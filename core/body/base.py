@@ -262,18 +262,6 @@ def linear_blend_skinning(
     return (blended[..., :3] @ vertices[..., None]).squeeze(-1) + blended[..., 3]
 
 
-def largest_component_faces(faces: np.ndarray, vertex_count: int) -> np.ndarray:
-    """The faces of the largest vertex-connected component of a mesh."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    graph = coo_matrix((np.ones(faces.size), (faces.ravel(), np.roll(faces, 1, axis=1).ravel())),
-                       shape=(vertex_count, vertex_count))
-    _, labels = connected_components(graph, directed=False)
-    largest = np.bincount(labels).argmax()
-    return faces[labels[faces[:, 0]] == largest]
-
-
 def regions_from_weights(
     skin_indices: np.ndarray, skin_weights: np.ndarray, bone_parts: list[str]
 ) -> dict[str, np.ndarray]:

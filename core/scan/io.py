@@ -112,10 +112,16 @@ def z_up_to_y_up(points):
     return turned
 
 
-def robust_extents(vertices: np.ndarray) -> np.ndarray:
-    """(3,) extents of the middle 98% of the vertices along each axis: a few stray vertices
-    (floaters, scanner noise far away) do not count, a person's size barely changes."""
+def robust_box(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(3,) lower and upper corners of the middle 98% of the vertices along each axis: a few
+    stray vertices (floaters, scanner noise far away) do not count, a person's box barely changes."""
     low, high = np.percentile(vertices, [1.0, 99.0], axis=0)
+    return low, high
+
+
+def robust_extents(vertices: np.ndarray) -> np.ndarray:
+    """(3,) extents of robust_box."""
+    low, high = robust_box(vertices)
     return high - low
 
 
@@ -150,14 +156,25 @@ def detect_units(vertices: np.ndarray, name: str, faces: np.ndarray | None = Non
     )
 
 
-def _pieces(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The connected piece of each face (F,) and each piece's area."""
+def face_pieces(faces: np.ndarray, vertex_count: int) -> np.ndarray:
+    """The connected piece of each face (F,), a label: faces that share a vertex share a piece."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     graph = coo_matrix((np.ones(faces.size), (faces.ravel(), np.roll(faces, 1, axis=1).ravel())),
-                       shape=(len(vertices), len(vertices)))
-    face_label = connected_components(graph, directed=False)[1][faces[:, 0]]
+                       shape=(vertex_count, vertex_count))
+    return connected_components(graph, directed=False)[1][faces[:, 0]]
+
+
+def largest_piece_faces(faces: np.ndarray, vertex_count: int) -> np.ndarray:
+    """The faces of the connected piece with the most faces."""
+    face_label = face_pieces(faces, vertex_count)
+    return faces[face_label == np.bincount(face_label).argmax()]
+
+
+def _pieces(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The connected piece of each face (F,) and each piece's area."""
+    face_label = face_pieces(faces, len(vertices))
     corners = vertices[faces]
     area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
     return face_label, np.bincount(face_label, weights=area)

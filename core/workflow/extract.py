@@ -27,7 +27,7 @@ from ..decimation import AGGRESSIVENESS, closed_decimation, decimated
 from ..defaults import EXTRACT_PADDING
 from ..paths import write_together
 from ..progress import Progress, Steps, relabelled
-from ..scan.io import without_unused_vertices
+from ..scan.io import largest_piece_faces, without_unused_vertices
 
 DENSE_EQUIVALENT = 300  # default grid: as many points as 300^3, isotropic, over the body + the default padding
 
@@ -303,16 +303,8 @@ def marching_cubes(volume: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarr
 
 
 def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The largest edge-connected piece (drops floaters), vertices renumbered."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    count = len(vertices)
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    graph = coo_matrix((np.ones(len(edges), bool), (edges[:, 0], edges[:, 1])), shape=(count, count))
-    _, labels = connected_components(graph, directed=False)
-    face_labels = labels[faces[:, 0]]
-    return without_unused_vertices(vertices, faces[face_labels == np.bincount(face_labels).argmax()])
+    """The largest connected piece (drops floaters), vertices renumbered."""
+    return without_unused_vertices(vertices, largest_piece_faces(faces, len(vertices)))
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -433,7 +433,7 @@ def _evaluate_and_write(args) -> None:
 
 def _evaluate_files(pred: Path, gt: Path, points: int, pred_units: str, pred_up: str, gt_up: str = "y",
                     log: Callable[[str], None] = lambda line: print(line, file=sys.stderr)) -> list[ScanResult]:
-    from ..scan.io import SCAN_SUFFIXES, UNIT_SCALE, load_scan, robust_extents
+    from ..scan.io import SCAN_SUFFIXES, UNIT_SCALE, load_scan, robust_box
 
     if pred.is_dir():  # run() checked that both exist and are of one kind
         # paired by file stem, so a .glb prediction finds its .obj scan
@@ -460,7 +460,9 @@ def _evaluate_files(pred: Path, gt: Path, points: int, pred_units: str, pred_up:
     results = []
     for p, g in pairs:
         a, b = load_scan(p, units=pred_units, up=pred_up), load_scan(g, units="auto", up=gt_up)
-        size, truth_size = robust_extents(a.vertices).max(), robust_extents(b.vertices).max()
+        # the middle 98 % of each mesh's vertices: a few strays move neither its size nor its centre
+        (low, high), (truth_low, truth_high) = robust_box(a.vertices), robust_box(b.vertices)
+        size, truth_size = (high - low).max(), (truth_high - truth_low).max()
         if not 0.2 < size / truth_size < 5:  # units: cm read as m is 100x
             scale = UNIT_SCALE[a.file_units] * truth_size / size  # metres per file unit that would match
             units = min(UNIT_SCALE, key=lambda u: abs(np.log(UNIT_SCALE[u] / scale)))
@@ -468,7 +470,7 @@ def _evaluate_files(pred: Path, gt: Path, points: int, pred_units: str, pred_up:
                     "no units (m, cm, mm) match: check the file")
             raise ValueError(f"{p}: read in {a.file_units}, its largest extent is {size:.3g} m against the ground "
                              f"truth's {truth_size:.3g} m ({g.name}): {hint}")
-        gap = np.linalg.norm(a.vertices.mean(axis=0) - b.vertices.mean(axis=0))
+        gap = np.linalg.norm((low + high) / 2 - (truth_low + truth_high) / 2)
         if gap > truth_size / 2:  # the scores would measure the offset, not the surface
             raise ValueError(f"{p}: its centre is {gap:.3g} m from the ground truth's ({g.name}, {truth_size:.3g} m "
                              f"across): the two are not in one frame. A surface exported from Blender sits where its "

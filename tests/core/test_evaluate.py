@@ -264,6 +264,16 @@ def test_pred_up_and_units_read_a_blender_export_like_the_engine_frame_original(
     assert main(["evaluate", "--pred", str(tmp_path / "off" / "scan.ply"), "--gt", str(gt)]) == 2
     assert re.search(r"its centre is 1 m from the ground truth's \(scan.ply, 1.\d+ m across\): the two are not in "
                      r"one frame", capsys.readouterr().err)
+    # Strays far away (0.9 % of the vertices, 150 m off) move the plain mean by over 1 m, not the
+    # centre the check uses: such a prediction is scored.
+    strays = 3 * (len(pred.vertices) // 330)
+    far = [150.0, 0.0, 0.0] + np.random.default_rng(0).uniform(0.0, 0.1, (strays, 3))
+    floater = dataclasses.replace(pred, vertices=np.concatenate([pred.vertices, far]), face_uvs=None, texture=None,
+                                  faces=np.concatenate([pred.faces, len(pred.vertices) + np.arange(strays).reshape(-1, 3)]))
+    assert np.linalg.norm(floater.vertices.mean(0) - pred.vertices.mean(0)) > 1.0
+    save_scan(floater, tmp_path / "strays" / "scan.ply", up="y")
+    assert main(["evaluate", "--pred", str(tmp_path / "strays" / "scan.ply"), "--gt", str(gt), "--points", "20000"]) == 0
+    capsys.readouterr()
     save_scan(scan, tmp_path / "gt" / "scan.obj", up="y")
     assert main(["evaluate", "--pred", str(tmp_path / "as_glb"), "--gt", str(gt.parent)]) == 2
     assert "holds meshes of one name in several formats (scan.obj, scan.ply): keep one" in capsys.readouterr().err

@@ -179,6 +179,11 @@ class Dictionary:
         return cls(draw(), draw())
 
 
+# The coarsest coordinate step an avatar's body may have (its dtype's eps times its farthest
+# coordinate): the fit's samples need ~1e-5 m (a surface within a tenth of a millimetre).
+MAX_COORDINATE_STEP = 1e-4
+
+
 class NeuralAvatar(nn.Module):
     """One subject: a posed body mesh + its two codebooks (M, F) + the shared decoders.
 
@@ -219,6 +224,13 @@ class NeuralAvatar(nn.Module):
                              f"them first (e.g. .float()), or move the avatar as a whole with .to(dtype)")
         # One dtype for everything: the BVH, local coordinates and decoders (`.to(dtype)` keeps it).
         self.register_buffer("body_vertices", body_vertices.to(geometry_codebook.dtype).clone())
+        farthest = float(self.body_vertices.abs().max()) if count else 0.0
+        step = torch.finfo(self.body_vertices.dtype).eps * farthest  # float32: 0.1 mm from 840 m on
+        if step > MAX_COORDINATE_STEP:
+            raise ValueError(f"the body lies {farthest:.3g} m from the origin, where {self.body_vertices.dtype} "
+                             f"coordinates are {step * 1e3:.2g} mm apart: closest points and surfaces would come out in "
+                             f"steps that size. Subtract the body's centre from it and from the query points, and add it "
+                             f"back to what comes out (the fit does so itself)")
         self.register_buffer("faces", torch.as_tensor(faces, dtype=torch.int64).clone())
         self.geometry_codebook = nn.Parameter(geometry_codebook.clone())
         self.texture_codebook = nn.Parameter(texture_codebook.clone())

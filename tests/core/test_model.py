@@ -161,6 +161,22 @@ def test_codebooks_of_another_dtype_are_refused(avatar):
                      model.sdf_decoder, model.rgb_decoder)
 
 
+def test_a_float32_body_far_from_the_origin_is_refused(avatar):
+    """A georeferenced body (5e6 m) in float32 has 0.5 m between coordinates: refused, with the way
+    out. 100 m from the origin its signed distances are the ones at the origin, moved."""
+    _, model = avatar
+    parts = model.faces, model.geometry_codebook.detach(), model.texture_codebook.detach(), model.sdf_decoder, model.rgb_decoder
+    far = model.body_vertices.double() + torch.tensor([5e5, 5e6, 100.0], dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"the body lies 5e\+06 m from the origin, where torch.float32 coordinates are "
+                                         r"6e\+02 mm apart: .* Subtract the body's centre"):
+        NeuralAvatar(far, *parts)
+    shift = torch.tensor([100.0, -100.0, 0.0])
+    moved = NeuralAvatar(model.body_vertices + shift, *parts)
+    x = points_near(model.body_vertices, 2000, seed=4)
+    with torch.no_grad():
+        assert torch.allclose(moved.local(x + shift).d, model.local(x).d, atol=2e-5)
+
+
 def test_the_bvh_follows_body_vertices_changed_in_place(avatar):
     _, model = avatar
     moved = copy.deepcopy(model)

@@ -769,18 +769,47 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])).sum() / 6.0)
 
 
-def _inside_out(vertices: np.ndarray, faces: np.ndarray) -> bool:
-    """Whether the triangles face inwards, which would make every sign wrong (the winding number
-    is -1 inside). Judged on the largest piece, so that floaters neither vote nor widen its box.
-    Closed, its volume's sign says it (a slim body in a T-pose fills under 5 % of its box); open or
-    partial, the volume says less, so only a clearly negative one counts, about the piece's own
-    centre (where the origin is does not matter)."""
+def _inward_pieces(vertices: np.ndarray, faces: np.ndarray) -> tuple[bool, np.ndarray]:
+    """Whether the mesh faces inwards as a whole, which would make every sign wrong (the winding
+    number is -1 inside), and the faces (F,) of the other pieces that face against it.
+    The whole is judged on the largest piece: closed, its volume's sign says it (a slim body in a
+    T-pose fills under 5 % of its box); open or partial, the volume says less, so only a clearly
+    negative one counts, about the piece's own centre (where the origin is does not matter), and
+    floaters neither vote nor widen its box. Any other closed piece whose volume has the other sign
+    (a shoe or hair mesh exported mirrored on its own) faces against it, unless it lies inside the
+    rest (a cavity faces inwards by right)."""
     face_label, piece_area = _pieces(vertices, faces)
-    piece = faces[face_label == np.argmax(piece_area)]
-    corners = vertices[np.unique(piece)]
-    box = float(np.prod(np.ptp(corners, axis=0)))
-    closed = bool((edge_face_counts(piece)[1] == 2).all())
-    return box > 0 and signed_volume(vertices - corners.mean(axis=0), piece) < (0.0 if closed else -0.02 * box)
+    pieces = len(piece_area)
+    vertex_label = np.full(len(vertices), -1)
+    vertex_label[faces] = face_label[:, None]  # a vertex's faces all lie in its piece
+    used = vertex_label >= 0
+    centre = np.stack([np.bincount(vertex_label[used], weights=vertices[used, k], minlength=pieces) for k in range(3)], 1) \
+        / np.bincount(vertex_label[used], minlength=pieces)[:, None]  # the mean of the piece's vertices
+    corners = vertices[faces]
+    local = corners - centre[face_label][:, None]
+    volume = np.bincount(face_label, weights=np.einsum("ij,ij->i", local[:, 0], np.cross(local[:, 1], local[:, 2])) / 6.0)
+    edges, face_counts = edge_face_counts(faces)
+    closed = np.ones(pieces, bool)
+    closed[vertex_label[edges[face_counts != 2, 0]]] = False  # a border or a fin opens its piece
+    largest = int(np.argmax(piece_area))
+    box = float(np.prod(np.ptp(vertices[vertex_label == largest], axis=0)))
+    whole = bool(box > 0 and volume[largest] < (0.0 if closed[largest] else -0.02 * box))
+    facing = -1.0 if whole else 1.0  # the sign of an outward volume once the whole is turned
+    # flat closed pieces (two sheets back to back) enclose nothing whichever way they face
+    against = closed & (volume * facing < -1e-6 * piece_area ** 1.5)
+    against[largest] = False
+    others = np.flatnonzero(against)
+    if len(others):  # a cavity inside the rest (as the rest will face) stays as it is
+        import igl
+
+        rest = faces[~against[face_label]]
+        by_piece = np.argsort(face_label, kind="stable")
+        sample = faces[by_piece[np.searchsorted(face_label[by_piece], others)], 0]  # a vertex of each
+        winding = igl.winding_number(vertices.astype(np.float64),
+                                     np.ascontiguousarray(rest[:, ::-1] if whole else rest, np.int64),
+                                     vertices[sample].astype(np.float64))
+        against[others[winding > 0.5]] = False
+    return whole, against[face_label]
 
 
 def _check_indices(faces: np.ndarray, vertex_count: int, name: str) -> None:
@@ -820,17 +849,28 @@ def clean_scan(scan: Scan) -> Scan:
     if flipped.any():
         _warn(scan.notes, f"{name}: {int(flipped.sum())} triangles faced the other way from their neighbours "
                           f"(mixed winding); turned to match them")
-        scan.faces = scan.faces.copy()  # the caller's arrays stay as they were
-        scan.faces[flipped] = scan.faces[flipped, ::-1]
-        if scan.face_uvs is not None:
-            scan.face_uvs = scan.face_uvs.copy()
-            scan.face_uvs[flipped] = scan.face_uvs[flipped, ::-1]
-    if _inside_out(scan.vertices, scan.faces):
-        _warn(scan.notes, f"{name}: the triangles face inwards (the mesh is inside out); turned to face outwards")
-        scan.faces = scan.faces[:, ::-1].copy()
-        if scan.face_uvs is not None:
-            scan.face_uvs = scan.face_uvs[:, ::-1].copy()
+        _turn_faces(scan, flipped)
+    whole, against = _inward_pieces(scan.vertices, scan.faces)
+    if whole:
+        _warn(scan.notes, f"{name}: the triangles face inwards (the mesh is inside out); turned to face outwards"
+              + (f", but for {int(against.sum())} triangles of separate closed pieces that faced outwards already"
+                 if against.any() else ""))
+    elif against.any():
+        _warn(scan.notes, f"{name}: {int(against.sum())} triangles of separate closed pieces faced inwards (those "
+                          f"pieces inside out); turned to face outwards")
+    if whole or against.any():
+        _turn_faces(scan, against ^ whole)
     return scan
+
+
+def _turn_faces(scan: Scan, turn: np.ndarray) -> None:
+    """Reverse the corner order of the faces in `turn` (F,) bool, and of their UVs, in new arrays
+    (the caller's stay as they were)."""
+    scan.faces = scan.faces.copy()
+    scan.faces[turn] = scan.faces[turn, ::-1]
+    if scan.face_uvs is not None:
+        scan.face_uvs = scan.face_uvs.copy()
+        scan.face_uvs[turn] = scan.face_uvs[turn, ::-1]
 
 
 # ----------------------------------------------------------------------------- writing

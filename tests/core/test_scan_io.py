@@ -440,6 +440,31 @@ def test_inside_out_is_judged_on_the_largest_piece_whatever_its_fill_or_floaters
         np.testing.assert_array_equal(turned.faces, triangles)
 
 
+def test_a_separate_closed_piece_facing_inwards_is_turned_unless_it_is_a_cavity():
+    """A shoe exported mirrored on its own faces inwards while the body faces out: its ground
+    truth would be positive inside. That piece alone is turned; a closed inward piece inside the
+    body (a cavity, which faces inwards by right) and the body stay as they were."""
+    import trimesh
+
+    body = trimesh.creation.capsule(height=1.4, radius=0.15, count=[24, 24])
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    pieces = [body.faces, ball.faces[:, ::-1] + len(body.vertices), ball.faces[:, ::-1] + len(body.vertices) + len(ball.vertices)]
+    vertices = np.vstack([body.vertices, ball.vertices + [0.4, 0.0, -0.6], ball.vertices])  # the second ball: inside
+    scan = clean_scan(Scan(vertices.copy(), np.vstack(pieces)))
+    shoe = slice(len(body.faces), len(body.faces) + len(ball.faces))
+    np.testing.assert_array_equal(scan.faces[shoe], pieces[1][:, ::-1])
+    np.testing.assert_array_equal(scan.faces[:len(body.faces)], body.faces)
+    np.testing.assert_array_equal(scan.faces[shoe.stop:], pieces[2])
+    assert any(f"{len(ball.faces)} triangles of separate closed pieces faced inwards" in note for note in scan.notes)
+    assert signed_volume(vertices, scan.faces[shoe]) > 0
+    # The same mesh mirrored as a whole (the shoe now facing out, against the body) loads as the
+    # same mesh: the body and the cavity turn, the shoe stays.
+    mirrored = clean_scan(Scan(vertices.copy(), np.vstack(pieces)[:, ::-1].copy()))
+    assert any(f"the mesh is inside out); turned to face outwards, but for {len(ball.faces)} triangles"
+               in note for note in mirrored.notes), mirrored.notes
+    np.testing.assert_array_equal(mirrored.faces, scan.faces)
+
+
 def test_two_people_far_apart_are_named_as_such_not_as_unknown_units(loaded, tmp_path):
     """3 m apart, two people are 4 m across: too large for one in metres, too small in cm or mm.
     Two people in cm are not read as one in mm."""

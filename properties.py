@@ -18,6 +18,10 @@ SCAN_UP_AXES = [("Y", "Y", "Y up: research scans, glTF, most OBJ exports"),
                 ("Z", "Z", "Z up: files written in Blender's convention")]
 SCAN_UP_AXIS_HELP = "The scan file's up axis, where its files do not record it: a scan with no registered body, " \
                     "or a body mesh alone (register's and the generator's parameter files record theirs)"
+SCAN_UNITS = [("AUTO", "Auto", "Metres, centimetres or millimetres, told by the scan's size"),
+              ("M", "m", "Metres"), ("CM", "cm", "Centimetres"), ("MM", "mm", "Millimetres"),
+              ("IN", "in", "Inches: never told by size, as an adult in inches is a child's size in cm")]
+SCAN_UNITS_HELP = "The scan file's units (its registered body's too)"
 REGISTER_STARTS = [("AUTO", "Auto", "Try the A- and the T-pose (slower)"),
                    ("APOSE", "A-pose", "Arms down at an angle"),
                    ("TPOSE", "T-pose", "Arms stretched out sideways")]
@@ -123,6 +127,7 @@ class EDITABLE_HUMANS_PG_object(AvatarStart, ExtractSettings, FitSampling, bpy.t
     scan_path_absolute: bpy.props.StringProperty(options={"HIDDEN"})
     scan_up_axis: bpy.props.EnumProperty(name="Scan up axis", items=SCAN_UP_AXES, default="Y",
                                          description=SCAN_UP_AXIS_HELP)
+    scan_units: bpy.props.EnumProperty(name="Scan units", items=SCAN_UNITS, default="AUTO", description=SCAN_UNITS_HELP)
     scan_start_pose: bpy.props.EnumProperty(name="Start pose", items=REGISTER_STARTS, default="AUTO",
                                             description=REGISTER_START_HELP)
     fit_steps: bpy.props.IntProperty(name="Steps", default=FIT_STEPS, min=1, max=5000, description="Fit optimisation budget")

@@ -35,7 +35,8 @@ import torch
 from .body.base import BodyModel, RestPose, axis_angle_to_matrix, bone_turn
 from .checks import fits_type
 from .progress import Progress, Steps, run_steps
-from .scan.io import UNIT_SCALE, Scan, clean_scan, detect_units, edge_face_counts, large_pieces, robust_extents
+from .scan.io import (UNIT_SCALE, Scan, clean_scan, detect_units, edge_face_counts, inches_hint, large_pieces,
+                      robust_extents)
 
 # The bones registration moves, per body kind; all other bones keep their initial local pose.
 MAJOR_BONES = {
@@ -85,7 +86,7 @@ class RegisterOptions:
     init_pose: str = "auto"  # "auto" (tries A- and T-pose), "apose", "tpose", "params"
     init_params: "Registration | None" = None  # start for init_pose="params"
     landmarks: Mapping[int, tuple[float, float, float]] | None = None  # body vertex -> scan point
-    units: str = "auto"  # "auto", "m", "cm" or "mm"
+    units: str = "auto"  # "auto" (m, cm or mm by size), "m", "cm", "mm" or "in"
     fit_shape: bool = True
     iterations: tuple[int, int, int] = (60, 80, 100)  # trunk, limbs, shape stages
     scan_samples: int = 6000  # scan points of the coverage term per step
@@ -319,7 +320,7 @@ def _check_scan(vertices: np.ndarray, faces: np.ndarray, units: str, notes: list
             raise RegistrationError(str(error)) from error
         if units != "m":
             notes.append(f"the scan is {robust_extents(used).max():.4g} units across: read as {units} and "
-                         "scaled to metres")
+                         "scaled to metres" + inches_hint(units, float(robust_extents(used).max())))
     if units not in UNIT_SCALE:
         raise ValueError(f"units must be 'auto' or one of {list(UNIT_SCALE)}, not {units!r}")
     extent = float(robust_extents(used).max()) * UNIT_SCALE[units]  # a floater far off does not count, as in the loader

@@ -9,13 +9,16 @@ from pathlib import Path
 
 
 def add_arguments(parser) -> None:
+    from .scan.io import UNIT_SCALE
+
     parser.add_argument("--scan", required=True, help="scan mesh (OBJ, PLY, GLB/glTF)")
     parser.add_argument("--out", required=True, help="registered body OBJ to write (its .json goes beside it)")
     parser.add_argument("--init-pose", default="auto", choices=("auto", "apose", "tpose", "params"),
                         help="start pose: try A and T (auto, the default), one of them, or the --params file")
     parser.add_argument("--params", help="Anny parameter json to start from (implies --init-pose params)")
     parser.add_argument("--landmarks", help='json {"body vertex id": [x, y, z]} in the scan file\'s frame and units')
-    parser.add_argument("--units", default="auto", choices=("auto", "m", "cm", "mm"))
+    parser.add_argument("--units", default="auto", choices=("auto", *UNIT_SCALE),
+                        help="the scan file's units (default: m, cm or mm detected by size; inches only when given)")
     parser.add_argument("--up", default="y", choices=("y", "z"), help="the scan file's up axis (y: research data, glTF)")
     parser.add_argument("--no-shape", action="store_true", help="fit pose only, keep the mean shape")
 

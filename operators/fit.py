@@ -11,8 +11,8 @@ import numpy as np
 from bpy_extras.io_utils import ImportHelper
 
 from ..core.defaults import FIT_STEPS
-from ..properties import (BLEND_RELATIVE, REGISTER_START_HELP, REGISTER_STARTS, SCAN_UP_AXES, SCAN_UP_AXIS_HELP,
-                          FitSampling)
+from ..properties import (BLEND_RELATIVE, REGISTER_START_HELP, REGISTER_STARTS, SCAN_UNITS, SCAN_UNITS_HELP,
+                          SCAN_UP_AXES, SCAN_UP_AXIS_HELP, FitSampling)
 from .base import UserError
 from .long_job import LongJobOperator
 
@@ -50,6 +50,7 @@ class FitOperator(FitSampling, LongJobOperator):
                     "register` writes them, and the next fit of the scan reads it")
     up_axis: bpy.props.EnumProperty(name="Scan up axis", default="Y", items=SCAN_UP_AXES,
                                     description=SCAN_UP_AXIS_HELP)
+    units: bpy.props.EnumProperty(name="Scan units", default="AUTO", items=SCAN_UNITS, description=SCAN_UNITS_HELP)
     register_start: bpy.props.EnumProperty(name="Start pose", default="AUTO", items=REGISTER_STARTS,
                                            description=REGISTER_START_HELP)
     use_modal: bpy.props.BoolProperty(options={"HIDDEN", "SKIP_SAVE"})  # set by invoke: go modal after the browser
@@ -88,7 +89,8 @@ class FitOperator(FitSampling, LongJobOperator):
                              texture=self.texture)
         budget = int(self.samples_mb * 2**20)
         # Read here: the worker never touches bpy, this operator's properties included.
-        registering, up = RegisterOptions(init_pose=self.register_start.lower()), self.up_axis.lower()
+        registering, up, units = (RegisterOptions(init_pose=self.register_start.lower()), self.up_axis.lower(),
+                                  self.units.lower())
 
         # A registration takes the first half of the bar, counted in as many units as the fit's steps.
         head = options.steps if record is None else 0
@@ -98,9 +100,9 @@ class FitOperator(FitSampling, LongJobOperator):
             new = None
             yield Progress(0, total, f"Reading {scan_path.name}")
             if record is None:
-                scan = load_scan(scan_path, up=up)
+                scan = load_scan(scan_path, units=units, up=up)
                 file = real_path.stat()
-                key = (str(real_path), file.st_mtime_ns, file.st_size, up, registering.init_pose, body.kind)
+                key = (str(real_path), file.st_mtime_ns, file.st_size, up, units, registering.init_pose, body.kind)
                 if key in _unsaved_registration:
                     yield Progress(head, total, f"Registering {scan_path.name}: taken from the unsaved "
                                                 f"registration of its last fit")
@@ -117,7 +119,7 @@ class FitOperator(FitSampling, LongJobOperator):
                 advice = (f"registering it did not place the body in the scan: try the other Scan up axis or "
                           f"another Start pose (nothing was written){''.join(f'; {w}' for w in warnings)}")
             else:
-                scan, registered = record.load(up=up)  # the Scan up axis, unless the files record theirs
+                scan, registered = record.load(units=units, up=up)  # the Scan up axis, unless the files record theirs
                 advice = None
             vertices = registered.posed_vertices(body)
             loaded_notes = len(scan.notes)

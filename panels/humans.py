@@ -104,6 +104,7 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
         if body:
             body.prop(settings, "scan_path")
             body.prop(settings, "scan_up_axis")
+            body.prop(settings, "scan_units")
             body.prop(settings, "scan_start_pose")
             body.prop(settings, "fit_steps")
             row = body.row(align=True)
@@ -115,7 +116,8 @@ class EDITABLE_HUMANS_PT_main(bpy.types.Panel):
                 for name in FIT_SAMPLING:
                     options.prop(settings, name)
             operator = body.operator("editable_humans.fit", icon="PLAY")
-            operator.filepath, operator.up_axis = settings.scan_path, settings.scan_up_axis
+            operator.filepath, operator.up_axis, operator.units = (settings.scan_path, settings.scan_up_axis,
+                                                                   settings.scan_units)
             operator.register_start = settings.scan_start_pose
             operator.steps, operator.geometry, operator.texture = (settings.fit_steps, settings.fit_geometry,
                                                                    settings.fit_texture)

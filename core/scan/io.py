@@ -24,7 +24,10 @@ log = logging.getLogger(__name__)
 
 SCAN_SUFFIXES = (".obj", ".ply", ".glb", ".gltf")
 GREY = 0.5
-UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
+# Inches are never detected: a person's size in inches is one in centimetres too (67 in, 67 cm).
+UNIT_NAMES = "'m', 'cm', 'mm' or 'in'"
+INCH_LIKE_CM = (47.0, 118.0)  # cm extents that are also a 1.2-3 m person in inches
 
 
 @dataclass
@@ -133,6 +136,13 @@ def _units_of_size(extent: float) -> str | None:
     return None
 
 
+def inches_hint(units: str, extent: float) -> str:
+    """For a note on detected units: the size of a child in cm is an adult's in inches."""
+    if units == "cm" and INCH_LIKE_CM[0] <= extent <= INCH_LIKE_CM[1]:
+        return f" (a {extent / 100:.2f} m person; if the file is in inches, pass units='in')"
+    return ""
+
+
 def detect_units(vertices: np.ndarray, name: str, faces: np.ndarray | None = None) -> str:
     """Metres, centimetres or millimetres from the largest (robust) extent of a human-sized scan.
     With the faces, a scan of several person-sized pieces that is not one person's size in their
@@ -147,12 +157,12 @@ def detect_units(vertices: np.ndarray, name: str, faces: np.ndarray | None = Non
             raise ValueError(f"{name}: {len(sizes)} separate pieces, each the size of a person "
                              f"({', '.join(f'{size:.3g}' for size in sizes)} {piece_units.pop()}), "
                              f"{extent:g} across together: it looks like several people; crop the scan to one "
-                             f"person (or pass units='m', 'cm' or 'mm' if it is one)")
+                             f"person (or pass units={UNIT_NAMES} if it is one)")
     if units is not None:
         return units
     raise ValueError(
         f"{name}: cannot tell the units of a scan whose largest extent is {extent:g}; "
-        f"a person is 0.2-3 m (or 30-300 cm, 300-3000 mm). Pass units='m', 'cm' or 'mm'."
+        f"a person is 0.2-3 m (or 30-300 cm, 300-3000 mm). Pass units={UNIT_NAMES}."
     )
 
 
@@ -288,7 +298,7 @@ def _ply_colours_in_unit_range(mesh) -> bool:
 def load_scan(path: str | Path, units: str = "auto", up: str = "y", keep_axes: bool = False) -> Scan:
     """A textured scan from OBJ(+MTL+image), PLY (vertex colours) or GLB/glTF.
 
-    units: "auto" (detected from size, converted with a warning), "m", "cm" or "mm".
+    units: "auto" (detected from size, converted with a warning: m, cm or mm), "m", "cm", "mm" or "in".
     up: the file's up axis, "y" (CustomHumans, THuman2.0, glTF) or "z" (Blender-native data).
     keep_axes: leave the file's axes as they are (an SMPL-X engine frame is Y up like its files)."""
     import trimesh
@@ -326,9 +336,10 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y", keep_axes: b
         units = detect_units(scan.vertices, str(path), scan.faces)
         if units != "m":
             _warn(notes, f"{path}: scan looks like it is in {units} (largest extent "
-                         f"{robust_extents(scan.vertices).max():g}); converted to metres")
+                         f"{robust_extents(scan.vertices).max():g}); converted to metres"
+                  + inches_hint(units, float(robust_extents(scan.vertices).max())))
     if units not in UNIT_SCALE:
-        raise ValueError(f"units must be 'auto', 'm', 'cm' or 'mm', not {units!r}")
+        raise ValueError(f"units must be 'auto', {UNIT_NAMES}, not {units!r}")
     scan.vertices = to_engine_frame(scan.vertices, "z" if keep_axes else up, UNIT_SCALE[units])
     scan.file_units = units
     extent = robust_extents(scan.vertices)

@@ -33,11 +33,14 @@ class ScanRecord:
 
     def load(self, units: str = "auto", up: str = "y") -> tuple[Scan, RegisteredBody | None]:
         """The scan (engine frame) and its registered body, converted the same way. The files are
-        `up` up unless the registration records its axis (`python -m core register --up z`). With
+        `up` up unless the registration records its axis (`python -m core register --up z`), and
+        in `units` (auto: the ones the registration records, else told by size). With
         an SMPL-X body the engine frame is SMPL-X's own, Y up like the files: its decoders (the
         official ones) take directions in that frame, so those files keep their axes."""
         params = load_body_params(self.body_params) if self.body_params is not None else None
         up = params.file_up if params is not None and params.file_up is not None else up
+        if units == "auto" and params is not None and params.file_units is not None:
+            units = params.file_units  # inches are never told by size
         raw = load_body_mesh(self.body_mesh, scale=1.0, up="z") if self.body_mesh is not None else None  # file coordinates
         kind = raw.kind if raw is not None else params.kind if params is not None else None
         smplx = kind == "smplx"

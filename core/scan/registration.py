@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..body.base import BodyModel
-from ..scan.io import Scan, _warn, robust_extents, to_engine_frame
+from ..scan.io import UNIT_SCALE, Scan, _warn, robust_extents, to_engine_frame
 
 SMPLX_KEYS = ("betas", "global_orient", "body_pose", "transl")
 REREGISTER_HINT = "re-run python -m core register --scan S --out <stem>_smpl.obj"
@@ -23,6 +23,7 @@ class RegisteredBody:
     params: dict = field(default_factory=dict)
     source: Path | None = None
     file_up: str | None = None  # up axis the files it came with record (`register --up`); None: unrecorded
+    file_units: str | None = None  # units they record (register's scan_scale, metres per unit); None: unrecorded
 
     def posed_vertices(self, body: BodyModel) -> np.ndarray:
         """Vertices from the mesh, or by posing the body model with the parameters."""
@@ -109,7 +110,10 @@ def load_body_params(path: str | Path) -> RegisteredBody:
         file_up = data.get("registration", {}).get("up", str(data.get("up", "")).lower() or None)
         if file_up not in ("y", "z", None):
             raise ValueError(f"{path}: registration.up must be 'y' or 'z', got {file_up!r}")
-        return RegisteredBody(params["model"], params=params, source=path, file_up=file_up)
+        scale = data.get("registration", {}).get("scan_scale")
+        units = [name for name, metres in UNIT_SCALE.items() if scale is not None and np.isclose(scale, metres, rtol=1e-9)]
+        return RegisteredBody(params["model"], params=params, source=path, file_up=file_up,
+                              file_units=units[0] if units else None)
     if _smplx_params(data):
         params = {}
         for key, value in data.items():  # numbers only: fits also store gender strings, names, dicts

@@ -311,13 +311,15 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "default.s
 
 
 def add_arguments(parser) -> None:
+    from ..scan.io import UNIT_SCALE
+
     parser.add_argument("--pred", type=Path, help="predicted mesh (OBJ/PLY/GLB) or folder of them")
     # --pred-up, --pred-units and --checkpoint default to None so that _check_options can tell them given
     parser.add_argument("--pred-up", choices=("y", "z"),
                         help="--pred files' up axis (default y, as Blender's glTF/OBJ exporters and "
                              "core.workflow.export_mesh write; z: Z-up files)")
-    parser.add_argument("--pred-units", choices=("auto", "m", "cm", "mm"),
-                        help="--pred files' units (default m, as Blender exports)")
+    parser.add_argument("--pred-units", choices=("auto", *UNIT_SCALE),
+                        help="--pred files' units (default m, as Blender exports; auto: m, cm or mm by size)")
     parser.add_argument("--gt", type=Path, help="ground-truth scan or folder (same file stems as --pred, any format; "
                                                 "units detected, like every scan)")
     parser.add_argument("--gt-up", choices=("y", "z"), help="--gt files' up axis (default y, like every scan)")
@@ -467,7 +469,7 @@ def _evaluate_files(pred: Path, gt: Path, points: int, pred_units: str, pred_up:
             scale = UNIT_SCALE[a.file_units] * truth_size / size  # metres per file unit that would match
             units = min(UNIT_SCALE, key=lambda u: abs(np.log(UNIT_SCALE[u] / scale)))
             hint = (f"pass --pred-units {units}" if 0.2 < UNIT_SCALE[units] / scale < 5 else
-                    "no units (m, cm, mm) match: check the file")
+                    "no units (m, cm, mm, in) match: check the file")
             raise ValueError(f"{p}: read in {a.file_units}, its largest extent is {size:.3g} m against the ground "
                              f"truth's {truth_size:.3g} m ({g.name}): {hint}")
         gap = np.linalg.norm((low + high) / 2 - (truth_low + truth_high) / 2)

@@ -236,12 +236,13 @@ def test_new_avatar_and_fit_buttons_pass_the_panel_settings(scene, checkpoint, i
     settings = bpy.context.view_layer.objects.active.editable_humans
     settings.fit_steps, settings.fit_geometry, settings.fit_texture, settings.scan_up_axis = 42, False, True, "Z"
     settings.scan_start_pose, settings.samples_mb, settings.points_per_step = "TPOSE", 4.0, 2048  # Options
+    settings.scan_units = "IN"
     drawn = draw(bpy.types.EDITABLE_HUMANS_PT_main)
-    assert {"scan_up_axis", "scan_start_pose", "fit_steps", "fit_geometry", "fit_texture", "samples_mb",
+    assert {"scan_up_axis", "scan_units", "scan_start_pose", "fit_steps", "fit_geometry", "fit_texture", "samples_mb",
             "points_per_step"} <= set(drawn["props"])
     (fit,) = [values for idname, _, values in drawn["buttons"] if idname == "editable_humans.fit"]
-    assert fit == {"filepath": "", "up_axis": "Z", "register_start": "TPOSE", "steps": 42, "geometry": False,
-                   "texture": True, "samples_mb": pytest.approx(4.0), "points_per_step": 2048}
+    assert fit == {"filepath": "", "up_axis": "Z", "units": "IN", "register_start": "TPOSE", "steps": 42,
+                   "geometry": False, "texture": True, "samples_mb": pytest.approx(4.0), "points_per_step": 2048}
 
 
 def test_panels_show_the_running_job_with_cancel(avatar, installed):

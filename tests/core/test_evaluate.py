@@ -258,6 +258,10 @@ def test_pred_up_and_units_read_a_blender_export_like_the_engine_frame_original(
     save_scan(dataclasses.replace(pred, vertices=pred.vertices * 100), tmp_path / "y_up_cm" / "scan.ply", up="y")
     assert main(["evaluate", "--pred", str(tmp_path / "y_up_cm" / "scan.ply"), "--gt", str(gt)]) == 2
     assert re.search(r"read in m, its largest extent is 1\d\d m .*: pass --pred-units cm$", capsys.readouterr().err.strip())
+    save_scan(dataclasses.replace(pred, vertices=pred.vertices / 0.0254), tmp_path / "y_up_in" / "scan.ply", up="y")
+    assert main(["evaluate", "--pred", str(tmp_path / "y_up_in" / "scan.ply"), "--gt", str(gt)]) == 2
+    assert capsys.readouterr().err.strip().endswith("pass --pred-units in")
+    assert evaluate("y_up_in", "--pred-units", "in") == pytest.approx(original, rel=1e-4, abs=1e-4)
     # One a metre off (an export from where the avatar stands in a Blender scene) is refused too:
     # its scores would measure the offset (Chamfer 0.58 m).
     save_scan(dataclasses.replace(pred, vertices=pred.vertices + [1.0, 0.0, 0.0]), tmp_path / "off" / "scan.ply", up="y")

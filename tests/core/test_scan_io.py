@@ -124,6 +124,44 @@ def test_units_detected_and_converted(loaded, tmp_path, caplog):
         load_scan(tmp_path / "huge.obj")
 
 
+def test_a_scan_in_inches_loads_when_told_and_the_cm_note_says_so(loaded, tmp_path):
+    """An adult in inches is a child's size in cm (67 in, 67 cm): read as cm by size, with a
+    note naming inches; units='in' reads it as the metre original."""
+    scan, _ = loaded
+    save_scan(Scan(scan.vertices / 0.0254, scan.faces), tmp_path / "inches.ply")
+    guessed = load_scan(tmp_path / "inches.ply")
+    assert guessed.file_units == "cm"
+    assert any("if the file is in inches, pass units='in'" in note for note in guessed.notes), guessed.notes
+    told = load_scan(tmp_path / "inches.ply", units="in")
+    assert told.file_units == "in" and not any("units='in'" in note for note in told.notes)
+    np.testing.assert_allclose(told.vertices, scan.vertices, atol=1e-5)
+    # A scan in cm of someone over 1.2 m is no inch size: no such note.
+    save_scan(Scan(scan.vertices * 100, scan.faces), tmp_path / "cm.ply")
+    notes = load_scan(tmp_path / "cm.ply").notes
+    assert not any("units='in'" in note for note in notes), notes
+
+
+def test_a_registration_in_inches_reads_its_scan_and_body_in_inches(synth_records, tmp_path):
+    """register's json records its units (scan_scale, metres per unit): a scan registered in
+    inches loads in inches with units left to auto, scan and body as the metre originals."""
+    from core.register import REGISTRATION_FORMAT
+    from core.scan.io import body_obj_text
+
+    record = synth_records[0]
+    scan, registered = record.load()
+    body_faces = np.array([[int(c.split("/")[0]) - 1 for c in line.split()[1:4]]
+                           for line in record.body_mesh.read_text().splitlines() if line.startswith("f ")])
+    save_scan(Scan(scan.vertices / 0.0254, scan.faces), tmp_path / "scan.ply")  # Y up, like the originals
+    (tmp_path / "scan_smpl.obj").write_text(body_obj_text(z_up_to_y_up(registered.vertices) / 0.0254, body_faces))
+    params = {"body": json.loads(record.body_params.read_text())["body"],
+              "registration": {"format": REGISTRATION_FORMAT, "scan_scale": 0.0254, "up": "y"}}
+    (tmp_path / "scan_smpl.json").write_text(json.dumps(params))
+    inches, body = scan_record(tmp_path / "scan.ply").load()
+    assert inches.file_units == "in" and not any("converted" in note for note in inches.notes)
+    np.testing.assert_allclose(inches.vertices, scan.vertices, atol=1e-5)
+    np.testing.assert_allclose(body.vertices, registered.vertices, atol=1e-5)
+
+
 def test_y_up_files_become_z_up_and_bodies_follow(synth_records, loaded, anny):
     scan, body = loaded
     extent = np.ptp(scan.vertices, axis=0)

@@ -816,9 +816,10 @@ def _inward_pieces(vertices: np.ndarray, faces: np.ndarray) -> tuple[bool, np.nd
         rest = faces[~against[face_label]]
         by_piece = np.argsort(face_label, kind="stable")
         sample = faces[by_piece[np.searchsorted(face_label[by_piece], others)], 0]  # a vertex of each
-        winding = igl.winding_number(vertices.astype(np.float64),
-                                     np.ascontiguousarray(rest[:, ::-1] if whole else rest, np.int64),
-                                     vertices[sample].astype(np.float64))
+        centre = vertices[sample].mean(axis=0)  # far from the origin the winding number loses its sign
+        winding = igl.fast_winding_number(np.asarray(vertices - centre, np.float64),
+                                          np.ascontiguousarray(rest[:, ::-1] if whole else rest, np.int64),
+                                          np.asarray(vertices[sample] - centre, np.float64))
         against[others[winding > 0.5]] = False
     return whole, against[face_label]
 

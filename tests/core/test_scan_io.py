@@ -501,6 +501,9 @@ def test_a_separate_closed_piece_facing_inwards_is_turned_unless_it_is_a_cavity(
     assert any(f"the mesh is inside out); turned to face outwards, but for {len(ball.faces)} triangles"
                in note for note in mirrored.notes), mirrored.notes
     np.testing.assert_array_equal(mirrored.faces, scan.faces)
+    # Where a scan lies far from the origin (UTM-like coordinates) the cavity is still one.
+    far = clean_scan(Scan(vertices + [5e5, 5e6, 0.0], np.vstack(pieces)))
+    np.testing.assert_array_equal(far.faces, scan.faces)
 
 
 def test_two_people_far_apart_are_named_as_such_not_as_unknown_units(loaded, tmp_path):

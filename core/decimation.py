@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .scan.io import OBJ_DECIMALS, edge_face_counts, weld_indices, without_fins, without_unused_vertices
+from .trimesh_loader import load_trimesh
 
 AGGRESSIVENESS = (7, 5, 3, 6, 4)  # fast-simplification's default first, then others that fold elsewhere
 
@@ -50,7 +51,7 @@ def tidied(vertices: np.ndarray, faces: np.ndarray, largest_piece: bool = True) 
 
 
 def closed(vertices: np.ndarray, faces: np.ndarray) -> bool:
-    import trimesh
+    trimesh = load_trimesh()
 
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     return bool(mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0)
@@ -104,7 +105,7 @@ def _decimate_around(vertices: np.ndarray, faces: np.ndarray, folds: np.ndarray,
 
 def _largest_piece(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Keep the biggest connected surface (drops air pockets under loose cloth and specks)."""
-    import trimesh
+    trimesh = load_trimesh()
 
     labels = trimesh.graph.connected_component_labels(trimesh.graph.face_adjacency(faces), node_count=len(faces))
     return without_unused_vertices(vertices, faces[labels == np.bincount(labels).argmax()])

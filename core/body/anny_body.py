@@ -28,6 +28,9 @@ def _anny_model():
         load_warp()
     except ImportError:
         pass
+    from ..trimesh_loader import load_trimesh
+
+    load_trimesh()  # anny imports it: first here, where Ctrl-C during its import is not lost
     try:
         import anny
         import anny.paths

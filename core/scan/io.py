@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..paths import write_together
+from ..trimesh_loader import load_trimesh
 
 log = logging.getLogger(__name__)
 
@@ -282,7 +283,7 @@ def _ply_colours_in_unit_range(mesh) -> bool:
     """Float `red green blue` vertex properties written 0-255 (trimesh multiplies float colours by
     255 and clips them: white) divided by 255 into the mesh's colours, by the OBJ rule (above 2 is
     0-255); whether it did."""
-    import trimesh
+    trimesh = load_trimesh()
 
     raw = getattr(mesh, "metadata", {}).get("_ply_raw", {}).get("vertex", {}).get("data", {})
     names = raw.dtype.names or () if isinstance(raw, np.ndarray) else raw  # binary: a structured array
@@ -301,7 +302,7 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y", keep_axes: b
     units: "auto" (detected from size, converted with a warning: m, cm or mm), "m", "cm", "mm" or "in".
     up: the file's up axis, "y" (CustomHumans, THuman2.0, glTF) or "z" (Blender-native data).
     keep_axes: leave the file's axes as they are (an SMPL-X engine frame is Y up like its files)."""
-    import trimesh
+    trimesh = load_trimesh()
 
     path = Path(path)
     check_scan_file(path)
@@ -359,7 +360,7 @@ def _colours_as_visual(mesh, linear: bool) -> None:
     coordinates (Blender's export of a vertex-coloured surface) they sit in the visual's attributes,
     which `_merge` does not read: they become the mesh's colour visual, multiplied by the
     material's base colour (glTF's rule, in linear values)."""
-    import trimesh
+    trimesh = load_trimesh()
 
     visual = getattr(mesh, "visual", None)
     if visual is not None and visual.kind == "vertex" and linear:
@@ -417,7 +418,7 @@ def _placed_meshes(loaded, path: Path) -> list[tuple[np.ndarray, np.ndarray, obj
     """(vertices, faces, mesh) of every placed triangle mesh, in the file's frame. Scene.dump would
     copy each mesh with its material and image (20 parts of one 4K texture: 20 decoded copies);
     here the visuals stay the scene's own, so parts that share a texture share one image object."""
-    import trimesh
+    trimesh = load_trimesh()
 
     if isinstance(loaded, trimesh.Scene):
         nodes = [loaded.graph[node] for node in loaded.graph.nodes_geometry]
@@ -616,7 +617,7 @@ def _atlas(blocks: list[np.ndarray]) -> tuple[np.ndarray, list[tuple[int, int]]]
 def _mtl_resolver(path: str):
     """trimesh's file resolver, serving material libraries without texture options: it took
     `map_Kd -s 1 1 1 tex/skin.png` for an image named '-s 1 1 1 tex/skin.png'."""
-    import trimesh
+    trimesh = load_trimesh()
 
     class Resolver(trimesh.resolvers.FilePathResolver):
         def get(self, name):
@@ -914,7 +915,7 @@ def save_scan(scan: Scan, path: str | Path, up: str = "y") -> list[Path]:
 
 
 def _trimesh_bytes(scan: Scan, vertices: np.ndarray, suffix: str) -> bytes:
-    import trimesh
+    trimesh = load_trimesh()
 
     if suffix == ".ply":
         mesh = trimesh.Trimesh(vertices, scan.faces, process=False,

@@ -26,6 +26,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..trimesh_loader import load_trimesh
+
 SMPL_D_STEPS = 150  # Adam steps of the SMPL+D baseline, for the evaluation and the bench alike
 SURFACE_POINTS = 200_000  # samples per mesh and direction of the surface metrics
 
@@ -75,7 +77,7 @@ def surface_metrics(pred_vertices, pred_faces, gt_vertices, gt_faces, points: in
 
 def subdivide_body(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One midpoint subdivision (each triangle -> 4), shared edge midpoints."""
-    import trimesh
+    trimesh = load_trimesh()
 
     return trimesh.remesh.subdivide(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
 

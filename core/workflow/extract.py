@@ -26,6 +26,7 @@ from ..checks import refuse_out_of_range, refuse_wrong_types
 from ..decimation import AGGRESSIVENESS, closed_decimation, decimated
 from ..defaults import EXTRACT_PADDING
 from ..paths import write_together
+from ..trimesh_loader import load_trimesh
 from ..progress import Progress, Steps, relabelled
 from ..scan.io import largest_piece_faces, without_unused_vertices
 
@@ -505,7 +506,7 @@ def extract_steps(avatar, options: ExtractOptions = ExtractOptions(), **override
     lap("marching_cubes")
     if options.subdivide:
         yield Progress(options.levels + 2, total, "subdividing")
-        import trimesh
+        trimesh = load_trimesh()
 
         vertices, faces = trimesh.remesh.subdivide(vertices, faces)
         vertices = project_to_surface(avatar, vertices)
@@ -596,7 +597,7 @@ def _textured_obj(path: Path, vertices, normals, uv, faces, texture) -> dict[str
 def _trimesh_files(path: Path, mesh: TexturedMesh, vertices, normals) -> dict[str, bytes]:
     """The file (named as `path`) trimesh writes for a PLY, a GLB/glTF or an OBJ with vertex
     colours, of the mesh's vertices and normals in the file's frame."""
-    import trimesh
+    trimesh = load_trimesh()
     from PIL import Image
 
     from ..scan.io import srgb_to_linear, weld_indices

@@ -22,3 +22,34 @@ def test_ctrl_c_during_register_is_one_line(synth_dir, tmp_path):
     assert process.returncode == 130, output
     assert "register: interrupted" in output and "Traceback" not in output
     assert not (tmp_path / "body.obj").exists()
+
+
+TRIP_DURING_TRIMESH_IMPORT = """
+import os, signal, sys
+
+class CtrlCDuringTrimeshPath:  # Ctrl-C as trimesh imports trimesh.path, inside its except BaseException
+    def find_spec(self, name, path=None, target=None):
+        if name == "trimesh.path":
+            os.kill(os.getpid(), signal.SIGINT)
+        return None
+
+sys.meta_path.insert(0, CtrlCDuringTrimeshPath())
+from core.trimesh_loader import load_trimesh
+try:
+    load_trimesh()
+except KeyboardInterrupt:
+    print("interrupted; trimesh.path is a", type(sys.modules["trimesh"].path).__name__)
+else:
+    print("ran on")
+"""
+
+
+def test_ctrl_c_while_trimesh_imports_is_not_swallowed():
+    """trimesh catches BaseException around its optional imports: Ctrl-C during its first import
+    (about a second, at the start of most commands) was lost and the command ran on. Now it
+    interrupts once the import is done, and trimesh is whole."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    result = subprocess.run([sys.executable, "-c", TRIP_DURING_TRIMESH_IMPORT], cwd=ROOT, env=env,
+                            capture_output=True, text=True, timeout=120,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    assert result.stdout.strip() == "interrupted; trimesh.path is a module", result.stdout + result.stderr

@@ -325,9 +325,14 @@ def _check_scan(vertices: np.ndarray, faces: np.ndarray, units: str, notes: list
         raise ValueError(f"units must be 'auto' or one of {list(UNIT_SCALE)}, not {units!r}")
     extent = float(robust_extents(used).max()) * UNIT_SCALE[units]  # a floater far off does not count, as in the loader
     if not PERSON_SIZE[0] <= extent <= PERSON_SIZE[1]:
+        # other units that would make it one person's size (an adult in inches reads as a child in cm)
+        fitting = [(other, extent / UNIT_SCALE[units] * scale) for other, scale in UNIT_SCALE.items()
+                   if other != units and PERSON_SIZE[0] <= extent / UNIT_SCALE[units] * scale <= PERSON_SIZE[1]]
         raise RegistrationError(
             f"the scan is {extent:.3g} m across in {units}: not the size of one standing person "
-            f"({PERSON_SIZE[0]}-{PERSON_SIZE[1]} m); check the units or that the file holds one person"
+            f"({PERSON_SIZE[0]}-{PERSON_SIZE[1]} m); check the units"
+            + "".join(f" (in {other} it is {size:.3g} m: units='{other}', --units {other})" for other, size in fitting)
+            + " or that the file holds one person"
             + (f" (a child under about {PERSON_SIZE[0]} m tall is not registered: give its registered body "
                f"beside the scan)" if extent < PERSON_SIZE[0] else ""))
     return UNIT_SCALE[units]

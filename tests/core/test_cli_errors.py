@@ -88,7 +88,17 @@ def test_register_names_the_units_given_when_they_make_no_person(scan_copy, caps
     line = _error_line(capsys)
     assert re.search(r"the scan is 0\.01\d+ m across in cm: not the size of one standing person", line), line
     assert "a child under about 0.8 m tall is not registered: give its registered body beside the scan" in line
+    assert re.search(r"check the units \(in m it is 1\.\d+ m: units='m', --units m\) or that", line), line
     assert not out.exists()
+    # An adult in inches is a child's size in cm, which the size tells: the refusal names inches.
+    from core.scan.io import Scan, load_scan, save_scan
+
+    scan = load_scan(scan_copy)
+    inches = scan_copy.with_name("inches.ply")
+    save_scan(Scan(scan.vertices / 0.0254, scan.faces), inches, up="z")
+    assert main(["register", "--scan", str(inches), "--out", str(out), "--up", "z"]) == 2
+    line = _error_line(capsys)
+    assert re.search(r"across in cm: .* \(in in it is 1\.\d+ m: units='in', --units in\)", line), line
 
 
 def _unwritable_locations(tmp_path, scan, synth_dir):

@@ -342,8 +342,9 @@ def _prepare_scan(vertices: np.ndarray, faces: np.ndarray, notes: list[str],
                   rng: np.random.Generator) -> _Scan:
     # The rule of every scan loader: degenerate triangles dropped, and an inside-out scan
     # (clean_scan: the volume of its largest piece; a separate closed piece on its own) turned
-    # by its faces, so that the diagnostics' signs agree with the normals of the energy. _check_scan has refused empty meshes and bad
-    # indices: what clean_scan can still refuse is all-degenerate.
+    # by its faces, so that the diagnostics' signs agree with the normals of the energy.
+    # _check_scan has refused empty meshes and bad indices: what clean_scan can still refuse is
+    # all-degenerate.
     try:
         cleaned = clean_scan(Scan(vertices, faces, notes=notes))
     except ValueError as error:

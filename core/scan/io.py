@@ -795,11 +795,11 @@ def _inward_pieces(vertices: np.ndarray, faces: np.ndarray) -> tuple[bool, np.nd
     vertex_label = np.full(len(vertices), -1)
     vertex_label[faces] = face_label[:, None]  # a vertex's faces all lie in its piece
     used = vertex_label >= 0
-    centre = np.stack([np.bincount(vertex_label[used], weights=vertices[used, k], minlength=pieces) for k in range(3)], 1) \
-        / np.bincount(vertex_label[used], minlength=pieces)[:, None]  # the mean of the piece's vertices
-    corners = vertices[faces]
-    local = corners - centre[face_label][:, None]
-    volume = np.bincount(face_label, weights=np.einsum("ij,ij->i", local[:, 0], np.cross(local[:, 1], local[:, 2])) / 6.0)
+    sums = [np.bincount(vertex_label[used], weights=vertices[used, k], minlength=pieces) for k in range(3)]
+    centre = np.stack(sums, axis=1) / np.bincount(vertex_label[used], minlength=pieces)[:, None]  # of its vertices
+    local = vertices[faces] - centre[face_label][:, None]
+    volume = np.bincount(face_label, weights=np.einsum("ij,ij->i", local[:, 0], np.cross(local[:, 1], local[:, 2])))
+    volume /= 6.0
     edges, face_counts = edge_face_counts(faces)
     closed = np.ones(pieces, bool)
     closed[vertex_label[edges[face_counts != 2, 0]]] = False  # a border or a fin opens its piece

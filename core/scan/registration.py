@@ -111,7 +111,8 @@ def load_body_params(path: str | Path) -> RegisteredBody:
         if file_up not in ("y", "z", None):
             raise ValueError(f"{path}: registration.up must be 'y' or 'z', got {file_up!r}")
         scale = data.get("registration", {}).get("scan_scale")
-        units = [name for name, metres in UNIT_SCALE.items() if scale is not None and np.isclose(scale, metres, rtol=1e-9)]
+        units = [name for name, metres in UNIT_SCALE.items()
+                 if isinstance(scale, (int, float)) and np.isclose(scale, metres, rtol=1e-9)]
         return RegisteredBody(params["model"], params=params, source=path, file_up=file_up,
                               file_units=units[0] if units else None)
     if _smplx_params(data):

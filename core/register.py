@@ -319,8 +319,9 @@ def _check_scan(vertices: np.ndarray, faces: np.ndarray, units: str, notes: list
         except ValueError as error:
             raise RegistrationError(str(error)) from error
         if units != "m":
-            notes.append(f"the scan is {robust_extents(used).max():.4g} units across: read as {units} and "
-                         "scaled to metres" + inches_hint(units, float(robust_extents(used).max())))
+            across = float(robust_extents(used).max())
+            notes.append(f"the scan is {across:.4g} units across: read as {units} and scaled to metres"
+                         + inches_hint(units, across))
     if units not in UNIT_SCALE:
         raise ValueError(f"units must be 'auto' or one of {list(UNIT_SCALE)}, not {units!r}")
     extent = float(robust_extents(used).max()) * UNIT_SCALE[units]  # a floater far off does not count, as in the loader

@@ -27,7 +27,7 @@ SCAN_SUFFIXES = (".obj", ".ply", ".glb", ".gltf")
 GREY = 0.5
 UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
 # Inches are never detected: a person's size in inches is one in centimetres too (67 in, 67 cm).
-UNIT_NAMES = "'m', 'cm', 'mm' or 'in'"
+UNIT_NAMES = ", ".join(repr(name) for name in list(UNIT_SCALE)[:-1]) + f" or {list(UNIT_SCALE)[-1]!r}"  # for messages
 INCH_LIKE_CM = (47.0, 118.0)  # cm extents that are also a 1.2-3 m person in inches
 
 
@@ -336,9 +336,9 @@ def load_scan(path: str | Path, units: str = "auto", up: str = "y", keep_axes: b
     if units == "auto":
         units = detect_units(scan.vertices, str(path), scan.faces)
         if units != "m":
-            _warn(notes, f"{path}: scan looks like it is in {units} (largest extent "
-                         f"{robust_extents(scan.vertices).max():g}); converted to metres"
-                  + inches_hint(units, float(robust_extents(scan.vertices).max())))
+            across = float(robust_extents(scan.vertices).max())
+            _warn(notes, f"{path}: scan looks like it is in {units} (largest extent {across:g}); converted to metres"
+                  + inches_hint(units, across))
     if units not in UNIT_SCALE:
         raise ValueError(f"units must be 'auto', {UNIT_NAMES}, not {units!r}")
     scan.vertices = to_engine_frame(scan.vertices, "z" if keep_axes else up, UNIT_SCALE[units])
